@@ -1,0 +1,33 @@
+# jaxshade: two commands do all the set-up on a fresh machine.
+#   make demo   create .venv, install, render the demo grids and contact sheets into out/demo
+#   make test   create .venv if needed, install, run the test suite
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed-stamp
+OUT ?= out
+
+.PHONY: venv demo test test-slow bench bench-peers clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/jaxshade demo --out $(OUT)/demo --npy jaxshade/data/cat_h3.npy
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -q -m slow
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/bench_hard.py
+
+clean:
+	rm -rf $(OUT) .pytest_cache

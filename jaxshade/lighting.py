@@ -1,0 +1,116 @@
+"""The Phong illumination model, written for points in any batch shape.
+
+For a surface point p with unit normal N, eye position e and point lights
+(position l_j, RGB intensity I_j):
+
+* ambient:  ``ka * I_a``
+* diffuse:  ``kd * sum_j I_j * max(N . L_j, 0)``,  ``L_j = normalize(l_j - p)``
+* specular: ``ks * sum_j I_j * max(R_j . V, 0) ** n``, ``R_j = 2 (N . L_j) N - L_j``,
+  ``V = normalize(e - p)``; with ``gate_specular`` (the default) a light
+  behind the surface (``N . L_j <= 0``) gives no highlight.
+
+The functions return the three light *factors* separately; how they combine
+with the surface color is the shader's business (:mod:`jaxshade.shading`):
+the main API tints ambient and diffuse by the surface color and leaves the
+highlight the light's color; the classic compatibility layer tints all three.
+
+Only the requested terms are computed: a term that is not asked for is absent
+from the traced program (no power operation in a diffuse-only render).
+"""
+from __future__ import annotations
+
+from typing import Iterable
+
+import jax.numpy as jnp
+
+from .errors import OptionError
+from .numerics import safe_pow, safe_rsqrt
+from .types import Material, PointLights
+
+__all__ = ["TERMS", "parse_terms", "light_factors"]
+
+TERMS = ("ambient", "diffuse", "specular")
+
+
+def parse_terms(terms: str | Iterable[str]) -> tuple[str, ...]:
+    """Normalize a ``terms`` option to a sorted tuple of term names.
+
+    Accepts "combined" (all three), "ambient", "diffuse", "specular", or a
+    tuple/list of the last three.
+    """
+    if isinstance(terms, str):
+        if terms == "combined":
+            return TERMS
+        terms = (terms,)
+    try:
+        terms = tuple(terms)
+    except TypeError:
+        raise OptionError(f"terms must be 'combined', a term name or a tuple of {TERMS}, got {terms!r}") from None
+    bad = [t for t in terms if t not in TERMS]
+    if bad or not terms:
+        raise OptionError(f"unknown light terms {bad or terms!r}: choose 'combined' or any of {TERMS}")
+    return tuple(t for t in TERMS if t in terms)
+
+
+def _components(x):
+    return [x[..., k] for k in range(3)]
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _normalize(v):
+    """Component-wise :func:`jaxshade.numerics.safe_normalize` (same guard)."""
+    sq = _dot(v, v)
+    return [c * inv for c, inv in zip(v, [safe_rsqrt(sq)] * 3)]
+
+
+def light_factors(points, normals, eye, lights: PointLights, material: Material, ambient, *,
+                  terms: tuple[str, ...] = TERMS, gate_specular: bool = True):
+    """Ambient, diffuse and specular light factors at surface points.
+
+    Args:
+      points: float [..., 3] world positions.
+      normals: float [..., 3] normals, normalized here (zero vectors give no diffuse/specular).
+      eye: float [3] camera position.
+      lights: :class:`PointLights` with L lights.
+      material: :class:`Material`.
+      ambient: float [] or [3] ambient intensity I_a.
+      terms: static tuple, a subset of :data:`TERMS`.
+      gate_specular: static; zero the highlight of lights behind the surface.
+    Returns:
+      dict term -> float [..., 3] for each requested term (RGB factors, not clipped).
+
+    Implementation note: vectors are handled as separate x, y, z arrays and
+    per-light quantities as [L, ...] arrays, and the light colors are mixed
+    in by one contraction over L. Building [..., 3] arrays by stacking
+    computed components inside a fused loop makes XLA's CPU backend
+    recompute the whole expression per component (measured 10-20x slower).
+    """
+    out = {}
+    dt = points.dtype
+    if "ambient" in terms:
+        ka_ia = jnp.broadcast_to(jnp.asarray(material.ka * ambient, dt), (3,))
+        out["ambient"] = jnp.broadcast_to(ka_ia, points.shape)
+    want_d, want_s = "diffuse" in terms, "specular" in terms
+    if not (want_d or want_s):
+        return out
+    batch = (1,) * (points.ndim - 1)
+    lpos = lights.positions.astype(dt)
+    I = lights.intensities.astype(dt)  # [L, 3]
+    P = [c[None] for c in _components(points)]  # [1, ...]
+    Nrm = [c[None] for c in _normalize(_components(normals))]
+    L = _normalize([lpos[:, k].reshape((-1,) + batch) - P[k] for k in range(3)])  # [L, ...]
+    ndotl = _dot(Nrm, L)
+    mix = lambda w: jnp.einsum("l...,lc->...c", w, I)  # noqa: E731  [L, ...] -> [..., 3]
+    if want_d:
+        out["diffuse"] = jnp.asarray(material.kd, dt) * mix(jnp.maximum(ndotl, 0))
+    if want_s:
+        V = _normalize([eye[k].astype(dt) - P[k] for k in range(3)])
+        R = [2 * ndotl * Nrm[k] - L[k] for k in range(3)]
+        lobe = safe_pow(_dot(R, V), material.n.astype(dt))
+        if gate_specular:
+            lobe = jnp.where(ndotl > 0, lobe, 0.0)
+        out["specular"] = jnp.asarray(material.ks, dt) * mix(lobe)
+    return out

@@ -1,0 +1,91 @@
+"""Mesh geometry: normals, and loading meshes from files with trimesh."""
+from __future__ import annotations
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .errors import SceneError
+from .numerics import safe_normalize
+from .types import Mesh
+
+__all__ = ["vertex_normals", "face_normals", "load_mesh"]
+
+
+def face_normals(verts: jnp.ndarray, faces: jnp.ndarray) -> jnp.ndarray:
+    """Unit normals of the triangles (right-hand rule; zero for degenerate faces).
+
+    Args:
+      verts: float [V, 3]; faces: int32 [F, 3].
+    Returns:
+      float [F, 3].
+    """
+    a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    return safe_normalize(jnp.cross(b - a, c - a))
+
+
+def vertex_normals(verts: jnp.ndarray, faces: jnp.ndarray) -> jnp.ndarray:
+    """Vertex normals by the classic rule.
+
+    For each triangle (A, B, C) the face normal is ``normalize(AB) x normalize(AC)``
+    (so each face is weighted by the sine of its angle at A); each vertex sums
+    the normals of its faces, and the sums are normalized. Vertices used by no
+    face (or whose faces are all degenerate) get the zero vector.
+
+    Args:
+      verts: float [V, 3]; faces: int32 [F, 3].
+    Returns:
+      float [V, 3].
+    """
+    a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    n = jnp.cross(safe_normalize(b - a), safe_normalize(c - a))
+    acc = jnp.zeros_like(verts)
+    for k in range(3):
+        acc = acc.at[faces[:, k]].add(n)
+    return safe_normalize(acc)
+
+
+def load_mesh(path: str | os.PathLike, *, dtype=None) -> Mesh:
+    """Load a triangle mesh file (OBJ, PLY, GLB/glTF, OFF, STL, ...) with trimesh.
+
+    Scenes with several geometries are concatenated. Vertex colors, uvs and a
+    texture image are kept when the file has them. Polygonal faces are
+    triangulated by trimesh.
+
+    Raises:
+      SceneError: the file is missing, unreadable, or holds no triangles.
+    """
+    import trimesh
+
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise SceneError(f"mesh file not found: {path}")
+    try:
+        loaded = trimesh.load(path, process=False)
+    except Exception as e:  # trimesh raises many types for broken files
+        raise SceneError(f"could not read mesh file {path}: {type(e).__name__}: {e}") from None
+    if isinstance(loaded, trimesh.Scene):
+        geoms = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)] if hasattr(loaded, "dump") else []
+        if not geoms:
+            raise SceneError(f"mesh file {path} holds no triangle geometry")
+        loaded = geoms[0] if len(geoms) == 1 else trimesh.util.concatenate(geoms)
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise SceneError(f"mesh file {path} holds no triangles (got {type(loaded).__name__})")
+    dtype = dtype or jnp.result_type(float)
+    verts = np.asarray(loaded.vertices, dtype=dtype)
+    faces = np.asarray(loaded.faces, dtype=np.int32)
+    colors = uvs = texture = None
+    visual = loaded.visual
+    if getattr(visual, "kind", None) == "texture" and getattr(visual, "uv", None) is not None:
+        uvs = np.asarray(visual.uv, dtype=dtype)
+        mat = getattr(visual, "material", None)
+        img = getattr(mat, "image", None) or getattr(mat, "baseColorTexture", None)
+        if img is not None:
+            texture = np.asarray(img.convert("RGB"), dtype=np.float32) / 255.0
+    elif getattr(visual, "kind", None) == "vertex":
+        colors = np.asarray(visual.vertex_colors, dtype=np.float32)[:, :3] / 255.0
+    if uvs is not None and texture is None:
+        uvs = None
+    return Mesh(verts=verts, faces=faces, colors=colors, uvs=uvs, texture=texture)

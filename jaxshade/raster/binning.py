@@ -1,0 +1,132 @@
+"""Binning of triangles into fixed-size pixel windows, with static capacities.
+
+Each raster triangle's pixel box is tiled by square windows of one of the
+static sizes in :data:`WINDOW_SIZES`; the size is chosen per triangle to
+minimize ``windows * (S^2 + WINDOW_OVERHEAD)`` (candidate pixels plus a
+per-window cost), so work stays proportional to covered pixels for tiny,
+large and needle-shaped triangles alike. The number of windows of each size is
+a *capacity*: a static shape, chosen on the host by a cheap counting pass
+(:func:`plan_raster`) so that jitted code never sees a data-dependent shape.
+A window beyond its capacity is never silently dropped: the count is returned
+next to the fragments and checked (see :mod:`jaxshade.raster.hard`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .setup import pixel_bbox
+
+__all__ = ["WINDOW_SIZES", "RasterPlan", "window_layout", "enumerate_windows", "round_capacity"]
+
+WINDOW_SIZES = (1, 2, 4, 8, 16, 32, 64)
+WINDOW_OVERHEAD = 12  # per-window cost in candidate-pixel units (gathers, index math)
+
+
+@dataclasses.dataclass(frozen=True)
+class RasterPlan:
+    """Static raster capacities (hashable; part of the jit key).
+
+    Attributes:
+      capacities: number of windows of each size in :data:`WINDOW_SIZES`.
+      clip: whether near-plane clipping is needed (some face crosses ``near``).
+      margin: pixels added around every triangle's box (the soft support radius).
+    """
+
+    capacities: tuple
+    clip: bool = True
+    margin: float = 0.0
+
+    def __post_init__(self):
+        if len(self.capacities) != len(WINDOW_SIZES) or any(int(c) != c or c < 0 for c in self.capacities):
+            raise ValueError(f"RasterPlan.capacities must be {len(WINDOW_SIZES)} non-negative integers, got {self.capacities}")
+
+    @property
+    def windows(self) -> int:
+        return int(sum(self.capacities))
+
+    @property
+    def candidates(self) -> int:
+        """Candidate pixels evaluated per image (the work of the coverage stage)."""
+        return int(sum(c * s * s for c, s in zip(self.capacities, WINDOW_SIZES)))
+
+    def union(self, other: "RasterPlan") -> "RasterPlan":
+        """A plan large enough for both (for batches of cameras or scenes)."""
+        return RasterPlan(tuple(max(a, b) for a, b in zip(self.capacities, other.capacities)),
+                          self.clip or other.clip, max(self.margin, other.margin))
+
+
+def round_capacity(count: int, headroom: float = 1.0) -> int:
+    """Round ``count * headroom`` up to the next of 2^k * {1, 1.25, 1.5, 1.75}.
+
+    Keeps the set of compiled shapes small when geometry changes a little.
+    """
+    c = int(math.ceil(count * headroom))
+    if c <= 0:
+        return 0
+    if c <= 8:
+        return 8
+    base = 2 ** (c.bit_length() - 1)
+    for f in (1.0, 1.25, 1.5, 1.75, 2.0):
+        if base * f >= c:
+            return int(base * f)
+    return 2 * base  # unreachable
+
+
+def window_layout(xy, valid, resolution, margin=0.0):
+    """Per-triangle window size index, window grid and pixel box.
+
+    Args:
+      xy: float [T, 3, 2]; valid: bool [T].
+    Returns:
+      size_idx int32 [T]; nx, ny int32 [T] windows across / down (0 if empty);
+      bbox int32 [T, 4] (jmin, jmax, imin, imax).
+    """
+    bbox = pixel_bbox(xy, valid, resolution, margin)
+    w = jnp.maximum(bbox[:, 1] - bbox[:, 0] + 1, 0)
+    h = jnp.maximum(bbox[:, 3] - bbox[:, 2] + 1, 0)
+    sizes = jnp.array(WINDOW_SIZES, dtype=jnp.int32)
+    nxs = (w[:, None] + sizes - 1) // sizes  # [T, S]
+    nys = (h[:, None] + sizes - 1) // sizes
+    cost = (nxs * nys).astype(jnp.float32) * (sizes * sizes + WINDOW_OVERHEAD).astype(jnp.float32)
+    size_idx = jnp.argmin(cost, axis=1).astype(jnp.int32)
+    nx = jnp.take_along_axis(nxs, size_idx[:, None], 1)[:, 0]
+    ny = jnp.take_along_axis(nys, size_idx[:, None], 1)[:, 0]
+    return size_idx, nx, ny, bbox
+
+
+def window_counts(size_idx, nx, ny):
+    """int32 [len(WINDOW_SIZES)]: windows needed of each size."""
+    return jax.ops.segment_sum(nx * ny, size_idx, num_segments=len(WINDOW_SIZES))
+
+
+def enumerate_windows(b: int, capacity: int, size_idx, nx, ny, bbox):
+    """The windows of size ``WINDOW_SIZES[b]``, padded to ``capacity``.
+
+    Returns:
+      t int32 [C] triangle of each window; x0, y0 int32 [C] its top-left pixel;
+      ok bool [C] a real (not padding) window; needed int32 [] windows this
+      size actually needs (``needed > capacity`` means overflow).
+    """
+    S = WINDOW_SIZES[b]
+    n = jnp.where(size_idx == b, nx * ny, 0)
+    cum = jnp.cumsum(n)
+    needed = cum[-1]
+    k = jnp.arange(capacity, dtype=jnp.int32)
+    t = jnp.searchsorted(cum, k, side="right", method="scan_unrolled").astype(jnp.int32)
+    t = jnp.minimum(t, n.shape[0] - 1)
+    ok = k < needed
+    local = k - (cum[t] - n[t])
+    nxt = jnp.maximum(nx[t], 1)
+    x0 = bbox[t, 0] + (local % nxt) * S
+    y0 = bbox[t, 2] + (local // nxt) * S
+    return t, x0, y0, ok, needed
+
+
+def plan_from_counts(counts, clip: bool, margin: float, headroom: float) -> RasterPlan:
+    counts = np.asarray(counts)
+    return RasterPlan(tuple(round_capacity(int(c), headroom) for c in counts), bool(clip), float(margin))

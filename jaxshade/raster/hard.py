@@ -1,0 +1,294 @@
+"""Exact hard coverage: a z-buffer over pixel centers.
+
+Pipeline: faces -> camera space -> near-plane clipping (:mod:`.clip`) ->
+screen setup and fill rule (:mod:`.setup`) -> candidates -> z-buffer ->
+per-pixel barycentrics (differentiable in the vertex positions).
+
+Two ways to produce candidates, with identical results:
+
+* **windows** (default): each triangle's pixel box is tiled by fixed-size
+  windows (:mod:`.binning`) whose capacities come from a :class:`RasterPlan`;
+  cost grows with pixels plus candidate fragments.
+* **dense** fallback, used when geometry is traced (inside ``jit`` or
+  ``vmap``) and no plan was given: every pixel is tested against every
+  triangle, in chunks of triangles under ``lax.scan``, so memory stays
+  bounded; cost grows with pixels x triangles. Pass ``plan=`` to avoid it.
+
+Depth test and tie-break: the closest fragment wins (largest interpolated
+1/Z, the quantity that is exactly affine in screen space); among fragments at
+exactly equal depth the lowest face index wins (then the lower raster
+triangle of a clipped face), so the image never depends on the order of the
+triangle list otherwise.
+"""
+from __future__ import annotations
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._pytree import pytree_dataclass
+from ..camera import world_to_camera
+from ..errors import CapacityWarning
+from ..types import Camera, Mesh
+from .binning import (WINDOW_SIZES, RasterPlan, enumerate_windows, plan_from_counts, window_counts,
+                      window_layout)
+from .clip import RasterTriangles, clip_near, no_clip
+from ..numerics import safe_div
+from .setup import ScreenTriangles, coverage, pixel_centers, screen_setup, unpack
+
+__all__ = ["Fragments", "rasterize", "plan_raster", "raster_triangles", "concrete"]
+
+DENSE_CHUNK = 16
+
+
+@pytree_dataclass
+class Fragments:
+    """What the hard rasterizer leaves at each pixel.
+
+    Attributes:
+      face_id: int32 [M, N] index of the visible face, -1 where no face covers the pixel center.
+      bary: float [M, N, 3] perspective-correct barycentrics of the pixel center with
+        respect to the visible face's vertices (1/3 each where ``face_id == -1``).
+      depth: float [M, N] camera depth Z of the visible point (0 where ``face_id == -1``).
+      dropped: int32 [] windows or faces dropped because a plan's capacities were
+        exceeded (always 0 with an automatic plan; nonzero triggers a CapacityWarning).
+    """
+
+    face_id: jnp.ndarray
+    bary: jnp.ndarray
+    depth: jnp.ndarray
+    dropped: jnp.ndarray
+
+    @property
+    def mask(self) -> jnp.ndarray:
+        """bool [M, N]: pixel centers covered by some face."""
+        return self.face_id >= 0
+
+
+def concrete(tree):
+    """The tree with numpy leaves if every array leaf is concrete (also under ``grad``), else None."""
+    try:
+        return jax.tree_util.tree_map(lambda x: np.asarray(jax.lax.stop_gradient(x)), tree)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError,
+            jax.errors.TracerIntegerConversionError):
+        return None
+
+
+def raster_triangles(verts, faces, camera: Camera, clip: bool = True) -> tuple[RasterTriangles, jnp.ndarray]:
+    """Faces in camera space, near-clipped.
+
+    Args:
+      verts: float [V, 3]; faces: int32 [F, 3].
+      clip: clip against the near plane (else faces crossing it are dropped and counted).
+    Returns:
+      (:class:`RasterTriangles` with T = 2F if ``clip`` else F,
+       int32 [] number of faces that crossed the near plane but were not clipped).
+    """
+    cam = world_to_camera(verts, camera)[faces]
+    if clip:
+        return clip_near(cam, camera.near), jnp.zeros((), jnp.int32)
+    n_in = jnp.sum(cam[..., 2] >= camera.near, axis=-1)
+    crossing = jnp.sum((n_in > 0) & (n_in < 3)).astype(jnp.int32)
+    return no_clip(cam, camera.near), crossing
+
+
+@jax.jit
+def _count(verts, faces, camera, margin):
+    tris, _ = raster_triangles(verts, faces, camera, clip=True)
+    st = screen_setup(tris, camera)
+    size_idx, nx, ny, _ = window_layout(st.xy, st.valid, camera.resolution, margin)
+    n_in = jnp.sum(world_to_camera(verts, camera)[faces][..., 2] >= camera.near, axis=-1)
+    return window_counts(size_idx, nx, ny), jnp.any((n_in > 0) & (n_in < 3))
+
+
+def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: float = 0.0) -> RasterPlan:
+    """Count the windows a view needs (a cheap jitted pass) and return static capacities.
+
+    Args:
+      mesh, camera: concrete (not traced) geometry.
+      headroom: factor applied to the counts, for reusing the plan while the
+        geometry or camera moves (e.g. 1.5 under an optimizer).
+      margin: extra pixels around every triangle (soft coverage support radius).
+    Returns:
+      :class:`RasterPlan`.
+    """
+    vals = concrete((mesh.verts, mesh.faces, camera))
+    if vals is None:
+        raise ValueError("plan_raster needs concrete geometry: call it outside jit/vmap, on the initial scene")
+    if mesh.num_faces == 0:
+        return RasterPlan((0,) * len(WINDOW_SIZES), False, float(margin))
+    counts, needs_clip = _count(mesh.verts, mesh.faces, camera, float(margin))
+    return plan_from_counts(counts, bool(needs_clip), margin, headroom)
+
+
+def _window_candidates(st: ScreenTriangles, resolution, plan: RasterPlan):
+    """Candidate fragments of every window, bucket by bucket.
+
+    Yields, per non-empty bucket, flat arrays over its C * S * S candidates:
+    (pixel index, P where not covered), (interpolated 1/Z), (raster triangle id),
+    and the windows this bucket needed (for overflow accounting).
+    """
+    M, N = resolution
+    P = M * N
+    size_idx, nx, ny, bbox = window_layout(st.xy, st.valid, resolution, plan.margin)
+    for b, cap in enumerate(plan.capacities):
+        if cap == 0:
+            continue
+        S = WINDOW_SIZES[b]
+        t, x0, y0, ok, needed = enumerate_windows(b, cap, size_idx, nx, ny, bbox)
+        off = jnp.arange(S, dtype=jnp.int32)
+        jx = (x0[:, None] + off[None, :])[:, None, :]  # [C, 1, S]
+        iy = (y0[:, None] + off[None, :])[:, :, None]  # [C, S, 1]
+        box = bbox[t]
+        inb = ok[:, None, None] & (jx <= box[:, 1, None, None]) & (iy <= box[:, 3, None, None])
+        edges = unpack(st.table[t][:, None, None, :])  # per-window columns, [C, 1, 1] each
+        px = (jx + 0.5).astype(st.xy.dtype)
+        py = (iy + 0.5).astype(st.xy.dtype)
+        inside, _, invz = coverage(edges, px, py)  # [C, S, S]
+        inside = inside & inb
+        lin = jnp.where(inside, iy * N + jx, P)
+        yield (lin.reshape(-1), jnp.where(inside, invz, 0).reshape(-1),
+               jnp.broadcast_to(t[:, None, None], inside.shape).reshape(-1), needed - cap)
+
+
+def _zbuffer_windows(st: ScreenTriangles, resolution, plan: RasterPlan):
+    """Closest raster triangle per pixel via window candidates. Returns (rid [M*N], dropped [])."""
+    M, N = resolution
+    P = M * N
+    T = st.valid.shape[0]
+    cands = list(_window_candidates(st, resolution, plan))
+    dropped = sum((jnp.maximum(c[3], 0) for c in cands), jnp.zeros((), jnp.int32))
+    zbuf = jnp.zeros((P,), st.xy.dtype)
+    for lin, invz, _, _ in cands:
+        zbuf = zbuf.at[lin].max(invz, mode="drop")
+    rid = jnp.full((P,), T, jnp.int32)
+    for lin, invz, t, _ in cands:
+        win = (lin < P) & (invz == zbuf[jnp.minimum(lin, P - 1)])
+        rid = rid.at[jnp.where(win, lin, P)].min(t, mode="drop")
+    return rid, dropped
+
+
+def _zbuffer_dense(st: ScreenTriangles, resolution):
+    """Closest raster triangle per pixel by testing every triangle (chunked scan). rid [M*N]."""
+    T = st.valid.shape[0]
+    px, py = pixel_centers(resolution, st.xy.dtype)
+    px, py = px.reshape(-1, 1), py.reshape(-1, 1)
+    pad = (-T) % DENSE_CHUNK
+    ids = jnp.concatenate([jnp.arange(T, dtype=jnp.int32), jnp.zeros((pad,), jnp.int32)]).reshape(-1, DENSE_CHUNK)
+    real = (jnp.arange(T + pad) < T).reshape(-1, DENSE_CHUNK)
+
+    def step(carry, chunk):
+        best, rid = carry
+        t, r = chunk
+        inside, _, invz = coverage(unpack(st.table[t][None]), px, py)  # [P, K]
+        inside = inside & (st.valid[t] & r)[None]
+        invz = jnp.where(inside, invz, 0)
+        m = jnp.max(invz, axis=1)
+        first = jnp.min(jnp.where(inside & (invz == m[:, None]), t[None], T), axis=1)
+        take = m > best
+        return (jnp.where(take, m, best), jnp.where(take, first, rid)), None
+
+    P = px.shape[0]
+    init = (jnp.zeros((P,), st.xy.dtype), jnp.full((P,), T, jnp.int32))
+    (_, rid), _ = jax.lax.scan(step, init, (ids, real))
+    return rid
+
+
+def perspective_barycentrics(xy, invz, basis, px, py):
+    """Perspective-correct barycentrics and depth of points inside raster triangles.
+
+    Differentiable in ``xy`` and ``invz`` (the coverage decision is made elsewhere).
+
+    Args:
+      xy: float [..., 3, 2] pixel-space vertices; invz: float [..., 3];
+      basis: float [..., 3, 3] barycentric basis to the parent face;
+      px, py: float [...] the points.
+    Returns:
+      bary float [..., 3] w.r.t. the parent face; depth float [...].
+    """
+    x = [xy[..., i, 0] for i in range(3)]
+    y = [xy[..., i, 1] for i in range(3)]
+    # plain edge functions (equal to the canonical ones up to rounding)
+    e = [(x[(i + 1) % 3] - x[i]) * (py - y[i]) - (y[(i + 1) % 3] - y[i]) * (px - x[i]) for i in range(3)]
+    w = [e[1] * invz[..., 0], e[2] * invz[..., 1], e[0] * invz[..., 2]]  # unnormalized perspective weights
+    total_w = w[0] + w[1] + w[2]
+    total_e = e[0] + e[1] + e[2]
+    lam = [safe_div(wi, total_w) for wi in w]
+    bary = sum(lam[j][..., None] * basis[..., j, :] for j in range(3))
+    depth = safe_div(total_e, total_w)
+    return bary, depth
+
+
+def resolve(tris: RasterTriangles, st: ScreenTriangles, rid, resolution) -> Fragments:
+    """Per-pixel barycentrics and depth of the visible raster triangle (differentiable in ``st``).
+
+    Args:
+      rid: int32 [M*N] visible raster triangle, T where none.
+    """
+    M, N = resolution
+    T = st.valid.shape[0]
+    covered = rid < T
+    r = jnp.where(covered, rid, 0)
+    px, py = pixel_centers(resolution, st.xy.dtype)
+    bary, depth = perspective_barycentrics(st.xy[r], st.invz[r], tris.basis[r], px.reshape(-1), py.reshape(-1))
+    bary = jnp.where(covered[:, None], bary, jnp.asarray(1.0 / 3.0, bary.dtype))
+    depth = jnp.where(covered, depth, 0.0)
+    face = jnp.where(covered, tris.parent[r], -1)
+    return Fragments(face_id=face.reshape(M, N), bary=bary.reshape(M, N, 3), depth=depth.reshape(M, N),
+                     dropped=jnp.zeros((), jnp.int32))
+
+
+def _warn_dropped(n):
+    n = int(n)
+    if n > 0:
+        warnings.warn(
+            f"raster capacity exceeded: {n} windows/faces were dropped from this image; "
+            "make a new plan (jaxshade.plan_raster) with more headroom, or render without a plan",
+            CapacityWarning, stacklevel=2)
+
+
+def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None) -> Fragments:
+    """Exact hard rasterization of a mesh seen by a camera.
+
+    Args:
+      mesh: :class:`Mesh` (its verts may be traced; coverage itself carries no gradient).
+      camera: :class:`Camera`.
+      plan: static capacities from :func:`plan_raster`. If omitted, one is
+        computed from the concrete geometry (also under ``jax.grad``); when the
+        geometry is traced by ``jit``/``vmap`` and no plan is given, the dense
+        fallback is used (correct, slower: pixels x triangles).
+    Returns:
+      :class:`Fragments` [M, N].
+    """
+    M, N = camera.resolution
+    if mesh.num_faces == 0:
+        return Fragments(face_id=jnp.full((M, N), -1, jnp.int32), bary=jnp.full((M, N, 3), 1 / 3, mesh.verts.dtype),
+                         depth=jnp.zeros((M, N), mesh.verts.dtype), dropped=jnp.zeros((), jnp.int32))
+    is_concrete = concrete((mesh.verts, camera)) is not None
+    if plan is None and is_concrete:
+        plan = plan_raster(mesh, camera)
+    frags = _rasterize_jit(mesh.verts, mesh.faces, camera, plan)
+    if plan is not None:
+        if is_concrete:
+            _warn_dropped(frags.dropped)
+        else:
+            jax.debug.callback(_warn_dropped, frags.dropped)
+    return frags
+
+
+def _rasterize(verts, faces, camera, plan):
+    tris, crossing = raster_triangles(verts, faces, camera, clip=True if plan is None else plan.clip)
+    st = screen_setup(tris, camera)
+    st_ng = jax.lax.stop_gradient(st)
+    if plan is None:
+        rid, dropped = _zbuffer_dense(st_ng, camera.resolution), jnp.zeros((), jnp.int32)
+    else:
+        rid, dropped = _zbuffer_windows(st_ng, camera.resolution, plan)
+    frags = resolve(tris, st, jax.lax.stop_gradient(rid), camera.resolution)
+    dropped = dropped + crossing
+    return Fragments(face_id=frags.face_id, bary=frags.bary, depth=frags.depth, dropped=dropped)
+
+
+_rasterize_jit = jax.jit(_rasterize, static_argnames="plan")

@@ -1,0 +1,138 @@
+"""``render``: the composition of the pipeline stages.
+
+    fragments = rasterize(mesh, camera)          # coverage (hard or soft)
+    colors    = shade(scene, fragments, shader)  # interpolate + light
+    image     = composite(colors, fragments, background)
+"""
+from __future__ import annotations
+
+import warnings
+from typing import Iterable
+
+import jax
+import jax.numpy as jnp
+
+from ._fence import fenced
+from .errors import CapacityWarning, OptionError
+from .lighting import parse_terms
+from .raster.binning import RasterPlan
+from .raster.hard import Fragments, _rasterize, _warn_dropped, concrete, plan_raster
+from .shading import check_shader, shade
+from .types import Scene
+from .validate import validate_scene
+
+__all__ = ["render", "render_with_fragments", "composite", "cast_scene", "COVERAGES"]
+
+COVERAGES = ("hard", "soft")
+
+
+def cast_scene(scene: Scene, dtype) -> Scene:
+    """The scene with every floating leaf cast to ``dtype`` (integer leaves untouched)."""
+    def cast(x):
+        return x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) and x.dtype != dtype else x
+    return jax.tree_util.tree_map(cast, scene)
+
+
+def composite(colors, mask, background):
+    """Clip shaded colors to [0, 1] and put the background where nothing is covered.
+
+    Args:
+      colors: float [M, N, 3]; mask: bool [M, N]; background: float [3].
+    Returns:
+      float [M, N, 3] in [0, 1].
+    """
+    return jnp.where(mask[..., None], jnp.clip(colors, 0.0, 1.0), background.astype(colors.dtype))
+
+
+def _render_hard(scene: Scene, shader, terms, plan, tint_specular):
+    mesh, cam = scene.mesh, scene.camera
+    frags = fenced(lambda v, f, c: _rasterize(v, f, c, plan))(mesh.verts, mesh.faces, cam)  # see jaxshade._fence
+    colors = shade(scene, frags.face_id, frags.bary, shader=shader, terms=terms, tint_specular=tint_specular)
+    return composite(colors, frags.mask, scene.background), frags
+
+
+_render_hard_jit = jax.jit(_render_hard, static_argnames=("shader", "terms", "plan", "tint_specular"))
+
+
+class _IdentityCache:
+    """A small LRU keyed by the identity of a pytree's array leaves.
+
+    JAX arrays are immutable, so the same leaf objects mean the same values;
+    the cache keeps the leaves alive so their ids cannot be reused. Used to
+    validate and plan a scene once when it is rendered repeatedly.
+    """
+
+    def __init__(self, size: int = 16):
+        self.size, self.items = size, {}
+
+    def get(self, tree, extra, compute):
+        leaves = jax.tree_util.tree_leaves(tree)
+        key = (jax.tree_util.tree_structure(tree), tuple(id(x) for x in leaves), extra)
+        hit = self.items.pop(key, None)
+        if hit is None:
+            hit = (leaves, compute())
+        self.items[key] = hit
+        while len(self.items) > self.size:
+            self.items.pop(next(iter(self.items)))
+        return hit[1]
+
+
+_prepared = _IdentityCache()
+
+
+def _prepare(scene: Scene, shader, terms, coverage, plan):
+    if not isinstance(scene, Scene):
+        raise OptionError(f"render expects a jaxshade.Scene, got {type(scene).__name__}")
+    check_shader(shader, scene)
+    terms = parse_terms(terms)
+    if coverage not in COVERAGES:
+        raise OptionError(f"unknown coverage {coverage!r}: choose one of {COVERAGES}")
+    if plan is not None and not isinstance(plan, RasterPlan):
+        raise OptionError(f"plan must be a jaxshade.RasterPlan, got {type(plan).__name__}")
+    scene = cast_scene(scene, scene.mesh.verts.dtype)
+    if concrete(scene.mesh.verts) is None:  # traced: nothing can be checked or planned here
+        return scene, terms, plan, False
+
+    def check_and_plan():
+        validate_scene(scene)
+        return plan_raster(scene.mesh, scene.camera) if scene.mesh.num_faces > 0 else None
+
+    auto_plan = _prepared.get(scene, None, check_and_plan)
+    return scene, terms, plan if plan is not None else auto_plan, True
+
+
+def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | Iterable[str] = "combined",
+                          coverage: str = "hard", plan: RasterPlan | None = None, tint_specular: bool = False):
+    """Like :func:`render`, also returning the :class:`Fragments` (hard coverage)."""
+    scene, terms, plan, is_concrete = _prepare(scene, shader, terms, coverage, plan)
+    M, N = scene.camera.resolution
+    if scene.mesh.num_faces == 0:
+        dt = scene.mesh.verts.dtype
+        img = jnp.broadcast_to(scene.background.astype(dt), (M, N, 3))
+        return img, Fragments(face_id=jnp.full((M, N), -1, jnp.int32), bary=jnp.full((M, N, 3), 1 / 3, dt),
+                              depth=jnp.zeros((M, N), dt), dropped=jnp.zeros((), jnp.int32))
+    img, frags = _render_hard_jit(scene, shader, terms, plan, tint_specular)
+    if plan is not None:
+        if is_concrete:
+            _warn_dropped(frags.dropped)
+        else:
+            jax.debug.callback(_warn_dropped, frags.dropped)
+    return img, frags
+
+
+def render(scene: Scene, *, shader: str = "phong", terms: str | Iterable[str] = "combined",
+           coverage: str = "hard", plan: RasterPlan | None = None) -> jnp.ndarray:
+    """Render a scene.
+
+    Args:
+      scene: :class:`Scene`.
+      shader: "flat", "gouraud", "phong" or "texture".
+      terms: "combined", "ambient", "diffuse", "specular", or a tuple of the last three.
+      coverage: "hard" (exact z-buffer).
+      plan: optional :class:`RasterPlan` (static capacities). Computed
+        automatically for concrete scenes; pass one under ``jit``/``vmap`` to
+        avoid the slower dense fallback.
+    Returns:
+      float [M, N, 3] in [0, 1], the dtype of ``scene.mesh.verts``.
+    """
+    return render_with_fragments(scene, shader=shader, terms=terms, coverage=coverage, plan=plan)[0]

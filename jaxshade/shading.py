@@ -1,0 +1,108 @@
+"""Shaders: turn fragments (face id + barycentrics) into unclipped RGB.
+
+* ``flat``: one color per face, lit at its centroid with its face normal.
+* ``gouraud``: light the vertices (vertex normals), interpolate the lit colors.
+* ``phong``: interpolate position, normal and color; light every fragment.
+* ``texture``: as ``phong``, with the surface color sampled bilinearly from
+  the mesh texture at the interpolated uv.
+
+Color model (main API): ``c * (ambient + diffuse) + specular`` -- the surface
+color ``c`` tints ambient and diffuse light, the highlight keeps the light's
+color. ``tint_specular=True`` gives the classic assignment's
+``c * (ambient + diffuse + specular)`` (used by :mod:`jaxshade.seed` only).
+
+Fragments may have any batch shape (an image [M, N] for hard coverage, a flat
+list for soft coverage). Only what the shader and terms need is computed.
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ._fence import fenced
+
+from .errors import OptionError, SceneError
+from .interpolate import interpolate, interpolate_corners
+from .lighting import light_factors
+from .mesh import face_normals, vertex_normals
+from .texture import sample_bilinear
+from .types import Scene
+
+__all__ = ["SHADERS", "check_shader", "shade"]
+
+SHADERS = ("flat", "gouraud", "phong", "texture")
+
+
+def check_shader(shader: str, scene: Scene) -> None:
+    if shader not in SHADERS:
+        raise OptionError(f"unknown shader {shader!r}: choose one of {SHADERS}")
+    if shader == "texture" and not scene.mesh.textured:
+        raise SceneError("shader='texture' needs a mesh with uvs and a texture")
+
+
+def _combine(factors: dict, color, tint_specular: bool):
+    lit = None
+    for term in ("ambient", "diffuse"):
+        if term in factors:
+            lit = factors[term] if lit is None else lit + factors[term]
+    if "specular" in factors and tint_specular:
+        lit = factors["specular"] if lit is None else lit + factors["specular"]
+    out = None if lit is None else color * lit
+    if "specular" in factors and not tint_specular:
+        out = factors["specular"] if out is None else out + factors["specular"]
+    return out
+
+
+def _vertex_colors(scene: Scene):
+    mesh = scene.mesh
+    dt = mesh.verts.dtype
+    if mesh.colors is None:
+        return jnp.ones_like(mesh.verts)
+    return mesh.colors.astype(dt)
+
+
+def shade(scene: Scene, face_id, bary, *, shader: str = "phong", terms=("ambient", "diffuse", "specular"),
+          tint_specular: bool = False, normals=None):
+    """RGB of fragments before clipping and compositing.
+
+    Args:
+      scene: :class:`Scene`.
+      face_id: int32 [...] (-1 for none; such fragments get arbitrary finite values).
+      bary: float [..., 3] perspective-correct barycentrics.
+      shader: static, one of :data:`SHADERS`.
+      terms: static tuple of light terms (see :func:`jaxshade.lighting.parse_terms`).
+      tint_specular: static; classic color model (see module docstring).
+      normals: optional float [V, 3] precomputed vertex normals.
+    Returns:
+      float [..., 3].
+    """
+    mesh, mat = scene.mesh, scene.material
+    verts, faces = mesh.verts, mesh.faces
+    eye = scene.camera.eye
+    kw = dict(terms=terms)
+
+    def lit(points, nrm, color):
+        f = light_factors(points, nrm, eye, scene.lights, mat, scene.ambient, **kw)
+        return _combine(f, color, tint_specular)
+
+    if shader == "flat":
+        tri = verts[faces]  # [F, 3, 3]
+        fn = face_normals(verts, faces)
+        fc = jnp.mean(_vertex_colors(scene)[faces], axis=1)
+        per_face = lit(jnp.mean(tri, axis=1), fn, fc)  # [F, 3]
+        return per_face[jnp.maximum(face_id, 0)]
+    vn = vertex_normals(verts, faces) if normals is None else normals
+    if shader == "gouraud":
+        return interpolate(lit(verts, vn, _vertex_colors(scene)), faces, face_id, bary)
+
+    @fenced  # materialize the G-buffer (see jaxshade._fence)
+    def gbuffer(verts, vn, colors, face_id, bary):
+        points = interpolate(verts, faces, face_id, bary)
+        nrm = interpolate(vn, faces, face_id, bary)  # normalized in light_factors
+        if shader == "texture":
+            uv = interpolate_corners(mesh.uvs[mesh.face_uvs], face_id, bary)
+            color = sample_bilinear(mesh.texture.astype(verts.dtype), uv, wrap=mesh.texture_wrap)
+        else:
+            color = interpolate(colors, faces, face_id, bary)
+        return points, nrm, color
+
+    return lit(*gbuffer(verts, vn, _vertex_colors(scene), face_id, bary))

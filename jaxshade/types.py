@@ -1,0 +1,315 @@
+"""Scene types: immutable pytrees with static configuration kept static.
+
+Conventions (fixed for the whole project):
+
+* World space is right-handed. The camera frame has x to the right, y down and
+  z forward (the viewing direction); its rotation is proper (det +1).
+* A point at camera coordinates (X, Y, Z) lands on the image plane at
+  ``(focal X / Z, focal Y / Z)``; the H x W plane is centered on the optical
+  axis; pixel (row i, column j) covers ``[j, j+1] x [i, i+1]`` in pixel units
+  with its center at ``(j + 0.5, i + 0.5)``; ``image[i, j]``, row 0 at the top.
+* Images are float arrays [M, N, 3] in [0, 1].
+* Arrays are leaves (traced, differentiable, batchable with ``vmap``); options
+  that decide shapes or code paths (resolution, texture wrap mode, near plane)
+  are static (hashable, part of the jit key).
+
+Constructors convert array-likes to JAX arrays and check shapes and dtypes
+(static properties, so the checks also run on tracers). Value checks that need
+concrete data (NaN, index ranges) live in :mod:`jaxshade.validate`, which
+``render`` calls before any work whenever the inputs are concrete.
+"""
+from __future__ import annotations
+
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._pytree import pytree_dataclass
+from .errors import SceneError
+
+__all__ = ["Mesh", "Camera", "PointLights", "Material", "Scene", "TEXTURE_WRAPS"]
+
+TEXTURE_WRAPS = ("repeat", "clamp")
+
+
+def _float_array(x: Any, name: str) -> jnp.ndarray:
+    """Convert to a floating JAX array; integers become the default float dtype."""
+    if x is None:
+        raise SceneError(f"{name} is required")
+    try:
+        a = jnp.asarray(x)
+    except (TypeError, ValueError) as e:
+        raise SceneError(f"{name} could not be converted to an array: {e}") from None
+    if a.dtype == jnp.bool_ or not (jnp.issubdtype(a.dtype, jnp.floating) or jnp.issubdtype(a.dtype, jnp.integer)):
+        raise SceneError(f"{name} must be numeric, got dtype {a.dtype}")
+    if not jnp.issubdtype(a.dtype, jnp.floating):
+        a = a.astype(jnp.result_type(float))
+    return a
+
+
+def _int_array(x: Any, name: str) -> jnp.ndarray:
+    a = np.asarray(x) if not isinstance(x, jax.Array) else x
+    if not jnp.issubdtype(a.dtype, jnp.integer):
+        if jnp.issubdtype(a.dtype, jnp.floating) and not isinstance(a, jax.core.Tracer):
+            an = np.asarray(a)
+            if an.size and not np.all(np.isfinite(an) & (an == np.round(an))):
+                raise SceneError(f"{name} must hold integer indices, got non-integral values of dtype {a.dtype}")
+        else:
+            raise SceneError(f"{name} must be an integer array, got dtype {a.dtype}")
+    return jnp.asarray(a, dtype=jnp.int32)
+
+
+def _check_last(a: jnp.ndarray, name: str, last: int, ndim: int, what: str) -> None:
+    if a.ndim < ndim or a.shape[-1] != last:
+        raise SceneError(f"{name} must have shape {what}, got {tuple(a.shape)}")
+
+
+def _vec3(x: Any, name: str) -> jnp.ndarray:
+    a = _float_array(x, name)
+    if a.ndim == 2 and a.shape[-1] == 1 and a.shape[0] == 3:  # classic 3 x 1 column
+        a = a[:, 0]
+    _check_last(a, name, 3, 1, "[3]")
+    return a
+
+
+def _rgb(x: Any, name: str) -> jnp.ndarray:
+    """A scalar or an RGB triple (broadcast over the last axis)."""
+    a = _float_array(x, name)
+    if a.ndim >= 1 and a.shape[-1] not in (1, 3):
+        raise SceneError(f"{name} must be a scalar or an RGB triple [3], got shape {tuple(a.shape)}")
+    return a
+
+
+@pytree_dataclass(static=("texture_wrap",))
+class Mesh:
+    """A triangle mesh.
+
+    Attributes:
+      verts: float [V, 3] world-space vertex positions.
+      faces: int32 [F, 3] vertex indices of each triangle (counter-clockwise
+        seen from the side the normals point to, right-hand rule).
+      colors: optional float [V, 3] per-vertex RGB in [0, 1] (white if absent).
+      uvs: optional float [T, 2] texture coordinates (u right, v up, in [0, 1]).
+      face_uvs: optional int32 [F, 3] row of ``uvs`` for each triangle corner
+        (defaults to ``faces`` when ``uvs`` has one row per vertex).
+      texture: optional float [h, w, 3] RGB in [0, 1] (uint8 is scaled by 1/255).
+      texture_wrap: static, ``"repeat"`` or ``"clamp"``: how uv outside [0, 1] is sampled.
+    """
+
+    verts: jnp.ndarray
+    faces: jnp.ndarray
+    colors: Optional[jnp.ndarray] = None
+    uvs: Optional[jnp.ndarray] = None
+    face_uvs: Optional[jnp.ndarray] = None
+    texture: Optional[jnp.ndarray] = None
+    texture_wrap: str = "repeat"
+
+    def __post_init__(self):
+        set_ = object.__setattr__
+        verts = _float_array(self.verts, "Mesh.verts")
+        _check_last(verts, "Mesh.verts", 3, 2, "[V, 3]")
+        faces = _int_array(self.faces, "Mesh.faces")
+        if faces.ndim < 2 or faces.shape[-1] != 3:
+            raise SceneError(
+                f"Mesh.faces must have shape [F, 3] (triangles only; triangulate polygons first), got {tuple(faces.shape)}"
+            )
+        set_(self, "verts", verts)
+        set_(self, "faces", faces)
+        if self.colors is not None:
+            colors = _float_array(self.colors, "Mesh.colors")
+            if colors.shape != verts.shape:
+                raise SceneError(f"Mesh.colors must have shape [V, 3] = {tuple(verts.shape)}, got {tuple(colors.shape)}")
+            set_(self, "colors", colors)
+        if self.uvs is not None:
+            uvs = _float_array(self.uvs, "Mesh.uvs")
+            _check_last(uvs, "Mesh.uvs", 2, 2, "[T, 2]")
+            set_(self, "uvs", uvs)
+            if self.face_uvs is None:
+                if uvs.shape[-2] != verts.shape[-2]:
+                    raise SceneError("Mesh.face_uvs is required when uvs does not have one row per vertex")
+                set_(self, "face_uvs", faces)
+        if self.face_uvs is not None:
+            if self.uvs is None:
+                raise SceneError("Mesh.face_uvs given without Mesh.uvs")
+            face_uvs = _int_array(self.face_uvs, "Mesh.face_uvs")
+            if face_uvs.shape != faces.shape:
+                raise SceneError(f"Mesh.face_uvs must have the shape of faces {tuple(faces.shape)}, got {tuple(face_uvs.shape)}")
+            set_(self, "face_uvs", face_uvs)
+        if self.texture is not None:
+            tex = self.texture
+            if not isinstance(tex, jax.Array) and np.asarray(tex).dtype == np.uint8:
+                tex = np.asarray(tex, dtype=np.float32) / 255.0
+            tex = _float_array(tex, "Mesh.texture")
+            if tex.ndim == 3 and tex.shape[-1] == 4:
+                tex = tex[..., :3]
+            if tex.ndim != 3 or tex.shape[-1] != 3 or tex.shape[0] < 1 or tex.shape[1] < 1:
+                raise SceneError(f"Mesh.texture must have shape [h, w, 3], got {tuple(tex.shape)}")
+            set_(self, "texture", tex)
+        if self.texture_wrap not in TEXTURE_WRAPS:
+            raise SceneError(f"Mesh.texture_wrap must be one of {TEXTURE_WRAPS}, got {self.texture_wrap!r}")
+
+    @property
+    def num_verts(self) -> int:
+        return self.verts.shape[-2]
+
+    @property
+    def num_faces(self) -> int:
+        return self.faces.shape[-2]
+
+    @property
+    def textured(self) -> bool:
+        return self.texture is not None and self.uvs is not None
+
+
+@pytree_dataclass(static=("resolution", "near"))
+class Camera:
+    """A look-at pinhole camera (see the module docstring for the conventions).
+
+    Attributes:
+      eye: float [3] camera center in world space.
+      target: float [3] point the optical axis passes through.
+      up: float [3] world "up"; image rows run against it (row 0 at the top).
+      focal: float [] distance from the center to the image plane, in sensor units.
+      sensor: float [2] size (H, W) of the image plane, in sensor units.
+      resolution: static (M, N): image height and width in pixels.
+      near: static float > 0: triangles are clipped against the plane
+        Z = near (camera depth). Geometry behind it is never drawn.
+    """
+
+    eye: jnp.ndarray
+    target: jnp.ndarray
+    up: jnp.ndarray
+    focal: jnp.ndarray
+    sensor: jnp.ndarray
+    resolution: tuple = (512, 512)
+    near: float = 1e-2
+
+    def __post_init__(self):
+        set_ = object.__setattr__
+        set_(self, "eye", _vec3(self.eye, "Camera.eye"))
+        set_(self, "target", _vec3(self.target, "Camera.target"))
+        set_(self, "up", _vec3(self.up, "Camera.up"))
+        focal = _float_array(self.focal, "Camera.focal")
+        if focal.ndim != 0:
+            raise SceneError(f"Camera.focal must be a scalar, got shape {tuple(focal.shape)}")
+        set_(self, "focal", focal)
+        sensor = _float_array(self.sensor, "Camera.sensor")
+        if sensor.ndim == 0:
+            sensor = jnp.stack([sensor, sensor])
+        if sensor.shape != (2,):
+            raise SceneError(f"Camera.sensor must be (H, W), got shape {tuple(sensor.shape)}")
+        set_(self, "sensor", sensor)
+        try:
+            res = tuple(int(r) for r in self.resolution)
+            ok = len(res) == 2 and all(r == q for r, q in zip(res, self.resolution))
+        except (TypeError, ValueError):
+            ok = False
+        if not ok or min(res) < 1:
+            raise SceneError(f"Camera.resolution must be two positive integers (M, N), got {self.resolution!r}")
+        set_(self, "resolution", res)
+        near = float(self.near)
+        if not (near > 0 and np.isfinite(near)):
+            raise SceneError(f"Camera.near must be a positive finite float, got {self.near!r}")
+        set_(self, "near", near)
+
+
+@pytree_dataclass
+class PointLights:
+    """Point lights.
+
+    Attributes:
+      positions: float [L, 3] world-space positions.
+      intensities: float [L, 3] RGB intensities (a [L] or scalar input is grey).
+    """
+
+    positions: jnp.ndarray
+    intensities: jnp.ndarray
+
+    def __post_init__(self):
+        pos = _float_array(self.positions, "PointLights.positions")
+        if pos.ndim == 1:
+            pos = pos[None]
+        _check_last(pos, "PointLights.positions", 3, 2, "[L, 3]")
+        inten = _float_array(self.intensities, "PointLights.intensities")
+        if inten.ndim == 0:
+            inten = jnp.broadcast_to(inten, pos.shape)
+        elif inten.ndim == 1 and pos.shape[-2] == 1 and inten.shape[0] == 3:
+            inten = inten[None]
+        elif inten.ndim == 1:
+            inten = jnp.broadcast_to(inten[:, None], inten.shape + (3,))
+        if inten.shape != pos.shape:
+            raise SceneError(
+                f"PointLights.intensities must have shape [L, 3] = {tuple(pos.shape)}, got {tuple(inten.shape)}"
+            )
+        object.__setattr__(self, "positions", pos)
+        object.__setattr__(self, "intensities", inten)
+
+    @property
+    def num_lights(self) -> int:
+        return self.positions.shape[-2]
+
+
+@pytree_dataclass
+class Material:
+    """A Phong material.
+
+    Attributes:
+      ka, kd, ks: float [] or [3]: ambient, diffuse, specular reflection coefficients.
+      n: float []: shininess (Phong exponent), > 0.
+    """
+
+    ka: jnp.ndarray = 0.1
+    kd: jnp.ndarray = 0.8
+    ks: jnp.ndarray = 0.5
+    n: jnp.ndarray = 10.0
+
+    def __post_init__(self):
+        for name in ("ka", "kd", "ks"):
+            object.__setattr__(self, name, _rgb(getattr(self, name), f"Material.{name}"))
+        n = _float_array(self.n, "Material.n")
+        if n.ndim != 0:
+            raise SceneError(f"Material.n must be a scalar, got shape {tuple(n.shape)}")
+        object.__setattr__(self, "n", n)
+
+
+@pytree_dataclass
+class Scene:
+    """Everything ``render`` needs.
+
+    Attributes:
+      mesh: :class:`Mesh`.
+      camera: :class:`Camera`.
+      lights: :class:`PointLights`.
+      material: :class:`Material`.
+      ambient: float [] or [3]: ambient light intensity I_a.
+      background: float [3]: RGB of pixels no triangle covers.
+    """
+
+    mesh: Mesh
+    camera: Camera
+    lights: PointLights
+    material: Material = None
+    ambient: jnp.ndarray = 0.2
+    background: jnp.ndarray = (1.0, 1.0, 1.0)
+
+    def __post_init__(self):
+        for name, cls in (("mesh", Mesh), ("camera", Camera), ("lights", PointLights)):
+            if not isinstance(getattr(self, name), cls):
+                raise SceneError(f"Scene.{name} must be a jaxshade.{cls.__name__}, got {type(getattr(self, name)).__name__}")
+        if self.material is None:
+            object.__setattr__(self, "material", Material())
+        elif not isinstance(self.material, Material):
+            raise SceneError(f"Scene.material must be a jaxshade.Material, got {type(self.material).__name__}")
+        object.__setattr__(self, "ambient", _rgb(self.ambient, "Scene.ambient"))
+        bg = _float_array(self.background, "Scene.background")
+        if bg.ndim == 0:
+            bg = jnp.broadcast_to(bg, (3,))
+        _check_last(bg, "Scene.background", 3, 1, "[3]")
+        object.__setattr__(self, "background", bg)
+
+    def replace(self, **changes) -> "Scene":
+        import dataclasses
+
+        return dataclasses.replace(self, **changes)
