@@ -79,7 +79,8 @@ def load_mesh(path: str | os.PathLike, *, dtype=None) -> Mesh:
     colors = uvs = texture = None
     visual = loaded.visual
     if getattr(visual, "kind", None) == "texture" and getattr(visual, "uv", None) is not None:
-        uvs = np.asarray(visual.uv, dtype=dtype)
+        uvs = np.asarray(visual.uv, dtype=dtype).copy()
+        uvs[:, 1] = 1.0 - uvs[:, 1]  # files store v up (OpenGL); jaxshade samples rows top-down
         mat = getattr(visual, "material", None)
         img = getattr(mat, "image", None) or getattr(mat, "baseColorTexture", None)
         if img is not None:
