@@ -61,7 +61,7 @@ def _vertex_colors(scene: Scene):
 
 
 def shade(scene: Scene, face_id, bary, *, shader: str = "phong", terms=("ambient", "diffuse", "specular"),
-          tint_specular: bool = False, normals=None):
+          tint_specular: bool = False, gate_specular: bool = True, normals=None):
     """RGB of fragments before clipping and compositing.
 
     Args:
@@ -71,6 +71,8 @@ def shade(scene: Scene, face_id, bary, *, shader: str = "phong", terms=("ambient
       shader: static, one of :data:`SHADERS`.
       terms: static tuple of light terms (see :func:`jaxshade.lighting.parse_terms`).
       tint_specular: static; classic color model (see module docstring).
+      gate_specular: static; no highlight from lights behind the surface (the
+        classic model sets it False).
       normals: optional float [V, 3] precomputed vertex normals.
     Returns:
       float [..., 3].
@@ -78,7 +80,7 @@ def shade(scene: Scene, face_id, bary, *, shader: str = "phong", terms=("ambient
     mesh, mat = scene.mesh, scene.material
     verts, faces = mesh.verts, mesh.faces
     eye = scene.camera.eye
-    kw = dict(terms=terms)
+    kw = dict(terms=terms, gate_specular=gate_specular)
 
     def lit(points, nrm, color):
         f = light_factors(points, nrm, eye, scene.lights, mat, scene.ambient, **kw)
