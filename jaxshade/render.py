@@ -16,15 +16,13 @@ from ._fence import fenced
 from .errors import CapacityWarning, OptionError
 from .lighting import parse_terms
 from .raster.binning import RasterPlan
+from .raster.soft import DEFAULT_SOFT, Soft, composite_soft, soft_fragments, soft_fragments_dense
 from .raster.hard import Fragments, _rasterize, _warn_dropped, concrete, plan_raster
 from .shading import check_shader, shade
 from .types import Scene
 from .validate import validate_scene
 
-__all__ = ["render", "render_with_fragments", "composite", "cast_scene", "COVERAGES"]
-
-COVERAGES = ("hard", "soft")
-
+__all__ = ["render", "render_with_fragments", "composite", "cast_scene", "parse_coverage"]
 
 def cast_scene(scene: Scene, dtype) -> Scene:
     """The scene with every floating leaf cast to ``dtype`` (integer leaves untouched)."""
@@ -52,6 +50,32 @@ def _render_hard(scene: Scene, shader, terms, plan, tint_specular):
 
 
 _render_hard_jit = jax.jit(_render_hard, static_argnames=("shader", "terms", "plan", "tint_specular"))
+
+
+def _render_soft(scene: Scene, soft: Soft, shader, terms, plan, tint_specular):
+    mesh, cam = scene.mesh, scene.camera
+    kw = dict(shader=shader, terms=terms, tint_specular=tint_specular)
+    if plan is None:  # traced geometry without a plan: the dense, chunked fallback
+        img = soft_fragments_dense(mesh.verts, mesh.faces, cam, soft,
+                                   lambda fid, bary: shade(scene, fid, bary, **kw), scene.background)
+        return img, None
+    frags = fenced(lambda v, f, c, s: soft_fragments(v, f, c, s, plan))(mesh.verts, mesh.faces, cam, soft)
+    colors = shade(scene, frags.face_id, frags.bary, **kw)
+    return composite_soft(colors, frags, scene.background, soft, cam.resolution), frags
+
+
+_render_soft_jit = jax.jit(_render_soft, static_argnames=("shader", "terms", "plan", "tint_specular"))
+
+
+def parse_coverage(coverage):
+    """``"hard"`` -> None; ``"soft"`` -> the default :class:`Soft`; a :class:`Soft` -> itself."""
+    if isinstance(coverage, Soft):
+        return coverage
+    if coverage == "hard":
+        return None
+    if coverage == "soft":
+        return DEFAULT_SOFT
+    raise OptionError(f"unknown coverage {coverage!r}: choose 'hard', 'soft' or a jaxshade.Soft(sigma=, gamma=)")
 
 
 class _IdentityCache:
@@ -85,33 +109,50 @@ def _prepare(scene: Scene, shader, terms, coverage, plan):
         raise OptionError(f"render expects a jaxshade.Scene, got {type(scene).__name__}")
     check_shader(shader, scene)
     terms = parse_terms(terms)
-    if coverage not in COVERAGES:
-        raise OptionError(f"unknown coverage {coverage!r}: choose one of {COVERAGES}")
+    soft = parse_coverage(coverage)
     if plan is not None and not isinstance(plan, RasterPlan):
         raise OptionError(f"plan must be a jaxshade.RasterPlan, got {type(plan).__name__}")
     scene = cast_scene(scene, scene.mesh.verts.dtype)
+    margin = 0.0
+    if soft is not None:
+        sigma = concrete(soft.sigma)
+        if sigma is None:  # traced softness: only a user plan (with enough margin) can be used
+            return scene, terms, soft, plan, concrete(scene.mesh.verts) is not None
+        margin = soft.support(sigma)
     if concrete(scene.mesh.verts) is None:  # traced: nothing can be checked or planned here
-        return scene, terms, plan, False
+        return scene, terms, soft, plan, False
 
     def check_and_plan():
         validate_scene(scene)
-        return plan_raster(scene.mesh, scene.camera) if scene.mesh.num_faces > 0 else None
+        if scene.mesh.num_faces == 0:
+            return None
+        return plan_raster(scene.mesh, scene.camera, soft=soft) if soft is not None else plan_raster(
+            scene.mesh, scene.camera)
 
-    auto_plan = _prepared.get(scene, None, check_and_plan)
-    return scene, terms, plan if plan is not None else auto_plan, True
+    auto_plan = _prepared.get(scene, margin, check_and_plan)
+    return scene, terms, soft, plan if plan is not None else auto_plan, True
 
 
 def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | Iterable[str] = "combined",
                           coverage: str = "hard", plan: RasterPlan | None = None, tint_specular: bool = False):
-    """Like :func:`render`, also returning the :class:`Fragments` (hard coverage)."""
-    scene, terms, plan, is_concrete = _prepare(scene, shader, terms, coverage, plan)
+    """Like :func:`render`, also returning the fragments.
+
+    Returns:
+      (image float [M, N, 3], :class:`Fragments` for hard coverage or
+      :class:`SoftFragments` for soft coverage -- None on the plan-free dense
+      soft fallback).
+    """
+    scene, terms, soft, plan, is_concrete = _prepare(scene, shader, terms, coverage, plan)
     M, N = scene.camera.resolution
     if scene.mesh.num_faces == 0:
         dt = scene.mesh.verts.dtype
         img = jnp.broadcast_to(scene.background.astype(dt), (M, N, 3))
         return img, Fragments(face_id=jnp.full((M, N), -1, jnp.int32), bary=jnp.full((M, N, 3), 1 / 3, dt),
                               depth=jnp.zeros((M, N), dt), dropped=jnp.zeros((), jnp.int32))
-    img, frags = _render_hard_jit(scene, shader, terms, plan, tint_specular)
+    if soft is None:
+        img, frags = _render_hard_jit(scene, shader, terms, plan, tint_specular)
+    else:
+        img, frags = _render_soft_jit(scene, soft, shader, terms, plan, tint_specular)
     if plan is not None:
         if is_concrete:
             _warn_dropped(frags.dropped)
@@ -128,7 +169,8 @@ def render(scene: Scene, *, shader: str = "phong", terms: str | Iterable[str] = 
       scene: :class:`Scene`.
       shader: "flat", "gouraud", "phong" or "texture".
       terms: "combined", "ambient", "diffuse", "specular", or a tuple of the last three.
-      coverage: "hard" (exact z-buffer).
+      coverage: "hard" (exact z-buffer), "soft" (soft masks with the default
+        :class:`Soft` settings) or a :class:`Soft` instance.
       plan: optional :class:`RasterPlan` (static capacities). Computed
         automatically for concrete scenes; pass one under ``jit``/``vmap`` to
         avoid the slower dense fallback.

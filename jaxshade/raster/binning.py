@@ -21,7 +21,7 @@ import numpy as np
 
 from .setup import pixel_bbox
 
-__all__ = ["WINDOW_SIZES", "RasterPlan", "window_layout", "enumerate_windows", "round_capacity"]
+__all__ = ["WINDOW_SIZES", "RasterPlan", "window_layout", "enumerate_windows", "window_pixels", "round_capacity"]
 
 WINDOW_SIZES = (1, 2, 4, 8, 16, 32, 64)
 WINDOW_OVERHEAD = 12  # per-window cost in candidate-pixel units (gathers, index math)
@@ -35,11 +35,15 @@ class RasterPlan:
       capacities: number of windows of each size in :data:`WINDOW_SIZES`.
       clip: whether near-plane clipping is needed (some face crosses ``near``).
       margin: pixels added around every triangle's box (the soft support radius).
+      fragments: soft coverage only: capacity for the candidates whose mask is
+        nonzero; they are compacted before shading and blending, so shading and
+        gradients cost only what the support covers. 0: no compaction.
     """
 
     capacities: tuple
     clip: bool = True
     margin: float = 0.0
+    fragments: int = 0
 
     def __post_init__(self):
         if len(self.capacities) != len(WINDOW_SIZES) or any(int(c) != c or c < 0 for c in self.capacities):
@@ -57,7 +61,7 @@ class RasterPlan:
     def union(self, other: "RasterPlan") -> "RasterPlan":
         """A plan large enough for both (for batches of cameras or scenes)."""
         return RasterPlan(tuple(max(a, b) for a, b in zip(self.capacities, other.capacities)),
-                          self.clip or other.clip, max(self.margin, other.margin))
+                          self.clip or other.clip, max(self.margin, other.margin), max(self.fragments, other.fragments))
 
 
 def round_capacity(count: int, headroom: float = 1.0) -> int:
@@ -130,3 +134,29 @@ def enumerate_windows(b: int, capacity: int, size_idx, nx, ny, bbox):
 def plan_from_counts(counts, clip: bool, margin: float, headroom: float) -> RasterPlan:
     counts = np.asarray(counts)
     return RasterPlan(tuple(round_capacity(int(c), headroom) for c in counts), bool(clip), float(margin))
+
+
+def window_pixels(xy, valid, resolution, plan: RasterPlan):
+    """The candidate pixels of every window, bucket by bucket.
+
+    Args:
+      xy: float [T, 3, 2] pixel-space vertices; valid: bool [T].
+      plan: capacities (and the margin around each triangle's box).
+    Yields, per bucket with nonzero capacity C and window size S:
+      t int32 [C] triangle of each window; jx int32 [C, 1, S] and iy int32
+      [C, S, 1] pixel column and row indices; inb bool [C, S, S] the pixel is in
+      its triangle's (margin-expanded, image-clipped) box and the window is
+      real; overflow int32 [] windows needed beyond capacity (> 0: dropped).
+    """
+    size_idx, nx, ny, bbox = window_layout(xy, valid, resolution, plan.margin)
+    for b, cap in enumerate(plan.capacities):
+        if cap == 0:
+            continue
+        S = WINDOW_SIZES[b]
+        t, x0, y0, ok, needed = enumerate_windows(b, cap, size_idx, nx, ny, bbox)
+        off = jnp.arange(S, dtype=jnp.int32)
+        jx = (x0[:, None] + off[None, :])[:, None, :]
+        iy = (y0[:, None] + off[None, :])[:, :, None]
+        box = bbox[t]
+        inb = ok[:, None, None] & (jx <= box[:, 1, None, None]) & (iy <= box[:, 3, None, None])
+        yield t, jx, iy, inb, jnp.maximum(needed - cap, 0)

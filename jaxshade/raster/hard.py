@@ -32,8 +32,8 @@ from .._pytree import pytree_dataclass
 from ..camera import world_to_camera
 from ..errors import CapacityWarning
 from ..types import Camera, Mesh
-from .binning import (WINDOW_SIZES, RasterPlan, enumerate_windows, plan_from_counts, window_counts,
-                      window_layout)
+from .binning import (WINDOW_SIZES, RasterPlan, plan_from_counts, round_capacity, window_counts, window_layout,
+                      window_pixels)
 from .clip import RasterTriangles, clip_near, no_clip
 from ..numerics import safe_div
 from .setup import ScreenTriangles, coverage, pixel_centers, screen_setup, unpack
@@ -103,7 +103,7 @@ def _count(verts, faces, camera, margin):
     return window_counts(size_idx, nx, ny), jnp.any((n_in > 0) & (n_in < 3))
 
 
-def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: float = 0.0) -> RasterPlan:
+def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: float = 0.0, soft=None) -> RasterPlan:
     """Count the windows a view needs (a cheap jitted pass) and return static capacities.
 
     Args:
@@ -111,46 +111,46 @@ def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: fl
       headroom: factor applied to the counts, for reusing the plan while the
         geometry or camera moves (e.g. 1.5 under an optimizer).
       margin: extra pixels around every triangle (soft coverage support radius).
+      soft: a :class:`jaxshade.Soft`: plan for soft coverage (margin = its
+        support radius, plus the capacity for live fragments).
     Returns:
       :class:`RasterPlan`.
     """
+    import dataclasses
+
     vals = concrete((mesh.verts, mesh.faces, camera))
     if vals is None:
         raise ValueError("plan_raster needs concrete geometry: call it outside jit/vmap, on the initial scene")
+    if soft is not None:
+        margin = max(float(margin), soft.support())
     if mesh.num_faces == 0:
         return RasterPlan((0,) * len(WINDOW_SIZES), False, float(margin))
     counts, needs_clip = _count(mesh.verts, mesh.faces, camera, float(margin))
-    return plan_from_counts(counts, bool(needs_clip), margin, headroom)
+    plan = plan_from_counts(counts, bool(needs_clip), margin, headroom)
+    if soft is not None:
+        from .soft import count_live
+
+        live = int(count_live(mesh.verts, mesh.faces, camera, soft, plan))
+        plan = dataclasses.replace(plan, fragments=max(round_capacity(live, headroom), 8))
+    return plan
 
 
 def _window_candidates(st: ScreenTriangles, resolution, plan: RasterPlan):
-    """Candidate fragments of every window, bucket by bucket.
+    """Covered candidate fragments of every window, bucket by bucket.
 
-    Yields, per non-empty bucket, flat arrays over its C * S * S candidates:
-    (pixel index, P where not covered), (interpolated 1/Z), (raster triangle id),
-    and the windows this bucket needed (for overflow accounting).
+    Yields flat arrays over each bucket's C * S * S candidates: pixel index (P
+    where not covered), interpolated 1/Z, raster triangle id, and the number
+    of windows dropped for lack of capacity.
     """
     M, N = resolution
     P = M * N
-    size_idx, nx, ny, bbox = window_layout(st.xy, st.valid, resolution, plan.margin)
-    for b, cap in enumerate(plan.capacities):
-        if cap == 0:
-            continue
-        S = WINDOW_SIZES[b]
-        t, x0, y0, ok, needed = enumerate_windows(b, cap, size_idx, nx, ny, bbox)
-        off = jnp.arange(S, dtype=jnp.int32)
-        jx = (x0[:, None] + off[None, :])[:, None, :]  # [C, 1, S]
-        iy = (y0[:, None] + off[None, :])[:, :, None]  # [C, S, 1]
-        box = bbox[t]
-        inb = ok[:, None, None] & (jx <= box[:, 1, None, None]) & (iy <= box[:, 3, None, None])
+    for t, jx, iy, inb, over in window_pixels(st.xy, st.valid, resolution, plan):
         edges = unpack(st.table[t][:, None, None, :])  # per-window columns, [C, 1, 1] each
-        px = (jx + 0.5).astype(st.xy.dtype)
-        py = (iy + 0.5).astype(st.xy.dtype)
-        inside, _, invz = coverage(edges, px, py)  # [C, S, S]
+        inside, _, invz = coverage(edges, (jx + 0.5).astype(st.xy.dtype), (iy + 0.5).astype(st.xy.dtype))
         inside = inside & inb
         lin = jnp.where(inside, iy * N + jx, P)
         yield (lin.reshape(-1), jnp.where(inside, invz, 0).reshape(-1),
-               jnp.broadcast_to(t[:, None, None], inside.shape).reshape(-1), needed - cap)
+               jnp.broadcast_to(t[:, None, None], inside.shape).reshape(-1), over)
 
 
 def _zbuffer_windows(st: ScreenTriangles, resolution, plan: RasterPlan):
@@ -159,7 +159,7 @@ def _zbuffer_windows(st: ScreenTriangles, resolution, plan: RasterPlan):
     P = M * N
     T = st.valid.shape[0]
     cands = list(_window_candidates(st, resolution, plan))
-    dropped = sum((jnp.maximum(c[3], 0) for c in cands), jnp.zeros((), jnp.int32))
+    dropped = sum((c[3] for c in cands), jnp.zeros((), jnp.int32))
     zbuf = jnp.zeros((P,), st.xy.dtype)
     for lin, invz, _, _ in cands:
         zbuf = zbuf.at[lin].max(invz, mode="drop")

@@ -1,0 +1,319 @@
+"""Soft coverage: differentiable masks from signed distances, depth-aware blending.
+
+For a pixel center p and a raster triangle t (pixel-space vertices), let
+``d_t(p)`` be the signed Euclidean distance from p to the triangle's boundary
+(positive inside). Its *mask* is
+
+    m_t(p) = max(sigmoid(d_t(p) / sigma) - eps, 0) / (1 - eps),
+
+with ``sigma`` in pixels, so the same setting means the same blur at any
+resolution. The mask is exactly 0 beyond the support radius
+``r = sigma * log((1 - eps) / eps)`` (``eps = 1e-3``: r = 6.9 sigma), so a
+triangle contributes only to the pixels within r of it: candidates come from
+the same fixed-size windows as the hard path, with each triangle's box grown
+by r, and cost grows with the fragments inside the support.
+
+Blending (per pixel, over *all* triangles in the support -- no top-K):
+
+    zeta_t = (z_far - z_t) / (z_far - z_near)          normalized closeness, ~[0, 1]
+    w_t    = m_t exp((zeta_t - max_k zeta_k) / gamma)   depth-aware weights
+    C      = sum_t w_t c_t / sum_t w_t                 surface color (c_t clipped)
+    A      = min(1, sum_t m_t)                         coverage
+    image  = A C + (1 - A) background
+
+``z_near``/``z_far`` bracket the mesh's bounding sphere along the optical axis
+(treated as constants for gradients). ``A`` uses the *sum* of masks: across an
+edge shared by two triangles the two sigmoids add up to exactly 1, so interior
+edges stay opaque (a probabilistic union ``1 - prod(1 - m)`` would leave a
+0.75-alpha seam on every interior edge). As sigma and gamma go to 0 the masks
+become the coverage indicator and the weights select the closest triangle:
+the image converges to the hard one (interior pixels exactly).
+
+The per-pixel maximum and sums are scatter reductions, so the blend needs no
+sorting and no K nearest candidates.
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from .._pytree import pytree_dataclass
+from ..camera import world_to_camera
+from ..errors import OptionError
+from ..numerics import safe_div, safe_reciprocal, safe_rsqrt
+from ..types import Camera
+from .binning import RasterPlan, window_pixels
+from .clip import RasterTriangles
+from .hard import DENSE_CHUNK, raster_triangles
+from .setup import ScreenTriangles, pixel_centers, screen_setup
+
+__all__ = ["Soft", "SoftFragments", "soft_fragments", "composite_soft", "DEFAULT_SOFT"]
+
+
+@pytree_dataclass(static=("eps",))
+class Soft:
+    """Soft coverage settings (``render(..., coverage=Soft(...))``).
+
+    Attributes:
+      sigma: float, edge softness in pixels (sigmoid scale of the signed distance). Default 0.3.
+      gamma: float, depth softness (fraction of the scene's depth range). Default 0.01.
+      eps: static float, mask threshold defining the support radius. Default 1e-3.
+    """
+
+    sigma: float = 0.3
+    gamma: float = 1e-2
+    eps: float = 1e-3
+
+    def __post_init__(self):
+        if not (0 < float(self.eps) < 0.5):
+            raise OptionError(f"Soft.eps must be in (0, 0.5), got {self.eps!r}")
+        for name in ("sigma", "gamma"):
+            v = getattr(self, name)
+            if not isinstance(v, jax.core.Tracer):
+                try:
+                    fv = float(v)
+                except (TypeError, ValueError):
+                    raise OptionError(f"Soft.{name} must be a positive number, got {v!r}") from None
+                if not (fv > 0 and math.isfinite(fv)):
+                    raise OptionError(f"Soft.{name} must be positive and finite, got {v!r}")
+
+    def support(self, sigma=None) -> float:
+        """Support radius in pixels for a concrete sigma: ``sigma log((1-eps)/eps)``."""
+        sigma = float(self.sigma if sigma is None else sigma)
+        return sigma * math.log((1 - self.eps) / self.eps)
+
+
+DEFAULT_SOFT = Soft()
+
+
+@pytree_dataclass
+class SoftFragments:
+    """Candidate fragments of the soft path (a flat list).
+
+    Attributes:
+      pixel: int32 [Q] linear pixel index i * N + j (M * N for padding).
+      face_id: int32 [Q] parent face (-1 for padding).
+      bary: float [Q, 3] perspective-correct barycentrics of the pixel center's
+        closest point on the triangle (the center itself when inside).
+      mask: float [Q] soft coverage in [0, 1] (0 for padding).
+      zeta: float [Q] normalized closeness (1 near, 0 far).
+      dropped: int32 [] windows dropped for lack of capacity, or 1 if the
+        support radius exceeded the plan's margin.
+    """
+
+    pixel: jnp.ndarray
+    face_id: jnp.ndarray
+    bary: jnp.ndarray
+    mask: jnp.ndarray
+    zeta: jnp.ndarray
+    dropped: jnp.ndarray
+
+
+def _depth_range(verts, camera: Camera):
+    """(z_near, z_far) bracketing the mesh's bounding sphere along the optical axis (no gradient)."""
+    v = jax.lax.stop_gradient(verts)
+    lo, hi = jnp.min(v, axis=0), jnp.max(v, axis=0)
+    center = 0.5 * (lo + hi)
+    radius = 0.5 * jnp.sqrt(jnp.sum((hi - lo) ** 2))
+    zc = world_to_camera(center, jax.tree_util.tree_map(jax.lax.stop_gradient, camera))[2]
+    far = zc + radius
+    near = jnp.maximum(zc - radius, camera.near)
+    far = jnp.maximum(far, near * (1 + 1e-3) + 1e-6)
+    return near, far
+
+
+def _soft_terms(st: ScreenTriangles, tris: RasterTriangles, t, px, py, soft: Soft, zrange, clipped=True):
+    """Mask, closeness and face barycentrics of candidate (triangle t, pixel center (px, py)).
+
+    All inputs flat [Q]; differentiable in ``st`` (vertex positions, camera) and ``soft``.
+    """
+    dt = st.xy.dtype
+    tab = jnp.concatenate([st.xy.reshape(-1, 6), st.invz], axis=-1)[t]  # [Q, 9] one row gather
+    x = [tab[:, 2 * i] for i in range(3)]
+    y = [tab[:, 2 * i + 1] for i in range(3)]
+    iz = [tab[:, 6 + i] for i in range(3)]
+    area2 = (x[1] - x[0]) * (y[2] - y[0]) - (y[1] - y[0]) * (x[2] - x[0])
+    orient = jnp.where(area2 >= 0, 1.0, -1.0).astype(dt)
+    e, d2 = [], []
+    for i in range(3):
+        j = (i + 1) % 3
+        ex, ey = x[j] - x[i], y[j] - y[i]
+        rx, ry = px - x[i], py - y[i]
+        e.append(orient * (ex * ry - ey * rx))
+        tau = jnp.clip(safe_div(rx * ex + ry * ey, ex * ex + ey * ey), 0.0, 1.0)
+        qx, qy = rx - tau * ex, ry - tau * ey
+        d2.append(qx * qx + qy * qy)
+    inside = (e[0] >= 0) & (e[1] >= 0) & (e[2] >= 0)
+    dmin2 = jnp.minimum(jnp.minimum(d2[0], d2[1]), d2[2])
+    dist = dmin2 * safe_rsqrt(dmin2)  # sqrt with gradient 0 (not inf) on the boundary
+    sd = jnp.where(inside, dist, -dist)
+    sigma = jnp.asarray(soft.sigma, dt)
+    m = jax.nn.sigmoid(sd / sigma)
+    m = jnp.maximum(m - soft.eps, 0.0) / (1.0 - soft.eps)
+    # barycentrics of the closest point: clamp the screen barycentrics to the triangle
+    b = [jnp.maximum(e[1], 0.0), jnp.maximum(e[2], 0.0), jnp.maximum(e[0], 0.0)]
+    bsum = b[0] + b[1] + b[2]
+    b = [safe_div(bi, bsum, 1.0 / 3.0) for bi in b]
+    w = [b[i] * iz[i] for i in range(3)]
+    wsum = w[0] + w[1] + w[2]
+    lam = [safe_div(wi, wsum, 1.0 / 3.0) for wi in w]
+    if clipped:  # map to the parent face's barycentrics
+        basis = tris.basis[t]  # [Q, 3, 3]
+        bary = lam[0][:, None] * basis[:, 0] + lam[1][:, None] * basis[:, 1] + lam[2][:, None] * basis[:, 2]
+    else:  # no clipping: raster triangle == face
+        bary = jnp.stack(lam, axis=-1)
+    z = safe_reciprocal(wsum)
+    near, far = zrange
+    zeta = (far - z) / (far - near)
+    valid = st.valid[t] & (area2 != 0)
+    return jnp.where(valid, m, 0.0), zeta, bary, valid
+
+
+def _candidates(verts, faces, camera: Camera, soft: Soft, plan: RasterPlan):
+    """Window candidates and, per candidate, its live-ness (mask > 0), without gradients."""
+    M, N = camera.resolution
+    P = M * N
+    tris, crossing = raster_triangles(verts, faces, camera, clip=plan.clip)
+    st = screen_setup(tris, camera)
+    st_ng = jax.lax.stop_gradient(st)
+    ts, pix, pxs, pys = [], [], [], []
+    dropped = crossing
+    for t, jx, iy, inb, over in window_pixels(st_ng.xy, st_ng.valid, camera.resolution, plan):
+        shape = inb.shape
+        ts.append(jnp.broadcast_to(t[:, None, None], shape).reshape(-1))
+        pix.append(jnp.where(inb, iy * N + jx, P).reshape(-1))
+        pxs.append(jnp.broadcast_to(jx, shape).reshape(-1))
+        pys.append(jnp.broadcast_to(iy, shape).reshape(-1))
+        dropped = dropped + over
+    t = jnp.concatenate(ts)
+    pixel = jnp.concatenate(pix)
+    px = jnp.concatenate(pxs).astype(st.xy.dtype) + 0.5
+    py = jnp.concatenate(pys).astype(st.xy.dtype) + 0.5
+    # the support must fit in the plan's margin (sigma may be traced)
+    radius = jnp.asarray(jax.lax.stop_gradient(soft.sigma), st.xy.dtype) * math.log((1 - soft.eps) / soft.eps)
+    dropped = dropped + (radius > plan.margin + 1e-6).astype(jnp.int32)
+    zrange = _depth_range(verts, camera)
+    m, _, _, valid = _soft_terms(st_ng, jax.lax.stop_gradient(tris), t, px, py,
+                                 jax.lax.stop_gradient(soft), zrange, plan.clip)
+    live = valid & (pixel < P) & (m > 0)
+    return tris, st, t, pixel, px, py, live, zrange, dropped
+
+
+def _count_live(verts, faces, camera, soft, plan):
+    """int32 []: candidates with a nonzero mask (the ``fragments`` capacity a plan needs)."""
+    return jnp.sum(_candidates(verts, faces, camera, soft, plan)[6])
+
+
+count_live = jax.jit(_count_live, static_argnames="plan")
+
+
+def soft_fragments(verts, faces, camera: Camera, soft: Soft, plan: RasterPlan) -> SoftFragments:
+    """All fragments within the soft support (windowed; needs a plan with margin >= support).
+
+    With ``plan.fragments > 0`` the candidates with a nonzero mask are first
+    found without gradients and compacted to that capacity; masks,
+    barycentrics and closeness are then recomputed (differentiably) on the
+    compacted list only.
+
+    Args:
+      verts: float [V, 3]; faces: int32 [F, 3]; camera; soft: :class:`Soft`;
+      plan: from ``plan_raster(..., soft=soft)``.
+    Returns:
+      :class:`SoftFragments` with Q = ``plan.fragments`` (or all window candidates).
+    """
+    M, N = camera.resolution
+    P = M * N
+    tris, st, t, pixel, px, py, live, zrange, dropped = _candidates(verts, faces, camera, soft, plan)
+    if plan.fragments > 0:
+        Q = t.shape[0]
+        (idx,) = jnp.nonzero(live, size=plan.fragments, fill_value=Q)
+        dropped = dropped + jnp.maximum(jnp.sum(live) - plan.fragments, 0).astype(jnp.int32)
+        keep = idx < Q
+        idx = jnp.minimum(idx, Q - 1)
+        t, px, py = t[idx], px[idx], py[idx]
+        pixel = jnp.where(keep, pixel[idx], P)
+        live = keep
+    m, zeta, bary, valid = _soft_terms(st, tris, t, px, py, soft, zrange, plan.clip)
+    live = live & valid
+    return SoftFragments(pixel=jnp.where(live, pixel, P), face_id=jnp.where(live, tris.parent[t], -1),
+                         bary=bary, mask=jnp.where(live, m, 0.0), zeta=zeta, dropped=dropped)
+
+
+def composite_soft(colors, frags: SoftFragments, background, soft: Soft, resolution):
+    """Blend soft fragments into an image (see the module docstring).
+
+    Args:
+      colors: float [Q, 3] shaded fragment colors (clipped here).
+      frags: :class:`SoftFragments`; background: float [3]; resolution: (M, N).
+    Returns:
+      float [M, N, 3] in [0, 1].
+    """
+    M, N = resolution
+    P = M * N
+    dt = colors.dtype
+    gamma = jnp.asarray(soft.gamma, dt)
+    live = frags.mask > 0
+    zeta = jnp.where(live, frags.zeta, -jnp.inf)
+    zmax = jnp.full((P + 1,), -jnp.inf, dt).at[frags.pixel].max(jax.lax.stop_gradient(zeta))
+    zref = jnp.where(live, zmax[frags.pixel], 0.0)
+    # NaN shim: exp of (-inf) - (-inf) for dead fragments; they use 0 instead.
+    w = frags.mask * jnp.exp(jnp.where(live, (frags.zeta - zref) / gamma, -jnp.inf))
+    c = jnp.clip(colors, 0.0, 1.0)
+    acc = jnp.zeros((P + 1, 5), dt).at[frags.pixel].add(
+        jnp.concatenate([w[:, None] * c, w[:, None], frags.mask[:, None]], axis=1))[:P]
+    den = acc[:, 3:4]
+    surf = safe_div(acc[:, :3], den)
+    alpha = jnp.minimum(acc[:, 4:5], 1.0)
+    img = alpha * surf + (1.0 - alpha) * background.astype(dt)
+    return img.reshape(M, N, 3)
+
+
+def soft_fragments_dense(verts, faces, camera: Camera, soft: Soft, shade_fn, background):
+    """Plan-free soft render for traced geometry: every pixel against every triangle, in chunks.
+
+    ``shade_fn(face_id [Q], bary [Q, 3]) -> colors [Q, 3]``. Blends with an
+    online (running-maximum) depth softmax under ``lax.scan``, so memory is
+    bounded by pixels x chunk; cost grows with pixels x triangles.
+    Returns the image float [M, N, 3].
+    """
+    M, N = camera.resolution
+    P = M * N
+    tris, _ = raster_triangles(verts, faces, camera, clip=True)
+    st = screen_setup(tris, camera)
+    T = st.valid.shape[0]
+    dt = st.xy.dtype
+    gamma = jnp.asarray(soft.gamma, dt)
+    zrange = _depth_range(verts, camera)
+    pxg, pyg = pixel_centers(camera.resolution, dt)
+    pad = (-T) % DENSE_CHUNK
+    ids = jnp.concatenate([jnp.arange(T, dtype=jnp.int32), jnp.zeros((pad,), jnp.int32)]).reshape(-1, DENSE_CHUNK)
+    real = (jnp.arange(T + pad) < T).reshape(-1, DENSE_CHUNK)
+    px = jnp.broadcast_to(pxg.reshape(-1, 1), (P, DENSE_CHUNK)).reshape(-1)
+    py = jnp.broadcast_to(pyg.reshape(-1, 1), (P, DENSE_CHUNK)).reshape(-1)
+
+    def step(carry, chunk):
+        zmax, num, den, msum = carry
+        t, r = chunk
+        tq = jnp.broadcast_to(t[None], (P, DENSE_CHUNK)).reshape(-1)
+        m, zeta, bary, valid = _soft_terms(st, tris, tq, px, py, soft, zrange)
+        m = jnp.where(valid & jnp.broadcast_to(r[None], (P, DENSE_CHUNK)).reshape(-1), m, 0.0)
+        c = jnp.clip(shade_fn(jnp.where(m > 0, tris.parent[tq], 0), bary), 0.0, 1.0)
+        m = m.reshape(P, DENSE_CHUNK)
+        zeta = jnp.where(m > 0, zeta.reshape(P, DENSE_CHUNK), -jnp.inf)
+        znew = jnp.maximum(zmax, jax.lax.stop_gradient(jnp.max(zeta, axis=1)))
+        had = jnp.isfinite(zmax)  # then znew is finite too; NaN shim for (-inf) - (-inf)
+        scale = jnp.where(had, jnp.exp((jnp.where(had, zmax, 0.0) - jnp.where(had, znew, 0.0)) / gamma), 0.0)
+        zref = jnp.where(jnp.isfinite(znew), znew, 0.0)
+        w = m * jnp.exp(jnp.where(m > 0, (zeta - zref[:, None]) / gamma, -jnp.inf))
+        c = c.reshape(P, DENSE_CHUNK, 3)
+        num = num * scale[:, None] + jnp.sum(w[..., None] * c, axis=1)
+        den = den * scale + jnp.sum(w, axis=1)
+        return (znew, num, den, msum + jnp.sum(m, axis=1)), None
+
+    init = (jnp.full((P,), -jnp.inf, dt), jnp.zeros((P, 3), dt), jnp.zeros((P,), dt), jnp.zeros((P,), dt))
+    (_, num, den, msum), _ = jax.lax.scan(step, init, (ids, real))
+    surf = safe_div(num, den[:, None])
+    alpha = jnp.minimum(msum, 1.0)[:, None]
+    return (alpha * surf + (1 - alpha) * background.astype(dt)).reshape(M, N, 3)
