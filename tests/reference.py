@@ -1,0 +1,453 @@
+"""A deliberately simple, slow NumPy reference renderer (float64), written
+independently of the JAX implementation. It imports nothing from jaxshade: it
+only reads a scene's arrays with ``np.asarray``.
+
+Conventions (the documented ones, reimplemented from the text):
+
+* look-at: z = normalize(target - eye), x = normalize(z x up), y = z x x;
+  X_cam = R (X - eye) with R rows (x, y, z).
+* image plane (f X/Z, f Y/Z); pixel coordinates px = (x + W/2) N / W,
+  py = (y + H/2) M / H; pixel (i, j) has its center at (j + 0.5, i + 0.5).
+* each face is clipped against Z >= near (Sutherland-Hodgman) and the clipped
+  polygon is fan-triangulated; nothing behind the near plane is drawn.
+* coverage: a pixel center is covered if it is strictly inside a raster
+  triangle, or exactly on an edge the triangle owns (the edge, directed with the
+  triangle on its left -- cross(d, interior) > 0 -- points down, dy > 0, or
+  exactly right, dy == 0 and dx > 0). Edge functions close to zero are
+  re-evaluated in exact rational arithmetic, so the rule is applied exactly to
+  the (float64) projected vertices. Zero-area triangles cover nothing.
+* depth: the smallest camera Z wins; exact ties go to the lowest face index.
+* barycentrics: the 3D point where the pixel's viewing ray meets the face's
+  plane, expressed in barycentrics of the (unclipped) face -- the perspective
+  correct barycentrics, computed a different way than screen weights / Z.
+* shaders flat / gouraud / phong / texture, any subset of the light terms, the
+  main color model (specular not tinted, gated by N.L > 0) or the classic one
+  (``tint_specular=True, gate_specular=False``), clip to [0, 1], background.
+
+Besides the image it returns, per pixel, the visible face (-1 for none) and
+quantities that say how ambiguous the pixel is: the distance (pixels) from the
+center to the boundary of the visible face's clipped polygon, a "clearance"
+(the distance to the boundary of any face at or in front of the visible
+surface there, i.e. any face whose coverage decision could change the result),
+and the relative depth gap to the next covering face.
+
+Everything loops over faces in Python and vectorizes over the pixels in each
+face's bounding box; shading is plain vectorized NumPy over covered pixels.
+"""
+from __future__ import annotations
+
+import dataclasses
+from fractions import Fraction
+
+import numpy as np
+
+__all__ = ["RefRaster", "RefResult", "camera_frame", "to_camera", "project_pixels", "clip_polygon",
+           "rasterize_reference", "vertex_normals_reference", "shade_reference", "render_reference",
+           "scene_arrays", "fill_rule_covers"]
+
+ALL_TERMS = ("ambient", "diffuse", "specular")
+
+
+def _f64(x):
+    return np.asarray(x, dtype=np.float64)
+
+
+def _normalize(v):
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return np.where(n > 0, v / np.where(n > 0, n, 1.0), 0.0)
+
+
+# ----------------------------------------------------------------------------- camera
+
+
+def camera_frame(eye, target, up):
+    """R [3, 3] with rows (x right, y down, z forward)."""
+    z = _normalize(_f64(target) - _f64(eye))
+    x = _normalize(np.cross(z, _f64(up)))
+    y = np.cross(z, x)
+    return np.stack([x, y, z])
+
+
+def to_camera(points, eye, target, up):
+    R = camera_frame(eye, target, up)
+    return (_f64(points) - _f64(eye)) @ R.T
+
+
+def project_pixels(cam_pts, focal, sensor, resolution):
+    """Camera points (Z > 0) -> pixel coordinates (x = column, y = row)."""
+    H, W = float(sensor[0]), float(sensor[1])
+    M, N = resolution
+    cam_pts = _f64(cam_pts)
+    xi = focal * cam_pts[..., 0] / cam_pts[..., 2]
+    yi = focal * cam_pts[..., 1] / cam_pts[..., 2]
+    return np.stack([(xi + W / 2) * N / W, (yi + H / 2) * M / H], axis=-1)
+
+
+def pixel_rays(px, py, focal, sensor, resolution):
+    """Camera-space ray directions (Z component 1) through pixel positions."""
+    H, W = float(sensor[0]), float(sensor[1])
+    M, N = resolution
+    xi = px * W / N - W / 2
+    yi = py * H / M - H / 2
+    return np.stack([xi / focal, yi / focal, np.ones_like(xi)], axis=-1)
+
+
+def clip_polygon(tri_cam, near):
+    """Sutherland-Hodgman: the part of a camera-space triangle with Z >= near.
+
+    Returns a list of vertices (float [3]) of the clipped polygon, in the
+    triangle's order (empty if nothing is in front). Intersection points are
+    computed from the vertex in front towards the one behind.
+    """
+    out = []
+    n = len(tri_cam)
+    for k in range(n):
+        P, Q = tri_cam[k], tri_cam[(k + 1) % n]
+        p_in, q_in = P[2] >= near, Q[2] >= near
+        if p_in:
+            out.append(P)
+        if p_in != q_in:
+            I, O = (P, Q) if p_in else (Q, P)
+            t = (near - I[2]) / (O[2] - I[2])
+            out.append(I + t * (O - I))
+    return out
+
+
+# ----------------------------------------------------------------------------- coverage
+
+
+def _exact_edge(ax, ay, bx, by, px, py):
+    """Exact sign of cross(b - a, p - a) on float inputs."""
+    ax, ay, bx, by, px, py = (Fraction(float(v)) for v in (ax, ay, bx, by, px, py))
+    v = (bx - ax) * (py - ay) - (by - ay) * (px - ax)
+    return (v > 0) - (v < 0)
+
+
+def _edge_values(a, b, px, py):
+    """sign-exact cross(b - a, p - a) for arrays of pixel positions (returns float, exact where near 0)."""
+    e = (b[0] - a[0]) * (py - a[1]) - (b[1] - a[1]) * (px - a[0])
+    scale = (abs(b[0] - a[0]) + abs(b[1] - a[1])) * (np.abs(px - a[0]) + np.abs(py - a[1]) + 1.0)
+    near0 = np.abs(e) <= 1e-9 * scale
+    if np.any(near0):
+        e = e.copy()
+        for idx in zip(*np.nonzero(near0)):
+            e[idx] = _exact_edge(a[0], a[1], b[0], b[1], px[idx], py[idx])
+    return e
+
+
+def fill_rule_covers(tri_px, px, py):
+    """bool array: which pixel positions the screen triangle covers under the fill rule."""
+    v0, v1, v2 = (np.asarray(v, np.float64) for v in tri_px)
+    area2 = _exact_area_sign(v0, v1, v2)
+    if area2 == 0:
+        return np.zeros(np.shape(px), bool)
+    covered = np.ones(np.shape(px), bool)
+    for a, b in ((v0, v1), (v1, v2), (v2, v0)):
+        e = area2 * _edge_values(a, b, px, py)
+        d = (b - a) * area2  # edge direction with the triangle on its left
+        owned = d[1] > 0 or (d[1] == 0 and d[0] > 0)
+        covered &= (e > 0) | ((e == 0) & owned)
+    return covered
+
+
+def _exact_area_sign(v0, v1, v2):
+    a = (v1[0] - v0[0]) * (v2[1] - v0[1]) - (v1[1] - v0[1]) * (v2[0] - v0[0])
+    if abs(a) > 1e-9 * (np.abs(v1 - v0).sum() + 1) * (np.abs(v2 - v0).sum() + 1):
+        return 1 if a > 0 else -1
+    return _exact_edge(v0[0], v0[1], v1[0], v1[1], v2[0], v2[1])
+
+
+def _segment_distance(a, b, px, py):
+    d = b - a
+    L2 = float(d @ d)
+    qx, qy = px - a[0], py - a[1]
+    t = np.clip((qx * d[0] + qy * d[1]) / L2, 0.0, 1.0) if L2 > 0 else np.zeros_like(px)
+    return np.hypot(qx - t * d[0], qy - t * d[1])
+
+
+@dataclasses.dataclass
+class RefRaster:
+    """Reference rasterization.
+
+    face_id int [M, N] (-1 none); bary float [M, N, 3] (perspective-correct, of
+    the visible face); depth [M, N] camera Z (0 none); count [M, N] how many
+    faces cover the pixel center; edge_dist [M, N] distance from the center to
+    the visible face's clipped-polygon boundary (inf where none); clearance
+    [M, N] distance to the boundary of any face at or in front of the visible
+    surface (of any face where none is visible); depth_gap [M, N] relative Z
+    gap to the next covering face (inf if there is none); raster_count [M, N]
+    how many raster triangles (after clipping and fan triangulation) cover
+    each pixel center, summed over faces.
+    """
+
+    face_id: np.ndarray
+    bary: np.ndarray
+    depth: np.ndarray
+    count: np.ndarray
+    raster_count: np.ndarray
+    edge_dist: np.ndarray
+    clearance: np.ndarray
+    depth_gap: np.ndarray
+
+    def reliable(self, px_tol=1e-4, depth_tol=1e-9):
+        """bool [M, N]: pixels whose visible face is not ambiguous at these tolerances."""
+        return (self.clearance > px_tol) & ((self.depth_gap > depth_tol) | (self.depth_gap == 0))
+
+
+def rasterize_reference(verts, faces, eye, target, up, focal, sensor, resolution, near):
+    verts, faces = _f64(verts), np.asarray(faces, np.int64)
+    focal = float(focal)
+    M, N = resolution
+    cam = to_camera(verts, eye, target, up)
+    F = len(faces)
+    face_id = np.full((M, N), -1, np.int64)
+    depth = np.full((M, N), np.inf)
+    second = np.full((M, N), np.inf)
+    count = np.zeros((M, N), np.int64)
+    raster_count = np.zeros((M, N), np.int64)
+    polys = [None] * F
+    planes = [None] * F
+
+    def plane_depth(f, px, py):
+        n, c = planes[f]
+        d = pixel_rays(px, py, focal, sensor, resolution)
+        den = d @ n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(den != 0, c / np.where(den != 0, den, 1.0), np.nan)
+
+    def box(poly_px, pad):
+        lo = np.min(poly_px, axis=0) - 0.5 - pad
+        hi = np.max(poly_px, axis=0) - 0.5 + pad
+        j0, i0 = max(int(np.ceil(lo[0])), 0), max(int(np.ceil(lo[1])), 0)
+        j1, i1 = min(int(np.floor(hi[0])), N - 1), min(int(np.floor(hi[1])), M - 1)
+        if j1 < j0 or i1 < i0:
+            return None
+        I, J = np.meshgrid(np.arange(i0, i1 + 1), np.arange(j0, j1 + 1), indexing="ij")
+        return I, J, J + 0.5, I + 0.5
+
+    # pass 1: coverage and z-buffer
+    for f in range(F):
+        tri = cam[faces[f]]
+        n = np.cross(tri[1] - tri[0], tri[2] - tri[0])
+        poly = clip_polygon(list(tri), near)
+        if len(poly) < 3 or not np.any(n):
+            continue
+        planes[f] = (n, float(n @ tri[0]))
+        poly_px = project_pixels(np.array(poly), focal, sensor, resolution)
+        polys[f] = poly_px
+        b = box(poly_px, 0.0)
+        if b is None:
+            continue
+        I, J, px, py = b
+        cov = np.zeros(I.shape, bool)
+        for k in range(1, len(poly_px) - 1):
+            c = fill_rule_covers((poly_px[0], poly_px[k], poly_px[k + 1]), px, py)
+            raster_count[I, J] += c
+            cov |= c
+        if not np.any(cov):
+            continue
+        I, J, px, py = I[cov], J[cov], px[cov], py[cov]
+        count[I, J] += 1
+        z = plane_depth(f, px, py)
+        cur = depth[I, J]
+        win = z < cur
+        second[I, J] = np.where(win, cur, np.minimum(second[I, J], z))
+        depth[I[win], J[win]] = z[win]
+        face_id[I[win], J[win]] = f
+
+    # pass 2: ambiguity (distances to the boundaries of faces at or in front of the visible surface)
+    edge_dist = np.full((M, N), np.inf)
+    clearance = np.full((M, N), np.inf)
+    for f in range(F):
+        if polys[f] is None:
+            continue
+        b = box(polys[f], 1.0)
+        if b is None:
+            continue
+        I, J, px, py = b
+        P = polys[f]
+        dist = np.min([_segment_distance(P[k], P[(k + 1) % len(P)], px, py) for k in range(len(P))], axis=0)
+        z = plane_depth(f, px, py)
+        zv = depth[I, J]
+        with np.errstate(invalid="ignore"):
+            relevant = ~(z > 0) | (z <= zv * (1 + 1e-6)) | (face_id[I, J] == f)
+        clearance[I, J] = np.where(relevant, np.minimum(clearance[I, J], dist), clearance[I, J])
+        own = face_id[I, J] == f
+        edge_dist[I[own], J[own]] = dist[own]
+
+    covered = face_id >= 0
+    with np.errstate(invalid="ignore"):
+        gap = (second - depth) / np.where(covered, depth, 1.0)
+    depth_gap = np.where(covered & np.isfinite(second), gap, np.inf)
+
+    # perspective-correct barycentrics: the ray-plane point in the face's barycentrics
+    bary = np.full((M, N, 3), 1.0 / 3.0)
+    ii, jj = np.nonzero(covered)
+    if len(ii):
+        f = face_id[ii, jj]
+        A, B, C = cam[faces[f, 0]], cam[faces[f, 1]], cam[faces[f, 2]]
+        p = pixel_rays(jj + 0.5, ii + 0.5, focal, sensor, resolution) * depth[ii, jj, None]
+        n = np.cross(B - A, C - A)
+        nn = np.sum(n * n, axis=-1)
+        w0 = np.sum(np.cross(C - B, p - B) * n, axis=-1) / nn
+        w1 = np.sum(np.cross(A - C, p - C) * n, axis=-1) / nn
+        w2 = np.sum(np.cross(B - A, p - A) * n, axis=-1) / nn
+        bary[ii, jj] = np.stack([w0, w1, w2], -1)
+    depth = np.where(covered, depth, 0.0)
+    return RefRaster(face_id=face_id, bary=bary, depth=depth, count=count, raster_count=raster_count,
+                     edge_dist=edge_dist, clearance=clearance, depth_gap=depth_gap)
+
+
+# ----------------------------------------------------------------------------- shading
+
+
+def vertex_normals_reference(verts, faces):
+    """Classic rule: sum over faces of normalize(B-A) x normalize(C-A), normalized."""
+    verts, faces = _f64(verts), np.asarray(faces, np.int64)
+    acc = np.zeros_like(verts)
+    for a, b, c in faces:
+        n = np.cross(_normalize(verts[b] - verts[a]), _normalize(verts[c] - verts[a]))
+        acc[a] += n
+        acc[b] += n
+        acc[c] += n
+    return _normalize(acc)
+
+
+def _parse_terms(terms):
+    if isinstance(terms, str):
+        terms = ALL_TERMS if terms == "combined" else (terms,)
+    terms = tuple(terms)
+    assert terms and all(t in ALL_TERMS for t in terms), terms
+    return terms
+
+
+def _light(P, Nrm, color, a, terms, tint_specular, gate_specular):
+    """Lit color at points P [K, 3] with normals Nrm [K, 3] and colors [K, 3] (unclipped)."""
+    Nrm = _normalize(Nrm)
+    V = _normalize(a["eye"] - P)
+    amb = np.broadcast_to(a["ka"] * a["ambient"], P.shape)
+    dif = np.zeros_like(P)
+    spe = np.zeros_like(P)
+    for lpos, lint in zip(a["light_pos"], a["light_int"]):
+        L = _normalize(lpos - P)
+        ndl = np.sum(Nrm * L, axis=-1)
+        dif = dif + lint * np.maximum(ndl, 0.0)[:, None]
+        R = 2 * ndl[:, None] * Nrm - L
+        rv = np.maximum(np.sum(R * V, axis=-1), 0.0)
+        s = rv ** a["n"]
+        if gate_specular:
+            s = np.where(ndl > 0, s, 0.0)
+        spe = spe + lint * s[:, None]
+    dif = a["kd"] * dif
+    spe = a["ks"] * spe
+    tinted = np.zeros_like(P)
+    if "ambient" in terms:
+        tinted = tinted + amb
+    if "diffuse" in terms:
+        tinted = tinted + dif
+    out = color * tinted
+    if "specular" in terms:
+        out = out + (color * spe if tint_specular else spe)
+    return out
+
+
+def _bilinear(texture, uv, wrap):
+    h, w = texture.shape[:2]
+    uv = np.where(np.isfinite(uv), uv, 0.0)
+    uv = uv - np.floor(uv) if wrap == "repeat" else np.clip(uv, 0.0, 1.0)
+    x = uv[:, 0] * (w - 1)
+    y = uv[:, 1] * (h - 1)
+    x0 = np.clip(np.floor(x), 0, max(w - 2, 0))
+    y0 = np.clip(np.floor(y), 0, max(h - 2, 0))
+    dx, dy = (x - x0)[:, None], (y - y0)[:, None]
+    xi, yi = x0.astype(int), y0.astype(int)
+    x1, y1 = np.minimum(xi + 1, w - 1), np.minimum(yi + 1, h - 1)
+    c00, c10, c01, c11 = texture[yi, xi], texture[yi, x1], texture[y1, xi], texture[y1, x1]
+    return c00 * (1 - dx) * (1 - dy) + c10 * dx * (1 - dy) + c01 * (1 - dx) * dy + c11 * dx * dy
+
+
+def shade_reference(a, raster: RefRaster, shader="phong", terms="combined", *, tint_specular=False,
+                    gate_specular=True):
+    """Image [M, N, 3] from scene arrays ``a`` (see :func:`scene_arrays`) and a reference raster."""
+    terms = _parse_terms(terms)
+    verts, faces = a["verts"], a["faces"]
+    colors = a["colors"] if a["colors"] is not None else np.ones_like(verts)
+    M, N = raster.face_id.shape
+    img = np.broadcast_to(a["background"], (M, N, 3)).copy()
+    ii, jj = np.nonzero(raster.face_id >= 0)
+    if not len(ii):
+        return img
+    f = raster.face_id[ii, jj]
+    w = raster.bary[ii, jj]  # [K, 3]
+    fv = faces[f]  # [K, 3]
+
+    def interp(attr, idx=fv):
+        return np.einsum("kc,kcd->kd", w, attr[idx])
+
+    kw = dict(terms=terms, tint_specular=tint_specular, gate_specular=gate_specular)
+    if shader == "flat":
+        tri = verts[fv]
+        fn = _normalize(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+        out = _light(tri.mean(axis=1), fn, colors[fv].mean(axis=1), a, **kw)
+    else:
+        vn = vertex_normals_reference(verts, faces)
+        if shader == "gouraud":
+            lit = _light(verts, vn, colors, a, **kw)
+            out = interp(lit)
+        elif shader in ("phong", "texture"):
+            if shader == "texture":
+                uv = interp(a["uvs"], a["face_uvs"][f])
+                col = _bilinear(a["texture"], uv, a["texture_wrap"])
+            else:
+                col = interp(colors)
+            out = _light(interp(verts), interp(vn), col, a, **kw)
+        else:
+            raise ValueError(shader)
+    img[ii, jj] = np.clip(out, 0.0, 1.0)
+    return img
+
+
+# ----------------------------------------------------------------------------- scenes
+
+
+def scene_arrays(scene):
+    """Everything the reference needs from a jaxshade.Scene, as float64 NumPy arrays."""
+    m, c, l, mat = scene.mesh, scene.camera, scene.lights, scene.material
+    opt = lambda x: None if x is None else _f64(x)  # noqa: E731
+    return dict(
+        verts=_f64(m.verts), faces=np.asarray(m.faces, np.int64), colors=opt(m.colors), uvs=opt(m.uvs),
+        face_uvs=None if m.face_uvs is None else np.asarray(m.face_uvs, np.int64), texture=opt(m.texture),
+        texture_wrap=m.texture_wrap, eye=_f64(c.eye), target=_f64(c.target), up=_f64(c.up),
+        focal=float(np.asarray(c.focal)), sensor=tuple(float(s) for s in np.asarray(c.sensor)),
+        resolution=tuple(c.resolution), near=float(c.near), light_pos=_f64(l.positions),
+        light_int=_f64(l.intensities), ka=_f64(mat.ka), kd=_f64(mat.kd), ks=_f64(mat.ks), n=float(np.asarray(mat.n)),
+        ambient=_f64(scene.ambient), background=_f64(scene.background))
+
+
+@dataclasses.dataclass
+class RefResult:
+    image: np.ndarray
+    raster: RefRaster
+
+    @property
+    def face_id(self):
+        return self.raster.face_id
+
+    @property
+    def edge_dist(self):
+        return self.raster.edge_dist
+
+
+def rasterize_scene(scene_or_arrays) -> RefRaster:
+    a = scene_or_arrays if isinstance(scene_or_arrays, dict) else scene_arrays(scene_or_arrays)
+    return rasterize_reference(a["verts"], a["faces"], a["eye"], a["target"], a["up"], a["focal"], a["sensor"],
+                               a["resolution"], a["near"])
+
+
+def render_reference(scene, shader="phong", terms="combined", *, tint_specular=False, gate_specular=True,
+                     raster: RefRaster | None = None) -> RefResult:
+    """Render a jaxshade.Scene with the reference (float64). Pass ``raster`` to reuse a rasterization."""
+    a = scene_arrays(scene)
+    raster = rasterize_scene(a) if raster is None else raster
+    img = shade_reference(a, raster, shader, terms, tint_specular=tint_specular, gate_specular=gate_specular)
+    return RefResult(image=img, raster=raster)
