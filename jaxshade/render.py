@@ -42,19 +42,21 @@ def composite(colors, mask, background):
     return jnp.where(mask[..., None], jnp.clip(colors, 0.0, 1.0), background.astype(colors.dtype))
 
 
-def _render_hard(scene: Scene, shader, terms, plan, tint_specular):
+def _render_hard(scene: Scene, shader, terms, plan, tint_specular, gate_specular=True):
     mesh, cam = scene.mesh, scene.camera
     frags = fenced(lambda v, f, c: _rasterize(v, f, c, plan))(mesh.verts, mesh.faces, cam)  # see jaxshade._fence
-    colors = shade(scene, frags.face_id, frags.bary, shader=shader, terms=terms, tint_specular=tint_specular)
+    colors = shade(scene, frags.face_id, frags.bary, shader=shader, terms=terms, tint_specular=tint_specular,
+                   gate_specular=gate_specular)
     return composite(colors, frags.mask, scene.background), frags
 
 
-_render_hard_jit = jax.jit(_render_hard, static_argnames=("shader", "terms", "plan", "tint_specular"))
+_STATIC = ("shader", "terms", "plan", "tint_specular", "gate_specular")
+_render_hard_jit = jax.jit(_render_hard, static_argnames=_STATIC)
 
 
-def _render_soft(scene: Scene, soft: Soft, shader, terms, plan, tint_specular):
+def _render_soft(scene: Scene, soft: Soft, shader, terms, plan, tint_specular, gate_specular=True):
     mesh, cam = scene.mesh, scene.camera
-    kw = dict(shader=shader, terms=terms, tint_specular=tint_specular)
+    kw = dict(shader=shader, terms=terms, tint_specular=tint_specular, gate_specular=gate_specular)
     if plan is None:  # traced geometry without a plan: the dense, chunked fallback
         img = soft_fragments_dense(mesh.verts, mesh.faces, cam, soft,
                                    lambda fid, bary: shade(scene, fid, bary, **kw), scene.background)
@@ -64,7 +66,7 @@ def _render_soft(scene: Scene, soft: Soft, shader, terms, plan, tint_specular):
     return composite_soft(colors, frags, scene.background, soft, cam.resolution), frags
 
 
-_render_soft_jit = jax.jit(_render_soft, static_argnames=("shader", "terms", "plan", "tint_specular"))
+_render_soft_jit = jax.jit(_render_soft, static_argnames=_STATIC)
 
 
 def parse_coverage(coverage):
@@ -134,8 +136,12 @@ def _prepare(scene: Scene, shader, terms, coverage, plan):
 
 
 def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | Iterable[str] = "combined",
-                          coverage: str = "hard", plan: RasterPlan | None = None, tint_specular: bool = False):
+                          coverage: str = "hard", plan: RasterPlan | None = None, tint_specular: bool = False,
+                          gate_specular: bool = True):
     """Like :func:`render`, also returning the fragments.
+
+    ``tint_specular`` and ``gate_specular`` select the color model (see
+    :mod:`jaxshade.shading`); the classic assignment's is ``True, False``.
 
     Returns:
       (image float [M, N, 3], :class:`Fragments` for hard coverage or
@@ -150,9 +156,9 @@ def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | I
         return img, Fragments(face_id=jnp.full((M, N), -1, jnp.int32), bary=jnp.full((M, N, 3), 1 / 3, dt),
                               depth=jnp.zeros((M, N), dt), dropped=jnp.zeros((), jnp.int32))
     if soft is None:
-        img, frags = _render_hard_jit(scene, shader, terms, plan, tint_specular)
+        img, frags = _render_hard_jit(scene, shader, terms, plan, tint_specular, gate_specular)
     else:
-        img, frags = _render_soft_jit(scene, soft, shader, terms, plan, tint_specular)
+        img, frags = _render_soft_jit(scene, soft, shader, terms, plan, tint_specular, gate_specular)
     if plan is not None:
         if is_concrete:
             _warn_dropped(frags.dropped)

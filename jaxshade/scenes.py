@@ -61,7 +61,8 @@ def load_classic_npy(path: str | os.PathLike, *, texture: str | os.PathLike | No
             tex = np.asarray(iio.imread(tex_path))[..., :3].astype(dtype) / 255.0
             uvs = np.asarray(d["uvs"], dtype).T
             face_uvs = np.asarray(d["face_uv_indices"]).T.astype(np.int32)
-    mesh = Mesh(verts=verts, faces=faces, colors=colors, uvs=uvs, face_uvs=face_uvs, texture=tex)
+    # clamp: the assignment's uvs reach slightly below 0 (u = -3e-5), where repeat would wrap to the far edge
+    mesh = Mesh(verts=verts, faces=faces, colors=colors, uvs=uvs, face_uvs=face_uvs, texture=tex, texture_wrap="clamp")
     M, N = (int(d["M"]), int(d["N"])) if resolution is None else resolution
     cam = Camera(eye=np.asarray(d["cam_eye"], dtype).reshape(3), target=np.asarray(d["cam_lookat"], dtype).reshape(3),
                  up=np.asarray(d["cam_up"], dtype).reshape(3), focal=dtype(d["focal"]),
