@@ -1,0 +1,463 @@
+"""The fitting objective: deferred shading of fixed fragments, and the loss.
+
+Geometry and cameras are fixed in a fit of material and lights, so coverage
+(which face is seen at which pixel, and with which barycentrics) does not
+change from step to step. :func:`make_renderer` therefore rasterizes every
+view **once**, keeps only the pixels that a face covers (the *samples*), and
+returns a :class:`Renderer` whose :func:`predict` re-runs only
+:func:`jaxshade.shade` and :func:`jaxshade.composite` on them. Nothing of the
+rasterizer is inside the step (a test checks the jaxpr).
+
+Coverage is chosen in one place, :data:`COVERAGES` (``coverage=`` of
+:func:`make_renderer` and :func:`fitting.fit`): a function
+``(mesh, camera, plan_hint) -> ViewSamples`` that says, for each pixel that
+depends on the parameters, which fragments (face id and perspective-correct
+barycentrics) it blends with which weights, and how much background it shows.
+Hard coverage is the case of one fragment of weight 1 per covered pixel. A soft
+coverage function (issue 3) plugs in by returning several candidate fragments
+per pixel with their blending weights; :func:`predict` already computes
+``sum_c w_c clip(color_c) + w_bg background`` per pixel.
+
+Loss. The loss is the mean squared error over all pixels and channels of all
+views, ``sum_v sum_pixels sum_rgb (image - target)^2 / (V M N 3)``. Pixels that
+no face covers show the (fixed) background whatever the parameters; their
+squared error is a constant, computed once and added so that the reported loss
+is the true image MSE.
+
+Shading mode. For the ``phong`` and ``texture`` shaders, everything about a
+sample that depends on geometry only -- its surface point, its interpolated
+normal, its color (vertex color or texel) -- is also computed once: the
+samples become the vertices of a point "G-buffer mesh" and each step calls
+:func:`jaxshade.shade` with ``shader="phong"`` on it (interpolation with
+barycentrics (1, 0, 0) returns the stored values exactly), so the step costs
+only the lighting. ``gouraud`` and ``flat`` light vertices or faces, so they
+shade the real mesh (vertex normals precomputed).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxshade as js
+from jaxshade import Camera, Material, Mesh, OptionError, PointLights, Scene, SceneError
+
+__all__ = ["ViewSamples", "Renderer", "RenderConfig", "RenderData", "COVERAGES", "make_renderer", "predict",
+           "hard_samples", "soft_samples", "check_targets", "bucket", "stack_cameras", "as_camera_list"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ViewSamples:
+    """What a coverage function returns for one view (NumPy arrays, P pixels, C candidates per pixel).
+
+    Attributes:
+      face_id: int32 [P, C] fragment faces (any valid index where ``weight == 0``).
+      bary: float [P, C, 3] perspective-correct barycentrics of the fragments.
+      weight: float [P, C] blending weight of each fragment's clipped color.
+      bg_weight: float [P] weight of the background color.
+      pixel: int32 [P] flat pixel index ``i * N + j`` of each sample.
+    Pixels not listed show the background only.
+    """
+
+    face_id: np.ndarray
+    bary: np.ndarray
+    weight: np.ndarray
+    bg_weight: np.ndarray
+    pixel: np.ndarray
+
+
+# ----------------------------------------------------------------------------- coverage functions
+_DENSE_LIMIT = 3e7  # pixels x faces below which the dense rasterizer (one compile per shape) is used
+
+
+@jax.jit
+def _rasterize_dense(verts, faces, camera):
+    # traced geometry without a plan: jaxshade's documented dense path (pixels x faces,
+    # compiled once per mesh shape and resolution, shared by every camera)
+    return js.rasterize(Mesh(verts=verts, faces=faces), camera)
+
+
+def rasterize_once(mesh: Mesh, camera: Camera, *, raster: str = "auto") -> js.Fragments:
+    """Hard fragments of one view (concrete inputs), with the rasterizer choice of ``raster``.
+
+    ``"windows"``: :func:`jaxshade.rasterize` with its automatic plan (fast, one
+    compile per plan); ``"dense"``: the dense path (one compile per mesh shape
+    and resolution, cost pixels x faces); ``"auto"``: dense when pixels x faces
+    is below 3e7, else windows. Both give identical fragments.
+    """
+    M, N = camera.resolution
+    if raster == "auto":
+        raster = "dense" if M * N * max(mesh.num_faces, 1) <= _DENSE_LIMIT else "windows"
+    if raster == "dense":
+        return _rasterize_dense(mesh.verts, mesh.faces, camera)
+    if raster == "windows":
+        return js.rasterize(mesh, camera)
+    raise OptionError(f"unknown raster {raster!r}: choose 'auto', 'dense' or 'windows'")
+
+
+def hard_samples(mesh: Mesh, camera: Camera, *, raster: str = "auto") -> ViewSamples:
+    """Hard coverage: one fragment of weight 1 per covered pixel center (the z-buffer winner)."""
+    frags = rasterize_once(mesh, camera, raster=raster)
+    fid = np.asarray(frags.face_id).reshape(-1)
+    pix = np.nonzero(fid >= 0)[0].astype(np.int32)
+    bary = np.asarray(frags.bary).reshape(-1, 3)[pix]
+    return ViewSamples(face_id=fid[pix][:, None].astype(np.int32), bary=bary[:, None, :],
+                       weight=np.ones((len(pix), 1), bary.dtype), bg_weight=np.zeros((len(pix),), bary.dtype),
+                       pixel=pix)
+
+
+def soft_samples(mesh: Mesh, camera: Camera, *, raster: str = "auto") -> ViewSamples:
+    """Soft coverage (issue 3): not available yet.
+
+    To add it: rasterize with soft coverage once, and return for every pixel in
+    some triangle's support its candidate fragments (face id, barycentrics),
+    their blending weights (which depend on geometry only, so they are fixed
+    during the fit) and the background weight, as a :class:`ViewSamples`.
+    """
+    raise NotImplementedError("coverage='soft' needs jaxshade's soft rasterizer, which is not available yet; "
+                              "use coverage='hard'")
+
+
+#: coverage name -> function (mesh, camera, *, raster) -> ViewSamples. The one place coverage is chosen.
+COVERAGES: dict[str, Callable[..., ViewSamples]] = {"hard": hard_samples, "soft": soft_samples}
+
+
+# ----------------------------------------------------------------------------- renderer
+@dataclasses.dataclass(frozen=True)
+class RenderConfig:
+    """Static configuration of a deferred renderer (hashable: part of the jit key).
+
+    Attributes:
+      shader: the shader :func:`jaxshade.shade` runs per step ("phong" for the
+        G-buffer mode of phong and texture).
+      terms: light terms tuple.
+      gbuffer: whether the mesh is the G-buffer point mesh.
+      tint_specular: the classic color model (False: the main API's).
+    """
+
+    shader: str
+    terms: tuple
+    gbuffer: bool
+    tint_specular: bool = False
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class RenderData:
+    """Array data of a deferred renderer (pytree; V views, P samples per view, C candidates).
+
+    Attributes:
+      mesh: :class:`jaxshade.Mesh` shaded per step (G-buffer mesh or the scene's mesh).
+      normals: float [V_m, 3] vertex normals of ``mesh``.
+      cameras: :class:`jaxshade.Camera` with leaves stacked over views [V, ...].
+      face_id: int32 [V, P, C]; bary: float [V, P, C, 3]; weight: float [V, P, C];
+      bg_weight: float [V, P]; background: float [3].
+    """
+
+    mesh: Mesh
+    normals: jnp.ndarray
+    cameras: Camera
+    face_id: jnp.ndarray
+    bary: jnp.ndarray
+    weight: jnp.ndarray
+    bg_weight: jnp.ndarray
+    background: jnp.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class Renderer:
+    """A fixed-geometry renderer: fragments computed once; :func:`predict` shades them.
+
+    Attributes:
+      config: :class:`RenderConfig` (static).
+      data: :class:`RenderData` (arrays).
+      pixel: int32 [V, P] flat pixel index of each sample (-1 for padding).
+      counts: samples per view (before padding).
+      resolutions: (M, N) per view.
+      seconds: time spent rasterizing and preparing.
+    """
+
+    config: RenderConfig
+    data: RenderData
+    pixel: np.ndarray
+    counts: tuple
+    resolutions: tuple
+    seconds: float
+
+    @property
+    def num_views(self) -> int:
+        return len(self.resolutions)
+
+    def predict(self, material: Material, lights: PointLights, ambient) -> jnp.ndarray:
+        """Predicted sample colors float [V, P, 3] (see :func:`predict`)."""
+        return predict(self.config, self.data, material, lights, ambient)
+
+    def samples_of(self, images) -> np.ndarray:
+        """Gather full images float [V, M, N, 3] at the samples -> [V, P, 3] (padding: 0)."""
+        out = np.zeros(self.pixel.shape + (3,), np.asarray(images[0]).dtype)
+        for v, img in enumerate(images):
+            flat = np.asarray(img).reshape(-1, 3)
+            k = self.counts[v]
+            out[v, :k] = flat[self.pixel[v, :k]]
+        return out
+
+    def images(self, values, background=None) -> np.ndarray:
+        """Full images [V, M, N, 3] (NumPy) from sample values [V, P, 3]; other pixels show the background."""
+        bg = np.asarray(self.data.background if background is None else background)
+        vals = np.asarray(values)
+        out = []
+        for v, (M, N) in enumerate(self.resolutions):
+            img = np.broadcast_to(bg.astype(vals.dtype), (M * N, 3)).copy()
+            k = self.counts[v]
+            img[self.pixel[v, :k]] = vals[v, :k]
+            out.append(img.reshape(M, N, 3))
+        return np.stack(out) if len({r for r in self.resolutions}) == 1 else out
+
+    def subset(self, max_per_view: int) -> "Renderer":
+        """A renderer of at most ``max_per_view`` samples per view: every k-th sample in raster order.
+
+        (A regular subsampling of the covered pixels, like a coarser image.)
+        The G-buffer mesh is compacted too, so the shapes of the subset depend
+        only on ``max_per_view`` and the number of views.
+        """
+        d = self.data
+        V, Pf, C = d.face_id.shape
+        sel = []
+        for v in range(V):
+            k = self.counts[v]
+            stride = max(1, -(-k // max_per_view))
+            sel.append(np.arange(0, k, stride))
+        Ps = bucket(max(len(s) for s in sel), minimum=min(256, max_per_view))
+        idx = np.zeros((V, Ps), np.int64)
+        real = np.zeros((V, Ps), bool)
+        for v, s in enumerate(sel):
+            idx[v, :len(s)] = s
+            real[v, :len(s)] = True
+        take = lambda x: jnp.asarray(np.take_along_axis(np.asarray(x), idx.reshape(idx.shape + (1,) * (np.ndim(x) - 2)),
+                                                        axis=1))  # noqa: E731
+        realj = jnp.asarray(real)
+        weight = jnp.where(realj[..., None], take(d.weight), 0.0).astype(d.weight.dtype)
+        bgw = jnp.where(realj, take(d.bg_weight), 0.0).astype(d.bg_weight.dtype)
+        fid, bary, mesh, normals = take(d.face_id), take(d.bary), d.mesh, d.normals
+        if self.config.gbuffer:
+            q = np.asarray(fid).reshape(-1)
+            Q = q.shape[0]
+            new = np.arange(Q, dtype=np.int32)
+            mesh = Mesh(verts=d.mesh.verts[q], faces=np.stack([new, new, new], -1), colors=d.mesh.colors[q])
+            normals = d.normals[q]
+            fid = jnp.asarray(new.reshape(V, Ps, C))
+        pixel = np.where(real, np.take_along_axis(self.pixel, idx, axis=1), -1).astype(np.int32)
+        data = dataclasses.replace(d, mesh=mesh, normals=normals, face_id=fid, bary=bary, weight=weight,
+                                   bg_weight=bgw)
+        return dataclasses.replace(self, data=data, pixel=pixel, counts=tuple(len(s) for s in sel))
+
+    def render(self, material: Material, lights: PointLights, ambient) -> np.ndarray:
+        """Full images [V, M, N, 3] of the given parameters (equal to :func:`jaxshade.render`)."""
+        return self.images(_predict_jit(self.config, self.data, material, lights, ambient))
+
+
+def predict(config: RenderConfig, data: RenderData, material: Material, lights: PointLights, ambient):
+    """Colors of the samples of every view: float [V, P, 3].
+
+    Per view: ``jaxshade.shade`` of the stored fragments, then
+    ``jaxshade.composite`` (clip to [0, 1]) per fragment, then the coverage
+    blend ``sum_c weight_c * color_c + bg_weight * background`` (hard coverage:
+    the color of the one fragment). Differentiable in material, lights and
+    ambient; no rasterization.
+    """
+    normals = None if config.shader == "flat" else data.normals
+
+    def one_view(cam, fid, bary, w, bgw):
+        sc = Scene(mesh=data.mesh, camera=cam, lights=lights, material=material, ambient=ambient,
+                   background=data.background)
+        col = js.shade(sc, fid, bary, shader=config.shader, terms=config.terms, tint_specular=config.tint_specular,
+                       normals=normals)  # [P, C, 3]
+        col = js.composite(col, w > 0, data.background)
+        return jnp.sum(w[..., None] * col, axis=-2) + bgw[..., None] * data.background
+
+    return jax.vmap(one_view)(data.cameras, data.face_id, data.bary, data.weight, data.bg_weight)
+
+
+_predict_jit = jax.jit(predict, static_argnames="config")
+
+
+def bucket(count: int, minimum: int = 256) -> int:
+    """Round a sample count up to 2^k * {1, 1.25, 1.5, 1.75} (at least ``minimum``): few distinct shapes."""
+    c = max(int(count), minimum)
+    base = 1 << (c.bit_length() - 1)
+    for f in (1.0, 1.25, 1.5, 1.75, 2.0):
+        if base * f >= c:
+            return int(base * f)
+    return 2 * base
+
+
+def as_camera_list(cameras, scene: Scene | None = None) -> list[Camera]:
+    """None (the scene's camera), a Camera (with or without a leading batch axis) or a list -> list of Cameras."""
+    if cameras is None:
+        if scene is None:
+            raise OptionError("no camera given")
+        return [scene.camera]
+    if isinstance(cameras, Camera):
+        if np.ndim(cameras.eye) == 1:
+            return [cameras]
+        V = np.shape(cameras.eye)[0]
+        return [jax.tree_util.tree_map(lambda x, v=v: x[v], cameras) for v in range(V)]
+    try:
+        cams = list(cameras)
+    except TypeError:
+        raise OptionError(f"cameras must be a jaxshade.Camera or a list of them, got {type(cameras).__name__}") from None
+    if not cams or not all(isinstance(c, Camera) for c in cams):
+        raise OptionError("cameras must be a non-empty list of jaxshade.Camera")
+    out = []
+    for c in cams:
+        out += as_camera_list(c)
+    return out
+
+
+def stack_cameras(cameras: Sequence[Camera]) -> Camera:
+    """Cameras with one resolution and near plane -> one Camera with leaves stacked [V, ...]."""
+    dt = cameras[0].eye.dtype
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x, dt) for x in xs]), *cameras)
+
+
+def check_targets(targets, cameras: Sequence[Camera]) -> list[np.ndarray]:
+    """Validate target images against the cameras; returns float64 [M, N, 3] per view.
+
+    Accepts [M, N, 3] for one view, [V, M, N, 3], or a list of [M_v, N_v, 3];
+    uint8 images are scaled by 1/255 and RGBA drops alpha.
+
+    Raises:
+      SceneError: wrong number of images, a size that does not match the
+        camera resolution, a non-RGB image, or NaN / Inf pixels.
+    """
+    if isinstance(targets, (list, tuple)):
+        imgs = [np.asarray(t) for t in targets]
+    else:
+        arr = np.asarray(targets)
+        if arr.ndim == 3:
+            imgs = [arr]
+        elif arr.ndim == 4:
+            imgs = list(arr)
+        else:
+            raise SceneError(f"targets must be [M, N, 3] (one view) or [V, M, N, 3], got shape {arr.shape}")
+    if len(imgs) != len(cameras):
+        raise SceneError(f"got {len(imgs)} target image(s) for {len(cameras)} camera(s): give one target per view")
+    out = []
+    for v, (img, cam) in enumerate(zip(imgs, cameras)):
+        if img.ndim != 3 or img.shape[-1] not in (3, 4):
+            raise SceneError(f"target {v} must be an RGB image [M, N, 3], got shape {img.shape}")
+        if img.dtype == np.uint8:
+            img = img.astype(np.float64) / 255.0
+        elif img.dtype.kind in "ui":
+            raise SceneError(f"target {v} has integer dtype {img.dtype}; give floats in [0, 1] or uint8")
+        img = np.asarray(img[..., :3], np.float64)
+        if img.shape[:2] != tuple(cam.resolution):
+            raise SceneError(f"target {v} is {img.shape[0]}x{img.shape[1]} pixels but camera {v} renders "
+                             f"{cam.resolution[0]}x{cam.resolution[1]} (resolution is (M, N) = (rows, columns)); "
+                             "resize the image or set Camera.resolution to match")
+        bad = ~np.isfinite(img)
+        if bad.any():
+            i, j, c = (int(x) for x in np.argwhere(bad)[0])
+            raise SceneError(f"target {v} has {int(bad.any(-1).sum())} pixel(s) with NaN or Inf (first at row {i}, "
+                             f"column {j}); mask or repair them before fitting")
+        out.append(img)
+    return out
+
+
+def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader: str = "phong",
+                  terms="combined", raster: str = "auto", pad_to: int | None = None,
+                  tint_specular: bool = False) -> Renderer:
+    """Rasterize every view once and prepare deferred shading.
+
+    Args:
+      scene: geometry, colors / texture and background (its material, lights and
+        ambient are not used here).
+      cameras: None (``scene.camera``), a :class:`jaxshade.Camera` (optionally
+        with a leading batch axis) or a list of them.
+      coverage: a key of :data:`COVERAGES` ("hard"; "soft" once it exists).
+      shader: "phong", "texture", "gouraud" or "flat".
+      terms: light terms ("combined", a name or a tuple).
+      raster: rasterizer choice for hard coverage (see :func:`rasterize_once`).
+      pad_to: samples per view after padding (default: :func:`bucket` of the
+        largest view's count, so that similar problems share compiled code).
+    Returns:
+      :class:`Renderer`.
+    """
+    import time
+
+    t0 = time.perf_counter()
+    if not isinstance(scene, Scene):
+        raise OptionError(f"fit expects a jaxshade.Scene, got {type(scene).__name__}")
+    if coverage not in COVERAGES:
+        raise OptionError(f"unknown coverage {coverage!r}: choose one of {tuple(COVERAGES)}")
+    from jaxshade.lighting import parse_terms
+    from jaxshade.shading import check_shader
+
+    check_shader(shader, scene)
+    terms = parse_terms(terms)
+    cams = as_camera_list(cameras, scene)
+    js.validate_scene(scene)
+    for cam in cams:
+        js.validate_scene(scene.replace(camera=cam))
+    if len({c.near for c in cams}) > 1:
+        raise OptionError("all cameras of a fit must share one near plane")
+    mesh = scene.mesh
+    dt = mesh.verts.dtype
+    views = [COVERAGES[coverage](mesh, cam, raster=raster) for cam in cams]
+    C = max(v.face_id.shape[1] for v in views)
+    P = pad_to or bucket(max(len(v.pixel) for v in views))
+    if P < max(len(v.pixel) for v in views):
+        raise OptionError(f"pad_to={P} is smaller than the largest view's {max(len(v.pixel) for v in views)} samples")
+    V = len(cams)
+    fid = np.zeros((V, P, C), np.int32)
+    bary = np.full((V, P, C, 3), 1.0 / 3.0, np.float64)
+    w = np.zeros((V, P, C), np.float64)
+    bgw = np.zeros((V, P), np.float64)
+    pixel = np.full((V, P), -1, np.int32)
+    for v, s in enumerate(views):
+        k, c = s.face_id.shape
+        fid[v, :k, :c] = s.face_id
+        bary[v, :k, :c] = s.bary
+        w[v, :k, :c] = s.weight
+        bgw[v, :k] = s.bg_weight
+        pixel[v, :k] = s.pixel
+    gbuffer = shader in ("phong", "texture")
+    if gbuffer:
+        vn = js.vertex_normals(mesh.verts, mesh.faces)
+        f = jnp.asarray(fid.reshape(-1))
+        b = jnp.asarray(bary.reshape(-1, 3), dt)
+        points = js.interpolate(mesh.verts, mesh.faces, f, b)
+        nrm = js.interpolate(vn, mesh.faces, f, b)
+        if shader == "texture":
+            from jaxshade.interpolate import interpolate_corners
+
+            uv = interpolate_corners(mesh.uvs[mesh.face_uvs], f, b)
+            colors = js.sample_bilinear(mesh.texture.astype(dt), uv, wrap=mesh.texture_wrap)
+        elif mesh.colors is not None:
+            colors = js.interpolate(mesh.colors.astype(dt), mesh.faces, f, b)
+        else:
+            colors = jnp.ones_like(points)
+        real = jnp.asarray(w.reshape(-1) > 0)[:, None]
+        points, nrm, colors = (jnp.where(real, x, 0.0) for x in (points, nrm, colors))
+        Q = points.shape[0]
+        q = np.arange(Q, dtype=np.int32)
+        gmesh = Mesh(verts=points, faces=np.stack([q, q, q], -1), colors=colors)
+        data_mesh, normals = gmesh, nrm
+        fid = q.reshape(V, P, C)
+        bary = np.zeros((V, P, C, 3))
+        bary[..., 0] = 1.0
+        run_shader = "phong"
+    else:
+        data_mesh = Mesh(verts=mesh.verts, faces=mesh.faces, colors=mesh.colors)
+        normals = js.vertex_normals(mesh.verts, mesh.faces)
+        run_shader = shader
+    data = RenderData(mesh=data_mesh, normals=jnp.asarray(normals, dt), cameras=stack_cameras(cams),
+                      face_id=jnp.asarray(fid), bary=jnp.asarray(bary, dt), weight=jnp.asarray(w, dt),
+                      bg_weight=jnp.asarray(bgw, dt), background=jnp.asarray(scene.background, dt))
+    jax.block_until_ready(data)
+    config = RenderConfig(shader=run_shader, terms=terms, gbuffer=gbuffer, tint_specular=tint_specular)
+    return Renderer(config=config, data=data, pixel=pixel, counts=tuple(len(v.pixel) for v in views),
+                    resolutions=tuple(tuple(c.resolution) for c in cams), seconds=time.perf_counter() - t0)

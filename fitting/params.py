@@ -1,0 +1,385 @@
+"""Free and fixed parameters: names, shapes, the one map to physical ranges, initialisation.
+
+Parameter names (the ``free=`` / ``fixed=`` vocabulary of :func:`fitting.fit`):
+
+========================  =============  ===============================================
+name                      shape          unconstrained -> physical (the only place)
+========================  =============  ===============================================
+``"ka"``, ``"kd"``,       [] or [3]      ``sigmoid(u)``: reflection coefficients in (0, 1)
+``"ks"``
+``"n"``                   []             ``exp(u)``: shininess > 0, optimized on a log scale
+``"light_positions"``     [L, 3]         ``center + radius * u``: free, in units of the
+                                         object's bounding sphere (so one learning rate
+                                         suits every scene size)
+``"light_intensities"``   [L, 3]         ``exp(u)``: > 0, log scale
+``"ambient"``             [] or [3]      ``exp(u)``: > 0, log scale
+========================  =============  ===============================================
+
+The optimizer (Adam) works on the unconstrained ``u``; the Gauss-Newton
+refinement and the uncertainty report work on the physical values
+themselves, flattened into one vector in the order of :data:`NAMES`
+(:meth:`ParamSpec.flatten`), with the physical bounds of :data:`BOUNDS`
+enforced by projection.
+
+The object frame (bounding-sphere ``center`` [3] and ``radius`` []) is data
+(array leaves), not static configuration, so that the compiled step is shared
+by every scene with the same array shapes.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxshade import Camera, Material, OptionError, PointLights, Scene
+
+__all__ = ["NAMES", "COEFFICIENTS", "DEFAULT_FREE", "BOUNDS", "ParamSpec", "Frame", "make_spec", "object_frame",
+           "to_physical", "to_unconstrained", "physical_from_scene", "default_init", "light_starts",
+           "assemble", "check_names"]
+
+NAMES = ("ka", "kd", "ks", "n", "light_positions", "light_intensities", "ambient")
+COEFFICIENTS = ("ka", "kd", "ks")
+DEFAULT_FREE = ("ka", "kd", "ks", "n", "light_positions")
+
+#: Physical bounds used by the projection in the Gauss-Newton refinement (and to clamp inputs to the inverse map).
+BOUNDS = {"ka": (0.0, 1.0), "kd": (0.0, 1.0), "ks": (0.0, 1.0), "n": (1e-3, 1e4),
+          "light_positions": (-np.inf, np.inf), "light_intensities": (0.0, np.inf), "ambient": (0.0, np.inf)}
+
+#: Default initial values (material mid-range, shininess 10).
+DEFAULT_INIT = {"ka": 0.3, "kd": 0.5, "ks": 0.5, "n": 10.0, "light_intensities": 1.0, "ambient": 0.3}
+#: Default radius of the shell the initial lights lie on, in bounding radii.
+DEFAULT_SHELL = 3.0
+
+_CHANNELS = "rgb"
+_AXES = "xyz"
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Frame:
+    """The object's bounding sphere: ``center`` float [3], ``radius`` float []."""
+
+    center: jnp.ndarray
+    radius: jnp.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamSpec:
+    """Which parameters are free, and the shape of each (static, hashable).
+
+    Attributes:
+      free: free parameter names, in the order of :data:`NAMES`.
+      shapes: ((name, shape), ...) for every parameter of :data:`NAMES`
+        (free or fixed): () or (3,) for coefficients and ambient, (L, 3) for lights.
+    """
+
+    free: tuple
+    shapes: tuple
+
+    def shape(self, name: str) -> tuple:
+        return dict(self.shapes)[name]
+
+    @property
+    def num_lights(self) -> int:
+        return self.shape("light_positions")[0]
+
+    @property
+    def size(self) -> int:
+        """Number of free scalars."""
+        return int(sum(int(np.prod(self.shape(n))) for n in self.free))
+
+    def flatten(self, phys: Mapping[str, Any]):
+        """Free physical values -> one vector [size] (order of :data:`NAMES`, C order within a parameter)."""
+        parts = [jnp.ravel(jnp.asarray(phys[n])) for n in self.free]
+        return jnp.concatenate(parts) if parts else jnp.zeros((0,))
+
+    def unflatten(self, vec) -> dict:
+        """Inverse of :meth:`flatten`."""
+        out, k = {}, 0
+        for n in self.free:
+            shp = self.shape(n)
+            size = int(np.prod(shp))
+            out[n] = jnp.reshape(vec[k:k + size], shp)
+            k += size
+        return out
+
+    def labels(self) -> list[str]:
+        """A label per free scalar: ``ka``, ``kd[g]``, ``light_positions[1].z``, ..."""
+        out = []
+        for n in self.free:
+            shp = self.shape(n)
+            if shp == ():
+                out.append(n)
+            elif len(shp) == 1:
+                out += [f"{n}[{_CHANNELS[c]}]" for c in range(shp[0])]
+            else:
+                comp = _AXES if n == "light_positions" else _CHANNELS
+                out += [f"{n}[{j}].{comp[c]}" for j in range(shp[0]) for c in range(shp[1])]
+        return out
+
+    def owners(self) -> list[tuple[str, int | None, int | None]]:
+        """For each free scalar: (parameter name, light index or None, component index or None)."""
+        out = []
+        for n in self.free:
+            shp = self.shape(n)
+            if shp == ():
+                out.append((n, None, None))
+            elif len(shp) == 1:
+                out += [(n, None, c) for c in range(shp[0])]
+            else:
+                out += [(n, j, c) for j in range(shp[0]) for c in range(shp[1])]
+        return out
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper physical bounds per free scalar, float64 [size] each."""
+        lo, hi = [], []
+        for n, _, _ in self.owners():
+            lo.append(BOUNDS[n][0])
+            hi.append(BOUNDS[n][1])
+        return np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+
+
+def check_names(free: Sequence[str], fixed: Mapping[str, Any] | None) -> tuple[tuple, dict]:
+    """Validate ``free`` and ``fixed``; returns (free in canonical order, fixed dict).
+
+    Raises:
+      OptionError: an unknown name, a repeated name, or a name both free and fixed.
+    """
+    if isinstance(free, str):
+        free = (free,)
+    try:
+        free = tuple(free)
+    except TypeError:
+        raise OptionError(f"free must be a sequence of parameter names from {NAMES}, got {free!r}") from None
+    fixed = dict(fixed or {})
+    bad = [n for n in free if n not in NAMES]
+    if bad:
+        raise OptionError(f"unknown free parameter(s) {bad}: choose from {NAMES}")
+    bad = [n for n in fixed if n not in NAMES]
+    if bad:
+        raise OptionError(f"unknown fixed parameter(s) {bad}: choose from {NAMES}")
+    dup = sorted({n for n in free if free.count(n) > 1})
+    if dup:
+        raise OptionError(f"parameter(s) {dup} listed more than once in free")
+    both = [n for n in NAMES if n in free and n in fixed]
+    if both:
+        raise OptionError(f"parameter(s) {both} are both free and fixed: a parameter is either optimized (free=) "
+                          "or held at a given value (fixed=), not both")
+    if not free:
+        raise OptionError("nothing to fit: free is empty")
+    return tuple(n for n in NAMES if n in free), fixed
+
+
+def physical_from_scene(scene: Scene) -> dict:
+    """The physical values of every parameter in a scene (JAX arrays)."""
+    m = scene.material
+    return {"ka": m.ka, "kd": m.kd, "ks": m.ks, "n": m.n, "light_positions": scene.lights.positions,
+            "light_intensities": scene.lights.intensities, "ambient": scene.ambient}
+
+
+def _coerce(name: str, value, shape: tuple, dtype) -> jnp.ndarray:
+    a = np.asarray(value, np.float64)
+    if not np.all(np.isfinite(a)):
+        raise OptionError(f"value for {name} must be finite, got {value!r}")
+    try:
+        a = np.broadcast_to(a, shape)
+    except ValueError:
+        raise OptionError(f"value for {name} has shape {a.shape}, which does not fit the parameter's shape {shape}"
+                          ) from None
+    lo, hi = BOUNDS[name]
+    if np.any(a < lo) or np.any(a > hi) or (name == "n" and np.any(a <= 0)):
+        raise OptionError(f"value for {name} is outside its range [{lo}, {hi}]: {value!r}")
+    return jnp.asarray(a, dtype)
+
+
+def make_spec(scene: Scene, free: Sequence[str], *, fixed: Mapping[str, Any] | None = None,
+              rgb: Sequence[str] | None = None) -> tuple[ParamSpec, dict]:
+    """The parameter spec of a fit and the fixed physical values.
+
+    Args:
+      scene: supplies the number of lights and every value that is neither free nor in ``fixed``.
+      free: names of the free parameters.
+      fixed: {name: value} overriding scene values of non-free parameters.
+      rgb: names among ka, kd, ks, ambient fitted per channel ([3]); default: the
+        shape the scene's value has.
+    Returns:
+      (:class:`ParamSpec`, {name: physical value} for every parameter; free ones
+      hold the scene's value, used only with ``init="scene"``).
+    """
+    free, fixed = check_names(free, fixed)
+    rgb = None if rgb is None else tuple(rgb)
+    if rgb is not None:
+        bad = [n for n in rgb if n not in ("ka", "kd", "ks", "ambient")]
+        if bad:
+            raise OptionError(f"rgb= accepts ka, kd, ks, ambient; got {bad}")
+    dt = scene.mesh.verts.dtype
+    values = physical_from_scene(scene)
+    L = scene.lights.num_lights
+    shapes, out = {}, {}
+    for n in NAMES:
+        v = fixed[n] if n in fixed else values[n]
+        vshape = tuple(np.shape(v))
+        vshape = () if vshape in ((), (1,)) else vshape
+        if n in ("light_positions", "light_intensities"):
+            shp = (L, 3)
+        elif n == "n":
+            shp = ()
+        elif n in free and rgb is not None:
+            shp = (3,) if n in rgb else ()
+        else:
+            shp = vshape
+        if shp == () and vshape == (3,):  # a free grey parameter started from an RGB scene value
+            v = np.mean(np.asarray(v, np.float64))
+        shapes[n] = shp
+        out[n] = _coerce(n, v, shp, dt)
+    return ParamSpec(free=free, shapes=tuple((n, shapes[n]) for n in NAMES)), out
+
+
+def object_frame(scene: Scene) -> Frame:
+    """The bounding sphere of the mesh: center of the bounding box, radius to the farthest vertex."""
+    v = np.asarray(scene.mesh.verts, np.float64)
+    used = np.unique(np.asarray(scene.mesh.faces).reshape(-1))
+    v = v[used] if used.size else v
+    lo, hi = v.min(0), v.max(0)
+    c = (lo + hi) / 2
+    r = float(np.max(np.linalg.norm(v - c, axis=1))) if len(v) else 1.0
+    dt = scene.mesh.verts.dtype
+    return Frame(center=jnp.asarray(c, dt), radius=jnp.asarray(r if r > 0 else 1.0, dt))
+
+
+# ----------------------------------------------------------------------------- the map (the one place)
+def to_physical(u: Mapping[str, jnp.ndarray], frame: Frame) -> dict:
+    """Unconstrained values -> physical values (see the module table). Works on any leading batch axes."""
+    out = {}
+    for n, x in u.items():
+        if n in COEFFICIENTS:
+            out[n] = jax.nn.sigmoid(x)
+        elif n == "light_positions":
+            out[n] = frame.center + frame.radius * x
+        else:  # n, light_intensities, ambient
+            out[n] = jnp.exp(x)
+    return out
+
+
+def to_unconstrained(phys: Mapping[str, Any], frame: Frame) -> dict:
+    """Physical values -> unconstrained values (inverse of :func:`to_physical`).
+
+    Values on a bound (a coefficient of exactly 0 or 1, zero intensity) are
+    moved inside by 1e-6 (relative for the log-scale parameters) first.
+    """
+    out = {}
+    for n, x in phys.items():
+        x = jnp.asarray(x)
+        if n in COEFFICIENTS:
+            x = jnp.clip(x, 1e-6, 1 - 1e-6)
+            out[n] = jnp.log(x) - jnp.log1p(-x)
+        elif n == "light_positions":
+            out[n] = (x - frame.center) / frame.radius
+        else:
+            out[n] = jnp.log(jnp.maximum(x, 1e-6))
+    return out
+
+
+def assemble(phys: Mapping[str, jnp.ndarray], fixed: Mapping[str, jnp.ndarray]) -> tuple[Material, PointLights,
+                                                                                          jnp.ndarray]:
+    """(Material, PointLights, ambient) from free physical values, completed with the fixed ones."""
+    v = {**fixed, **phys}
+    mat = Material(ka=v["ka"], kd=v["kd"], ks=v["ks"], n=v["n"])
+    lights = PointLights(positions=v["light_positions"], intensities=v["light_intensities"])
+    return mat, lights, v["ambient"]
+
+
+# ----------------------------------------------------------------------------- initialisation
+def _unit(v):
+    v = np.asarray(v, np.float64)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _view_axis(frame: Frame, cameras: Sequence[Camera]) -> np.ndarray:
+    """Unit vector from the object center toward the cameras (mean over views)."""
+    c = np.asarray(frame.center, np.float64)
+    d = np.sum([_unit(np.asarray(cam.eye, np.float64) - c) for cam in cameras], axis=0)
+    if np.linalg.norm(d) < 1e-6:
+        d = np.asarray(cameras[0].eye, np.float64) - c
+    return _unit(d)
+
+
+def _basis(axis):
+    helper = np.array([0.0, 1.0, 0.0]) if abs(axis[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    u = _unit(np.cross(axis, helper))
+    w = np.cross(axis, u)
+    return u, w
+
+
+def light_starts(frame: Frame, cameras: Sequence[Camera], num_lights: int, starts: int, *, seed: int = 0,
+                 shell: float = DEFAULT_SHELL) -> np.ndarray:
+    """Initial light positions for each start: float64 [starts, L, 3].
+
+    Start 0 is the default guess: the lights spread around the direction of
+    the cameras, 50 degrees off it. The others are random directions on the
+    shell of radius ``shell`` bounding radii (uniform on the sphere, seeded),
+    and every second start is the *mirror* of the previous one: each light
+    reflected through the plane through the center perpendicular to the view
+    axis (front <-> back), the candidate a diffuse image confuses most easily.
+    """
+    c = np.asarray(frame.center, np.float64)
+    R = float(frame.radius) * shell
+    axis = _view_axis(frame, cameras)
+    u, w = _basis(axis)
+    rng = np.random.default_rng(seed)
+    out = []
+    for s in range(starts):
+        if s == 0:
+            ang = 2 * np.pi * (np.arange(num_lights) / max(num_lights, 1)) + np.pi / 4
+            tilt = np.deg2rad(50.0) if num_lights > 0 else 0.0
+            dirs = (np.cos(tilt) * axis[None] + np.sin(tilt) * (np.cos(ang)[:, None] * u + np.sin(ang)[:, None] * w))
+        elif s % 2 == 1:
+            prev = (out[-1] - c) / R
+            dirs = prev - 2 * (prev @ axis)[:, None] * axis[None]
+        else:
+            dirs = _unit(rng.normal(size=(num_lights, 3)))
+        out.append(c + R * _unit(dirs))
+    return np.stack(out) if out else np.zeros((0, num_lights, 3))
+
+
+def default_init(spec: ParamSpec, values: Mapping[str, jnp.ndarray], frame: Frame, cameras: Sequence[Camera], *,
+                 starts: int, seed: int = 0, init: Any = None) -> dict:
+    """Physical initial values of the free parameters for every start: {name: [starts, *shape]}.
+
+    Args:
+      values: the scene's (or ``fixed``'s) values (:func:`make_spec`).
+      init: None (defaults: material mid-range, n = 10, lights on a shell
+        around the object, see :func:`light_starts`); ``"scene"`` (start from
+        the scene's values, light starts beyond the first still multi-start);
+        or a dict {name: value} overriding some defaults (a given
+        ``light_positions`` [L, 3] is used for the first start).
+    """
+    if init is not None and not (isinstance(init, str) and init == "scene") and not isinstance(init, Mapping):
+        raise OptionError(f"init must be None, 'scene' or a dict {{name: value}}, got {init!r}")
+    given = {}
+    if isinstance(init, Mapping):
+        bad = [n for n in init if n not in NAMES]
+        if bad:
+            raise OptionError(f"unknown init parameter(s) {bad}: choose from {NAMES}")
+        notfree = [n for n in init if n not in spec.free]
+        if notfree:
+            raise OptionError(f"init given for parameter(s) {notfree} that are not free (use fixed= for those)")
+        given = {n: _coerce(n, v, spec.shape(n), values["ka"].dtype) for n, v in init.items()}
+    elif init == "scene":
+        given = {n: values[n] for n in spec.free}
+    dt = values["ka"].dtype
+    out = {}
+    for n in spec.free:
+        shp = spec.shape(n)
+        if n == "light_positions":
+            pos = light_starts(frame, cameras, shp[0], starts, seed=seed)
+            if n in given:
+                pos[0] = np.asarray(given[n], np.float64)
+            out[n] = jnp.asarray(pos, dt)
+        else:
+            v = given[n] if n in given else jnp.full(shp, DEFAULT_INIT[n], dt)
+            out[n] = jnp.broadcast_to(jnp.asarray(v, dt), (starts,) + shp)
+    return out

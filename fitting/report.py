@@ -1,0 +1,511 @@
+"""Uncertainty, identifiability and errors against the truth.
+
+Uncertainty (Gauss-Newton / Laplace). With residuals ``r`` (fitted minus
+target, every channel of every covered pixel) and their Jacobian ``J`` with
+respect to the free physical parameters at the optimum, the covariance of the
+estimate under i.i.d. Gaussian pixel noise is ``sigma^2 (J^T J)^-1``, with the
+noise variance estimated from the residuals, ``sigma^2 = |r|^2 / (n - p)``.
+The 95% interval is ``value +- 1.96 se``.
+
+Identifiability (eigen-analysis of the normalized curvature). Each parameter
+is measured in units of its *tolerance* ``tol_i * scale_i`` (1% of the value
+for coefficients, intensities and ambient, 3% for the shininess, 1% of the
+light's distance to the object center for a light position; values near
+zero use a floor). In these units ``H = D J^T J D`` has eigenpairs
+``(lambda_k, v_k)``: moving the parameters by one tolerance along ``v_k``
+changes the images by ``sqrt(lambda_k)`` (root of the summed squared pixel
+change). A direction is *near-null* when that change is below the image noise
+``z * sigma_use`` (``sigma_use = max(sigma, noise_floor)``, the floor standing
+for the quantisation of 8-bit images, so noise-free targets do not make
+everything look determined): the images cannot tell the parameters apart
+along it. A parameter is flagged **not identifiable** when the near-null
+directions carry enough of it that its marginal 95% half-width
+``z * sigma_use * sqrt(sum_k v_ik^2 / lambda_k)`` exceeds one tolerance. Typical cases: ks
+and n with no visible highlight (their columns of J vanish), ka with a free
+ambient (only the product is seen), the distance of a far light (only its
+direction is seen).
+
+Errors against the truth. Lights are matched to the true lights by an
+optimal assignment (:func:`assign`, Hungarian algorithm) of relative
+position distance; lights whose intensities differ are not interchangeable
+(unless intensities are free, when the intensity distance is added).
+"""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from typing import Any, Mapping
+
+import numpy as np
+
+__all__ = ["Truth", "Estimate", "LightEstimate", "Report", "build_report", "assign", "DEFAULT_TOLERANCES",
+           "Z95"]
+
+Z95 = 1.959963984540054
+#: Relative tolerance per parameter (the success criteria of the recovery benchmark).
+DEFAULT_TOLERANCES = {"ka": 0.01, "kd": 0.01, "ks": 0.01, "n": 0.03, "light_positions": 0.01,
+                      "light_intensities": 0.01, "ambient": 0.01}
+#: Floors of the scale of a parameter whose value is near zero (absolute units).
+SCALE_FLOORS = {"ka": 0.02, "kd": 0.02, "ks": 0.02, "n": 1.0, "light_intensities": 0.02, "ambient": 0.02}
+
+
+@dataclasses.dataclass
+class Truth:
+    """Ground-truth values: material, lights, ambient (NumPy)."""
+
+    ka: np.ndarray
+    kd: np.ndarray
+    ks: np.ndarray
+    n: np.ndarray
+    light_positions: np.ndarray
+    light_intensities: np.ndarray
+    ambient: np.ndarray
+
+    @classmethod
+    def of(cls, obj) -> "Truth":
+        """A Truth from a Truth, a jaxshade.Scene, an object with ``.truth`` (a problem) or a dict of values."""
+        if isinstance(obj, Truth):
+            return obj
+        if hasattr(obj, "truth") and not hasattr(obj, "material"):
+            return cls.of(obj.truth)
+        if isinstance(obj, Mapping):
+            return cls(**{k: np.asarray(obj[k], np.float64) for k in
+                          ("ka", "kd", "ks", "n", "light_positions", "light_intensities", "ambient")})
+        if hasattr(obj, "material") and hasattr(obj, "lights"):
+            m = obj.material
+            return cls(ka=np.asarray(m.ka, np.float64), kd=np.asarray(m.kd, np.float64),
+                       ks=np.asarray(m.ks, np.float64), n=np.asarray(m.n, np.float64),
+                       light_positions=np.asarray(obj.lights.positions, np.float64),
+                       light_intensities=np.asarray(obj.lights.intensities, np.float64),
+                       ambient=np.asarray(obj.ambient, np.float64))
+        raise TypeError(f"cannot read ground truth from {type(obj).__name__}")
+
+
+@dataclasses.dataclass
+class Estimate:
+    """One free scalar.
+
+    Attributes:
+      label: e.g. "kd[g]", "light_positions[1].z"; name, light, component: its parameter, light and component index.
+      value, se, lo, hi: estimate, standard error, 95% interval (physical units).
+      sd_tol: 95% half-width at the identifiability noise level, in tolerances (> 1: not identifiable).
+      identifiable: the images determine it to within its tolerance.
+      truth, error (value - truth), rel_error (|error| / scale: |truth|, or the
+      true light distance for positions), covered (truth inside the 95% interval).
+    """
+
+    label: str
+    name: str
+    light: int | None
+    component: int | None
+    value: float
+    se: float
+    lo: float
+    hi: float
+    sd_tol: float
+    identifiable: bool
+    truth: float | None = None
+    error: float | None = None
+    rel_error: float | None = None
+    covered: bool | None = None
+
+
+@dataclasses.dataclass
+class LightEstimate:
+    """A light position (when light positions are free).
+
+    Attributes:
+      index: light index in the fit; position [3], se [3].
+      distance: distance to the object center; distance_se; direction_se_deg: angular standard error.
+      identifiable: the whole position is determined to within 1% of the distance
+        (worst direction of its 3x3 covariance); distance_identifiable, direction_identifiable.
+      truth_index (matched true light), truth [3], error (|position - truth|),
+      rel_error (error / true distance to the center), direction_error_deg, covered (every coordinate in its interval).
+    """
+
+    index: int
+    position: np.ndarray
+    se: np.ndarray
+    distance: float
+    distance_se: float
+    direction_se_deg: float
+    identifiable: bool
+    distance_identifiable: bool
+    direction_identifiable: bool
+    truth_index: int | None = None
+    truth: np.ndarray | None = None
+    error: float | None = None
+    rel_error: float | None = None
+    direction_error_deg: float | None = None
+    covered: bool | None = None
+
+
+def assign(cost: np.ndarray) -> np.ndarray:
+    """Optimal assignment (Hungarian algorithm, O(n^3)) for a square cost matrix.
+
+    Args:
+      cost: float [n, n], finite.
+    Returns:
+      int [n]: ``perm[i]`` is the column assigned to row i; sum of ``cost[i, perm[i]]`` is minimal.
+    """
+    C = np.asarray(cost, np.float64)
+    n = C.shape[0]
+    if C.shape != (n, n):
+        raise ValueError(f"cost must be square, got {C.shape}")
+    if n == 0:
+        return np.zeros((0,), int)
+    INF = np.inf
+    u = np.zeros(n + 1)
+    v = np.zeros(n + 1)
+    p = np.zeros(n + 1, int)  # p[j]: row matched to column j (1-based, 0 = none)
+    way = np.zeros(n + 1, int)
+    for i in range(1, n + 1):
+        p[0] = i
+        j0 = 0
+        minv = np.full(n + 1, INF)
+        used = np.zeros(n + 1, bool)
+        while True:
+            used[j0] = True
+            i0 = p[j0]
+            delta, j1 = INF, 0
+            for j in range(1, n + 1):
+                if not used[j]:
+                    cur = C[i0 - 1, j - 1] - u[i0] - v[j]
+                    if cur < minv[j]:
+                        minv[j] = cur
+                        way[j] = j0
+                    if minv[j] < delta:
+                        delta, j1 = minv[j], j
+            for j in range(n + 1):
+                if used[j]:
+                    u[p[j]] += delta
+                    v[j] -= delta
+                else:
+                    minv[j] -= delta
+            j0 = j1
+            if p[j0] == 0:
+                break
+        while True:
+            j1 = way[j0]
+            p[j0] = p[j1]
+            j0 = j1
+            if j0 == 0:
+                break
+    perm = np.zeros(n, int)
+    for j in range(1, n + 1):
+        perm[p[j] - 1] = j - 1
+    return perm
+
+
+def assign_bruteforce(cost: np.ndarray) -> np.ndarray:
+    """Reference for :func:`assign` (all permutations; n <= 8)."""
+    C = np.asarray(cost, np.float64)
+    n = C.shape[0]
+    best = min(itertools.permutations(range(n)), key=lambda q: sum(C[i, q[i]] for i in range(n)))
+    return np.asarray(best, int)
+
+
+def match_lights(pos, true_pos, center, *, intensities=None, true_intensities=None,
+                 intensities_free: bool = False) -> np.ndarray:
+    """Fitted light i <-> true light perm[i], minimizing the summed relative position error.
+
+    Lights with different intensities are only matched to each other when the
+    intensities are free (then the relative intensity distance is added).
+    """
+    pos, true_pos = np.asarray(pos, np.float64), np.asarray(true_pos, np.float64)
+    d_true = np.maximum(np.linalg.norm(true_pos - np.asarray(center, np.float64), axis=1), 1e-12)
+    cost = np.linalg.norm(pos[:, None] - true_pos[None], axis=2) / d_true[None]
+    if intensities is not None and true_intensities is not None:
+        I, T = np.asarray(intensities, np.float64), np.asarray(true_intensities, np.float64)
+        diff = np.linalg.norm(I[:, None] - T[None], axis=2) / np.maximum(np.linalg.norm(T, axis=1), 1e-12)[None]
+        if intensities_free:
+            cost = cost + diff
+        else:
+            cost = cost + 1e6 * (diff > 1e-6)
+    return assign(cost)
+
+
+@dataclasses.dataclass
+class Report:
+    """Per-parameter estimates with uncertainty and identifiability (and errors, after :meth:`compare`).
+
+    Attributes:
+      estimates: one :class:`Estimate` per free scalar.
+      lights: one :class:`LightEstimate` per light (when light positions are free).
+      sigma: residual noise estimate; sigma_used: max(sigma, noise_floor) for identifiability.
+      rss: residual sum of squares; n_data: residual entries; dof: n_data - p.
+      eigenvalues: float [p] of the tolerance-normalized J^T J; near_null: [(eigenvalue,
+        [(label, weight), ...])] for the near-null directions.
+      covariance: float [p, p] physical covariance; correlation: float [p, p].
+      has_truth: whether errors are filled in.
+    """
+
+    estimates: list
+    lights: list
+    sigma: float
+    sigma_used: float
+    rss: float
+    n_data: int
+    dof: int
+    eigenvalues: np.ndarray
+    near_null: list
+    covariance: np.ndarray
+    correlation: np.ndarray
+    center: np.ndarray
+    tolerances: dict
+    intensities_free: bool = False
+    fixed_intensities: np.ndarray | None = None
+    has_truth: bool = False
+
+    # ------------------------------------------------------------------ queries
+    def __getitem__(self, label: str) -> Estimate:
+        for e in self.estimates:
+            if e.label == label:
+                return e
+        raise KeyError(label)
+
+    def identifiable(self, name: str) -> bool:
+        """All scalars of parameter ``name`` identifiable (for light_positions: every light's position)."""
+        if name == "light_positions" and self.lights:
+            return all(light.identifiable for light in self.lights)
+        es = [e for e in self.estimates if e.name == name]
+        return bool(es) and all(e.identifiable for e in es)
+
+    def failures(self) -> list[str]:
+        """With truth: the identifiable parameters whose error exceeds its tolerance (the benchmark criterion)."""
+        if not self.has_truth:
+            raise ValueError("no truth: call compare(truth) first")
+        out = []
+        for e in self.estimates:
+            if e.name == "light_positions" or not e.identifiable:
+                continue
+            if e.rel_error > self.tolerances[e.name]:
+                out.append(f"{e.label}: error {e.rel_error:.2%} > {self.tolerances[e.name]:.0%}")
+        for light in self.lights:
+            if light.identifiable and light.rel_error > self.tolerances["light_positions"]:
+                out.append(f"light {light.index} position: error {light.rel_error:.2%} of its distance > "
+                           f"{self.tolerances['light_positions']:.0%}")
+        return out
+
+    def success(self) -> bool:
+        """True if every identifiable parameter is within its tolerance of the truth."""
+        return not self.failures()
+
+    # ------------------------------------------------------------------ truth
+    def compare(self, truth) -> "Report":
+        """A copy with the errors against ``truth`` (see :class:`Truth`); lights matched by assignment."""
+        t = Truth.of(truth)
+        rep = dataclasses.replace(self, estimates=[dataclasses.replace(e) for e in self.estimates],
+                                  lights=[dataclasses.replace(light) for light in self.lights], has_truth=True)
+        L = t.light_positions.shape[0]
+        c = np.asarray(self.center, np.float64)
+        if rep.lights:
+            pos = np.stack([light.position for light in rep.lights])
+            if pos.shape[0] != L:
+                raise ValueError(f"the fit has {pos.shape[0]} lights, the truth {L}")
+            fit_int = self._fit_intensities()
+            perm = match_lights(pos, t.light_positions, c, intensities=fit_int, true_intensities=t.light_intensities,
+                                intensities_free=self.intensities_free)
+        else:
+            perm = np.arange(L)
+        d_true = np.linalg.norm(t.light_positions - c, axis=1)
+        for e in rep.estimates:
+            tv = np.asarray(getattr(t, e.name), np.float64)
+            if e.light is not None:
+                tv = tv[perm[e.light]]
+            if e.component is not None:
+                tv = np.broadcast_to(tv, (3,))[e.component]
+            tv = float(tv)
+            e.truth = tv
+            e.error = e.value - tv
+            if e.name == "light_positions":
+                e.rel_error = abs(e.error) / max(d_true[perm[e.light]], 1e-300)
+            else:
+                e.rel_error = abs(e.error) / abs(tv) if tv != 0 else abs(e.error)
+            e.covered = bool(e.lo <= tv <= e.hi)
+        for light in rep.lights:
+            j = int(perm[light.index])
+            tp = t.light_positions[j]
+            light.truth_index, light.truth = j, tp
+            light.error = float(np.linalg.norm(light.position - tp))
+            light.rel_error = light.error / max(float(d_true[j]), 1e-300)
+            a, b = light.position - c, tp - c
+            cosang = float(np.dot(a, b) / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-300))
+            light.direction_error_deg = math.degrees(math.acos(max(-1.0, min(1.0, cosang))))
+            es = [e for e in rep.estimates if e.name == "light_positions" and e.light == light.index]
+            light.covered = all(e.covered for e in es)
+        return rep
+
+    def _fit_intensities(self):
+        es = [e for e in self.estimates if e.name == "light_intensities"]
+        if not es or not self.lights:
+            return self.fixed_intensities
+        out = np.zeros((len(self.lights), 3))
+        for e in es:
+            out[e.light, e.component] = e.value
+        return out
+
+    # ------------------------------------------------------------------ output
+    def to_dict(self) -> dict:
+        """JSON-serializable summary."""
+        def clean(x):
+            if isinstance(x, np.ndarray):
+                return [clean(v) for v in x.tolist()]
+            if isinstance(x, (list, tuple)):
+                return [clean(v) for v in x]
+            if isinstance(x, (np.floating, float)):
+                return None if not np.isfinite(x) else float(x)
+            if isinstance(x, (np.integer,)):
+                return int(x)
+            if isinstance(x, np.bool_):
+                return bool(x)
+            return x
+
+        return {
+            "sigma": clean(self.sigma), "sigma_used": clean(self.sigma_used), "rss": clean(self.rss),
+            "n_data": self.n_data, "dof": self.dof,
+            "estimates": [{k: clean(v) for k, v in dataclasses.asdict(e).items()} for e in self.estimates],
+            "lights": [{k: clean(v) for k, v in dataclasses.asdict(light).items()} for light in self.lights],
+            "near_null": [{"eigenvalue": clean(lam), "direction": [[lab, clean(w)] for lab, w in d]}
+                          for lam, d in self.near_null],
+            "tolerances": dict(self.tolerances),
+            "success": (self.success() if self.has_truth else None),
+        }
+
+    def __str__(self) -> str:
+        def fmt(x):
+            return "-" if x is None else f"{x:.6g}"
+
+        head = f"{'parameter':24s} {'value':>11s} {'std.err':>10s} {'95% interval':>25s}  {'identifiable':12s}"
+        if self.has_truth:
+            head += f" {'truth':>10s} {'error':>9s} {'in CI':>5s}"
+        lines = [head, "-" * len(head)]
+        for e in self.estimates:
+            row = (f"{e.label:24s} {e.value:11.5g} {e.se:10.3g} {'[' + fmt(e.lo) + ', ' + fmt(e.hi) + ']':>25s}  "
+                   f"{'yes' if e.identifiable else 'NO':12s}")
+            if self.has_truth:
+                row += f" {e.truth:10.5g} {e.rel_error:9.3%} {'yes' if e.covered else 'no':>5s}"
+            lines.append(row)
+        for light in self.lights:
+            row = (f"light {light.index}: distance {light.distance:.4g} +- {light.distance_se:.2g} "
+                   f"({'identifiable' if light.distance_identifiable else 'NOT identifiable'}), direction +- "
+                   f"{light.direction_se_deg:.2g} deg ({'identifiable' if light.direction_identifiable else 'NOT identifiable'})")
+            if self.has_truth:
+                row += (f"; matched to true light {light.truth_index}: position error {light.rel_error:.3%} of its "
+                        f"distance, direction error {light.direction_error_deg:.3g} deg")
+            lines.append(row)
+        lines.append(f"residual noise sigma = {self.sigma:.3g} (identifiability uses {self.sigma_used:.3g}); "
+                     f"{self.n_data} residuals, {len(self.estimates)} parameters")
+        for lam, d in self.near_null:
+            comb = " ".join(f"{w:+.2f}*{lab}" for lab, w in d)
+            lines.append(f"near-null direction (image change {math.sqrt(max(lam, 0)):.2g} per tolerance): {comb}")
+        if self.has_truth:
+            fails = self.failures()
+            lines.append("all identifiable parameters within tolerance" if not fails else "FAILED: " + "; ".join(fails))
+        return "\n".join(lines)
+
+
+def _scales(spec, phi, center) -> np.ndarray:
+    """Tolerance scale of every free scalar (physical units): tol * max(|value|, floor) or tol * light distance."""
+    out = []
+    vals = spec.unflatten(np.asarray(phi))
+    for (name, j, c), v in zip(spec.owners(), phi):
+        tol = DEFAULT_TOLERANCES[name]
+        if name == "light_positions":
+            d = float(np.linalg.norm(np.asarray(vals[name])[j] - center))
+            out.append(tol * max(d, 1e-6))
+        else:
+            out.append(tol * max(abs(float(v)), SCALE_FLOORS[name]))
+    return np.asarray(out, np.float64)
+
+
+def build_report(spec, phi, r, J, *, frame, fixed: Mapping[str, Any] | None = None, n_data: int | None = None,
+                 noise_floor: float = 1 / 255, tolerances: Mapping[str, float] | None = None, z: float = Z95,
+                 null_weight: float = 0.1) -> Report:
+    """The uncertainty / identifiability report at the optimum.
+
+    Args:
+      spec: :class:`fitting.params.ParamSpec`; phi: float [p] free physical values.
+      r: float [R] residuals (padding entries are exact zeros); J: float [R, p] their Jacobian.
+      frame: the object frame (center for light distances).
+      fixed: all parameter values (for fixed light intensities, used in matching).
+      n_data: number of real residual entries (default R).
+      noise_floor: minimum noise level for identifiability (default 1/255, one 8-bit level).
+      tolerances: {name: relative tolerance}, default :data:`DEFAULT_TOLERANCES`.
+      z: interval quantile (1.96: 95%).
+      null_weight: components of a near-null direction listed when |weight| exceeds this.
+    """
+    tols = dict(DEFAULT_TOLERANCES)
+    if tolerances:
+        bad = [k for k in tolerances if k not in tols]
+        if bad:
+            from jaxshade import OptionError
+
+            raise OptionError(f"unknown tolerance name(s) {bad}: choose from {tuple(tols)}")
+        tols.update({k: float(v) for k, v in tolerances.items()})
+    phi = np.asarray(phi, np.float64)
+    r = np.asarray(r, np.float64)
+    J = np.asarray(J, np.float64)
+    p = phi.size
+    n = int(r.size if n_data is None else n_data)
+    dof = max(n - p, 1)
+    rss = float(r @ r)
+    sigma = math.sqrt(rss / dof)
+    sigma_used = max(sigma, float(noise_floor))
+    center = np.asarray(frame.center, np.float64)
+    base = _scales(spec, phi, center)
+    tol_scale = np.asarray([tols[name] / DEFAULT_TOLERANCES[name] for name, _, _ in spec.owners()]) * base
+    H = J.T @ J
+    Hs = tol_scale[:, None] * H * tol_scale[None, :]
+    lam, V = np.linalg.eigh(Hs)
+    lam_max = float(max(lam.max(initial=0.0), 1e-300))
+    cut = lam_max * 1e-14
+    inv = np.where(lam > cut, 1.0 / np.maximum(lam, cut), 1.0 / cut)
+    Cs = (V * inv[None, :]) @ V.T  # covariance in tolerance units per unit noise
+    sd_tol = z * sigma_used * np.sqrt(np.maximum(np.diag(Cs), 0.0))
+    cov = sigma ** 2 * tol_scale[:, None] * Cs * tol_scale[None, :]
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.maximum(np.outer(se, se), 1e-300)
+    labels = spec.labels()
+    near = []
+    for k in np.argsort(lam):
+        if z * sigma_used * math.sqrt(inv[k]) <= 1.0:
+            continue
+        comps = [(labels[i], float(V[i, k])) for i in np.argsort(-np.abs(V[:, k])) if abs(V[i, k]) > null_weight]
+        near.append((float(lam[k]), comps))
+    estimates = []
+    for i, (name, j, c) in enumerate(spec.owners()):
+        estimates.append(Estimate(label=labels[i], name=name, light=j, component=c, value=float(phi[i]),
+                                  se=float(se[i]), lo=float(phi[i] - z * se[i]), hi=float(phi[i] + z * se[i]),
+                                  sd_tol=float(sd_tol[i]), identifiable=bool(sd_tol[i] <= 1.0)))
+    lights = []
+    if "light_positions" in spec.free:
+        owners = spec.owners()
+        for j in range(spec.num_lights):
+            idx = [i for i, (name, jj, _) in enumerate(owners) if name == "light_positions" and jj == j]
+            pos = phi[idx]
+            off = pos - center
+            dist = float(np.linalg.norm(off))
+            u = off / max(dist, 1e-300)
+            Cid = (z * sigma_used) ** 2 * (tol_scale[idx][:, None] * Cs[np.ix_(idx, idx)] * tol_scale[idx][None, :])
+            Cph = cov[np.ix_(idx, idx)]
+            Pt = np.eye(3) - np.outer(u, u)
+            tol_d = tols["light_positions"] * dist
+            worst = float(np.sqrt(max(np.linalg.eigvalsh(Cid).max(), 0.0)))
+            d_id = float(np.sqrt(max(u @ Cid @ u, 0.0)))
+            a_id = float(np.sqrt(max(np.linalg.eigvalsh(Pt @ Cid @ Pt).max(), 0.0)))
+            lights.append(LightEstimate(
+                index=j, position=pos, se=np.sqrt(np.maximum(np.diag(Cph), 0.0)), distance=dist,
+                distance_se=float(np.sqrt(max(u @ Cph @ u, 0.0))),
+                direction_se_deg=math.degrees(float(np.sqrt(max(np.linalg.eigvalsh(Pt @ Cph @ Pt).max(), 0.0)))
+                                              / max(dist, 1e-300)),
+                identifiable=worst <= tol_d, distance_identifiable=d_id <= tol_d,
+                direction_identifiable=a_id <= tol_d))
+    fixed_int = None
+    if fixed is not None and "light_intensities" not in spec.free:
+        fixed_int = np.asarray(fixed["light_intensities"], np.float64)
+    return Report(estimates=estimates, lights=lights, sigma=sigma, sigma_used=sigma_used, rss=rss, n_data=n, dof=dof,
+                  eigenvalues=lam, near_null=near, covariance=cov, correlation=corr, center=center, tolerances=tols,
+                  intensities_free="light_intensities" in spec.free, fixed_intensities=fixed_int)

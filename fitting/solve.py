@@ -1,0 +1,480 @@
+"""``fit``: recover material, lights and ambient from images of known geometry.
+
+Algorithm (every step documented in :func:`fit`):
+
+1. Validate the options and the targets; rasterize every view once
+   (:func:`fitting.objective.make_renderer`).
+2. Multi-start Adam (optax ``scale_by_adam`` with a warm-up + cosine learning
+   rate schedule) on the unconstrained parameters (:mod:`fitting.params`),
+   all starts at once (``vmap``) in one jitted step, tracking the best
+   parameters of every start.
+3. The best start is refined by projected, damped Gauss-Newton
+   (Levenberg-Marquardt with Marquardt scaling) on the physical parameters,
+   using the Jacobian of the residuals (``jax.jacfwd``): near the optimum it
+   converges quadratically, which is what recovery to 1% needs.
+4. The report (:mod:`fitting.report`) uses the same Jacobian at the optimum.
+
+Loss: mean squared error over all pixels and channels of all views (see
+:mod:`fitting.objective`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any, Callable, Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jaxshade import Material, OptionError, PointLights, Scene
+
+from . import params as P
+from .objective import RenderConfig, RenderData, Renderer, as_camera_list, check_targets, make_renderer, predict
+from .report import Report, Truth, build_report
+
+__all__ = ["fit", "FitResult", "StepInfo", "TRACE_COUNTS", "FitData", "FitStatic", "prepare", "adam_step",
+           "residuals_and_jacobian", "loss_fn"]
+
+#: Number of times each jitted function was traced (a Python side effect at trace time; tests use it).
+TRACE_COUNTS = {"adam_step": 0, "residuals_and_jacobian": 0}
+
+
+@dataclasses.dataclass(frozen=True)
+class FitStatic:
+    """Static part of a fit (hashable; the jit key): renderer configuration and parameter spec."""
+
+    config: RenderConfig
+    spec: P.ParamSpec
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class FitData:
+    """Array part of a fit (pytree).
+
+    Attributes:
+      render: :class:`fitting.objective.RenderData`.
+      target: float [V, P, 3] target colors at the samples (0 at padding).
+      fixed: {name: physical value} of every parameter (free ones unused).
+      frame: :class:`fitting.params.Frame`.
+      const: float [] squared error of the pixels that show the background whatever the parameters.
+      count: float [] number of pixel-channels of all views (the MSE denominator).
+      scale: float [] weight of the sample errors (1; the sampling ratio for a pixel subset, so that
+        the loss estimates the full-image MSE).
+    """
+
+    render: RenderData
+    target: jnp.ndarray
+    fixed: dict
+    frame: P.Frame
+    const: jnp.ndarray
+    count: jnp.ndarray
+    scale: jnp.ndarray
+
+
+def _residuals_phys(static: FitStatic, phys: Mapping[str, jnp.ndarray], data: FitData):
+    mat, lights, amb = P.assemble(phys, data.fixed)
+    return predict(static.config, data.render, mat, lights, amb) - data.target  # [V, P, 3]
+
+
+def loss_fn(static: FitStatic, u: Mapping[str, jnp.ndarray], data: FitData):
+    """Image MSE of unconstrained parameters ``u`` (one start)."""
+    r = _residuals_phys(static, P.to_physical(u, data.frame), data)
+    return (data.scale * jnp.sum(r * r) + data.const) / data.count
+
+
+def _adam_step(static: FitStatic, u, opt_state, best_u, best_loss, lr, data: FitData):
+    TRACE_COUNTS["adam_step"] += 1  # runs at trace time only
+
+    def total(u):
+        losses = jax.vmap(lambda ui: loss_fn(static, ui, data))(u)
+        return jnp.sum(losses), losses
+
+    (_, losses), grads = jax.value_and_grad(total, has_aux=True)(u)
+    improved = losses < best_loss
+    best_u = jax.tree_util.tree_map(
+        lambda a, b: jnp.where(improved.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), u, best_u)
+    best_loss = jnp.where(improved, losses, best_loss)
+    updates, opt_state = optax.scale_by_adam().update(grads, opt_state, u)
+    u = jax.tree_util.tree_map(lambda x, d: x - lr * d, u, updates)
+    phys = jax.vmap(lambda ui: static.spec.flatten(P.to_physical(ui, data.frame)))(u)
+    return u, opt_state, best_u, best_loss, losses, phys
+
+
+#: One Adam step for all starts: (static, u, opt_state, best_u, best_loss, lr, data) ->
+#: (u, opt_state, best_u, best_loss, losses [S] at the input u, physical values [S, p] after the step).
+adam_step = jax.jit(_adam_step, static_argnames="static")
+
+
+def _residuals_and_jacobian(static: FitStatic, phi, data: FitData):
+    TRACE_COUNTS["residuals_and_jacobian"] += 1
+
+    def resid(phi):
+        return _residuals_phys(static, static.spec.unflatten(phi), data).reshape(-1)
+
+    return resid(phi), jax.jacfwd(resid)(phi)
+
+
+#: (static, phi [p] physical, data) -> (residuals [V*P*3], Jacobian [V*P*3, p]).
+residuals_and_jacobian = jax.jit(_residuals_and_jacobian, static_argnames="static")
+
+
+@dataclasses.dataclass
+class StepInfo:
+    """What a progress callback receives after every step.
+
+    Attributes:
+      phase: "adam" or "refine"; step: index within the phase; loss: best loss
+      so far (all starts); losses: float [S] current loss of every start (adam)
+      or None.
+    """
+
+    phase: str
+    step: int
+    loss: float
+    losses: np.ndarray | None = None
+
+
+@dataclasses.dataclass
+class FitResult:
+    """The outcome of :func:`fit`.
+
+    Attributes:
+      material, lights, ambient: recovered :class:`jaxshade.Material`,
+        :class:`jaxshade.PointLights` and ambient intensity (fixed values where not free).
+      scene: the input scene with the recovered values.
+      loss: final image MSE.
+      history: float [steps + refine iterations] loss per step of the kept
+        start (Adam steps, then Gauss-Newton iterations).
+      history_starts: float [steps, S] loss of every start per Adam step.
+      param_history: float [steps + iterations, p] free physical values of the kept start.
+      labels: names of the free scalars (columns of ``param_history``).
+      start_losses: float [S] best loss reached by each start; best_start: the kept one.
+      seconds: wall time of the whole fit; timings: {"prepare", "adam", "refine", "report"} seconds.
+      interrupted: True if a KeyboardInterrupt stopped the fit (the best parameters so far are returned).
+      report: :class:`fitting.report.Report` (None if ``report=False`` or interrupted before the end).
+      renderer: the deferred renderer (for :meth:`images`).
+    """
+
+    material: Material
+    lights: PointLights
+    ambient: jnp.ndarray
+    scene: Scene
+    loss: float
+    history: np.ndarray
+    history_starts: np.ndarray
+    param_history: np.ndarray
+    labels: list
+    start_losses: np.ndarray
+    best_start: int
+    seconds: float
+    timings: dict
+    interrupted: bool
+    report: Report | None
+    spec: P.ParamSpec
+    physical: dict
+    renderer: Renderer
+    targets: list
+    iterations: int = 0
+
+    def images(self) -> np.ndarray:
+        """The fitted images [V, M, N, 3] (deferred renderer, identical to :func:`jaxshade.render`)."""
+        return self.renderer.render(self.material, self.lights, self.ambient)
+
+    def compare(self, truth) -> Report:
+        """The report with the errors against ``truth`` (a Scene, :class:`fitting.report.Truth` or problem)."""
+        if self.report is None:
+            raise ValueError("this result has no report (fit(report=False) or interrupted)")
+        return self.report.compare(truth)
+
+    def summary(self) -> str:
+        head = (f"loss {self.loss:.3e} after {len(self.history_starts)} Adam steps x {len(self.start_losses)} starts "
+                f"+ {self.iterations} Gauss-Newton iterations, {self.seconds:.1f} s"
+                + (" (INTERRUPTED: best so far)" if self.interrupted else ""))
+        return head + ("\n" + str(self.report) if self.report is not None else "")
+
+
+def _progress_bar(total: int, enabled):
+    if not enabled:
+        return None
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:  # tqdm is optional (the viz / test extras)
+        return None
+    return tqdm(total=total, desc="fit", unit="step", leave=False)
+
+
+def prepare(scene: Scene, targets, *, free=P.DEFAULT_FREE, fixed=None, cameras=None, coverage="hard",
+            shader="phong", terms="combined", rgb=None, raster="auto", pad_to=None):
+    """Validate and set up a fit: returns (static, data, renderer, spec values, target images, cameras).
+
+    Exposed for tests and benchmarks; :func:`fit` calls it.
+    """
+    spec, values = P.make_spec(scene, free, fixed=fixed, rgb=rgb)
+    cams = as_camera_list(cameras, scene)
+    imgs = check_targets(targets, cams)
+    renderer = make_renderer(scene, cams, coverage=coverage, shader=shader, terms=terms, raster=raster,
+                             pad_to=pad_to)
+    dt = scene.mesh.verts.dtype
+    tgt = renderer.samples_of(imgs)
+    bg = np.asarray(scene.background, np.float64)
+    const, count = 0.0, 0
+    for v, img in enumerate(imgs):
+        flat = img.reshape(-1, 3)
+        outside = np.ones(len(flat), bool)
+        outside[renderer.pixel[v, :renderer.counts[v]]] = False
+        const += float(np.sum((flat[outside] - bg) ** 2))
+        count += flat.size
+    frame = P.object_frame(scene)
+    data = FitData(render=renderer.data, target=jnp.asarray(tgt, dt), fixed={k: jnp.asarray(v, dt) for k, v in
+                                                                              values.items()},
+                   frame=frame, const=jnp.asarray(const, dt), count=jnp.asarray(count, dt),
+                   scale=jnp.asarray(1.0, dt))
+    static = FitStatic(config=renderer.config, spec=spec)
+    return static, data, renderer, values, imgs, cams
+
+
+def subset_data(data: FitData, renderer: Renderer, imgs, max_per_view: int | None) -> FitData:
+    """The fit data restricted to a regular subset of at most ``max_per_view`` samples per view."""
+    if max_per_view is None or max(renderer.counts) <= max_per_view:
+        return data
+    sub = renderer.subset(max_per_view)
+    dt = data.target.dtype
+    return dataclasses.replace(data, render=sub.data, target=jnp.asarray(sub.samples_of(imgs), dt),
+                               scale=jnp.asarray(sum(renderer.counts) / sum(sub.counts), dt))
+
+
+def _schedule(lr: float, steps: int):
+    warm = max(1, min(20, steps // 10))
+    return optax.warmup_cosine_decay_schedule(init_value=0.1 * lr, peak_value=lr, warmup_steps=warm,
+                                              decay_steps=max(steps, warm + 1), end_value=0.02 * lr)
+
+
+def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, *, tol: float = 1e-10) -> None:
+    """Projected Levenberg-Marquardt on the physical parameters.
+
+    ``state`` holds "phi" (the start) and receives, after every accepted
+    iteration, "phi", "r", "J" (residuals and Jacobian at phi), "hist",
+    "phist" and "iterations" -- so that an interrupt keeps the last accepted point.
+    """
+    lo, hi = static.spec.bounds()
+    dt = data.target.dtype
+
+    def evaluate(phi):
+        r, J = residuals_and_jacobian(static, jnp.asarray(phi, dt), data)
+        return np.asarray(r, np.float64), np.asarray(J, np.float64)
+
+    const, count = float(data.const), float(data.count)
+    phi = np.clip(np.asarray(state["phi"], np.float64), lo, hi)
+    r, J = evaluate(phi)
+    state.update(phi=phi, r=r, J=J)
+    cost = float(r @ r)
+    mu = 1e-3
+    for it in range(iters):
+        g = J.T @ r
+        H = J.T @ J
+        d = np.diag(H).copy()
+        d = np.maximum(d, 1e-12 * max(float(d.max(initial=0.0)), 1e-300))
+        accepted = False
+        for _ in range(12):
+            try:
+                delta = -np.linalg.solve(H + mu * np.diag(d), g)
+            except np.linalg.LinAlgError:
+                mu *= 10
+                continue
+            new = np.clip(phi + delta, lo, hi)
+            r2, J2 = evaluate(new)
+            cost2 = float(r2 @ r2)
+            if np.isfinite(cost2) and cost2 < cost:
+                accepted = True
+                break
+            mu *= 6
+        if not accepted:
+            break
+        decrease = cost - cost2
+        step = np.abs(new - phi) / np.maximum(np.abs(new), 1e-3)
+        phi, r, J, cost = new, r2, J2, cost2
+        mu = max(mu / 4, 1e-12)
+        state["hist"].append((cost + const) / count)
+        state["phist"].append(phi.copy())
+        state.update(phi=phi, r=r, J=J, iterations=it + 1)
+        on_step(it, state["hist"][-1])
+        if decrease <= tol * cost or float(step.max(initial=0.0)) < 1e-9 or cost <= 1e-16 * count:
+            break
+
+
+def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: Mapping[str, Any] | None = None,
+        init: Any = None, cameras=None, steps: int = 200, starts: int = 8, lr: float = 0.05, refine: int = 30,
+        seed: int = 0, shader: str = "phong", terms="combined", coverage: str = "hard",
+        rgb: Sequence[str] | None = None, truth=None, report: bool = True, progress: bool = True,
+        callback: Callable[[StepInfo], None] | None = None, noise_floor: float = 1 / 255,
+        tolerances: Mapping[str, float] | None = None, raster: str = "auto",
+        adam_pixels: int | None = 1024) -> FitResult:
+    """Recover material, light and ambient parameters from target images of known geometry.
+
+    Model: the images :func:`jaxshade.render` makes of ``scene`` seen by
+    ``cameras`` with the free parameters replaced (Phong color model,
+    ``shader``, ``terms``; hard coverage). Loss: the mean squared error over all
+    pixels and all three channels of all views,
+    ``sum_v sum_pixels sum_rgb (render - target)^2 / (V * M * N * 3)``.
+
+    Args:
+      scene: geometry (mesh with colors or texture), the camera when
+        ``cameras`` is None, the background, and the value of every parameter
+        that is neither free nor in ``fixed`` (free values in the scene are
+        ignored unless ``init="scene"``).
+      targets: float [M, N, 3] (one view), [V, M, N, 3], or a list of [M_v, N_v, 3]
+        images in [0, 1] (uint8 is scaled by 1/255), one per camera. Sizes must
+        match the camera resolutions; NaN or Inf pixels are rejected.
+      free: names of the parameters to recover, from "ka", "kd", "ks", "n",
+        "light_positions", "light_intensities", "ambient".
+      fixed: {name: value} for parameters held at a given value instead of the scene's.
+      init: None (defaults: ka 0.3, kd 0.5, ks 0.5, n 10, intensities 1,
+        ambient 0.3, lights on a shell of 3 bounding radii), "scene", or {name: value}.
+      cameras: None, a :class:`jaxshade.Camera` (optionally with a leading
+        batch axis of views), or a list of cameras.
+      steps: Adam steps (all starts together). starts: number of starts (light
+        positions differ between starts, see :func:`fitting.params.light_starts`).
+      lr: peak learning rate of Adam in unconstrained units (warm-up + cosine decay).
+      refine: maximum Gauss-Newton (Levenberg-Marquardt) iterations after Adam (0: none).
+      seed: seed of the random light starts.
+      shader, terms: forward model options (as :func:`jaxshade.render`).
+      coverage: "hard" (see :data:`fitting.objective.COVERAGES`).
+      rgb: names among ka, kd, ks, ambient fitted per channel (default: the scene value's shape).
+      truth: optional ground truth (Scene, :class:`fitting.report.Truth`); the
+        report then holds the error of every parameter.
+      report: compute the uncertainty report.
+      progress: show a tqdm progress bar (if tqdm is installed).
+      callback: called with a :class:`StepInfo` after every step; raising
+        KeyboardInterrupt from it stops the fit like Ctrl-C.
+      noise_floor, tolerances: identifiability settings (:func:`fitting.report.build_report`).
+      raster: rasterizer choice for the one-time rasterization ("auto", "dense", "windows").
+      adam_pixels: the Adam phase uses a regular subset of at most this many
+        covered pixels per view (None: all); the Gauss-Newton refinement and the
+        report always use every pixel. Finding the basin needs far fewer pixels
+        than the final precision, and the step then costs the same for every
+        image size.
+    Returns:
+      :class:`FitResult`. On KeyboardInterrupt (Ctrl-C) the best parameters
+      found so far are returned with ``interrupted=True``.
+
+    Raises:
+      jaxshade.OptionError: unknown parameter names, a name both free and
+        fixed, bad option values. jaxshade.SceneError: targets that do not match
+        the cameras or hold NaN.
+    """
+    t_start = time.perf_counter()
+    if int(steps) < 0 or int(starts) < 1 or int(refine) < 0:
+        raise OptionError(f"need steps >= 0, starts >= 1, refine >= 0; got steps={steps}, starts={starts}, "
+                          f"refine={refine}")
+    if not (lr > 0 and np.isfinite(lr)):
+        raise OptionError(f"lr must be a positive number, got {lr!r}")
+    steps, starts, refine = int(steps), int(starts), int(refine)
+    static, data, renderer, values, imgs, cams = prepare(scene, targets, free=free, fixed=fixed, cameras=cameras,
+                                                         coverage=coverage, shader=shader, terms=terms, rgb=rgb,
+                                                         raster=raster)
+    spec = static.spec
+    init_phys = P.default_init(spec, values, data.frame, cams, starts=starts, seed=seed, init=init)
+    dt = data.target.dtype
+    u = P.to_unconstrained(init_phys, data.frame)
+    u = {k: jnp.asarray(v, dt) for k, v in u.items()}
+    t_prep = time.perf_counter() - t_start
+
+    data_adam = subset_data(data, renderer, imgs, adam_pixels)
+    sched = _schedule(lr, steps)
+    opt_state = optax.scale_by_adam().init(u)
+    best_u = u
+    best_loss = jnp.full((starts,), jnp.inf, dt)
+    hist_starts, phys_hist = [], []
+    interrupted = False
+    bar = _progress_bar(steps + refine, progress)
+    best_seen = np.inf
+
+    def notify(info: StepInfo):
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{info.loss:.3e}", phase=info.phase)
+        if callback is not None:
+            callback(info)
+
+    t0 = time.perf_counter()
+    try:
+        try:
+            for t in range(steps):
+                out = adam_step(static, u, opt_state, best_u, best_loss, jnp.asarray(sched(t), dt), data_adam)
+                u, opt_state, best_u, best_loss, losses, phys = out
+                losses = np.asarray(losses, np.float64)
+                hist_starts.append(losses)
+                phys_hist.append(np.asarray(phys, np.float64))
+                best_seen = min(best_seen, float(losses.min()))
+                notify(StepInfo("adam", t, best_seen, losses))
+        except KeyboardInterrupt:
+            interrupted = True
+        t_adam = time.perf_counter() - t0
+        # the kept start
+        if steps > 0 and np.isfinite(np.asarray(best_loss)).any():
+            bl = np.asarray(best_loss, np.float64)
+            s_best = int(np.argmin(bl))
+            u_best = jax.tree_util.tree_map(lambda x: x[s_best], best_u)
+        else:
+            bl = np.full((starts,), np.nan)
+            s_best = 0
+            u_best = jax.tree_util.tree_map(lambda x: x[0], u)
+        phi = np.asarray(spec.flatten(P.to_physical(u_best, data.frame)), np.float64)
+        history = [h[s_best] for h in hist_starts]
+        param_history = [p[s_best] for p in phys_hist]
+        r = J = None
+        iterations = 0
+        t1 = time.perf_counter()
+        if refine > 0 and not interrupted:
+            lm = {"phi": phi, "hist": [], "phist": [], "iterations": 0}
+
+            def on_refine(it, loss):
+                notify(StepInfo("refine", it, min(best_seen, loss)))
+
+            try:
+                _refine(static, data, lm, refine, on_refine)
+            except KeyboardInterrupt:
+                interrupted = True
+            phi, r, J, iterations = lm["phi"], lm.get("r"), lm.get("J"), lm["iterations"]
+            history += lm["hist"]
+            param_history += lm["phist"]
+        t_refine = time.perf_counter() - t1
+    finally:
+        if bar is not None:
+            bar.close()
+
+    t2 = time.perf_counter()
+    rep = None
+    if report and not interrupted:
+        try:
+            if J is None:
+                rr, JJ = residuals_and_jacobian(static, jnp.asarray(phi, dt), data)
+                r, J = np.asarray(rr, np.float64), np.asarray(JJ, np.float64)
+            rep = build_report(spec, phi, r, J, frame=data.frame, fixed=values, n_data=3 * sum(renderer.counts),
+                               noise_floor=noise_floor, tolerances=tolerances)
+            if truth is not None:
+                rep = rep.compare(truth)
+        except KeyboardInterrupt:
+            interrupted = True
+            rep = None
+    t_report = time.perf_counter() - t2
+
+    phys_final = spec.unflatten(jnp.asarray(phi, dt))
+    mat, lights, amb = P.assemble(phys_final, data.fixed)
+    loss = float(history[-1]) if history else float(np.nan)
+    if r is not None:
+        loss = (float(np.asarray(r) @ np.asarray(r)) + float(data.const)) / float(data.count)
+    return FitResult(material=mat, lights=lights, ambient=amb, scene=scene.replace(material=mat, lights=lights,
+                                                                                   ambient=amb),
+                     loss=loss, history=np.asarray(history, np.float64),
+                     history_starts=np.asarray(hist_starts, np.float64).reshape(-1, starts),
+                     param_history=np.asarray(param_history, np.float64).reshape(-1, spec.size),
+                     labels=spec.labels(), start_losses=bl, best_start=s_best,
+                     seconds=time.perf_counter() - t_start,
+                     timings={"prepare": t_prep, "adam": t_adam, "refine": t_refine, "report": t_report},
+                     interrupted=interrupted, report=rep, spec=spec,
+                     physical={k: np.asarray(v) for k, v in phys_final.items()}, renderer=renderer, targets=imgs,
+                     iterations=iterations)
