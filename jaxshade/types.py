@@ -38,6 +38,13 @@ def _float_array(x: Any, name: str) -> jnp.ndarray:
     """Convert to a floating JAX array; integers become the default float dtype."""
     if x is None:
         raise SceneError(f"{name} is required")
+    if not isinstance(x, jax.Array):
+        try:
+            kind = np.asarray(x).dtype.kind
+        except (TypeError, ValueError):
+            kind = None
+        if kind in ("U", "S"):
+            raise SceneError(f"{name} must be numeric, got strings (dtype {np.asarray(x).dtype})")
     try:
         a = jnp.asarray(x)
     except (TypeError, ValueError) as e:
@@ -58,7 +65,24 @@ def _int_array(x: Any, name: str) -> jnp.ndarray:
                 raise SceneError(f"{name} must hold integer indices, got non-integral values of dtype {a.dtype}")
         else:
             raise SceneError(f"{name} must be an integer array, got dtype {a.dtype}")
+    if not isinstance(a, jax.core.Tracer):
+        an = np.asarray(a)
+        lim = np.iinfo(np.int32)
+        if an.size and (an.min() < lim.min or an.max() > lim.max):  # the int32 cast would wrap silently
+            raise SceneError(f"{name} has index {an.max() if an.max() > lim.max else an.min()} outside the int32 range")
     return jnp.asarray(a, dtype=jnp.int32)
+
+
+def _check_indices(idx: jnp.ndarray, n: int, name: str, what: str) -> None:
+    """Concrete indices must lie in [0, n): JAX gathers would clamp them silently."""
+    if isinstance(idx, jax.core.Tracer) or idx.size == 0:
+        return
+    a = np.asarray(idx)
+    bad = ((a < 0) | (a >= n)).reshape(-1)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise SceneError(f"{name} has index {a.reshape(-1)[k]} out of range [0, {n}) for {n} {what} "
+                         f"(row {k // a.shape[-1]}); indices are 0-based")
 
 
 def _check_last(a: jnp.ndarray, name: str, last: int, ndim: int, what: str) -> None:
@@ -115,6 +139,7 @@ class Mesh:
             raise SceneError(
                 f"Mesh.faces must have shape [F, 3] (triangles only; triangulate polygons first), got {tuple(faces.shape)}"
             )
+        _check_indices(faces, verts.shape[-2], "Mesh.faces", "vertices")
         set_(self, "verts", verts)
         set_(self, "faces", faces)
         if self.colors is not None:
@@ -134,6 +159,7 @@ class Mesh:
             if self.uvs is None:
                 raise SceneError("Mesh.face_uvs given without Mesh.uvs")
             face_uvs = _int_array(self.face_uvs, "Mesh.face_uvs")
+            _check_indices(face_uvs, self.uvs.shape[-2], "Mesh.face_uvs", "uvs")
             if face_uvs.shape != faces.shape:
                 raise SceneError(f"Mesh.face_uvs must have the shape of faces {tuple(faces.shape)}, got {tuple(face_uvs.shape)}")
             set_(self, "face_uvs", face_uvs)
