@@ -25,16 +25,6 @@ def test_lambert_at_45_degrees_gives_inv_sqrt2(fdtype):
     np.testing.assert_allclose(img, INV_SQRT2, atol=tol, rtol=0)
 
 
-def test_lambert_at_45_degrees_light_factors(x64):
-    """The same, constructed exactly: diffuse only, one point, normal +z, light along (1, 0, 1)."""
-    lights = js.PointLights(positions=np.array([[2.0, 0.0, 2.0]]), intensities=np.ones((1, 3)))
-    mat = js.Material(ka=0.0, kd=1.0, ks=0.0, n=1.0)
-    f = js.light_factors(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]), np.array([0.0, 0.0, 5.0]), lights, mat,
-                         0.0, terms=("diffuse",))
-    assert set(f) == {"diffuse"}
-    np.testing.assert_allclose(np.asarray(f["diffuse"]), INV_SQRT2, rtol=1e-15)
-
-
 def test_sphere_lit_head_on_peaks_at_its_center(fdtype):
     """Light at the eye, sphere centered on the optical axis: brightest at the image center, dimming outwards."""
     sc = C.lit_sphere(fdtype)

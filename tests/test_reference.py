@@ -68,16 +68,35 @@ def hard_path(name, dtype):
     return C.render_small(scene_of(name, dtype))
 
 
-@functools.partial(jax.jit, static_argnames=("shader", "terms", "tint_specular", "gate_specular"))
-def _shade_composite(scene, face_id, bary, *, shader, terms, tint_specular, gate_specular):
-    colors = js.shade(scene, face_id, bary, shader=shader, terms=terms, tint_specular=tint_specular,
-                      gate_specular=gate_specular)
-    return js.composite(colors, face_id >= 0, scene.background)
+# (terms, tint_specular, gate_specular): the five term options in the main color model, then the classic
+# model (tinted, ungated highlight) with all terms, the highlight alone, and ambient + highlight
+VARIANTS = tuple((t, False, True) for t in TERM_OPTIONS) + tuple(
+    (t, True, False) for t in ("combined", "specular", ("ambient", "specular")))
 
 
-def shade_fragments(scene, face_id, bary, shader, terms, tint_specular=False, gate_specular=True):
-    return np.asarray(_shade_composite(scene, face_id, bary, shader=shader, terms=_terms_tuple(terms),
-                                       tint_specular=tint_specular, gate_specular=gate_specular))
+def _vid(v):
+    terms, tint, _ = v
+    return ("classic " if tint else "") + _tid(terms)
+
+
+@functools.partial(jax.jit, static_argnames=("shader", "variants"))
+def _shade_variants(scene, face_id, bary, *, shader, variants):
+    """shade + composite (the stages render_with_fragments applies after rasterizing) for several
+    terms / color models at once: one compile per shader instead of one per combination."""
+    return [js.composite(js.shade(scene, face_id, bary, shader=shader, terms=_terms_tuple(t), tint_specular=tint,
+                                  gate_specular=gate), face_id >= 0, scene.background)
+            for t, tint, gate in variants]
+
+
+def shade_variants(scene, face_id, bary, shader, variants=VARIANTS):
+    """dict variant -> image [M, N, 3] (NumPy)."""
+    imgs = _shade_variants(scene, face_id, bary, shader=shader, variants=variants)
+    return {v: np.asarray(x) for v, x in zip(variants, imgs)}
+
+
+def reference_image(scene, R, shader, variant):
+    terms, tint, gate = variant
+    return ref.render_reference(scene, shader, terms, tint_specular=tint, gate_specular=gate, raster=R).image
 
 
 # ----------------------------------------------------------------------------- comparison
@@ -140,57 +159,38 @@ def test_reference_scenes_exercise_what_they_claim(x64):
 
 
 @pytest.mark.parametrize("shader", SHADERS)
-@pytest.mark.parametrize("terms", TERM_OPTIONS, ids=_tid)
-def test_shaders_and_terms_match_reference(shader, terms, x64):
-    """Every shader x term option (main color model), float64, on every small scene."""
+def test_shaders_and_terms_match_reference(shader, fdtype):
+    """Every shader x term option, main and classic color model, on every small scene, shading the hard
+    path's own fragments."""
     for name in SCENES:
-        sc = scene_of(name, np.float64)
-        img0, fid, bary, _ = hard_path(name, np.float64)
-        img = img0 if (shader, terms) == ("phong", "combined") else shade_fragments(sc, fid, bary, shader, terms)
-        R = ref_raster(name, np.float64)
-        ref_img = ref.render_reference(sc, shader, terms, raster=R).image
-        assert_image_matches(R, fid, img, ref_img, np.float64, f"{name} {shader} {_tid(terms)}")
+        sc = scene_of(name, fdtype)
+        img0, fid, bary, _ = hard_path(name, fdtype)
+        R = ref_raster(name, fdtype)
+        imgs = shade_variants(sc, fid, bary, shader)
+        if shader == "phong":  # the composed stages reproduce render_with_fragments bit for bit
+            assert np.array_equal(imgs[VARIANTS[0]], img0), name
+        for v, img in imgs.items():
+            assert_image_matches(R, fid, img, reference_image(sc, R, shader, v), fdtype, f"{name} {shader} {_vid(v)}")
 
 
-CLASSIC_CASES = tuple((s, "combined") for s in SHADERS) + (("phong", "specular"), ("gouraud", ("ambient", "specular")))
-
-
-@pytest.mark.parametrize("shader, terms", CLASSIC_CASES, ids=[f"{s}-{_tid(t)}" for s, t in CLASSIC_CASES])
-def test_classic_color_model_matches_reference(shader, terms, x64):
-    """tint_specular=True, gate_specular=False: color * (ka Ia + sum I (kd max(N.L,0) + ks max(R.V,0)^n))."""
-    for name in ("soup0", "mesh1", "near_plane", "closed_outside", "closed_inside", "sphere"):
-        sc = scene_of(name, np.float64)
-        _, fid, bary, _ = hard_path(name, np.float64)
-        img = shade_fragments(sc, fid, bary, shader, terms, tint_specular=True, gate_specular=False)
-        R = ref_raster(name, np.float64)
-        ref_img = ref.render_reference(sc, shader, terms, tint_specular=True, gate_specular=False, raster=R).image
-        assert_image_matches(R, fid, img, ref_img, np.float64, f"{name} classic {shader} {_tid(terms)}")
-        # and it is a different model: the ungated, tinted highlight changes some pixels
-        main = ref.render_reference(sc, shader, terms, raster=R).image
-        if "specular" in _terms_tuple(terms) and name in ("soup0", "closed_inside"):
-            assert np.abs(main - ref_img).max() > 1e-3
-
-
-@pytest.mark.parametrize("shader", ("flat", "gouraud", "texture"))
-def test_shaders_match_reference_float32(shader):
-    """The other shaders in float32 on the float32 hard-path fragments (phong is covered above)."""
-    for name in SCENES:
-        sc = scene_of(name, np.float32)
-        _, fid, bary, _ = hard_path(name, np.float32)
-        img = shade_fragments(sc, fid, bary, shader, "combined")
-        R = ref_raster(name, np.float32)
-        ref_img = ref.render_reference(sc, shader, "combined", raster=R).image
-        assert_image_matches(R, fid, img, ref_img, np.float32, f"{name} {shader}")
+def test_color_models_differ_where_expected(x64):
+    """Guard the test scenes: the classic model (tinted, ungated highlight) really changes pixels."""
+    for name in ("soup0", "closed_inside"):
+        sc, R = scene_of(name, np.float64), ref_raster(name, np.float64)
+        main = reference_image(sc, R, "phong", ("combined", False, True))
+        classic = reference_image(sc, R, "phong", ("combined", True, False))
+        assert np.abs(main - classic).max() > 1e-2, name
 
 
 def test_texture_clamp_matches_reference(x64):
+    v = ("combined", False, True)
     for name in ("soup0", "mesh0", "closed_outside"):
         sc = scene_of(name, np.float64)
         sc = sc.replace(mesh=dataclasses.replace(sc.mesh, texture_wrap="clamp"))
         _, fid, bary, _ = hard_path(name, np.float64)
-        img = shade_fragments(sc, fid, bary, "texture", "combined")
+        img = shade_variants(sc, fid, bary, "texture", (v,))[v]
         R = ref_raster(name, np.float64)
-        ref_img = ref.render_reference(sc, "texture", "combined", raster=R).image
+        ref_img = reference_image(sc, R, "texture", v)
         assert_image_matches(R, fid, img, ref_img, np.float64, f"{name} clamp")
         repeat = ref.render_reference(scene_of(name, np.float64), "texture", "combined", raster=R).image
         assert np.abs(repeat - ref_img).max() > 1e-2  # uvs outside [0, 1] occur: the modes differ
@@ -227,19 +227,20 @@ def _check_cat(resolution, dtype, shaders):
     return sc, R, n_covered
 
 
-def test_cat_128_float64(x64):
-    sc, R, n = _check_cat((128, 128), np.float64, ("phong",))
+def test_cat_128():
+    """The cat in the default float32: the full path (texture shader), then every terms / color-model
+    variant of the phong shader on the same fragments. (float64 and 512 x 512: the slow tests.)"""
+    sc, R, n = _check_cat((128, 128), np.float32, ("texture",))
     assert n > 500
-    # the other shaders and term options on the same fragments
-    _, fr = js.render_with_fragments(sc, shader="phong")
-    for shader, terms in (("flat", "combined"), ("gouraud", "specular"), ("texture", ("diffuse", "specular"))):
-        img = shade_fragments(sc, fr.face_id, fr.bary, shader, terms)
-        ref_img = ref.render_reference(sc, shader, terms, raster=R).image
-        assert_image_matches(R, np.asarray(fr.face_id), img, ref_img, np.float64, f"cat128 {shader} {_tid(terms)}")
+    _, fr = js.render_with_fragments(sc, shader="texture")
+    fid = np.asarray(fr.face_id)
+    for v, img in shade_variants(sc, fr.face_id, fr.bary, "phong").items():
+        assert_image_matches(R, fid, img, reference_image(sc, R, "phong", v), np.float32, f"cat128 phong {_vid(v)}")
 
 
-def test_cat_128_float32():
-    _check_cat((128, 128), np.float32, ("texture",))
+@pytest.mark.slow
+def test_cat_128_float64(x64):
+    _check_cat((128, 128), np.float64, SHADERS)
 
 
 @pytest.mark.slow
@@ -305,9 +306,9 @@ def test_fragments_do_not_depend_on_face_order(name):
     assert np.array_equal(np.where(fid2 >= 0, perm[np.maximum(fid2, 0)], -1), fid)
     assert np.array_equal(bary2, bary) and np.array_equal(depth2, depth)
     # flat shading uses no per-vertex sums: bit-identical
-    f1 = shade_fragments(sc, fid, bary, "flat", "combined")
-    f2 = shade_fragments(sc2, fid2, bary2, "flat", "combined")
-    assert np.array_equal(f1, f2)
+    f1 = shade_variants(sc, fid, bary, "flat")
+    f2 = shade_variants(sc2, fid2, bary2, "flat")
+    assert all(np.array_equal(f1[v], f2[v]) for v in VARIANTS)
     # phong: equal up to float rounding
     assert np.abs(img2 - img).max() <= 1e-5
 
