@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/jaxshade demo --out $(OUT)/demo --npy jaxshade/data/cat_h3.npy
+	$(BIN)/jaxshade demo --out $(OUT)/demo --npy jaxshade/data/cat_h3.npy --name cat
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

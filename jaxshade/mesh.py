@@ -87,6 +87,4 @@ def load_mesh(path: str | os.PathLike, *, dtype=None) -> Mesh:
             texture = np.asarray(img.convert("RGB"), dtype=np.float32) / 255.0
     elif getattr(visual, "kind", None) == "vertex":
         colors = np.asarray(visual.vertex_colors, dtype=np.float32)[:, :3] / 255.0
-    if uvs is not None and texture is None:
-        uvs = None
     return Mesh(verts=verts, faces=faces, colors=colors, uvs=uvs, texture=texture)

@@ -100,6 +100,32 @@ def uv_sphere(rows: int = 32, cols: int = 64, radius: float = 1.0, dtype=np.floa
     return verts.astype(dtype), faces[keep].astype(np.int32), uvs.astype(dtype)
 
 
+def _box(lo, hi, dtype):
+    """An axis-aligned box with separate vertices per side (outward faces) and planar uvs."""
+    verts, faces, uvs = [], [], []
+    for axis in range(3):
+        for side in (0, 1):
+            u_ax, v_ax = [a for a in range(3) if a != axis]
+            quad = []
+            for du, dv in ((0, 0), (1, 0), (1, 1), (0, 1)):
+                p = np.empty(3)
+                p[axis] = (lo, hi)[side][axis]
+                p[u_ax] = (lo, hi)[du][u_ax]
+                p[v_ax] = (lo, hi)[dv][v_ax]
+                quad.append(p)
+            base = len(verts)
+            verts += quad
+            uvs += [((q[0] - lo[0]) / (hi[0] - lo[0]), (q[2] - lo[2]) / (hi[2] - lo[2])) for q in quad]
+            a, b, c, d = base, base + 1, base + 2, base + 3
+            tri = [[a, b, c], [a, c, d]]
+            n = np.cross(quad[1] - quad[0], quad[2] - quad[0])
+            outward = (1 if side else -1)
+            if np.sign(n[axis]) != outward:
+                tri = [[a, c, b], [a, d, c]]
+            faces += tri
+    return np.asarray(verts, dtype), np.asarray(faces, np.int32), np.asarray(uvs, dtype)
+
+
 def _checker(h=256, w=512, squares=(8, 16)):
     i, j = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
     c = ((i * squares[0] // h + j * squares[1] // w) % 2).astype(np.float32)
@@ -116,17 +142,8 @@ def default_scene(resolution: tuple[int, int] = (512, 512), *, dtype=np.float32)
     """
     sv, sf, suv = uv_sphere(40, 80, 1.0, dtype)
     sv = sv + np.array([0.0, 1.0, 0.0], dtype)
-    # slab: a thin box under the sphere
-    bx = np.array([[x, y, z] for x in (-2.5, 2.5) for y in (-0.15, 0.0) for z in (-2.5, 2.5)], dtype)
-    bf = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1], [2, 3, 7], [2, 7, 6],
-                   [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]], np.int32)
-    # orient slab faces outward
-    cen = bx.mean(0)
-    for k, f in enumerate(bf):
-        nrm = np.cross(bx[f[1]] - bx[f[0]], bx[f[2]] - bx[f[0]])
-        if np.dot(nrm, bx[f].mean(0) - cen) < 0:
-            bf[k] = f[[0, 2, 1]]
-    buv = np.stack([(bx[:, 0] + 2.5) / 5, (bx[:, 2] + 2.5) / 5], -1).astype(dtype)
+    # slab: a thin box under the sphere, 4 vertices per side so that its edges stay sharp
+    bx, bf, buv = _box(np.array([-2.5, -0.15, -2.5]), np.array([2.5, 0.0, 2.5]), dtype)
     verts = np.concatenate([sv, bx])
     faces = np.concatenate([sf, bf + len(sv)])
     uvs = np.concatenate([suv, buv])
@@ -139,5 +156,5 @@ def default_scene(resolution: tuple[int, int] = (512, 512), *, dtype=np.float32)
                  resolution=resolution)
     lights = PointLights(positions=np.array([[2.0, 4.0, 4.0], [-5.0, 1.5, 0.5], [0.5, 5.0, -2.0]], dtype),
                          intensities=np.array([[1, 1, 1], [1, 0, 0], [0.9372549, 0.7529412, 0.4392157]], dtype) * 0.8)
-    mat = Material(ka=0.15, kd=0.7, ks=0.6, n=25.0)
-    return Scene(mesh=mesh, camera=cam, lights=lights, material=mat, ambient=0.25, background=(1.0, 1.0, 1.0))
+    mat = Material(ka=0.3, kd=0.7, ks=0.6, n=25.0)
+    return Scene(mesh=mesh, camera=cam, lights=lights, material=mat, ambient=0.5, background=(1.0, 1.0, 1.0))
