@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 import jaxshade as js
 
@@ -114,3 +115,23 @@ def test_hard_images_are_bit_stable():
     assert np.array_equal(np.asarray(i1), np.asarray(i2))
     assert np.array_equal(np.asarray(f1.face_id), np.asarray(f2.face_id))
     assert np.array_equal(np.asarray(f1.bary), np.asarray(f2.bary))
+
+
+@pytest.mark.parametrize("winding", ("ccw", "cw"))
+def test_fill_rule_on_an_axis_aligned_square(winding):
+    """A square with corners on pixel centers (4.5, 4.5) .. (8.5, 8.5), either winding.
+
+    The fill rule owns an edge that, directed with the triangle on its left in the arithmetic sense
+    (cross(edge, interior) > 0 in pixel coordinates, y down), points down or exactly right. On screen
+    that means the *top* and the *right* edges of a shape are drawn, its bottom and left edges are not:
+    rows 4..7 and columns 5..8.
+    """
+    pxy = np.array([[4.5, 4.5], [8.5, 4.5], [8.5, 8.5], [4.5, 8.5]])
+    faces = [[0, 1, 2], [0, 2, 3]] if winding == "ccw" else [[0, 2, 1], [0, 3, 2]]
+    verts = np.stack([pxy[:, 0] - C.RES[1] / 2, C.RES[0] / 2 - pxy[:, 1], np.zeros(4)], -1)
+    sc = C.make_scene(verts, faces, dtype=np.float32, **C.pixel_plane_camera())
+    _, fid, _, _ = C.render_small(sc)
+    expected = np.zeros(C.RES, bool)
+    expected[4:8, 5:9] = True
+    assert np.array_equal(fid >= 0, expected)
+    assert np.array_equal(ref.rasterize_scene(sc).face_id >= 0, expected)
