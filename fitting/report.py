@@ -238,6 +238,7 @@ class Report:
       eigenvalues: float [p] of the tolerance-normalized J^T J; near_null: [(eigenvalue,
         [(label, weight), ...])] for the near-null directions.
       covariance: float [p, p] physical covariance; correlation: float [p, p].
+      excluded: outlier pixels left out (see :func:`fitting.solve.outlier_mask`).
       has_truth: whether errors are filled in.
     """
 
@@ -256,6 +257,7 @@ class Report:
     tolerances: dict
     intensities_free: bool = False
     fixed_intensities: np.ndarray | None = None
+    excluded: int = 0
     has_truth: bool = False
 
     # ------------------------------------------------------------------ queries
@@ -364,7 +366,7 @@ class Report:
 
         return {
             "sigma": clean(self.sigma), "sigma_used": clean(self.sigma_used), "rss": clean(self.rss),
-            "n_data": self.n_data, "dof": self.dof,
+            "n_data": self.n_data, "dof": self.dof, "excluded": self.excluded,
             "estimates": [{k: clean(v) for k, v in dataclasses.asdict(e).items()} for e in self.estimates],
             "lights": [{k: clean(v) for k, v in dataclasses.asdict(light).items()} for light in self.lights],
             "near_null": [{"eigenvalue": clean(lam), "direction": [[lab, clean(w)] for lab, w in d]}
@@ -396,7 +398,8 @@ class Report:
                         f"distance, direction error {light.direction_error_deg:.3g} deg")
             lines.append(row)
         lines.append(f"residual noise sigma = {self.sigma:.3g} (identifiability uses {self.sigma_used:.3g}); "
-                     f"{self.n_data} residuals, {len(self.estimates)} parameters")
+                     f"{self.n_data} residuals, {len(self.estimates)} parameters"
+                     + (f", {self.excluded} outlier pixel(s) left out" if self.excluded else ""))
         for lam, d in self.near_null:
             comb = " ".join(f"{w:+.2f}*{lab}" for lab, w in d)
             lines.append(f"near-null direction (image change {math.sqrt(max(lam, 0)):.2g} per tolerance): {comb}")
@@ -422,7 +425,7 @@ def _scales(spec, phi, center) -> np.ndarray:
 
 def build_report(spec, phi, r, J, *, frame, fixed: Mapping[str, Any] | None = None, n_data: int | None = None,
                  noise_floor: float = 1 / 255, tolerances: Mapping[str, float] | None = None, z: float = Z95,
-                 null_weight: float = 0.1) -> Report:
+                 null_weight: float = 0.1, excluded: int = 0) -> Report:
     """The uncertainty / identifiability report at the optimum.
 
     Args:
@@ -435,6 +438,7 @@ def build_report(spec, phi, r, J, *, frame, fixed: Mapping[str, Any] | None = No
       tolerances: {name: relative tolerance}, default :data:`DEFAULT_TOLERANCES`.
       z: interval quantile (1.96: 95%).
       null_weight: components of a near-null direction listed when |weight| exceeds this.
+      excluded: number of outlier pixels left out of r and J (reported).
     """
     tols = dict(DEFAULT_TOLERANCES)
     if tolerances:
@@ -508,4 +512,5 @@ def build_report(spec, phi, r, J, *, frame, fixed: Mapping[str, Any] | None = No
         fixed_int = np.asarray(fixed["light_intensities"], np.float64)
     return Report(estimates=estimates, lights=lights, sigma=sigma, sigma_used=sigma_used, rss=rss, n_data=n, dof=dof,
                   eigenvalues=lam, near_null=near, covariance=cov, correlation=corr, center=center, tolerances=tols,
-                  intensities_free="light_intensities" in spec.free, fixed_intensities=fixed_int)
+                  intensities_free="light_intensities" in spec.free, fixed_intensities=fixed_int,
+                  excluded=int(excluded))

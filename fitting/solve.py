@@ -252,15 +252,46 @@ def _schedule(lr: float, steps: int):
                                               decay_steps=max(steps, warm + 1), end_value=0.02 * lr)
 
 
-def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, *, tol: float = 1e-10) -> None:
-    """Projected Levenberg-Marquardt on the physical parameters.
+def _real_pixels(data: FitData) -> np.ndarray:
+    """bool [V, P]: samples that are pixels (not padding)."""
+    rd = data.render
+    return np.asarray(jnp.sum(rd.weight, axis=-1) + rd.bg_weight) > 0
 
-    ``state`` holds "phi" (the start) and receives, after every accepted
-    iteration, "phi", "r", "J" (residuals and Jacobian at phi), "hist",
-    "phist" and "iterations" -- so that an interrupt keeps the last accepted point.
+
+def outlier_mask(r: np.ndarray, real: np.ndarray, *, k: float = 6.0, floor: float = 5 / 255) -> np.ndarray:
+    """bool [V*P*3]: residual entries of pixels kept (False: an outlier pixel, or padding).
+
+    A pixel is an outlier when its largest channel residual exceeds
+    ``max(k * sigma, floor)``, with ``sigma = 1.4826 * median`` of the pixels'
+    largest channel residuals (a robust noise scale).
+    """
+    pix = np.abs(r.reshape(real.shape + (3,))).max(-1)
+    vals = pix[real]
+    sigma = 1.4826 * float(np.median(vals)) if vals.size else 0.0
+    keep = real & (pix <= max(k * sigma, floor))
+    return np.repeat(keep.reshape(-1), 3)
+
+
+def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, *, robust: bool = True,
+            rounds: int = 3, tol: float = 1e-10) -> None:
+    """Projected Levenberg-Marquardt on the physical parameters, with outlier rounds.
+
+    ``state`` holds "phi" (the start) and receives, as the refinement goes,
+    "phi", "r", "J" (residuals and Jacobian at phi, all pixels), "mask" (the
+    residual entries kept), "hist", "phist" and "iterations" -- so that an
+    interrupt keeps the last accepted point.
+
+    Outlier rounds (``robust``): the hard-path image is discontinuous in the
+    light positions where the specular gate switches (N.L = 0 with the
+    reflection still toward the eye), so a few pixels can sit on the wrong side
+    of a jump that no gradient sees, and hold the least-squares fit away from
+    the optimum. After the iterations converge, pixels whose residual is an
+    outlier (:func:`outlier_mask`) are left out and the iterations resume;
+    the point with the lowest *full* image error (the loss) is kept.
     """
     lo, hi = static.spec.bounds()
     dt = data.target.dtype
+    real = _real_pixels(data)
 
     def evaluate(phi):
         r, J = residuals_and_jacobian(static, jnp.asarray(phi, dt), data)
@@ -269,49 +300,68 @@ def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, 
     const, count = float(data.const), float(data.count)
     phi = np.clip(np.asarray(state["phi"], np.float64), lo, hi)
     r, J = evaluate(phi)
-    state.update(phi=phi, r=r, J=J)
-    cost = float(r @ r)
-    mu = 1e-3
-    for it in range(iters):
-        g = J.T @ r
-        H = J.T @ J
-        d = np.diag(H).copy()
-        d = np.maximum(d, 1e-12 * max(float(d.max(initial=0.0)), 1e-300))
-        accepted = False
-        for _ in range(12):
-            try:
-                delta = -np.linalg.solve(H + mu * np.diag(d), g)
-            except np.linalg.LinAlgError:
-                mu *= 10
-                continue
-            new = np.clip(phi + delta, lo, hi)
-            r2, J2 = evaluate(new)
-            cost2 = float(r2 @ r2)
-            if np.isfinite(cost2) and cost2 < cost:
-                accepted = True
+    mask = np.repeat(real.reshape(-1), 3)
+    state.update(phi=phi, r=r, J=J, mask=mask)
+    best = (float(r @ r), phi, r, J)
+    it_total = 0
+    for _round in range(rounds if robust else 1):
+        m = mask.astype(np.float64)
+        cost = float((r * m) @ (r * m))
+        mu = 1e-3
+        while it_total < iters:
+            rm, Jm = r * m, J * m[:, None]
+            g = Jm.T @ rm
+            H = Jm.T @ Jm
+            d = np.diag(H).copy()
+            d = np.maximum(d, 1e-12 * max(float(d.max(initial=0.0)), 1e-300))
+            accepted = False
+            for _ in range(12):
+                try:
+                    delta = -np.linalg.solve(H + mu * np.diag(d), g)
+                except np.linalg.LinAlgError:
+                    mu *= 10
+                    continue
+                new = np.clip(phi + delta, lo, hi)
+                r2, J2 = evaluate(new)
+                cost2 = float((r2 * m) @ (r2 * m))
+                if np.isfinite(cost2) and cost2 < cost:
+                    accepted = True
+                    break
+                mu *= 6
+            if not accepted:
                 break
-            mu *= 6
-        if not accepted:
+            decrease = cost - cost2
+            step = np.abs(new - phi) / np.maximum(np.abs(new), 1e-3)
+            phi, r, J, cost = new, r2, J2, cost2
+            mu = max(mu / 4, 1e-12)
+            it_total += 1
+            full = float(r @ r)
+            if full < best[0]:
+                best = (full, phi, r, J)
+            state["hist"].append((full + const) / count)
+            state["phist"].append(phi.copy())
+            state.update(phi=phi, r=r, J=J, iterations=it_total)
+            on_step(it_total - 1, state["hist"][-1])
+            if decrease <= tol * cost or float(step.max(initial=0.0)) < 1e-9 or cost <= 1e-16 * count:
+                break
+        if not robust or it_total >= iters:
             break
-        decrease = cost - cost2
-        step = np.abs(new - phi) / np.maximum(np.abs(new), 1e-3)
-        phi, r, J, cost = new, r2, J2, cost2
-        mu = max(mu / 4, 1e-12)
-        state["hist"].append((cost + const) / count)
-        state["phist"].append(phi.copy())
-        state.update(phi=phi, r=r, J=J, iterations=it + 1)
-        on_step(it, state["hist"][-1])
-        if decrease <= tol * cost or float(step.max(initial=0.0)) < 1e-9 or cost <= 1e-16 * count:
+        new_mask = outlier_mask(r, real)
+        if np.array_equal(new_mask, mask):
             break
+        mask = new_mask
+    _, phi, r, J = best
+    state.update(phi=phi, r=r, J=J, mask=outlier_mask(r, real) if robust else np.repeat(real.reshape(-1), 3))
 
 
 def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: Mapping[str, Any] | None = None,
-        init: Any = None, cameras=None, steps: int = 200, starts: int = 8, lr: float = 0.05, refine: int = 30,
+        init: Any = None, cameras=None, steps: int = 200, starts: int = 32, keep: int = 4, explore: float = 0.2,
+        lr: float = 0.05, refine: int = 30,
         seed: int = 0, shader: str = "phong", terms="combined", coverage: str = "hard",
         rgb: Sequence[str] | None = None, truth=None, report: bool = True, progress: bool = True,
         callback: Callable[[StepInfo], None] | None = None, noise_floor: float = 1 / 255,
         tolerances: Mapping[str, float] | None = None, raster: str = "auto",
-        adam_pixels: int | None = 1024) -> FitResult:
+        adam_pixels: int | None = 1024, robust: bool = True) -> FitResult:
     """Recover material, light and ambient parameters from target images of known geometry.
 
     Model: the images :func:`jaxshade.render` makes of ``scene`` seen by
@@ -335,8 +385,10 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
         ambient 0.3, lights on a shell of 3 bounding radii), "scene", or {name: value}.
       cameras: None, a :class:`jaxshade.Camera` (optionally with a leading
         batch axis of views), or a list of cameras.
-      steps: Adam steps (all starts together). starts: number of starts (light
-        positions differ between starts, see :func:`fitting.params.light_starts`).
+      steps: Adam steps. starts: number of starts (light positions differ
+        between starts, see :func:`fitting.params.light_starts`); all run
+        together (one vmapped step) for the first ``explore`` fraction of the
+        steps, then only the ``keep`` best continue (successive halving).
       lr: peak learning rate of Adam in unconstrained units (warm-up + cosine decay).
       refine: maximum Gauss-Newton (Levenberg-Marquardt) iterations after Adam (0: none).
       seed: seed of the random light starts.
@@ -356,6 +408,10 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
         report always use every pixel. Finding the basin needs far fewer pixels
         than the final precision, and the step then costs the same for every
         image size.
+      robust: outlier rounds in the refinement (see :func:`_refine`): pixels
+        stuck on the wrong side of a discontinuity of the model (the specular
+        gate) are left out of the Gauss-Newton steps and of the report, and
+        the point with the lowest full image MSE is kept.
     Returns:
       :class:`FitResult`. On KeyboardInterrupt (Ctrl-C) the best parameters
       found so far are returned with ``interrupted=True``.
@@ -371,7 +427,9 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
                           f"refine={refine}")
     if not (lr > 0 and np.isfinite(lr)):
         raise OptionError(f"lr must be a positive number, got {lr!r}")
-    steps, starts, refine = int(steps), int(starts), int(refine)
+    steps, starts, refine, keep = int(steps), int(starts), int(refine), max(1, int(keep))
+    if not 0.0 <= explore <= 1.0:
+        raise OptionError(f"explore must be a fraction in [0, 1], got {explore!r}")
     static, data, renderer, values, imgs, cams = prepare(scene, targets, free=free, fixed=fixed, cameras=cameras,
                                                          coverage=coverage, shader=shader, terms=terms, rgb=rgb,
                                                          raster=raster)
@@ -400,32 +458,49 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
             callback(info)
 
     t0 = time.perf_counter()
+    alive = np.arange(starts)  # original index of every start still optimized
+    record = np.full((starts,), np.inf)  # best loss of every start (dropped ones keep theirs)
+    prune_at = int(round(explore * steps)) if starts > keep else -1
     try:
         try:
             for t in range(steps):
+                if t == prune_at:  # successive halving: keep the `keep` best starts
+                    bl = np.asarray(best_loss, np.float64)
+                    order = np.argsort(bl)[:keep]
+                    sel = jnp.asarray(order)
+                    take = lambda x: x[sel] if getattr(x, "ndim", 0) >= 1 else x  # noqa: E731
+                    u, best_u, best_loss = (jax.tree_util.tree_map(take, x) for x in (u, best_u, best_loss))
+                    opt_state = jax.tree_util.tree_map(take, opt_state)
+                    alive = alive[order]
                 out = adam_step(static, u, opt_state, best_u, best_loss, jnp.asarray(sched(t), dt), data_adam)
                 u, opt_state, best_u, best_loss, losses, phys = out
                 losses = np.asarray(losses, np.float64)
-                hist_starts.append(losses)
-                phys_hist.append(np.asarray(phys, np.float64))
+                row = np.full((starts,), np.nan)
+                row[alive] = losses
+                hist_starts.append(row)
+                prow = np.full((starts, spec.size), np.nan)
+                prow[alive] = np.asarray(phys, np.float64)
+                phys_hist.append(prow)
+                record[alive] = np.minimum(record[alive], losses)
                 best_seen = min(best_seen, float(losses.min()))
-                notify(StepInfo("adam", t, best_seen, losses))
+                notify(StepInfo("adam", t, best_seen, row))
         except KeyboardInterrupt:
             interrupted = True
         t_adam = time.perf_counter() - t0
         # the kept start
-        if steps > 0 and np.isfinite(np.asarray(best_loss)).any():
-            bl = np.asarray(best_loss, np.float64)
-            s_best = int(np.argmin(bl))
-            u_best = jax.tree_util.tree_map(lambda x: x[s_best], best_u)
+        bl = np.asarray(best_loss, np.float64)
+        if steps > 0 and np.isfinite(bl).any():
+            k_best = int(np.argmin(bl))
+            s_best = int(alive[k_best])
+            u_best = jax.tree_util.tree_map(lambda x: x[k_best], best_u)
         else:
-            bl = np.full((starts,), np.nan)
             s_best = 0
             u_best = jax.tree_util.tree_map(lambda x: x[0], u)
+        bl = np.where(np.isfinite(record), record, np.nan)
         phi = np.asarray(spec.flatten(P.to_physical(u_best, data.frame)), np.float64)
         history = [h[s_best] for h in hist_starts]
         param_history = [p[s_best] for p in phys_hist]
-        r = J = None
+        r = J = mask = None
         iterations = 0
         t1 = time.perf_counter()
         if refine > 0 and not interrupted:
@@ -435,10 +510,11 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
                 notify(StepInfo("refine", it, min(best_seen, loss)))
 
             try:
-                _refine(static, data, lm, refine, on_refine)
+                _refine(static, data, lm, refine, on_refine, robust=robust)
             except KeyboardInterrupt:
                 interrupted = True
             phi, r, J, iterations = lm["phi"], lm.get("r"), lm.get("J"), lm["iterations"]
+            mask = lm.get("mask")
             history += lm["hist"]
             param_history += lm["phist"]
         t_refine = time.perf_counter() - t1
@@ -453,8 +529,13 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
             if J is None:
                 rr, JJ = residuals_and_jacobian(static, jnp.asarray(phi, dt), data)
                 r, J = np.asarray(rr, np.float64), np.asarray(JJ, np.float64)
-            rep = build_report(spec, phi, r, J, frame=data.frame, fixed=values, n_data=3 * sum(renderer.counts),
-                               noise_floor=noise_floor, tolerances=tolerances)
+            real = _real_pixels(data)
+            if mask is None:
+                mask = outlier_mask(r, real) if robust else np.repeat(real.reshape(-1), 3)
+            m = mask.astype(np.float64)
+            rep = build_report(spec, phi, r * m, J * m[:, None], frame=data.frame, fixed=values,
+                               n_data=int(mask.sum()), noise_floor=noise_floor, tolerances=tolerances,
+                               excluded=int(real.sum() - mask.reshape(real.shape + (3,))[..., 0].sum()))
             if truth is not None:
                 rep = rep.compare(truth)
         except KeyboardInterrupt:
