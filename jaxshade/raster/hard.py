@@ -196,6 +196,29 @@ def _zbuffer_dense(st: ScreenTriangles, resolution):
     return rid
 
 
+def gather_columns(table, idx):
+    """Gather rows of ``table`` [T, ...] at ``idx`` [...] as one array per trailing component.
+
+    Returns a nested list mirroring the trailing shape (e.g. [3][2] for [T, 3, 2]).
+    In differentiable code this beats one row gather: the backward pass of a row
+    gather assembles its [Q, K] cotangent by concatenating computed columns,
+    which XLA:CPU fuses into one loop that recomputes every column's whole
+    expression per element (measured 5-10x slower for vertex gradients).
+    """
+    if table.ndim == 1:
+        return table[idx]
+    return [gather_columns(table[:, k], idx) for k in range(table.shape[1])]
+
+
+def _bary_columns(x, y, iz, px, py):
+    """Perspective-correct barycentrics (three arrays) and depth from per-vertex columns."""
+    e = [(x[(i + 1) % 3] - x[i]) * (py - y[i]) - (y[(i + 1) % 3] - y[i]) * (px - x[i]) for i in range(3)]
+    w = [e[1] * iz[0], e[2] * iz[1], e[0] * iz[2]]  # unnormalized perspective weights
+    total_w = w[0] + w[1] + w[2]
+    lam = [safe_div(wi, total_w) for wi in w]
+    return lam, safe_div(e[0] + e[1] + e[2], total_w)
+
+
 def perspective_barycentrics(xy, invz, basis, px, py):
     """Perspective-correct barycentrics and depth of points inside raster triangles.
 
@@ -208,31 +231,31 @@ def perspective_barycentrics(xy, invz, basis, px, py):
     Returns:
       bary float [..., 3] w.r.t. the parent face; depth float [...].
     """
-    x = [xy[..., i, 0] for i in range(3)]
-    y = [xy[..., i, 1] for i in range(3)]
-    # plain edge functions (equal to the canonical ones up to rounding)
-    e = [(x[(i + 1) % 3] - x[i]) * (py - y[i]) - (y[(i + 1) % 3] - y[i]) * (px - x[i]) for i in range(3)]
-    w = [e[1] * invz[..., 0], e[2] * invz[..., 1], e[0] * invz[..., 2]]  # unnormalized perspective weights
-    total_w = w[0] + w[1] + w[2]
-    total_e = e[0] + e[1] + e[2]
-    lam = [safe_div(wi, total_w) for wi in w]
+    lam, depth = _bary_columns([xy[..., i, 0] for i in range(3)], [xy[..., i, 1] for i in range(3)],
+                               [invz[..., i] for i in range(3)], px, py)
     bary = sum(lam[j][..., None] * basis[..., j, :] for j in range(3))
-    depth = safe_div(total_e, total_w)
     return bary, depth
 
 
-def resolve(tris: RasterTriangles, st: ScreenTriangles, rid, resolution) -> Fragments:
+def resolve(tris: RasterTriangles, st: ScreenTriangles, rid, resolution, clipped: bool = True) -> Fragments:
     """Per-pixel barycentrics and depth of the visible raster triangle (differentiable in ``st``).
 
     Args:
       rid: int32 [M*N] visible raster triangle, T where none.
+      clipped: the raster triangles came from near clipping (else they are the faces).
     """
     M, N = resolution
     T = st.valid.shape[0]
     covered = rid < T
     r = jnp.where(covered, rid, 0)
     px, py = pixel_centers(resolution, st.xy.dtype)
-    bary, depth = perspective_barycentrics(st.xy[r], st.invz[r], tris.basis[r], px.reshape(-1), py.reshape(-1))
+    xy = gather_columns(st.xy, r)
+    lam, depth = _bary_columns([c[0] for c in xy], [c[1] for c in xy], gather_columns(st.invz, r),
+                               px.reshape(-1), py.reshape(-1))
+    if clipped:
+        B = gather_columns(tris.basis, r)  # [3][3] of [P]
+        lam = [lam[0] * B[0][i] + lam[1] * B[1][i] + lam[2] * B[2][i] for i in range(3)]
+    bary = jnp.stack(lam, axis=-1)
     bary = jnp.where(covered[:, None], bary, jnp.asarray(1.0 / 3.0, bary.dtype))
     depth = jnp.where(covered, depth, 0.0)
     face = jnp.where(covered, tris.parent[r], -1)
@@ -286,7 +309,7 @@ def _rasterize(verts, faces, camera, plan):
         rid, dropped = _zbuffer_dense(st_ng, camera.resolution), jnp.zeros((), jnp.int32)
     else:
         rid, dropped = _zbuffer_windows(st_ng, camera.resolution, plan)
-    frags = resolve(tris, st, jax.lax.stop_gradient(rid), camera.resolution)
+    frags = resolve(tris, st, jax.lax.stop_gradient(rid), camera.resolution, clipped=plan is None or plan.clip)
     dropped = dropped + crossing
     return Fragments(face_id=frags.face_id, bary=frags.bary, depth=frags.depth, dropped=dropped)
 
