@@ -38,7 +38,7 @@ from jaxshade import Camera, Material, OptionError, PointLights, Scene
 
 __all__ = ["NAMES", "COEFFICIENTS", "DEFAULT_FREE", "BOUNDS", "ParamSpec", "Frame", "make_spec", "object_frame",
            "to_physical", "to_unconstrained", "physical_from_scene", "default_init", "light_starts",
-           "assemble", "check_names"]
+           "assemble", "check_names", "check_init"]
 
 NAMES = ("ka", "kd", "ks", "n", "light_positions", "light_intensities", "ambient")
 COEFFICIENTS = ("ka", "kd", "ks")
@@ -345,6 +345,19 @@ def light_starts(frame: Frame, cameras: Sequence[Camera], num_lights: int, start
     return np.stack(out) if out else np.zeros((0, num_lights, 3))
 
 
+def check_init(init: Any, free: Sequence[str]) -> None:
+    """Raise OptionError unless ``init`` is None, "scene" or a dict of free parameter names."""
+    if init is not None and not (isinstance(init, str) and init == "scene") and not isinstance(init, Mapping):
+        raise OptionError(f"init must be None, 'scene' or a dict {{name: value}}, got {init!r}")
+    if isinstance(init, Mapping):
+        bad = [n for n in init if n not in NAMES]
+        if bad:
+            raise OptionError(f"unknown init parameter(s) {bad}: choose from {NAMES}")
+        notfree = [n for n in init if n not in free]
+        if notfree:
+            raise OptionError(f"init given for parameter(s) {notfree} that are not free (use fixed= for those)")
+
+
 def default_init(spec: ParamSpec, values: Mapping[str, jnp.ndarray], frame: Frame, cameras: Sequence[Camera], *,
                  starts: int, seed: int = 0, init: Any = None) -> dict:
     """Physical initial values of the free parameters for every start: {name: [starts, *shape]}.
@@ -357,16 +370,9 @@ def default_init(spec: ParamSpec, values: Mapping[str, jnp.ndarray], frame: Fram
         or a dict {name: value} overriding some defaults (a given
         ``light_positions`` [L, 3] is used for the first start).
     """
-    if init is not None and not (isinstance(init, str) and init == "scene") and not isinstance(init, Mapping):
-        raise OptionError(f"init must be None, 'scene' or a dict {{name: value}}, got {init!r}")
+    check_init(init, spec.free)
     given = {}
     if isinstance(init, Mapping):
-        bad = [n for n in init if n not in NAMES]
-        if bad:
-            raise OptionError(f"unknown init parameter(s) {bad}: choose from {NAMES}")
-        notfree = [n for n in init if n not in spec.free]
-        if notfree:
-            raise OptionError(f"init given for parameter(s) {notfree} that are not free (use fixed= for those)")
         given = {n: _coerce(n, v, spec.shape(n), values["ka"].dtype) for n, v in init.items()}
     elif init == "scene":
         given = {n: values[n] for n in spec.free}

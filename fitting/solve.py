@@ -145,7 +145,8 @@ class FitResult:
       material, lights, ambient: recovered :class:`jaxshade.Material`,
         :class:`jaxshade.PointLights` and ambient intensity (fixed values where not free).
       scene: the input scene with the recovered values.
-      loss: final image MSE.
+      loss: image MSE of the returned parameters (after an interrupt before the refinement: the best
+        Adam loss, measured on the Adam pixel subset when one was used).
       history: float [steps + refine iterations] loss per step of the kept
         start (Adam steps, then Gauss-Newton iterations).
       history_starts: float [steps, S] loss of every start per Adam step.
@@ -427,6 +428,8 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
                           f"refine={refine}")
     if not (lr > 0 and np.isfinite(lr)):
         raise OptionError(f"lr must be a positive number, got {lr!r}")
+    free_c, _ = P.check_names(free, fixed)
+    P.check_init(init, free_c)
     steps, starts, refine, keep = int(steps), int(starts), int(refine), max(1, int(keep))
     if not 0.0 <= explore <= 1.0:
         raise OptionError(f"explore must be a fraction in [0, 1], got {explore!r}")
@@ -545,7 +548,9 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
 
     phys_final = spec.unflatten(jnp.asarray(phi, dt))
     mat, lights, amb = P.assemble(phys_final, data.fixed)
-    loss = float(history[-1]) if history else float(np.nan)
+    # the loss of the returned parameters: the last Gauss-Newton residuals, else the best Adam loss (on the
+    # Adam pixel subset when one was used)
+    loss = float(np.nanmin(bl)) if np.isfinite(bl).any() else float(np.nan)
     if r is not None:
         loss = (float(np.asarray(r) @ np.asarray(r)) + float(data.const)) / float(data.count)
     return FitResult(material=mat, lights=lights, ambient=amb, scene=scene.replace(material=mat, lights=lights,
