@@ -9,12 +9,13 @@ What is compared, per pixel:
 * in float64 also the perspective-correct barycentrics and the depth.
 
 Compile budget (see conftest): the full path ``render_with_fragments`` is
-compiled once per dtype for the small scene class (phong, all terms); every
-other shader / terms / color-model combination is checked by shading the very
-fragments that full path produced with ``jaxshade.shade`` + ``composite`` (the
-two stages ``render_with_fragments`` composes after rasterization), which costs
-a fraction of a full compile. The opt-in ``slow`` tests run the whole matrix
-through ``render_with_fragments`` itself.
+compiled once per dtype for the small scene class (phong, all terms); the other
+shaders, term options and the classic color model are checked by shading the
+very fragments that full path produced with ``jaxshade.shade`` + ``composite``
+(the two stages ``render_with_fragments`` applies after rasterizing), all
+variants of one shader in one jitted call. The opt-in ``slow`` tests run the
+whole shader x terms matrix through ``render_with_fragments`` itself, and the
+cat at 512 x 512 (and 128 x 128 in float64) with every shader.
 """
 from __future__ import annotations
 
@@ -158,19 +159,34 @@ def test_reference_scenes_exercise_what_they_claim(x64):
     assert {0, 1, 2, 3, 4} <= set(np.unique(R.face_id[R.face_id >= 0]))
 
 
-@pytest.mark.parametrize("shader", SHADERS)
-def test_shaders_and_terms_match_reference(shader, fdtype):
-    """Every shader x term option, main and classic color model, on every small scene, shading the hard
-    path's own fragments."""
+# all shaders in float64 with every variant; in float32 the shaders other than phong (whose float32
+# combined image is checked by the hard-path test above) with a subset of the variants
+SHADING_CASES = tuple((s, np.float64) for s in SHADERS) + tuple((s, np.float32) for s in ("flat", "gouraud", "texture"))
+F32_VARIANTS = (VARIANTS[0], VARIANTS[3], VARIANTS[5])  # main combined, main specular only, classic combined
+
+
+@pytest.mark.parametrize("shader, dtype", SHADING_CASES, ids=[f"{np.dtype(d).name}-{s}" for s, d in SHADING_CASES])
+def test_shaders_and_terms_match_reference(shader, dtype):
+    """Every shader x term option, main and classic color model (float64; a subset in float32), on every
+    small scene, shading the hard path's own fragments."""
+    old = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", dtype == np.float64)
+    try:
+        _check_shading(shader, dtype, VARIANTS if dtype == np.float64 else F32_VARIANTS)
+    finally:
+        jax.config.update("jax_enable_x64", old)
+
+
+def _check_shading(shader, dtype, variants):
     for name in SCENES:
-        sc = scene_of(name, fdtype)
-        img0, fid, bary, _ = hard_path(name, fdtype)
-        R = ref_raster(name, fdtype)
-        imgs = shade_variants(sc, fid, bary, shader)
+        sc = scene_of(name, dtype)
+        img0, fid, bary, _ = hard_path(name, dtype)
+        R = ref_raster(name, dtype)
+        imgs = shade_variants(sc, fid, bary, shader, variants)
         if shader == "phong":  # the composed stages reproduce render_with_fragments bit for bit
             assert np.array_equal(imgs[VARIANTS[0]], img0), name
         for v, img in imgs.items():
-            assert_image_matches(R, fid, img, reference_image(sc, R, shader, v), fdtype, f"{name} {shader} {_vid(v)}")
+            assert_image_matches(R, fid, img, reference_image(sc, R, shader, v), dtype, f"{name} {shader} {_vid(v)}")
 
 
 def test_color_models_differ_where_expected(x64):
@@ -228,14 +244,10 @@ def _check_cat(resolution, dtype, shaders):
 
 
 def test_cat_128():
-    """The cat in the default float32: the full path (texture shader), then every terms / color-model
-    variant of the phong shader on the same fragments. (float64 and 512 x 512: the slow tests.)"""
-    sc, R, n = _check_cat((128, 128), np.float32, ("texture",))
+    """The cat in the default float32 through the full path with the texture shader (phong lighting,
+    vertex normals, bilinear texture). Float64, all shaders, and 512 x 512: the slow tests."""
+    _, _, n = _check_cat((128, 128), np.float32, ("texture",))
     assert n > 500
-    _, fr = js.render_with_fragments(sc, shader="texture")
-    fid = np.asarray(fr.face_id)
-    for v, img in shade_variants(sc, fr.face_id, fr.bary, "phong").items():
-        assert_image_matches(R, fid, img, reference_image(sc, R, "phong", v), np.float32, f"cat128 phong {_vid(v)}")
 
 
 @pytest.mark.slow
