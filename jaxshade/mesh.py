@@ -64,6 +64,8 @@ def load_mesh(path: str | os.PathLike, *, dtype=None) -> Mesh:
         raise SceneError(f"mesh file not found: {path}")
     try:
         loaded = trimesh.load(path, process=False)
+    except ImportError:  # trimesh falls back to optional text decoders on undecodable bytes
+        raise SceneError(f"could not read mesh file {path}: its content is not a mesh format trimesh can decode") from None
     except Exception as e:  # trimesh raises many types for broken files
         raise SceneError(f"could not read mesh file {path}: {type(e).__name__}: {e}") from None
     if isinstance(loaded, trimesh.Scene):

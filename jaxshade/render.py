@@ -126,12 +126,12 @@ def _prepare(scene: Scene, shader, terms, coverage, plan):
 
     def check_and_plan():
         validate_scene(scene)
-        if scene.mesh.num_faces == 0:
+        if scene.mesh.num_faces == 0 or plan is not None:
             return None
         return plan_raster(scene.mesh, scene.camera, soft=soft) if soft is not None else plan_raster(
             scene.mesh, scene.camera)
 
-    auto_plan = _prepared.get(scene, margin, check_and_plan)
+    auto_plan = _prepared.get(scene, (margin, plan is None), check_and_plan)
     return scene, terms, soft, plan if plan is not None else auto_plan, True
 
 

@@ -36,16 +36,14 @@ def _indices(name, idx, n, what):
                          f"(row {row}); indices are 0-based")
 
 
-def validate_scene(scene: Scene) -> bool:
-    """Raise :class:`SceneError` if a concrete scene holds invalid values.
+def validate_geometry(mesh, camera) -> None:
+    """The mesh and camera checks of :func:`validate_scene` (for the ``rasterize`` stage)."""
+    m, c = concrete((mesh, camera))
+    _check_mesh(m)
+    _check_camera(c)
 
-    Returns:
-      True if the scene was checked, False if it holds tracers (nothing checked).
-    """
-    s = concrete(scene)
-    if s is None:
-        return False
-    m, c = s.mesh, s.camera
+
+def _check_mesh(m):
     _finite("Mesh.verts", m.verts)
     _indices("Mesh.faces", m.faces, m.verts.shape[-2], f"{m.verts.shape[-2]} vertices")
     if m.colors is not None:
@@ -54,6 +52,9 @@ def validate_scene(scene: Scene) -> bool:
         _indices("Mesh.face_uvs", m.face_uvs, m.uvs.shape[-2], f"{m.uvs.shape[-2]} uvs")
     if m.texture is not None:
         _finite("Mesh.texture", m.texture)
+
+
+def _check_camera(c):
     for name in ("eye", "target", "up", "focal", "sensor"):
         _finite(f"Camera.{name}", getattr(c, name))
     if float(np.asarray(c.focal)) <= 0:
@@ -66,6 +67,19 @@ def validate_scene(scene: Scene) -> bool:
     if np.linalg.norm(np.cross(fwd, np.asarray(c.up, np.float64))) <= 1e-12 * np.linalg.norm(fwd) * max(
             np.linalg.norm(c.up), 1e-300):
         raise SceneError("Camera.up is parallel to the viewing direction (or zero): the camera roll is undefined")
+
+
+def validate_scene(scene: Scene) -> bool:
+    """Raise :class:`SceneError` if a concrete scene holds invalid values.
+
+    Returns:
+      True if the scene was checked, False if it holds tracers (nothing checked).
+    """
+    s = concrete(scene)
+    if s is None:
+        return False
+    _check_mesh(s.mesh)
+    _check_camera(s.camera)
     _finite("PointLights.positions", s.lights.positions)
     _finite("PointLights.intensities", s.lights.intensities)
     if np.any(np.asarray(s.lights.intensities) < 0):

@@ -290,6 +290,10 @@ def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None) -> 
         return Fragments(face_id=jnp.full((M, N), -1, jnp.int32), bary=jnp.full((M, N, 3), 1 / 3, mesh.verts.dtype),
                          depth=jnp.zeros((M, N), mesh.verts.dtype), dropped=jnp.zeros((), jnp.int32))
     is_concrete = concrete((mesh.verts, camera)) is not None
+    if is_concrete:
+        from ..validate import validate_geometry
+
+        validate_geometry(mesh, camera)
     if plan is None and is_concrete:
         plan = plan_raster(mesh, camera)
     frags = _rasterize_jit(mesh.verts, mesh.faces, camera, plan)

@@ -9,12 +9,14 @@ the same canonical expression on the same floats, their ``e`` values there are
 exact negatives of each other.
 
 Fill rule. A pixel center p is covered when every ``e_i(p) > 0``, or
-``e_i(p) == 0`` on an edge the triangle *owns*: the edge, traversed with the
-triangle on its left (positive orientation), points down (dy > 0), or exactly
-right (dy == 0, dx > 0). The neighbor across a shared edge traverses it the
-other way, so exactly one of the two owns it: a pixel center on a shared edge
-is covered exactly once (no cracks, no double coverage). Degenerate (zero-area)
-triangles cover nothing.
+``e_i(p) == 0`` on an edge the triangle *owns*: its top and right edges. In
+pixel coordinates (x right, y down), with the edge direction D oriented so that
+``cross(D, interior - a) > 0``, the edge is owned when D points down (dy > 0)
+or exactly right (dy == 0, dx > 0): a horizontal edge with the interior below
+it (a top edge) or an edge with the interior to its left (a right edge). The
+neighbor across a shared edge has the opposite D, so exactly one of the two
+owns it: a pixel center on a shared edge is covered exactly once (no cracks,
+no double coverage). Degenerate (zero-area) triangles cover nothing.
 """
 from __future__ import annotations
 
@@ -75,7 +77,7 @@ def screen_setup(tris: RasterTriangles, camera: Camera) -> ScreenTriangles:
     a = jnp.where(lex[..., None], p0, p1)
     d = jnp.where(lex[..., None], p1 - p0, p0 - p1)
     s = jnp.where(lex, 1.0, -1.0).astype(xy.dtype) * orient[:, None]
-    D = (p1 - p0) * orient[:, None, None]  # edge direction with the triangle on its left
+    D = (p1 - p0) * orient[:, None, None]  # edge direction with cross(D, interior) > 0
     owned = (D[..., 1] > 0) | ((D[..., 1] == 0) & (D[..., 0] > 0))
     finite = jnp.all(jnp.isfinite(xy), axis=(1, 2))
     valid = tris.valid & finite & (area2 != 0)
