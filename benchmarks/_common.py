@@ -88,3 +88,13 @@ def md_table(header, rows) -> str:
     out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
     return "\n".join(out)
+
+
+def write_report(path: str, title: str, stamp: str, intro: str, table: str) -> str:
+    """Write a stamped markdown report (title, machine, intro, table), print it, return its text."""
+    text = f"# {title}\n\nMachine: {stamp}\n\n{intro}\n\n{table}\n"
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "w") as f:
+        f.write(text)
+    print(text)
+    return text

@@ -17,7 +17,8 @@ import sys
 import jax
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _common import compile_s, machine_stamp, max_rss_mb, md_table, program_bytes, sphere_scene, warm_ms  # noqa: E402
+from _common import (compile_s, machine_stamp, max_rss_mb, md_table, program_bytes, sphere_scene, warm_ms,  # noqa: E402
+                     write_report)
 
 import jaxshade as js  # noqa: E402
 from jaxshade.render import _render_hard  # noqa: E402
@@ -58,12 +59,8 @@ def main(argv=None):
                              f"{b / 2**20:.0f}", plan.candidates))
                 print(rows[-1], flush=True)
     table = md_table(["scene", "pixels", "shader", "warm ms (median)", "compile s", "program MiB", "candidates"], rows)
-    text = (f"# Hard path: warm time and compile time\n\nMachine: {stamp}\n\nPeak RSS of the run: {max_rss_mb():.0f} MiB. "
-            f"Command: `python benchmarks/bench_hard.py`.\n\n{table}\n")
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        f.write(text)
-    print(text)
+    write_report(args.out, "Hard path: warm time and compile time", stamp,
+                 f"Peak RSS of the run: {max_rss_mb():.0f} MiB. Command: `python benchmarks/bench_hard.py`.", table)
 
 
 if __name__ == "__main__":

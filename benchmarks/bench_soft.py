@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _common import compile_s, machine_stamp, md_table, program_bytes, sphere_scene, warm_ms  # noqa: E402
+from _common import compile_s, machine_stamp, md_table, program_bytes, sphere_scene, warm_ms, write_report  # noqa: E402
 
 import jaxshade as js  # noqa: E402
 
@@ -74,14 +74,10 @@ def main(argv=None):
             rows += case("icosphere 80k", sphere_scene(6, res), soft, args.repeats)
     table = md_table(["scene", "pixels", "coverage", "forward ms", "fwd+bwd ms", "compile s (fwd / fwd+bwd)",
                       "fragments (soft: live capacity; hard: candidates)", "fwd+bwd program MiB", "bytes / fragment"], rows)
-    text = (f"# Soft versus hard coverage\n\nMachine: {stamp}\n\nDefault softness: sigma = {soft.sigma} px, "
-            f"gamma = {soft.gamma}, eps = {soft.eps} (support radius {soft.support():.2f} px). "
-            f"Gradient w.r.t. material, light positions and vertex positions of an L2 image loss. "
-            f"Command: `python benchmarks/bench_soft.py`.\n\n{table}\n")
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        f.write(text)
-    print(text)
+    write_report(args.out, "Soft versus hard coverage", stamp,
+                 f"Default softness: sigma = {soft.sigma} px, gamma = {soft.gamma}, eps = {soft.eps} (support radius "
+                 f"{soft.support():.2f} px). Gradient w.r.t. material, light positions and vertex positions of an L2 "
+                 f"image loss. Command: `python benchmarks/bench_soft.py`.", table)
 
 
 if __name__ == "__main__":
