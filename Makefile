@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 OUT ?= out
 
-.PHONY: venv demo test test-slow bench bench-peers clean
+.PHONY: venv demo test test-slow bench bench-recovery clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -28,6 +28,10 @@ test-slow: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_hard.py
+	$(BIN)/python benchmarks/bench_soft.py
+
+bench-recovery: $(STAMP)
+	$(BIN)/python benchmarks/recovery.py
 
 clean:
 	rm -rf $(OUT) .pytest_cache
