@@ -184,6 +184,8 @@ def _coerce(name: str, value, shape: tuple, dtype) -> jnp.ndarray:
     a = np.asarray(value, np.float64)
     if not np.all(np.isfinite(a)):
         raise OptionError(f"value for {name} must be finite, got {value!r}")
+    if a.shape == (1,) and shape == ():
+        a = a.reshape(())
     try:
         a = np.broadcast_to(a, shape)
     except ValueError:

@@ -1,0 +1,124 @@
+"""``jaxshade fit``: through ``jaxshade.cli.main`` (the extension point), on a tiny classic .npy scene.
+
+The scene is the shape class of tests/test_fitting.py (icosphere, two 32 x 32
+views, one light), so the fit reuses its compiled functions.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from jaxshade import cli
+
+from fitting import problems, solve
+
+
+@pytest.fixture(scope="module")
+def classic(tmp_path_factory):
+    """A classic .npy scene dict (3 x N layouts) of a tiny problem, and its two target PNGs."""
+    d = tmp_path_factory.mktemp("fitcli")
+    pb = problems.make_problem(1, family="icosphere", resolution=(32, 32), views=2, num_lights=1)
+    t, sc = pb.truth_scene, pb.truth_scene
+    cam = pb.cameras[0]
+    scene = {
+        "verts": np.asarray(sc.mesh.verts).T, "vertex_colors": np.asarray(sc.mesh.colors).T,
+        "face_indices": np.asarray(sc.mesh.faces).T.astype(np.int64),
+        "cam_eye": np.asarray(cam.eye), "cam_up": np.asarray(cam.up), "cam_lookat": np.asarray(cam.target),
+        "ka": float(t.material.ka), "kd": float(t.material.kd), "ks": float(t.material.ks), "n": float(t.material.n),
+        "light_positions": [np.asarray(p, np.float64) for p in np.asarray(t.lights.positions)],
+        "light_intensities": [np.asarray(i, np.float64) for i in np.asarray(t.lights.intensities)],
+        "Ia": np.full(1, float(t.ambient)), "M": 32, "N": 32, "W": float(cam.sensor[1]), "H": float(cam.sensor[0]),
+        "bg_color": np.asarray(t.background, np.float64), "focal": float(cam.focal),
+    }
+    npy = d / "tiny.npy"
+    np.save(npy, scene, allow_pickle=True)
+    # the command line shares focal length, sensor, target and up between views: use view 0's
+    import dataclasses
+
+    cams = [dataclasses.replace(c, focal=cam.focal, up=cam.up) for c in pb.cameras]
+    clean = problems.render_views(sc, cams)
+    pngs = []
+    for v in range(2):
+        path = d / f"view{v}.png"
+        Image.fromarray((np.clip(clean[v], 0, 1) * 255 + 0.5).astype(np.uint8)).save(path)
+        pngs.append(str(path))
+    eyes = [",".join(f"{x:.9g}" for x in np.asarray(c.eye)) for c in pb.cameras]
+    return d, str(npy), pngs, eyes, pb
+
+
+def _args(classic, out, *extra):
+    d, npy, pngs, eyes, _ = classic
+    return ["fit", npy, *pngs, f"--eye={eyes[0]}", f"--eye={eyes[1]}", "--out", str(out), "--steps", "60", "--starts",
+            "8", "--keep", "8", "--no-progress", *extra]
+
+
+def test_fit_writes_json_images_and_plot(classic, capsys):
+    d, npy, pngs, eyes, pb = classic
+    out = d / "out"
+    assert cli.main(_args(classic, out, "--truth")) == 0
+    text = capsys.readouterr().out
+    assert "identifiable" in text and "wrote" in text
+    res = json.loads((out / "params.json").read_text())
+    assert res["free"] == ["ka", "kd", "ks", "n", "light_positions"] and not res["interrupted"]
+    assert res["material"]["kd"] == pytest.approx(float(pb.truth.kd), rel=0.02)  # 8-bit targets
+    assert np.linalg.norm(np.asarray(res["lights"]["positions"]) - pb.truth.light_positions) < 0.05
+    rep = res["report"]
+    assert rep["success"] is True
+    assert {e["label"] for e in rep["estimates"]} >= {"ka", "kd", "ks", "n", "light_positions[0].x"}
+    assert all("truth" in e and "se" in e and "identifiable" in e for e in rep["estimates"])
+    for name, shape in (("comparison.png", (2, 3)), ("progress.png", None)):
+        img = np.asarray(Image.open(out / name))
+        assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 300
+
+
+def test_fit_fixed_parameters(classic):
+    d, npy, pngs, eyes, pb = classic
+    out = d / "out_fixed"
+    pos = ",".join(f"{x:.9g}" for x in pb.truth.light_positions[0])
+    assert cli.main(_args(classic, out, "--free", "ka,kd,ks,n", f"--fix=light_positions={pos}")) == 0
+    res = json.loads((out / "params.json").read_text())
+    assert res["free"] == ["ka", "kd", "ks", "n"]
+    np.testing.assert_allclose(res["lights"]["positions"], pb.truth.light_positions, rtol=1e-6)
+    assert res["material"]["kd"] == pytest.approx(float(pb.truth.kd), rel=0.01)
+
+
+def test_fit_interrupt_saves_best_so_far(classic, monkeypatch, capsys):
+    d, npy, pngs, eyes, pb = classic
+    calls = {"n": 0}
+    real = solve.adam_step
+
+    def step(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 6:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(solve, "adam_step", step)
+    out = d / "out_int"
+    assert cli.main(_args(classic, out)) == 130
+    assert "interrupted" in capsys.readouterr().err
+    res = json.loads((out / "params.json").read_text())
+    assert res["interrupted"] is True and res["steps"] == 5 and res["report"] is None
+    assert (out / "comparison.png").exists()
+
+
+@pytest.mark.parametrize("extra, needle", [
+    (["--free", "ka,shine"], "choose a comma list"),
+    (["--fix", "ks"], "is not NAME=VALUE"),
+    (["--free", "ka,n", "--fix", "n=3"], "both free and fixed"),
+    (["--lights", "3"], "--lights applies to mesh files"),
+])
+def test_fit_usage_errors_exit_2(classic, tmp_path, capsys, extra, needle):
+    assert cli.main(_args(classic, tmp_path / "o", *extra)) == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_fit_file_errors_exit_2(classic, tmp_path, capsys):
+    d, npy, pngs, eyes, pb = classic
+    assert cli.main(["fit", npy, str(tmp_path / "missing.png"), "--out", str(tmp_path)]) == 2
+    assert "target image not found" in capsys.readouterr().err
+    assert cli.main(["fit", npy, *pngs, f"--eye={eyes[0]}", "--out", str(tmp_path)]) == 2
+    assert "one --eye per target" in capsys.readouterr().err
