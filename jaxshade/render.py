@@ -121,7 +121,7 @@ def _prepare(scene: Scene, shader, terms, coverage, plan):
         if sigma is None:  # traced softness: only a user plan (with enough margin) can be used
             return scene, terms, soft, plan, concrete(scene.mesh.verts) is not None
         margin = soft.support(sigma)
-    if concrete(scene.mesh.verts) is None:  # traced: nothing can be checked or planned here
+    if concrete((scene.mesh.verts, scene.camera)) is None:  # traced: nothing can be checked or planned here
         return scene, terms, soft, plan, False
 
     def check_and_plan():
@@ -148,7 +148,7 @@ def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | I
       :class:`SoftFragments` for soft coverage -- None on the plan-free dense
       soft fallback).
     """
-    scene, terms, soft, plan, is_concrete = _prepare(scene, shader, terms, coverage, plan)
+    scene, terms, soft, plan, _ = _prepare(scene, shader, terms, coverage, plan)
     M, N = scene.camera.resolution
     if scene.mesh.num_faces == 0:
         dt = scene.mesh.verts.dtype
@@ -160,7 +160,8 @@ def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | I
     else:
         img, frags = _render_soft_jit(scene, soft, shader, terms, plan, tint_specular, gate_specular)
     if plan is not None:
-        if is_concrete:
+        traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((scene, soft)))
+        if not traced:
             _warn_dropped(frags.dropped)
         else:
             jax.debug.callback(_warn_dropped, frags.dropped)

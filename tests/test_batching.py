@@ -1,0 +1,42 @@
+"""render is jit-able and vmap-able: batched cameras and jitted calls equal the eager loop."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxshade as js
+
+SCENE = js.cat_scene((32, 32))
+EYES = jnp.array([[-4, 4, 9], [4, 4, 9], [0, 5, 9]], jnp.float32)
+
+
+def _view(eye):
+    return SCENE.replace(camera=dataclasses.replace(SCENE.camera, eye=eye))
+
+
+@pytest.mark.parametrize("coverage", ["hard", js.Soft()], ids=["hard", "soft"])
+def test_vmap_over_cameras_equals_loop(coverage):
+    soft = None if coverage == "hard" else coverage
+    plans = [js.plan_raster(SCENE.mesh, _view(e).camera, soft=soft) for e in EYES]
+    plan = plans[0].union(plans[1]).union(plans[2])
+    batched = jax.vmap(lambda e: js.render(_view(e), coverage=coverage, plan=plan))(EYES)
+    loop = jnp.stack([js.render(_view(e), coverage=coverage) for e in EYES])
+    tol = 0.0 if soft is None else 1e-6  # soft: summation order of the blend may differ
+    np.testing.assert_allclose(np.asarray(batched), np.asarray(loop), atol=tol, rtol=0)
+
+
+def test_jit_with_plan_equals_eager():
+    plan = js.plan_raster(SCENE.mesh, SCENE.camera, headroom=1.5)
+    jitted = jax.jit(lambda s: js.render(s, plan=plan))(SCENE)
+    np.testing.assert_array_equal(np.asarray(jitted), np.asarray(js.render(SCENE)))
+
+
+def test_plan_overflow_under_jit_warns():
+    tiny = js.RasterPlan(capacities=(8,) * len(js.raster.WINDOW_SIZES), clip=False)
+    with pytest.warns(js.CapacityWarning, match="dropped"):
+        img = jax.jit(lambda s: js.render(s, plan=tiny))(SCENE)
+        jax.block_until_ready(img)
