@@ -38,7 +38,8 @@ from jaxshade import Camera, Material, OptionError, PointLights, Scene
 
 __all__ = ["NAMES", "COEFFICIENTS", "DEFAULT_FREE", "BOUNDS", "ParamSpec", "Frame", "make_spec", "object_frame",
            "to_physical", "to_unconstrained", "physical_from_scene", "default_init", "light_starts",
-           "assemble", "check_names", "check_init"]
+           "assemble", "check_names", "check_init", "lighting_basis_guess",
+           "fibonacci_sphere"]
 
 NAMES = ("ka", "kd", "ks", "n", "light_positions", "light_intensities", "ambient")
 COEFFICIENTS = ("ka", "kd", "ks")
@@ -316,16 +317,102 @@ def _basis(axis):
     return u, w
 
 
+def fibonacci_sphere(k: int) -> np.ndarray:
+    """``k`` nearly uniform unit vectors, float64 [k, 3]."""
+    i = np.arange(k) + 0.5
+    z = 1 - 2 * i / k
+    phi = np.pi * (1 + 5 ** 0.5) * i
+    rho = np.sqrt(1 - z * z)
+    return np.stack([rho * np.cos(phi), rho * np.sin(phi), z], -1)
+
+
+def _nnls(G: np.ndarray, h: np.ndarray, iters: int = 3000) -> np.ndarray:
+    """min_w 0.5 w^T G w - h^T w subject to w >= 0 (accelerated projected gradient)."""
+    lip = float(np.linalg.eigvalsh(G).max()) if G.size else 1.0
+    w = np.zeros_like(h)
+    y, t = w.copy(), 1.0
+    for _ in range(iters):
+        w_new = np.maximum(y - (G @ y - h) / lip, 0.0)
+        t_new = (1 + np.sqrt(1 + 4 * t * t)) / 2
+        y = w_new + (t - 1) / t_new * (w_new - w)
+        w, t = w_new, t_new
+    return w
+
+
+def lighting_basis_guess(points, normals, colors, target, frame: Frame, num_lights: int, *,
+                         directions: int = 128, radii: Sequence[float] = (2.0, 3.0, 4.5),
+                         separation_deg: float = 20.0, max_samples: int = 4096, seed: int = 0) -> np.ndarray | None:
+    """A data-driven first guess of the light positions: float64 [L, 3], or None.
+
+    The diffuse image is linear in the intensities of lights at fixed
+    positions. With candidate lights at ``directions`` directions (a Fibonacci
+    sphere) times ``radii`` bounding radii from the center, the non-negative
+    least-squares fit of the target by ``color * max(N . L_k, 0)`` per candidate
+    (plus an ambient ``color`` term) puts weight where light comes from; the
+    ``num_lights`` heaviest directions, at least ``separation_deg`` apart, are
+    the guess, each at its heaviest radius. Specular highlights and saturated
+    pixels (left out) only perturb it: it is a starting point for the optimizer.
+
+    Args:
+      points, normals, colors, target: float [Q, 3] surface point, (unnormalized)
+        normal, surface color and target color of every sample (rows with a
+        zero normal are padding).
+    """
+    p = np.asarray(points, np.float64)
+    n = np.asarray(normals, np.float64)
+    col = np.asarray(colors, np.float64)
+    t = np.asarray(target, np.float64)
+    nn = np.linalg.norm(n, axis=1)
+    ok = (nn > 1e-12) & (t.max(1) < 0.995)
+    if ok.sum() < 8 or num_lights < 1:
+        return None
+    idx = np.nonzero(ok)[0]
+    if idx.size > max_samples:
+        idx = np.random.default_rng(seed).choice(idx, max_samples, replace=False)
+    p, n, col, t = p[idx], n[idx] / nn[idx, None], col[idx], t[idx]
+    c = np.asarray(frame.center, np.float64)
+    R = float(frame.radius)
+    dirs = fibonacci_sphere(directions)
+    cols = [col.reshape(-1, 1)]  # ambient basis: color (x ka * I_a)
+    for r in radii:
+        lp = c + r * R * dirs  # [K, 3]
+        L = lp[None] - p[:, None]  # [Q, K, 3]
+        L /= np.linalg.norm(L, axis=-1, keepdims=True)
+        ndl = np.maximum(np.einsum("qd,qkd->qk", n, L), 0.0)  # [Q, K]
+        cols.append((col[:, :, None] * ndl[:, None, :]).reshape(-1, directions))
+    B = np.concatenate(cols, axis=1)
+    G, h = B.T @ B, B.T @ t.reshape(-1)
+    w = _nnls(G, h)
+    wr = w[1:].reshape(len(radii), directions)  # [radius, direction]
+    total = wr.sum(0)
+    if not np.any(total > 0):
+        return None
+    cos_sep = np.cos(np.deg2rad(separation_deg))
+    chosen = []
+    for k in np.argsort(-total):
+        if total[k] <= 0 or len(chosen) == num_lights:
+            break
+        if all(dirs[k] @ dirs[j] < cos_sep for j in chosen):
+            chosen.append(int(k))
+    while len(chosen) < num_lights:  # fewer distinct peaks than lights: spread the rest around the first
+        chosen.append(int(np.argsort(dirs @ dirs[chosen[0]])[len(chosen) * directions // (num_lights + 1)]))
+    out = [c + radii[int(np.argmax(wr[:, k]))] * R * dirs[k] for k in chosen]
+    return np.stack(out)
+
+
 def light_starts(frame: Frame, cameras: Sequence[Camera], num_lights: int, starts: int, *, seed: int = 0,
-                 shell: float = DEFAULT_SHELL) -> np.ndarray:
+                 shell: float = DEFAULT_SHELL, guess: np.ndarray | None = None) -> np.ndarray:
     """Initial light positions for each start: float64 [starts, L, 3].
 
-    Start 0 is the default guess: the lights spread around the direction of
-    the cameras, 50 degrees off it. The others are random directions on the
-    shell of radius ``shell`` bounding radii (uniform on the sphere, seeded),
-    and every second start is the *mirror* of the previous one: each light
-    reflected through the plane through the center perpendicular to the view
-    axis (front <-> back), the candidate a diffuse image confuses most easily.
+    Start 0 is ``guess`` (e.g. :func:`lighting_basis_guess`) if given, else
+    the lights spread around the direction of the cameras, 50 degrees off it,
+    on the shell of radius ``shell`` bounding radii. Every odd start is the
+    *mirror* of the previous one: each light reflected through the plane
+    through the center perpendicular to the view axis (front <-> back), the
+    candidate a diffuse image confuses most easily. With a guess, a quarter
+    of the other even starts perturb it (each light turned by about 20
+    degrees, its distance scaled by up to 1.5); the rest are random directions
+    on the shell (uniform on the sphere, seeded).
     """
     c = np.asarray(frame.center, np.float64)
     R = float(frame.radius) * shell
@@ -334,16 +421,24 @@ def light_starts(frame: Frame, cameras: Sequence[Camera], num_lights: int, start
     rng = np.random.default_rng(seed)
     out = []
     for s in range(starts):
+        if s == 0 and guess is not None:
+            out.append(np.asarray(guess, np.float64).reshape(num_lights, 3))
+            continue
         if s == 0:
             ang = 2 * np.pi * (np.arange(num_lights) / max(num_lights, 1)) + np.pi / 4
             tilt = np.deg2rad(50.0) if num_lights > 0 else 0.0
             dirs = (np.cos(tilt) * axis[None] + np.sin(tilt) * (np.cos(ang)[:, None] * u + np.sin(ang)[:, None] * w))
+            out.append(c + R * _unit(dirs))
         elif s % 2 == 1:
-            prev = (out[-1] - c) / R
-            dirs = prev - 2 * (prev @ axis)[:, None] * axis[None]
+            prev = out[-1] - c
+            out.append(c + prev - 2 * (prev @ axis)[:, None] * axis[None])
+        elif guess is not None and s % 8 == 2:
+            g = np.asarray(guess, np.float64).reshape(num_lights, 3) - c
+            d = np.linalg.norm(g, axis=1, keepdims=True)
+            dirs = _unit(g / d + 0.35 * rng.normal(size=g.shape))
+            out.append(c + dirs * d * np.exp(rng.uniform(-0.4, 0.4, (num_lights, 1))))
         else:
-            dirs = _unit(rng.normal(size=(num_lights, 3)))
-        out.append(c + R * _unit(dirs))
+            out.append(c + R * _unit(rng.normal(size=(num_lights, 3))))
     return np.stack(out) if out else np.zeros((0, num_lights, 3))
 
 
@@ -361,7 +456,7 @@ def check_init(init: Any, free: Sequence[str]) -> None:
 
 
 def default_init(spec: ParamSpec, values: Mapping[str, jnp.ndarray], frame: Frame, cameras: Sequence[Camera], *,
-                 starts: int, seed: int = 0, init: Any = None) -> dict:
+                 starts: int, seed: int = 0, init: Any = None, guess: np.ndarray | None = None) -> dict:
     """Physical initial values of the free parameters for every start: {name: [starts, *shape]}.
 
     Args:
@@ -371,6 +466,8 @@ def default_init(spec: ParamSpec, values: Mapping[str, jnp.ndarray], frame: Fram
         the scene's values, light starts beyond the first still multi-start);
         or a dict {name: value} overriding some defaults (a given
         ``light_positions`` [L, 3] is used for the first start).
+      guess: optional data-driven light positions [L, 3] for the first start
+        (see :func:`light_starts`).
     """
     check_init(init, spec.free)
     given = {}
@@ -383,7 +480,7 @@ def default_init(spec: ParamSpec, values: Mapping[str, jnp.ndarray], frame: Fram
     for n in spec.free:
         shp = spec.shape(n)
         if n == "light_positions":
-            pos = light_starts(frame, cameras, shp[0], starts, seed=seed)
+            pos = light_starts(frame, cameras, shp[0], starts, seed=seed, guess=guess)
             if n in given:
                 pos[0] = np.asarray(given[n], np.float64)
             out[n] = jnp.asarray(pos, dt)

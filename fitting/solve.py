@@ -157,6 +157,8 @@ class FitResult:
       interrupted: True if a KeyboardInterrupt stopped the fit (the best parameters so far are returned).
       report: :class:`fitting.report.Report` (None if ``report=False`` or interrupted before the end).
       renderer: the deferred renderer (for :meth:`images`).
+      iterations: Gauss-Newton iterations done.
+      start_params: float [S, p] best free physical values each start reached in the Adam phase.
     """
 
     material: Material
@@ -179,6 +181,7 @@ class FitResult:
     renderer: Renderer
     targets: list
     iterations: int = 0
+    start_params: np.ndarray | None = None
 
     def images(self) -> np.ndarray:
         """The fitted images [V, M, N, 3] (deferred renderer, identical to :func:`jaxshade.render`)."""
@@ -362,7 +365,7 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
         rgb: Sequence[str] | None = None, truth=None, report: bool = True, progress: bool = True,
         callback: Callable[[StepInfo], None] | None = None, noise_floor: float = 1 / 255,
         tolerances: Mapping[str, float] | None = None, raster: str = "auto",
-        adam_pixels: int | None = 1024, robust: bool = True) -> FitResult:
+        adam_pixels: int | None = 1024, robust: bool = True, polish: int = 2) -> FitResult:
     """Recover material, light and ambient parameters from target images of known geometry.
 
     Model: the images :func:`jaxshade.render` makes of ``scene`` seen by
@@ -409,6 +412,11 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
         report always use every pixel. Finding the basin needs far fewer pixels
         than the final precision, and the step then costs the same for every
         image size.
+      polish: number of Adam starts refined by Gauss-Newton (the best ones,
+        skipping near-duplicates); the lowest final loss is kept. More than
+        one guards against a start that sits near the optimum but on the wrong
+        side of a discontinuity of the model (the specular gate), where
+        Gauss-Newton stalls.
       robust: outlier rounds in the refinement (see :func:`_refine`): pixels
         stuck on the wrong side of a discontinuity of the model (the specular
         gate) are left out of the Gauss-Newton steps and of the report, and
@@ -437,20 +445,27 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
                                                          coverage=coverage, shader=shader, terms=terms, rgb=rgb,
                                                          raster=raster)
     spec = static.spec
-    init_phys = P.default_init(spec, values, data.frame, cams, starts=starts, seed=seed, init=init)
+    data_adam = subset_data(data, renderer, imgs, adam_pixels)
+    guess = None
+    if ("light_positions" in spec.free and renderer.config.gbuffer and not init == "scene"
+            and not (isinstance(init, Mapping) and "light_positions" in init)):
+        rd = data_adam.render
+        guess = P.lighting_basis_guess(rd.mesh.verts, rd.normals, rd.mesh.colors,
+                                       np.asarray(data_adam.target).reshape(-1, 3), data.frame, spec.num_lights,
+                                       seed=seed)
+    init_phys = P.default_init(spec, values, data.frame, cams, starts=starts, seed=seed, init=init, guess=guess)
     dt = data.target.dtype
     u = P.to_unconstrained(init_phys, data.frame)
     u = {k: jnp.asarray(v, dt) for k, v in u.items()}
     t_prep = time.perf_counter() - t_start
 
-    data_adam = subset_data(data, renderer, imgs, adam_pixels)
     sched = _schedule(lr, steps)
     opt_state = optax.scale_by_adam().init(u)
     best_u = u
     best_loss = jnp.full((starts,), jnp.inf, dt)
     hist_starts, phys_hist = [], []
     interrupted = False
-    bar = _progress_bar(steps + refine, progress)
+    bar = _progress_bar(steps + refine, progress)  # (refinement of a second candidate runs past the bar's end)
     best_seen = np.inf
 
     def notify(info: StepInfo):
@@ -462,6 +477,7 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
 
     t0 = time.perf_counter()
     alive = np.arange(starts)  # original index of every start still optimized
+    start_phys = np.full((starts, spec.size), np.nan)  # best physical values of every start
     record = np.full((starts,), np.inf)  # best loss of every start (dropped ones keep theirs)
     prune_at = int(round(explore * steps)) if starts > keep else -1
     try:
@@ -472,6 +488,8 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
                     order = np.argsort(bl)[:keep]
                     sel = jnp.asarray(order)
                     take = lambda x: x[sel] if getattr(x, "ndim", 0) >= 1 else x  # noqa: E731
+                    start_phys[alive] = np.asarray(jax.vmap(lambda ui: spec.flatten(P.to_physical(ui, data.frame)))(
+                        best_u), np.float64)
                     u, best_u, best_loss = (jax.tree_util.tree_map(take, x) for x in (u, best_u, best_loss))
                     opt_state = jax.tree_util.tree_map(take, opt_state)
                     alive = alive[order]
@@ -500,26 +518,50 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
             s_best = 0
             u_best = jax.tree_util.tree_map(lambda x: x[0], u)
         bl = np.where(np.isfinite(record), record, np.nan)
+        if steps > 0:
+            start_phys[alive] = np.asarray(jax.vmap(lambda ui: spec.flatten(P.to_physical(ui, data.frame)))(best_u),
+                                           np.float64)
         phi = np.asarray(spec.flatten(P.to_physical(u_best, data.frame)), np.float64)
-        history = [h[s_best] for h in hist_starts]
-        param_history = [p[s_best] for p in phys_hist]
         r = J = mask = None
         iterations = 0
         t1 = time.perf_counter()
+        lm_best = None
         if refine > 0 and not interrupted:
-            lm = {"phi": phi, "hist": [], "phist": [], "iterations": 0}
+            # the candidates: the best `polish` starts of the Adam phase, skipping near-duplicates
+            cands = [s_best]
+            if steps > 0:
+                for s in np.argsort(np.where(np.isfinite(bl), bl, np.inf)):
+                    if len(cands) >= max(1, int(polish)) or not np.isfinite(bl[s]):
+                        break
+                    if all(np.max(np.abs(start_phys[s] - start_phys[c]) / np.maximum(np.abs(start_phys[c]), 1e-2))
+                           > 1e-3 for c in cands):
+                        cands.append(int(s))
 
             def on_refine(it, loss):
                 notify(StepInfo("refine", it, min(best_seen, loss)))
 
-            try:
-                _refine(static, data, lm, refine, on_refine, robust=robust)
-            except KeyboardInterrupt:
-                interrupted = True
-            phi, r, J, iterations = lm["phi"], lm.get("r"), lm.get("J"), lm["iterations"]
-            mask = lm.get("mask")
-            history += lm["hist"]
-            param_history += lm["phist"]
+            for s in cands:
+                start = phi if s == s_best else start_phys[s]
+                lm = {"phi": start, "hist": [], "phist": [], "iterations": 0, "start": s}
+                try:
+                    _refine(static, data, lm, refine, on_refine, robust=robust)
+                except KeyboardInterrupt:
+                    interrupted = True
+                if lm.get("r") is not None:
+                    lm["cost"] = float(lm["r"] @ lm["r"])
+                    if lm_best is None or lm["cost"] < lm_best["cost"]:
+                        lm_best = lm
+                if interrupted:
+                    break
+        if lm_best is not None:
+            s_best = lm_best["start"]
+            phi, r, J, iterations = lm_best["phi"], lm_best["r"], lm_best["J"], lm_best["iterations"]
+            mask = lm_best.get("mask")
+        history = [h[s_best] for h in hist_starts]
+        param_history = [p[s_best] for p in phys_hist]
+        if lm_best is not None:
+            history += lm_best["hist"]
+            param_history += lm_best["phist"]
         t_refine = time.perf_counter() - t1
     finally:
         if bar is not None:
@@ -563,4 +605,4 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
                      timings={"prepare": t_prep, "adam": t_adam, "refine": t_refine, "report": t_report},
                      interrupted=interrupted, report=rep, spec=spec,
                      physical={k: np.asarray(v) for k, v in phys_final.items()}, renderer=renderer, targets=imgs,
-                     iterations=iterations)
+                     iterations=iterations, start_params=start_phys)

@@ -362,3 +362,18 @@ def test_outlier_mask():
     r[0, 7, 1] = 0.5
     keep = solve.outlier_mask(r.reshape(-1), real)
     assert keep.reshape(1, 100, 3)[0, 7].sum() == 0 and keep.sum() == 99 * 3
+
+
+def test_lighting_basis_guess_finds_the_light_directions():
+    p0 = tiny(6, num_lights=2, views=2, material={"ks": 0.0})
+    static, data, renderer, values, imgs, cams = solve.prepare(p0.scene, p0.targets, cameras=p0.cameras)
+    rd = data.render
+    frame = data.frame
+    g = P.lighting_basis_guess(rd.mesh.verts, rd.normals, rd.mesh.colors, np.asarray(data.target).reshape(-1, 3),
+                               frame, 2)
+    c = np.asarray(frame.center)
+    unit = lambda x: (x - c) / np.linalg.norm(x - c, axis=-1, keepdims=True)  # noqa: E731
+    cos = unit(g) @ unit(p0.truth.light_positions).T
+    perm = R.assign(-cos)
+    angles = np.degrees(np.arccos(np.clip(cos[np.arange(2), perm], -1, 1)))
+    assert np.all(angles < 20), angles
