@@ -4,14 +4,24 @@ For a pixel center p and a raster triangle t (pixel-space vertices), let
 ``d_t(p)`` be the signed Euclidean distance from p to the triangle's boundary
 (positive inside). Its *mask* is
 
-    m_t(p) = max(sigmoid(d_t(p) / sigma) - eps, 0) / (1 - eps),
+    m_t(p) = clip((sigmoid(d_t(p) / sigma) - eps) / (1 - 2 eps), 0, 1),
 
 with ``sigma`` in pixels, so the same setting means the same blur at any
 resolution. The mask is exactly 0 beyond the support radius
-``r = sigma * log((1 - eps) / eps)`` (``eps = 1e-3``: r = 6.9 sigma), so a
-triangle contributes only to the pixels within r of it: candidates come from
-the same fixed-size windows as the hard path, with each triangle's box grown
-by r, and cost grows with the fragments inside the support.
+``r = sigma * log((1 - eps) / eps)`` outside the triangle and exactly 1 deeper
+than r inside it (``eps = 1e-3``: r = 6.9 sigma), so a triangle contributes
+only to the pixels within r of it: candidates come from the same fixed-size
+windows as the hard path, with each triangle's box grown by r, and cost grows
+with the fragments inside the support. Because ``sigmoid(x) + sigmoid(-x) = 1``
+and the rescaling is symmetric, ``m(d) + m(-d) = 1`` exactly (up to rounding).
+
+The signed distance is computed so that its gradient is the edge normal also
+for pixel centers exactly on an edge: inside, ``d = min_i e_i / |edge_i|``
+(the distance to the nearest edge line, exact for a convex polygon); outside,
+``d = -min_i dist(p, edge_i)``, with the perpendicular ``|e_i| / |edge_i|``
+where p projects onto the segment and the distance to the nearer endpoint
+elsewhere. (A square root of the squared distance would have gradient 0, not
+the normal, on the boundary.)
 
 Blending (per pixel, over *all* triangles in the support -- no top-K):
 
@@ -21,13 +31,28 @@ Blending (per pixel, over *all* triangles in the support -- no top-K):
     A      = min(1, sum_t m_t)                         coverage
     image  = A C + (1 - A) background
 
-``z_near``/``z_far`` bracket the mesh's bounding sphere along the optical axis
-(treated as constants for gradients). ``A`` uses the *sum* of masks: across an
-edge shared by two triangles the two sigmoids add up to exactly 1, so interior
-edges stay opaque (a probabilistic union ``1 - prod(1 - m)`` would leave a
-0.75-alpha seam on every interior edge). As sigma and gamma go to 0 the masks
-become the coverage indicator and the weights select the closest triangle:
-the image converges to the hard one (interior pixels exactly).
+``z_near``/``z_far`` bracket the mesh's bounding sphere along the optical axis;
+they are functions of the vertices and the camera like everything else, and
+gradients flow through them (so the gradient is the derivative of the image
+that is rendered; the shift ``max_k zeta_k`` cancels in the ratio and carries
+no gradient). ``A`` uses the *sum* of masks: across an edge shared by two
+triangles the two masks add up to exactly 1, and around an interior vertex of
+a watertight mesh to at least 1, so interior edges stay opaque (a
+probabilistic union ``1 - prod(1 - m)`` would leave a 0.75-alpha seam on every
+interior edge). As sigma and gamma go to 0 the masks become the coverage
+indicator and the weights select the closest triangle: the image converges to
+the hard one (pixels farther than r from every edge exactly).
+
+A property of the depth softmax worth knowing: the weights compare closeness
+before coverage, so at small gamma a closer triangle takes over the *color*
+wherever its mask is nonzero, however small -- its silhouette bleeds over the
+surfaces behind it by up to the support radius r (its mask still scales the
+coverage ``A``, not its share of ``C``). The effect shrinks with sigma; keep
+gamma well above the closeness gaps across silhouettes if that matters.
+
+Fragments outside their triangle (within the support) are shaded at the
+triangle point given by their clamped screen barycentrics (negative ones set
+to 0, renormalized): a point on the boundary, continuous in p.
 
 The per-pixel maximum and sums are scatter reductions, so the blend needs no
 sorting and no K nearest candidates.
@@ -38,11 +63,12 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._pytree import pytree_dataclass
 from ..camera import world_to_camera
 from ..errors import OptionError
-from ..numerics import safe_div, safe_reciprocal, safe_rsqrt
+from ..numerics import safe_div, safe_norm, safe_reciprocal, safe_rsqrt
 from ..types import Camera
 from .binning import RasterPlan, window_pixels
 from .clip import RasterTriangles
@@ -80,8 +106,19 @@ class Soft:
                     raise OptionError(f"Soft.{name} must be positive and finite, got {v!r}")
 
     def support(self, sigma=None) -> float:
-        """Support radius in pixels for a concrete sigma: ``sigma log((1-eps)/eps)``."""
-        sigma = float(self.sigma if sigma is None else sigma)
+        """Support radius in pixels for a concrete sigma: ``sigma log((1-eps)/eps)``.
+
+        ``sigma`` may be differentiated (``jax.grad``): its value is read
+        through ``stop_gradient`` (regression: ``test_soft_gradient_in_sigma_eager``;
+        ``float`` of a JVP tracer raised). Under ``jit`` it is unknown: plan
+        with a concrete value instead.
+        """
+        sigma = self.sigma if sigma is None else sigma
+        try:
+            sigma = float(np.asarray(jax.lax.stop_gradient(sigma)))
+        except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+            raise OptionError("Soft.support needs a concrete sigma (it is traced by jit/vmap here): plan with a "
+                              "concrete Soft, e.g. plan_raster(mesh, camera, soft=Soft(sigma=max_sigma))") from None
         return sigma * math.log((1 - self.eps) / self.eps)
 
 
@@ -95,8 +132,9 @@ class SoftFragments:
     Attributes:
       pixel: int32 [Q] linear pixel index i * N + j (M * N for padding).
       face_id: int32 [Q] parent face (-1 for padding).
-      bary: float [Q, 3] perspective-correct barycentrics of the pixel center's
-        closest point on the triangle (the center itself when inside).
+      bary: float [Q, 3] perspective-correct barycentrics, w.r.t. the parent face,
+        of the triangle point that shades the fragment (the center itself when
+        inside, its clamped-barycentric point on the boundary when outside).
       mask: float [Q] soft coverage in [0, 1] (0 for padding).
       zeta: float [Q] normalized closeness (1 near, 0 far).
       dropped: int32 [] windows dropped for lack of capacity, or 1 if the
@@ -112,12 +150,17 @@ class SoftFragments:
 
 
 def _depth_range(verts, camera: Camera):
-    """(z_near, z_far) bracketing the mesh's bounding sphere along the optical axis (no gradient)."""
-    v = jax.lax.stop_gradient(verts)
-    lo, hi = jnp.min(v, axis=0), jnp.max(v, axis=0)
+    """(z_near, z_far) bracketing the mesh's bounding sphere along the optical axis.
+
+    Differentiable in ``verts`` and the camera (the blend weights depend on the
+    range, so treating it as a constant would make the vertex gradient differ
+    from the derivative of the rendered image; see the regression test
+    ``test_soft_vertex_gradient_includes_depth_range``).
+    """
+    lo, hi = jnp.min(verts, axis=0), jnp.max(verts, axis=0)
     center = 0.5 * (lo + hi)
-    radius = 0.5 * jnp.sqrt(jnp.sum((hi - lo) ** 2))
-    zc = world_to_camera(center, jax.tree_util.tree_map(jax.lax.stop_gradient, camera))[2]
+    radius = 0.5 * safe_norm(hi - lo)  # NaN shim: a single-point mesh has radius 0 (sqrt'(0) = inf)
+    zc = world_to_camera(center, camera)[2]
     far = zc + radius
     near = jnp.maximum(zc - radius, camera.near)
     far = jnp.maximum(far, near * (1 + 1e-3) + 1e-6)
@@ -136,23 +179,34 @@ def _soft_terms(st: ScreenTriangles, tris: RasterTriangles, t, px, py, soft: Sof
     iz = [tab[:, 6 + i] for i in range(3)]
     area2 = (x[1] - x[0]) * (y[2] - y[0]) - (y[1] - y[0]) * (x[2] - x[0])
     orient = jnp.where(area2 >= 0, 1.0, -1.0).astype(dt)
-    e, d2 = [], []
+    e, d_in, d_out = [], [], []
     for i in range(3):
         j = (i + 1) % 3
         ex, ey = x[j] - x[i], y[j] - y[i]
         rx, ry = px - x[i], py - y[i]
-        e.append(orient * (ex * ry - ey * rx))
-        tau = jnp.clip(safe_div(rx * ex + ry * ey, ex * ex + ey * ey), 0.0, 1.0)
-        qx, qy = rx - tau * ex, ry - tau * ey
-        d2.append(qx * qx + qy * qy)
+        len2 = ex * ex + ey * ey
+        inv_len = safe_rsqrt(len2)  # NaN shim: zero-length edges (their triangle is invalid, masked below)
+        ei = orient * (ex * ry - ey * rx)  # twice the signed area of (edge, p): > 0 inside
+        e.append(ei)
+        d_in.append(ei * inv_len)  # signed distance to the edge's line
+        tau = safe_div(rx * ex + ry * ey, len2)
+        on_segment = (tau >= 0) & (tau <= 1)
+        tc = jnp.clip(tau, 0.0, 1.0)
+        qx, qy = rx - tc * ex, ry - tc * ey
+        q2 = qx * qx + qy * qy
+        # NaN shim: the endpoint distance is used only off the segment, where q2 > 0; sqrt'(0) = inf elsewhere
+        d_out.append(jnp.where(on_segment, jnp.abs(ei) * inv_len, q2 * safe_rsqrt(q2)))
     inside = (e[0] >= 0) & (e[1] >= 0) & (e[2] >= 0)
-    dmin2 = jnp.minimum(jnp.minimum(d2[0], d2[1]), d2[2])
-    dist = dmin2 * safe_rsqrt(dmin2)  # sqrt with gradient 0 (not inf) on the boundary
-    sd = jnp.where(inside, dist, -dist)
+    # Inside, the distance to the boundary of a convex polygon is the distance to the nearest edge line; its
+    # gradient is the edge normal also exactly on the edge (regression: test_soft_gradient_pixel_center_on_edge).
+    sd_in = jnp.minimum(jnp.minimum(d_in[0], d_in[1]), d_in[2])
+    sd_out = -jnp.minimum(jnp.minimum(d_out[0], d_out[1]), d_out[2])
+    sd = jnp.where(inside, sd_in, sd_out)
     sigma = jnp.asarray(soft.sigma, dt)
     m = jax.nn.sigmoid(sd / sigma)
-    m = jnp.maximum(m - soft.eps, 0.0) / (1.0 - soft.eps)
-    # barycentrics of the closest point: clamp the screen barycentrics to the triangle
+    # symmetric rescaling: m(d) + m(-d) = 1, so shared edges stay opaque (regression: test_soft_shared_edge_opaque)
+    m = jnp.clip((m - soft.eps) / (1.0 - 2.0 * soft.eps), 0.0, 1.0)
+    # shading point: the screen barycentrics clamped to the triangle (the center itself when inside)
     b = [jnp.maximum(e[1], 0.0), jnp.maximum(e[2], 0.0), jnp.maximum(e[0], 0.0)]
     bsum = b[0] + b[1] + b[2]
     b = [safe_div(bi, bsum, 1.0 / 3.0) for bi in b]
@@ -187,6 +241,10 @@ def _candidates(verts, faces, camera: Camera, soft: Soft, plan: RasterPlan):
         pxs.append(jnp.broadcast_to(jx, shape).reshape(-1))
         pys.append(jnp.broadcast_to(iy, shape).reshape(-1))
         dropped = dropped + over
+    if not ts:  # a plan with no windows (nothing in view): one padding candidate keeps every shape non-empty
+        # (regression: test_soft_mesh_entirely_behind -- plan_raster(soft=) raised on an empty concatenate)
+        ts, pix, pxs, pys = [jnp.zeros((1,), jnp.int32)], [jnp.full((1,), P, jnp.int32)], [jnp.zeros((1,), jnp.int32)], \
+            [jnp.zeros((1,), jnp.int32)]
     t = jnp.concatenate(ts)
     pixel = jnp.concatenate(pix)
     px = jnp.concatenate(pxs).astype(st.xy.dtype) + 0.5
