@@ -10,13 +10,15 @@ rasterizer is inside the step (a test checks the jaxpr).
 
 Coverage is chosen in one place, :data:`COVERAGES` (``coverage=`` of
 :func:`make_renderer` and :func:`fitting.fit`): a function
-``(mesh, camera, plan_hint) -> ViewSamples`` that says, for each pixel that
+``(mesh, camera, *, raster) -> ViewSamples`` that says, for each pixel that
 depends on the parameters, which fragments (face id and perspective-correct
 barycentrics) it blends with which weights, and how much background it shows.
-Hard coverage is the case of one fragment of weight 1 per covered pixel. A soft
-coverage function (issue 3) plugs in by returning several candidate fragments
-per pixel with their blending weights; :func:`predict` already computes
-``sum_c w_c clip(color_c) + w_bg background`` per pixel.
+Hard coverage (:func:`hard_samples`) is the case of one fragment of weight 1
+per covered pixel. Soft coverage (:func:`soft_samples`, ``coverage="soft"`` or
+a :class:`jaxshade.Soft`) returns every fragment in the soft support of a pixel
+with its blending weight: with fixed geometry jaxshade's soft blend is a fixed
+linear combination of the clipped fragment colors and the background, so
+:func:`predict` computes ``sum_c w_c clip(color_c) + w_bg background`` for both.
 
 Loss. The loss is the mean squared error over all pixels and channels of all
 views, ``sum_v sum_pixels sum_rgb (image - target)^2 / (V M N 3)``. Pixels that
@@ -46,27 +48,31 @@ import jaxshade as js
 from jaxshade import Camera, Material, Mesh, OptionError, PointLights, Scene, SceneError
 
 __all__ = ["ViewSamples", "Renderer", "RenderConfig", "RenderData", "COVERAGES", "make_renderer", "predict",
-           "hard_samples", "soft_samples", "check_targets", "bucket", "stack_cameras", "as_camera_list"]
+           "hard_samples", "soft_samples", "coverage_function", "check_targets", "bucket", "stack_cameras", "as_camera_list"]
 
 
 @dataclasses.dataclass(frozen=True)
 class ViewSamples:
-    """What a coverage function returns for one view (NumPy arrays, P pixels, C candidates per pixel).
+    """What a coverage function returns for one view (NumPy; P samples = pixels, K fragments).
 
     Attributes:
-      face_id: int32 [P, C] fragment faces (any valid index where ``weight == 0``).
-      bary: float [P, C, 3] perspective-correct barycentrics of the fragments.
-      weight: float [P, C] blending weight of each fragment's clipped color.
-      bg_weight: float [P] weight of the background color.
-      pixel: int32 [P] flat pixel index ``i * N + j`` of each sample.
+      pixel: int32 [P] flat pixel index ``i * N + j`` of each sample (pixel that depends on the parameters).
+      bg_weight: float [P] weight of the background color in the sample.
+      face_id: int32 [K] fragment faces.
+      bary: float [K, 3] perspective-correct barycentrics of the fragments.
+      weight: float [K] blending weight of each fragment's clipped color.
+      slot: int32 [K] the sample each fragment belongs to (index into ``pixel``).
+      one_per_sample: fragment k is sample k with weight 1 (hard coverage; no blending needed).
     Pixels not listed show the background only.
     """
 
+    pixel: np.ndarray
+    bg_weight: np.ndarray
     face_id: np.ndarray
     bary: np.ndarray
     weight: np.ndarray
-    bg_weight: np.ndarray
-    pixel: np.ndarray
+    slot: np.ndarray
+    one_per_sample: bool = False
 
 
 # ----------------------------------------------------------------------------- coverage functions
@@ -104,25 +110,66 @@ def hard_samples(mesh: Mesh, camera: Camera, *, raster: str = "auto") -> ViewSam
     fid = np.asarray(frags.face_id).reshape(-1)
     pix = np.nonzero(fid >= 0)[0].astype(np.int32)
     bary = np.asarray(frags.bary).reshape(-1, 3)[pix]
-    return ViewSamples(face_id=fid[pix][:, None].astype(np.int32), bary=bary[:, None, :],
-                       weight=np.ones((len(pix), 1), bary.dtype), bg_weight=np.zeros((len(pix),), bary.dtype),
-                       pixel=pix)
+    return ViewSamples(pixel=pix, bg_weight=np.zeros((len(pix),), bary.dtype), face_id=fid[pix].astype(np.int32),
+                       bary=bary, weight=np.ones((len(pix),), bary.dtype), slot=np.arange(len(pix), dtype=np.int32),
+                       one_per_sample=True)
 
 
-def soft_samples(mesh: Mesh, camera: Camera, *, raster: str = "auto") -> ViewSamples:
-    """Soft coverage (issue 3): not available yet.
+def _soft_fragments(verts, faces, camera, soft, plan):
+    from jaxshade.raster.soft import soft_fragments
 
-    To add it: rasterize with soft coverage once, and return for every pixel in
-    some triangle's support its candidate fragments (face id, barycentrics),
-    their blending weights (which depend on geometry only, so they are fixed
-    during the fit) and the background weight, as a :class:`ViewSamples`.
+    return soft_fragments(verts, faces, camera, soft, plan)
+
+
+_soft_fragments_jit = jax.jit(_soft_fragments, static_argnames="plan")
+
+
+def soft_samples(mesh: Mesh, camera: Camera, *, raster: str = "auto", soft=None) -> ViewSamples:
+    """Soft coverage (:class:`jaxshade.Soft`, default settings if None): every pixel in some triangle's support.
+
+    jaxshade's soft blend of a pixel is ``A * sum_t w_t clip(c_t) / sum_t w_t + (1 - A) * background`` with
+    ``w_t = m_t exp((zeta_t - max zeta) / gamma)`` and ``A = min(1, sum_t m_t)``
+    (:func:`jaxshade.raster.soft.composite_soft`). Masks and closeness depend on
+    geometry only, so with fixed geometry each fragment's weight ``A w_t / sum w``
+    and the background weight ``1 - A`` are constants: computed here once.
     """
-    raise NotImplementedError("coverage='soft' needs jaxshade's soft rasterizer, which is not available yet; "
-                              "use coverage='hard'")
+    soft = js.Soft() if soft is None else soft
+    plan = js.plan_raster(mesh, camera, soft=soft)
+    fr = _soft_fragments_jit(mesh.verts, mesh.faces, camera, soft, plan)
+    if int(fr.dropped) > 0:
+        raise SceneError(f"soft rasterization dropped {int(fr.dropped)} windows/fragments (capacity)")
+    m = np.asarray(fr.mask, np.float64)
+    live = m > 0
+    pix = np.asarray(fr.pixel)[live]
+    fid = np.asarray(fr.face_id)[live]
+    bary = np.asarray(fr.bary, np.float64)[live]
+    zeta = np.asarray(fr.zeta, np.float64)[live]
+    m = m[live]
+    order = np.argsort(pix, kind="stable")
+    pix, fid, bary, zeta, m = pix[order], fid[order], bary[order], zeta[order], m[order]
+    uniq, start, count = np.unique(pix, return_index=True, return_counts=True)
+    zmax = np.maximum.reduceat(zeta, start) if len(pix) else np.zeros(0)
+    grp = np.repeat(np.arange(len(uniq)), count)
+    w = m * np.exp((zeta - zmax[grp]) / float(soft.gamma))
+    den = np.add.reduceat(w, start) if len(pix) else np.zeros(0)
+    alpha = np.minimum(np.add.reduceat(m, start), 1.0) if len(pix) else np.zeros(0)
+    frac = np.where(den[grp] > 0, w / np.where(den[grp] > 0, den[grp], 1.0), 0.0) * alpha[grp]
+    return ViewSamples(pixel=uniq.astype(np.int32), bg_weight=1.0 - alpha, face_id=fid.astype(np.int32), bary=bary,
+                       weight=frac, slot=grp.astype(np.int32))
 
 
-#: coverage name -> function (mesh, camera, *, raster) -> ViewSamples. The one place coverage is chosen.
+#: coverage name -> function (mesh, camera, *, raster) -> ViewSamples. The one place coverage is chosen
+#: (a jaxshade.Soft instance selects soft_samples with its settings, see coverage_function).
 COVERAGES: dict[str, Callable[..., ViewSamples]] = {"hard": hard_samples, "soft": soft_samples}
+
+
+def coverage_function(coverage) -> Callable[..., ViewSamples]:
+    """``"hard"``, ``"soft"`` or a :class:`jaxshade.Soft` -> the coverage function (see :data:`COVERAGES`)."""
+    if isinstance(coverage, js.Soft):
+        return lambda mesh, cam, raster="auto": soft_samples(mesh, cam, raster=raster, soft=coverage)
+    if isinstance(coverage, str) and coverage in COVERAGES:
+        return COVERAGES[coverage]
+    raise OptionError(f"unknown coverage {coverage!r}: choose one of {tuple(COVERAGES)} or a jaxshade.Soft(...)")
 
 
 # ----------------------------------------------------------------------------- renderer
@@ -135,26 +182,31 @@ class RenderConfig:
         G-buffer mode of phong and texture).
       terms: light terms tuple.
       gbuffer: whether the mesh is the G-buffer point mesh.
-      tint_specular: the classic color model (False: the main API's).
+      one_per_sample: fragment k is sample k (hard coverage): no blending step.
+      tint_specular, gate_specular: the color model (see :func:`jaxshade.shade`; the
+        classic assignment's is True, False).
     """
 
     shader: str
     terms: tuple
     gbuffer: bool
     tint_specular: bool = False
+    gate_specular: bool = True
+    one_per_sample: bool = True
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class RenderData:
-    """Array data of a deferred renderer (pytree; V views, P samples per view, C candidates).
+    """Array data of a deferred renderer (pytree; V views, P samples and K fragments per view).
 
     Attributes:
       mesh: :class:`jaxshade.Mesh` shaded per step (G-buffer mesh or the scene's mesh).
       normals: float [V_m, 3] vertex normals of ``mesh``.
       cameras: :class:`jaxshade.Camera` with leaves stacked over views [V, ...].
-      face_id: int32 [V, P, C]; bary: float [V, P, C, 3]; weight: float [V, P, C];
-      bg_weight: float [V, P]; background: float [3].
+      face_id: int32 [V, K]; bary: float [V, K, 3]; weight: float [V, K]; slot: int32 [V, K]
+        (padding fragments have weight 0).
+      bg_weight: float [V, P]; real: bool [V, P] (False for padding samples); background: float [3].
     """
 
     mesh: Mesh
@@ -163,7 +215,9 @@ class RenderData:
     face_id: jnp.ndarray
     bary: jnp.ndarray
     weight: jnp.ndarray
+    slot: jnp.ndarray
     bg_weight: jnp.ndarray
+    real: jnp.ndarray
     background: jnp.ndarray
 
 
@@ -221,38 +275,48 @@ class Renderer:
 
         (A regular subsampling of the covered pixels, like a coarser image.)
         The G-buffer mesh is compacted too, so the shapes of the subset depend
-        only on ``max_per_view`` and the number of views.
+        only on ``max_per_view`` (and the fragments per sample) and the number of views.
         """
         d = self.data
-        V, Pf, C = d.face_id.shape
-        sel = []
+        V = len(self.counts)
+        fid, bary, w, slot = (np.asarray(x) for x in (d.face_id, d.bary, d.weight, d.slot))
+        bgw = np.asarray(d.bg_weight)
+        sel, frag = [], []
         for v in range(V):
             k = self.counts[v]
             stride = max(1, -(-k // max_per_view))
-            sel.append(np.arange(0, k, stride))
-        Ps = bucket(max(len(s) for s in sel), minimum=min(256, max_per_view))
-        idx = np.zeros((V, Ps), np.int64)
-        real = np.zeros((V, Ps), bool)
-        for v, s in enumerate(sel):
-            idx[v, :len(s)] = s
-            real[v, :len(s)] = True
-        take = lambda x: jnp.asarray(np.take_along_axis(np.asarray(x), idx.reshape(idx.shape + (1,) * (np.ndim(x) - 2)),
-                                                        axis=1))  # noqa: E731
-        realj = jnp.asarray(real)
-        weight = jnp.where(realj[..., None], take(d.weight), 0.0).astype(d.weight.dtype)
-        bgw = jnp.where(realj, take(d.bg_weight), 0.0).astype(d.bg_weight.dtype)
-        fid, bary, mesh, normals = take(d.face_id), take(d.bary), d.mesh, d.normals
+            s_v = np.arange(0, k, stride)
+            new_slot = np.full(bgw.shape[1], -1)
+            new_slot[s_v] = np.arange(len(s_v))
+            keep = np.nonzero((w[v] > 0) & (new_slot[slot[v]] >= 0))[0]
+            sel.append(s_v)
+            frag.append((keep, new_slot[slot[v][keep]]))
+        Ps = bucket(max(len(s_) for s_ in sel), minimum=min(256, max_per_view))
+        Ks = Ps if self.config.one_per_sample else bucket(max(len(f[0]) for f in frag), minimum=Ps)
+        dt = w.dtype
+        o_fid, o_bary = np.zeros((V, Ks), np.int32), np.full((V, Ks, 3), 1.0 / 3.0, bary.dtype)
+        o_w, o_slot = np.zeros((V, Ks), dt), np.zeros((V, Ks), np.int32)
+        o_bgw, o_real = np.zeros((V, Ps), dt), np.zeros((V, Ps), bool)
+        pixel = np.full((V, Ps), -1, np.int32)
+        for v, (s_v, (keep, ns)) in enumerate(zip(sel, frag)):
+            n = len(keep)
+            o_fid[v, :n], o_bary[v, :n], o_w[v, :n], o_slot[v, :n] = fid[v, keep], bary[v, keep], w[v, keep], ns
+            if self.config.one_per_sample:  # keep fragment k == sample k
+                o_slot[v] = np.arange(Ks)
+            o_bgw[v, :len(s_v)] = bgw[v, s_v]
+            o_real[v, :len(s_v)] = True
+            pixel[v, :len(s_v)] = self.pixel[v, s_v]
+        mesh, normals = d.mesh, d.normals
         if self.config.gbuffer:
-            q = np.asarray(fid).reshape(-1)
-            Q = q.shape[0]
-            new = np.arange(Q, dtype=np.int32)
+            q = o_fid.reshape(-1)
+            new = np.arange(q.shape[0], dtype=np.int32)
             mesh = Mesh(verts=d.mesh.verts[q], faces=np.stack([new, new, new], -1), colors=d.mesh.colors[q])
             normals = d.normals[q]
-            fid = jnp.asarray(new.reshape(V, Ps, C))
-        pixel = np.where(real, np.take_along_axis(self.pixel, idx, axis=1), -1).astype(np.int32)
-        data = dataclasses.replace(d, mesh=mesh, normals=normals, face_id=fid, bary=bary, weight=weight,
-                                   bg_weight=bgw)
-        return dataclasses.replace(self, data=data, pixel=pixel, counts=tuple(len(s) for s in sel))
+            o_fid = new.reshape(V, Ks)
+        data = dataclasses.replace(d, mesh=mesh, normals=normals, face_id=jnp.asarray(o_fid),
+                                   bary=jnp.asarray(o_bary), weight=jnp.asarray(o_w), slot=jnp.asarray(o_slot),
+                                   bg_weight=jnp.asarray(o_bgw), real=jnp.asarray(o_real))
+        return dataclasses.replace(self, data=data, pixel=pixel, counts=tuple(len(s_) for s_ in sel))
 
     def render(self, material: Material, lights: PointLights, ambient) -> np.ndarray:
         """Full images [V, M, N, 3] of the given parameters (equal to :func:`jaxshade.render`)."""
@@ -264,21 +328,23 @@ def predict(config: RenderConfig, data: RenderData, material: Material, lights: 
 
     Per view: ``jaxshade.shade`` of the stored fragments, then
     ``jaxshade.composite`` (clip to [0, 1]) per fragment, then the coverage
-    blend ``sum_c weight_c * color_c + bg_weight * background`` (hard coverage:
-    the color of the one fragment). Differentiable in material, lights and
+    blend ``sum_fragments weight * color + bg_weight * background`` per sample
+    (hard coverage: the color of the one fragment, no sum). Differentiable in material, lights and
     ambient; no rasterization.
     """
     normals = None if config.shader == "flat" else data.normals
 
-    def one_view(cam, fid, bary, w, bgw):
+    def one_view(cam, fid, bary, w, slot, bgw):
         sc = Scene(mesh=data.mesh, camera=cam, lights=lights, material=material, ambient=ambient,
                    background=data.background)
         col = js.shade(sc, fid, bary, shader=config.shader, terms=config.terms, tint_specular=config.tint_specular,
-                       normals=normals)  # [P, C, 3]
-        col = js.composite(col, w > 0, data.background)
-        return jnp.sum(w[..., None] * col, axis=-2) + bgw[..., None] * data.background
+                       gate_specular=config.gate_specular, normals=normals)  # [K, 3]
+        col = w[:, None] * js.composite(col, w > 0, data.background)
+        if not config.one_per_sample:  # soft coverage: sum the fragments of each sample
+            col = jax.ops.segment_sum(col, slot, num_segments=bgw.shape[0])
+        return col + bgw[:, None] * data.background
 
-    return jax.vmap(one_view)(data.cameras, data.face_id, data.bary, data.weight, data.bg_weight)
+    return jax.vmap(one_view)(data.cameras, data.face_id, data.bary, data.weight, data.slot, data.bg_weight)
 
 
 _predict_jit = jax.jit(predict, static_argnames="config")
@@ -369,7 +435,7 @@ def check_targets(targets, cameras: Sequence[Camera]) -> list[np.ndarray]:
 
 def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader: str = "phong",
                   terms="combined", raster: str = "auto", pad_to: int | None = None,
-                  tint_specular: bool = False) -> Renderer:
+                  tint_specular: bool = False, gate_specular: bool = True) -> Renderer:
     """Rasterize every view once and prepare deferred shading.
 
     Args:
@@ -377,7 +443,7 @@ def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader:
         ambient are not used here).
       cameras: None (``scene.camera``), a :class:`jaxshade.Camera` (optionally
         with a leading batch axis) or a list of them.
-      coverage: a key of :data:`COVERAGES` ("hard"; "soft" once it exists).
+      coverage: "hard", "soft" or a :class:`jaxshade.Soft` (see :data:`COVERAGES`).
       shader: "phong", "texture", "gouraud" or "flat".
       terms: light terms ("combined", a name or a tuple).
       raster: rasterizer choice for hard coverage (see :func:`rasterize_once`).
@@ -391,8 +457,7 @@ def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader:
     t0 = time.perf_counter()
     if not isinstance(scene, Scene):
         raise OptionError(f"fit expects a jaxshade.Scene, got {type(scene).__name__}")
-    if coverage not in COVERAGES:
-        raise OptionError(f"unknown coverage {coverage!r}: choose one of {tuple(COVERAGES)}")
+    cover = coverage_function(coverage)
     from jaxshade.lighting import parse_terms
     from jaxshade.shading import check_shader
 
@@ -406,24 +471,27 @@ def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader:
         raise OptionError("all cameras of a fit must share one near plane")
     mesh = scene.mesh
     dt = mesh.verts.dtype
-    views = [COVERAGES[coverage](mesh, cam, raster=raster) for cam in cams]
-    C = max(v.face_id.shape[1] for v in views)
-    P = pad_to or bucket(max(len(v.pixel) for v in views))
-    if P < max(len(v.pixel) for v in views):
-        raise OptionError(f"pad_to={P} is smaller than the largest view's {max(len(v.pixel) for v in views)} samples")
+    views = [cover(mesh, cam, raster=raster) for cam in cams]
+    one = all(v.one_per_sample for v in views)
+    most = max(len(v.pixel) for v in views)
+    P = pad_to or bucket(most)
+    if P < most:
+        raise OptionError(f"pad_to={P} is smaller than the largest view's {most} samples")
+    K = P if one else bucket(max(len(v.face_id) for v in views), minimum=P)
     V = len(cams)
-    fid = np.zeros((V, P, C), np.int32)
-    bary = np.full((V, P, C, 3), 1.0 / 3.0, np.float64)
-    w = np.zeros((V, P, C), np.float64)
+    fid = np.zeros((V, K), np.int32)
+    bary = np.full((V, K, 3), 1.0 / 3.0, np.float64)
+    w = np.zeros((V, K), np.float64)
+    slot = np.zeros((V, K), np.int32) if not one else np.tile(np.arange(K, dtype=np.int32), (V, 1))
     bgw = np.zeros((V, P), np.float64)
+    real = np.zeros((V, P), bool)
     pixel = np.full((V, P), -1, np.int32)
-    for v, s in enumerate(views):
-        k, c = s.face_id.shape
-        fid[v, :k, :c] = s.face_id
-        bary[v, :k, :c] = s.bary
-        w[v, :k, :c] = s.weight
-        bgw[v, :k] = s.bg_weight
-        pixel[v, :k] = s.pixel
+    for v, s_ in enumerate(views):
+        k, n = len(s_.face_id), len(s_.pixel)
+        fid[v, :k], bary[v, :k], w[v, :k] = s_.face_id, s_.bary, s_.weight
+        if not one:
+            slot[v, :k] = s_.slot
+        bgw[v, :n], real[v, :n], pixel[v, :n] = s_.bg_weight, True, s_.pixel
     gbuffer = shader in ("phong", "texture")
     if gbuffer:
         vn = js.vertex_normals(mesh.verts, mesh.faces)
@@ -440,14 +508,14 @@ def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader:
             colors = js.interpolate(mesh.colors.astype(dt), mesh.faces, f, b)
         else:
             colors = jnp.ones_like(points)
-        real = jnp.asarray(w.reshape(-1) > 0)[:, None]
-        points, nrm, colors = (jnp.where(real, x, 0.0) for x in (points, nrm, colors))
+        live = jnp.asarray(w.reshape(-1) > 0)[:, None]
+        points, nrm, colors = (jnp.where(live, x, 0.0) for x in (points, nrm, colors))
         Q = points.shape[0]
         q = np.arange(Q, dtype=np.int32)
         gmesh = Mesh(verts=points, faces=np.stack([q, q, q], -1), colors=colors)
         data_mesh, normals = gmesh, nrm
-        fid = q.reshape(V, P, C)
-        bary = np.zeros((V, P, C, 3))
+        fid = q.reshape(V, K)
+        bary = np.zeros((V, K, 3))
         bary[..., 0] = 1.0
         run_shader = "phong"
     else:
@@ -456,8 +524,10 @@ def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader:
         run_shader = shader
     data = RenderData(mesh=data_mesh, normals=jnp.asarray(normals, dt), cameras=stack_cameras(cams),
                       face_id=jnp.asarray(fid), bary=jnp.asarray(bary, dt), weight=jnp.asarray(w, dt),
-                      bg_weight=jnp.asarray(bgw, dt), background=jnp.asarray(scene.background, dt))
+                      slot=jnp.asarray(slot), bg_weight=jnp.asarray(bgw, dt), real=jnp.asarray(real),
+                      background=jnp.asarray(scene.background, dt))
     jax.block_until_ready(data)
-    config = RenderConfig(shader=run_shader, terms=terms, gbuffer=gbuffer, tint_specular=tint_specular)
+    config = RenderConfig(shader=run_shader, terms=terms, gbuffer=gbuffer, tint_specular=tint_specular,
+                          gate_specular=gate_specular, one_per_sample=one)
     return Renderer(config=config, data=data, pixel=pixel, counts=tuple(len(v.pixel) for v in views),
                     resolutions=tuple(tuple(c.resolution) for c in cams), seconds=time.perf_counter() - t0)

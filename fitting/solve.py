@@ -258,8 +258,7 @@ def _schedule(lr: float, steps: int):
 
 def _real_pixels(data: FitData) -> np.ndarray:
     """bool [V, P]: samples that are pixels (not padding)."""
-    rd = data.render
-    return np.asarray(jnp.sum(rd.weight, axis=-1) + rd.bg_weight) > 0
+    return np.asarray(data.render.real)
 
 
 def outlier_mask(r: np.ndarray, real: np.ndarray, *, k: float = 6.0, floor: float = 5 / 255) -> np.ndarray:
@@ -450,9 +449,9 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
     if ("light_positions" in spec.free and renderer.config.gbuffer and not init == "scene"
             and not (isinstance(init, Mapping) and "light_positions" in init)):
         rd = data_adam.render
-        guess = P.lighting_basis_guess(rd.mesh.verts, rd.normals, rd.mesh.colors,
-                                       np.asarray(data_adam.target).reshape(-1, 3), data.frame, spec.num_lights,
-                                       seed=seed)
+        tgt = np.take_along_axis(np.asarray(data_adam.target), np.asarray(rd.slot)[..., None], axis=1)  # per fragment
+        guess = P.lighting_basis_guess(rd.mesh.verts, rd.normals, rd.mesh.colors, tgt.reshape(-1, 3), data.frame,
+                                       spec.num_lights, seed=seed)
     init_phys = P.default_init(spec, values, data.frame, cams, starts=starts, seed=seed, init=init, guess=guess)
     dt = data.target.dtype
     u = P.to_unconstrained(init_phys, data.frame)

@@ -377,3 +377,17 @@ def test_lighting_basis_guess_finds_the_light_directions():
     perm = R.assign(-cos)
     angles = np.degrees(np.arccos(np.clip(cos[np.arange(2), perm], -1, 1)))
     assert np.all(angles < 20), angles
+
+
+@pytest.mark.slow
+def test_soft_coverage_renderer_equals_render_and_fits():
+    """coverage="soft": the fixed blend weights reproduce jaxshade.render(coverage="soft"); recovery is exact."""
+    p0 = tiny(1, resolution=(24, 24))
+    t = p0.truth_scene
+    soft = js.Soft(sigma=0.5, gamma=0.05)
+    r = objective.make_renderer(p0.scene, p0.cameras, coverage=soft)
+    imgs = r.render(t.material, t.lights, t.ambient)
+    targets = np.stack([np.asarray(js.render(t.replace(camera=c), coverage=soft)) for c in p0.cameras])
+    np.testing.assert_allclose(imgs, targets, atol=2e-6)
+    res = fitting.fit(p0.scene, targets, cameras=p0.cameras, coverage=soft, truth=p0, **FAST)
+    assert res.loss < 1e-12 and res.report.success()
