@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._fence import fenced
 from .._pytree import pytree_dataclass
 from ..camera import world_to_camera
 from ..errors import CapacityWarning
@@ -307,7 +308,7 @@ def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None) -> 
 
 def _rasterize(verts, faces, camera, plan):
     tris, crossing = raster_triangles(verts, faces, camera, clip=True if plan is None else plan.clip)
-    st = screen_setup(tris, camera)
+    st = fenced(screen_setup)(tris, camera)  # materialized before the gathers (jaxshade._fence)
     st_ng = jax.lax.stop_gradient(st)
     if plan is None:
         rid, dropped = _zbuffer_dense(st_ng, camera.resolution), jnp.zeros((), jnp.int32)

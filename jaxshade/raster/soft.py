@@ -65,6 +65,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._fence import fenced
 from .._pytree import pytree_dataclass
 from ..camera import world_to_camera
 from ..errors import OptionError
@@ -72,7 +73,7 @@ from ..numerics import safe_div, safe_norm, safe_reciprocal, safe_rsqrt
 from ..types import Camera
 from .binning import RasterPlan, window_pixels
 from .clip import RasterTriangles
-from .hard import DENSE_CHUNK, raster_triangles
+from .hard import DENSE_CHUNK, gather_columns, raster_triangles
 from .setup import ScreenTriangles, pixel_centers, screen_setup
 
 __all__ = ["Soft", "SoftFragments", "soft_fragments", "composite_soft", "DEFAULT_SOFT"]
@@ -173,10 +174,10 @@ def _soft_terms(st: ScreenTriangles, tris: RasterTriangles, t, px, py, soft: Sof
     All inputs flat [Q]; differentiable in ``st`` (vertex positions, camera) and ``soft``.
     """
     dt = st.xy.dtype
-    tab = jnp.concatenate([st.xy.reshape(-1, 6), st.invz], axis=-1)[t]  # [Q, 9] one row gather
-    x = [tab[:, 2 * i] for i in range(3)]
-    y = [tab[:, 2 * i + 1] for i in range(3)]
-    iz = [tab[:, 6 + i] for i in range(3)]
+    xy = gather_columns(st.xy, t)  # per-column gathers: a fast backward on CPU (see gather_columns)
+    x = [xy[i][0] for i in range(3)]
+    y = [xy[i][1] for i in range(3)]
+    iz = gather_columns(st.invz, t)
     area2 = (x[1] - x[0]) * (y[2] - y[0]) - (y[1] - y[0]) * (x[2] - x[0])
     orient = jnp.where(area2 >= 0, 1.0, -1.0).astype(dt)
     e, d_in, d_out = [], [], []
@@ -230,7 +231,7 @@ def _candidates(verts, faces, camera: Camera, soft: Soft, plan: RasterPlan):
     M, N = camera.resolution
     P = M * N
     tris, crossing = raster_triangles(verts, faces, camera, clip=plan.clip)
-    st = screen_setup(tris, camera)
+    st = fenced(screen_setup)(tris, camera)  # materialized before the gathers (jaxshade._fence)
     st_ng = jax.lax.stop_gradient(st)
     ts, pix, pxs, pys = [], [], [], []
     dropped = crossing
