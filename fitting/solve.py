@@ -396,7 +396,8 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
       refine: maximum Gauss-Newton (Levenberg-Marquardt) iterations after Adam (0: none).
       seed: seed of the random light starts.
       shader, terms: forward model options (as :func:`jaxshade.render`).
-      coverage: "hard" (see :data:`fitting.objective.COVERAGES`).
+      coverage: "hard", "soft" or a :class:`jaxshade.Soft` (see :data:`fitting.objective.COVERAGES`): how
+        pixels blend fragments (fixed during the fit, as the geometry is).
       rgb: names among ka, kd, ks, ambient fitted per channel (default: the scene value's shape).
       truth: optional ground truth (Scene, :class:`fitting.report.Truth`); the
         report then holds the error of every parameter.
