@@ -181,6 +181,11 @@ def test_batched_camera_equals_list(pb, full_fit):
 
 # ----------------------------------------------------------------------------- compile once, no rasterization
 def test_step_compiles_once(pb, full_fit):
+    # a start count not used elsewhere: the step is traced at the first step only, not at the 39 others
+    n0 = solve.TRACE_COUNTS["adam_step"]
+    fitting.fit(pb.scene, pb.targets, cameras=pb.cameras, **{**FAST, "starts": 3, "keep": 3, "steps": 40,
+                                                             "refine": 0, "report": False})
+    assert solve.TRACE_COUNTS["adam_step"] == n0 + 1
     before = dict(solve.TRACE_COUNTS)
     size = solve.adam_step._cache_size()
     other = tiny(2)  # same shapes, other values

@@ -69,7 +69,7 @@ def test_fit_writes_json_images_and_plot(classic, capsys):
     assert rep["success"] is True
     assert {e["label"] for e in rep["estimates"]} >= {"ka", "kd", "ks", "n", "light_positions[0].x"}
     assert all("truth" in e and "se" in e and "identifiable" in e for e in rep["estimates"])
-    for name, shape in (("comparison.png", (2, 3)), ("progress.png", None)):
+    for name in ("comparison.png", "progress.png"):
         img = np.asarray(Image.open(out / name))
         assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 300
 
