@@ -115,6 +115,7 @@ def summarize(rows: list[dict]) -> dict:
            "median_warm_s": None}
     warm = secs[~np.array([r["compiled"] for r in rows])]
     out["median_warm_s"] = float(np.median(warm)) if warm.size else None
+    out["median_phase_s"] = {k: float(np.median([r["timings"][k] for r in rows])) for k in rows[0]["timings"]}
     out["warm_count"] = int(warm.size)
     per = {}
     for g in GROUPS:
@@ -167,6 +168,10 @@ def markdown(m: dict, runs: dict, args, loads: tuple) -> str:
         L.append(f"| {name} | {s['count']} | **{s['success']}/{s['count']} ({100 * s['success'] / s['count']:.0f}%)** "
                  f"| {s['median_s']:.2f} s | {_fmt(s['median_warm_s'], False)} s ({s['warm_count']} problems) | "
                  f"{s['worst_s']:.2f} s | {cov} |")
+    L += ["", "Median time per phase: " + "; ".join(
+        f"{name}: " + ", ".join(f"{k} {v:.2f} s" for k, v in s["median_phase_s"].items()) for name, s in runs.items())
+        + " (prepare = validation, one-time rasterization of both views, G-buffer, lighting-basis guess; refine = "
+          "Gauss-Newton on the two best starts; report = uncertainty and identifiability).", ""]
     L += ["", "Noise-free targets leave only float32 rounding in the residuals, so the intervals are ~1e-8 wide "
           "and their coverage is not meaningful there; it is measured under noise.", ""]
     for name, s in runs.items():
