@@ -16,6 +16,13 @@ highlight the light's color; the classic compatibility layer tints all three.
 
 Only the requested terms are computed: a term that is not asked for is absent
 from the traced program (no power operation in a diffuse-only render).
+
+Each factor is capped at ``sqrt(finfo.max)`` (1.8e19 in float32, 1.3e154 in
+float64). A factor that large saturates every color above 1e-19, so images do
+not change; but an uncapped sum of huge intensities overflows to inf, and
+``0 * inf`` (a black surface, a zero coefficient, or the zero cotangent of a
+clipped pixel) would then be NaN in the image or its gradient (regression:
+``test_huge_light_intensity``).
 """
 from __future__ import annotations
 
@@ -60,6 +67,11 @@ def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
+def _cap(x):
+    """``min(x, sqrt(finfo.max))`` for x >= 0 (see the module docstring); gradient 0 where capped."""
+    return jnp.minimum(x, jnp.asarray(jnp.sqrt(jnp.finfo(x.dtype).max), x.dtype))
+
+
 def _normalize(v):
     """Component-wise :func:`jaxshade.numerics.safe_normalize` (same guard)."""
     sq = _dot(v, v)
@@ -91,7 +103,7 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
     out = {}
     dt = points.dtype
     if "ambient" in terms:
-        ka_ia = jnp.broadcast_to(jnp.asarray(material.ka * ambient, dt), (3,))
+        ka_ia = jnp.broadcast_to(_cap(jnp.asarray(material.ka * ambient, dt)), (3,))
         out["ambient"] = jnp.broadcast_to(ka_ia, points.shape)
     want_d, want_s = "diffuse" in terms, "specular" in terms
     if not (want_d or want_s):
@@ -103,14 +115,15 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
     Nrm = [c[None] for c in _normalize(_components(normals))]
     L = _normalize([lpos[:, k].reshape((-1,) + batch) - P[k] for k in range(3)])  # [L, ...]
     ndotl = _dot(Nrm, L)
-    mix = lambda w: jnp.einsum("l...,lc->...c", w, I)  # noqa: E731  [L, ...] -> [..., 3]
+    # NaN shim: the sum over lights may overflow to inf; capped before any product that could be 0 * inf
+    mix = lambda w: _cap(jnp.einsum("l...,lc->...c", w, I))  # noqa: E731  [L, ...] -> [..., 3]
     if want_d:
-        out["diffuse"] = jnp.asarray(material.kd, dt) * mix(jnp.maximum(ndotl, 0))
+        out["diffuse"] = _cap(jnp.asarray(material.kd, dt) * mix(jnp.maximum(ndotl, 0)))
     if want_s:
         V = _normalize([eye[k].astype(dt) - P[k] for k in range(3)])
         R = [2 * ndotl * Nrm[k] - L[k] for k in range(3)]
         lobe = safe_pow(_dot(R, V), material.n.astype(dt))
         if gate_specular:
             lobe = jnp.where(ndotl > 0, lobe, 0.0)
-        out["specular"] = jnp.asarray(material.ks, dt) * mix(lobe)
+        out["specular"] = _cap(jnp.asarray(material.ks, dt) * mix(lobe))
     return out

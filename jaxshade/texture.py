@@ -6,8 +6,9 @@ center of texel ``texture[0, 0]`` and (1, 1) the center of ``texture[h-1, w-1]``
 Mesh files with the OpenGL convention (v up) are flipped on loading.
 
 Wrap modes: ``"repeat"`` uses the fractional part of u and v; ``"clamp"``
-clips them to [0, 1]. NaN or infinite uv (e.g. from a broken file) sample at
-(0, 0): the result stays finite and so do the gradients.
+clips them to [0, 1]. A uv with a NaN or infinite component (e.g. from a broken
+file) samples at (0, 0), i.e. ``texture[0, 0]``: the result stays finite and so
+do the gradients (0 with respect to that uv).
 """
 from __future__ import annotations
 
@@ -32,9 +33,11 @@ def sample_bilinear(texture: jnp.ndarray, uv: jnp.ndarray, *, wrap: str = "repea
     if wrap not in TEXTURE_WRAPS:
         raise OptionError(f"unknown texture wrap mode {wrap!r}: choose one of {TEXTURE_WRAPS}")
     h, w = texture.shape[0], texture.shape[1]
-    uv = uv.astype(texture.dtype)
-    # NaN shim: a NaN uv would propagate through floor() into the gather index.
-    uv = jnp.where(jnp.isfinite(uv), uv, 0.0)
+    # NaN shim: a NaN uv would propagate through floor() into the gather index. A sample with any non-finite
+    # component goes to (0, 0) as a whole (not (0, v): regression test_nan_uv_texture_lookup), and it is replaced
+    # before any arithmetic (even the dtype cast), so that jax_debug_nans sees no NaN produced here; the gradient
+    # with respect to a non-finite uv is 0.
+    uv = jnp.where(jnp.all(jnp.isfinite(uv), axis=-1, keepdims=True), uv, 0.0).astype(texture.dtype)
     uv = uv - jnp.floor(uv) if wrap == "repeat" else jnp.clip(uv, 0.0, 1.0)
     x = uv[..., 0] * (w - 1)
     y = uv[..., 1] * (h - 1)

@@ -48,7 +48,7 @@ RES = (16, 16)
 V_PAD = 32
 F_PAD = 32
 NEAR = 0.1
-SOFT_MAX_SIGMA = 10.0  # the class plan's margin is the support radius of this sigma (69 px: the whole image)
+SOFT_MAX_SIGMA = 12.0  # the class plan's margin is the support radius of this sigma (83 px: the whole image)
 SHADERS = ("flat", "gouraud", "phong", "texture")
 SOFT_SHADERS = ("phong", "texture")  # the soft program of the default tier (shading code is shared with hard)
 TERM_OPTIONS = ("combined", "ambient", "diffuse", "specular", ("diffuse", "specular"))
@@ -176,8 +176,11 @@ def class_plan(path: str, dtype) -> js.RasterPlan:
         plan = None
         for build in CLASS_SCENES.values():
             sc = build()
-            soft = js.Soft(sigma=SOFT_MAX_SIGMA) if path == "soft" else None
-            p = js.plan_raster(sc.mesh, sc.camera, soft=soft, headroom=1.25)
+            if path == "soft":
+                p = js.plan_raster(sc.mesh, sc.camera, soft=js.Soft(sigma=SOFT_MAX_SIGMA), headroom=1.25)
+            else:  # boxes grown past the image: one window size for every triangle, one code path to compile
+                # (~30% less compile time; the hard result does not depend on the margin)
+                p = js.plan_raster(sc.mesh, sc.camera, margin=float(max(RES)), headroom=1.25)
             plan = p if plan is None else plan.union(p)
         return plan
     finally:

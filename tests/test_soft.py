@@ -209,7 +209,20 @@ def test_soft_mask_support_is_exact():
 
 def test_soft_gradient_in_sigma_eager(tent):
     """Regression: ``jax.grad`` through ``render(coverage=Soft(sigma=s))`` with a concrete scene raised
-    ConcretizationTypeError (planning read ``float(sigma)`` of a JVP tracer). Eager, default arguments."""
+    ConcretizationTypeError: planning read ``float(sigma)`` of a JVP tracer (``Soft.support``, called by
+    ``plan_raster``). The end-to-end render is the slow test below."""
+    assert jax.grad(lambda s: s * js.Soft(sigma=s).support())(0.5) == pytest.approx(js.Soft().support(0.5))
+
+    def margin_times(s):
+        return s * js.plan_raster(tent.mesh, tent.camera, soft=js.Soft(sigma=s)).margin
+
+    assert float(jax.grad(margin_times)(0.3)) == pytest.approx(js.Soft().support(0.3), rel=1e-6)
+    with pytest.raises(js.OptionError, match="concrete sigma"):  # under jit: a clear error, not a tracer error
+        jax.jit(lambda s: js.Soft(sigma=s).support())(0.5)
+
+
+@pytest.mark.slow
+def test_soft_gradient_in_sigma_and_vertices_eager_render(tent):
     def loss(verts, s):
         sc = tent.replace(mesh=dataclasses.replace(tent.mesh, verts=verts))
         return jnp.sum(js.render(sc, shader="flat", terms="diffuse", coverage=js.Soft(sigma=s, gamma=1e-2)))
@@ -217,7 +230,3 @@ def test_soft_gradient_in_sigma_eager(tent):
     gv, gs = jax.grad(loss, argnums=(0, 1))(tent.mesh.verts, jnp.float32(0.3))
     assert np.all(np.isfinite(np.asarray(gv))) and np.isfinite(float(gs))
     assert float(gs) != 0 and np.abs(np.asarray(gv)).max() > 0
-    # and Soft.support itself: readable under grad, a clear error under jit
-    assert jax.grad(lambda s: s * js.Soft(sigma=s).support())(0.5) == pytest.approx(js.Soft().support(0.5))
-    with pytest.raises(js.OptionError, match="concrete sigma"):
-        jax.jit(lambda s: js.Soft(sigma=s).support())(0.5)
