@@ -22,7 +22,7 @@ from ._fence import fenced
 
 from .errors import OptionError, SceneError
 from .interpolate import interpolate, interpolate_corners
-from .lighting import light_factors
+from .lighting import light_factors, parse_terms
 from .mesh import face_normals, vertex_normals
 from .texture import sample_bilinear
 from .types import Scene
@@ -69,7 +69,7 @@ def shade(scene: Scene, face_id, bary, *, shader: str = "phong", terms=("ambient
       face_id: int32 [...] (-1 for none; such fragments get arbitrary finite values).
       bary: float [..., 3] perspective-correct barycentrics.
       shader: static, one of :data:`SHADERS`.
-      terms: static tuple of light terms (see :func:`jaxshade.lighting.parse_terms`).
+      terms: static: "combined", a term name, or a tuple of names (see :func:`jaxshade.lighting.parse_terms`).
       tint_specular: static; classic color model (see module docstring).
       gate_specular: static; no highlight from lights behind the surface (the
         classic model sets it False).
@@ -77,6 +77,8 @@ def shade(scene: Scene, face_id, bary, *, shader: str = "phong", terms=("ambient
     Returns:
       float [..., 3].
     """
+    check_shader(shader, scene)
+    terms = parse_terms(terms)
     mesh, mat = scene.mesh, scene.material
     verts, faces = mesh.verts, mesh.faces
     eye = scene.camera.eye
