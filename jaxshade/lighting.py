@@ -125,5 +125,7 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
         lobe = safe_pow(_dot(R, V), material.n.astype(dt))
         if gate_specular:
             lobe = jnp.where(ndotl > 0, lobe, 0.0)
+        else:  # a zero normal reflects nothing (R would be -L; regression: test_zero_normal_reflects_nothing)
+            lobe = jnp.where(_dot(Nrm, Nrm) > 0, lobe, 0.0)
         out["specular"] = _cap(jnp.asarray(material.ks, dt) * mix(lobe))
     return out

@@ -301,6 +301,29 @@ def test_needle_triangles():
         assert dev > 0 or dt == np.float32
 
 
+@pytest.mark.parametrize("gate", [True, False], ids=["gated", "classic"])
+def test_zero_normal_reflects_nothing(gate):
+    """Regression: a zero normal (a degenerate face, an unused vertex) gave R = -L, so the classic ungated model
+    lit a highlight wherever the light was behind the viewer: max(-L.V, 0)^n = 1 here. Now: no diffuse, no
+    specular, finite gradients."""
+    for dt in DTYPES:
+        with use_dtype(dt):
+            f = lambda x: jnp.asarray(np.asarray(x, dt))  # noqa: E731
+            lights = js.PointLights(f([[0.0, 0.0, 5.0]]), f([[1.0, 1.0, 1.0]]))
+            mat = js.Material(ka=f(0.1), kd=f(0.8), ks=f(0.5), n=f(10.0))
+
+            @jax.jit
+            def lit(p, nrm, eye):
+                fs = js.light_factors(p, nrm, eye, lights, mat, f(0.2), terms=("diffuse", "specular"),
+                                      gate_specular=gate)
+                return fs["diffuse"] + fs["specular"]
+
+            p, nrm, eye = f([[0.0, 0.0, 0.0]]), f([[0.0, 0.0, 0.0]]), f([0.0, 0.0, -5.0])  # eye opposite the light
+            assert np.all(np.asarray(lit(p, nrm, eye)) == 0.0), dt
+            grads = jax.jit(jax.grad(lambda *a: jnp.sum(lit(*a)), argnums=(0, 1, 2)))(p, nrm, eye)
+            assert all(np.all(np.isfinite(np.asarray(g))) for g in grads)
+
+
 def test_two_vertices_same_screen_position():
     """Two vertices on one ray from the eye: the triangle is seen edge-on, zero (or rounding-level) screen area."""
     res = run(same_screen_position)
