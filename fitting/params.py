@@ -328,7 +328,13 @@ def fibonacci_sphere(k: int) -> np.ndarray:
 
 def _nnls(G: np.ndarray, h: np.ndarray, iters: int = 3000) -> np.ndarray:
     """min_w 0.5 w^T G w - h^T w subject to w >= 0 (accelerated projected gradient)."""
-    lip = float(np.linalg.eigvalsh(G).max()) if G.size else 1.0
+    v = np.ones(G.shape[0])
+    for _ in range(50):  # power iteration for the largest eigenvalue (a LAPACK eigensolver is slower here)
+        v = G @ v
+        v /= max(np.linalg.norm(v), 1e-300)
+    lip = 1.05 * float(v @ G @ v) if G.size else 1.0  # (5% margin: the iteration approaches from below)
+    if not lip > 0:
+        return np.zeros_like(h)
     w = np.zeros_like(h)
     y, t = w.copy(), 1.0
     for _ in range(iters):

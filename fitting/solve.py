@@ -413,7 +413,9 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
         than the final precision, and the step then costs the same for every
         image size.
       polish: number of Adam starts refined by Gauss-Newton (the best ones,
-        skipping near-duplicates); the lowest final loss is kept. More than
+        skipping near-duplicates); the lowest final loss is kept. The next
+        candidate is skipped once the residual RMS is below a tenth of
+        ``noise_floor`` (the targets are reproduced exactly). More than
         one guards against a start that sits near the optimum but on the wrong
         side of a discontinuity of the model (the specular gate), where
         Gauss-Newton stalls.
@@ -552,6 +554,11 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
                     if lm_best is None or lm["cost"] < lm_best["cost"]:
                         lm_best = lm
                 if interrupted:
+                    break
+                # the images are reproduced to a tenth of the noise floor (an 8-bit level): no other start can do
+                # meaningfully better, skip the remaining candidates
+                n_res = max(int(lm_best["mask"].sum()), 1) if lm_best is not None and "mask" in lm_best else 1
+                if lm_best is not None and np.sqrt(lm_best["cost"] / n_res) < 0.1 * noise_floor:
                     break
         if lm_best is not None:
             s_best = lm_best["start"]
