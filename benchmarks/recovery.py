@@ -171,7 +171,7 @@ def markdown(m: dict, runs: dict, args, loads: tuple) -> str:
     L += ["", "Median time per phase: " + "; ".join(
         f"{name}: " + ", ".join(f"{k} {v:.2f} s" for k, v in s["median_phase_s"].items()) for name, s in runs.items())
         + " (prepare = validation, one-time rasterization of both views, G-buffer, lighting-basis guess; refine = "
-          "Gauss-Newton on the two best starts; report = uncertainty and identifiability).", ""]
+          "Gauss-Newton on the best start, and on the second best unless the first reproduces the targets; report = uncertainty and identifiability).", ""]
     L += ["", "Noise-free targets leave only float32 rounding in the residuals, so the intervals are ~1e-8 wide "
           "and their coverage is not meaningful there; it is measured under noise.", ""]
     for name, s in runs.items():
