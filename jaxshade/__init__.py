@@ -13,4 +13,4 @@ from .scenes import cat_scene, default_scene, load_classic_npy
 from .shading import shade
 from .texture import sample_bilinear
 from .validate import validate_scene
-from .raster.soft import Soft, SoftFragments
+from .raster.soft import Soft, SoftFragments, composite_soft, soft_fragments
