@@ -103,7 +103,11 @@ def shade(scene: Scene, face_id, bary, *, shader: str = "phong", terms=("ambient
         points = interpolate(verts, faces, face_id, bary)
         nrm = interpolate(vn, faces, face_id, bary)  # normalized in light_factors
         if shader == "texture":
-            uv = interpolate_corners(mesh.uvs[mesh.face_uvs], face_id, bary)
+            corner_uv = mesh.uvs[mesh.face_uvs]
+            # NaN shim: a non-finite corner uv would turn the interpolation's backward into 0 * NaN
+            # for the barycentrics (hence vertex and camera gradients); it samples at (0, 0) anyway.
+            corner_uv = jnp.where(jnp.isfinite(corner_uv), corner_uv, 0.0)
+            uv = interpolate_corners(corner_uv, face_id, bary)
             color = sample_bilinear(mesh.texture.astype(verts.dtype), uv, wrap=mesh.texture_wrap)
         else:
             color = interpolate(colors, faces, face_id, bary)

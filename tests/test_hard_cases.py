@@ -684,8 +684,6 @@ def test_nan_uv_in_render():
                 assert np.all(np.isfinite(jac[g][k])), (path, g)
 
 
-@pytest.mark.xfail(strict=True, reason="jaxshade/shading.py interpolates non-finite corner uvs: the backward of "
-                   "interpolate_corners multiplies a zero cotangent by the NaN uv (0 * NaN); see the report")
 def test_nan_uv_vertex_and_camera_gradients():
     with use_dtype(np.float64):
         sc, uvs = nan_uv_scene()
