@@ -93,7 +93,7 @@ from .raster.setup import coverage, pixel_centers, screen_setup, unpack
 from .render import composite
 from .raster import rasterize
 from .scenes import load_classic_npy
-from .shading import shade
+from .shading import face_corner_uvs, shade
 from .texture import sample_bilinear
 from .types import Camera, Material, Mesh, PointLights, Scene
 from .validate import validate_scene
@@ -551,7 +551,7 @@ def _centroid_colors(scene: Scene, face_id, bary, *, shader, terms):
         lit = _light_rows(jnp.broadcast_to(cen[:, None], (faces.shape[0], 3, 3)), vn[faces], colors[faces], *args)
         return interpolate_corners(lit, face_id, bary)
     if shader == "texture":
-        uv = interpolate_corners(mesh.uvs[mesh.face_uvs], face_id, bary)
+        uv = interpolate_corners(face_corner_uvs(mesh), face_id, bary)
         color = sample_bilinear(mesh.texture.astype(verts.dtype), uv, wrap=mesh.texture_wrap)
     else:
         color = interpolate(colors, faces, face_id, bary)

@@ -52,6 +52,18 @@ def _combine(factors: dict, color, tint_specular: bool):
     return out
 
 
+def face_corner_uvs(mesh):
+    """float [F, 3, 2] uv at each face corner; a face with any non-finite corner uv gets (0, 0)
+    at all three corners, so it samples texel (0, 0) as documented in :mod:`jaxshade.texture`.
+
+    NaN shim: interpolating a NaN corner would make the interpolation's backward 0 * NaN for the
+    barycentrics, hence NaN vertex and camera gradients.
+    """
+    corners = mesh.uvs[mesh.face_uvs]
+    ok = jnp.all(jnp.isfinite(corners), axis=(1, 2), keepdims=True)
+    return jnp.where(ok, corners, 0.0)
+
+
 def _vertex_colors(scene: Scene):
     mesh = scene.mesh
     dt = mesh.verts.dtype
@@ -103,11 +115,7 @@ def shade(scene: Scene, face_id, bary, *, shader: str = "phong", terms=("ambient
         points = interpolate(verts, faces, face_id, bary)
         nrm = interpolate(vn, faces, face_id, bary)  # normalized in light_factors
         if shader == "texture":
-            corner_uv = mesh.uvs[mesh.face_uvs]
-            # NaN shim: a non-finite corner uv would turn the interpolation's backward into 0 * NaN
-            # for the barycentrics (hence vertex and camera gradients); it samples at (0, 0) anyway.
-            corner_uv = jnp.where(jnp.isfinite(corner_uv), corner_uv, 0.0)
-            uv = interpolate_corners(corner_uv, face_id, bary)
+            uv = interpolate_corners(face_corner_uvs(mesh), face_id, bary)
             color = sample_bilinear(mesh.texture.astype(verts.dtype), uv, wrap=mesh.texture_wrap)
         else:
             color = interpolate(colors, faces, face_id, bary)
