@@ -14,16 +14,20 @@ import numpy as np
 import jaxshade as js
 
 
-def machine_stamp() -> str:
-    cpu = platform.processor() or "unknown CPU"
+def cpu_model() -> str:
+    """The CPU's model name (from /proc/cpuinfo where available)."""
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
                 if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
+                    return line.split(":", 1)[1].strip()
     except OSError:
         pass
+    return platform.processor() or "unknown CPU"
+
+
+def machine_stamp() -> str:
+    cpu = cpu_model()
     try:
         load = ", load average %.2f %.2f %.2f" % os.getloadavg()
     except OSError:

@@ -44,19 +44,14 @@ import fitting  # noqa: E402
 from fitting import problems  # noqa: E402
 from fitting.report import DEFAULT_TOLERANCES  # noqa: E402
 
+sys.path.insert(0, HERE)
+from _common import cpu_model  # noqa: E402
+
 GROUPS = ("ka", "kd", "ks", "n", "light position")
 
 
 def machine() -> dict:
-    cpu = "unknown"
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
+    cpu = cpu_model()
     import optax
 
     return {"platform": platform.platform(), "cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
