@@ -270,12 +270,13 @@ class Renderer:
             out.append(img.reshape(M, N, 3))
         return np.stack(out) if len({r for r in self.resolutions}) == 1 else out
 
-    def subset(self, max_per_view: int) -> "Renderer":
+    def subset(self, max_per_view: int, pad_to: int | None = None) -> "Renderer":
         """A renderer of at most ``max_per_view`` samples per view: every k-th sample in raster order.
 
         (A regular subsampling of the covered pixels, like a coarser image.)
         The G-buffer mesh is compacted too, so the shapes of the subset depend
         only on ``max_per_view`` (and the fragments per sample) and the number of views.
+        ``pad_to``: samples per view after padding (>= ``max_per_view``; default a bucket of the count).
         """
         d = self.data
         V = len(self.counts)
@@ -291,7 +292,7 @@ class Renderer:
             keep = np.nonzero((w[v] > 0) & (new_slot[slot[v]] >= 0))[0]
             sel.append(s_v)
             frag.append((keep, new_slot[slot[v][keep]]))
-        Ps = bucket(max(len(s_) for s_ in sel), minimum=min(256, max_per_view))
+        Ps = pad_to or bucket(max(len(s_) for s_ in sel), minimum=min(256, max_per_view))
         Ks = Ps if self.config.one_per_sample else bucket(max(len(f[0]) for f in frag), minimum=Ps)
         dt = w.dtype
         o_fid, o_bary = np.zeros((V, Ks), np.int32), np.full((V, Ks, 3), 1.0 / 3.0, bary.dtype)

@@ -20,6 +20,7 @@ Loss: mean squared error over all pixels and channels of all views (see
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import time
 from typing import Any, Callable, Mapping, Sequence
 
@@ -35,7 +36,7 @@ from .objective import RenderConfig, RenderData, Renderer, as_camera_list, check
 from .report import Report, Truth, build_report
 
 __all__ = ["fit", "FitResult", "StepInfo", "TRACE_COUNTS", "FitData", "FitStatic", "prepare", "adam_step",
-           "residuals_and_jacobian", "loss_fn"]
+           "residuals_and_jacobian", "loss_fn", "fit_steps", "Step", "STEP_FUNCTIONS", "run_steps"]
 
 #: Number of times each jitted function was traced (a Python side effect at trace time; tests use it).
 TRACE_COUNTS = {"adam_step": 0, "residuals_and_jacobian": 0}
@@ -119,6 +120,42 @@ def _residuals_and_jacobian(static: FitStatic, phi, data: FitData):
 
 #: (static, phi [p] physical, data) -> (residuals [V*P*3], Jacobian [V*P*3, p]).
 residuals_and_jacobian = jax.jit(_residuals_and_jacobian, static_argnames="static")
+
+#: The per-problem device work of a fit, un-jitted: kind -> function(static, *args) (fitting.batch vmaps them).
+STEP_FUNCTIONS = {"adam": _adam_step, "jacobian": _residuals_and_jacobian}
+
+
+@dataclasses.dataclass(frozen=True)
+class Step:
+    """A request :func:`fit_steps` yields: run ``STEP_FUNCTIONS[kind](static, *args)`` and send back the result."""
+
+    kind: str
+    static: FitStatic
+    args: tuple
+
+
+def _run_step(step: Step):
+    # module attributes looked up at call time (tests replace adam_step)
+    return (adam_step if step.kind == "adam" else residuals_and_jacobian)(step.static, *step.args)
+
+
+def run_steps(gen):
+    """Drive a :func:`fit_steps` generator one problem at a time; returns its :class:`FitResult`.
+
+    A KeyboardInterrupt while a step runs is thrown into the generator at its
+    yield, where the fit handles it (best parameters so far).
+    """
+    try:
+        step = next(gen)
+        while True:
+            try:
+                out = _run_step(step)
+            except KeyboardInterrupt:
+                step = gen.throw(KeyboardInterrupt())
+                continue
+            step = gen.send(out)
+    except StopIteration as stop:
+        return stop.value
 
 
 @dataclasses.dataclass
@@ -240,11 +277,17 @@ def prepare(scene: Scene, targets, *, free=P.DEFAULT_FREE, fixed=None, cameras=N
     return static, data, renderer, values, imgs, cams
 
 
-def subset_data(data: FitData, renderer: Renderer, imgs, max_per_view: int | None) -> FitData:
-    """The fit data restricted to a regular subset of at most ``max_per_view`` samples per view."""
-    if max_per_view is None or max(renderer.counts) <= max_per_view:
+def subset_data(data: FitData, renderer: Renderer, imgs, max_per_view: int | None,
+                pad_to: int | None = None) -> FitData:
+    """The fit data restricted to a regular subset of at most ``max_per_view`` samples per view.
+
+    With ``pad_to`` (the samples per view of ``data``, shared by a batch) the shapes depend on
+    ``pad_to`` and ``max_per_view`` only: ``data`` itself if ``pad_to <= max_per_view``, else a subset
+    padded to exactly ``max_per_view`` samples per view.
+    """
+    if max_per_view is None or (max(renderer.counts) <= max_per_view if pad_to is None else pad_to <= max_per_view):
         return data
-    sub = renderer.subset(max_per_view)
+    sub = renderer.subset(max_per_view, pad_to=None if pad_to is None else max_per_view)
     dt = data.target.dtype
     return dataclasses.replace(data, render=sub.data, target=jnp.asarray(sub.samples_of(imgs), dt),
                                scale=jnp.asarray(sum(renderer.counts) / sum(sub.counts), dt))
@@ -276,8 +319,9 @@ def outlier_mask(r: np.ndarray, real: np.ndarray, *, k: float = 6.0, floor: floa
 
 
 def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, *, robust: bool = True,
-            rounds: int = 3, tol: float = 1e-10) -> None:
-    """Projected Levenberg-Marquardt on the physical parameters, with outlier rounds.
+            rounds: int = 3, tol: float = 1e-10):
+    """Projected Levenberg-Marquardt on the physical parameters, with outlier rounds (a generator of
+    :class:`Step` requests, driven by :func:`fit_steps`' driver).
 
     ``state`` holds "phi" (the start) and receives, as the refinement goes,
     "phi", "r", "J" (residuals and Jacobian at phi, all pixels), "mask" (the
@@ -297,12 +341,12 @@ def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, 
     real = _real_pixels(data)
 
     def evaluate(phi):
-        r, J = residuals_and_jacobian(static, jnp.asarray(phi, dt), data)
+        r, J = yield Step("jacobian", static, (jnp.asarray(phi, dt), data))
         return np.asarray(r, np.float64), np.asarray(J, np.float64)
 
     const, count = float(data.const), float(data.count)
     phi = np.clip(np.asarray(state["phi"], np.float64), lo, hi)
-    r, J = evaluate(phi)
+    r, J = yield from evaluate(phi)
     mask = np.repeat(real.reshape(-1), 3)
     state.update(phi=phi, r=r, J=J, mask=mask)
     best = (float(r @ r), phi, r, J)
@@ -325,7 +369,7 @@ def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, 
                     mu *= 10
                     continue
                 new = np.clip(phi + delta, lo, hi)
-                r2, J2 = evaluate(new)
+                r2, J2 = yield from evaluate(new)
                 cost2 = float((r2 * m) @ (r2 * m))
                 if np.isfinite(cost2) and cost2 < cost:
                     accepted = True
@@ -357,14 +401,14 @@ def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, 
     state.update(phi=phi, r=r, J=J, mask=outlier_mask(r, real) if robust else np.repeat(real.reshape(-1), 3))
 
 
-def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: Mapping[str, Any] | None = None,
+def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: Mapping[str, Any] | None = None,
         init: Any = None, cameras=None, steps: int = 200, starts: int = 32, keep: int = 4, explore: float = 0.2,
         lr: float = 0.05, refine: int = 30,
         seed: int = 0, shader: str = "phong", terms="combined", coverage: str = "hard",
         rgb: Sequence[str] | None = None, truth=None, report: bool = True, progress: bool = True,
         callback: Callable[[StepInfo], None] | None = None, noise_floor: float = 1 / 255,
         tolerances: Mapping[str, float] | None = None, raster: str = "auto",
-        adam_pixels: int | None = 1024, robust: bool = True, polish: int = 2) -> FitResult:
+        adam_pixels: int | None = 1024, robust: bool = True, polish: int = 2, pad_to: int | None = None):
     """Recover material, light and ambient parameters from target images of known geometry.
 
     Model: the images :func:`jaxshade.render` makes of ``scene`` seen by
@@ -419,6 +463,8 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
         one guards against a start that sits near the optimum but on the wrong
         side of a discontinuity of the model (the specular gate), where
         Gauss-Newton stalls.
+      pad_to: samples per view after padding (default: a bucket of the largest view's count); problems
+        of equal ``pad_to``, views, lights and free set have equal step shapes (:mod:`fitting.batch`).
       robust: outlier rounds in the refinement (see :func:`_refine`): pixels
         stuck on the wrong side of a discontinuity of the model (the specular
         gate) are left out of the Gauss-Newton steps and of the report, and
@@ -445,9 +491,9 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
         raise OptionError(f"explore must be a fraction in [0, 1], got {explore!r}")
     static, data, renderer, values, imgs, cams = prepare(scene, targets, free=free, fixed=fixed, cameras=cameras,
                                                          coverage=coverage, shader=shader, terms=terms, rgb=rgb,
-                                                         raster=raster)
+                                                         raster=raster, pad_to=pad_to)
     spec = static.spec
-    data_adam = subset_data(data, renderer, imgs, adam_pixels)
+    data_adam = subset_data(data, renderer, imgs, adam_pixels, pad_to=pad_to)
     guess = None
     if ("light_positions" in spec.free and renderer.config.gbuffer and not init == "scene"
             and not (isinstance(init, Mapping) and "light_positions" in init)):
@@ -495,7 +541,7 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
                     u, best_u, best_loss = (jax.tree_util.tree_map(take, x) for x in (u, best_u, best_loss))
                     opt_state = jax.tree_util.tree_map(take, opt_state)
                     alive = alive[order]
-                out = adam_step(static, u, opt_state, best_u, best_loss, jnp.asarray(sched(t), dt), data_adam)
+                out = yield Step("adam", static, (u, opt_state, best_u, best_loss, jnp.asarray(sched(t), dt), data_adam))
                 u, opt_state, best_u, best_loss, losses, phys = out
                 losses = np.asarray(losses, np.float64)
                 row = np.full((starts,), np.nan)
@@ -546,7 +592,7 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
                 start = phi if s == s_best else start_phys[s]
                 lm = {"phi": start, "hist": [], "phist": [], "iterations": 0, "start": s}
                 try:
-                    _refine(static, data, lm, refine, on_refine, robust=robust)
+                    yield from _refine(static, data, lm, refine, on_refine, robust=robust)
                 except KeyboardInterrupt:
                     interrupted = True
                 if lm.get("r") is not None:
@@ -579,7 +625,7 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
     if report and not interrupted:
         try:
             if J is None:
-                rr, JJ = residuals_and_jacobian(static, jnp.asarray(phi, dt), data)
+                rr, JJ = yield Step("jacobian", static, (jnp.asarray(phi, dt), data))
                 r, J = np.asarray(rr, np.float64), np.asarray(JJ, np.float64)
             real = _real_pixels(data)
             if mask is None:
@@ -613,3 +659,17 @@ def fit(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: M
                      interrupted=interrupted, report=rep, spec=spec,
                      physical={k: np.asarray(v) for k, v in phys_final.items()}, renderer=renderer, targets=imgs,
                      iterations=iterations, start_params=start_phys)
+
+
+def fit(*args, **kwargs) -> FitResult:
+    return run_steps(fit_steps(*args, **kwargs))
+
+
+fit.__doc__ = fit_steps.__doc__
+fit.__signature__ = inspect.signature(fit_steps).replace(return_annotation=FitResult)
+fit_steps.__doc__ = """The generator form of :func:`fit` (same arguments; ``fit`` runs it with :func:`run_steps`).
+
+    It yields a :class:`Step` for every device computation and receives the step's result, so
+    that :func:`fitting.batch.fit_batch` can run the steps of many problems as one vmapped program.
+    Its return value (``StopIteration.value``) is the :class:`FitResult`.
+""" + fit.__doc__.split("\n", 1)[1]
