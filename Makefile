@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 OUT ?= out
 
-.PHONY: venv demo test test-slow bench bench-recovery clean
+.PHONY: venv demo test test-slow bench bench-recovery bench-fitting clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -32,6 +32,10 @@ bench: $(STAMP)
 
 bench-recovery: $(STAMP)
 	$(BIN)/python benchmarks/recovery.py
+
+# fitting settings versus parameter error and time: the Pareto front (~10 min)
+bench-fitting: $(STAMP)
+	$(BIN)/python benchmarks/fitting_pareto.py
 
 clean:
 	rm -rf $(OUT) .pytest_cache
