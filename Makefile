@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 OUT ?= out
 
-.PHONY: venv demo test test-slow bench bench-recovery bench-fitting clean
+.PHONY: venv demo test test-slow bench bench-recovery bench-fitting bench-peers clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -36,6 +36,10 @@ bench-recovery: $(STAMP)
 # fitting settings versus parameter error and time: the Pareto front (~10 min)
 bench-fitting: $(STAMP)
 	$(BIN)/python benchmarks/fitting_pareto.py
+
+# opt-in: installs the peer renderers into benchmarks/.peers/ (apt-get + pip), then compares (~5 min)
+bench-peers: $(STAMP)
+	$(BIN)/python benchmarks/peers/run_all.py $(PEERS_ARGS)
 
 clean:
 	rm -rf $(OUT) .pytest_cache

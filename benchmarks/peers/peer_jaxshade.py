@@ -1,0 +1,115 @@
+"""jaxshade on the peers' workload (run with the project's .venv python; see workload.py).
+
+    python benchmarks/peers/peer_jaxshade.py [--quick] [--images DIR] [--out FILE]
+
+forward: the hard path (plan from ``jaxshade.plan_raster`` computed once), jitted, phong shader
+(per-pixel lighting, perspective-correct interpolation), float32.
+fwd+bwd: jitted ``jax.grad`` of the image MSE w.r.t. material and light positions through the same render.
+soft forward / soft fwd+bwd: the same with ``coverage=jaxshade.Soft()`` (default sigma, gamma).
+fit step: what the fitter runs per step with fixed geometry -- the MSE and its gradient through
+``fitting.objective.predict`` (deferred shading of the fragments rasterized once by ``make_renderer``).
+"""
+from __future__ import annotations
+
+import importlib.util
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxshade as js
+
+_spec = importlib.util.spec_from_file_location("peers_workload", os.path.join(os.path.dirname(__file__), "workload.py"))
+W = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(W)
+
+DT = np.float32
+
+
+def scene_of(sub: int, res: int) -> js.Scene:
+    v, f = W.icosphere(sub)
+    sensor = DT(2 * np.tan(np.radians(W.FOV_Y_DEG) / 2))
+    cam = js.Camera(eye=W.EYE.astype(DT), target=W.TARGET.astype(DT), up=W.UP.astype(DT), focal=DT(1.0),
+                    sensor=(sensor, sensor), resolution=(res, res))
+    return js.Scene(mesh=js.Mesh(verts=v.astype(DT), faces=f, colors=W.vertex_colors(v).astype(DT)), camera=cam,
+                    lights=js.PointLights(positions=W.LIGHT_POSITIONS.astype(DT),
+                                          intensities=W.LIGHT_INTENSITIES.astype(DT)),
+                    material=js.Material(**{k: DT(x) for k, x in W.MATERIAL.items()}), ambient=DT(W.AMBIENT),
+                    background=W.BACKGROUND.astype(DT))
+
+
+def perturbed_args():
+    return (js.Material(**{k: DT(x) for k, x in W.PERTURBED.items()}), jnp.asarray(W.LIGHT_POSITIONS_PERTURBED, DT))
+
+
+def flat_grad(g):
+    mat, lpos = g
+    return np.concatenate([[float(mat.ka), float(mat.kd), float(mat.ks), float(mat.n)], np.asarray(lpos).ravel()])
+
+
+_RENDERS = {}
+
+
+def renderer_of(sub: int, res: int, soft: bool):
+    """(scene, image function of (material, light positions), its jitted version), built once per configuration
+    so that a forward compiled for one workload also serves as the target render of the others."""
+    key = (sub, res, soft)
+    if key not in _RENDERS:
+        scene = scene_of(sub, res)
+        coverage = js.Soft() if soft else "hard"
+        plan = js.plan_raster(scene.mesh, scene.camera, soft=coverage) if soft else \
+            js.plan_raster(scene.mesh, scene.camera)
+
+        def img(m, p):
+            return js.render(scene.replace(material=m, lights=js.PointLights(p, scene.lights.intensities)),
+                             coverage=coverage, plan=plan)
+
+        _RENDERS[key] = (scene, img, jax.jit(img))
+    return _RENDERS[key]
+
+
+def run(kind, sub, res, repeats):
+    soft = kind.startswith("soft")
+    scene, img, fwd = renderer_of(sub, res, soft)
+    mat, lpos = perturbed_args()
+    if kind.endswith("forward"):  # timed first: its first call includes the compile
+        first, ms, _ = W.time_calls(lambda: jax.block_until_ready(fwd(mat, lpos)), repeats)
+        return {"ms": ms, "first_s": first, "image": np.asarray(fwd(scene.material, scene.lights.positions)),
+                "computes": ("soft coverage (jaxshade.Soft(): sigma 0.3 px, gamma 0.01)" if soft else "hard z-buffer")
+                + ", phong shader (per-pixel lighting), float32, jitted with a precomputed plan"}
+    true = fwd(scene.material, scene.lights.positions)  # compiled already when the forward workload ran
+    if kind == "fit step":
+        from fitting.objective import make_renderer, predict
+
+        renderer = make_renderer(scene)  # rasterizes once (not part of the step)
+        target = jnp.asarray(renderer.samples_of([true]))
+        cfg, data = renderer.config, renderer.data
+        real = data.real[..., None].astype(target.dtype)
+
+        def loss(m, p):
+            pred = predict(cfg, data, m, js.PointLights(p, scene.lights.intensities), scene.ambient)
+            return jnp.sum(real * (pred - target) ** 2) / (3 * res * res)  # background pixels: constant error 0
+
+        step = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+        first, ms, (_, g) = W.time_calls(lambda: jax.block_until_ready(step(mat, lpos)), repeats)
+        return {"ms": ms, "first_s": first, "setup_s": renderer.seconds, "samples": renderer.counts[0],
+                "grad": flat_grad(g), "computes": "fitting step with fixed geometry: deferred phong shading of the "
+                                                  "covered pixels (no rasterization), MSE + gradient"}
+    grad = jax.jit(jax.grad(lambda m, p: jnp.mean((img(m, p) - true) ** 2), argnums=(0, 1)))
+    first, ms, g = W.time_calls(lambda: jax.block_until_ready(grad(mat, lpos)), repeats)
+    return {"ms": ms, "first_s": first, "grad": flat_grad(g),
+            "computes": ("soft coverage" if soft else "hard z-buffer") + ", phong shader, float32; "
+                        "jax.grad of the image MSE w.r.t. material and light positions"}
+
+
+def main(argv=None):
+    return W.runner_main("jaxshade", run, lambda key: True,
+                         {"jaxshade": getattr(js, "__version__", "dev"), "jax": jax.__version__,
+                          "backend": jax.default_backend()}, argv)
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))  # fitting/
+    main()
