@@ -29,9 +29,14 @@ test-slow: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_hard.py
 	$(BIN)/python benchmarks/bench_soft.py
+	$(BIN)/python benchmarks/bench_effects.py
+	$(BIN)/python benchmarks/accuracy_vs_time.py
 
 bench-recovery: $(STAMP)
 	$(BIN)/python benchmarks/recovery.py
+
+bench-scaling: $(STAMP)
+	$(BIN)/python benchmarks/scaling_out.py
 
 # fitting settings versus parameter error and time: the Pareto front (~10 min)
 bench-fitting: $(STAMP)

@@ -48,7 +48,7 @@ __all__ = ["main", "build_parser", "UsageError", "EXTENSION_MODULES", "parse_res
 
 PROG = "jaxshade"
 #: Modules whose ``add_parser(subparsers)`` registers extra subcommands (see module docstring).
-EXTENSION_MODULES = ("fitting.cli",)
+EXTENSION_MODULES = ("fitting.cli", "fitting.batch_cli")
 
 SHADERS = ("flat", "gouraud", "phong", "texture")
 TERMS = ("ambient", "diffuse", "specular")
