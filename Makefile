@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 OUT ?= out
 
-.PHONY: venv demo test test-slow bench bench-recovery bench-fitting bench-peers clean
+.PHONY: venv demo test test-slow bench bench-recovery bench-fitting bench-peers bench-scaling clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -29,8 +29,6 @@ test-slow: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_hard.py
 	$(BIN)/python benchmarks/bench_soft.py
-	$(BIN)/python benchmarks/bench_effects.py
-	$(BIN)/python benchmarks/accuracy_vs_time.py
 
 bench-recovery: $(STAMP)
 	$(BIN)/python benchmarks/recovery.py
