@@ -17,7 +17,7 @@ from .errors import CapacityWarning, OptionError
 from .lighting import parse_terms
 from .raster.binning import RasterPlan
 from .raster.soft import DEFAULT_SOFT, Soft, composite_soft, soft_fragments, soft_fragments_dense
-from .raster.hard import Fragments, _rasterize, _warn_dropped, concrete, plan_raster
+from .raster.hard import Fragments, _rasterize, _warn_dropped, check_cull, concrete, plan_raster
 from .shading import check_shader, shade
 from .types import Scene
 from .validate import validate_scene
@@ -42,24 +42,24 @@ def composite(colors, mask, background):
     return jnp.where(mask[..., None], jnp.clip(colors, 0.0, 1.0), background.astype(colors.dtype))
 
 
-def _render_hard(scene: Scene, shader, terms, plan, tint_specular, gate_specular=True):
+def _render_hard(scene: Scene, shader, terms, plan, tint_specular, gate_specular=True, cull=False):
     mesh, cam = scene.mesh, scene.camera
-    frags = fenced(lambda v, f, c: _rasterize(v, f, c, plan))(mesh.verts, mesh.faces, cam)  # see jaxshade._fence
+    frags = fenced(lambda v, f, c: _rasterize(v, f, c, plan, cull))(mesh.verts, mesh.faces, cam)  # see jaxshade._fence
     colors = shade(scene, frags.face_id, frags.bary, shader=shader, terms=terms, tint_specular=tint_specular,
                    gate_specular=gate_specular)
     return composite(colors, frags.mask, scene.background), frags
 
 
-_STATIC = ("shader", "terms", "plan", "tint_specular", "gate_specular")
+_STATIC = ("shader", "terms", "plan", "tint_specular", "gate_specular", "cull")
 _render_hard_jit = jax.jit(_render_hard, static_argnames=_STATIC)
 
 
-def _render_soft(scene: Scene, soft: Soft, shader, terms, plan, tint_specular, gate_specular=True):
+def _render_soft(scene: Scene, soft: Soft, shader, terms, plan, tint_specular, gate_specular=True, cull=False):
     mesh, cam = scene.mesh, scene.camera
     kw = dict(shader=shader, terms=terms, tint_specular=tint_specular, gate_specular=gate_specular)
     if plan is None:  # traced geometry without a plan: the dense, chunked fallback
         img = soft_fragments_dense(mesh.verts, mesh.faces, cam, soft,
-                                   lambda fid, bary: shade(scene, fid, bary, **kw), scene.background)
+                                   lambda fid, bary: shade(scene, fid, bary, **kw), scene.background, cull)
         return img, None
     frags = fenced(lambda v, f, c, s: soft_fragments(v, f, c, s, plan))(mesh.verts, mesh.faces, cam, soft)
     colors = shade(scene, frags.face_id, frags.bary, **kw)
@@ -106,7 +106,7 @@ class _IdentityCache:
 _prepared = _IdentityCache()
 
 
-def _prepare(scene: Scene, shader, terms, coverage, plan):
+def _prepare(scene: Scene, shader, terms, coverage, plan, cull=False):
     if not isinstance(scene, Scene):
         raise OptionError(f"render expects a jaxshade.Scene, got {type(scene).__name__}")
     check_shader(shader, scene)
@@ -114,6 +114,7 @@ def _prepare(scene: Scene, shader, terms, coverage, plan):
     soft = parse_coverage(coverage)
     if plan is not None and not isinstance(plan, RasterPlan):
         raise OptionError(f"plan must be a jaxshade.RasterPlan, got {type(plan).__name__}")
+    check_cull(plan, cull)
     scene = cast_scene(scene, scene.mesh.verts.dtype)
     margin = 0.0
     if soft is not None:
@@ -128,16 +129,15 @@ def _prepare(scene: Scene, shader, terms, coverage, plan):
         validate_scene(scene)
         if scene.mesh.num_faces == 0 or plan is not None:
             return None
-        return plan_raster(scene.mesh, scene.camera, soft=soft) if soft is not None else plan_raster(
-            scene.mesh, scene.camera)
+        return plan_raster(scene.mesh, scene.camera, soft=soft, cull_backfaces=cull)
 
-    auto_plan = _prepared.get(scene, (margin, plan is None), check_and_plan)
+    auto_plan = _prepared.get(scene, (margin, plan is None, soft is None, cull), check_and_plan)
     return scene, terms, soft, plan if plan is not None else auto_plan, True
 
 
 def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | Iterable[str] = "combined",
                           coverage: str = "hard", plan: RasterPlan | None = None, tint_specular: bool = False,
-                          gate_specular: bool = True):
+                          gate_specular: bool = True, cull_backfaces: bool = False):
     """Like :func:`render`, also returning the fragments.
 
     ``tint_specular`` and ``gate_specular`` select the color model (see
@@ -148,7 +148,8 @@ def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | I
       :class:`SoftFragments` for soft coverage -- None on the plan-free dense
       soft fallback).
     """
-    scene, terms, soft, plan, _ = _prepare(scene, shader, terms, coverage, plan)
+    cull = bool(cull_backfaces)
+    scene, terms, soft, plan, _ = _prepare(scene, shader, terms, coverage, plan, cull)
     M, N = scene.camera.resolution
     if scene.mesh.num_faces == 0:
         dt = scene.mesh.verts.dtype
@@ -156,9 +157,9 @@ def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | I
         return img, Fragments(face_id=jnp.full((M, N), -1, jnp.int32), bary=jnp.full((M, N, 3), 1 / 3, dt),
                               depth=jnp.zeros((M, N), dt), dropped=jnp.zeros((), jnp.int32))
     if soft is None:
-        img, frags = _render_hard_jit(scene, shader, terms, plan, tint_specular, gate_specular)
+        img, frags = _render_hard_jit(scene, shader, terms, plan, tint_specular, gate_specular, cull)
     else:
-        img, frags = _render_soft_jit(scene, soft, shader, terms, plan, tint_specular, gate_specular)
+        img, frags = _render_soft_jit(scene, soft, shader, terms, plan, tint_specular, gate_specular, cull)
     if plan is not None:
         traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((scene, soft)))
         if not traced:
@@ -169,7 +170,7 @@ def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | I
 
 
 def render(scene: Scene, *, shader: str = "phong", terms: str | Iterable[str] = "combined",
-           coverage: str = "hard", plan: RasterPlan | None = None) -> jnp.ndarray:
+           coverage: str = "hard", plan: RasterPlan | None = None, cull_backfaces: bool = False) -> jnp.ndarray:
     """Render a scene.
 
     Args:
@@ -181,7 +182,12 @@ def render(scene: Scene, *, shader: str = "phong", terms: str | Iterable[str] = 
       plan: optional :class:`RasterPlan` (static capacities). Computed
         automatically for concrete scenes; pass one under ``jit``/``vmap`` to
         avoid the slower dense fallback.
+      cull_backfaces: skip faces whose normal (right-hand rule) points away
+        from the eye: the same image for a closed, outward-oriented mesh seen
+        from outside, at about half the rasterization cost; wrong for open or
+        inconsistently wound meshes (see :func:`jaxshade.rasterize`).
     Returns:
       float [M, N, 3] in [0, 1], the dtype of ``scene.mesh.verts``.
     """
-    return render_with_fragments(scene, shader=shader, terms=terms, coverage=coverage, plan=plan)[0]
+    return render_with_fragments(scene, shader=shader, terms=terms, coverage=coverage, plan=plan,
+                                 cull_backfaces=cull_backfaces)[0]

@@ -38,12 +38,15 @@ class RasterPlan:
       fragments: soft coverage only: capacity for the candidates whose mask is
         nonzero; they are compacted before shading and blending, so shading and
         gradients cost only what the support covers. 0: no compaction.
+      cull: back faces are skipped (``cull_backfaces=True``); the capacities
+        were counted that way.
     """
 
     capacities: tuple
     clip: bool = True
     margin: float = 0.0
     fragments: int = 0
+    cull: bool = False
 
     def __post_init__(self):
         if len(self.capacities) != len(WINDOW_SIZES) or any(int(c) != c or c < 0 for c in self.capacities):
@@ -60,8 +63,11 @@ class RasterPlan:
 
     def union(self, other: "RasterPlan") -> "RasterPlan":
         """A plan large enough for both (for batches of cameras or scenes)."""
+        if self.cull != other.cull:
+            raise ValueError("cannot unite a plan that culls back faces with one that does not")
         return RasterPlan(tuple(max(a, b) for a, b in zip(self.capacities, other.capacities)),
-                          self.clip or other.clip, max(self.margin, other.margin), max(self.fragments, other.fragments))
+                          self.clip or other.clip, max(self.margin, other.margin), max(self.fragments, other.fragments),
+                          self.cull)
 
 
 def round_capacity(count: int, headroom: float = 1.0) -> int:
@@ -93,13 +99,19 @@ def window_layout(xy, valid, resolution, margin=0.0):
     bbox = pixel_bbox(xy, valid, resolution, margin)
     w = jnp.maximum(bbox[:, 1] - bbox[:, 0] + 1, 0)
     h = jnp.maximum(bbox[:, 3] - bbox[:, 2] + 1, 0)
-    sizes = jnp.array(WINDOW_SIZES, dtype=jnp.int32)
-    nxs = (w[:, None] + sizes - 1) // sizes  # [T, S]
-    nys = (h[:, None] + sizes - 1) // sizes
-    cost = (nxs * nys).astype(jnp.float32) * (sizes * sizes + WINDOW_OVERHEAD).astype(jnp.float32)
-    size_idx = jnp.argmin(cost, axis=1).astype(jnp.int32)
-    nx = jnp.take_along_axis(nxs, size_idx[:, None], 1)[:, 0]
-    ny = jnp.take_along_axis(nys, size_idx[:, None], 1)[:, 0]
+    # Unrolled argmin over the sizes (first minimum wins): elementwise integer
+    # ops only, which vectorize; an argmin over a [T, S] array does not.
+    best = None
+    for b, S in enumerate(WINDOW_SIZES):
+        shift = S.bit_length() - 1  # sizes are powers of two
+        nx, ny = (w + S - 1) >> shift, (h + S - 1) >> shift
+        cand = ((nx * ny).astype(jnp.float32) * float(S * S + WINDOW_OVERHEAD), jnp.full_like(w, b), nx, ny)
+        if best is None:
+            best = cand
+        else:
+            take = cand[0] < best[0]
+            best = tuple(jnp.where(take, c, o) for c, o in zip(cand, best))
+    _, size_idx, nx, ny = best
     return size_idx, nx, ny, bbox
 
 
@@ -117,23 +129,27 @@ def enumerate_windows(b: int, capacity: int, size_idx, nx, ny, bbox):
       size actually needs (``needed > capacity`` means overflow).
     """
     S = WINDOW_SIZES[b]
+    T = size_idx.shape[0]
     n = jnp.where(size_idx == b, nx * ny, 0)
-    cum = jnp.cumsum(n)
-    needed = cum[-1]
+    start = jnp.cumsum(n) - n  # first window of each triangle
+    needed = start[-1] + n[-1]
+    # window k belongs to the last triangle starting at or before k: mark each
+    # start with its triangle, then a running max (O(T + C), no binary search)
+    mark = jnp.zeros((capacity,), jnp.int32).at[jnp.where(n > 0, start, capacity)].max(
+        jnp.arange(T, dtype=jnp.int32), mode="drop")
+    t = jax.lax.cummax(mark)
     k = jnp.arange(capacity, dtype=jnp.int32)
-    t = jnp.searchsorted(cum, k, side="right", method="scan_unrolled").astype(jnp.int32)
-    t = jnp.minimum(t, n.shape[0] - 1)
     ok = k < needed
-    local = k - (cum[t] - n[t])
+    local = k - start[t]
     nxt = jnp.maximum(nx[t], 1)
     x0 = bbox[t, 0] + (local % nxt) * S
     y0 = bbox[t, 2] + (local // nxt) * S
     return t, x0, y0, ok, needed
 
 
-def plan_from_counts(counts, clip: bool, margin: float, headroom: float) -> RasterPlan:
+def plan_from_counts(counts, clip: bool, margin: float, headroom: float, cull: bool = False) -> RasterPlan:
     counts = np.asarray(counts)
-    return RasterPlan(tuple(round_capacity(int(c), headroom) for c in counts), bool(clip), float(margin))
+    return RasterPlan(tuple(round_capacity(int(c), headroom) for c in counts), bool(clip), float(margin), cull=cull)
 
 
 def window_pixels(xy, valid, resolution, plan: RasterPlan):

@@ -22,6 +22,7 @@ triangle list otherwise.
 """
 from __future__ import annotations
 
+import functools
 import warnings
 
 import jax
@@ -31,7 +32,7 @@ import numpy as np
 from .._fence import fenced
 from .._pytree import pytree_dataclass
 from ..camera import world_to_camera
-from ..errors import CapacityWarning
+from ..errors import CapacityWarning, OptionError
 from ..types import Camera, Mesh
 from .binning import (WINDOW_SIZES, RasterPlan, plan_from_counts, round_capacity, window_counts, window_layout,
                       window_pixels)
@@ -39,7 +40,7 @@ from .clip import RasterTriangles, clip_near, no_clip
 from ..numerics import safe_div
 from .setup import ScreenTriangles, coverage, pixel_centers, screen_setup, unpack
 
-__all__ = ["Fragments", "rasterize", "plan_raster", "raster_triangles", "concrete"]
+__all__ = ["Fragments", "rasterize", "plan_raster", "raster_triangles", "front_facing", "concrete"]
 
 DENSE_CHUNK = 16
 
@@ -77,34 +78,54 @@ def concrete(tree):
         return None
 
 
-def raster_triangles(verts, faces, camera: Camera, clip: bool = True) -> tuple[RasterTriangles, jnp.ndarray]:
+def front_facing(cam):
+    """bool [F]: faces whose right-hand-rule normal ``cross(B - A, C - A)`` points toward the eye.
+
+    Args: cam: float [F, 3, 3] camera-space vertices (the eye at the origin).
+    With the eye at the origin, the face is front-facing when
+    ``dot(normal, A) = det(A, B, C) < 0`` (the same sign as its projected area).
+    """
+    a, b, c = cam[:, 0], cam[:, 1], cam[:, 2]
+    return jnp.sum(a * jnp.cross(b, c), axis=-1) < 0
+
+
+def raster_triangles(verts, faces, camera: Camera, clip: bool = True,
+                     cull: bool = False) -> tuple[RasterTriangles, jnp.ndarray]:
     """Faces in camera space, near-clipped.
 
     Args:
       verts: float [V, 3]; faces: int32 [F, 3].
       clip: clip against the near plane (else faces crossing it are dropped and counted).
+      cull: drop back faces (see :func:`front_facing`).
     Returns:
       (:class:`RasterTriangles` with T = 2F if ``clip`` else F,
        int32 [] number of faces that crossed the near plane but were not clipped).
     """
     cam = world_to_camera(verts, camera)[faces]
-    if clip:
-        return clip_near(cam, camera.near), jnp.zeros((), jnp.int32)
-    n_in = jnp.sum(cam[..., 2] >= camera.near, axis=-1)
-    crossing = jnp.sum((n_in > 0) & (n_in < 3)).astype(jnp.int32)
-    return no_clip(cam, camera.near), crossing
+    tris = clip_near(cam, camera.near) if clip else no_clip(cam, camera.near)
+    crossing = jnp.zeros((), jnp.int32)
+    front = front_facing(cam) if cull else True
+    if cull:
+        tris = RasterTriangles(cam=tris.cam, basis=tris.basis, valid=tris.valid & front[tris.parent], parent=tris.parent)
+    if not clip:  # faces cut by the near plane would be lost: count them (culled ones are not drawn anyway)
+        n_in = jnp.sum(cam[..., 2] >= camera.near, axis=-1)
+        crossing = jnp.sum((n_in > 0) & (n_in < 3) & front).astype(jnp.int32)
+    return tris, crossing
 
 
-@jax.jit
-def _count(verts, faces, camera, margin):
-    tris, _ = raster_triangles(verts, faces, camera, clip=True)
+@functools.partial(jax.jit, static_argnames="cull")
+def _count(verts, faces, camera, margin, cull=False):
+    tris, _ = raster_triangles(verts, faces, camera, clip=True, cull=cull)
     st = screen_setup(tris, camera)
     size_idx, nx, ny, _ = window_layout(st.xy, st.valid, camera.resolution, margin)
-    n_in = jnp.sum(world_to_camera(verts, camera)[faces][..., 2] >= camera.near, axis=-1)
-    return window_counts(size_idx, nx, ny), jnp.any((n_in > 0) & (n_in < 3))
+    cam = world_to_camera(verts, camera)[faces]
+    n_in = jnp.sum(cam[..., 2] >= camera.near, axis=-1)
+    crossing = (n_in > 0) & (n_in < 3) & (front_facing(cam) if cull else True)
+    return window_counts(size_idx, nx, ny), jnp.any(crossing)
 
 
-def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: float = 0.0, soft=None) -> RasterPlan:
+def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: float = 0.0, soft=None,
+                cull_backfaces: bool = False) -> RasterPlan:
     """Count the windows a view needs (a cheap jitted pass) and return static capacities.
 
     Args:
@@ -114,6 +135,7 @@ def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: fl
       margin: extra pixels around every triangle (soft coverage support radius).
       soft: a :class:`jaxshade.Soft`: plan for soft coverage (margin = its
         support radius, plus the capacity for live fragments).
+      cull_backfaces: count front faces only (the plan then culls back faces).
     Returns:
       :class:`RasterPlan`.
     """
@@ -125,9 +147,9 @@ def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: fl
     if soft is not None:
         margin = max(float(margin), soft.support())
     if mesh.num_faces == 0:
-        return RasterPlan((0,) * len(WINDOW_SIZES), False, float(margin))
-    counts, needs_clip = _count(mesh.verts, mesh.faces, camera, float(margin))
-    plan = plan_from_counts(counts, bool(needs_clip), margin, headroom)
+        return RasterPlan((0,) * len(WINDOW_SIZES), False, float(margin), cull=bool(cull_backfaces))
+    counts, needs_clip = _count(mesh.verts, mesh.faces, camera, float(margin), bool(cull_backfaces))
+    plan = plan_from_counts(counts, bool(needs_clip), margin, headroom, bool(cull_backfaces))
     if soft is not None:
         from .soft import count_live
 
@@ -159,7 +181,10 @@ def _zbuffer_windows(st: ScreenTriangles, resolution, plan: RasterPlan):
     M, N = resolution
     P = M * N
     T = st.valid.shape[0]
-    cands = list(_window_candidates(st, resolution, plan))
+    # Materialize the candidates before the scatters: fused into a scatter, the
+    # coverage test would run serially inside its loop, once per scatter
+    # (measured 2x slower for 80k triangles at 512 x 512; see jaxshade._fence).
+    cands = fenced(lambda st: list(_window_candidates(st, resolution, plan)))(st)
     dropped = sum((c[3] for c in cands), jnp.zeros((), jnp.int32))
     zbuf = jnp.zeros((P,), st.xy.dtype)
     for lin, invz, _, _ in cands:
@@ -273,7 +298,7 @@ def _warn_dropped(n):
             CapacityWarning, stacklevel=2)
 
 
-def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None) -> Fragments:
+def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None, cull_backfaces: bool = False) -> Fragments:
     """Exact hard rasterization of a mesh seen by a camera.
 
     Args:
@@ -283,9 +308,15 @@ def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None) -> 
         computed from the concrete geometry (also under ``jax.grad``); when the
         geometry is traced by ``jit``/``vmap`` and no plan is given, the dense
         fallback is used (correct, slower: pixels x triangles).
+      cull_backfaces: skip faces whose normal (right-hand rule) points away
+        from the eye. Exact for closed, consistently outward-oriented meshes
+        seen from outside (their back faces are always hidden), about half the
+        rasterization work; wrong for open or inconsistently wound meshes.
+        A given plan must have been made with the same setting.
     Returns:
       :class:`Fragments` [M, N].
     """
+    check_cull(plan, cull_backfaces)
     M, N = camera.resolution
     if mesh.num_faces == 0:
         return Fragments(face_id=jnp.full((M, N), -1, jnp.int32), bary=jnp.full((M, N, 3), 1 / 3, mesh.verts.dtype),
@@ -296,8 +327,8 @@ def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None) -> 
 
         validate_geometry(mesh, camera)
     if plan is None and is_concrete:
-        plan = plan_raster(mesh, camera)
-    frags = _rasterize_jit(mesh.verts, mesh.faces, camera, plan)
+        plan = plan_raster(mesh, camera, cull_backfaces=cull_backfaces)
+    frags = _rasterize_jit(mesh.verts, mesh.faces, camera, plan, bool(cull_backfaces))
     if plan is not None:
         if is_concrete:
             _warn_dropped(frags.dropped)
@@ -306,8 +337,17 @@ def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None) -> 
     return frags
 
 
-def _rasterize(verts, faces, camera, plan):
-    tris, crossing = raster_triangles(verts, faces, camera, clip=True if plan is None else plan.clip)
+def check_cull(plan, cull_backfaces) -> None:
+    """A plan counted with one culling setting cannot serve the other."""
+    if plan is not None and plan.cull != bool(cull_backfaces):
+        raise OptionError(f"the plan was made with cull_backfaces={plan.cull}, the call asks for "
+                          f"cull_backfaces={bool(cull_backfaces)}: pass the same value to plan_raster")
+
+
+def _rasterize(verts, faces, camera, plan, cull=False):
+    """Fragments of a view; ``cull`` is used by the plan-free path (a plan carries its own)."""
+    cull = plan.cull if plan is not None else cull
+    tris, crossing = raster_triangles(verts, faces, camera, clip=True if plan is None else plan.clip, cull=cull)
     st = fenced(screen_setup)(tris, camera)  # materialized before the gathers (jaxshade._fence)
     st_ng = jax.lax.stop_gradient(st)
     if plan is None:
@@ -319,4 +359,4 @@ def _rasterize(verts, faces, camera, plan):
     return Fragments(face_id=frags.face_id, bary=frags.bary, depth=frags.depth, dropped=dropped)
 
 
-_rasterize_jit = jax.jit(_rasterize, static_argnames="plan")
+_rasterize_jit = jax.jit(_rasterize, static_argnames=("plan", "cull"))

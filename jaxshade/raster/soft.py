@@ -230,7 +230,7 @@ def _candidates(verts, faces, camera: Camera, soft: Soft, plan: RasterPlan):
     """Window candidates and, per candidate, its live-ness (mask > 0), without gradients."""
     M, N = camera.resolution
     P = M * N
-    tris, crossing = raster_triangles(verts, faces, camera, clip=plan.clip)
+    tris, crossing = raster_triangles(verts, faces, camera, clip=plan.clip, cull=plan.cull)
     st = fenced(screen_setup)(tris, camera)  # materialized before the gathers (jaxshade._fence)
     st_ng = jax.lax.stop_gradient(st)
     ts, pix, pxs, pys = [], [], [], []
@@ -329,17 +329,18 @@ def composite_soft(colors, frags: SoftFragments, background, soft: Soft, resolut
     return img.reshape(M, N, 3)
 
 
-def soft_fragments_dense(verts, faces, camera: Camera, soft: Soft, shade_fn, background):
+def soft_fragments_dense(verts, faces, camera: Camera, soft: Soft, shade_fn, background, cull: bool = False):
     """Plan-free soft render for traced geometry: every pixel against every triangle, in chunks.
 
     ``shade_fn(face_id [Q], bary [Q, 3]) -> colors [Q, 3]``. Blends with an
     online (running-maximum) depth softmax under ``lax.scan``, so memory is
-    bounded by pixels x chunk; cost grows with pixels x triangles.
+    bounded by pixels x chunk; cost grows with pixels x triangles. ``cull``
+    skips back faces (see :func:`jaxshade.raster.hard.front_facing`).
     Returns the image float [M, N, 3].
     """
     M, N = camera.resolution
     P = M * N
-    tris, _ = raster_triangles(verts, faces, camera, clip=True)
+    tris, _ = raster_triangles(verts, faces, camera, clip=True, cull=cull)
     st = screen_setup(tris, camera)
     T = st.valid.shape[0]
     dt = st.xy.dtype
