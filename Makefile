@@ -29,6 +29,8 @@ test-slow: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_hard.py
 	$(BIN)/python benchmarks/bench_soft.py
+	$(BIN)/python benchmarks/bench_effects.py
+	$(BIN)/python benchmarks/accuracy_vs_time.py
 
 bench-recovery: $(STAMP)
 	$(BIN)/python benchmarks/recovery.py
