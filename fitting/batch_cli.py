@@ -63,6 +63,12 @@ _CAMERA_FIELDS = ("eye", "target", "up", "focal", "sensor")
 _TRUTH_FIELDS = ("ka", "kd", "ks", "n", "light_positions", "light_intensities", "ambient")
 _VOLATILE = ("seconds", "timings", "finished_at", "process", "batch")  # fields that differ between equal runs
 
+#: fit options of the command: (flag, type, default, help), as ``jaxshade fit``.
+_OPTIMIZER = (("--steps", int, 200, "Adam steps"), ("--starts", int, 32, "multi-start: number of light-position starts"),
+              ("--keep", int, 4, "starts kept after the exploration fifth of the steps"),
+              ("--refine", int, 30, "Gauss-Newton iterations after Adam"),
+              ("--lr", float, 0.05, "Adam peak learning rate"), ("--seed", int, 0, "seed of the random starts"))
+
 _EPILOG = """\
 examples:
   jaxshade fit-batch --make-synthetic 8 problems --resolution 32        # write 8 synthetic problems
@@ -278,8 +284,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
     p = subparsers.add_parser(
         "fit-batch", help="fit a folder or manifest of problems in batches (resumable, one result per problem)",
-        description="Fit many independent problems (scene + target images each, see 'On-disk format' in\n"
-                    "fitting/batch_cli.py) as vmapped batches sharded over all local devices; write one result\n"
+        description="Fit many independent problems (scene + target images each, see the on-disk format in\n"
+                    "the fitting.batch_cli docstring) as vmapped batches sharded over all local devices; write one result\n"
                     "JSON per problem as it finishes; rerun the same command to resume after an interruption.",
         epilog=_EPILOG, formatter_class=_Formatter)
     p.add_argument("problems", metavar="PROBLEMS", help="folder of problem folders, a problem folder, or a manifest")
@@ -289,12 +295,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g = p.add_argument_group("optimizer (problem.json options override these)")
     g.add_argument("--free", type=_parse_names, default=None, metavar="NAMES",
                    help="comma list of parameters to fit (default ka,kd,ks,n,light_positions)")
-    g.add_argument("--steps", type=int, default=200, help="Adam steps")
-    g.add_argument("--starts", type=int, default=32, help="multi-start: number of light-position starts")
-    g.add_argument("--keep", type=int, default=4, help="starts kept after the exploration fifth of the steps")
-    g.add_argument("--refine", type=int, default=30, help="Gauss-Newton iterations after Adam")
-    g.add_argument("--lr", type=float, default=0.05, help="Adam peak learning rate")
-    g.add_argument("--seed", type=int, default=0, help="seed of the random starts")
+    for flag, kind, default, text in _OPTIMIZER:
+        g.add_argument(flag, type=kind, default=default, help=text)
     g.add_argument("--no-report", action="store_true", help="skip the uncertainty report")
     g = p.add_argument_group("batching and processes")
     g.add_argument("--batch-size", type=int, default=8, help="problems per compiled batch (rounded up to a "

@@ -19,7 +19,10 @@ sizes are brought to common shapes, invisibly:
   plan and does not take part in the depth test; its normal (classic rule) is
   the zero vector and only touches the dummy vertex. Real faces keep their
   indices, so images, face ids and plans are those of the unpadded mesh
-  (hard path: bit for bit, tested);
+  (hard path: bit for bit, tested). Soft coverage: the images agree to float
+  rounding (1e-7 measured), but soft plans of padded meshes come out larger:
+  make the plan on the padded meshes (what :func:`render_scenes` does by
+  default), not on the unpadded ones;
 * uvs: rows ``(0, 0)`` appended, padding faces' ``face_uvs`` point at row 0;
   a mesh without colors gets white ones (the renderer's default) when others have colors;
 * lights: ``max L`` lights; padding lights sit at light 0 with intensity 0 (they add exactly 0);
@@ -228,7 +231,8 @@ class ChunkPlan:
       budget: the memory budget (bytes per device).
       program_bytes: XLA's memory analysis of the chunk's compiled program (bytes per device).
       item_bytes: estimated bytes per item per device (0 when the batch fits without chunking).
-      unchunked_bytes: the memory analysis of the whole batch as one program (per device).
+      unchunked_bytes: the memory analysis of the whole batch as one program (per device; -1 when
+        ``chunk`` was given).
     """
 
     chunk: int

@@ -39,8 +39,9 @@ def test_fit_batch_equals_fit_per_problem(kwargs):
     before = dict(FB.BATCH_TRACE_COUNTS)
     res = FB.fit_batch(two, progress=False, on_result=lambda i, r: seen.append(i), **U.FIT_OPTIONS)
     assert sorted(seen) == [0, 1]
-    # one trace per step kind for the whole batch (pad_to="pixels": 16 x 16 samples per view)
-    assert {k: FB.BATCH_TRACE_COUNTS[k] - before[k] for k in before} == {"adam": 1, "jacobian": 1}
+    # at most one trace per step kind for the whole batch (pad_to="pixels": 16 x 16 samples per view; an
+    # earlier test of the session may have traced the same shapes already)
+    assert all(0 <= FB.BATCH_TRACE_COUNTS[k] - before[k] <= 1 for k in before), (before, FB.BATCH_TRACE_COUNTS)
     for kw, r in zip(two, res):
         single = fitting.fit(**kw, progress=False, pad_to=256, **U.FIT_OPTIONS)
         assert r.report is not None and not r.interrupted and r.iterations > 0
@@ -52,12 +53,15 @@ def test_fit_batch_equals_fit_per_problem(kwargs):
 def test_fit_batch_errors_and_stop(kwargs):
     bad = dict(kwargs[0], targets=np.zeros((8, 8, 3)))  # wrong size: this problem's error, not the batch's
     done = []
+    before = dict(FB.BATCH_TRACE_COUNTS)
     res = FB.fit_batch([kwargs[0], bad, kwargs[1]], progress=False, errors="return", batch_size=2,
                        on_result=lambda i, r: done.append(i), should_stop=lambda: 0 in done or 2 in done,
                        **U.FIT_OPTIONS)
     assert isinstance(res[1], SceneError) and "8x8 pixels" in str(res[1])
     assert any(isinstance(r, fitting.FitResult) for r in (res[0], res[2]))
     assert all(r is None or isinstance(r, fitting.FitResult) for r in (res[0], res[2]))
+    # the shapes of the test above (batch 2): traced at most once per session
+    assert all(FB.BATCH_TRACE_COUNTS[k] - before[k] <= 1 for k in before)
     with pytest.raises(SceneError):
         FB.fit_batch([bad], progress=False, **U.FIT_OPTIONS)
 
