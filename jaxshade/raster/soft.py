@@ -52,7 +52,13 @@ gamma well above the closeness gaps across silhouettes if that matters.
 
 Fragments outside their triangle (within the support) are shaded at the
 triangle point given by their clamped screen barycentrics (negative ones set
-to 0, renormalized): a point on the boundary, continuous in p.
+to 0, renormalized): a point on the boundary, continuous in p. One limit:
+when a triangle turns edge-on on screen (its projected area changes sign), the
+map from screen to surface is singular and that shading point jumps between
+the apex and the opposite edge (different 3D points, colors and depths); the
+masks, hence coverage, stay continuous. Finite differences taken across such
+an event disagree with the gradient; shading at the closest screen point has
+the same jump (both points coincide on screen, not on the surface).
 
 The per-pixel maximum and sums are scatter reductions, so the blend needs no
 sorting and no K nearest candidates.
