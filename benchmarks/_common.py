@@ -33,7 +33,8 @@ def machine_stamp() -> str:
     except OSError:
         load = ""
     return (f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, Python {platform.python_version()}, "
-            f"jax {jax.__version__} ({jax.default_backend()}), numpy {np.__version__}; "
+            f"jax {jax.__version__} ({jax.default_backend()}), numpy {np.__version__}, "
+            f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}; "
             f"{datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}{load}")
 
 

@@ -26,9 +26,9 @@ from jaxshade.render import _render_hard  # noqa: E402
 TERMS = ("ambient", "diffuse", "specular")
 
 
-def bench(scene, shader, repeats):
-    plan = js.plan_raster(scene.mesh, scene.camera)
-    fn = jax.jit(lambda s: _render_hard(s, shader, TERMS, plan, False)[0])
+def bench(scene, shader, repeats, cull=False):
+    plan = js.plan_raster(scene.mesh, scene.camera, cull_backfaces=cull)
+    fn = jax.jit(lambda s: _render_hard(s, shader, TERMS, plan, False, True, cull)[0])
     c_s, compiled = compile_s(fn, scene)
     ms = warm_ms(compiled, scene, repeats=repeats)
     return ms, c_s, program_bytes(compiled), plan
@@ -53,14 +53,18 @@ def main(argv=None):
     for sub in subs:
         for res in sizes:
             scene = sphere_scene(sub, res)
-            for shader in (("phong",) if args.quick else ("flat", "gouraud", "phong")):
-                ms, c, b, plan = bench(scene, shader, args.repeats)
-                rows.append((f"icosphere {scene.mesh.num_faces // 1000}k", f"{res}^2", shader, f"{ms:.1f}", f"{c:.2f}",
+            variants = [("phong", False)] if args.quick else [("flat", False), ("gouraud", False), ("phong", False)]
+            for shader, cull in variants + [("phong", True)]:
+                ms, c, b, plan = bench(scene, shader, args.repeats, cull)
+                rows.append((f"icosphere {scene.mesh.num_faces // 1000}k", f"{res}^2",
+                             shader + (", cull_backfaces" if cull else ""), f"{ms:.1f}", f"{c:.2f}",
                              f"{b / 2**20:.0f}", plan.candidates))
                 print(rows[-1], flush=True)
     table = md_table(["scene", "pixels", "shader", "warm ms (median)", "compile s", "program MiB", "candidates"], rows)
     write_report(args.out, "Hard path: warm time and compile time", stamp,
-                 f"Peak RSS of the run: {max_rss_mb():.0f} MiB. Command: `python benchmarks/bench_hard.py`.", table)
+                 f"Peak RSS of the run: {max_rss_mb():.0f} MiB. Command: `python benchmarks/bench_hard.py`. "
+                 f"`cull_backfaces`: back faces skipped "
+                 f"(same image for these closed spheres).", table)
 
 
 if __name__ == "__main__":
