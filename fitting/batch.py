@@ -23,7 +23,9 @@ fragments per problem, so soft problems may split into several groups.
 
 Results equal those of :func:`fitting.fit` on each problem up to floating
 point summation order (padding adds exact zeros; tested to ``rtol=1e-4`` on the
-fitted parameters), and sharded runs equal unsharded ones.
+fitted parameters); sharded runs equal unsharded ones to the same tolerance
+(measured 4e-7), and runs with the same batch size are bit-identical whatever
+the batch's composition (resumed or multi-process runs, tested).
 """
 from __future__ import annotations
 

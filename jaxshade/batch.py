@@ -12,17 +12,20 @@ Padding rule (:func:`pad_scenes`, :func:`pad_meshes`): scenes that differ in
 sizes are brought to common shapes, invisibly:
 
 * vertices: every mesh gets ``max V + 1`` vertices; the appended *dummy*
-  vertices are copies of the mesh's vertex 0 (finite, in the scene) with color 0;
+  vertices (color 0) are copies of the mesh's vertex 0: inside the mesh's
+  bounding box, so nothing that depends on it (the soft depth range) changes;
 * faces: every mesh gets ``max F`` faces; a padding face is ``(d, d, d)`` on the
-  first dummy vertex ``d``. Zero area: the rasterizer marks it invalid, so it
-  covers no pixel under the fill rule (hard or soft), adds no raster window to a
-  plan and does not take part in the depth test; its normal (classic rule) is
-  the zero vector and only touches the dummy vertex. Real faces keep their
-  indices, so images, face ids and plans are those of the unpadded mesh
-  (hard path: bit for bit, tested). Soft coverage: the images agree to float
-  rounding (1e-7 measured), but soft plans of padded meshes come out larger:
-  make the plan on the padded meshes (what :func:`render_scenes` does by
-  default), not on the unpadded ones;
+  first dummy vertex ``d``: zero area, so it covers no pixel center under the
+  fill rule (hard) and has zero mask (soft), takes no part in the depth test,
+  and its normal (classic rule) is the zero vector, added to the dummy vertex
+  only. Real faces keep their indices, so images and face ids are those of the
+  unpadded scene (hard path: bit for bit, tested on the unbatched path; soft: to
+  float rounding, 1e-7 measured). Under ``jit`` the rounding of the (equal) corners can leave a
+  padding face a sub-ulp area, so a plan may count a few windows for it: make
+  plans on the padded meshes (as :func:`render_scenes` does). ``dummy="behind"``
+  (:func:`pad_scenes`) puts the dummy vertex behind the camera instead, where the
+  rasterizer drops padding faces before any window is counted (hard coverage
+  only: it changes the soft depth range);
 * uvs: rows ``(0, 0)`` appended, padding faces' ``face_uvs`` point at row 0;
   a mesh without colors gets white ones (the renderer's default) when others have colors;
 * lights: ``max L`` lights; padding lights sit at light 0 with intensity 0 (they add exactly 0);
@@ -101,9 +104,13 @@ def _padded_rows(a, rows: int, fill):
     return jnp.concatenate([a, pad])
 
 
-def pad_meshes(meshes: Sequence[Mesh]) -> list[Mesh]:
+def pad_meshes(meshes: Sequence[Mesh], *, dummy: Sequence | None = None) -> list[Mesh]:
     """Meshes padded to one vertex, face and uv count (see the module docstring for the rule).
 
+    Args:
+      meshes: the meshes.
+      dummy: per mesh, the position [3] of its dummy vertices (default: its vertex 0); a point
+        behind the camera (as :func:`pad_scenes` chooses) keeps padding out of the rasterizer.
     Returns the meshes unchanged when their sizes already agree. Padding faces
     are degenerate (zero area) on an appended dummy vertex: they cover nothing.
     """
@@ -125,9 +132,9 @@ def pad_meshes(meshes: Sequence[Mesh]) -> list[Mesh]:
     V = max(m.num_verts for m in meshes) + 1
     F = max(m.num_faces for m in meshes)
     out = []
-    for m in meshes:
+    for k, m in enumerate(meshes):
         d = m.num_verts
-        verts = _padded_rows(m.verts, V, m.verts[0])
+        verts = _padded_rows(m.verts, V, m.verts[0] if dummy is None else jnp.asarray(dummy[k], m.verts.dtype))
         faces = _padded_rows(m.faces, F, d)
         colors = None
         if colored:
@@ -149,9 +156,15 @@ def _rgb_if_any(values):
     return values
 
 
-def pad_scenes(scenes: Sequence[Scene]) -> list[Scene]:
+def pad_scenes(scenes: Sequence[Scene], *, dummy: str = "vertex0") -> list[Scene]:
     """Scenes brought to one static shape: meshes by :func:`pad_meshes`, lights padded with
-    zero-intensity lights, scalar coefficients broadcast to RGB where others are RGB."""
+    zero-intensity lights, scalar coefficients broadcast to RGB where others are RGB.
+
+    ``dummy``: where the dummy vertices sit: at ``"vertex0"`` (default) or ``"behind"`` the camera
+    (``2 eye - target``: padding faces never reach the rasterizer; hard coverage only).
+    """
+    if dummy not in ("behind", "vertex0"):
+        raise OptionError(f"dummy must be 'behind' or 'vertex0', got {dummy!r}")
     scenes = list(scenes)
     if not scenes:
         return scenes
@@ -159,7 +172,8 @@ def pad_scenes(scenes: Sequence[Scene]) -> list[Scene]:
         vals = {getattr(s.camera, name) for s in scenes}
         if len(vals) > 1:
             raise SceneError(f"scenes of one batch must share Camera.{name}, got {sorted(vals)}")
-    meshes = pad_meshes([s.mesh for s in scenes])
+    behind = [2 * np.asarray(s.camera.eye, np.float64) - np.asarray(s.camera.target, np.float64) for s in scenes]
+    meshes = pad_meshes([s.mesh for s in scenes], dummy=behind if dummy == "behind" else None)
     L = max(s.lights.num_lights for s in scenes)
     coeffs = {k: _rgb_if_any([getattr(s.material, k) for s in scenes]) for k in ("ka", "kd", "ks")}
     ambient = _rgb_if_any([s.ambient for s in scenes])
@@ -431,7 +445,9 @@ def render_scenes(scenes: Sequence[Scene], *, pad: bool = True, shader: str = "p
         shape with :func:`pad_scenes` (invisible padding); False: they must already agree.
       other arguments: as :func:`render_cameras`.
     Returns:
-      images equal to ``[render(s, ...) for s in scenes]`` (hard path: exactly).
+      images equal to ``[render(s, ...) for s in scenes]``: the same coverage; colors to a few
+      float32 ulps (XLA:CPU vectorizes shading batched over geometry differently; the padding
+      itself changes nothing, bit for bit).
     """
     scenes = list(scenes)
     if pad:

@@ -67,15 +67,29 @@ def test_padded_scenes_equal_unpadded_exactly(loop):
     padded = js.pad_scenes([SMALL, SCENE])
     m = padded[0].mesh
     assert m.num_verts == SCENE.mesh.num_verts + 1 and m.num_faces == SCENE.mesh.num_faces
-    d = SMALL.mesh.num_verts  # the first dummy vertex
+    d = SMALL.mesh.num_verts  # the first dummy vertex, a copy of vertex 0
     np.testing.assert_array_equal(np.asarray(m.faces[SMALL.mesh.num_faces:]), d)  # (d, d, d): zero area
+    np.testing.assert_array_equal(np.asarray(m.verts[d]), np.asarray(SMALL.mesh.verts[0]))
     np.testing.assert_array_equal(np.asarray(padded[1].lights.intensities[2]), 0.0)  # a zero light
     assert np.shape(padded[1].material.kd) == (3,)
+    small = np.asarray(js.render(SMALL, plan=plan))
+    np.testing.assert_array_equal(np.asarray(js.render(padded[0], plan=plan)), small)  # padding: bit for bit
+    # the batch (vmapped over geometry): within a few float32 ulps of the loop (XLA:CPU vectorizes the
+    # batched shading differently; face ids agree exactly); over cameras it is exact (test above)
     imgs = js.render_scenes([SMALL, SCENE], plan=plan)
-    np.testing.assert_array_equal(imgs[0], np.asarray(js.render(SMALL, plan=plan)))
-    np.testing.assert_array_equal(imgs[1], ref[0])
+    np.testing.assert_allclose(imgs[0], small, atol=5e-7, rtol=0)
+    np.testing.assert_allclose(imgs[1], ref[0], atol=5e-7, rtol=0)
     # padding faces add no raster window: the padded mesh's plan is the unpadded one's
     assert js.plan_raster(m, SMALL.camera) == js.plan_raster(SMALL.mesh, SMALL.camera)
+
+
+@pytest.mark.slow
+def test_padded_scenes_soft_equal_unpadded(loop):
+    soft = js.Soft()
+    imgs = js.render_scenes([SMALL, SCENE], coverage=soft)  # dummy vertices at vertex 0: depth range kept
+    plan = B.batch_plan([p.mesh for p in js.pad_scenes([SMALL, SCENE])], [SMALL.camera, SCENE.camera], soft=soft)
+    for img, s in zip(imgs, (SMALL, SCENE)):
+        np.testing.assert_allclose(img, np.asarray(js.render(s, coverage=soft, plan=plan)), atol=1e-6, rtol=0)
 
 
 def test_batch_errors_and_budget_parsing():

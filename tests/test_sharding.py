@@ -1,7 +1,10 @@
 """The batch axis sharded over 4 forced host devices gives the unsharded results.
 
 Runs in a subprocess: ``XLA_FLAGS=--xla_force_host_platform_device_count=4``
-must be set before JAX starts. Hard images: identical. Fits (Adam phase;
+must be set before JAX starts. Hard images: the same coverage, colors
+identical or within 1e-5 (measured 1.8e-6; bit-identical before jaxshade's
+XLA:CPU defaults of e0e8fcf; XLA vectorizes programs of different per-device
+batch sizes differently). Fits (Adam phase;
 the Gauss-Newton steps go through the same batched driver, see
 tests/test_fit_batch.py): the same problems, one vmapped program of batch 4
 on 4 devices (1 problem each) versus on 1 device; parameters equal to rtol
@@ -33,7 +36,10 @@ r4 = fit_batch(kws, devices=devs, progress=False, **opts)
 r1 = fit_batch(kws, devices=devs[:1], progress=False, **opts)
 flat = lambda r: np.concatenate([np.ravel(v) for v in r.physical.values()]).astype(np.float64)
 rel = max(float(np.max(np.abs(flat(a) - flat(b)) / np.maximum(np.abs(flat(b)), 1e-6))) for a, b in zip(r4, r1))
+cover = lambda im: np.any(im != 1.0, axis=-1)  # covered pixels (the background is white)
 print("RESULT " + json.dumps({"images_equal": bool(np.array_equal(sharded, single)), "plan4": plan4.devices,
+                              "image_diff": float(np.abs(sharded - single).max()),
+                              "coverage_equal": bool(np.array_equal(cover(sharded), cover(single))),
                               "chunk4": plan4.chunk, "plan1": plan1.devices, "max_rel": rel,
                               "exact": all(np.array_equal(flat(a), flat(b)) for a, b in zip(r4, r1)),
                               "losses": [[a.loss, b.loss] for a, b in zip(r4, r1)],
@@ -48,6 +54,8 @@ def test_sharded_equals_unsharded():
     assert proc.returncode == 0, proc.stderr[-3000:]
     res = json.loads(proc.stdout.split("RESULT ", 1)[1])
     assert res["plan4"] == 4 and res["chunk4"] == 8 and res["plan1"] == 1
-    assert res["images_equal"], "sharded hard images differ from the single-device ones"
+    # hard coverage identical; colors identical or within 1e-5 (measured 1.8e-6; XLA:CPU may vectorize the
+    # per-device program of 2 items differently from the 7-item one)
+    assert res["coverage_equal"] and res["image_diff"] <= 1e-5, res
     assert res["max_rel"] <= 1e-4, res
     print(res)
