@@ -124,6 +124,13 @@ def _soft_fragments(verts, faces, camera, soft, plan):
 _soft_fragments_jit = jax.jit(_soft_fragments, static_argnames="plan")
 
 
+def _pow2_plan(plan: js.RasterPlan) -> js.RasterPlan:
+    """The plan with every capacity rounded up to a power of two: the soft fragment program is compiled per plan,
+    and a fit of many problems would otherwise compile it once per problem (tens of seconds each)."""
+    up = lambda c: 0 if c == 0 else 1 << (int(c) - 1).bit_length()  # noqa: E731
+    return dataclasses.replace(plan, capacities=tuple(up(c) for c in plan.capacities), fragments=up(plan.fragments))
+
+
 def soft_samples(mesh: Mesh, camera: Camera, *, raster: str = "auto", soft=None) -> ViewSamples:
     """Soft coverage (:class:`jaxshade.Soft`, default settings if None): every pixel in some triangle's support.
 
@@ -134,7 +141,7 @@ def soft_samples(mesh: Mesh, camera: Camera, *, raster: str = "auto", soft=None)
     and the background weight ``1 - A`` are constants: computed here once.
     """
     soft = js.Soft() if soft is None else soft
-    plan = js.plan_raster(mesh, camera, soft=soft)
+    plan = _pow2_plan(js.plan_raster(mesh, camera, soft=soft))
     fr = _soft_fragments_jit(mesh.verts, mesh.faces, camera, soft, plan)
     if int(fr.dropped) > 0:
         raise SceneError(f"soft rasterization dropped {int(fr.dropped)} windows/fragments (capacity)")

@@ -441,7 +441,10 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
       seed: seed of the random light starts.
       shader, terms: forward model options (as :func:`jaxshade.render`).
       coverage: "hard", "soft" or a :class:`jaxshade.Soft` (see :data:`fitting.objective.COVERAGES`): how
-        pixels blend fragments (fixed during the fit, as the geometry is).
+        pixels blend fragments (fixed during the fit, as the geometry is). Use the coverage the targets
+        were made with: photographs and hard-path renders call for "hard" (soft coverage blurs silhouettes
+        and, with sub-pixel triangles, widens them, so a soft model of a hard target is biased; with fixed
+        geometry soft coverage adds no gradient information, only cost).
       rgb: names among ka, kd, ks, ambient fitted per channel (default: the scene value's shape).
       truth: optional ground truth (Scene, :class:`fitting.report.Truth`); the
         report then holds the error of every parameter.

@@ -26,6 +26,8 @@ W = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(W)
 
 DT = np.float32
+#: run_all's "jaxshade, cull_backfaces" column: the hard-path workloads with back faces skipped
+CULL = os.environ.get("JAXSHADE_PEER_CULL", "0") == "1"
 
 
 def scene_of(sub: int, res: int) -> js.Scene:
@@ -59,12 +61,11 @@ def renderer_of(sub: int, res: int, soft: bool):
     if key not in _RENDERS:
         scene = scene_of(sub, res)
         coverage = js.Soft() if soft else "hard"
-        plan = js.plan_raster(scene.mesh, scene.camera, soft=coverage) if soft else \
-            js.plan_raster(scene.mesh, scene.camera)
+        plan = js.plan_raster(scene.mesh, scene.camera, soft=coverage if soft else None, cull_backfaces=CULL)
 
         def img(m, p):
             return js.render(scene.replace(material=m, lights=js.PointLights(p, scene.lights.intensities)),
-                             coverage=coverage, plan=plan)
+                             coverage=coverage, plan=plan, cull_backfaces=CULL)
 
         _RENDERS[key] = (scene, img, jax.jit(img))
     return _RENDERS[key]
@@ -105,7 +106,8 @@ def run(kind, sub, res, repeats):
 
 
 def main(argv=None):
-    return W.runner_main("jaxshade", run, lambda key: True,
+    hard_only = lambda key: not CULL or key.startswith(("forward", "fwd+bwd"))  # noqa: E731
+    return W.runner_main("jaxshade_cull" if CULL else "jaxshade", run, hard_only,
                          {"jaxshade": getattr(js, "__version__", "dev"), "jax": jax.__version__,
                           "backend": jax.default_backend()}, argv)
 

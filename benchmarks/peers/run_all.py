@@ -35,6 +35,8 @@ import workload as W  # noqa: E402
 #: name -> (column title, what it is)
 PEERS = {
     "jaxshade": ("jaxshade", "this project: hard path with a plan, phong shader, float32, jitted"),
+    "jaxshade_cull": ("jaxshade, cull_backfaces", "the same with render(..., cull_backfaces=True): back faces "
+                      "skipped (same image for this closed sphere); hard-path workloads only"),
     "moderngl": ("OpenGL on CPU (moderngl + Mesa llvmpipe)", "non-differentiable OpenGL rasterizer, "
                  "per-pixel Phong in GLSL; the practical ceiling for plain forward rendering"),
     "deodr": ("DEODR 0.2.3", "C++ rasterizer with a hand-written adjoint, float64; Gouraud only: "
@@ -44,10 +46,12 @@ PEERS = {
     "pytorch3d": ("PyTorch3D", "not installable from the registries"),
     "jaxrenderer": ("jaxrenderer 0.3.2", "every pixel against every triangle, custom per-pixel Phong shader"),
 }
-RUNNABLE = ("jaxshade", "moderngl", "deodr", "mitsuba", "jaxrenderer")
+RUNNABLE = ("jaxshade", "jaxshade_cull", "moderngl", "deodr", "mitsuba", "jaxrenderer")
+OURS = ("jaxshade", "jaxshade_cull")  # run in this python, by peer_jaxshade.py
 NOT_APPLICABLE = {"moderngl": "n/a (not differentiable)", "mitsuba": "n/a (no soft rasterizer)",
-                  "jaxrenderer": "n/a (no soft rasterizer)", "deodr": "n/a"}
+                  "jaxrenderer": "n/a (no soft rasterizer)", "deodr": "n/a", "jaxshade_cull": "(hard path only)"}
 BY_DESIGN = {
+    "jaxshade_cull": "same renderer with back faces skipped: identical by construction for a closed sphere",
     "moderngl": "same model; 8-bit framebuffer (quantization <= 0.002)",
     "deodr": "Phong lit per vertex and interpolated (Gouraud) instead of per pixel",
     "mitsuba": "different material (diffuse + Beckmann lobes), no ambient, inverse-square light falloff, "
@@ -58,12 +62,12 @@ DRJIT_LLVM = "/usr/lib/x86_64-linux-gnu/libLLVM.so.19.1"
 
 
 def peer_python(peer: str) -> str:
-    return sys.executable if peer == "jaxshade" else os.path.join(ENVS, peer, "bin", "python")
+    return sys.executable if peer in OURS else os.path.join(ENVS, peer, "bin", "python")
 
 
 def install_status(peer: str):
     """None when installed, else the reason (first lines of the install error)."""
-    if peer == "jaxshade":
+    if peer in OURS:
         return None
     err = os.path.join(ENVS, f"{peer}.error")
     if os.path.exists(err):
@@ -78,15 +82,17 @@ def install_status(peer: str):
 
 def run_peer(peer, args, images, logdir):
     out = os.path.join(logdir, f"{peer}.json")
-    cmd = [peer_python(peer), os.path.join(HERE, f"peer_{peer}.py"), "--images", images, "--out", out]
+    script = "jaxshade" if peer in OURS else peer
+    cmd = [peer_python(peer), os.path.join(HERE, f"peer_{script}.py"), "--images", images, "--out", out]
     if args.quick:
         cmd.append("--quick")
     if args.repeats:
         cmd += ["--repeats", str(args.repeats)]
     env = dict(os.environ)
     env.setdefault("DRJIT_LIBLLVM_PATH", DRJIT_LLVM)
-    if peer == "jaxshade":
+    if peer in OURS:
         env["PYTHONPATH"] = ROOT  # its runner imports fitting/
+        env["JAXSHADE_PEER_CULL"] = "1" if peer == "jaxshade_cull" else "0"
     t = time.perf_counter()
     print(f"== {peer}: {' '.join(cmd[:2])}", flush=True)
     tail, killed = [], threading.Event()
@@ -279,7 +285,7 @@ def main(argv=None):
     out = args.out or os.path.join(ROOT, "out", "peers_quick.md") if args.quick else (
         args.out or os.path.join(ROOT, "benchmarks", "results", "peers.md"))
     t0 = time.perf_counter()
-    installable = [p for p in args.peers if p != "jaxshade"]
+    installable = [p for p in args.peers if p not in OURS]
     if not args.skip_setup:
         subprocess.run(["bash", os.path.join(HERE, "setup.sh")] + installable, check=False)
     status = {p: install_status(p) for p in args.peers}
