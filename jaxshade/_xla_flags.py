@@ -20,7 +20,10 @@ The flag is appended to ``XLA_FLAGS`` only when all of these hold:
   the first computation starts; importing jaxshade first is enough).
 
 It affects the whole process (every JAX computation on the CPU), which is why
-it is documented in the README and can be switched off.
+it is documented in the README and can be switched off. Child processes inherit
+``XLA_FLAGS``: one that runs a different jaxlib (which may not know the flag and
+then aborts) should get an environment without it (``benchmarks/peers/run_all.py``
+does this for the peer renderers).
 """
 from __future__ import annotations
 
