@@ -105,8 +105,9 @@ def raster_triangles(verts, faces, camera: Camera, clip: bool = True,
     tris = clip_near(cam, camera.near) if clip else no_clip(cam, camera.near)
     crossing = jnp.zeros((), jnp.int32)
     front = front_facing(cam) if cull else True
-    if cull:
-        tris = RasterTriangles(cam=tris.cam, basis=tris.basis, valid=tris.valid & front[tris.parent], parent=tris.parent)
+    # a face that repeats a vertex index is degenerate whatever the arithmetic says (padding faces are such)
+    keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2]) & front
+    tris = RasterTriangles(cam=tris.cam, basis=tris.basis, valid=tris.valid & keep[tris.parent], parent=tris.parent)
     if not clip:  # faces cut by the near plane would be lost: count them (culled ones are not drawn anyway)
         n_in = jnp.sum(cam[..., 2] >= camera.near, axis=-1)
         crossing = jnp.sum((n_in > 0) & (n_in < 3) & front).astype(jnp.int32)
