@@ -238,6 +238,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--terms", type=parse_terms_option, default="combined", metavar="TERMS",
                    help="light terms: combined (default), ambient, diffuse, specular, or a comma list such as "
                         "diffuse,specular")
+    g.add_argument("--cull-backfaces", action="store_true",
+                   help="skip faces whose normal points away from the camera: the same image for a closed, "
+                        "outward-oriented mesh seen from outside, at about half the rasterization work")
     g.add_argument("--texture", metavar="IMAGE",
                    help="texture image for the scene's uvs (a .npy scene's default: cat_diff.png next to it)")
     g.add_argument("--texture-wrap", choices=("repeat", "clamp"), default=None,
@@ -394,10 +397,11 @@ def _cmd_render(args) -> int:
     if shader == "texture" and not scene.mesh.textured:
         raise UsageError(f"--shader texture needs uvs and a texture, and {source} has none"
                          + (" (give --texture IMAGE)" if args.input and args.input.endswith(".npy") else ""))
-    image, first = demo.render_image(scene, shader=shader, terms=args.terms)
+    cull = args.cull_backfaces
+    image, first = demo.render_image(scene, shader=shader, terms=args.terms, cull_backfaces=cull)
     warm = []
     for _ in range(args.repeat):
-        info = demo.render_image(scene, shader=shader, terms=args.terms, plan=first["plan"])[1]
+        info = demo.render_image(scene, shader=shader, terms=args.terms, plan=first["plan"], cull_backfaces=cull)[1]
         warm.append(info["raster_s"] + info["shade_s"])
     demo.save_png(image, out)
     M, N = scene.camera.resolution

@@ -235,7 +235,7 @@ def _timed(f):
     return out, time.perf_counter() - t
 
 
-def render_image(scene: Scene, *, shader="phong", terms="combined", classic=False, plan=None):
+def render_image(scene: Scene, *, shader="phong", terms="combined", classic=False, plan=None, cull_backfaces=False):
     """Render like :func:`jaxshade.render`, timing the two compiled stages separately.
 
     The composition is the one ``render`` performs: :func:`jaxshade.validate_scene`
@@ -255,8 +255,8 @@ def render_image(scene: Scene, *, shader="phong", terms="combined", classic=Fals
     t = time.perf_counter()
     if plan is None:
         validate_scene(scene)
-        plan = plan_raster(scene.mesh, scene.camera)
-    frags = _block(rasterize(scene.mesh, scene.camera, plan=plan))
+        plan = plan_raster(scene.mesh, scene.camera, cull_backfaces=cull_backfaces)
+    frags = _block(rasterize(scene.mesh, scene.camera, plan=plan, cull_backfaces=cull_backfaces))
     t_raster = time.perf_counter() - t
     img, t_shade = _timed(lambda: _shade_jit(scene, frags.face_id, frags.bary, frags.mask, shader, terms, classic))
     return np.asarray(img), dict(raster_s=t_raster, shade_s=t_shade, plan=plan)

@@ -118,6 +118,14 @@ def test_render_plain_obj_default_camera_and_lights(tmp_path, capsys):
     assert 0.2 < covered.mean() < 0.8
 
 
+def test_render_cull_backfaces_same_image_for_closed_mesh(tmp_path):
+    path = _write_obj(tmp_path, textured=False)
+    a, b = tmp_path / "all.png", tmp_path / "culled.png"
+    for out, extra in ((a, []), (b, ["--cull-backfaces"])):
+        assert cli.main(["render", str(path), "--resolution", f"{RES}x{RES + 8}", "--out", str(out)] + extra) == 0
+    np.testing.assert_array_equal(_read(a), _read(b))
+
+
 def test_render_textured_obj_uses_texture(tmp_path, capsys):
     path = _write_obj(tmp_path, textured=True)
     out = tmp_path / "textured.png"
