@@ -59,3 +59,16 @@ def test_sharded_equals_unsharded():
     assert res["coverage_equal"] and res["image_diff"] <= 1e-5, res
     assert res["max_rel"] <= 1e-4, res
     print(res)
+
+
+RENDER_ONLY = SCRIPT.split("kws = ")[0] + r"""
+print("RESULT " + json.dumps({"images_equal": bool(np.array_equal(sharded, single))}))
+"""
+
+
+def test_sharded_hard_images_bit_identical_without_the_xla_setting():
+    """The 1.8e-6 above is the XLA:CPU setting jaxshade applies at import (jaxshade/_xla_flags.py), not the
+    sharding: without it the sharded hard images are bit-identical to the single-device ones."""
+    proc = U.run_python(RENDER_ONLY, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAXSHADE_XLA_DEFAULTS="0")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads(proc.stdout.split("RESULT ", 1)[1])["images_equal"]
