@@ -37,6 +37,22 @@ def x64():
         jax.config.update("jax_enable_x64", old)
 
 
+@pytest.fixture
+def nan_checks():
+    """``jax_debug_nans`` on for one test (restored afterwards).
+
+    Under ``jit`` it checks every output of a compiled program -- images,
+    losses and whole Jacobians -- and re-runs the program op by op to name the
+    primitive if any is NaN.
+    """
+    old = jax.config.jax_debug_nans
+    jax.config.update("jax_debug_nans", True)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_debug_nans", old)
+
+
 @pytest.fixture(params=["float32", "float64"])
 def fdtype(request):
     """Parametrize a test over float32 and float64 (x64 enabled for the latter, then restored)."""

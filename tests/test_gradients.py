@@ -61,33 +61,6 @@ def fdtype():
     return np.float64 if jax.config.jax_enable_x64 else np.float32
 
 
-@pytest.fixture
-def x64():
-    """float64 for one test (restored afterwards)."""
-    old = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", True)
-    try:
-        yield
-    finally:
-        jax.config.update("jax_enable_x64", old)
-
-
-@pytest.fixture
-def nan_checks():
-    """``jax_debug_nans`` on for one test (restored afterwards).
-
-    Under ``jit`` it checks every output of a compiled program -- here the
-    images, the losses and their whole Jacobian -- and re-runs the program op
-    by op to name the primitive if any is NaN.
-    """
-    old = jax.config.jax_debug_nans
-    jax.config.update("jax_debug_nans", True)
-    try:
-        yield
-    finally:
-        jax.config.update("jax_debug_nans", old)
-
-
 def texture():
     return np.random.default_rng(5).uniform(0.1, 0.9, (4, 4, 3))
 

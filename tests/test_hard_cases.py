@@ -40,14 +40,7 @@ def shaders_of(path, dtype):
     return G.SHADERS if path == "hard" else G.SOFT_SHADERS
 
 
-@pytest.fixture(autouse=True)
-def nan_checks():
-    old = jax.config.jax_debug_nans
-    jax.config.update("jax_debug_nans", True)
-    try:
-        yield
-    finally:
-        jax.config.update("jax_debug_nans", old)
+pytestmark = pytest.mark.usefixtures("nan_checks")  # every hard case runs with NaN checking on (conftest)
 
 
 class use_dtype:

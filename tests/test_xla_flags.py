@@ -21,7 +21,9 @@ def probe(env_update, code=PROBE):
 
 needs_tested_jaxlib = pytest.mark.skipif(
     not (_xla_flags.TESTED_JAXLIB[0] <= (_xla_flags._jaxlib_version() or (0, 0)) < _xla_flags.TESTED_JAXLIB[1]),
-    reason="the flag is applied only on the jaxlib versions it was measured on")
+    reason=f"jaxshade applies its XLA:CPU flag only on the jaxlib versions it was measured on "
+           f"({_xla_flags.TESTED_JAXLIB[0]} <= version < {_xla_flags.TESTED_JAXLIB[1]}); installed: "
+           f"{_xla_flags._jaxlib_version()}")
 
 
 @needs_tested_jaxlib
