@@ -160,40 +160,45 @@ def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: fl
 
 
 def _window_candidates(st: ScreenTriangles, resolution, plan: RasterPlan):
-    """Covered candidate fragments of every window, bucket by bucket.
+    """Candidate fragments of every window, bucket by bucket.
 
-    Yields flat arrays over each bucket's C * S * S candidates: pixel index (P
-    where not covered), interpolated 1/Z, raster triangle id, and the number
-    of windows dropped for lack of capacity.
+    Returns a list over buckets of (invz float [C, S, S]: interpolated 1/Z where
+    the pixel center is covered, 0 elsewhere; t int32 [C] raster triangle of
+    each window; jx int32 [C, 1, S], iy int32 [C, S, 1] pixel column and row;
+    windows dropped for lack of capacity).
     """
-    M, N = resolution
-    P = M * N
+    out = []
     for t, jx, iy, inb, over in window_pixels(st.xy, st.valid, resolution, plan):
         edges = unpack(st.table[t][:, None, None, :])  # per-window columns, [C, 1, 1] each
         inside, _, invz = coverage(edges, (jx + 0.5).astype(st.xy.dtype), (iy + 0.5).astype(st.xy.dtype))
-        inside = inside & inb
-        lin = jnp.where(inside, iy * N + jx, P)
-        yield (lin.reshape(-1), jnp.where(inside, invz, 0).reshape(-1),
-               jnp.broadcast_to(t[:, None, None], inside.shape).reshape(-1), over)
+        out.append((jnp.where(inside & inb, invz, 0), t, jx, iy, over))
+    return out
 
 
 def _zbuffer_windows(st: ScreenTriangles, resolution, plan: RasterPlan):
-    """Closest raster triangle per pixel via window candidates. Returns (rid [M*N], dropped [])."""
+    """Closest raster triangle per pixel via window candidates. Returns (rid [M*N], dropped []).
+
+    A covered candidate has 1/Z > 0 (every raster triangle lies beyond the near
+    plane), so 1/Z = 0 marks the others: they leave the z-buffer unchanged and
+    need neither a masked pixel index nor a materialized triangle id.
+    """
     M, N = resolution
     P = M * N
     T = st.valid.shape[0]
-    # Materialize the candidates before the scatters: fused into a scatter, the
-    # coverage test would run serially inside its loop, once per scatter
-    # (measured 2x slower for 80k triangles at 512 x 512; see jaxshade._fence).
-    cands = fenced(lambda st: list(_window_candidates(st, resolution, plan)))(st)
-    dropped = sum((c[3] for c in cands), jnp.zeros((), jnp.int32))
+    # Materialize the candidates' 1/Z (4 bytes a candidate) before the scatters: fused into a
+    # scatter, the coverage test would run serially inside its loop, once per scatter (measured
+    # 2x slower for 80k triangles at 512 x 512; see jaxshade._fence). Pixel indices and triangle
+    # ids are cheap functions of the per-window data and are recomputed inside the scatters.
+    cands = fenced(lambda st: _window_candidates(st, resolution, plan))(st)
+    dropped = sum((c[4] for c in cands), jnp.zeros((), jnp.int32))
+    lins = [iy * N + jx for _, _, jx, iy, _ in cands]  # [C, S, S]; beyond the image only where 1/Z = 0
     zbuf = jnp.zeros((P,), st.xy.dtype)
-    for lin, invz, _, _ in cands:
+    for (invz, _, _, _, _), lin in zip(cands, lins):
         zbuf = zbuf.at[lin].max(invz, mode="drop")
     rid = jnp.full((P,), T, jnp.int32)
-    for lin, invz, t, _ in cands:
-        win = (lin < P) & (invz == zbuf[jnp.minimum(lin, P - 1)])
-        rid = rid.at[jnp.where(win, lin, P)].min(t, mode="drop")
+    for (invz, t, _, _, _), lin in zip(cands, lins):
+        win = (invz > 0) & (invz == zbuf[jnp.minimum(lin, P - 1)])
+        rid = rid.at[jnp.where(win, lin, P)].min(jnp.broadcast_to(t[:, None, None], invz.shape), mode="drop")
     return rid, dropped
 
 
@@ -275,13 +280,20 @@ def resolve(tris: RasterTriangles, st: ScreenTriangles, rid, resolution, clipped
     T = st.valid.shape[0]
     covered = rid < T
     r = jnp.where(covered, rid, 0)
-    px, py = pixel_centers(resolution, st.xy.dtype)
-    xy = gather_columns(st.xy, r)
-    lam, depth = _bary_columns([c[0] for c in xy], [c[1] for c in xy], gather_columns(st.invz, r),
-                               px.reshape(-1), py.reshape(-1))
-    if clipped:
-        B = gather_columns(tris.basis, r)  # [3][3] of [P]
-        lam = [lam[0] * B[0][i] + lam[1] * B[1][i] + lam[2] * B[2][i] for i in range(3)]
+
+    def columns(xy, invz, basis, r):
+        px, py = pixel_centers(resolution, xy.dtype)
+        xy = gather_columns(xy, r)
+        lam, depth = _bary_columns([c[0] for c in xy], [c[1] for c in xy], gather_columns(invz, r),
+                                   px.reshape(-1), py.reshape(-1))
+        if clipped:
+            B = gather_columns(basis, r)  # [3][3] of [P]
+            lam = [lam[0] * B[0][i] + lam[1] * B[1][i] + lam[2] * B[2][i] for i in range(3)]
+        return lam, depth
+
+    # materialized before the stack: fused into it, XLA:CPU evaluates the whole barycentric
+    # expression (gathers included) once per component (measured 5 ms for 80k triangles at 512^2)
+    lam, depth = fenced(columns)(st.xy, st.invz, tris.basis, r)
     bary = jnp.stack(lam, axis=-1)
     bary = jnp.where(covered[:, None], bary, jnp.asarray(1.0 / 3.0, bary.dtype))
     depth = jnp.where(covered, depth, 0.0)

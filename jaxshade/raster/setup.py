@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from .._fence import fenced
 from .._pytree import pytree_dataclass
 from ..camera import camera_to_pixels
 from ..numerics import safe_div, safe_reciprocal
@@ -70,8 +71,19 @@ def screen_setup(tris: RasterTriangles, camera: Camera) -> ScreenTriangles:
     """
     xy = camera_to_pixels(tris.cam, camera)  # [T, 3, 2]
     invz = safe_reciprocal(tris.cam[..., 2])
-    p0, p1 = xy, jnp.roll(xy, -1, axis=1)  # edge i: v_i -> v_{i+1}
     area2 = _cross2(xy[:, 1] - xy[:, 0], xy[:, 2] - xy[:, 0])  # twice the signed area
+    finite = jnp.all(jnp.isfinite(xy), axis=(1, 2))
+    valid = tris.valid & finite & (area2 != 0)
+    # the columns are materialized before they are interleaved into the table: fused into the stack,
+    # XLA:CPU recomputes the whole setup once per column (measured 3.3 ms of 4.8 for 80k triangles)
+    cols = fenced(_edge_columns)(xy, invz, area2)
+    table = jnp.stack(cols, axis=-1).reshape(-1, 3 * len(EDGE_COLUMNS))
+    return ScreenTriangles(xy=xy, invz=invz, valid=valid, table=table)
+
+
+def _edge_columns(xy, invz, area2):
+    """The :data:`EDGE_COLUMNS` of every edge, each float [T, 3]."""
+    p0, p1 = xy, jnp.roll(xy, -1, axis=1)  # edge i: v_i -> v_{i+1}
     orient = jnp.where(area2 >= 0, 1.0, -1.0).astype(xy.dtype)
     lex = (p0[..., 0] < p1[..., 0]) | ((p0[..., 0] == p1[..., 0]) & (p0[..., 1] < p1[..., 1]))
     a = jnp.where(lex[..., None], p0, p1)
@@ -79,10 +91,7 @@ def screen_setup(tris: RasterTriangles, camera: Camera) -> ScreenTriangles:
     s = jnp.where(lex, 1.0, -1.0).astype(xy.dtype) * orient[:, None]
     D = (p1 - p0) * orient[:, None, None]  # edge direction with cross(D, interior) > 0
     owned = (D[..., 1] > 0) | ((D[..., 1] == 0) & (D[..., 0] > 0))
-    finite = jnp.all(jnp.isfinite(xy), axis=(1, 2))
-    valid = tris.valid & finite & (area2 != 0)
-    cols = jnp.stack([a[..., 0], a[..., 1], d[..., 0], d[..., 1], s, owned.astype(xy.dtype), invz], axis=-1)
-    return ScreenTriangles(xy=xy, invz=invz, valid=valid, table=cols.reshape(-1, 3 * len(EDGE_COLUMNS)))
+    return [a[..., 0], a[..., 1], d[..., 0], d[..., 1], s, owned.astype(xy.dtype), invz]
 
 
 def unpack(rows):
