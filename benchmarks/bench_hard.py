@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 
 import jax
 
@@ -26,45 +27,61 @@ from jaxshade.render import _render_hard  # noqa: E402
 TERMS = ("ambient", "diffuse", "specular")
 
 
-def bench(scene, shader, repeats, cull=False):
+def bench(scene, shader, repeats, cull="auto"):
+    t = time.perf_counter()
     plan = js.plan_raster(scene.mesh, scene.camera, cull_backfaces=cull)
-    fn = jax.jit(lambda s: _render_hard(s, shader, TERMS, plan, False, True, cull)[0])
+    plan_s = time.perf_counter() - t
+    fn = jax.jit(lambda s: _render_hard(s, shader, TERMS, plan, False, True, plan.cull)[0])
     c_s, compiled = compile_s(fn, scene)
     ms = warm_ms(compiled, scene, repeats=repeats)
-    return ms, c_s, program_bytes(compiled), plan
+    return ms, c_s, program_bytes(compiled), plan, plan_s
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="fewer sizes (for a smoke run)")
-    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--repeats", type=int, default=11)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "hard.md"))
     args = ap.parse_args(argv)
-    rows = []
+    rows, phong = [], {}
     stamp = machine_stamp()
     print(stamp, flush=True)
+
+    def row(name, res, shader, cull, result):
+        ms, c, b, plan, plan_s = result
+        label = shader + ("" if cull == "auto" else f", cull_backfaces={cull}")
+        rows.append((name, f"{res}^2", label, "yes" if plan.cull else "no", f"{ms:.1f}", f"{c:.2f}",
+                     f"{plan_s:.2f}", f"{b / 2**20:.0f}", plan.candidates))
+        print(rows[-1], flush=True)
+        if shader == "phong":
+            phong[(name, res, cull)] = ms
+
     cat = js.cat_scene((512, 512))
     for shader in ("flat", "gouraud", "phong", "texture"):
-        ms, c, b, plan = bench(cat, shader, args.repeats)
-        rows.append(("cat (3954 tris)", "512^2", shader, f"{ms:.1f}", f"{c:.2f}", f"{b / 2**20:.0f}", plan.candidates))
-        print(rows[-1], flush=True)
+        row(f"cat ({cat.mesh.num_faces} tris)", 512, shader, "auto", bench(cat, shader, args.repeats))
     subs = (4, 5) if args.quick else (4, 5, 6, 7)
     sizes = (256, 512) if args.quick else (256, 512, 1024)
     for sub in subs:
         for res in sizes:
             scene = sphere_scene(sub, res)
-            variants = [("phong", False)] if args.quick else [("flat", False), ("gouraud", False), ("phong", False)]
-            for shader, cull in variants + [("phong", True)]:
-                ms, c, b, plan = bench(scene, shader, args.repeats, cull)
-                rows.append((f"icosphere {scene.mesh.num_faces // 1000}k", f"{res}^2",
-                             shader + (", cull_backfaces" if cull else ""), f"{ms:.1f}", f"{c:.2f}",
-                             f"{b / 2**20:.0f}", plan.candidates))
-                print(rows[-1], flush=True)
-    table = md_table(["scene", "pixels", "shader", "warm ms (median)", "compile s", "program MiB", "candidates"], rows)
+            shaders = ("phong",) if args.quick else ("flat", "gouraud", "phong")
+            for shader, cull in [(sh, "auto") for sh in shaders] + [("phong", False)]:
+                row(f"icosphere {scene.mesh.num_faces // 1000}k", res, shader, cull,
+                    bench(scene, shader, args.repeats, cull))
+    table = md_table(["scene", "pixels", "shader", "back faces culled", "warm ms (median)", "compile s", "plan s",
+                      "program MiB", "candidates"], rows)
+    growth = ""
+    if not args.quick:
+        r = {c: phong[("icosphere 327k", 512, c)] / phong[("icosphere 20k", 512, c)] for c in ("auto", False)}
+        growth = (f" Phong at 512^2, 20k -> 327k triangles: {r['auto']:.1f}x the time (default), "
+                  f"{r[False]:.1f}x with `cull_backfaces=False`.")
     write_report(args.out, "Hard path: warm time and compile time", stamp,
-                 f"Peak RSS of the run: {max_rss_mb():.0f} MiB. Command: `python benchmarks/bench_hard.py`. "
-                 f"`cull_backfaces`: back faces skipped "
-                 f"(same image for these closed spheres).", table)
+                 f"Peak RSS of the run: {max_rss_mb():.0f} MiB. Command: `python benchmarks/bench_hard.py` "
+                 f"(median of {args.repeats} warm calls per row). Default `cull_backfaces=\"auto\"`: back faces are "
+                 f"skipped exactly when that cannot change the image (the closed icospheres seen from outside; not "
+                 f"the open cat mesh); the `cull_backfaces=False` rows draw every face (same image). 'plan s': "
+                 f"`plan_raster` on the host, including the culling decision (mesh topology, cached per mesh)."
+                 + growth, table)
 
 
 if __name__ == "__main__":

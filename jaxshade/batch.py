@@ -66,7 +66,7 @@ import numpy as np
 
 from .errors import OptionError, SceneError
 from .raster.binning import RasterPlan
-from .raster.hard import plan_raster
+from .raster.hard import plan_raster, resolve_cull
 from .types import Camera, Material, Mesh, PointLights, Scene
 
 __all__ = ["DEFAULT_MEMORY_BUDGET", "parse_budget", "pad_meshes", "pad_scenes", "stack", "unstack", "batch_mesh",
@@ -346,11 +346,17 @@ def map_batched(fn: Callable, shared, batch, *, key: Hashable = None, chunk: int
 
 
 # ----------------------------------------------------------------------------- rendering
-def batch_plan(meshes: Sequence[Mesh], cameras: Sequence[Camera], **kw) -> RasterPlan:
-    """The union of :func:`jaxshade.plan_raster` over (mesh, camera) pairs: one plan for the batch."""
+def batch_plan(meshes: Sequence[Mesh], cameras: Sequence[Camera], *, cull_backfaces="auto", soft=None,
+               **kw) -> RasterPlan:
+    """The union of :func:`jaxshade.plan_raster` over (mesh, camera) pairs: one plan for the batch.
+
+    ``cull_backfaces="auto"`` culls only if culling is exact for every pair.
+    """
+    pairs = list(zip(meshes, cameras))
+    cull = all(resolve_cull(cull_backfaces, m, c, soft=soft is not None) for m, c in pairs)
     plan = None
-    for m, c in zip(meshes, cameras):
-        p = plan_raster(m, c, **kw)
+    for m, c in pairs:
+        p = plan_raster(m, c, cull_backfaces=cull, soft=soft, **kw)
         plan = p if plan is None else plan.union(p)
     return plan
 

@@ -238,9 +238,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--terms", type=parse_terms_option, default="combined", metavar="TERMS",
                    help="light terms: combined (default), ambient, diffuse, specular, or a comma list such as "
                         "diffuse,specular")
-    g.add_argument("--cull-backfaces", action="store_true",
-                   help="skip faces whose normal points away from the camera: the same image for a closed, "
-                        "outward-oriented mesh seen from outside, at about half the rasterization work")
+    g.add_argument("--cull-backfaces", nargs="?", choices=("auto", "on", "off"), default="auto", const="on",
+                   help="skip faces whose normal points away from the camera: 'auto' (default) exactly when that "
+                        "cannot change the image (a closed, outward-oriented mesh seen from outside), 'on' "
+                        "(also the bare flag) always, 'off' never; culling halves the rasterization work")
     g.add_argument("--texture", metavar="IMAGE",
                    help="texture image for the scene's uvs (a .npy scene's default: cat_diff.png next to it)")
     g.add_argument("--texture-wrap", choices=("repeat", "clamp"), default=None,
@@ -397,7 +398,7 @@ def _cmd_render(args) -> int:
     if shader == "texture" and not scene.mesh.textured:
         raise UsageError(f"--shader texture needs uvs and a texture, and {source} has none"
                          + (" (give --texture IMAGE)" if args.input and args.input.endswith(".npy") else ""))
-    cull = args.cull_backfaces
+    cull = {"auto": "auto", "on": True, "off": False}[args.cull_backfaces]
     image, first = demo.render_image(scene, shader=shader, terms=args.terms, cull_backfaces=cull)
     warm = []
     for _ in range(args.repeat):
@@ -407,7 +408,9 @@ def _cmd_render(args) -> int:
     M, N = scene.camera.resolution
     print(f"wrote {out} ({M}x{N}, {source}: {_plural(scene.mesh.num_faces, 'triangle')}, "
           f"{_plural(scene.lights.num_lights, 'light')}, "
-          f"shader {shader}, terms {_terms_label(args.terms)})")
+          f"shader {shader}, terms {_terms_label(args.terms)}"
+          + (", back faces culled" + (" (auto: exact for this view)" if cull == "auto" else "")
+             if first["plan"].cull else "") + ")")
     line = (f"render time {first['raster_s'] + first['shade_s']:.3f} s (first call, includes XLA compilation: "
             f"rasterize {first['raster_s']:.3f} s, shade {first['shade_s']:.3f} s); scene set-up {t_load:.3f} s")
     if warm:

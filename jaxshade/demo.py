@@ -235,7 +235,7 @@ def _timed(f):
     return out, time.perf_counter() - t
 
 
-def render_image(scene: Scene, *, shader="phong", terms="combined", classic=False, plan=None, cull_backfaces=False):
+def render_image(scene: Scene, *, shader="phong", terms="combined", classic=False, plan=None, cull_backfaces="auto"):
     """Render like :func:`jaxshade.render`, timing the two compiled stages separately.
 
     The composition is the one ``render`` performs: :func:`jaxshade.validate_scene`

@@ -12,11 +12,13 @@ from typing import Iterable
 import jax
 import jax.numpy as jnp
 
+from ._cache import IdentityCache
 from ._fence import fenced
 from .errors import CapacityWarning, OptionError
 from .lighting import parse_terms
 from .raster.binning import RasterPlan
 from .raster.soft import DEFAULT_SOFT, Soft, composite_soft, soft_fragments, soft_fragments_dense
+from .raster.cull import parse_cull
 from .raster.hard import Fragments, _rasterize, _warn_dropped, check_cull, concrete, plan_raster
 from .shading import check_shader, shade
 from .types import Scene
@@ -80,33 +82,10 @@ def parse_coverage(coverage):
     raise OptionError(f"unknown coverage {coverage!r}: choose 'hard', 'soft' or a jaxshade.Soft(sigma=, gamma=)")
 
 
-class _IdentityCache:
-    """A small LRU keyed by the identity of a pytree's array leaves.
-
-    JAX arrays are immutable, so the same leaf objects mean the same values;
-    the cache keeps the leaves alive so their ids cannot be reused. Used to
-    validate and plan a scene once when it is rendered repeatedly.
-    """
-
-    def __init__(self, size: int = 16):
-        self.size, self.items = size, {}
-
-    def get(self, tree, extra, compute):
-        leaves = jax.tree_util.tree_leaves(tree)
-        key = (jax.tree_util.tree_structure(tree), tuple(id(x) for x in leaves), extra)
-        hit = self.items.pop(key, None)
-        if hit is None:
-            hit = (leaves, compute())
-        self.items[key] = hit
-        while len(self.items) > self.size:
-            self.items.pop(next(iter(self.items)))
-        return hit[1]
+_prepared = IdentityCache()
 
 
-_prepared = _IdentityCache()
-
-
-def _prepare(scene: Scene, shader, terms, coverage, plan, cull=False):
+def _prepare(scene: Scene, shader, terms, coverage, plan, cull="auto"):
     if not isinstance(scene, Scene):
         raise OptionError(f"render expects a jaxshade.Scene, got {type(scene).__name__}")
     check_shader(shader, scene)
@@ -137,7 +116,7 @@ def _prepare(scene: Scene, shader, terms, coverage, plan, cull=False):
 
 def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | Iterable[str] = "combined",
                           coverage: str = "hard", plan: RasterPlan | None = None, tint_specular: bool = False,
-                          gate_specular: bool = True, cull_backfaces: bool = False):
+                          gate_specular: bool = True, cull_backfaces="auto"):
     """Like :func:`render`, also returning the fragments.
 
     ``tint_specular`` and ``gate_specular`` select the color model (see
@@ -148,8 +127,9 @@ def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | I
       :class:`SoftFragments` for soft coverage -- None on the plan-free dense
       soft fallback).
     """
-    cull = bool(cull_backfaces)
+    cull = parse_cull(cull_backfaces)
     scene, terms, soft, plan, _ = _prepare(scene, shader, terms, coverage, plan, cull)
+    cull = cull is True  # without a plan (traced geometry) "auto" draws every face; a plan carries its own
     M, N = scene.camera.resolution
     if scene.mesh.num_faces == 0:
         dt = scene.mesh.verts.dtype
@@ -170,7 +150,7 @@ def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | I
 
 
 def render(scene: Scene, *, shader: str = "phong", terms: str | Iterable[str] = "combined",
-           coverage: str = "hard", plan: RasterPlan | None = None, cull_backfaces: bool = False) -> jnp.ndarray:
+           coverage: str = "hard", plan: RasterPlan | None = None, cull_backfaces="auto") -> jnp.ndarray:
     """Render a scene.
 
     Args:
@@ -182,10 +162,12 @@ def render(scene: Scene, *, shader: str = "phong", terms: str | Iterable[str] = 
       plan: optional :class:`RasterPlan` (static capacities). Computed
         automatically for concrete scenes; pass one under ``jit``/``vmap`` to
         avoid the slower dense fallback.
-      cull_backfaces: skip faces whose normal (right-hand rule) points away
-        from the eye: the same image for a closed, outward-oriented mesh seen
-        from outside, at about half the rasterization cost; wrong for open or
-        inconsistently wound meshes (see :func:`jaxshade.rasterize`).
+      cull_backfaces: "auto" (default): skip back faces exactly when that
+        cannot change the image -- hard coverage of a closed, outward-oriented
+        mesh seen from outside and not cut by the near plane (see
+        :mod:`jaxshade.raster.cull`), at about half the rasterization cost.
+        True: always skip faces whose normal (right-hand rule) points away from
+        the eye (wrong for open or inconsistently wound meshes); False: never.
     Returns:
       float [M, N, 3] in [0, 1], the dtype of ``scene.mesh.verts``.
     """

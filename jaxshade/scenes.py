@@ -89,7 +89,12 @@ def uv_sphere(rows: int = 32, cols: int = 64, radius: float = 1.0, dtype=np.floa
     th = np.linspace(0, np.pi, rows + 1)
     ph = np.linspace(0, 2 * np.pi, cols + 1)
     T, P = np.meshgrid(th, ph, indexing="ij")
-    verts = np.stack([np.sin(T) * np.cos(P), np.cos(T), -np.sin(T) * np.sin(P)], -1).reshape(-1, 3) * radius
+    verts = np.stack([np.sin(T) * np.cos(P), np.cos(T), -np.sin(T) * np.sin(P)], -1)
+    # the seam column and the pole rows repeat their positions exactly (sin(2 pi) and sin(pi) are not 0 in
+    # floating point), so that the surface is closed once equal positions are welded
+    verts[:, -1] = verts[:, 0]
+    verts[0], verts[-1] = (0.0, 1.0, 0.0), (0.0, -1.0, 0.0)
+    verts = verts.reshape(-1, 3) * radius
     uvs = np.stack([P / (2 * np.pi), 1 - T / np.pi], -1).reshape(-1, 2)
     idx = np.arange((rows + 1) * (cols + 1)).reshape(rows + 1, cols + 1)
     a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]

@@ -283,7 +283,7 @@ def small_plan(dtype) -> js.RasterPlan:
     plan = None
     for build in SMALL_SCENES.values():
         sc = build(dtype)
-        p = js.plan_raster(sc.mesh, sc.camera, headroom=1.25)
+        p = js.plan_raster(sc.mesh, sc.camera, headroom=1.25, cull_backfaces=False)  # one plan serves all
         plan = p if plan is None else plan.union(p)
     return plan
 

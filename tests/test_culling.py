@@ -1,4 +1,4 @@
-"""Back-face culling (``cull_backfaces=True``): which faces go, what stays exact, and its errors.
+"""Back-face culling (``cull_backfaces``): which faces go, what stays exact, when "auto" culls, and its errors.
 
 The independent check: a face is a back face when its right-hand-rule normal
 points away from the eye, ``dot(cross(B - A, C - A), A - eye) >= 0``, computed
@@ -72,7 +72,7 @@ def test_closed_mesh_from_inside_shows_background():
 
 def test_automatic_plan_counts_front_faces_only():
     scene = closed_outside()
-    full = js.plan_raster(scene.mesh, scene.camera)
+    full = js.plan_raster(scene.mesh, scene.camera, cull_backfaces=False)
     culled = js.plan_raster(scene.mesh, scene.camera, cull_backfaces=True)
     assert culled.cull and not full.cull
     assert culled.candidates < full.candidates
@@ -99,10 +99,95 @@ def test_soft_gradients_finite_with_culling():
 
 def test_plan_made_for_other_setting_is_refused():
     scene = closed_outside()
-    plan = js.plan_raster(scene.mesh, scene.camera)
+    plan = js.plan_raster(scene.mesh, scene.camera, cull_backfaces=False)
     with pytest.raises(js.OptionError, match="cull_backfaces"):
         js.render(scene, plan=plan, cull_backfaces=True)
     with pytest.raises(js.OptionError, match="cull_backfaces"):
-        js.rasterize(scene.mesh, scene.camera, plan=dataclasses.replace(plan, cull=True))
+        js.rasterize(scene.mesh, scene.camera, plan=dataclasses.replace(plan, cull=True), cull_backfaces=False)
     with pytest.raises(ValueError, match="cull"):
         plan.union(dataclasses.replace(plan, cull=True))
+    with pytest.raises(js.OptionError, match="cull_backfaces"):
+        js.render(scene, cull_backfaces="yes")
+
+
+# ----------------------------------------------------------------------------- "auto"
+def _sphere(sub=2):
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=sub)
+    return np.asarray(m.vertices), np.asarray(m.faces, np.int32)
+
+
+def _camera(eye=(0.3, 0.4, 3.0), target=(0.0, 0.0, 0.0), near=1e-2):
+    f = lambda x: np.asarray(x, np.float32)  # noqa: E731
+    return js.Camera(eye=f(eye), target=f(target), up=f((0, 1, 0)), focal=f(1.0), sensor=(f(1.0), f(1.0)),
+                     resolution=(24, 24), near=near)
+
+
+def _exact(verts, faces, camera=None):
+    from jaxshade.raster.cull import culling_is_exact
+
+    return culling_is_exact(np.asarray(verts, np.float32), js.Mesh(verts=np.asarray(verts, np.float32),
+                                                                     faces=faces).faces, camera or _camera())
+
+
+def test_auto_culls_a_closed_outward_mesh_seen_from_outside():
+    v, f = _sphere()
+    assert _exact(v, f)
+    # split vertices (a seam: every face gets its own corners) are welded by position
+    assert _exact(v[f].reshape(-1, 3), np.arange(3 * len(f), dtype=np.int32).reshape(-1, 3))
+    # two disjoint spheres, and padding faces that repeat an index (never drawn)
+    two = np.concatenate([v, v + (3.0, 0.0, 0.0)])
+    assert _exact(two, np.concatenate([f, f + len(v), np.zeros((5, 3), np.int32)]), _camera(eye=(1.5, 1.0, 5.0)))
+
+
+@pytest.mark.parametrize("case", ["inside_out", "eye_inside", "open", "inconsistent", "one_component_inverted",
+                                  "near_plane_cuts", "duplicate_face"])
+def test_auto_does_not_cull_when_it_could_change_the_image(case):
+    v, f = _sphere()
+    cam = _camera()
+    if case == "inside_out":
+        f = f[:, ::-1]
+    elif case == "eye_inside":
+        cam = _camera(eye=(0.1, 0.0, 0.2), target=(0.0, 0.0, -1.0))
+    elif case == "open":
+        f = f[1:]
+    elif case == "inconsistent":
+        f = f.copy()
+        f[7] = f[7, ::-1]
+    elif case == "one_component_inverted":
+        v = np.concatenate([v, v + (3.0, 0.0, 0.0)])
+        f = np.concatenate([f, f[:, ::-1] + len(v) // 2])
+        cam = _camera(eye=(1.5, 1.0, 5.0))
+    elif case == "near_plane_cuts":
+        cam = _camera(eye=(0.0, 0.0, 1.05), near=0.1)
+    elif case == "duplicate_face":
+        f = np.concatenate([f, f[:1]])
+    assert not _exact(v, np.ascontiguousarray(f, np.int32), cam)
+
+
+def test_auto_is_the_default_and_changes_nothing_but_the_work():
+    scene = closed_outside()
+    auto = js.plan_raster(scene.mesh, scene.camera)
+    assert auto.cull and auto.candidates < js.plan_raster(scene.mesh, scene.camera, cull_backfaces=False).candidates
+    img, fr = js.render_with_fragments(scene)
+    img0, fr0 = js.render_with_fragments(scene, cull_backfaces=False)
+    np.testing.assert_array_equal(np.asarray(fr.face_id), np.asarray(fr0.face_id))
+    np.testing.assert_array_equal(np.asarray(img), np.asarray(img0))
+    # "auto" accepts a plan made either way and follows it
+    js.render(scene, plan=js.plan_raster(scene.mesh, scene.camera, cull_backfaces=False))
+    # soft coverage: back faces near a silhouette take part in the blend, so "auto" does not cull
+    assert not js.plan_raster(scene.mesh, scene.camera, soft=js.Soft()).cull
+    # seen from inside: no culling
+    inside = closed_inside()
+    assert not js.plan_raster(inside.mesh, inside.camera).cull
+
+
+def test_auto_batch_plan_culls_only_if_every_view_allows_it():
+    from jaxshade.batch import batch_plan
+
+    scene = closed_outside()
+    outside = scene.camera
+    inside = dataclasses.replace(outside, eye=np.zeros(3, np.float32) + 0.05)
+    assert batch_plan([scene.mesh], [outside]).cull
+    assert not batch_plan([scene.mesh] * 2, [outside, inside]).cull

@@ -153,7 +153,7 @@ def class_plan(path: str, dtype) -> js.RasterPlan:
                 p = js.plan_raster(sc.mesh, sc.camera, soft=js.Soft(sigma=SOFT_MAX_SIGMA), headroom=1.25)
             else:  # boxes grown past the image: one window size for every triangle, one code path to compile
                 # (~30% less compile time; the hard result does not depend on the margin)
-                p = js.plan_raster(sc.mesh, sc.camera, margin=float(max(RES)), headroom=1.25)
+                p = js.plan_raster(sc.mesh, sc.camera, margin=float(max(RES)), headroom=1.25, cull_backfaces=False)
             plan = p if plan is None else plan.union(p)
         return plan
     finally:

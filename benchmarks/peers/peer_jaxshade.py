@@ -26,8 +26,10 @@ W = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(W)
 
 DT = np.float32
-#: run_all's "jaxshade, cull_backfaces" column: the hard-path workloads with back faces skipped
-CULL = os.environ.get("JAXSHADE_PEER_CULL", "0") == "1"
+#: the default culls back faces where that is exact (here: yes); run_all's "jaxshade, cull_backfaces=False"
+#: column draws every face
+NOCULL = os.environ.get("JAXSHADE_PEER_NOCULL", "0") == "1"
+CULL = False if NOCULL else "auto"
 
 
 def scene_of(sub: int, res: int) -> js.Scene:
@@ -106,8 +108,8 @@ def run(kind, sub, res, repeats):
 
 
 def main(argv=None):
-    hard_only = lambda key: not CULL or key.startswith(("forward", "fwd+bwd"))  # noqa: E731
-    return W.runner_main("jaxshade_cull" if CULL else "jaxshade", run, hard_only,
+    hard_only = lambda key: not NOCULL or key.startswith(("forward", "fwd+bwd"))  # noqa: E731
+    return W.runner_main("jaxshade_nocull" if NOCULL else "jaxshade", run, hard_only,
                          {"jaxshade": getattr(js, "__version__", "dev"), "jax": jax.__version__,
                           "backend": jax.default_backend()}, argv)
 

@@ -36,24 +36,26 @@ import workload as W  # noqa: E402
 
 #: name -> (column title, what it is)
 PEERS = {
-    "jaxshade": ("jaxshade", "this project: hard path with a plan, phong shader, float32, jitted"),
-    "jaxshade_cull": ("jaxshade, cull_backfaces", "the same with render(..., cull_backfaces=True): back faces "
-                      "skipped (same image for this closed sphere); hard-path workloads only"),
+    "jaxshade": ("jaxshade", "this project: hard path with a plan, phong shader, float32, jitted; default "
+                 "cull_backfaces='auto', which skips back faces here (exact: a closed sphere seen from outside)"),
+    "jaxshade_nocull": ("jaxshade, cull_backfaces=False", "the same drawing every face (same image); hard-path "
+                        "workloads only"),
     "moderngl": ("OpenGL on CPU (moderngl + Mesa llvmpipe)", "non-differentiable OpenGL rasterizer, "
                  "per-pixel Phong in GLSL; the practical ceiling for plain forward rendering"),
-    "deodr": ("DEODR 0.2.3", "C++ rasterizer with a hand-written adjoint, float64; Gouraud only: "
+    "deodr": ("DEODR 0.2.3", "C++ rasterizer with a hand-written adjoint, float64, back faces culled "
+              "(backface_culling=True, which DEODR requires for gradients); Gouraud only: "
               "Phong evaluated per vertex (NumPy, with its adjoint), colors interpolated affinely"),
     "mitsuba": ("Mitsuba 3.9.1 (llvm_ad_rgb)", "ray tracer (direct integrator, 1 spp), physically based "
                 "diffuse + Beckmann material approximating Phong, no ambient"),
     "pytorch3d": ("PyTorch3D", "not installable from the registries"),
     "jaxrenderer": ("jaxrenderer 0.3.2", "every pixel against every triangle, custom per-pixel Phong shader"),
 }
-RUNNABLE = ("jaxshade", "jaxshade_cull", "moderngl", "deodr", "mitsuba", "jaxrenderer")
-OURS = ("jaxshade", "jaxshade_cull")  # run in this python, by peer_jaxshade.py
+RUNNABLE = ("jaxshade", "jaxshade_nocull", "moderngl", "deodr", "mitsuba", "jaxrenderer")
+OURS = ("jaxshade", "jaxshade_nocull")  # run in this python, by peer_jaxshade.py
 NOT_APPLICABLE = {"moderngl": "n/a (not differentiable)", "mitsuba": "n/a (no soft rasterizer)",
-                  "jaxrenderer": "n/a (no soft rasterizer)", "deodr": "n/a", "jaxshade_cull": "(hard path only)"}
+                  "jaxrenderer": "n/a (no soft rasterizer)", "deodr": "n/a", "jaxshade_nocull": "(hard path only)"}
 BY_DESIGN = {
-    "jaxshade_cull": "same renderer with back faces skipped: identical by construction for a closed sphere",
+    "jaxshade_nocull": "same renderer drawing back faces too: identical by construction for a closed sphere",
     "moderngl": "same model; 8-bit framebuffer (quantization <= 0.002)",
     "deodr": "Phong lit per vertex and interpolated (Gouraud) instead of per pixel",
     "mitsuba": "different material (diffuse + Beckmann lobes), no ambient, inverse-square light falloff, "
@@ -97,7 +99,7 @@ def run_peer(peer, args, images, logdir):
         env["XLA_FLAGS"] = " ".join(flags)
     if peer in OURS:
         env["PYTHONPATH"] = ROOT  # its runner imports fitting/
-        env["JAXSHADE_PEER_CULL"] = "1" if peer == "jaxshade_cull" else "0"
+        env["JAXSHADE_PEER_NOCULL"] = "1" if peer == "jaxshade_nocull" else "0"
     t = time.perf_counter()
     print(f"== {peer}: {' '.join(cmd[:2])}", flush=True)
     tail, killed = [], threading.Event()

@@ -64,7 +64,8 @@ class RasterPlan:
     def union(self, other: "RasterPlan") -> "RasterPlan":
         """A plan large enough for both (for batches of cameras or scenes)."""
         if self.cull != other.cull:
-            raise ValueError("cannot unite a plan that culls back faces with one that does not")
+            raise ValueError("cannot unite a plan that culls back faces with one that does not: make every plan "
+                             "with the same explicit cull_backfaces=True or False (jaxshade.batch.batch_plan does)")
         return RasterPlan(tuple(max(a, b) for a, b in zip(self.capacities, other.capacities)),
                           self.clip or other.clip, max(self.margin, other.margin), max(self.fragments, other.fragments),
                           self.cull)

@@ -37,6 +37,7 @@ from ..types import Camera, Mesh
 from .binning import (WINDOW_SIZES, RasterPlan, plan_from_counts, round_capacity, window_counts, window_layout,
                       window_pixels)
 from .clip import RasterTriangles, clip_near, no_clip
+from .cull import culling_is_exact, parse_cull
 from ..numerics import safe_div
 from .setup import ScreenTriangles, coverage, pixel_centers, screen_setup, unpack
 
@@ -126,7 +127,7 @@ def _count(verts, faces, camera, margin, cull=False):
 
 
 def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: float = 0.0, soft=None,
-                cull_backfaces: bool = False) -> RasterPlan:
+                cull_backfaces="auto") -> RasterPlan:
     """Count the windows a view needs (a cheap jitted pass) and return static capacities.
 
     Args:
@@ -136,7 +137,10 @@ def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: fl
       margin: extra pixels around every triangle (soft coverage support radius).
       soft: a :class:`jaxshade.Soft`: plan for soft coverage (margin = its
         support radius, plus the capacity for live fragments).
-      cull_backfaces: count front faces only (the plan then culls back faces).
+      cull_backfaces: True: count front faces only (the plan then culls back
+        faces); False: every face; "auto": True exactly when culling cannot
+        change the hard image (:func:`jaxshade.raster.cull.culling_is_exact`;
+        never for soft coverage). The decision is recorded in ``plan.cull``.
     Returns:
       :class:`RasterPlan`.
     """
@@ -147,10 +151,11 @@ def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: fl
         raise ValueError("plan_raster needs concrete geometry: call it outside jit/vmap, on the initial scene")
     if soft is not None:
         margin = max(float(margin), soft.support())
+    cull = resolve_cull(cull_backfaces, mesh, camera, soft=soft is not None)
     if mesh.num_faces == 0:
-        return RasterPlan((0,) * len(WINDOW_SIZES), False, float(margin), cull=bool(cull_backfaces))
-    counts, needs_clip = _count(mesh.verts, mesh.faces, camera, float(margin), bool(cull_backfaces))
-    plan = plan_from_counts(counts, bool(needs_clip), margin, headroom, bool(cull_backfaces))
+        return RasterPlan((0,) * len(WINDOW_SIZES), False, float(margin), cull=cull)
+    counts, needs_clip = _count(mesh.verts, mesh.faces, camera, float(margin), cull)
+    plan = plan_from_counts(counts, bool(needs_clip), margin, headroom, cull)
     if soft is not None:
         from .soft import count_live
 
@@ -311,7 +316,7 @@ def _warn_dropped(n):
             CapacityWarning, stacklevel=2)
 
 
-def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None, cull_backfaces: bool = False) -> Fragments:
+def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None, cull_backfaces="auto") -> Fragments:
     """Exact hard rasterization of a mesh seen by a camera.
 
     Args:
@@ -325,11 +330,15 @@ def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None, cul
         from the eye. Exact for closed, consistently outward-oriented meshes
         seen from outside (their back faces are always hidden), about half the
         rasterization work; wrong for open or inconsistently wound meshes.
-        A given plan must have been made with the same setting.
+        True or False: a given plan must have been made with the same setting.
+        "auto" (default): cull when it is exact (see :mod:`jaxshade.raster.cull`):
+        the plan's recorded decision, or the decision for this concrete view;
+        no culling for traced geometry without a plan.
     Returns:
       :class:`Fragments` [M, N].
     """
     check_cull(plan, cull_backfaces)
+    cull = parse_cull(cull_backfaces)
     M, N = camera.resolution
     if mesh.num_faces == 0:
         return Fragments(face_id=jnp.full((M, N), -1, jnp.int32), bary=jnp.full((M, N, 3), 1 / 3, mesh.verts.dtype),
@@ -340,8 +349,8 @@ def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None, cul
 
         validate_geometry(mesh, camera)
     if plan is None and is_concrete:
-        plan = plan_raster(mesh, camera, cull_backfaces=cull_backfaces)
-    frags = _rasterize_jit(mesh.verts, mesh.faces, camera, plan, bool(cull_backfaces))
+        plan = plan_raster(mesh, camera, cull_backfaces=cull)
+    frags = _rasterize_jit(mesh.verts, mesh.faces, camera, plan, cull is True)
     if plan is not None:
         if is_concrete:
             _warn_dropped(frags.dropped)
@@ -351,10 +360,22 @@ def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None, cul
 
 
 def check_cull(plan, cull_backfaces) -> None:
-    """A plan counted with one culling setting cannot serve the other."""
-    if plan is not None and plan.cull != bool(cull_backfaces):
+    """Validate the option; a plan counted with one explicit culling setting cannot serve the other."""
+    cull_backfaces = parse_cull(cull_backfaces)
+    if plan is not None and cull_backfaces != "auto" and plan.cull != cull_backfaces:
         raise OptionError(f"the plan was made with cull_backfaces={plan.cull}, the call asks for "
-                          f"cull_backfaces={bool(cull_backfaces)}: pass the same value to plan_raster")
+                          f"cull_backfaces={cull_backfaces}: pass the same value to plan_raster, or 'auto'")
+
+
+def resolve_cull(cull_backfaces, mesh: Mesh, camera: Camera, *, soft: bool = False) -> bool:
+    """The culling decision for a concrete view: the given bool, or for "auto" whether it is exact."""
+    cull_backfaces = parse_cull(cull_backfaces)
+    if cull_backfaces != "auto":
+        return cull_backfaces
+    if soft:
+        return False
+    vals = concrete((mesh.verts, camera))
+    return vals is not None and culling_is_exact(vals[0], mesh.faces, vals[1])
 
 
 def _rasterize(verts, faces, camera, plan, cull=False):
