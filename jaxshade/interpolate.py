@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["interpolate", "interpolate_corners"]
+__all__ = ["interpolate", "interpolate_corners", "interpolate_vertices", "fragment_vertices"]
 
 
 def interpolate_corners(corner_attr: jnp.ndarray, face_id: jnp.ndarray, bary: jnp.ndarray) -> jnp.ndarray:
@@ -22,6 +22,25 @@ def interpolate_corners(corner_attr: jnp.ndarray, face_id: jnp.ndarray, bary: jn
     return b[..., 0, None] * g[..., 0, :] + b[..., 1, None] * g[..., 1, :] + b[..., 2, None] * g[..., 2, :]
 
 
+def fragment_vertices(faces: jnp.ndarray, face_id: jnp.ndarray) -> jnp.ndarray:
+    """int32 [..., 3]: the vertex indices of each fragment's face (face 0's for ``face_id == -1``)."""
+    return faces[jnp.maximum(face_id, 0)]
+
+
+def interpolate_vertices(attr: jnp.ndarray, corners: jnp.ndarray, bary: jnp.ndarray) -> jnp.ndarray:
+    """Blend per-vertex attributes at fragments whose face vertices are known.
+
+    Args:
+      attr: float [V, C]; corners: int32 [..., 3] from :func:`fragment_vertices`;
+      bary: float [..., 3].
+    Returns:
+      float [..., C].
+    """
+    b = bary.astype(attr.dtype)
+    g = [attr[corners[..., k]] for k in range(3)]  # [..., C] each
+    return b[..., 0, None] * g[0] + b[..., 1, None] * g[1] + b[..., 2, None] * g[2]
+
+
 def interpolate(attr: jnp.ndarray, faces: jnp.ndarray, face_id: jnp.ndarray, bary: jnp.ndarray) -> jnp.ndarray:
     """Interpolate a per-vertex attribute at fragments.
 
@@ -32,4 +51,4 @@ def interpolate(attr: jnp.ndarray, faces: jnp.ndarray, face_id: jnp.ndarray, bar
     Returns:
       float [..., C].
     """
-    return interpolate_corners(attr[faces], face_id, bary)
+    return interpolate_vertices(attr, fragment_vertices(faces, face_id), bary)

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from ._fence import fenced
 
 from .errors import OptionError, SceneError
-from .interpolate import interpolate, interpolate_corners
+from .interpolate import fragment_vertices, interpolate_corners, interpolate_vertices
 from .lighting import light_factors, parse_terms
 from .mesh import face_normals, vertex_normals
 from .texture import sample_bilinear
@@ -107,18 +107,21 @@ def shade(scene: Scene, face_id, bary, *, shader: str = "phong", terms=("ambient
         per_face = lit(jnp.mean(tri, axis=1), fn, fc)  # [F, 3]
         return per_face[jnp.maximum(face_id, 0)]
     vn = vertex_normals(verts, faces) if normals is None else normals
+    # each fragment's three vertex indices, gathered once for every attribute (fused into each
+    # interpolation, the face lookup would be repeated per attribute, corner and channel)
+    corners = fenced(fragment_vertices)(faces, face_id)
     if shader == "gouraud":
-        return interpolate(lit(verts, vn, _vertex_colors(scene)), faces, face_id, bary)
+        return interpolate_vertices(lit(verts, vn, _vertex_colors(scene)), corners, bary)
 
     @fenced  # materialize the G-buffer (see jaxshade._fence)
-    def gbuffer(verts, vn, colors, face_id, bary):
-        points = interpolate(verts, faces, face_id, bary)
-        nrm = interpolate(vn, faces, face_id, bary)  # normalized in light_factors
+    def gbuffer(verts, vn, colors, corners, face_id, bary):
+        points = interpolate_vertices(verts, corners, bary)
+        nrm = interpolate_vertices(vn, corners, bary)  # normalized in light_factors
         if shader == "texture":
             uv = interpolate_corners(face_corner_uvs(mesh), face_id, bary)
             color = sample_bilinear(mesh.texture.astype(verts.dtype), uv, wrap=mesh.texture_wrap)
         else:
-            color = interpolate(colors, faces, face_id, bary)
+            color = interpolate_vertices(colors, corners, bary)
         return points, nrm, color
 
-    return lit(*gbuffer(verts, vn, _vertex_colors(scene), face_id, bary))
+    return lit(*gbuffer(verts, vn, _vertex_colors(scene), corners, face_id, bary))
