@@ -89,7 +89,7 @@ from .lighting import light_factors
 from .mesh import vertex_normals
 from .raster.clip import no_clip
 from .raster.hard import perspective_barycentrics
-from .raster.setup import coverage, pixel_centers, screen_setup, unpack
+from .raster.setup import coverage, gather_edges, pixel_centers, screen_setup
 from .render import composite
 from .raster import rasterize
 from .scenes import load_classic_npy
@@ -409,7 +409,7 @@ def _pixel_fill(vp, M: int, N: int):
     tris = no_clip(pts[None], cam.near)
     st = screen_setup(tris, cam)
     px, py = pixel_centers((M, N), dt)
-    inside, _, _ = coverage(unpack(st.table[0]), px, py)
+    inside, _, _ = coverage(gather_edges(st.table, 0), px, py)
     bary, _ = perspective_barycentrics(st.xy[0], st.invz[0], tris.basis[0], px, py)
     return inside & st.valid[0], bary
 

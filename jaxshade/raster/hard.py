@@ -39,7 +39,7 @@ from .binning import (WINDOW_SIZES, RasterPlan, plan_from_counts, round_capacity
 from .clip import RasterTriangles, clip_near, no_clip
 from .cull import culling_is_exact, parse_cull
 from ..numerics import safe_div
-from .setup import ScreenTriangles, coverage, pixel_centers, screen_setup, unpack
+from .setup import ScreenTriangles, coverage, gather_edges, pixel_centers, screen_setup
 
 __all__ = ["Fragments", "rasterize", "plan_raster", "raster_triangles", "front_facing", "concrete"]
 
@@ -174,7 +174,7 @@ def _window_candidates(st: ScreenTriangles, resolution, plan: RasterPlan):
     """
     out = []
     for t, jx, iy, inb, over in window_pixels(st.xy, st.valid, resolution, plan):
-        edges = unpack(st.table[t][:, None, None, :])  # per-window columns, [C, 1, 1] each
+        edges = gather_edges(st.table, t[:, None, None])  # per-window columns, [C, 1, 1] each
         inside, _, invz = coverage(edges, (jx + 0.5).astype(st.xy.dtype), (iy + 0.5).astype(st.xy.dtype))
         out.append((jnp.where(inside & inb, invz, 0), t, jx, iy, over))
     return out
@@ -219,7 +219,7 @@ def _zbuffer_dense(st: ScreenTriangles, resolution):
     def step(carry, chunk):
         best, rid = carry
         t, r = chunk
-        inside, _, invz = coverage(unpack(st.table[t][None]), px, py)  # [P, K]
+        inside, _, invz = coverage(gather_edges(st.table, t[None]), px, py)  # [P, K]
         inside = inside & (st.valid[t] & r)[None]
         invz = jnp.where(inside, invz, 0)
         m = jnp.max(invz, axis=1)

@@ -22,14 +22,13 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .._fence import fenced
 from .._pytree import pytree_dataclass
 from ..camera import camera_to_pixels
 from ..numerics import safe_div, safe_reciprocal
 from ..types import Camera
 from .clip import RasterTriangles
 
-__all__ = ["ScreenTriangles", "screen_setup", "unpack", "coverage", "pixel_bbox", "pixel_centers", "EDGE_COLUMNS"]
+__all__ = ["ScreenTriangles", "screen_setup", "gather_edges", "coverage", "pixel_bbox", "pixel_centers", "EDGE_COLUMNS"]
 
 
 @pytree_dataclass
@@ -40,12 +39,14 @@ class ScreenTriangles:
       xy: float [T, 3, 2] pixel coordinates (x = column, y = row) of the vertices.
       invz: float [T, 3] 1 / camera depth of the vertices.
       valid: bool [T] in front of the near plane, finite and of nonzero area.
-      table: float [T, 21] the edge data, seven columns per edge i
+      table: float [21, T] the edge data, seven rows per edge i
         (:data:`EDGE_COLUMNS`): canonical start point (ax, ay) and direction
         (dx, dy), sign s making the edge function positive inside, ownership
         (1.0 if the fill rule gives the edge to this triangle), and 1/Z of
-        vertex i. Structure-of-arrays so that candidate evaluation runs on
-        plain [C, ...] arrays (a minor axis of 3 or 2 defeats vectorization).
+        vertex i. Structure of arrays: built from plain [T] arrays (XLA:CPU
+        handles a minor axis of 3 or 2, and interleaving into one, badly:
+        measured 33 ms instead of ~3 for 327k triangles) and read by one 1-D
+        gather per row (:func:`gather_edges`).
     """
 
     xy: jnp.ndarray
@@ -55,10 +56,6 @@ class ScreenTriangles:
 
 
 EDGE_COLUMNS = ("ax", "ay", "dx", "dy", "s", "owned", "invz")
-
-
-def _cross2(u, v):
-    return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
 
 
 def screen_setup(tris: RasterTriangles, camera: Camera) -> ScreenTriangles:
@@ -71,44 +68,43 @@ def screen_setup(tris: RasterTriangles, camera: Camera) -> ScreenTriangles:
     """
     xy = camera_to_pixels(tris.cam, camera)  # [T, 3, 2]
     invz = safe_reciprocal(tris.cam[..., 2])
-    area2 = _cross2(xy[:, 1] - xy[:, 0], xy[:, 2] - xy[:, 0])  # twice the signed area
+    x = [xy[:, i, 0] for i in range(3)]
+    y = [xy[:, i, 1] for i in range(3)]
+    iz = [invz[:, i] for i in range(3)]
+    area2 = (x[1] - x[0]) * (y[2] - y[0]) - (y[1] - y[0]) * (x[2] - x[0])  # twice the signed area
     finite = jnp.all(jnp.isfinite(xy), axis=(1, 2))
     valid = tris.valid & finite & (area2 != 0)
-    # the columns are materialized before they are interleaved into the table: fused into the stack,
-    # XLA:CPU recomputes the whole setup once per column (measured 3.3 ms of 4.8 for 80k triangles)
-    cols = fenced(_edge_columns)(xy, invz, area2)
-    table = jnp.stack(cols, axis=-1).reshape(-1, 3 * len(EDGE_COLUMNS))
-    return ScreenTriangles(xy=xy, invz=invz, valid=valid, table=table)
-
-
-def _edge_columns(xy, invz, area2):
-    """The :data:`EDGE_COLUMNS` of every edge, each float [T, 3]."""
-    p0, p1 = xy, jnp.roll(xy, -1, axis=1)  # edge i: v_i -> v_{i+1}
     orient = jnp.where(area2 >= 0, 1.0, -1.0).astype(xy.dtype)
-    lex = (p0[..., 0] < p1[..., 0]) | ((p0[..., 0] == p1[..., 0]) & (p0[..., 1] < p1[..., 1]))
-    a = jnp.where(lex[..., None], p0, p1)
-    d = jnp.where(lex[..., None], p1 - p0, p0 - p1)
-    s = jnp.where(lex, 1.0, -1.0).astype(xy.dtype) * orient[:, None]
-    D = (p1 - p0) * orient[:, None, None]  # edge direction with cross(D, interior) > 0
-    owned = (D[..., 1] > 0) | ((D[..., 1] == 0) & (D[..., 0] > 0))
-    return [a[..., 0], a[..., 1], d[..., 0], d[..., 1], s, owned.astype(xy.dtype), invz]
+    rows = []
+    for i in range(3):  # edge i: v_i -> v_{i+1}
+        j = (i + 1) % 3
+        lex = (x[i] < x[j]) | ((x[i] == x[j]) & (y[i] < y[j]))
+        ax, ay = jnp.where(lex, x[i], x[j]), jnp.where(lex, y[i], y[j])
+        dx, dy = jnp.where(lex, x[j] - x[i], x[i] - x[j]), jnp.where(lex, y[j] - y[i], y[i] - y[j])
+        sign = jnp.where(lex, 1.0, -1.0).astype(xy.dtype) * orient
+        Dx, Dy = (x[j] - x[i]) * orient, (y[j] - y[i]) * orient  # edge direction with cross(D, interior) > 0
+        owned = (Dy > 0) | ((Dy == 0) & (Dx > 0))
+        rows += [ax, ay, dx, dy, sign, owned.astype(xy.dtype), iz[i]]
+    return ScreenTriangles(xy=xy, invz=invz, valid=valid, table=jnp.stack(rows))
 
 
-def unpack(rows):
-    """Split gathered table rows float [..., 21] into per-edge column tuples.
+def gather_edges(table, idx):
+    """The edge data of raster triangles ``idx`` as per-edge column tuples.
 
+    Args:
+      table: float [21, T] (:attr:`ScreenTriangles.table`); idx: int [...].
     Returns:
       three tuples (ax, ay, dx, dy, s, owned, invz), each entry float [...].
     """
     k = len(EDGE_COLUMNS)
-    return tuple(tuple(rows[..., i * k + c] for c in range(k)) for i in range(3))
+    return tuple(tuple(table[i * k + c][idx] for c in range(k)) for i in range(3))
 
 
 def coverage(edges, px, py):
     """Fill rule, screen barycentrics and interpolated 1/Z at pixel positions.
 
     Args:
-      edges: the output of :func:`unpack` (entries broadcastable with px).
+      edges: the output of :func:`gather_edges` (entries broadcastable with px).
       px, py: float [...] pixel-space positions.
     Returns:
       inside bool [...], (e0, e1, e2) float [...] edge values, invz float [...].
