@@ -6,11 +6,13 @@ recompute them per light and per channel (measured 2-3x slower for the cat
 scene at 512 x 512). ``optimization_barrier`` does not help: the CPU pipeline
 strips it before fusion. A conditional's branch is a separate computation, so
 ``fenced(f)(*args)`` evaluates ``f`` inside both branches of a ``lax.cond``
-whose predicate XLA cannot fold: ``x == x or x != x`` on one element of the
-first argument (true for every value, NaN included). Its outputs are then
-materialized. (A cond whose branches are the identity, or whose predicate
-comes from an RNG op, was measured to be simplified away.) Values and
-gradients are unchanged.
+whose predicate XLA cannot fold: ``r == r or r != r`` (true for every value,
+NaN included) on a scalar drawn by XLA's stateful RNG op, which constant
+folding never evaluates. Its outputs are then materialized. (A predicate
+computed from the arguments is folded when they are constants -- a scene
+closed over by a jitted function -- and the fence vanishes: measured 2-3x
+slower renders; a cond whose branches are the identity is simplified away.)
+Values and gradients are unchanged.
 """
 from __future__ import annotations
 
@@ -27,10 +29,7 @@ def fenced(f):
 
     @functools.wraps(f)
     def wrapper(*args):
-        leaves = [x for x in jax.tree_util.tree_leaves(args) if getattr(x, "size", 0) > 0]
-        if not leaves:
-            return f(*args)
-        x0 = jax.lax.stop_gradient(leaves[0]).reshape(-1)[0]
-        return jax.lax.cond((x0 == x0) | (x0 != x0), f, f, *args)
+        r = jax.lax.rng_uniform(jnp.float32(0), jnp.float32(1), ())  # a value XLA cannot know in advance
+        return jax.lax.cond((r == r) | (r != r), f, f, *args)
 
     return wrapper
