@@ -39,14 +39,14 @@ class ScreenTriangles:
       xy: float [T, 3, 2] pixel coordinates (x = column, y = row) of the vertices.
       invz: float [T, 3] 1 / camera depth of the vertices.
       valid: bool [T] in front of the near plane, finite and of nonzero area.
-      table: float [21, T] the edge data, seven rows per edge i
+      table: float [T, 21] the edge data, seven columns per edge i
         (:data:`EDGE_COLUMNS`): canonical start point (ax, ay) and direction
         (dx, dy), sign s making the edge function positive inside, ownership
         (1.0 if the fill rule gives the edge to this triangle), and 1/Z of
-        vertex i. Structure of arrays: built from plain [T] arrays (XLA:CPU
-        handles a minor axis of 3 or 2, and interleaving into one, badly:
-        measured 33 ms instead of ~3 for 327k triangles) and read by one 1-D
-        gather per row (:func:`gather_edges`).
+        vertex i. Computed from plain [T] arrays (XLA:CPU handles a minor axis
+        of 3 or 2 badly: interleaving [T, 3] columns took 33 ms for 327k
+        triangles, stacking [T] columns 11 ms) and read by one row gather per
+        window (:func:`gather_edges`; one gather per column compiles ~2 s slower).
     """
 
     xy: jnp.ndarray
@@ -85,19 +85,20 @@ def screen_setup(tris: RasterTriangles, camera: Camera) -> ScreenTriangles:
         Dx, Dy = (x[j] - x[i]) * orient, (y[j] - y[i]) * orient  # edge direction with cross(D, interior) > 0
         owned = (Dy > 0) | ((Dy == 0) & (Dx > 0))
         rows += [ax, ay, dx, dy, sign, owned.astype(xy.dtype), iz[i]]
-    return ScreenTriangles(xy=xy, invz=invz, valid=valid, table=jnp.stack(rows))
+    return ScreenTriangles(xy=xy, invz=invz, valid=valid, table=jnp.stack(rows, axis=1))
 
 
 def gather_edges(table, idx):
     """The edge data of raster triangles ``idx`` as per-edge column tuples.
 
     Args:
-      table: float [21, T] (:attr:`ScreenTriangles.table`); idx: int [...].
+      table: float [T, 21] (:attr:`ScreenTriangles.table`); idx: int [...].
     Returns:
       three tuples (ax, ay, dx, dy, s, owned, invz), each entry float [...].
     """
+    rows = table[idx]
     k = len(EDGE_COLUMNS)
-    return tuple(tuple(table[i * k + c][idx] for c in range(k)) for i in range(3))
+    return tuple(tuple(rows[..., i * k + c] for c in range(k)) for i in range(3))
 
 
 def coverage(edges, px, py):
