@@ -46,6 +46,7 @@ import numpy as np
 
 import jaxshade as js
 from jaxshade import Camera, Material, Mesh, OptionError, PointLights, Scene, SceneError
+from jaxshade.shading import shade_points
 
 __all__ = ["ViewSamples", "Renderer", "RenderConfig", "RenderData", "COVERAGES", "make_renderer", "predict",
            "hard_samples", "soft_samples", "coverage_function", "check_targets", "bucket", "stack_cameras", "as_camera_list"]
@@ -345,8 +346,11 @@ def predict(config: RenderConfig, data: RenderData, material: Material, lights: 
     def one_view(cam, fid, bary, w, slot, bgw):
         sc = Scene(mesh=data.mesh, camera=cam, lights=lights, material=material, ambient=ambient,
                    background=data.background)
-        col = js.shade(sc, fid, bary, shader=config.shader, terms=config.terms, tint_specular=config.tint_specular,
-                       gate_specular=config.gate_specular, normals=normals)  # [K, 3]
+        kw = dict(terms=config.terms, tint_specular=config.tint_specular, gate_specular=config.gate_specular)
+        if config.gbuffer:  # sample k of the G-buffer is vertex fid[k] of data.mesh: light it directly
+            col = shade_points(sc, data.mesh.verts[fid], normals[fid], data.mesh.colors[fid], **kw)  # [K, 3]
+        else:
+            col = js.shade(sc, fid, bary, shader=config.shader, normals=normals, **kw)  # [K, 3]
         col = w[:, None] * js.composite(col, w > 0, data.background)
         if not config.one_per_sample:  # soft coverage: sum the fragments of each sample
             col = jax.ops.segment_sum(col, slot, num_segments=bgw.shape[0])

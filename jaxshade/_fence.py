@@ -12,7 +12,9 @@ folding never evaluates. Its outputs are then materialized. (A predicate
 computed from the arguments is folded when they are constants -- a scene
 closed over by a jitted function -- and the fence vanishes: measured 2-3x
 slower renders; a cond whose branches are the identity is simplified away.)
-Values and gradients are unchanged.
+When no argument is traced, ``f`` runs directly: under ``jit`` its result
+is then a constant, computed once while tracing. Values and gradients are
+unchanged.
 """
 from __future__ import annotations
 
@@ -29,6 +31,8 @@ def fenced(f):
 
     @functools.wraps(f)
     def wrapper(*args):
+        if not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args)):
+            return f(*args)  # constants (e.g. closed over by jit): evaluated once, while tracing
         r = jax.lax.rng_uniform(jnp.float32(0), jnp.float32(1), ())  # a value XLA cannot know in advance
         return jax.lax.cond((r == r) | (r != r), f, f, *args)
 

@@ -27,7 +27,7 @@ from .mesh import face_normals, vertex_normals
 from .texture import sample_bilinear
 from .types import Scene
 
-__all__ = ["SHADERS", "check_shader", "shade"]
+__all__ = ["SHADERS", "check_shader", "shade", "shade_points"]
 
 SHADERS = ("flat", "gouraud", "phong", "texture")
 
@@ -50,6 +50,21 @@ def _combine(factors: dict, color, tint_specular: bool):
     if "specular" in factors and not tint_specular:
         out = factors["specular"] if out is None else out + factors["specular"]
     return out
+
+
+def shade_points(scene: Scene, points, normals, colors, *, terms=("ambient", "diffuse", "specular"),
+                 tint_specular: bool = False, gate_specular: bool = True):
+    """RGB of surface points lit with the scene's lights and material (deferred shading of a G-buffer).
+
+    Args:
+      points, normals, colors: float [..., 3] (normals need not be unit length).
+      terms, tint_specular, gate_specular: as :func:`shade`.
+    Returns:
+      float [..., 3], unclipped.
+    """
+    f = light_factors(points, normals, scene.camera.eye, scene.lights, scene.material, scene.ambient,
+                      terms=parse_terms(terms), gate_specular=gate_specular)
+    return _combine(f, colors, tint_specular)
 
 
 def face_corner_uvs(mesh):
@@ -91,14 +106,12 @@ def shade(scene: Scene, face_id, bary, *, shader: str = "phong", terms=("ambient
     """
     check_shader(shader, scene)
     terms = parse_terms(terms)
-    mesh, mat = scene.mesh, scene.material
+    mesh = scene.mesh
     verts, faces = mesh.verts, mesh.faces
-    eye = scene.camera.eye
-    kw = dict(terms=terms, gate_specular=gate_specular)
 
     def lit(points, nrm, color):
-        f = light_factors(points, nrm, eye, scene.lights, mat, scene.ambient, **kw)
-        return _combine(f, color, tint_specular)
+        return shade_points(scene, points, nrm, color, terms=terms, tint_specular=tint_specular,
+                            gate_specular=gate_specular)
 
     if shader == "flat":
         tri = verts[faces]  # [F, 3, 3]

@@ -57,16 +57,19 @@ _RENDERS = {}
 
 
 def renderer_of(sub: int, res: int, soft: bool):
-    """(scene, image function of (material, light positions), its jitted version), built once per configuration
-    so that a forward compiled for one workload also serves as the target render of the others."""
+    """(scene, image function of (scene, material, light positions), its jitted version), built once per
+    configuration so that a forward compiled for one workload also serves as the target render of the others.
+
+    The scene is an argument, not a closure: closed-over geometry is a constant under jit, and jaxshade
+    then rasterizes it once while tracing (the timed calls would shade only)."""
     key = (sub, res, soft)
     if key not in _RENDERS:
         scene = scene_of(sub, res)
         coverage = js.Soft() if soft else "hard"
         plan = js.plan_raster(scene.mesh, scene.camera, soft=coverage if soft else None, cull_backfaces=CULL)
 
-        def img(m, p):
-            return js.render(scene.replace(material=m, lights=js.PointLights(p, scene.lights.intensities)),
+        def img(sc, m, p):
+            return js.render(sc.replace(material=m, lights=js.PointLights(p, sc.lights.intensities)),
                              coverage=coverage, plan=plan, cull_backfaces=CULL)
 
         _RENDERS[key] = (scene, img, jax.jit(img))
@@ -78,11 +81,11 @@ def run(kind, sub, res, repeats):
     scene, img, fwd = renderer_of(sub, res, soft)
     mat, lpos = perturbed_args()
     if kind.endswith("forward"):  # timed first: its first call includes the compile
-        first, ms, _ = W.time_calls(lambda: jax.block_until_ready(fwd(mat, lpos)), repeats)
-        return {"ms": ms, "first_s": first, "image": np.asarray(fwd(scene.material, scene.lights.positions)),
+        first, ms, _ = W.time_calls(lambda: jax.block_until_ready(fwd(scene, mat, lpos)), repeats)
+        return {"ms": ms, "first_s": first, "image": np.asarray(fwd(scene, scene.material, scene.lights.positions)),
                 "computes": ("soft coverage (jaxshade.Soft(): sigma 0.3 px, gamma 0.01)" if soft else "hard z-buffer")
                 + ", phong shader (per-pixel lighting), float32, jitted with a precomputed plan"}
-    true = fwd(scene.material, scene.lights.positions)  # compiled already when the forward workload ran
+    true = fwd(scene, scene.material, scene.lights.positions)  # compiled already when the forward workload ran
     if kind == "fit step":
         from fitting.objective import make_renderer, predict
 
@@ -100,8 +103,8 @@ def run(kind, sub, res, repeats):
         return {"ms": ms, "first_s": first, "setup_s": renderer.seconds, "samples": renderer.counts[0],
                 "grad": flat_grad(g), "computes": "fitting step with fixed geometry: deferred phong shading of the "
                                                   "covered pixels (no rasterization), MSE + gradient"}
-    grad = jax.jit(jax.grad(lambda m, p: jnp.mean((img(m, p) - true) ** 2), argnums=(0, 1)))
-    first, ms, g = W.time_calls(lambda: jax.block_until_ready(grad(mat, lpos)), repeats)
+    grad = jax.jit(jax.grad(lambda sc, m, p: jnp.mean((img(sc, m, p) - true) ** 2), argnums=(1, 2)))
+    first, ms, g = W.time_calls(lambda: jax.block_until_ready(grad(scene, mat, lpos)), repeats)
     return {"ms": ms, "first_s": first, "grad": flat_grad(g),
             "computes": ("soft coverage" if soft else "hard z-buffer") + ", phong shader, float32; "
                         "jax.grad of the image MSE w.r.t. material and light positions"}
