@@ -60,8 +60,8 @@ def renderer_of(sub: int, res: int, soft: bool):
     """(scene, image function of (scene, material, light positions), its jitted version), built once per
     configuration so that a forward compiled for one workload also serves as the target render of the others.
 
-    The scene is an argument, not a closure: closed-over geometry is a constant under jit, and jaxshade
-    then rasterizes it once while tracing (the timed calls would shade only)."""
+    The scene is an argument, not a closure: closed-over geometry is a constant under jit, and XLA may
+    fold the parts that depend on it alone (vertex normals) at compile time, out of the timed calls."""
     key = (sub, res, soft)
     if key not in _RENDERS:
         scene = scene_of(sub, res)
