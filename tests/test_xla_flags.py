@@ -19,17 +19,25 @@ def probe(env_update, code=PROBE):
     return out.stdout.strip()
 
 
-needs_tested_jaxlib = pytest.mark.skipif(
-    not (_xla_flags.TESTED_JAXLIB[0] <= (_xla_flags._jaxlib_version() or (0, 0)) < _xla_flags.TESTED_JAXLIB[1]),
-    reason=f"jaxshade applies its XLA:CPU flag only on the jaxlib versions it was measured on "
-           f"({_xla_flags.TESTED_JAXLIB[0]} <= version < {_xla_flags.TESTED_JAXLIB[1]}); installed: "
-           f"{_xla_flags._jaxlib_version()}")
+def test_flag_appended_to_existing_flags_on_a_measured_jaxlib_only():
+    """In a fresh process: appended after the user's flags on the jaxlib versions it was measured on,
+    left alone on any other (XLA aborts on flags it does not know)."""
+    user = "--xla_force_host_platform_device_count=2"
+    v = _xla_flags._jaxlib_version()
+    measured = v is not None and _xla_flags.TESTED_JAXLIB[0] <= v < _xla_flags.TESTED_JAXLIB[1]
+    expected = f"True '{user} {_xla_flags.FLAG}'" if measured else f"False '{user}'"
+    assert probe({"XLA_FLAGS": user}) == expected
 
 
-@needs_tested_jaxlib
-def test_flag_appended_to_existing_flags():
-    assert probe({"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}) == \
-        f"True '--xla_force_host_platform_device_count=2 {_xla_flags.FLAG}'"
+@pytest.mark.parametrize("version, applied", [((0, 10), True), ((0, 9), False), ((0, 11), False), (None, False)])
+def test_version_gate(monkeypatch, version, applied):
+    """The gate itself, whatever jaxlib is installed: only measured versions get the flag."""
+    monkeypatch.setattr(_xla_flags, "_jaxlib_version", lambda: version)
+    monkeypatch.setattr(_xla_flags, "_backend_started", lambda: False)
+    monkeypatch.delenv("JAXSHADE_XLA_DEFAULTS", raising=False)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    assert _xla_flags.apply() is applied
+    assert (_xla_flags.FLAG in os.environ["XLA_FLAGS"]) is applied
 
 
 def test_user_setting_wins_and_opt_out():

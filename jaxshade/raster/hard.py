@@ -337,8 +337,7 @@ def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None, cul
     Returns:
       :class:`Fragments` [M, N].
     """
-    check_cull(plan, cull_backfaces)
-    cull = parse_cull(cull_backfaces)
+    cull = check_cull(plan, cull_backfaces)
     M, N = camera.resolution
     if mesh.num_faces == 0:
         return Fragments(face_id=jnp.full((M, N), -1, jnp.int32), bary=jnp.full((M, N, 3), 1 / 3, mesh.verts.dtype),
@@ -359,12 +358,14 @@ def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None, cul
     return frags
 
 
-def check_cull(plan, cull_backfaces) -> None:
-    """Validate the option; a plan counted with one explicit culling setting cannot serve the other."""
+def check_cull(plan, cull_backfaces):
+    """The validated option (True, False or "auto"); a plan counted with one explicit culling
+    setting cannot serve the other."""
     cull_backfaces = parse_cull(cull_backfaces)
     if plan is not None and cull_backfaces != "auto" and plan.cull != cull_backfaces:
         raise OptionError(f"the plan was made with cull_backfaces={plan.cull}, the call asks for "
                           f"cull_backfaces={cull_backfaces}: pass the same value to plan_raster, or 'auto'")
+    return cull_backfaces
 
 
 def resolve_cull(cull_backfaces, mesh: Mesh, camera: Camera, *, soft: bool = False) -> bool:
