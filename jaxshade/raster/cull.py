@@ -37,9 +37,8 @@ import numpy as np
 from .._cache import IdentityCache
 from ..errors import OptionError
 
-__all__ = ["CULL_OPTIONS", "parse_cull", "culling_is_exact", "closed_components"]
+__all__ = ["parse_cull", "culling_is_exact", "closed_components"]
 
-CULL_OPTIONS = (True, False, "auto")
 
 
 def parse_cull(value):
