@@ -40,7 +40,6 @@ from ..errors import OptionError
 __all__ = ["parse_cull", "culling_is_exact", "closed_components"]
 
 
-
 def parse_cull(value):
     """Validate a ``cull_backfaces`` value: True, False or "auto" (returned as given)."""
     if isinstance(value, (bool, np.bool_)):
