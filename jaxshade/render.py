@@ -19,7 +19,7 @@ from .lighting import parse_terms
 from .raster.binning import RasterPlan
 from .raster.soft import DEFAULT_SOFT, Soft, composite_soft, soft_fragments, soft_fragments_dense
 from .raster.cull import parse_cull
-from .raster.hard import Fragments, _rasterize, _warn_dropped, check_cull, concrete, plan_raster
+from .raster.hard import Fragments, _rasterize, check_cull, report_dropped, concrete, plan_raster
 from .shading import check_shader, shade
 from .types import Scene
 from .validate import validate_scene
@@ -141,11 +141,7 @@ def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | I
     else:
         img, frags = _render_soft_jit(scene, soft, shader, terms, plan, tint_specular, gate_specular, cull)
     if plan is not None:
-        traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((scene, soft)))
-        if not traced:
-            _warn_dropped(frags.dropped)
-        else:
-            jax.debug.callback(_warn_dropped, frags.dropped)
+        report_dropped(frags.dropped)
     return img, frags
 
 

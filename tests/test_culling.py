@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 
 import jaxshade as js
-from conftest import closed_inside, closed_outside, intersecting, near_plane, random_mesh, real_faces, small_plan
+from jaxshade.raster.binning import round_capacity
+from conftest import (closed_inside, closed_outside, duplicate_tie, intersecting, near_plane, random_mesh, real_faces,
+                      small_plan)
 
 
 def host_front_faces(scene) -> np.ndarray:
@@ -191,3 +193,58 @@ def test_auto_batch_plan_culls_only_if_every_view_allows_it():
     inside = dataclasses.replace(outside, eye=np.zeros(3, np.float32) + 0.05)
     assert batch_plan([scene.mesh], [outside]).cull
     assert not batch_plan([scene.mesh] * 2, [outside, inside]).cull
+
+
+# ----------------------------------------------------------------------------- compaction of the drawn triangles
+
+
+def _drawn(scene, plan) -> int:
+    from jaxshade.raster.hard import _count
+
+    return int(_count(scene.mesh.verts, scene.mesh.faces, scene.camera, 0.0, plan.cull)[2])
+
+
+@pytest.mark.parametrize("cull", [True, False])
+@pytest.mark.parametrize("build", [closed_outside, near_plane, intersecting, duplicate_tie],
+                         ids=["closed_outside", "near_plane", "intersecting", "duplicate_tie"])
+def test_compacted_triangles_change_nothing(build, cull):
+    """Setting up only the drawn raster triangles (culled, clipped away and degenerate ones removed, order
+    kept) gives the same fragments, bit for bit (ties included)."""
+    scene = build()
+    compact, full = _compact_and_full(scene, cull)
+    a, b = (js.rasterize(scene.mesh, scene.camera, plan=p, cull_backfaces=cull) for p in (compact, full))
+    for x, y in zip((a.face_id, a.bary, a.depth), (b.face_id, b.bary, b.depth)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def _compact_and_full(scene, cull):
+    plan = js.plan_raster(scene.mesh, scene.camera, cull_backfaces=cull)
+    return (dataclasses.replace(plan, triangles=max(round_capacity(_drawn(scene, plan)), 8)),
+            dataclasses.replace(plan, triangles=0))
+
+
+@pytest.mark.parametrize("build, cull", [(closed_outside, True), (near_plane, False)], ids=["culled", "clipped"])
+def test_compacted_triangles_same_vertex_gradients(build, cull):
+    scene = build()
+    compact, full = _compact_and_full(scene, cull)
+
+    def loss(v, p):
+        return js.render(scene.replace(mesh=dataclasses.replace(scene.mesh, verts=v)), plan=p,
+                         cull_backfaces=cull).sum()
+
+    ga, gb = (np.asarray(jax.grad(loss)(scene.mesh.verts, p)) for p in (compact, full))
+    np.testing.assert_allclose(ga, gb, rtol=1e-5, atol=1e-6)
+
+
+def test_automatic_plan_compacts_a_culled_closed_mesh_and_overflow_warns():
+    scene = closed_outside()
+    plan = js.plan_raster(scene.mesh, scene.camera)
+    drawn = _drawn(scene, plan)
+    assert plan.cull and drawn <= plan.triangles < scene.mesh.num_faces  # about a third is drawn
+    assert js.plan_raster(scene.mesh, scene.camera, soft=js.Soft()).triangles == 0  # soft: every triangle
+    assert dataclasses.replace(plan, triangles=0).union(plan).triangles == 0  # "all" covers any capacity
+    tiny = dataclasses.replace(plan, triangles=8)
+    with pytest.warns(js.CapacityWarning, match="dropped"):
+        js.render(scene, plan=tiny)
+    with pytest.raises(ValueError, match="triangles"):
+        dataclasses.replace(plan, triangles=-1)

@@ -40,6 +40,11 @@ class RasterPlan:
         gradients cost only what the support covers. 0: no compaction.
       cull: back faces are skipped (``cull_backfaces=True``); the capacities
         were counted that way.
+      triangles: hard coverage only: capacity for the raster triangles left
+        after near clipping, culling and degenerate faces; they are compacted
+        (in order) before the screen setup, so setup and binning cost what is
+        drawn (a third of a closed mesh seen from outside). 0: no compaction
+        (every raster triangle is set up).
     """
 
     capacities: tuple
@@ -47,10 +52,13 @@ class RasterPlan:
     margin: float = 0.0
     fragments: int = 0
     cull: bool = False
+    triangles: int = 0
 
     def __post_init__(self):
         if len(self.capacities) != len(WINDOW_SIZES) or any(int(c) != c or c < 0 for c in self.capacities):
             raise ValueError(f"RasterPlan.capacities must be {len(WINDOW_SIZES)} non-negative integers, got {self.capacities}")
+        if int(self.triangles) != self.triangles or self.triangles < 0:
+            raise ValueError(f"RasterPlan.triangles must be a non-negative integer, got {self.triangles}")
 
     @property
     def windows(self) -> int:
@@ -66,9 +74,11 @@ class RasterPlan:
         if self.cull != other.cull:
             raise ValueError("cannot unite a plan that culls back faces with one that does not: make every plan "
                              "with the same explicit cull_backfaces=True or False (jaxshade.batch.batch_plan does)")
+        # 0 triangles means "no compaction" (all of them), which covers any capacity
+        triangles = 0 if 0 in (self.triangles, other.triangles) else max(self.triangles, other.triangles)
         return RasterPlan(tuple(max(a, b) for a, b in zip(self.capacities, other.capacities)),
                           self.clip or other.clip, max(self.margin, other.margin), max(self.fragments, other.fragments),
-                          self.cull)
+                          self.cull, triangles)
 
 
 def round_capacity(count: int, headroom: float = 1.0) -> int:
@@ -148,9 +158,21 @@ def enumerate_windows(b: int, capacity: int, size_idx, nx, ny, bbox):
     return t, x0, y0, ok, needed
 
 
-def plan_from_counts(counts, clip: bool, margin: float, headroom: float, cull: bool = False) -> RasterPlan:
+#: compact the drawn raster triangles only when their capacity is at most this fraction of all of them
+#: (compaction costs a prefix sum, a scatter and a gather per triangle)
+COMPACT_FRACTION = 0.75
+
+
+def plan_from_counts(counts, clip: bool, margin: float, headroom: float, cull: bool = False,
+                     drawn: int | None = None, total: int = 0) -> RasterPlan:
+    """A plan from window counts and, optionally, the number of drawn raster triangles of ``total``."""
     counts = np.asarray(counts)
-    return RasterPlan(tuple(round_capacity(int(c), headroom) for c in counts), bool(clip), float(margin), cull=cull)
+    triangles = 0
+    if drawn is not None:
+        triangles = max(round_capacity(int(drawn), headroom), 8)
+        triangles = triangles if triangles <= COMPACT_FRACTION * total else 0
+    return RasterPlan(tuple(round_capacity(int(c), headroom) for c in counts), bool(clip), float(margin), cull=cull,
+                      triangles=triangles)
 
 
 def window_pixels(xy, valid, resolution, plan: RasterPlan):

@@ -123,7 +123,7 @@ def _count(verts, faces, camera, margin, cull=False):
     cam = world_to_camera(verts, camera)[faces]
     n_in = jnp.sum(cam[..., 2] >= camera.near, axis=-1)
     crossing = (n_in > 0) & (n_in < 3) & (front_facing(cam) if cull else True)
-    return window_counts(size_idx, nx, ny), jnp.any(crossing)
+    return window_counts(size_idx, nx, ny), jnp.any(crossing), jnp.sum(tris.valid)
 
 
 def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: float = 0.0, soft=None,
@@ -154,8 +154,10 @@ def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: fl
     cull = resolve_cull(cull_backfaces, mesh, camera, soft=soft is not None)
     if mesh.num_faces == 0:
         return RasterPlan((0,) * len(WINDOW_SIZES), False, float(margin), cull=cull)
-    counts, needs_clip = _count(mesh.verts, mesh.faces, camera, float(margin), cull)
-    plan = plan_from_counts(counts, bool(needs_clip), margin, headroom, cull)
+    counts, needs_clip, drawn = _count(mesh.verts, mesh.faces, camera, float(margin), cull)
+    T = mesh.num_faces * (2 if bool(needs_clip) else 1)
+    plan = plan_from_counts(counts, bool(needs_clip), margin, headroom, cull,
+                            drawn=None if soft is not None else int(drawn), total=T)
     if soft is not None:
         from .soft import count_live
 
@@ -308,12 +310,26 @@ def resolve(tris: RasterTriangles, st: ScreenTriangles, rid, resolution, clipped
 
 
 def _warn_dropped(n):
-    n = int(n)
+    n = int(np.sum(n))  # summed over a batch when called from vmapped code
     if n > 0:
         warnings.warn(
             f"raster capacity exceeded: {n} windows/faces were dropped from this image; "
             "make a new plan (jaxshade.plan_raster) with more headroom, or render without a plan",
             CapacityWarning, stacklevel=2)
+
+
+def report_dropped(dropped):
+    """Warn (:class:`CapacityWarning`) if a plan's capacities were exceeded.
+
+    Concrete counts are checked at once. Traced ones (under ``jit``/``vmap``) are
+    checked when the program runs, and the host callback runs only if something
+    was dropped: an unconditional callback cost 1-3 ms per render (measured, 5k
+    triangles at 256^2 and 512^2) by synchronizing with the host.
+    """
+    if not isinstance(dropped, jax.core.Tracer):
+        _warn_dropped(dropped)
+        return
+    jax.lax.cond(jnp.any(dropped > 0), lambda d: jax.debug.callback(_warn_dropped, d), lambda d: None, dropped)
 
 
 def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None, cull_backfaces="auto") -> Fragments:
@@ -351,10 +367,7 @@ def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None, cul
         plan = plan_raster(mesh, camera, cull_backfaces=cull)
     frags = _rasterize_jit(mesh.verts, mesh.faces, camera, plan, cull is True)
     if plan is not None:
-        if is_concrete:
-            _warn_dropped(frags.dropped)
-        else:
-            jax.debug.callback(_warn_dropped, frags.dropped)
+        report_dropped(frags.dropped)
     return frags
 
 
@@ -379,10 +392,29 @@ def resolve_cull(cull_backfaces, mesh: Mesh, camera: Camera, *, soft: bool = Fal
     return vals is not None and culling_is_exact(vals[0], mesh.faces, vals[1])
 
 
+def compact_triangles(tris: RasterTriangles, capacity: int) -> tuple[RasterTriangles, jnp.ndarray]:
+    """The valid raster triangles, in their order, padded (invalid) to ``capacity``.
+
+    Order is kept, so the depth tie-break by raster id is unchanged.
+    Returns: (:class:`RasterTriangles` [capacity], int32 [] valid triangles beyond the capacity).
+    """
+    T = tris.valid.shape[0]
+    pos = jnp.cumsum(tris.valid.astype(jnp.int32)) - 1
+    n = pos[-1] + 1
+    idx = jnp.zeros((capacity,), jnp.int32).at[jnp.where(tris.valid, pos, capacity)].set(
+        jnp.arange(T, dtype=jnp.int32), mode="drop")
+    ok = jnp.arange(capacity, dtype=jnp.int32) < n
+    return (RasterTriangles(cam=tris.cam[idx], basis=tris.basis[idx], valid=ok, parent=tris.parent[idx]),
+            jnp.maximum(n - capacity, 0).astype(jnp.int32))
+
+
 def _rasterize(verts, faces, camera, plan, cull=False):
     """Fragments of a view; ``cull`` is used by the plan-free path (a plan carries its own)."""
     cull = plan.cull if plan is not None else cull
     tris, crossing = raster_triangles(verts, faces, camera, clip=True if plan is None else plan.clip, cull=cull)
+    if plan is not None and plan.triangles:
+        tris, over = compact_triangles(tris, plan.triangles)
+        crossing = crossing + over
     st = fenced(screen_setup)(tris, camera)  # materialized before the gathers (jaxshade._fence)
     st_ng = jax.lax.stop_gradient(st)
     if plan is None:
