@@ -30,6 +30,9 @@ DT = np.float32
 #: column draws every face
 NOCULL = os.environ.get("JAXSHADE_PEER_NOCULL", "0") == "1"
 CULL = False if NOCULL else "auto"
+#: run_all's "jaxshade, gouraud" column lights per vertex, DEODR's shading model
+SHADER = os.environ.get("JAXSHADE_PEER_SHADER", "phong")
+VARIANT = "jaxshade_nocull" if NOCULL else "jaxshade" if SHADER == "phong" else f"jaxshade_{SHADER}"
 
 
 def scene_of(sub: int, res: int) -> js.Scene:
@@ -53,6 +56,7 @@ def flat_grad(g):
     return np.concatenate([[float(mat.ka), float(mat.kd), float(mat.ks), float(mat.n)], np.asarray(lpos).ravel()])
 
 
+_LIT = {"phong": "per-pixel lighting", "gouraud": "lit per vertex, interpolated"}
 _RENDERS = {}
 
 
@@ -70,7 +74,7 @@ def renderer_of(sub: int, res: int, soft: bool):
 
         def img(sc, m, p):
             return js.render(sc.replace(material=m, lights=js.PointLights(p, sc.lights.intensities)),
-                             coverage=coverage, plan=plan, cull_backfaces=CULL)
+                             coverage=coverage, plan=plan, cull_backfaces=CULL, shader=SHADER)
 
         _RENDERS[key] = (scene, img, jax.jit(img))
     return _RENDERS[key]
@@ -84,7 +88,7 @@ def run(kind, sub, res, repeats):
         first, ms, _ = W.time_calls(lambda: jax.block_until_ready(fwd(scene, mat, lpos)), repeats)
         return {"ms": ms, "first_s": first, "image": np.asarray(fwd(scene, scene.material, scene.lights.positions)),
                 "computes": ("soft coverage (jaxshade.Soft(): sigma 0.3 px, gamma 0.01)" if soft else "hard z-buffer")
-                + ", phong shader (per-pixel lighting), float32, jitted with a precomputed plan"}
+                + f", {SHADER} shader ({_LIT[SHADER]}), float32, jitted with a precomputed plan"}
     true = fwd(scene, scene.material, scene.lights.positions)  # compiled already when the forward workload ran
     if kind == "fit step":
         from fitting.objective import make_renderer, predict
@@ -106,13 +110,13 @@ def run(kind, sub, res, repeats):
     grad = jax.jit(jax.grad(lambda sc, m, p: jnp.mean((img(sc, m, p) - true) ** 2), argnums=(1, 2)))
     first, ms, g = W.time_calls(lambda: jax.block_until_ready(grad(scene, mat, lpos)), repeats)
     return {"ms": ms, "first_s": first, "grad": flat_grad(g),
-            "computes": ("soft coverage" if soft else "hard z-buffer") + ", phong shader, float32; "
+            "computes": ("soft coverage" if soft else "hard z-buffer") + f", {SHADER} shader, float32; "
                         "jax.grad of the image MSE w.r.t. material and light positions"}
 
 
 def main(argv=None):
-    hard_only = lambda key: not NOCULL or key.startswith(("forward", "fwd+bwd"))  # noqa: E731
-    return W.runner_main("jaxshade_nocull" if NOCULL else "jaxshade", run, hard_only,
+    hard_only = lambda key: VARIANT == "jaxshade" or key.startswith(("forward", "fwd+bwd"))  # noqa: E731
+    return W.runner_main(VARIANT, run, hard_only,
                          {"jaxshade": getattr(js, "__version__", "dev"), "jax": jax.__version__,
                           "backend": jax.default_backend()}, argv)
 

@@ -40,6 +40,9 @@ PEERS = {
                  "cull_backfaces='auto', which skips back faces here (exact: a closed sphere seen from outside)"),
     "jaxshade_nocull": ("jaxshade, cull_backfaces=False", "the same drawing every face (same image); hard-path "
                         "workloads only"),
+    "jaxshade_gouraud": ("jaxshade, gouraud", "the same with shader='gouraud': Phong lit per vertex and "
+                         "interpolated, DEODR's model (the like-for-like comparison with DEODR); hard-path "
+                         "workloads only"),
     "moderngl": ("OpenGL on CPU (moderngl + Mesa llvmpipe)", "non-differentiable OpenGL rasterizer, "
                  "per-pixel Phong in GLSL; the practical ceiling for plain forward rendering"),
     "deodr": ("DEODR 0.2.3", "C++ rasterizer with a hand-written adjoint, float64, back faces culled "
@@ -50,12 +53,16 @@ PEERS = {
     "pytorch3d": ("PyTorch3D", "not installable from the registries"),
     "jaxrenderer": ("jaxrenderer 0.3.2", "every pixel against every triangle, custom per-pixel Phong shader"),
 }
-RUNNABLE = ("jaxshade", "jaxshade_nocull", "moderngl", "deodr", "mitsuba", "jaxrenderer")
-OURS = ("jaxshade", "jaxshade_nocull")  # run in this python, by peer_jaxshade.py
+RUNNABLE = ("jaxshade", "jaxshade_nocull", "jaxshade_gouraud", "moderngl", "deodr", "mitsuba", "jaxrenderer")
+#: run in this python, by peer_jaxshade.py, with these environment settings
+OURS = {"jaxshade": {}, "jaxshade_nocull": {"JAXSHADE_PEER_NOCULL": "1"},
+        "jaxshade_gouraud": {"JAXSHADE_PEER_SHADER": "gouraud"}}
 NOT_APPLICABLE = {"moderngl": "n/a (not differentiable)", "mitsuba": "n/a (no soft rasterizer)",
-                  "jaxrenderer": "n/a (no soft rasterizer)", "deodr": "n/a", "jaxshade_nocull": "(hard path only)"}
+                  "jaxrenderer": "n/a (no soft rasterizer)", "deodr": "n/a", "jaxshade_nocull": "(hard path only)",
+                  "jaxshade_gouraud": "(hard path only)"}
 BY_DESIGN = {
     "jaxshade_nocull": "same renderer drawing back faces too: identical by construction for a closed sphere",
+    "jaxshade_gouraud": "Phong lit per vertex and interpolated (Gouraud) instead of per pixel, as DEODR",
     "moderngl": "same model; 8-bit framebuffer (quantization <= 0.002)",
     "deodr": "Phong lit per vertex and interpolated (Gouraud) instead of per pixel",
     "mitsuba": "different material (diffuse + Beckmann lobes), no ambient, inverse-square light falloff, "
@@ -99,7 +106,7 @@ def run_peer(peer, args, images, logdir):
         env["XLA_FLAGS"] = " ".join(flags)
     if peer in OURS:
         env["PYTHONPATH"] = ROOT  # its runner imports fitting/
-        env["JAXSHADE_PEER_NOCULL"] = "1" if peer == "jaxshade_nocull" else "0"
+        env.update({"JAXSHADE_PEER_NOCULL": "0", "JAXSHADE_PEER_SHADER": "phong", **OURS[peer]})
     t = time.perf_counter()
     print(f"== {peer}: {' '.join(cmd[:2])}", flush=True)
     tail, killed = [], threading.Event()
@@ -203,7 +210,13 @@ def report(docs, status, images, args, stamp, total_s):
     for k in keys:
         js_ms = ms_of(docs, "jaxshade", k)
         r_rows.append([k] + [f"{js_ms / ms_of(docs, p, k):.3g}" if js_ms and ms_of(docs, p, k) else "" for p in others])
-    ratios = md_table(["workload"] + [f"jaxshade / {PEERS[p][0]}" for p in others], r_rows)
+    ratio_cols = [f"jaxshade / {PEERS[p][0]}" for p in others]
+    if "jaxshade_gouraud" in cols and "deodr" in cols:  # the same shading model on both sides
+        ratio_cols.append(f"like for like: {PEERS['jaxshade_gouraud'][0]} / {PEERS['deodr'][0]}")
+        for row, k in zip(r_rows, keys):
+            a, b = ms_of(docs, "jaxshade_gouraud", k), ms_of(docs, "deodr", k)
+            row.append(f"{a / b:.3g}" if a and b else "")
+    ratios = md_table(["workload"] + ratio_cols, r_rows)
     f_rows = [[k] + [f"{docs[p]['workloads'][k]['first_s']:.2f}" if ms_of(docs, p, k) else "" for p in cols
                      if p != "pytorch3d"] for k in keys]
     firsts = md_table(["workload"] + [PEERS[p][0] for p in cols if p != "pytorch3d"], f_rows)
