@@ -117,14 +117,16 @@ def shade(scene: Scene, face_id, bary, *, shader: str = "phong", terms=("ambient
         tri = verts[faces]  # [F, 3, 3]
         fn = face_normals(verts, faces)
         fc = jnp.mean(_vertex_colors(scene)[faces], axis=1)
-        per_face = lit(jnp.mean(tri, axis=1), fn, fc)  # [F, 3]
+        per_face = fenced(lit)(jnp.mean(tri, axis=1), fn, fc)  # [F, 3], materialized: not relit per pixel
         return per_face[jnp.maximum(face_id, 0)]
     vn = vertex_normals(verts, faces) if normals is None else normals
     # each fragment's three vertex indices, gathered once for every attribute (fused into each
     # interpolation, the face lookup would be repeated per attribute, corner and channel)
     corners = fenced(fragment_vertices)(faces, face_id)
     if shader == "gouraud":
-        return interpolate_vertices(lit(verts, vn, _vertex_colors(scene)), corners, bary)
+        # lit once per vertex, materialized: fused into the interpolation, the lighting would be
+        # recomputed per pixel, corner and channel
+        return interpolate_vertices(fenced(lit)(verts, vn, _vertex_colors(scene)), corners, bary)
 
     @fenced  # materialize the G-buffer (see jaxshade._fence)
     def gbuffer(verts, vn, colors, corners, face_id, bary):
