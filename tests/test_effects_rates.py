@@ -21,8 +21,13 @@ COMBINED = ("ambient", "diffuse", "specular")
 
 
 def _walk(jaxpr):
+    """Every equation, sub-jaxprs included; a conditional's identical branches (the materialization
+    fences of jaxshade._fence run the same function in both) are walked once."""
     for eqn in jaxpr.eqns:
         yield eqn
+        if eqn.primitive.name == "cond":
+            yield from (e for b in {str(b): b for b in eqn.params["branches"]}.values() for e in _walk(b.jaxpr))
+            continue
         for p in eqn.params.values():
             for sub in (p if isinstance(p, (tuple, list)) else (p,)):
                 inner = getattr(sub, "jaxpr", sub)
