@@ -120,13 +120,21 @@ def shade(scene: Scene, face_id, bary, *, shader: str = "phong", terms=("ambient
         per_face = fenced(lit)(jnp.mean(tri, axis=1), fn, fc)  # [F, 3], materialized: not relit per pixel
         return per_face[jnp.maximum(face_id, 0)]
     vn = vertex_normals(verts, faces) if normals is None else normals
+    if shader == "gouraud":
+        # lit once per vertex, materialized: fused into the per-pixel interpolation, the lighting
+        # would be recomputed per pixel, corner and channel
+        lit_v = fenced(lit)(verts, vn, _vertex_colors(scene))
+        if 3 * faces.shape[0] <= 2 * face_id.size:
+            # fewer faces than fragments: lay the lit colors out per face corner [F, 3, 3] first, so
+            # that a fragment reads one 9-value row and the backward pass scatters one row per
+            # fragment (then 3 per face) instead of 3 per fragment (measured: interpolation
+            # gradients 1.5x faster for 20k triangles at 512^2, 1.3x slower for 327k; the same
+            # layout for the Phong G-buffer made its forward 2x slower at 512^2)
+            return interpolate_corners(fenced(lambda c, f: c[f])(lit_v, faces), face_id, bary)
+        return interpolate_vertices(lit_v, fenced(fragment_vertices)(faces, face_id), bary)
     # each fragment's three vertex indices, gathered once for every attribute (fused into each
     # interpolation, the face lookup would be repeated per attribute, corner and channel)
     corners = fenced(fragment_vertices)(faces, face_id)
-    if shader == "gouraud":
-        # lit once per vertex, materialized: fused into the interpolation, the lighting would be
-        # recomputed per pixel, corner and channel
-        return interpolate_vertices(fenced(lit)(verts, vn, _vertex_colors(scene)), corners, bary)
 
     @fenced  # materialize the G-buffer (see jaxshade._fence)
     def gbuffer(verts, vn, colors, corners, face_id, bary):
