@@ -8,6 +8,9 @@ fwd+bwd: jitted ``jax.grad`` of the image MSE w.r.t. material and light position
 soft forward / soft fwd+bwd: the same with ``coverage=jaxshade.Soft()`` (default sigma, gamma).
 fit step: what the fitter runs per step with fixed geometry -- the MSE and its gradient through
 ``fitting.objective.predict`` (deferred shading of the fragments rasterized once by ``make_renderer``).
+
+Variants (set by run_all.py): ``JAXSHADE_PEER_NOCULL=1`` draws every face; ``JAXSHADE_PEER_SHADER=gouraud``
+lights per vertex (DEODR's model). Both run the hard-path workloads only.
 """
 from __future__ import annotations
 

@@ -411,10 +411,11 @@ def compact_triangles(tris: RasterTriangles, capacity: int) -> tuple[RasterTrian
 def _rasterize(verts, faces, camera, plan, cull=False):
     """Fragments of a view; ``cull`` is used by the plan-free path (a plan carries its own)."""
     cull = plan.cull if plan is not None else cull
-    tris, crossing = raster_triangles(verts, faces, camera, clip=True if plan is None else plan.clip, cull=cull)
+    # lost: faces crossing the near plane without clipping, plus drawn triangles beyond the plan's capacity
+    tris, lost = raster_triangles(verts, faces, camera, clip=True if plan is None else plan.clip, cull=cull)
     if plan is not None and plan.triangles:
         tris, over = compact_triangles(tris, plan.triangles)
-        crossing = crossing + over
+        lost = lost + over
     st = fenced(screen_setup)(tris, camera)  # materialized before the gathers (jaxshade._fence)
     st_ng = jax.lax.stop_gradient(st)
     if plan is None:
@@ -422,7 +423,7 @@ def _rasterize(verts, faces, camera, plan, cull=False):
     else:
         rid, dropped = _zbuffer_windows(st_ng, camera.resolution, plan)
     frags = resolve(tris, st, jax.lax.stop_gradient(rid), camera.resolution, clipped=plan is None or plan.clip)
-    dropped = dropped + crossing
+    dropped = dropped + lost
     return Fragments(face_id=frags.face_id, bary=frags.bary, depth=frags.depth, dropped=dropped)
 
 
