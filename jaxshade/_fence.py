@@ -22,6 +22,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 __all__ = ["fenced"]
 
@@ -35,5 +36,44 @@ def fenced(f):
             return f(*args)  # constants (e.g. closed over by jit): evaluated once, while tracing
         r = jax.lax.rng_uniform(jnp.float32(0), jnp.float32(1), ())  # a value XLA cannot know in advance
         return jax.lax.cond((r == r) | (r != r), f, f, *args)
+
+    return wrapper
+
+
+def fenced_derivatives(f):
+    """``f`` as is, with its derivatives (tangents, hence cotangents) computed behind a fence.
+
+    For a gather-heavy ``f`` whose output feeds cheap elementwise code (the
+    interpolation before compositing): the forward value stays fusable into its
+    consumers, while the backward pass gets the incoming cotangent materialized
+    before ``f``'s transpose -- fused into the transpose, XLA:CPU recomputes the
+    whole forward expression (gathers included) once per cotangent component
+    (measured 2.3 ms of 5 ms for a Gouraud gradient, 5k triangles at 256^2).
+    Arguments are pytrees of arrays (everything ``f`` depends on must be passed:
+    closed-over values would not be differentiated); integer leaves are not
+    differentiated. Works under ``jvp``, ``grad`` and ``vmap``.
+    """
+
+    @functools.wraps(f)
+    def wrapper(*args):
+        leaves, tree = jax.tree_util.tree_flatten(args)
+        is_float = [jnp.issubdtype(jnp.result_type(x), jnp.inexact) for x in leaves]
+
+        def call(*leaves):
+            return f(*jax.tree_util.tree_unflatten(tree, leaves))
+
+        g = jax.custom_jvp(call)
+
+        @g.defjvp
+        def g_jvp(primals, tangents):
+            def tangent(primals, float_tangents):
+                it = iter(float_tangents)
+                full = [next(it) if fl else np.zeros(np.shape(p), jax.dtypes.float0)
+                        for p, fl in zip(primals, is_float)]
+                return jax.jvp(call, tuple(primals), tuple(full))[1]
+
+            return call(*primals), fenced(tangent)(list(primals), [t for t, fl in zip(tangents, is_float) if fl])
+
+        return g(*leaves)
 
     return wrapper

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._fence import fenced
+from ._fence import fenced, fenced_derivatives
 
 from .errors import OptionError, SceneError
 from .interpolate import fragment_vertices, interpolate_corners, interpolate_vertices
@@ -130,7 +130,7 @@ def shade(scene: Scene, face_id, bary, *, shader: str = "phong", terms=("ambient
             # fragment (then 3 per face) instead of 3 per fragment (measured: interpolation
             # gradients 1.5x faster for 20k triangles at 512^2, 1.3x slower for 327k; the same
             # layout for the Phong G-buffer made its forward 2x slower at 512^2)
-            return interpolate_corners(fenced(lambda c, f: c[f])(lit_v, faces), face_id, bary)
+            return fenced_derivatives(interpolate_corners)(fenced(lambda c, f: c[f])(lit_v, faces), face_id, bary)
         return interpolate_vertices(lit_v, fenced(fragment_vertices)(faces, face_id), bary)
     # each fragment's three vertex indices, gathered once for every attribute (fused into each
     # interpolation, the face lookup would be repeated per attribute, corner and channel)
