@@ -19,7 +19,7 @@ from .lighting import parse_terms
 from .raster.binning import RasterPlan
 from .raster.soft import DEFAULT_SOFT, Soft, composite_soft, soft_fragments, soft_fragments_dense
 from .raster.cull import parse_cull
-from .raster.hard import Fragments, _rasterize, check_cull, report_dropped, concrete, plan_raster
+from .raster.hard import Fragments, _rasterize, check_cull, concrete, parse_check_capacity, plan_raster, report_dropped
 from .shading import check_shader, shade
 from .types import Scene
 from .validate import validate_scene
@@ -116,11 +116,12 @@ def _prepare(scene: Scene, shader, terms, coverage, plan, cull="auto"):
 
 def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | Iterable[str] = "combined",
                           coverage: str = "hard", plan: RasterPlan | None = None, tint_specular: bool = False,
-                          gate_specular: bool = True, cull_backfaces="auto"):
+                          gate_specular: bool = True, cull_backfaces="auto", check_capacity: bool = True):
     """Like :func:`render`, also returning the fragments.
 
     ``tint_specular`` and ``gate_specular`` select the color model (see
     :mod:`jaxshade.shading`); the classic assignment's is ``True, False``.
+    The fragments' ``dropped`` count is what ``check_capacity`` checks.
 
     Returns:
       (image float [M, N, 3], :class:`Fragments` for hard coverage or
@@ -128,6 +129,7 @@ def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | I
       soft fallback).
     """
     cull = parse_cull(cull_backfaces)
+    check_capacity = parse_check_capacity(check_capacity)
     scene, terms, soft, plan, _ = _prepare(scene, shader, terms, coverage, plan, cull)
     cull = cull is True  # without a plan (traced geometry) "auto" draws every face; a plan carries its own
     M, N = scene.camera.resolution
@@ -141,12 +143,13 @@ def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | I
     else:
         img, frags = _render_soft_jit(scene, soft, shader, terms, plan, tint_specular, gate_specular, cull)
     if plan is not None:
-        report_dropped(frags.dropped)
+        report_dropped(frags.dropped, check_capacity)
     return img, frags
 
 
 def render(scene: Scene, *, shader: str = "phong", terms: str | Iterable[str] = "combined",
-           coverage: str = "hard", plan: RasterPlan | None = None, cull_backfaces="auto") -> jnp.ndarray:
+           coverage: str = "hard", plan: RasterPlan | None = None, cull_backfaces="auto",
+           check_capacity: bool = True) -> jnp.ndarray:
     """Render a scene.
 
     Args:
@@ -164,8 +167,16 @@ def render(scene: Scene, *, shader: str = "phong", terms: str | Iterable[str] = 
         :mod:`jaxshade.raster.cull`), at about half the rasterization cost.
         True: always skip faces whose normal (right-hand rule) points away from
         the eye (wrong for open or inconsistently wound meshes); False: never.
+      check_capacity: with a ``plan`` under ``jit``/``vmap``, warn
+        (:class:`CapacityWarning`) from inside the compiled program when the
+        plan's capacities were exceeded (default). The check is a host callback
+        that runs only then, but a program with one loses JAX's C++ dispatch
+        fast path: 0.4-0.9 ms per call (measured, 5k triangles at 256^2 and
+        512^2). Pass False in a hot loop whose plan is known to fit and check
+        ``render_with_fragments(...)[1].dropped`` yourself. Concrete results
+        (no outer ``jit``) are always checked, at no cost.
     Returns:
       float [M, N, 3] in [0, 1], the dtype of ``scene.mesh.verts``.
     """
     return render_with_fragments(scene, shader=shader, terms=terms, coverage=coverage, plan=plan,
-                                 cull_backfaces=cull_backfaces)[0]
+                                 cull_backfaces=cull_backfaces, check_capacity=check_capacity)[0]

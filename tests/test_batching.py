@@ -40,3 +40,25 @@ def test_plan_overflow_under_jit_warns():
     with pytest.warns(js.CapacityWarning, match="dropped"):
         img = jax.jit(lambda s: js.render(s, plan=tiny))(SCENE)
         jax.block_until_ready(img)
+
+
+def test_capacity_check_inside_the_program_can_be_left_out():
+    """check_capacity=False: no host callback in the program (JAX's fast dispatch path stays on), no
+    warning; the count stays available on the fragments. Concrete results are checked regardless."""
+    import warnings
+
+    tiny = js.RasterPlan(capacities=(8,) * len(js.raster.WINDOW_SIZES), clip=False)
+    full = js.plan_raster(SCENE.mesh, SCENE.camera)
+
+    def program(check, plan):
+        return jax.jit(lambda s: js.render_with_fragments(s, plan=plan, check_capacity=check))
+
+    assert "callback" in program(True, full).lower(SCENE).as_text()
+    assert "callback" not in program(False, full).lower(SCENE).as_text()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", js.CapacityWarning)
+        img, frags = program(False, tiny)(SCENE)
+        jax.block_until_ready(img)
+    assert int(frags.dropped) > 0
+    with pytest.warns(js.CapacityWarning, match="dropped"):  # not traced: checked on the host
+        js.render(SCENE, plan=tiny, check_capacity=False)

@@ -270,6 +270,10 @@ def test_unknown_coverage_and_plan(no_work):
         js.render(scene(), plan="auto")
     with raises(OptionError, "jaxshade.Scene", "Mesh"):
         js.render(scene().mesh)
+    with raises(OptionError, "check_capacity", "'no'"):
+        js.render(scene(), check_capacity="no")
+    with raises(OptionError, "check_capacity", "None"):
+        js.rasterize(scene().mesh, scene().camera, check_capacity=None)
 
 
 def test_texture_shader_needs_a_texture(no_work):

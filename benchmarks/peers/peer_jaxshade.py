@@ -2,8 +2,8 @@
 
     python benchmarks/peers/peer_jaxshade.py [--quick] [--images DIR] [--out FILE]
 
-forward: the hard path (plan from ``jaxshade.plan_raster`` computed once), jitted, phong shader
-(per-pixel lighting, perspective-correct interpolation), float32.
+forward: the hard path (plan from ``jaxshade.plan_raster`` computed once and checked to fit), jitted with
+``check_capacity=False``, phong shader (per-pixel lighting, perspective-correct interpolation), float32.
 fwd+bwd: jitted ``jax.grad`` of the image MSE w.r.t. material and light positions through the same render.
 soft forward / soft fwd+bwd: the same with ``coverage=jaxshade.Soft()`` (default sigma, gamma).
 fit step: what the fitter runs per step with fixed geometry -- the MSE and its gradient through
@@ -75,9 +75,15 @@ def renderer_of(sub: int, res: int, soft: bool):
         coverage = js.Soft() if soft else "hard"
         plan = js.plan_raster(scene.mesh, scene.camera, soft=coverage if soft else None, cull_backfaces=CULL)
 
+        # the plan fits this geometry (the timed calls change only material and lights): checked here once,
+        # so the timed programs leave the in-program check out (it would cost JAX's fast dispatch path)
+        _, frags = js.render_with_fragments(scene, coverage=coverage, plan=plan, cull_backfaces=CULL, shader=SHADER)
+        if int(frags.dropped):
+            raise RuntimeError(f"the plan dropped {int(frags.dropped)} windows/fragments")
+
         def img(sc, m, p):
             return js.render(sc.replace(material=m, lights=js.PointLights(p, sc.lights.intensities)),
-                             coverage=coverage, plan=plan, cull_backfaces=CULL, shader=SHADER)
+                             coverage=coverage, plan=plan, cull_backfaces=CULL, shader=SHADER, check_capacity=False)
 
         _RENDERS[key] = (scene, img, jax.jit(img))
     return _RENDERS[key]
@@ -91,7 +97,7 @@ def run(kind, sub, res, repeats):
         first, ms, _ = W.time_calls(lambda: jax.block_until_ready(fwd(scene, mat, lpos)), repeats)
         return {"ms": ms, "first_s": first, "image": np.asarray(fwd(scene, scene.material, scene.lights.positions)),
                 "computes": ("soft coverage (jaxshade.Soft(): sigma 0.3 px, gamma 0.01)" if soft else "hard z-buffer")
-                + f", {SHADER} shader ({_LIT[SHADER]}), float32, jitted with a precomputed plan"}
+                + f", {SHADER} shader ({_LIT[SHADER]}), float32, jitted with a precomputed plan (checked once to fit)"}
     true = fwd(scene, scene.material, scene.lights.positions)  # compiled already when the forward workload ran
     if kind == "fit step":
         from fitting.objective import make_renderer, predict

@@ -264,12 +264,14 @@ def report(docs, status, images, args, stamp, total_s):
             kinds += [kind] if kind not in kinds else []
     comp_lines = "\n".join(f"* {PEERS[p][0]}, {' / '.join(ks)}: {c}" for (p, c), ks in computes.items())
     repeats = {d.get("repeats") for d in docs.values() if "repeats" in d}
+    calls = [r["calls"] for d in docs.values() for r in d.get("workloads", {}).values() if "calls" in r]
+    span = f"{min(calls)}-{max(calls)}" if calls else "/".join(str(r) for r in sorted(repeats))
     intro = (("**QUICK RUN** (smoke test: one workload per peer, 2 repeats; timings are not results).\n\n"
               if args.quick else "") +
              f"Command: `make bench-peers` (`python benchmarks/peers/run_all.py`); total {total_s:.0f} s. "
              f"Every peer runs all its workloads in one process, in its own virtual environment; each number is "
-             f"the median of {'/'.join(str(r) for r in sorted(repeats))} warm calls (first call excluded and "
-             "listed separately). Workload (benchmarks/peers/workload.py): icospheres of radius 1 (5120, 20480, "
+             f"the median of {span} warm calls (at least {'/'.join(str(r) for r in sorted(repeats))}, then as many "
+             f"as fit in {W.TIME_BUDGET_S:g} s, at most {W.MAX_CALLS}; first call excluded and listed separately). Workload (benchmarks/peers/workload.py): icospheres of radius 1 (5120, 20480, "
              "81920 triangles) with smooth vertex colors, Phong ka 0.2, kd 0.7, ks 0.5, n 20, three point lights, "
              "camera at (0, 0, 3) looking at the origin, vertical FOV 45 degrees; fwd+bwd = image MSE against the "
              "true render and its gradient w.r.t. (ka, kd, ks, n, three light positions), from perturbed values. "
@@ -292,7 +294,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="one workload per peer, 2 repeats (smoke test)")
     ap.add_argument("--peers", default=",".join(RUNNABLE), help=f"comma-separated subset of {','.join(RUNNABLE)}")
-    ap.add_argument("--repeats", type=int, default=None, help="warm calls per workload (default 5; quick 2)")
+    ap.add_argument("--repeats", type=int, default=None, help="minimum warm calls per workload (default 5; quick 2)")
     ap.add_argument("--timeout", type=int, default=900, help="seconds per peer process")
     ap.add_argument("--out", default=None, help="markdown report (json beside it); default "
                     "benchmarks/results/peers.md, quick: out/peers_quick.md")

@@ -106,19 +106,30 @@ def params_vector(material, light_positions):
     return np.concatenate([[material[k] for k in ("ka", "kd", "ks", "n")], np.asarray(light_positions).ravel()])
 
 
+#: warm calls go on past the requested minimum while they fit in this many seconds, up to MAX_CALLS:
+#: on a shared machine the median of 5 calls moved by up to 2x between runs
+TIME_BUDGET_S = 2.0
+MAX_CALLS = 25
+#: warm calls made by the latest :func:`time_calls` (read by :func:`runner_main` for the report)
+last_calls = 0
+
+
 def time_calls(fn, repeats: int):
-    """Call ``fn`` (which must return only when its result is ready) once cold, then ``repeats`` times.
+    """Call ``fn`` (which must return only when its result is ready) once cold, then warm: at least
+    ``repeats`` times, and more (up to :data:`MAX_CALLS`) while the warm calls fit in :data:`TIME_BUDGET_S`.
 
     Returns (first-call seconds, median warm ms, result of the first call).
     """
+    global last_calls
     t = time.perf_counter()
     out = fn()
     first = time.perf_counter() - t
     ts = []
-    for _ in range(repeats):
+    while len(ts) < repeats or (len(ts) < MAX_CALLS and sum(ts) + statistics.median(ts) < TIME_BUDGET_S):
         t = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t)
+    last_calls = len(ts)
     return first, 1e3 * statistics.median(ts), out
 
 
@@ -131,12 +142,15 @@ def runner_main(peer: str, run, supports, versions, argv=None):
     """
     ap = argparse.ArgumentParser(description=f"{peer} on the peers' workload (one JSON document on stdout)")
     ap.add_argument("--quick", action="store_true", help=f"only {', '.join(QUICK_KEYS)}, 2 repeats")
-    ap.add_argument("--repeats", type=int, default=None, help="warm calls per workload (default 5; quick 2)")
+    ap.add_argument("--repeats", type=int, default=None, help="minimum warm calls per workload (default 5; quick 2)")
     ap.add_argument("--only", default=None, help="comma-separated workload keys")
     ap.add_argument("--images", default=None, help=f"folder to save the {CHECK_KEY} image as <peer>.npy")
     ap.add_argument("--out", default=None, help="also write the JSON here")
     args = ap.parse_args(argv)
     repeats = args.repeats or (2 if args.quick else 5)
+    if args.quick:  # a smoke test: exactly the minimum
+        global MAX_CALLS
+        MAX_CALLS = repeats
     keys = [k.strip() for k in args.only.split(",")] if args.only else (QUICK_KEYS if args.quick else None)
     doc = {"peer": peer, "versions": versions, "python": platform.python_version(), "repeats": repeats,
            "workloads": {}, "skipped": [], "errors": {}}
@@ -150,6 +164,7 @@ def runner_main(peer: str, run, supports, versions, argv=None):
         print(f"[{peer}] {key} ...", file=sys.stderr, flush=True)
         try:
             r = run(kind, sub, res, repeats)
+            r.setdefault("calls", last_calls)
         except Exception as e:  # one failing workload does not lose the others
             doc["errors"][key] = f"{type(e).__name__}: {e}"
             traceback.print_exc(file=sys.stderr)

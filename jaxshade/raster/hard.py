@@ -318,21 +318,33 @@ def _warn_dropped(n):
             CapacityWarning, stacklevel=2)
 
 
-def report_dropped(dropped):
+def parse_check_capacity(value) -> bool:
+    """Validate a ``check_capacity`` value (True or False)."""
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    raise OptionError(f"check_capacity must be True or False, got {value!r}")
+
+
+def report_dropped(dropped, in_program: bool = True):
     """Warn (:class:`CapacityWarning`) if a plan's capacities were exceeded.
 
     Concrete counts are checked at once. Traced ones (under ``jit``/``vmap``) are
-    checked when the program runs, and the host callback runs only if something
-    was dropped: an unconditional callback cost 1-3 ms per render (measured, 5k
-    triangles at 256^2 and 512^2) by synchronizing with the host.
+    checked when the program runs, by a host callback that runs only if something
+    was dropped (an unconditional one cost 1-3 ms per render: it synchronizes with
+    the host); ``in_program=False`` leaves traced counts unchecked. Even unused,
+    the callback costs every call of the program: JAX's C++ dispatch fast path
+    does not run programs with host callbacks (0.4-0.9 ms per call measured, 5k
+    triangles at 256^2 and 512^2).
     """
     if not isinstance(dropped, jax.core.Tracer):
         _warn_dropped(dropped)
         return
-    jax.lax.cond(jnp.any(dropped > 0), lambda d: jax.debug.callback(_warn_dropped, d), lambda d: None, dropped)
+    if in_program:
+        jax.lax.cond(jnp.any(dropped > 0), lambda d: jax.debug.callback(_warn_dropped, d), lambda d: None, dropped)
 
 
-def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None, cull_backfaces="auto") -> Fragments:
+def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None, cull_backfaces="auto",
+              check_capacity: bool = True) -> Fragments:
     """Exact hard rasterization of a mesh seen by a camera.
 
     Args:
@@ -350,10 +362,12 @@ def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None, cul
         "auto" (default): cull when it is exact (see :mod:`jaxshade.raster.cull`):
         the plan's recorded decision, or the decision for this concrete view;
         no culling for traced geometry without a plan.
+      check_capacity: warn from inside a compiled program (see :func:`jaxshade.render`).
     Returns:
       :class:`Fragments` [M, N].
     """
     cull = check_cull(plan, cull_backfaces)
+    check_capacity = parse_check_capacity(check_capacity)
     M, N = camera.resolution
     if mesh.num_faces == 0:
         return Fragments(face_id=jnp.full((M, N), -1, jnp.int32), bary=jnp.full((M, N, 3), 1 / 3, mesh.verts.dtype),
@@ -367,8 +381,9 @@ def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None, cul
         plan = plan_raster(mesh, camera, cull_backfaces=cull)
     frags = _rasterize_jit(mesh.verts, mesh.faces, camera, plan, cull is True)
     if plan is not None:
-        report_dropped(frags.dropped)
+        report_dropped(frags.dropped, check_capacity)
     return frags
+
 
 
 def check_cull(plan, cull_backfaces):
