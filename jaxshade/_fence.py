@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["fenced"]
+__all__ = ["fenced", "fenced_derivatives"]
 
 
 def fenced(f):

@@ -385,7 +385,6 @@ def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None, cul
     return frags
 
 
-
 def check_cull(plan, cull_backfaces):
     """The validated option (True, False or "auto"); a plan counted with one explicit culling
     setting cannot serve the other."""
