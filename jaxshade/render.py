@@ -82,7 +82,10 @@ def parse_coverage(coverage):
     raise OptionError(f"unknown coverage {coverage!r}: choose 'hard', 'soft' or a jaxshade.Soft(sigma=, gamma=)")
 
 
-_prepared = IdentityCache()
+#: scenes already validated, and automatic plans by geometry (vertex positions, faces, camera): a scene
+#: rebuilt with new material, lights or colors (an eager fitting loop) is validated again but not re-planned
+_validated = IdentityCache()
+_plans = IdentityCache()
 
 
 def _prepare(scene: Scene, shader, terms, coverage, plan, cull="auto"):
@@ -94,7 +97,8 @@ def _prepare(scene: Scene, shader, terms, coverage, plan, cull="auto"):
     if plan is not None and not isinstance(plan, RasterPlan):
         raise OptionError(f"plan must be a jaxshade.RasterPlan, got {type(plan).__name__}")
     check_cull(plan, cull)
-    scene = cast_scene(scene, scene.mesh.verts.dtype)
+    # the caches below key on the given leaves: the cast is a function of them
+    given, scene = scene, cast_scene(scene, scene.mesh.verts.dtype)
     margin = 0.0
     if soft is not None:
         sigma = concrete(soft.sigma)
@@ -104,14 +108,12 @@ def _prepare(scene: Scene, shader, terms, coverage, plan, cull="auto"):
     if concrete((scene.mesh.verts, scene.camera)) is None:  # traced: nothing can be checked or planned here
         return scene, terms, soft, plan, False
 
-    def check_and_plan():
-        validate_scene(scene)
-        if scene.mesh.num_faces == 0 or plan is not None:
-            return None
-        return plan_raster(scene.mesh, scene.camera, soft=soft, cull_backfaces=cull)
-
-    auto_plan = _prepared.get(scene, (margin, plan is None, soft is None, cull), check_and_plan)
-    return scene, terms, soft, plan if plan is not None else auto_plan, True
+    _validated.get(given, (), lambda: validate_scene(scene))  # raises (and caches nothing) if invalid
+    if plan is None and scene.mesh.num_faces > 0:
+        geometry = (given.mesh.verts, given.mesh.faces, given.camera)
+        plan = _plans.get(geometry, (margin, soft is None, cull),
+                          lambda: plan_raster(scene.mesh, scene.camera, soft=soft, cull_backfaces=cull))
+    return scene, terms, soft, plan, True
 
 
 def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | Iterable[str] = "combined",

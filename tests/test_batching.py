@@ -62,3 +62,24 @@ def test_capacity_check_inside_the_program_can_be_left_out():
     assert int(frags.dropped) > 0
     with pytest.warns(js.CapacityWarning, match="dropped"):  # not traced: checked on the host
         js.render(SCENE, plan=tiny, check_capacity=False)
+
+
+def test_eager_renders_plan_once_per_geometry(monkeypatch):
+    """A scene rebuilt with a new material (an eager fitting loop) is validated again but not re-planned;
+    new vertex positions or a new camera are re-planned; an invalid material is still refused."""
+    import importlib
+
+    render_mod = importlib.import_module("jaxshade.render")
+    calls = []
+    real = render_mod.plan_raster
+    monkeypatch.setattr(render_mod, "plan_raster", lambda *a, **k: calls.append(1) or real(*a, **k))
+    scene = SCENE.replace(mesh=dataclasses.replace(SCENE.mesh, verts=SCENE.mesh.verts + 0.0))  # fresh leaves
+    first = js.render(scene)
+    for kd in (0.3, 0.5):
+        js.render(scene.replace(material=js.Material(ka=0.1, kd=kd, ks=0.2, n=5.0)))
+    assert len(calls) == 1
+    np.testing.assert_array_equal(np.asarray(js.render(scene)), np.asarray(first))
+    js.render(scene.replace(mesh=dataclasses.replace(scene.mesh, verts=scene.mesh.verts * 1.01)))
+    assert len(calls) == 2
+    with pytest.raises(js.SceneError, match="kd"):
+        js.render(scene.replace(material=js.Material(ka=0.1, kd=float("nan"), ks=0.2, n=5.0)))
