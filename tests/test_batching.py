@@ -81,5 +81,7 @@ def test_eager_renders_plan_once_per_geometry(monkeypatch):
     np.testing.assert_array_equal(np.asarray(js.render(scene)), np.asarray(first))
     js.render(scene.replace(mesh=dataclasses.replace(scene.mesh, verts=scene.mesh.verts * 1.01)))
     assert len(calls) == 2
+    js.render(scene.replace(camera=dataclasses.replace(scene.camera, eye=scene.camera.eye + 0.1)))
+    assert len(calls) == 3
     with pytest.raises(js.SceneError, match="kd"):
         js.render(scene.replace(material=js.Material(ka=0.1, kd=float("nan"), ks=0.2, n=5.0)))
