@@ -215,7 +215,7 @@ def section_soft(ctx):
                              scene.mesh.verts, repeats=ctx.repeats)
     for eps in epss:
         for sigma in grid[eps]:
-            soft = js.Soft(sigma=sigma, eps=eps)
+            soft = js.Soft(mode="blur", sigma=sigma, eps=eps)
             plan = js.plan_raster(scene.mesh, scene.camera, soft=soft)
             if plan.fragments > ctx.max_fragments:
                 skipped.append((sigma, eps, plan.fragments))
@@ -244,7 +244,7 @@ def section_soft(ctx):
                          f"{d['mean_abs']:.4f}", f"{d['interior_mean']:.4f}", f"{d['interior_max']:.3f}",
                          f"{f_ms:.1f}", f"{b_ms:.1f}", f"{c_f:.1f} / {c_b:.1f}"))
             print("soft", rows[-1], flush=True)
-    rows += [(f"{sg:g}", f"{e:g}", f"{js.Soft(sigma=sg, eps=e).support():.2f}",
+    rows += [(f"{sg:g}", f"{e:g}", f"{js.Soft(mode="blur", sigma=sg, eps=e).support():.2f}",
               f"not run: plan needs {n} live fragments (> --max-fragments)", "-", "", "", "", "", "", "")
              for sg, e, n in skipped]
     rows.append(("hard", "-", "0", "1", 1, "0", "0", "0", f"{h_ms:.1f}", f"{h_bms:.1f}", f"{h_c:.1f} / {h_cb:.1f}"))
@@ -252,7 +252,7 @@ def section_soft(ctx):
                       "mean abs err (all px)", "mean abs err (interior)", "max abs err (interior)", "forward ms",
                       "fwd+bwd ms (w.r.t. vertices)", "compile s (fwd / fwd+bwd)"], rows)
 
-    fig, ax = figure(2, f"Soft coverage vs hard: cat scene {M}x{N}, gamma = {js.Soft().gamma}", nrows=2)
+    fig, ax = figure(2, f"Soft coverage vs hard: cat scene {M}x{N}, gamma = {js.Soft(mode="blur").gamma}", nrows=2)
     for eps, color in zip(epss, ("C0", "C1", "C2")):
         ds = [d for d in data if d["eps"] == eps]
         s = [d["sigma"] for d in ds]
@@ -276,8 +276,8 @@ def section_soft(ctx):
               ylabel="mean |soft - hard|, all pixels", title="Error vs time (labels: sigma px)")
     plots = [save(fig, ctx.out, "accuracy_soft.png", ctx.stamp, legend_size=6)]
     report(ctx, "soft", "Soft coverage: sigma and support versus error and time",
-           f"Cat scene ({scene.mesh.num_faces} triangles) at {M}x{N}, Phong, combined terms, Soft(sigma, gamma="
-           f"{js.Soft().gamma}, eps). Every fragment within the support radius r = sigma ln((1-eps)/eps) is blended "
+           f"Cat scene ({scene.mesh.num_faces} triangles) at {M}x{N}, Phong, combined terms, Soft(mode="blur", sigma, gamma="
+           f"{js.Soft(mode="blur").gamma}, eps). Every fragment within the support radius r = sigma ln((1-eps)/eps) is blended "
            "(no top-K): effective K is measured, not set. Error against the hard render; interior = hard-covered "
            "pixels more than 2 px from any uncovered pixel. Backward: gradient of the mean squared difference to the "
            "hard image w.r.t. the vertex positions. Last row: the hard path for comparison.", [table], plots,

@@ -14,10 +14,11 @@ Coverage is chosen in one place, :data:`COVERAGES` (``coverage=`` of
 depends on the parameters, which fragments (face id and perspective-correct
 barycentrics) it blends with which weights, and how much background it shows.
 Hard coverage (:func:`hard_samples`) is the case of one fragment of weight 1
-per covered pixel. Soft coverage (:func:`soft_samples`, ``coverage="soft"`` or
-a :class:`jaxshade.Soft`) returns every fragment in the soft support of a pixel
-with its blending weight: with fixed geometry jaxshade's soft blend is a fixed
-linear combination of the clipped fragment colors and the background, so
+per covered pixel. Soft coverage (``coverage="soft"`` or a :class:`jaxshade.Soft`) returns, for each
+pixel it changes, the fragments it blends with their weights: :func:`edge_samples`
+for the default edge mode (a silhouette pixel blends its own and a neighbor's
+fragment), :func:`soft_samples` for the blur mode (every fragment in the support);
+with fixed geometry either soft image is a fixed linear combination of the clipped fragment colors and the background, so
 :func:`predict` computes ``sum_c w_c clip(color_c) + w_bg background`` for both.
 
 Loss. The loss is the mean squared error over all pixels and channels of all
@@ -46,10 +47,11 @@ import numpy as np
 
 import jaxshade as js
 from jaxshade import Camera, Material, Mesh, OptionError, PointLights, Scene, SceneError
+from jaxshade.raster.edges import edge_blends, edge_topology
 from jaxshade.shading import shade_points
 
 __all__ = ["ViewSamples", "Renderer", "RenderConfig", "RenderData", "COVERAGES", "make_renderer", "predict",
-           "hard_samples", "soft_samples", "coverage_function", "check_targets", "bucket", "stack_cameras", "as_camera_list"]
+           "hard_samples", "soft_samples", "edge_samples", "coverage_function", "check_targets", "bucket", "stack_cameras", "as_camera_list"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,7 +135,8 @@ def _pow2_plan(plan: js.RasterPlan) -> js.RasterPlan:
 
 
 def soft_samples(mesh: Mesh, camera: Camera, *, raster: str = "auto", soft=None) -> ViewSamples:
-    """Soft coverage (:class:`jaxshade.Soft`, default settings if None): every pixel in some triangle's support.
+    """Blur-mode soft coverage (``Soft(mode="blur")``, default settings if None): every pixel in some triangle's
+    support.
 
     jaxshade's soft blend of a pixel is ``A * sum_t w_t clip(c_t) / sum_t w_t + (1 - A) * background`` with
     ``w_t = m_t exp((zeta_t - max zeta) / gamma)`` and ``A = min(1, sum_t m_t)``
@@ -141,7 +144,7 @@ def soft_samples(mesh: Mesh, camera: Camera, *, raster: str = "auto", soft=None)
     geometry only, so with fixed geometry each fragment's weight ``A w_t / sum w``
     and the background weight ``1 - A`` are constants: computed here once.
     """
-    soft = js.Soft() if soft is None else soft
+    soft = js.Soft(mode="blur") if soft is None else soft
     plan = _pow2_plan(js.plan_raster(mesh, camera, soft=soft))
     fr = _soft_fragments_jit(mesh.verts, mesh.faces, camera, soft, plan)
     if int(fr.dropped) > 0:
@@ -166,15 +169,56 @@ def soft_samples(mesh: Mesh, camera: Camera, *, raster: str = "auto", soft=None)
                        weight=frac, slot=grp.astype(np.int32))
 
 
+_edge_blends_jit = jax.jit(edge_blends, static_argnames="capacity")
+
+
+def edge_samples(mesh: Mesh, camera: Camera, *, raster: str = "auto", soft=None) -> ViewSamples:
+    """Edge-mode soft coverage (``Soft(mode="edge")``, the default ``"soft"``): the hard samples, and the pixels
+    next to a silhouette edge as fixed blends of their own and a neighbor's fragment (or the background).
+
+    jaxshade's edge antialiasing changes pixel ``d`` by ``f (image[s] - image[d])`` for each blend ``(d, s, f)``
+    (:func:`jaxshade.raster.edges.edge_blends`): with fixed geometry each pixel is then
+    ``(1 - sum f) clip(c_d) + sum f clip(c_s)``, a fixed linear combination (the final clip to [0, 1] is left out:
+    it acts only where a pixel receives several blends of one sign).
+    """
+    soft = js.Soft() if soft is None else soft
+    frags = rasterize_once(mesh, camera, raster=raster)
+    dst, src, f, _ = _edge_blends_jit(frags.face_id, frags.depth, mesh.verts, mesh.faces, camera,
+                                      edge_topology(mesh.faces), width=soft.width, capacity=None)
+    fid = np.asarray(frags.face_id).reshape(-1)
+    bary = np.asarray(frags.bary).reshape(-1, 3)
+    P = fid.shape[0]
+    dst, src, f = np.asarray(dst), np.asarray(src), np.asarray(f, np.float64)
+    keep = (dst < P) & (f > 0)
+    dst, src, f = dst[keep], src[keep], f[keep]
+    pixel = np.union1d(np.nonzero(fid >= 0)[0], dst).astype(np.int32)
+    slot_of = np.full(P, -1, np.int64)
+    slot_of[pixel] = np.arange(len(pixel))
+    moved = np.zeros(P)
+    np.add.at(moved, dst, f)
+    # fragments: each sample's own (weight 1 - moved), then one per blend toward a covered pixel
+    own = fid[pixel] >= 0
+    src_cov = fid[src] >= 0
+    frag_pix = np.concatenate([pixel[own], src[src_cov]])
+    weight = np.concatenate([1.0 - moved[pixel[own]], f[src_cov]])
+    slot = np.concatenate([slot_of[pixel[own]], slot_of[dst[src_cov]]]).astype(np.int32)
+    bg = np.where(own, 0.0, 1.0 - moved[pixel])
+    np.add.at(bg, slot_of[dst[~src_cov]], f[~src_cov])
+    dt = bary.dtype
+    return ViewSamples(pixel=pixel, bg_weight=bg.astype(dt), face_id=fid[frag_pix].astype(np.int32),
+                       bary=bary[frag_pix], weight=weight.astype(dt), slot=slot)
+
+
 #: coverage name -> function (mesh, camera, *, raster) -> ViewSamples. The one place coverage is chosen
 #: (a jaxshade.Soft instance selects soft_samples with its settings, see coverage_function).
-COVERAGES: dict[str, Callable[..., ViewSamples]] = {"hard": hard_samples, "soft": soft_samples}
+COVERAGES: dict[str, Callable[..., ViewSamples]] = {"hard": hard_samples, "soft": edge_samples}
 
 
 def coverage_function(coverage) -> Callable[..., ViewSamples]:
     """``"hard"``, ``"soft"`` or a :class:`jaxshade.Soft` -> the coverage function (see :data:`COVERAGES`)."""
     if isinstance(coverage, js.Soft):
-        return lambda mesh, cam, raster="auto": soft_samples(mesh, cam, raster=raster, soft=coverage)
+        samples = edge_samples if coverage.mode == "edge" else soft_samples
+        return lambda mesh, cam, raster="auto": samples(mesh, cam, raster=raster, soft=coverage)
     if isinstance(coverage, str) and coverage in COVERAGES:
         return COVERAGES[coverage]
     raise OptionError(f"unknown coverage {coverage!r}: choose one of {tuple(COVERAGES)} or a jaxshade.Soft(...)")

@@ -6,6 +6,7 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from typing import Iterable
 
@@ -19,6 +20,7 @@ from .lighting import parse_terms
 from .raster.binning import RasterPlan
 from .raster.soft import DEFAULT_SOFT, Soft, composite_soft, soft_fragments, soft_fragments_dense
 from .raster.cull import parse_cull
+from .raster.edges import antialias, edge_topology
 from .raster.hard import Fragments, _rasterize, check_cull, concrete, parse_check_capacity, plan_raster, report_dropped
 from .shading import check_shader, shade
 from .types import Scene
@@ -45,6 +47,7 @@ def composite(colors, mask, background):
 
 
 def _render_hard(scene: Scene, shader, terms, plan, tint_specular, gate_specular=True, cull=False):
+    """(image float [M, N, 3], :class:`Fragments`) of the hard path (un-jitted)."""
     mesh, cam = scene.mesh, scene.camera
     frags = fenced(lambda v, f, c: _rasterize(v, f, c, plan, cull))(mesh.verts, mesh.faces, cam)  # see jaxshade._fence
     colors = shade(scene, frags.face_id, frags.bary, shader=shader, terms=terms, tint_specular=tint_specular,
@@ -56,9 +59,15 @@ _STATIC = ("shader", "terms", "plan", "tint_specular", "gate_specular", "cull")
 _render_hard_jit = jax.jit(_render_hard, static_argnames=_STATIC)
 
 
-def _render_soft(scene: Scene, soft: Soft, shader, terms, plan, tint_specular, gate_specular=True, cull=False):
+def _render_soft(scene: Scene, soft: Soft, topology, shader, terms, plan, tint_specular, gate_specular=True,
+                 cull=False):
     mesh, cam = scene.mesh, scene.camera
     kw = dict(shader=shader, terms=terms, tint_specular=tint_specular, gate_specular=gate_specular)
+    if soft.mode == "edge":  # the exact hard image, antialiased at silhouette edges (jaxshade.raster.edges)
+        img, frags = _render_hard(scene, plan=plan, cull=cull, **kw)
+        img, over = antialias(img, frags.face_id, frags.depth, mesh.verts, mesh.faces, cam, topology,
+                              width=soft.width, capacity=None if plan is None else plan.edges)
+        return img, dataclasses.replace(frags, dropped=frags.dropped + over)
     if plan is None:  # traced geometry without a plan: the dense, chunked fallback
         img = soft_fragments_dense(mesh.verts, mesh.faces, cam, soft,
                                    lambda fid, bary: shade(scene, fid, bary, **kw), scene.background, cull)
@@ -79,7 +88,8 @@ def parse_coverage(coverage):
         return None
     if coverage == "soft":
         return DEFAULT_SOFT
-    raise OptionError(f"unknown coverage {coverage!r}: choose 'hard', 'soft' or a jaxshade.Soft(sigma=, gamma=)")
+    raise OptionError(f"unknown coverage {coverage!r}: choose 'hard', 'soft' or a jaxshade.Soft(...) "
+                      "(Soft(mode='edge', width=) or Soft(mode='blur', sigma=, gamma=))")
 
 
 #: scenes already validated, and automatic plans by geometry (vertex positions, faces, camera): a scene
@@ -100,7 +110,10 @@ def _prepare(scene: Scene, shader, terms, coverage, plan, cull="auto"):
     # the caches below key on the given leaves: the cast is a function of them
     given, scene = scene, cast_scene(scene, scene.mesh.verts.dtype)
     margin = 0.0
-    if soft is not None:
+    if plan is not None and soft is not None and soft.mode == "edge" and plan.edges == 0:
+        raise OptionError("the plan has no capacity for edge-mode soft coverage (plan.edges == 0): make it with "
+                          "jaxshade.plan_raster(mesh, camera, soft=jaxshade.Soft())")
+    if soft is not None and soft.mode == "blur":
         sigma = concrete(soft.sigma)
         if sigma is None:  # traced softness: only a user plan (with enough margin) can be used
             return scene, terms, soft, plan, concrete(scene.mesh.verts) is not None
@@ -111,7 +124,8 @@ def _prepare(scene: Scene, shader, terms, coverage, plan, cull="auto"):
     _validated.get(given, (), lambda: validate_scene(scene))  # raises (and caches nothing) if invalid
     if plan is None and scene.mesh.num_faces > 0:
         geometry = (given.mesh.verts, given.mesh.faces, given.camera)
-        plan = _plans.get(geometry, (margin, soft is None, cull),
+        mode = None if soft is None else soft.mode
+        plan = _plans.get(geometry, (margin, mode, cull),
                           lambda: plan_raster(scene.mesh, scene.camera, soft=soft, cull_backfaces=cull))
     return scene, terms, soft, plan, True
 
@@ -143,7 +157,9 @@ def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | I
     if soft is None:
         img, frags = _render_hard_jit(scene, shader, terms, plan, tint_specular, gate_specular, cull)
     else:
-        img, frags = _render_soft_jit(scene, soft, shader, terms, plan, tint_specular, gate_specular, cull)
+        topology = edge_topology(scene.mesh.faces) if soft.mode == "edge" else None
+        img, frags = _render_soft_jit(scene, soft, topology, shader, terms, plan, tint_specular, gate_specular,
+                                      cull)
     if plan is not None:
         report_dropped(frags.dropped, check_capacity)
     return img, frags

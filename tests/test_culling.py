@@ -179,7 +179,7 @@ def test_auto_is_the_default_and_changes_nothing_but_the_work():
     # "auto" accepts a plan made either way and follows it
     js.render(scene, plan=js.plan_raster(scene.mesh, scene.camera, cull_backfaces=False))
     # soft coverage: back faces near a silhouette take part in the blend, so "auto" does not cull
-    assert not js.plan_raster(scene.mesh, scene.camera, soft=js.Soft()).cull
+    assert not js.plan_raster(scene.mesh, scene.camera, soft=js.Soft(mode="blur")).cull
     # seen from inside: no culling
     inside = closed_inside()
     assert not js.plan_raster(inside.mesh, inside.camera).cull
@@ -241,7 +241,7 @@ def test_automatic_plan_compacts_a_culled_closed_mesh_and_overflow_warns():
     plan = js.plan_raster(scene.mesh, scene.camera)
     drawn = _drawn(scene, plan)
     assert plan.cull and drawn <= plan.triangles < scene.mesh.num_faces  # about a third is drawn
-    assert js.plan_raster(scene.mesh, scene.camera, soft=js.Soft()).triangles == 0  # soft: every triangle
+    assert js.plan_raster(scene.mesh, scene.camera, soft=js.Soft(mode="blur")).triangles == 0  # blur: every triangle
     assert dataclasses.replace(plan, triangles=0).union(plan).triangles == 0  # "all" covers any capacity
     tiny = dataclasses.replace(plan, triangles=8)
     with pytest.warns(js.CapacityWarning, match="dropped"):

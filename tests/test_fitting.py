@@ -389,7 +389,7 @@ def test_soft_coverage_renderer_equals_render_and_fits():
     """coverage="soft": the fixed blend weights reproduce jaxshade.render(coverage="soft"); recovery is exact."""
     p0 = tiny(1, resolution=(24, 24))
     t = p0.truth_scene
-    soft = js.Soft(sigma=0.5, gamma=0.05)
+    soft = js.Soft(mode="blur", sigma=0.5, gamma=0.05)
     r = objective.make_renderer(p0.scene, p0.cameras, coverage=soft)
     imgs = r.render(t.material, t.lights, t.ambient)
     targets = np.stack([np.asarray(js.render(t.replace(camera=c), coverage=soft)) for c in p0.cameras])

@@ -150,7 +150,7 @@ def class_plan(path: str, dtype) -> js.RasterPlan:
         for build in CLASS_SCENES.values():
             sc = build()
             if path == "soft":
-                p = js.plan_raster(sc.mesh, sc.camera, soft=js.Soft(sigma=SOFT_MAX_SIGMA), headroom=1.25)
+                p = js.plan_raster(sc.mesh, sc.camera, soft=js.Soft(mode="blur", sigma=SOFT_MAX_SIGMA), headroom=1.25)
             else:  # boxes grown past the image: one window size for every triangle, one code path to compile
                 # (~30% less compile time; the hard result does not depend on the margin)
                 p = js.plan_raster(sc.mesh, sc.camera, margin=float(max(RES)), headroom=1.25, cull_backfaces=False)
@@ -166,7 +166,7 @@ def _program(path, shaders, terms, dtype):
 
     def images(q, scene):
         sc = with_params(scene, q)
-        cov = js.Soft(sigma=q["sigma"], gamma=q["gamma"]) if path == "soft" else "hard"
+        cov = js.Soft(mode="blur", sigma=q["sigma"], gamma=q["gamma"]) if path == "soft" else "hard"
         return jnp.stack([js.render(sc, shader=s, terms=terms, coverage=cov, plan=plan) for s in shaders])
 
     def losses(q, scene, W):

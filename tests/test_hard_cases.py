@@ -396,7 +396,7 @@ def test_pixel_centers_on_shared_edges_no_cracks():
         np.testing.assert_allclose(imgs["phong"][inner_hard], 0.8, atol=1e-6)
     face_id = rasterize_f32(grid(np.float32))
     assert np.all(face_id[inner_hard] >= 0)
-    r = int(np.ceil(js.Soft().support(0.3)))
+    r = int(np.ceil(js.Soft(mode="blur").support(0.3)))
     inner_soft = (slice(3 + r, 14 - r), slice(3 + r, 14 - r))
     for dt in DTYPES:
         for s, img in res[(dt, "soft")][1].items():
@@ -569,7 +569,7 @@ def test_empty_mesh():
     """No triangles at all: the background, on both paths; gradients finite (1 per pixel for the background)."""
     sc = G.tent(np.float32)
     empty = sc.replace(mesh=js.Mesh(verts=np.zeros((0, 3), np.float32), faces=np.zeros((0, 3), np.int32)))
-    for cov in ("hard", "soft", js.Soft(sigma=1e-6, gamma=1e-6)):
+    for cov in ("hard", "soft", js.Soft(mode="blur", sigma=1e-6, gamma=1e-6)):
         img = np.asarray(js.render(empty, coverage=cov))
         assert np.array_equal(img, np.broadcast_to(np.asarray(sc.background), img.shape))
         gb, ga = jax.grad(lambda b, a: jnp.sum(js.render(empty.replace(background=b, ambient=a), coverage=cov)),

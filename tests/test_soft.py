@@ -112,7 +112,7 @@ def test_soft_gamma_to_zero_selects_the_closest():
     jaxshade.raster.soft: at small gamma a closer face's color takes over its whole support)."""
     sc = overlap(np.float32)
     hard = hard_image(sc)
-    far = edge_distance_map(sc, 2) > js.Soft().support(0.03)
+    far = edge_distance_map(sc, 2) > js.Soft(mode="blur").support(0.03)
     errs = [float(np.max(np.abs(soft_image(sc, 0.03, g) - hard)[far])) for g in (1.0, 0.3, 0.1, 0.03, 1e-3)]
     assert all(a > b for a, b in zip(errs[:4], errs[1:4])), errs
     assert errs[0] > 0.05 and errs[-1] < 1e-6, errs  # gamma = 1e-3: equal to float32 rounding
@@ -120,7 +120,7 @@ def test_soft_gamma_to_zero_selects_the_closest():
 
 def test_soft_windowed_equals_dense_fallback(tent):
     """jit with traced vertices and no plan runs the dense fallback; it equals the windowed path."""
-    soft = js.Soft(sigma=0.3, gamma=1e-2)
+    soft = js.Soft(mode="blur", sigma=0.3, gamma=1e-2)
 
     @jax.jit
     def dense(verts):
@@ -134,7 +134,7 @@ def test_soft_windowed_equals_dense_fallback(tent):
 
 def test_soft_jit_with_plan_equals_eager(tent):
     """The jitted program with a plan from plan_raster(soft=...) equals the eager default path (its own plan)."""
-    soft = js.Soft(sigma=0.3, gamma=1e-2)
+    soft = js.Soft(mode="blur", sigma=0.3, gamma=1e-2)
     eager = np.asarray(js.render(tent, coverage=soft))
     own = js.plan_raster(tent.mesh, tent.camera, soft=soft)
     assert own != G.class_plan("soft", np.float32)  # different capacities, same image
@@ -144,7 +144,7 @@ def test_soft_jit_with_plan_equals_eager(tent):
 def test_traced_sigma_beyond_plan_margin_warns(tent):
     """sigma traced under jit: a support radius larger than the plan's margin is reported, not cut silently."""
     plan = G.class_plan("soft", np.float32)
-    sigma = 2.0 * plan.margin / js.Soft().support(1.0)  # support = twice the margin
+    sigma = 2.0 * plan.margin / js.Soft(mode="blur").support(1.0)  # support = twice the margin
     with pytest.warns(js.CapacityWarning):
         soft_image(tent, sigma, 1e-2)
         jax.effects_barrier()
@@ -183,7 +183,7 @@ def test_soft_shared_edge_opaque():
     sc = quad_diagonal(np.float32)
     for sigma in (0.3, 0.7):
         img = soft_image(sc, sigma, 1e-2)
-        r = int(np.ceil(js.Soft().support(sigma)))
+        r = int(np.ceil(js.Soft(mode="blur").support(sigma)))
         inner = img[2 + r:14 - r, 2 + r:14 - r]  # farther than the support from the outer boundary
 
         assert inner.size
@@ -196,7 +196,7 @@ def test_soft_mask_support_is_exact():
     """Beyond the support radius outside a face the image is exactly the background; inside, exactly the face."""
     sc = quad_diagonal(np.float32)
     sigma = 0.2
-    r = js.Soft().support(sigma)  # 1.38 px
+    r = js.Soft(mode="blur").support(sigma)  # 1.38 px
     img = soft_image(sc, sigma, 1e-2)
     cy, cx = np.meshgrid(np.arange(16) + 0.5, np.arange(16) + 0.5, indexing="ij")
     dist_out = np.maximum(np.maximum(2.5 - cx, cx - 13.5), np.maximum(2.5 - cy, cy - 13.5))  # > 0 outside
@@ -208,24 +208,24 @@ def test_soft_mask_support_is_exact():
 
 
 def test_soft_gradient_in_sigma_eager(tent):
-    """Regression: ``jax.grad`` through ``render(coverage=Soft(sigma=s))`` with a concrete scene raised
+    """Regression: ``jax.grad`` through ``render(coverage=Soft(mode="blur", sigma=s))`` with a concrete scene raised
     ConcretizationTypeError: planning read ``float(sigma)`` of a JVP tracer (``Soft.support``, called by
     ``plan_raster``). The end-to-end render is the slow test below."""
-    assert jax.grad(lambda s: s * js.Soft(sigma=s).support())(0.5) == pytest.approx(js.Soft().support(0.5))
+    assert jax.grad(lambda s: s * js.Soft(mode="blur", sigma=s).support())(0.5) == pytest.approx(js.Soft(mode="blur").support(0.5))
 
     def margin_times(s):
-        return s * js.plan_raster(tent.mesh, tent.camera, soft=js.Soft(sigma=s)).margin
+        return s * js.plan_raster(tent.mesh, tent.camera, soft=js.Soft(mode="blur", sigma=s)).margin
 
-    assert float(jax.grad(margin_times)(0.3)) == pytest.approx(js.Soft().support(0.3), rel=1e-6)
+    assert float(jax.grad(margin_times)(0.3)) == pytest.approx(js.Soft(mode="blur").support(0.3), rel=1e-6)
     with pytest.raises(js.OptionError, match="concrete sigma"):  # under jit: a clear error, not a tracer error
-        jax.jit(lambda s: js.Soft(sigma=s).support())(0.5)
+        jax.jit(lambda s: js.Soft(mode="blur", sigma=s).support())(0.5)
 
 
 @pytest.mark.slow
 def test_soft_gradient_in_sigma_and_vertices_eager_render(tent):
     def loss(verts, s):
         sc = tent.replace(mesh=dataclasses.replace(tent.mesh, verts=verts))
-        return jnp.sum(js.render(sc, shader="flat", terms="diffuse", coverage=js.Soft(sigma=s, gamma=1e-2)))
+        return jnp.sum(js.render(sc, shader="flat", terms="diffuse", coverage=js.Soft(mode="blur", sigma=s, gamma=1e-2)))
 
     gv, gs = jax.grad(loss, argnums=(0, 1))(tent.mesh.verts, jnp.float32(0.3))
     assert np.all(np.isfinite(np.asarray(gv))) and np.isfinite(float(gs))

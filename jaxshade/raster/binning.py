@@ -45,6 +45,9 @@ class RasterPlan:
         (in order) before the screen setup, so setup and binning cost what is
         drawn (a third of a closed mesh seen from outside). 0: no compaction
         (every raster triangle is set up).
+      edges: soft coverage, edge mode only: capacity for the pixel pairs that
+        may straddle a silhouette edge (:mod:`jaxshade.raster.edges`); 0: the
+        plan was not made for edge-mode soft coverage.
     """
 
     capacities: tuple
@@ -53,12 +56,15 @@ class RasterPlan:
     fragments: int = 0
     cull: bool = False
     triangles: int = 0
+    edges: int = 0
 
     def __post_init__(self):
         if len(self.capacities) != len(WINDOW_SIZES) or any(int(c) != c or c < 0 for c in self.capacities):
             raise ValueError(f"RasterPlan.capacities must be {len(WINDOW_SIZES)} non-negative integers, got {self.capacities}")
         if int(self.triangles) != self.triangles or self.triangles < 0:
             raise ValueError(f"RasterPlan.triangles must be a non-negative integer, got {self.triangles}")
+        if int(self.edges) != self.edges or self.edges < 0:
+            raise ValueError(f"RasterPlan.edges must be a non-negative integer, got {self.edges}")
 
     @property
     def windows(self) -> int:
@@ -78,7 +84,7 @@ class RasterPlan:
         triangles = 0 if 0 in (self.triangles, other.triangles) else max(self.triangles, other.triangles)
         return RasterPlan(tuple(max(a, b) for a, b in zip(self.capacities, other.capacities)),
                           self.clip or other.clip, max(self.margin, other.margin), max(self.fragments, other.fragments),
-                          self.cull, triangles)
+                          self.cull, triangles, max(self.edges, other.edges))
 
 
 def round_capacity(count: int, headroom: float = 1.0) -> int:

@@ -135,12 +135,16 @@ def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: fl
       headroom: factor applied to the counts, for reusing the plan while the
         geometry or camera moves (e.g. 1.5 under an optimizer).
       margin: extra pixels around every triangle (soft coverage support radius).
-      soft: a :class:`jaxshade.Soft`: plan for soft coverage (margin = its
-        support radius, plus the capacity for live fragments).
+      soft: a :class:`jaxshade.Soft`: plan for soft coverage. Edge mode (the
+        default): the hard capacities plus the capacity for the pixel pairs
+        that may straddle a silhouette edge (``plan.edges``, counted on the
+        hard image of this view). Blur mode: margin = its support radius, plus
+        the capacity for live fragments.
       cull_backfaces: True: count front faces only (the plan then culls back
         faces); False: every face; "auto": True exactly when culling cannot
         change the hard image (:func:`jaxshade.raster.cull.culling_is_exact`;
-        never for soft coverage). The decision is recorded in ``plan.cull``.
+        also for edge-mode soft coverage, which antialiases the hard image;
+        never for blur-mode soft coverage). The decision is recorded in ``plan.cull``.
     Returns:
       :class:`RasterPlan`.
     """
@@ -149,21 +153,35 @@ def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: fl
     vals = concrete((mesh.verts, mesh.faces, camera))
     if vals is None:
         raise ValueError("plan_raster needs concrete geometry: call it outside jit/vmap, on the initial scene")
-    if soft is not None:
+    blur = soft is not None and soft.mode == "blur"
+    if blur:
         margin = max(float(margin), soft.support())
-    cull = resolve_cull(cull_backfaces, mesh, camera, soft=soft is not None)
+    cull = resolve_cull(cull_backfaces, mesh, camera, soft=blur)
     if mesh.num_faces == 0:
         return RasterPlan((0,) * len(WINDOW_SIZES), False, float(margin), cull=cull)
     counts, needs_clip, drawn = _count(mesh.verts, mesh.faces, camera, float(margin), cull)
     T = mesh.num_faces * (2 if bool(needs_clip) else 1)
     plan = plan_from_counts(counts, bool(needs_clip), margin, headroom, cull,
-                            drawn=None if soft is not None else int(drawn), total=T)
-    if soft is not None:
+                            drawn=None if blur else int(drawn), total=T)
+    if blur:
         from .soft import count_live
 
         live = int(count_live(mesh.verts, mesh.faces, camera, soft, plan))
         plan = dataclasses.replace(plan, fragments=max(round_capacity(live, headroom), 8))
+    elif soft is not None:  # edge mode: the pixel pairs that may straddle a silhouette edge
+        from .edges import edge_topology
+
+        pairs = int(_count_edges(mesh.verts, mesh.faces, camera, edge_topology(mesh.faces), plan))
+        plan = dataclasses.replace(plan, edges=max(round_capacity(pairs, headroom), 8))
     return plan
+
+
+@functools.partial(jax.jit, static_argnames="plan")
+def _count_edges(verts, faces, camera, topology, plan):
+    from .edges import count_edge_candidates
+
+    frags = _rasterize(verts, faces, camera, plan)
+    return count_edge_candidates(frags.face_id, frags.depth, verts, faces, camera, topology)
 
 
 def _window_candidates(st: ScreenTriangles, resolution, plan: RasterPlan):

@@ -1,4 +1,7 @@
-"""Soft coverage: differentiable masks from signed distances, depth-aware blending.
+"""Soft coverage settings (:class:`Soft`) and the blur mode: masks from signed distances, depth-aware blending.
+
+The default soft coverage (``Soft(mode="edge")``) is in :mod:`jaxshade.raster.edges`; this module holds
+the settings class and the ``mode="blur"`` algorithm described below.
 
 For a pixel center p and a raster triangle t (pixel-space vertices), let
 ``d_t(p)`` be the signed Euclidean distance from p to the triangle's boundary
@@ -82,27 +85,61 @@ from .clip import RasterTriangles
 from .hard import DENSE_CHUNK, gather_columns, raster_triangles
 from .setup import ScreenTriangles, pixel_centers, screen_setup
 
-__all__ = ["Soft", "SoftFragments", "soft_fragments", "composite_soft", "DEFAULT_SOFT"]
+__all__ = ["Soft", "SOFT_MODES", "SoftFragments", "soft_fragments", "composite_soft", "DEFAULT_SOFT"]
 
 
-@pytree_dataclass(static=("eps",))
+SOFT_MODES = ("edge", "blur")
+
+#: per-mode defaults of the settings (a setting of the other mode may not be given)
+_MODE_SETTINGS = {"edge": {"width": 1.0}, "blur": {"sigma": 0.3, "gamma": 1e-2}}
+
+
+@pytree_dataclass(static=("mode", "eps"))
 class Soft:
-    """Soft coverage settings (``render(..., coverage=Soft(...))``).
+    """Soft (differentiable) coverage settings (``render(..., coverage=Soft(...))``).
+
+    Two algorithms (``mode``, static):
+
+    * ``"edge"`` (default; :mod:`jaxshade.raster.edges`): the exact hard image,
+      with analytic antialiasing of silhouette and occlusion edges between
+      neighboring pixel centers (nvdiffrast's ``antialias``). Pixels next to no
+      silhouette edge are bit-identical to hard coverage; gradients reach the
+      vertices and the camera through the edges' positions. Cost: the hard path
+      plus one pass over the pixel pairs that straddle a silhouette.
+    * ``"blur"`` (this module): a SoftRas-style blend of every triangle within
+      the support radius of each pixel, with depth-aware weights: wide basins
+      for coarse alignment, biased against hard targets, costly.
 
     Attributes:
-      sigma: float, edge softness in pixels (sigmoid scale of the signed distance). Default 0.3.
-      gamma: float, depth softness (fraction of the scene's depth range). Default 0.01.
-      eps: static float, mask threshold defining the support radius. Default 1e-3.
+      mode: static, "edge" or "blur".
+      width: edge mode: width in pixels of the box filter across an edge, in
+        (0, 1]. 1 (default) is nvdiffrast's antialiasing; as it goes to 0 the
+        image converges to the hard one (and fewer pixels carry a gradient).
+      sigma: blur mode: edge softness in pixels (sigmoid scale of the signed distance). Default 0.3.
+      gamma: blur mode: depth softness (fraction of the scene's depth range). Default 0.01.
+      eps: static float, blur mode: mask threshold defining the support radius. Default 1e-3.
+    Settings of the other mode may not be given (an OptionError names them).
     """
 
-    sigma: float = 0.3
-    gamma: float = 1e-2
+    mode: str = "edge"
+    width: float = None
+    sigma: float = None
+    gamma: float = None
     eps: float = 1e-3
 
     def __post_init__(self):
+        if self.mode not in SOFT_MODES:
+            raise OptionError(f"unknown Soft mode {self.mode!r}: choose one of {SOFT_MODES}")
+        for mode, settings in _MODE_SETTINGS.items():
+            for name, default in settings.items():
+                if getattr(self, name) is None:
+                    object.__setattr__(self, name, default)
+                elif mode != self.mode:
+                    raise OptionError(f"Soft.{name} is a setting of mode={mode!r}, not of mode={self.mode!r}: "
+                                      f"pass Soft(mode={mode!r}, {name}=...)")
         if not (0 < float(self.eps) < 0.5):
             raise OptionError(f"Soft.eps must be in (0, 0.5), got {self.eps!r}")
-        for name in ("sigma", "gamma"):
+        for name in ("sigma", "gamma", "width"):
             v = getattr(self, name)
             if not isinstance(v, jax.core.Tracer):
                 try:
@@ -111,21 +148,28 @@ class Soft:
                     raise OptionError(f"Soft.{name} must be a positive number, got {v!r}") from None
                 if not (fv > 0 and math.isfinite(fv)):
                     raise OptionError(f"Soft.{name} must be positive and finite, got {v!r}")
+                if name == "width" and fv > 1:
+                    raise OptionError(f"Soft.width must be in (0, 1] pixels, got {v!r}")
 
     def support(self, sigma=None) -> float:
-        """Support radius in pixels for a concrete sigma: ``sigma log((1-eps)/eps)``.
+        """Pixels beyond this distance (in pixels) from every edge are exactly the hard ones.
 
-        ``sigma`` may be differentiated (``jax.grad``): its value is read
+        Blur mode: the support radius ``sigma log((1-eps)/eps)`` for a concrete
+        sigma. ``sigma`` may be differentiated (``jax.grad``): its value is read
         through ``stop_gradient`` (regression: ``test_soft_gradient_in_sigma_eager``;
         ``float`` of a JVP tracer raised). Under ``jit`` it is unknown: plan
-        with a concrete value instead.
+        with a concrete value instead. Edge mode: 1 (only the two pixels whose
+        centers straddle an edge change).
         """
+        if self.mode == "edge":
+            return 1.0
         sigma = self.sigma if sigma is None else sigma
         try:
             sigma = float(np.asarray(jax.lax.stop_gradient(sigma)))
         except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
             raise OptionError("Soft.support needs a concrete sigma (it is traced by jit/vmap here): plan with a "
-                              "concrete Soft, e.g. plan_raster(mesh, camera, soft=Soft(sigma=max_sigma))") from None
+                              "concrete Soft, e.g. plan_raster(mesh, camera, soft=Soft(mode='blur', "
+                              "sigma=max_sigma))") from None
         return sigma * math.log((1 - self.eps) / self.eps)
 
 

@@ -1,0 +1,347 @@
+"""Soft coverage, edge mode: analytic antialiasing of silhouette edges on the exact z-buffer.
+
+The default soft coverage (``Soft(mode="edge")``). It starts from the hard
+image -- exact coverage, exact depth test, every pixel shaded at its own
+center -- and changes only the pixels whose centers straddle a *silhouette
+edge*, in the spirit of nvdiffrast's ``antialias`` (Laine et al. 2020):
+
+1. **Topology, once per mesh** (:func:`edge_opposites`): for every edge of
+   every face, the vertex opposite it in the neighboring face (-1 on a boundary
+   or non-manifold edge). Computed on the host from the face indices and cached
+   by the identity of the face array (or in the program when the faces are traced).
+2. **Silhouette edges, per view** (:func:`silhouette_edges`): an edge of a face
+   is a silhouette when the neighbor folds over it on screen (the opposite
+   vertex lies on the face's own side of the edge: one of the two faces points
+   away from the eye), or when there is no neighbor. Edges inside a continuous
+   surface are never silhouettes, so a surface is never blended across its own
+   triangle edges.
+3. **Candidate pixel pairs** (:func:`edge_candidates`): horizontally and
+   vertically adjacent pixels that show different faces (or one shows the
+   background). The *front* face of the pair is the one covering a pixel (the
+   closer one when both do); the pair is a candidate when that face has a
+   silhouette edge at all. Candidates are compacted into a static capacity
+   (``RasterPlan.edges``, counted by :func:`jaxshade.plan_raster`); overflow is
+   counted in ``dropped``, never silent.
+4. **Analytic coverage** (:func:`antialias`): along the segment from the front
+   face's pixel center to the other one, find where the front face's boundary
+   leaves it (the nearest crossing edge in that direction). If that edge is a
+   silhouette edge, closer to perpendicular to the segment than parallel (an
+   edge is handled by horizontal pairs or by vertical ones, never both), and
+   crosses at distance ``dc`` in [0, 1] (1/16 px of slack), each pixel is
+   treated as a box of width ``w = Soft.width`` along the segment:
+
+       other pixel:  c_o += f_o (c_t - c_o),  f_o = clip((dc - 1 + w/2) / w, 0, 1)
+       front pixel:  c_t += f_t (c_o - c_t),  f_t = clip((w/2 - dc) / w, 0, 1)
+
+   (``c_t`` the front pixel's hard color, ``c_o`` the other's; with ``w = 1``
+   this is nvdiffrast's blend; for ``w <= 1`` at most one of the two moves).
+   ``dc`` is a differentiable function of the front face's projected vertices,
+   so the image has gradients w.r.t. vertex positions and the camera at
+   silhouettes and occlusion edges, and the colors' gradients reach the shading.
+   For an edge shifted by ``delta``, ``f`` changes continuously, including when
+   the edge crosses a pixel center (the pair moves on with the same value), so
+   the image is continuous in the geometry. Against a hard target, the
+   residual of a crossing at ``dc`` is odd about the pixel boundary, so the
+   loss gradient of a translated edge averages to zero at the true position:
+   the loss minimum is at the truth up to the sampling of the crossings.
+
+Pixels of no candidate pair are untouched: bit-identical to hard coverage. As
+``width`` goes to 0 the image converges to the hard one. Faces with a vertex
+behind the near plane are not antialiased (no edge of theirs moves a pixel).
+The result is clipped to [0, 1] (blends of in-range colors stay in range except
+where a pixel receives several blends).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._cache import IdentityCache
+from ..camera import camera_to_pixels, world_to_camera
+from ..numerics import safe_div
+from ..types import Camera
+
+__all__ = ["edge_topology", "silhouette_edges", "edge_candidates", "near_silhouettes", "edge_blends", "antialias",
+           "count_edge_candidates"]
+
+#: silhouette edges are searched this many faces beyond the front face along a pixel pair's segment,
+#: across the non-silhouette edges of one surface (faces smaller than a pixel cover no pixel center)
+WALK_HOPS = 4
+
+#: crossings up to this far beyond the segment's ends still count (float32 slack, in pixels)
+CROSSING_SLACK = 1.0 / 16.0
+
+_topology = IdentityCache(size=8)
+
+
+def _edge_arrays(faces, xp):
+    """Per face-edge (i: v_i -> v_{i+1}) its endpoints' min / max index and the face's third vertex, flat [3F]."""
+    a = faces
+    v0 = xp.stack([a[:, 0], a[:, 1], a[:, 2]], axis=1).reshape(-1)
+    v1 = xp.stack([a[:, 1], a[:, 2], a[:, 0]], axis=1).reshape(-1)
+    third = xp.stack([a[:, 2], a[:, 0], a[:, 1]], axis=1).reshape(-1)
+    return xp.minimum(v0, v1), xp.maximum(v0, v1), third
+
+
+def _topology_numpy(faces: np.ndarray) -> np.ndarray:
+    F = faces.shape[0]
+    lo, hi, third = _edge_arrays(faces.astype(np.int64), np)
+    order = np.lexsort((hi, lo))
+    slo, shi = lo[order], hi[order]
+    same = (slo[1:] == slo[:-1]) & (shi[1:] == shi[:-1])  # entry s and s + 1 share an edge
+    prev = np.concatenate([[False], same[:-1]])
+    nxt = np.concatenate([same[1:], [False]])
+    pair = same & ~prev & ~nxt & (slo[:-1] != shi[:-1])  # exactly two face-edges, not a degenerate edge
+    s = np.nonzero(pair)[0]
+    out = np.full((2, 3 * F), -1, np.int64)
+    for a, b in ((order[s], order[s + 1]), (order[s + 1], order[s])):
+        out[0, a] = b // 3
+        out[1, a] = third[b]
+    return out.reshape(2, F, 3).astype(np.int32)
+
+
+def _topology_jax(faces):
+    F = faces.shape[0]
+    lo, hi, third = _edge_arrays(faces, jnp)
+    order = jnp.lexsort((hi, lo)).astype(jnp.int32)
+    slo, shi = lo[order], hi[order]
+    same = (slo[1:] == slo[:-1]) & (shi[1:] == shi[:-1])
+    false = jnp.zeros((1,), bool)
+    prev = jnp.concatenate([false, same[:-1]])
+    nxt = jnp.concatenate([same[1:], false])
+    pair = same & ~prev & ~nxt & (slo[:-1] != shi[:-1])
+    n = 3 * F
+    out = jnp.full((2, n), -1, jnp.int32)
+    for a, b in ((order[:-1], order[1:]), (order[1:], order[:-1])):
+        at = jnp.where(pair, a, n)
+        out = out.at[0, at].set(b // 3, mode="drop").at[1, at].set(third[b], mode="drop")
+    return out.reshape(2, F, 3)
+
+
+def edge_topology(faces) -> jnp.ndarray:
+    """Each face edge's neighbor face and the neighbor's vertex opposite the edge.
+
+    Edge i of face f runs from ``faces[f, i]`` to ``faces[f, (i + 1) % 3]``.
+    Two faces are neighbors across an edge when they are the only two faces
+    using both its vertex indices (either winding). Concrete faces are
+    analyzed on the host once per face array (cached by identity); traced
+    faces in the program (a sort of the 3F edges).
+
+    Args:
+      faces: int32 [F, 3].
+    Returns:
+      int32 [2, F, 3]: ``[0]`` the neighbor face across edge i, ``[1]`` its
+      vertex opposite the edge; -1 where the edge is on the boundary, shared
+      by more than two faces, or degenerate.
+    """
+    if isinstance(faces, jax.core.Tracer):
+        return _topology_jax(faces)
+    return _topology.get(faces, (), lambda: jnp.asarray(_topology_numpy(np.asarray(faces))))
+
+
+def _vertex_pixels(verts, camera: Camera):
+    """Pixel positions float [V, 2] of the vertices and bool [V] whether each is in front of the near plane.
+
+    NaN shim: vertices at or behind the near plane are projected with depth 1 (their faces are not
+    antialiased; the value is never used), so neither value nor gradient divides by Z <= 0.
+    """
+    cam = world_to_camera(verts, camera)
+    ok = cam[:, 2] >= camera.near
+    z = jnp.where(ok, cam[:, 2], 1.0)
+    return camera_to_pixels(jnp.concatenate([cam[:, :2], z[:, None]], axis=1), camera), ok
+
+
+def _cross2(ax, ay, bx, by):
+    return ax * by - ay * bx
+
+
+def silhouette_edges(xy, front_ok, faces, opposites):
+    """Which face edges are silhouettes in this view (no gradient: a discrete decision).
+
+    Args:
+      xy: float [V, 2] vertex pixel positions; front_ok: bool [V] in front of the near plane;
+      faces: int32 [F, 3]; opposites: int32 [F, 3] from :func:`edge_opposites`.
+    Returns:
+      (face_ok bool [F]: the face can be antialiased -- every vertex in front of the near plane,
+      distinct indices, nonzero screen area; sil bool [F, 3]: edge i is a silhouette edge).
+    """
+    xy = jax.lax.stop_gradient(xy)
+    p = xy[faces]  # [F, 3, 2]
+    x, y = [p[:, i, 0] for i in range(3)], [p[:, i, 1] for i in range(3)]
+    area = _cross2(x[1] - x[0], y[1] - y[0], x[2] - x[0], y[2] - y[0])
+    distinct = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    face_ok = jnp.all(front_ok[faces], axis=1) & distinct & (area != 0)
+    has = opposites >= 0
+    o = jnp.maximum(opposites, 0)
+    ox, oy = xy[o, 0], xy[o, 1]  # [F, 3]
+    sil = []
+    for i in range(3):
+        j = (i + 1) % 3
+        ex, ey = x[j] - x[i], y[j] - y[i]
+        wing = _cross2(ex, ey, ox[:, i] - x[i], oy[:, i] - y[i])  # the opposite vertex's side of the edge
+        # same side as the face's own third vertex (or edge-on): the neighbor folds over the edge
+        folded = wing * jnp.sign(area) >= 0
+        sil.append(~has[:, i] | ~front_ok[o[:, i]] | folded)
+    return face_ok, jnp.stack(sil, axis=1)
+
+
+def _pair_fronts(face_id, depth):
+    """Front face of every pixel pair, both directions.
+
+    Args: face_id int32 [M, N]; depth float [M, N].
+    Returns: (front int32 [2, M, N]: the front face of the pair (p, right neighbor) / (p, lower
+    neighbor), -1 for no pair; second bool [2, M, N]: the front face is the neighbor's.)
+    """
+    M, N = face_id.shape
+    pad_c = lambda a, v: jnp.concatenate([a[:, 1:], jnp.full((M, 1), v, a.dtype)], axis=1)  # noqa: E731
+    pad_r = lambda a, v: jnp.concatenate([a[1:], jnp.full((1, N), v, a.dtype)], axis=0)  # noqa: E731
+    fronts, seconds = [], []
+    for f1, z1, real in ((pad_c(face_id, -1), pad_c(depth, 0), jnp.arange(N) < N - 1),
+                         (pad_r(face_id, -1), pad_r(depth, 0), (jnp.arange(M) < M - 1)[:, None])):
+        f0, z0 = face_id, depth
+        take1 = (f0 < 0) | ((f1 >= 0) & (z1 < z0))
+        front = jnp.where(take1, f1, f0)
+        fronts.append(jnp.where((f0 != f1) & real, front, -1))
+        seconds.append(take1)
+    return jnp.stack(fronts), jnp.stack(seconds)
+
+
+def edge_candidates(face_id, depth, near_silhouette):
+    """bool [2, M, N]: pixel pairs (p, right) / (p, down) that may straddle a silhouette edge.
+
+    Args: face_id int32 [M, N]; depth float [M, N]; near_silhouette: bool [F] faces within
+    :data:`WALK_HOPS` neighbors of a silhouette edge (:func:`near_silhouettes`).
+    """
+    front, _ = _pair_fronts(face_id, jax.lax.stop_gradient(depth))
+    return (front >= 0) & near_silhouette[jnp.maximum(front, 0)]
+
+
+def near_silhouettes(face_ok, sil, neighbors, hops: int):
+    """bool [F]: faces at most ``hops`` neighbors (across non-silhouette edges) from a silhouette edge."""
+    near = face_ok & jnp.any(sil, axis=1)
+    for _ in range(hops):
+        across = near[jnp.maximum(neighbors, 0)] & (neighbors >= 0) & ~sil  # [F, 3]
+        near = near | (face_ok & jnp.any(across, axis=1))
+    return near
+
+
+def _view(face_id, depth, verts, faces, camera, topology):
+    xy, front_ok = _vertex_pixels(verts, camera)
+    face_ok, sil = silhouette_edges(xy, front_ok, faces, topology[1])
+    cand = edge_candidates(face_id, depth, near_silhouettes(face_ok, sil, topology[0], WALK_HOPS))
+    return xy, face_ok, sil, cand
+
+
+def count_edge_candidates(face_id, depth, verts, faces, camera, topology):
+    """int32 []: candidate pixel pairs of a view (the ``edges`` capacity a plan needs)."""
+    return jnp.sum(_view(face_id, depth, verts, faces, camera, topology)[3]).astype(jnp.int32)
+
+
+def _exit_crossing(xy, faces, f, cx, cy, down, ds):
+    """Where the segment from the front pixel center leaves face ``f`` (per candidate, [K]).
+
+    Returns (t float [K]: distance along the segment toward the other pixel, differentiable;
+    edge int32 [K]: the edge crossed; steep bool [K]: the edge is closer to perpendicular to the
+    segment than parallel; found bool [K]: some edge crosses the segment's line).
+    """
+    vx = xy[faces[f]]  # [K, 3, 2], differentiable in the vertices and the camera
+    X, Y = vx[..., 0] - cx[:, None], vx[..., 1] - cy[:, None]
+    u = jnp.where(down[:, None], Y, X)  # along the segment
+    v = jnp.where(down[:, None], X, Y)  # across it
+    ts, crosses, steep = [], [], []
+    for i in range(3):
+        j = (i + 1) % 3
+        du, dv = u[:, j] - u[:, i], v[:, j] - v[:, i]
+        c = (v[:, i] >= 0) != (v[:, j] >= 0)
+        inter = u[:, i] - safe_div(v[:, i] * du, dv)  # where the edge meets the segment's line
+        ts.append(jnp.where(c, ds * inter, 0.0))
+        crosses.append(c)
+        steep.append(jnp.abs(dv) >= jnp.abs(du))
+    ts, crosses, steep = jnp.stack(ts, 1), jnp.stack(crosses, 1), jnp.stack(steep, 1)
+    # the point leaving toward the other pixel has the largest signed intercept
+    edge = jnp.argmax(jnp.where(crosses, jax.lax.stop_gradient(ts), -jnp.inf), axis=1)
+    onehot = jax.nn.one_hot(edge, 3, dtype=bool)
+    t = jnp.sum(jnp.where(onehot, ts, 0.0), axis=1)
+    return t, edge, jnp.any(onehot & steep, axis=1), jnp.any(crosses, axis=1)
+
+
+def edge_blends(face_id, depth, verts, faces, camera: Camera, topology, *, width, capacity: int | None):
+    """The blends of the edge-mode antialiasing: ``image[dst] += f * (image[src] - image[dst])``.
+
+    Args: as :func:`antialias` (less the image).
+    Returns:
+      (dst int32 [2K]: the pixel changed, M N for none; src int32 [2K]: the pixel it blends toward;
+      f float [2K]: the blend fraction in [0, 1/2], differentiable in the vertices and the camera;
+      dropped int32 []), with K = ``capacity`` (2 M N if None).
+    """
+    M, N = face_id.shape
+    P = M * N
+    dt = verts.dtype
+    xy, face_ok, sil, cand = _view(face_id, depth, verts, faces, camera, topology)
+    front, second = _pair_fronts(face_id, jax.lax.stop_gradient(depth))
+    cand, front, second = cand.reshape(-1), front.reshape(-1), second.reshape(-1)
+    if capacity is None or capacity >= 2 * P:
+        q = jnp.arange(2 * P, dtype=jnp.int32)
+        real = cand
+        dropped = jnp.zeros((), jnp.int32)
+    else:
+        (q,) = jnp.nonzero(cand, size=capacity, fill_value=0)
+        q = q.astype(jnp.int32)
+        real = jnp.arange(capacity) < jnp.sum(cand)
+        dropped = jnp.maximum(jnp.sum(cand) - capacity, 0).astype(jnp.int32)
+    down = q >= P  # the pair's direction: (p, p + N) instead of (p, p + 1)
+    p0 = q % P
+    p1 = p0 + jnp.where(down, N, 1)
+    sec = second[q]
+    pt, po = jnp.where(sec, p1, p0), jnp.where(sec, p0, p1)  # the front face's pixel and the other one
+    ds = jnp.where(sec, -1.0, 1.0).astype(dt)  # the other pixel lies at +1 (ds = 1) or -1 along the segment
+    cx = (pt % N).astype(dt) + 0.5
+    cy = (pt // N).astype(dt) + 0.5
+    # walk along the segment from the front face across non-silhouette edges (one continuous surface,
+    # triangles that cover no pixel center) until a silhouette edge is left
+    f = jnp.maximum(front[q], 0)
+    alive = real & face_ok[f]
+    hit = jnp.zeros_like(alive)
+    dc = jnp.zeros(q.shape, dt)
+    for _ in range(WALK_HOPS + 1):
+        t, edge, steep, crossing = _exit_crossing(xy, faces, f, cx, cy, down, ds)
+        at = jnp.take_along_axis(sil[f], edge[:, None], axis=1)[:, 0]
+        new = alive & crossing & at
+        hit = hit | (new & steep)
+        dc = jnp.where(new, t, dc)
+        nxt = jnp.take_along_axis(topology[0][f], edge[:, None], axis=1)[:, 0]
+        alive = alive & crossing & ~at & (nxt >= 0) & (jax.lax.stop_gradient(t) < 1.0 + CROSSING_SLACK)
+        f = jnp.maximum(nxt, 0)
+        alive = alive & face_ok[f]
+    ok = hit & (dc > -CROSSING_SLACK) & (dc < 1.0 + CROSSING_SLACK)
+    dc = jnp.clip(dc, 0.0, 1.0)
+    w = jnp.asarray(width, dt)
+    f_o = jnp.where(ok, jnp.clip((dc - 1.0 + 0.5 * w) / w, 0.0, 1.0), 0.0)  # the other pixel, toward the front's
+    f_t = jnp.where(ok, jnp.clip((0.5 * w - dc) / w, 0.0, 1.0), 0.0)  # the front pixel, toward the other's
+    dst = jnp.concatenate([jnp.where(ok, po, P), jnp.where(ok, pt, P)])
+    return dst, jnp.concatenate([pt, po]), jnp.concatenate([f_o, f_t]), dropped
+
+
+def antialias(image, face_id, depth, verts, faces, camera: Camera, topology, *, width, capacity: int | None):
+    """Analytic antialiasing of silhouette edges (see the module docstring).
+
+    Args:
+      image: float [M, N, 3] the hard image (clipped colors, background).
+      face_id: int32 [M, N], depth: float [M, N]: the hard fragments (:class:`jaxshade.Fragments`).
+      verts: float [V, 3] world positions (differentiated); faces: int32 [F, 3];
+      camera: :class:`jaxshade.Camera` (differentiated);
+      topology: int32 [2, F, 3] from :func:`edge_topology`;
+      width: float [] box-filter width in pixels, in (0, 1];
+      capacity: static number of candidate pairs processed (None: all 2 M N pairs, no compaction).
+    Returns:
+      (image float [M, N, 3] in [0, 1], int32 [] candidate pairs dropped for lack of capacity).
+    """
+    M, N = face_id.shape
+    P = M * N
+    dst, src, f, dropped = edge_blends(face_id, depth, verts, faces, camera, topology, width=width,
+                                       capacity=capacity)
+    flat = image.reshape(P, 3)
+    delta = f.astype(image.dtype)[:, None] * (flat[src] - flat[jnp.minimum(dst, P - 1)])
+    out = flat.at[dst].add(delta, mode="drop")
+    return jnp.clip(out, 0.0, 1.0).reshape(M, N, 3), dropped
