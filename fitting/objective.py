@@ -47,7 +47,7 @@ import numpy as np
 
 import jaxshade as js
 from jaxshade import Camera, Material, Mesh, OptionError, PointLights, Scene, SceneError
-from jaxshade.raster.edges import edge_blends, edge_topology
+from jaxshade.raster.edges import edge_blends, plan_topology
 from jaxshade.shading import shade_points
 
 __all__ = ["ViewSamples", "Renderer", "RenderConfig", "RenderData", "COVERAGES", "make_renderer", "predict",
@@ -184,7 +184,8 @@ def edge_samples(mesh: Mesh, camera: Camera, *, raster: str = "auto", soft=None)
     soft = js.Soft() if soft is None else soft
     frags = rasterize_once(mesh, camera, raster=raster)
     dst, src, f, _ = _edge_blends_jit(frags.face_id, frags.depth, mesh.verts, mesh.faces, camera,
-                                      edge_topology(mesh.faces), width=soft.width, capacity=None)
+                                      plan_topology(js.plan_raster(mesh, camera, soft=soft), mesh.faces),
+                                      width=soft.width, capacity=None)
     fid = np.asarray(frags.face_id).reshape(-1)
     bary = np.asarray(frags.bary).reshape(-1, 3)
     P = fid.shape[0]

@@ -20,7 +20,7 @@ from .lighting import parse_terms
 from .raster.binning import RasterPlan
 from .raster.soft import DEFAULT_SOFT, Soft, composite_soft, soft_fragments, soft_fragments_dense
 from .raster.cull import parse_cull
-from .raster.edges import antialias, edge_topology
+from .raster.edges import antialias, plan_topology
 from .raster.hard import Fragments, _rasterize, check_cull, concrete, parse_check_capacity, plan_raster, report_dropped
 from .shading import check_shader, shade
 from .types import Scene
@@ -157,7 +157,7 @@ def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | I
     if soft is None:
         img, frags = _render_hard_jit(scene, shader, terms, plan, tint_specular, gate_specular, cull)
     else:
-        topology = edge_topology(scene.mesh.faces) if soft.mode == "edge" else None
+        topology = plan_topology(plan, scene.mesh.faces) if soft.mode == "edge" else None
         img, frags = _render_soft_jit(scene, soft, topology, shader, terms, plan, tint_specular, gate_specular,
                                       cull)
     if plan is not None:

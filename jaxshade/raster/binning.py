@@ -48,6 +48,8 @@ class RasterPlan:
       edges: soft coverage, edge mode only: capacity for the pixel pairs that
         may straddle a silhouette edge (:mod:`jaxshade.raster.edges`); 0: the
         plan was not made for edge-mode soft coverage.
+      topology: edge mode: the digest of the mesh's welded topology
+        (:func:`jaxshade.raster.edges.register_topology`); "" for none.
     """
 
     capacities: tuple
@@ -57,6 +59,7 @@ class RasterPlan:
     cull: bool = False
     triangles: int = 0
     edges: int = 0
+    topology: str = ""
 
     def __post_init__(self):
         if len(self.capacities) != len(WINDOW_SIZES) or any(int(c) != c or c < 0 for c in self.capacities):
@@ -84,7 +87,8 @@ class RasterPlan:
         triangles = 0 if 0 in (self.triangles, other.triangles) else max(self.triangles, other.triangles)
         return RasterPlan(tuple(max(a, b) for a, b in zip(self.capacities, other.capacities)),
                           self.clip or other.clip, max(self.margin, other.margin), max(self.fragments, other.fragments),
-                          self.cull, triangles, max(self.edges, other.edges))
+                          self.cull, triangles, max(self.edges, other.edges),
+                          self.topology if self.topology == other.topology else "")
 
 
 def round_capacity(count: int, headroom: float = 1.0) -> int:

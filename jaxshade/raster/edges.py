@@ -5,10 +5,12 @@ image -- exact coverage, exact depth test, every pixel shaded at its own
 center -- and changes only the pixels whose centers straddle a *silhouette
 edge*, in the spirit of nvdiffrast's ``antialias`` (Laine et al. 2020):
 
-1. **Topology, once per mesh** (:func:`edge_opposites`): for every edge of
-   every face, the vertex opposite it in the neighboring face (-1 on a boundary
-   or non-manifold edge). Computed on the host from the face indices and cached
-   by the identity of the face array (or in the program when the faces are traced).
+1. **Topology, once per mesh** (:func:`edge_topology`, :func:`register_topology`):
+   for every edge of every face, the neighboring face and its vertex opposite
+   the edge (-1 on a boundary or non-manifold edge). Computed on the host when
+   a plan is made, with vertices at equal positions welded (uv seams are not
+   boundaries), and recorded in the plan; without a plan, from the face
+   indices alone (in the program when the faces are traced).
 2. **Silhouette edges, per view** (:func:`silhouette_edges`): an edge of a face
    is a silhouette when the neighbor folds over it on screen (the opposite
    vertex lies on the face's own side of the edge: one of the two faces points
@@ -53,6 +55,9 @@ where a pixel receives several blends).
 """
 from __future__ import annotations
 
+import collections
+import hashlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -62,7 +67,7 @@ from ..camera import camera_to_pixels, world_to_camera
 from ..numerics import safe_div
 from ..types import Camera
 
-__all__ = ["edge_topology", "silhouette_edges", "edge_candidates", "near_silhouettes", "edge_blends", "antialias",
+__all__ = ["edge_topology", "register_topology", "plan_topology", "silhouette_edges", "edge_candidates", "near_silhouettes", "edge_blends", "antialias",
            "count_edge_candidates"]
 
 #: silhouette edges are searched this many faces beyond the front face along a pixel pair's segment,
@@ -74,6 +79,10 @@ CROSSING_SLACK = 1.0 / 16.0
 
 _topology = IdentityCache(size=8)
 
+#: welded topologies registered by plans, by content digest (see :func:`register_topology`)
+_registry: "collections.OrderedDict[str, jnp.ndarray]" = collections.OrderedDict()
+REGISTRY_SIZE = 64
+
 
 def _edge_arrays(faces, xp):
     """Per face-edge (i: v_i -> v_{i+1}) its endpoints' min / max index and the face's third vertex, flat [3F]."""
@@ -84,9 +93,12 @@ def _edge_arrays(faces, xp):
     return xp.minimum(v0, v1), xp.maximum(v0, v1), third
 
 
-def _topology_numpy(faces: np.ndarray) -> np.ndarray:
+def _topology_numpy(faces: np.ndarray, weld: np.ndarray | None = None) -> np.ndarray:
+    """Topology from vertex indices, or from welded ids ``weld[v]`` when given (opposite vertices stay original)."""
     F = faces.shape[0]
-    lo, hi, third = _edge_arrays(faces.astype(np.int64), np)
+    faces = faces.astype(np.int64)
+    lo, hi, _ = _edge_arrays(faces if weld is None else weld[faces], np)
+    third = _edge_arrays(faces, np)[2]
     order = np.lexsort((hi, lo))
     slo, shi = lo[order], hi[order]
     same = (slo[1:] == slo[:-1]) & (shi[1:] == shi[:-1])  # entry s and s + 1 share an edge
@@ -138,6 +150,49 @@ def edge_topology(faces) -> jnp.ndarray:
     if isinstance(faces, jax.core.Tracer):
         return _topology_jax(faces)
     return _topology.get(faces, (), lambda: jnp.asarray(_topology_numpy(np.asarray(faces))))
+
+
+def register_topology(verts, faces) -> str:
+    """Compute the topology of a concrete mesh with vertices at equal positions welded, and register it.
+
+    Meshes often repeat a vertex at one position with different indices (uv or
+    normal seams); welded, such a seam is an interior edge, not a boundary (which
+    would be antialiased as a silhouette). The topology is kept in a small
+    registry under a digest of its content, which :func:`jaxshade.plan_raster`
+    records in ``RasterPlan.topology``, so that renders with that plan use the
+    welded topology also when the vertices are traced (an optimizer moving them).
+
+    Args: verts float [V, 3], faces int32 [F, 3] (concrete).
+    Returns: the digest (str).
+    """
+    v, f = np.asarray(verts), np.asarray(faces)
+    _, weld = np.unique(v.reshape(-1, 3), axis=0, return_inverse=True)
+    topo = _topology_numpy(f, weld.reshape(-1))
+    key = hashlib.sha1(topo.tobytes() + np.asarray(topo.shape).tobytes()).hexdigest()[:20]
+    _registry[key] = jnp.asarray(topo)
+    _registry.move_to_end(key)
+    while len(_registry) > REGISTRY_SIZE:
+        _registry.popitem(last=False)
+    return key
+
+
+def plan_topology(plan, faces) -> jnp.ndarray:
+    """The topology a render uses: the plan's registered (welded) one, else :func:`edge_topology` of the faces.
+
+    Raises OptionError if the plan's topology is no longer registered or belongs to another mesh.
+    """
+    from ..errors import OptionError
+
+    key = "" if plan is None else plan.topology
+    if not key:
+        return edge_topology(faces)
+    topo = _registry.get(key)
+    if topo is None:
+        raise OptionError("the plan's mesh topology is no longer registered (more than "
+                          f"{REGISTRY_SIZE} meshes planned since): make the plan again with jaxshade.plan_raster")
+    if topo.shape[1] != faces.shape[0]:
+        raise OptionError(f"the plan was made for a mesh of {topo.shape[1]} faces, this one has {faces.shape[0]}")
+    return topo
 
 
 def _vertex_pixels(verts, camera: Camera):

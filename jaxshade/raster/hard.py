@@ -169,9 +169,10 @@ def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: fl
         live = int(count_live(mesh.verts, mesh.faces, camera, soft, plan))
         plan = dataclasses.replace(plan, fragments=max(round_capacity(live, headroom), 8))
     elif soft is not None:  # edge mode: the pixel pairs that may straddle a silhouette edge
-        from .edges import edge_topology
+        from .edges import plan_topology, register_topology
 
-        pairs = int(_count_edges(mesh.verts, mesh.faces, camera, edge_topology(mesh.faces), plan))
+        plan = dataclasses.replace(plan, topology=register_topology(vals[0], vals[1]))
+        pairs = int(_count_edges(mesh.verts, mesh.faces, camera, plan_topology(plan, mesh.faces), plan))
         plan = dataclasses.replace(plan, edges=max(round_capacity(pairs, headroom), 8))
     return plan
 
