@@ -339,3 +339,37 @@ def test_soft_option_errors(cat):
     hard_plan = js.plan_raster(cat.mesh, cat.camera)
     with pytest.raises(js.OptionError, match="plan.edges"):
         js.render(cat, coverage="soft", plan=hard_plan)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scale", [0.03, 0.08, 0.12])
+def test_adam_recovers_the_camera_from_a_hard_target(cat128, scale):
+    """PyTorch3D's camera-position tutorial setup on the cat: the eye moved by 3-12% of its distance (look-at
+    target kept), plain Adam on the MSE of the soft image against the hard target, with a decaying step: the eye
+    ends within 0.1% of the camera distance (the blur mode settled 4-5% away from every start)."""
+    import optax
+
+    sc, target, plan = cat128
+    eye0 = np.asarray(sc.camera.eye, np.float64)
+    dist = float(np.linalg.norm(eye0 - np.asarray(sc.camera.target)))
+
+    @jax.jit
+    def step(eye, state):
+        def loss(e):
+            img, fr = js.render_with_fragments(with_camera(sc, eye=e), coverage="soft", plan=plan,
+                                               check_capacity=False)
+            return jnp.mean((img - target) ** 2), fr.dropped
+
+        (val, dropped), g = jax.value_and_grad(loss, has_aux=True)(eye)
+        upd, state = opt.update(g, state)
+        return eye + upd, state, dropped
+
+    rng = np.random.default_rng(int(scale * 100))
+    d = rng.normal(size=3)
+    eye = jnp.asarray(eye0 + scale * dist * d / np.linalg.norm(d), jnp.float32)
+    opt = optax.adam(optax.exponential_decay(0.05 * scale * dist, 400, 0.02))
+    state = opt.init(eye)
+    for _ in range(400):
+        eye, state, dropped = step(eye, state)
+        assert int(dropped) == 0
+    assert np.linalg.norm(np.asarray(eye, np.float64) - eye0) / dist < 1e-3

@@ -151,6 +151,9 @@ def class_plan(path: str, dtype) -> js.RasterPlan:
             sc = build()
             if path == "soft":
                 p = js.plan_raster(sc.mesh, sc.camera, soft=js.Soft(mode="blur", sigma=SOFT_MAX_SIGMA), headroom=1.25)
+            elif path == "edge":  # the default soft coverage: the hard plan plus capacity for silhouette pairs
+                p = js.plan_raster(sc.mesh, sc.camera, soft=js.Soft(), margin=float(max(RES)), headroom=1.25,
+                                   cull_backfaces=False)
             else:  # boxes grown past the image: one window size for every triangle, one code path to compile
                 # (~30% less compile time; the hard result does not depend on the margin)
                 p = js.plan_raster(sc.mesh, sc.camera, margin=float(max(RES)), headroom=1.25, cull_backfaces=False)
@@ -166,7 +169,8 @@ def _program(path, shaders, terms, dtype):
 
     def images(q, scene):
         sc = with_params(scene, q)
-        cov = js.Soft(mode="blur", sigma=q["sigma"], gamma=q["gamma"]) if path == "soft" else "hard"
+        cov = {"soft": lambda: js.Soft(mode="blur", sigma=q["sigma"], gamma=q["gamma"]), "edge": js.Soft,
+               "hard": lambda: "hard"}[path]()
         return jnp.stack([js.render(sc, shader=s, terms=terms, coverage=cov, plan=plan) for s in shaders])
 
     def losses(q, scene, W):

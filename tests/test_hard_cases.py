@@ -30,7 +30,7 @@ import test_gradients as G
 
 DTYPES = (np.float32, np.float64)
 OLD_SCENE = os.path.join(os.path.dirname(__file__), "data", "old_h3_2023.npy")
-PATHS = ("hard", "soft")
+PATHS = ("hard", "soft", "edge")  # "soft": Soft(mode="blur"); "edge": the default Soft()
 
 
 def shaders_of(path, dtype):
