@@ -35,6 +35,7 @@ from typing import Any, Callable, Mapping, Sequence
 import jax
 import numpy as np
 
+from jaxshade._jit import program_jit
 from jaxshade.batch import batch_mesh, shard
 
 from . import solve
@@ -74,7 +75,7 @@ def _batched(kind: str):
         BATCH_TRACE_COUNTS[kind] += 1  # trace time only
         return jax.vmap(lambda *a: solve.STEP_FUNCTIONS[kind](static, *a))(*args)
 
-    return jax.jit(run, static_argnums=0)
+    return program_jit(run, static_argnums=0)
 
 
 _BATCHED = {kind: _batched(kind) for kind in solve.STEP_FUNCTIONS}

@@ -46,6 +46,7 @@ import numpy as np
 
 import jaxshade as js
 from jaxshade import Camera, Material, Mesh, OptionError, PointLights, Scene, SceneError
+from jaxshade._jit import program_jit
 from jaxshade.shading import shade_points
 
 __all__ = ["ViewSamples", "Renderer", "RenderConfig", "RenderData", "COVERAGES", "make_renderer", "predict",
@@ -80,7 +81,7 @@ class ViewSamples:
 _DENSE_LIMIT = 3e7  # pixels x faces below which the dense rasterizer (one compile per shape) is used
 
 
-@jax.jit
+@program_jit
 def _rasterize_dense(verts, faces, camera):
     # traced geometry without a plan: jaxshade's documented dense path (pixels x faces,
     # compiled once per mesh shape and resolution, shared by every camera)
@@ -122,7 +123,7 @@ def _soft_fragments(verts, faces, camera, soft, plan):
     return soft_fragments(verts, faces, camera, soft, plan)
 
 
-_soft_fragments_jit = jax.jit(_soft_fragments, static_argnames="plan")
+_soft_fragments_jit = program_jit(_soft_fragments, static_argnames="plan")
 
 
 def _pow2_plan(plan: js.RasterPlan) -> js.RasterPlan:
@@ -359,7 +360,7 @@ def predict(config: RenderConfig, data: RenderData, material: Material, lights: 
     return jax.vmap(one_view)(data.cameras, data.face_id, data.bary, data.weight, data.slot, data.bg_weight)
 
 
-_predict_jit = jax.jit(predict, static_argnames="config")
+_predict_jit = program_jit(predict, static_argnames="config")
 
 
 def bucket(count: int, minimum: int = 256) -> int:

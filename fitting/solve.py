@@ -30,6 +30,7 @@ import numpy as np
 import optax
 
 from jaxshade import Material, OptionError, PointLights, Scene
+from jaxshade._jit import program_jit
 
 from . import params as P
 from .objective import RenderConfig, RenderData, Renderer, as_camera_list, check_targets, make_renderer, predict
@@ -106,7 +107,7 @@ def _adam_step(static: FitStatic, u, opt_state, best_u, best_loss, lr, data: Fit
 
 #: One Adam step for all starts: (static, u, opt_state, best_u, best_loss, lr, data) ->
 #: (u, opt_state, best_u, best_loss, losses [S] at the input u, physical values [S, p] after the step).
-adam_step = jax.jit(_adam_step, static_argnames="static")
+adam_step = program_jit(_adam_step, static_argnames="static")
 
 
 def _residuals_and_jacobian(static: FitStatic, phi, data: FitData):
@@ -119,7 +120,7 @@ def _residuals_and_jacobian(static: FitStatic, phi, data: FitData):
 
 
 #: (static, phi [p] physical, data) -> (residuals [V*P*3], Jacobian [V*P*3, p]).
-residuals_and_jacobian = jax.jit(_residuals_and_jacobian, static_argnames="static")
+residuals_and_jacobian = program_jit(_residuals_and_jacobian, static_argnames="static")
 
 #: The per-problem device work of a fit, un-jitted: kind -> function(static, *args) (fitting.batch vmaps them).
 STEP_FUNCTIONS = {"adam": _adam_step, "jacobian": _residuals_and_jacobian}

@@ -1,5 +1,4 @@
 """jaxshade: differentiable triangle-mesh shading and inverse lighting in JAX."""
-from . import _xla_flags  # noqa: F401  first: XLA:CPU settings, before any computation (see the module)
 from .errors import CapacityWarning, OptionError, SceneError
 from .types import Camera, Material, Mesh, PointLights, Scene
 from .raster import Fragments, RasterPlan, plan_raster, rasterize

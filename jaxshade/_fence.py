@@ -15,24 +15,60 @@ slower renders; a cond whose branches are the identity is simplified away.)
 When no argument is traced, ``f`` runs directly: under ``jit`` its result
 is then a constant, computed once while tracing. Values and gradients are
 unchanged.
+
+Only on the CPU backend. On a GPU or TPU a conditional's predicate is read on
+the host (a synchronization per fence) and the fusion problem it solves is
+XLA:CPU's, so there ``fenced(f)`` and ``fenced_derivatives(f)`` call ``f``
+itself. The backend is decided when the fenced function is traced:
+:func:`jaxshade._jit.platform` (JAX's default device). :func:`set_fences`
+(or the environment variable ``JAXSHADE_FENCES`` = ``auto`` | ``on`` | ``off``)
+forces them on or off, for comparisons; jaxshade's own programs are compiled
+once per setting (:mod:`jaxshade._jit`), so a change applies at their next
+call, while a user's own ``jax.jit`` keeps what it traced.
 """
 from __future__ import annotations
 
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["fenced", "fenced_derivatives"]
+from . import _jit
+
+__all__ = ["fenced", "fenced_derivatives", "fences_on", "set_fences"]
+
+FENCE_MODES = ("auto", "on", "off")
+_mode: str | None = None  # set_fences; None: the environment variable decides
+
+
+def set_fences(mode: str | None) -> None:
+    """"auto" (fences on the CPU backend only), "on", "off"; None: ``JAXSHADE_FENCES`` decides (default auto)."""
+    global _mode
+    if mode is not None and mode not in FENCE_MODES:
+        from .errors import OptionError
+
+        raise OptionError(f"fences mode must be one of {FENCE_MODES} or None, got {mode!r}")
+    _mode = mode
+
+
+def fences_on() -> bool:
+    """Whether fences are traced in now (see the module)."""
+    mode = _mode or os.environ.get("JAXSHADE_FENCES", "auto")
+    if mode not in FENCE_MODES:
+        from .errors import OptionError
+
+        raise OptionError(f"JAXSHADE_FENCES must be one of {FENCE_MODES}, got {mode!r}")
+    return mode == "on" or (mode == "auto" and _jit.platform() == "cpu")
 
 
 def fenced(f):
-    """``f`` with its outputs materialized (a fusion boundary on CPU)."""
+    """``f`` with its outputs materialized (a fusion boundary on CPU; ``f`` itself elsewhere)."""
 
     @functools.wraps(f)
     def wrapper(*args):
-        if not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args)):
+        if not fences_on() or not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args)):
             return f(*args)  # constants (e.g. closed over by jit): evaluated once, while tracing
         r = jax.lax.rng_uniform(jnp.float32(0), jnp.float32(1), ())  # a value XLA cannot know in advance
         return jax.lax.cond((r == r) | (r != r), f, f, *args)
@@ -56,6 +92,8 @@ def fenced_derivatives(f):
 
     @functools.wraps(f)
     def wrapper(*args):
+        if not fences_on():
+            return f(*args)
         leaves, tree = jax.tree_util.tree_flatten(args)
         is_float = [jnp.issubdtype(jnp.result_type(x), jnp.inexact) for x in leaves]
 

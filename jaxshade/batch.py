@@ -64,6 +64,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._jit import program_jit
 from .errors import OptionError, SceneError
 from .raster.binning import RasterPlan
 from .raster.hard import plan_raster, resolve_cull
@@ -268,7 +269,7 @@ _COMPILED: dict = {}
 
 def _vmapped(key, fn):
     if key not in _JITTED:
-        _JITTED[key] = jax.jit(jax.vmap(fn, in_axes=(None, 0)))
+        _JITTED[key] = program_jit(jax.vmap(fn, in_axes=(None, 0)))
     return _JITTED[key]
 
 

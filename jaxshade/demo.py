@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._jit import program_jit
 from .errors import SceneError
 from .lighting import parse_terms
 from .mesh import load_mesh
@@ -226,7 +227,7 @@ def _shade_composite(scene, face_id, bary, mask, shader, terms, classic):
     return composite(colors, mask, scene.background)
 
 
-_shade_jit = jax.jit(_shade_composite, static_argnames=("shader", "terms", "classic"))
+_shade_jit = program_jit(_shade_composite, static_argnames=("shader", "terms", "classic"))
 
 
 def _timed(f):

@@ -11,15 +11,19 @@ from typing import Iterable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._cache import IdentityCache
 from ._fence import fenced
+from . import _jit
+from ._jit import program_jit
 from .errors import CapacityWarning, OptionError
 from .lighting import parse_terms
 from .raster.binning import RasterPlan
 from .raster.soft import DEFAULT_SOFT, Soft, composite_soft, soft_fragments, soft_fragments_dense
 from .raster.cull import parse_cull
-from .raster.hard import Fragments, _rasterize, check_cull, concrete, parse_check_capacity, plan_raster, report_dropped
+from .raster.hard import (Fragments, _rasterize, check_cull, is_concrete, parse_check_capacity, plan_raster,
+                          report_dropped)
 from .shading import check_shader, shade
 from .types import Scene
 from .validate import validate_scene
@@ -53,7 +57,7 @@ def _render_hard(scene: Scene, shader, terms, plan, tint_specular, gate_specular
 
 
 _STATIC = ("shader", "terms", "plan", "tint_specular", "gate_specular", "cull")
-_render_hard_jit = jax.jit(_render_hard, static_argnames=_STATIC)
+_render_hard_jit = program_jit(_render_hard, static_argnames=_STATIC)
 
 
 def _render_soft(scene: Scene, soft: Soft, shader, terms, plan, tint_specular, gate_specular=True, cull=False):
@@ -68,7 +72,7 @@ def _render_soft(scene: Scene, soft: Soft, shader, terms, plan, tint_specular, g
     return composite_soft(colors, frags, scene.background, soft, cam.resolution), frags
 
 
-_render_soft_jit = jax.jit(_render_soft, static_argnames=_STATIC)
+_render_soft_jit = program_jit(_render_soft, static_argnames=_STATIC)
 
 
 def parse_coverage(coverage):
@@ -99,21 +103,28 @@ def _prepare(scene: Scene, shader, terms, coverage, plan, cull="auto"):
     check_cull(plan, cull)
     # the caches below key on the given leaves: the cast is a function of them
     given, scene = scene, cast_scene(scene, scene.mesh.verts.dtype)
-    margin = 0.0
-    if soft is not None:
-        sigma = concrete(soft.sigma)
-        if sigma is None:  # traced softness: only a user plan (with enough margin) can be used
-            return scene, terms, soft, plan, concrete(scene.mesh.verts) is not None
-        margin = soft.support(sigma)
-    if concrete((scene.mesh.verts, scene.camera)) is None:  # traced: nothing can be checked or planned here
+    if soft is not None and not is_concrete(soft.sigma):  # traced softness: only a user plan (with margin) serves
+        return scene, terms, soft, plan, is_concrete(scene.mesh.verts)
+    if not is_concrete((scene.mesh.verts, scene.camera)):  # traced: nothing can be checked or planned here
         return scene, terms, soft, plan, False
 
+    # the concreteness tests copy nothing; values are read (device to host) only on a cache miss
     _validated.get(given, (), lambda: validate_scene(scene))  # raises (and caches nothing) if invalid
     if plan is None and scene.mesh.num_faces > 0:
-        geometry = (given.mesh.verts, given.mesh.faces, given.camera)
-        plan = _plans.get(geometry, (margin, soft is None, cull),
+        geometry, softness = (given.mesh.verts, given.mesh.faces, given.camera), _softness_key(soft)
+        plan = _plans.get((geometry, softness[0]), (softness[1], cull),
                           lambda: plan_raster(scene.mesh, scene.camera, soft=soft, cull_backfaces=cull))
     return scene, terms, soft, plan, True
+
+
+def _softness_key(soft):
+    """(leaf keyed by identity, hashable part) of a plan's softness: a Python or NumPy sigma by value, an
+    array sigma by identity (reading it would copy it to the host)."""
+    if soft is None:
+        return None, None
+    if isinstance(soft.sigma, (int, float, np.number, np.ndarray)):
+        return None, (float(soft.sigma), soft.eps)
+    return soft.sigma, soft.eps
 
 
 def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | Iterable[str] = "combined",
@@ -132,6 +143,7 @@ def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | I
     """
     cull = parse_cull(cull_backfaces)
     check_capacity = parse_check_capacity(check_capacity)
+    user_plan = plan is not None
     scene, terms, soft, plan, _ = _prepare(scene, shader, terms, coverage, plan, cull)
     cull = cull is True  # without a plan (traced geometry) "auto" draws every face; a plan carries its own
     M, N = scene.camera.resolution
@@ -144,7 +156,8 @@ def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | I
         img, frags = _render_hard_jit(scene, shader, terms, plan, tint_specular, gate_specular, cull)
     else:
         img, frags = _render_soft_jit(scene, soft, shader, terms, plan, tint_specular, gate_specular, cull)
-    if plan is not None:
+    # an automatic plan fits by construction: its count is not read back (a host synchronization) on accelerators
+    if plan is not None and (user_plan or _jit.platform() == "cpu"):
         report_dropped(frags.dropped, check_capacity)
     return img, frags
 

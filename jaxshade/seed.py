@@ -83,6 +83,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._jit import program_jit
 from .errors import OptionError, SceneError
 from .interpolate import interpolate, interpolate_corners
 from .lighting import light_factors
@@ -218,8 +219,8 @@ def _light_rows(points, normals, colors, eye, lights, material, ambient, terms):
     return jnp.clip(_classic(f, colors), 0.0, 1.0)
 
 
-_light_rows_jit = jax.jit(_light_rows, static_argnames="terms")
-_sample_jit = jax.jit(sample_bilinear, static_argnames="wrap")
+_light_rows_jit = program_jit(_light_rows, static_argnames="terms")
+_sample_jit = program_jit(sample_bilinear, static_argnames="wrap")
 
 
 def light(point, normal, vcolor, cam_pos, ka, kd, ks, n, lpos, lint, lamb, lightOption="Combined"):
@@ -272,7 +273,7 @@ def calculate_normals(verts, faces):
     return _vertex_normals_jit(V.reshape(-1, 3), F).T
 
 
-_vertex_normals_jit = jax.jit(vertex_normals)
+_vertex_normals_jit = program_jit(vertex_normals)
 
 
 def _faces(faces, name, n):
@@ -318,7 +319,7 @@ def barycentric_coordinates(p, p1, p2, p3):
     return _barycentric_jit(p, p1, p2, p3)
 
 
-@jax.jit
+@program_jit
 def _barycentric_jit(p, p1, p2, p3):
     if p.shape[-1] == 2:
         pad = lambda a: jnp.concatenate([a, jnp.zeros(a.shape[:-1] + (1,), a.dtype)], -1)  # noqa: E731
@@ -430,7 +431,7 @@ def _shade_triangle(vp, vn, vc, bc, eye, lights, material, ambient, X, *, shader
     return jnp.where(inside[..., None], color.astype(X.dtype), X), inside
 
 
-_shade_triangle_jit = jax.jit(_shade_triangle, static_argnames=("shader", "terms", "per_vertex_point"))
+_shade_triangle_jit = program_jit(_shade_triangle, static_argnames=("shader", "terms", "per_vertex_point"))
 
 
 def _shade_one(shader, vertsp, vertsn, vertsc, bcoords, cam_pos, ka, kd, ks, n, lpos, lint, lamb, X, lightOption):
@@ -566,7 +567,7 @@ def _shade_composite(scene: Scene, face_id, bary, *, shader, terms, lighting_poi
     return composite(colors, face_id >= 0, scene.background)
 
 
-_shade_composite_jit = jax.jit(_shade_composite, static_argnames=("shader", "terms", "lighting_point"))
+_shade_composite_jit = program_jit(_shade_composite, static_argnames=("shader", "terms", "lighting_point"))
 
 
 def _render(scene: Scene, shader, terms, lighting_point):

@@ -29,8 +29,6 @@ ENVS = os.path.join(os.path.dirname(HERE), ".peers")
 sys.path.insert(0, os.path.dirname(HERE))
 from _common import machine_stamp, md_table, write_report  # noqa: E402
 
-from jaxshade import _xla_flags  # noqa: E402
-
 sys.path.insert(0, HERE)
 import workload as W  # noqa: E402
 
@@ -101,9 +99,6 @@ def run_peer(peer, args, images, logdir):
         cmd += ["--repeats", str(args.repeats)]
     env = dict(os.environ)
     env.setdefault("DRJIT_LIBLLVM_PATH", DRJIT_LLVM)
-    if peer not in OURS:  # importing jaxshade here set an XLA flag that another jaxlib may not know (it aborts)
-        flags = [f for f in env.get("XLA_FLAGS", "").split() if not f.startswith(_xla_flags.FLAG.rstrip("="))]
-        env["XLA_FLAGS"] = " ".join(flags)
     if peer in OURS:
         env["PYTHONPATH"] = ROOT  # its runner imports fitting/
         env.update({"JAXSHADE_PEER_NOCULL": "0", "JAXSHADE_PEER_SHADER": "phong", **OURS[peer]})

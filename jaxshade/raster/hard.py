@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._fence import fenced
+from .._jit import program_jit
 from .._pytree import pytree_dataclass
 from ..camera import world_to_camera
 from ..errors import CapacityWarning, OptionError
@@ -41,7 +42,7 @@ from .cull import culling_is_exact, parse_cull
 from ..numerics import safe_div
 from .setup import ScreenTriangles, coverage, gather_edges, pixel_centers, screen_setup
 
-__all__ = ["Fragments", "rasterize", "plan_raster", "raster_triangles", "front_facing", "concrete"]
+__all__ = ["Fragments", "rasterize", "plan_raster", "raster_triangles", "front_facing", "concrete", "is_concrete"]
 
 DENSE_CHUNK = 16
 
@@ -77,6 +78,13 @@ def concrete(tree):
     except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError,
             jax.errors.TracerIntegerConversionError):
         return None
+
+
+def is_concrete(tree) -> bool:
+    """Whether every leaf has a value now (not traced by ``jit``/``vmap``; ``grad``'s tracers of concrete
+    values count as concrete). Copies nothing: on an accelerator :func:`concrete` is a device-to-host copy."""
+    return all(not isinstance(x, jax.core.Tracer) or x.to_concrete_value() is not None
+               for x in jax.tree_util.tree_leaves(tree))
 
 
 def front_facing(cam):
@@ -115,7 +123,7 @@ def raster_triangles(verts, faces, camera: Camera, clip: bool = True,
     return tris, crossing
 
 
-@functools.partial(jax.jit, static_argnames="cull")
+@functools.partial(program_jit, static_argnames="cull")
 def _count(verts, faces, camera, margin, cull=False):
     tris, _ = raster_triangles(verts, faces, camera, clip=True, cull=cull)
     st = screen_setup(tris, camera)
@@ -372,12 +380,12 @@ def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None, cul
     if mesh.num_faces == 0:
         return Fragments(face_id=jnp.full((M, N), -1, jnp.int32), bary=jnp.full((M, N, 3), 1 / 3, mesh.verts.dtype),
                          depth=jnp.zeros((M, N), mesh.verts.dtype), dropped=jnp.zeros((), jnp.int32))
-    is_concrete = concrete((mesh.verts, camera)) is not None
-    if is_concrete:
+    known = is_concrete((mesh.verts, camera))
+    if known:
         from ..validate import validate_geometry
 
         validate_geometry(mesh, camera)
-    if plan is None and is_concrete:
+    if plan is None and known:
         plan = plan_raster(mesh, camera, cull_backfaces=cull)
     frags = _rasterize_jit(mesh.verts, mesh.faces, camera, plan, cull is True)
     if plan is not None:
@@ -441,4 +449,4 @@ def _rasterize(verts, faces, camera, plan, cull=False):
     return Fragments(face_id=frags.face_id, bary=frags.bary, depth=frags.depth, dropped=dropped)
 
 
-_rasterize_jit = jax.jit(_rasterize, static_argnames=("plan", "cull"))
+_rasterize_jit = program_jit(_rasterize, static_argnames=("plan", "cull"))

@@ -72,6 +72,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._fence import fenced
+from .._jit import program_jit
 from .._pytree import pytree_dataclass
 from ..camera import world_to_camera
 from ..errors import OptionError
@@ -271,7 +272,7 @@ def _count_live(verts, faces, camera, soft, plan):
     return jnp.sum(_candidates(verts, faces, camera, soft, plan)[6])
 
 
-count_live = jax.jit(_count_live, static_argnames="plan")
+count_live = program_jit(_count_live, static_argnames="plan")
 
 
 def soft_fragments(verts, faces, camera: Camera, soft: Soft, plan: RasterPlan) -> SoftFragments:

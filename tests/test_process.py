@@ -1,0 +1,219 @@
+"""jaxshade inside someone else's process: no global side effects, per-program XLA:CPU options, backend awareness.
+
+The XLA:CPU options go into each of jaxshade's compiled programs (jaxshade/_jit.py); the fences
+(jaxshade/_fence.py) and the read-back of an automatic plan's overflow count happen on the CPU backend
+only. Other backends are simulated by replacing the backend query (this machine has no GPU).
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import jax
+import jax.extend
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import batchutil as U
+import jaxshade as js
+from jaxshade import _fence, _jit
+from jaxshade._fence import fenced, fenced_derivatives
+from jaxshade._jit import program_jit
+
+render_module = sys.modules["jaxshade.render"]
+
+ENV_UNCHANGED = r"""
+import json, os, warnings
+import jax
+before = dict(os.environ)
+import jaxshade as js, fitting
+from fitting import problems
+img = js.render(js.cat_scene((32, 32)))
+pb = problems.make_problem(1, family="icosphere", resolution=(24, 24), views=1, num_lights=1)
+res = fitting.fit(pb.scene, pb.targets, cameras=pb.cameras, steps=3, starts=2, keep=2, refine=0, progress=False,
+                  report=False)
+after = dict(os.environ)
+print("RESULT " + json.dumps({"changed": sorted(k for k in set(before) | set(after) if before.get(k) != after.get(k)),
+                              "finite": bool(jax.numpy.isfinite(img).all()) and bool(res.loss == res.loss)}))
+"""
+
+
+def _result(proc):
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.split("RESULT ", 1)[1])
+
+
+def test_import_render_and_fit_leave_the_environment_unchanged():
+    """In a fresh process, after jax: importing jaxshade and fitting, a render and a small fit change no
+    environment variable (child processes, e.g. another jaxlib, inherit nothing from jaxshade)."""
+    res = _result(U.run_python(ENV_UNCHANGED, XLA_FLAGS="--xla_force_host_platform_device_count=1"))
+    assert res == {"changed": [], "finite": True}
+
+
+# ----------------------------------------------------------------------------- the per-program options
+def _reduction_grad():
+    """The pattern the option is for: a [L, Q] quantity reduced over L, differentiated."""
+    def f(x, y):
+        d = x[:, None, :] - y[None, :, :]
+        return jnp.sum(d / jnp.sqrt(jnp.sum(d * d, -1, keepdims=True)), axis=0)
+
+    return jax.grad(lambda x, y: jnp.sum(f(x, y) ** 2), argnums=1), (jnp.ones((3, 3)), jnp.ones((4096, 3)))
+
+
+@pytest.fixture
+def defaults_restored():
+    yield
+    _jit.set_xla_defaults(None)
+    _fence.set_fences(None)
+
+
+def _measured_jaxlib():
+    v = _jit._jaxlib_version()
+    return v is not None and _jit.TESTED_JAXLIB[0] <= v < _jit.TESTED_JAXLIB[1]
+
+
+@pytest.mark.skipif(not _measured_jaxlib(), reason="the options are added on the measured jaxlib versions only")
+def test_program_compiled_without_ynn_fusions_and_opt_out(defaults_restored, monkeypatch):
+    """The option reaches XLA: the compiled program has no YNN fusion; switched off, it has one again."""
+    monkeypatch.delenv("JAXSHADE_XLA_DEFAULTS", raising=False)
+    fn, args = _reduction_grad()
+    prog = program_jit(fn)
+    assert "%ynn_fusion" not in prog.lower(*args).compile().as_text()
+    _jit.set_xla_defaults(False)
+    assert "%ynn_fusion" in prog.lower(*args).compile().as_text()
+    np.testing.assert_allclose(prog(*args), jax.jit(fn)(*args), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("setting, expected", [
+    (dict(), True),
+    (dict(env={"JAXSHADE_XLA_DEFAULTS": "0"}), False),
+    (dict(env={"JAXSHADE_XLA_DEFAULTS": "0"}, call=True), True),  # the function wins over the variable
+    (dict(call=False), False),
+    (dict(env={"XLA_FLAGS": "--xla_cpu_experimental_ynn_fusion_type=LIBRARY_FUSION_TYPE_REDUCE"}), False),
+    (dict(platform="gpu"), False),
+    (dict(version=(0, 9)), False),
+    (dict(version=(0, 11)), False),
+    (dict(version=None), False),
+])
+def test_options_gate(defaults_restored, monkeypatch, setting, expected):
+    """Options on the CPU backend, on a measured jaxlib, unless switched off or set by the user's XLA_FLAGS."""
+    monkeypatch.delenv("JAXSHADE_XLA_DEFAULTS", raising=False)
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    for k, v in setting.get("env", {}).items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.setattr(_jit, "platform", lambda: setting.get("platform", "cpu"))
+    monkeypatch.setattr(_jit, "_jaxlib_version", lambda: setting.get("version", (0, 10)))
+    if "call" in setting:
+        _jit.set_xla_defaults(setting["call"])
+    assert _jit.compiler_options() == (_jit.CPU_OPTIONS if expected else None)
+
+
+def test_set_xla_defaults_rejects_non_bool():
+    with pytest.raises(js.OptionError, match="True, False or None"):
+        _jit.set_xla_defaults("no")
+
+
+def test_platform_follows_the_default_device():
+    assert _jit.platform() == jax.default_backend()
+    with jax.default_device(jax.devices("cpu")[0]):
+        assert _jit.platform() == "cpu"
+
+
+# ----------------------------------------------------------------------------- fences by backend
+def _primitive_names(fn, *args):
+    jaxpr = jax.make_jaxpr(fn)(*args)
+    names = set()
+
+    def walk(j):
+        for e in j.eqns:
+            names.add(e.primitive.name)
+            for sub in jax.extend.core.jaxprs_in_params(e.params):
+                walk(sub)
+
+    walk(jaxpr.jaxpr)
+    return names
+
+
+def _fenced_cases():
+    """(function, argument, the plain function's value) for a fence and a fenced derivative."""
+    x = jnp.arange(6.0).reshape(2, 3)
+    return [(lambda x: fenced(jnp.sin)(x) * 2, x, jnp.sin(x) * 2),
+            (lambda x: jax.grad(lambda x: jnp.sum(fenced_derivatives(jnp.sin)(x) ** 2))(x), x,
+             2 * jnp.sin(x) * jnp.cos(x))]
+
+
+@pytest.mark.parametrize("case", range(2))
+@pytest.mark.parametrize("where, mode, fences", [("cpu", None, True), ("gpu", None, False), ("tpu", None, False),
+                                                 ("gpu", "on", True), ("cpu", "off", False)])
+def test_fences_only_on_cpu(defaults_restored, monkeypatch, case, where, mode, fences):
+    """On a non-CPU backend a fenced function traces to the function itself (no conditional, no RNG);
+    set_fences forces them either way. Values are the plain function's."""
+    monkeypatch.setattr(_jit, "platform", lambda: where)
+    _fence.set_fences(mode)
+    fn, x, ref = _fenced_cases()[case]
+    names = _primitive_names(fn, x)
+    assert "cond" in names if fences else not names & {"cond", "rng_uniform", "custom_jvp_call"}
+    assert ("rng_uniform" in names) is fences
+    np.testing.assert_allclose(jax.jit(fn)(x), ref, rtol=1e-6, atol=1e-6)
+
+
+def test_fence_mode_validated(defaults_restored, monkeypatch):
+    with pytest.raises(js.OptionError, match="fences mode"):
+        _fence.set_fences("sometimes")
+    monkeypatch.setenv("JAXSHADE_FENCES", "maybe")
+    with pytest.raises(js.OptionError, match="JAXSHADE_FENCES"):
+        _fence.fences_on()
+
+
+def test_render_program_per_backend_same_image(monkeypatch):
+    """The renderer's program traced for another backend has no fence, and (run here on the CPU) gives the
+    same image; each setting is its own compiled program."""
+    sc = js.cat_scene((24, 24))
+    plan = js.plan_raster(sc.mesh, sc.camera)
+    args = (sc, "flat", ("ambient",), plan, False)
+    assert {"cond", "rng_uniform"} <= _primitive_names(lambda s: render_module._render_hard(s, *args[1:]), sc)
+    cpu = render_module._render_hard_jit(*args)[0]
+    monkeypatch.setattr(_jit, "platform", lambda: "gpu")
+    assert not {"cond", "rng_uniform"} & _primitive_names(lambda s: render_module._render_hard(s, *args[1:]), sc)
+    gpu = render_module._render_hard_jit(*args)[0]
+    np.testing.assert_allclose(gpu, cpu, atol=1e-6)
+    assert (None, False) in render_module._render_hard_jit._jitted
+
+
+# ----------------------------------------------------------------------------- no host reads per eager render
+@pytest.fixture
+def host_reads(monkeypatch):
+    """Counts reads of device arrays' values on the host (np.asarray, float, int, bool all go through _value)."""
+    from jax._src import array
+
+    counter = {"n": 0}
+    prop = array.ArrayImpl._value
+
+    def counted(self):
+        counter["n"] += 1
+        return prop.fget(self)
+
+    monkeypatch.setattr(array.ArrayImpl, "_value", property(counted))
+    return counter
+
+
+@pytest.mark.parametrize("coverage", ["hard", "soft"])
+def test_eager_render_reads_nothing_back_on_accelerators(monkeypatch, host_reads, coverage):
+    """A repeated eager render (validated and planned on the first call) reads no array back to the host
+    when the backend is not the CPU; on the CPU the overflow count of the automatic plan is still checked."""
+    sc = js.cat_scene((24, 24))
+    first = js.render(sc, coverage=coverage)  # validates and plans (reads values: a cache miss)
+    monkeypatch.setattr(_jit, "platform", lambda: "gpu")
+    _fence.set_fences("on")  # as on the CPU (only the read-back differs)
+    try:
+        host_reads["n"] = 0
+        again = jax.block_until_ready(js.render(sc, coverage=coverage))
+        assert host_reads["n"] == 0
+        monkeypatch.setattr(_jit, "platform", lambda: "cpu")
+        js.render(sc, coverage=coverage)
+        assert host_reads["n"] >= 1  # the CPU's check of the plan's count: the counter sees reads
+    finally:
+        _fence.set_fences(None)
+    np.testing.assert_allclose(again, first, atol=1e-5)  # compiled without the CPU options: rounding differs
