@@ -32,6 +32,7 @@ import functools
 import os
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 
@@ -70,8 +71,19 @@ def fenced(f):
     def wrapper(*args):
         if not fences_on() or not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args)):
             return f(*args)  # constants (e.g. closed over by jit): evaluated once, while tracing
+        # traced once: the taken branch evaluates f's jaxpr, the other (never taken) returns zeros -- two
+        # copies of f would double the program (and every fence nested in f again)
+        closed, shapes = jax.make_jaxpr(f, return_shape=True)(*args)
+        out_tree = jax.tree_util.tree_structure(shapes)
+
+        def taken(*leaves):
+            return jax.tree_util.tree_unflatten(out_tree, jax.extend.core.jaxpr_as_fun(closed)(*leaves))
+
+        def never(*leaves):
+            return jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
         r = jax.lax.rng_uniform(jnp.float32(0), jnp.float32(1), ())  # a value XLA cannot know in advance
-        return jax.lax.cond((r == r) | (r != r), f, f, *args)
+        return jax.lax.cond((r == r) | (r != r), taken, never, *jax.tree_util.tree_leaves(args))
 
     return wrapper
 
