@@ -5,10 +5,14 @@ per-pixel barycentrics) into every consumer loop, and the per-light loops then
 recompute them per light and per channel (measured 2-3x slower for the cat
 scene at 512 x 512). ``optimization_barrier`` does not help: the CPU pipeline
 strips it before fusion. A conditional's branch is a separate computation, so
-``fenced(f)(*args)`` evaluates ``f`` inside both branches of a ``lax.cond``
+``fenced(f)(*args)`` evaluates ``f`` inside a branch of a ``lax.cond``
 whose predicate XLA cannot fold: ``r == r or r != r`` (true for every value,
 NaN included) on a scalar drawn by XLA's stateful RNG op, which constant
-folding never evaluates. Its outputs are then materialized. (A predicate
+folding never evaluates. Its outputs are then materialized; the other branch
+(never taken) returns zeros. (With ``f`` in both branches every fenced
+function, and every fence nested in it, was traced and compiled twice: the cat
+at 512^2, Phong, traced to 7731 jaxpr equations and 23.7k optimized HLO
+instructions, now 2420 and 7.8k; compile time -27%, warm time unchanged.) (A predicate
 computed from the arguments is folded when they are constants -- a scene
 closed over by a jitted function -- and the fence vanishes: measured 2-3x
 slower renders; a cond whose branches are the identity is simplified away.)
