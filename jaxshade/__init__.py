@@ -15,3 +15,4 @@ from .texture import sample_bilinear
 from .validate import validate_scene
 from .raster.soft import Soft, SoftFragments, composite_soft, soft_fragments
 from .batch import ChunkPlan, map_batched, pad_meshes, pad_scenes, render_cameras, render_scenes
+from ._jit import compiler_options, enable_compilation_cache, set_xla_defaults

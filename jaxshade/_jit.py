@@ -37,7 +37,8 @@ import os
 
 import jax
 
-__all__ = ["program_jit", "platform", "compiler_options", "set_xla_defaults", "CPU_OPTIONS"]
+__all__ = ["program_jit", "platform", "compiler_options", "set_xla_defaults", "CPU_OPTIONS",
+           "enable_compilation_cache", "default_cache_dir"]
 
 #: the XLA:CPU options (empty value: no YNN fusions at all)
 CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
@@ -141,3 +142,38 @@ def program_jit(fn=None, *, static_argnames=None, static_argnums=None):
     if fn is None:
         return functools.partial(program_jit, **kw)
     return _Program(fn, kw)
+
+
+# ----------------------------------------------------------------------------- persistent compilation cache
+def default_cache_dir() -> str:
+    """``jaxshade/xla`` under the user cache directory (``$XDG_CACHE_HOME``, default ``~/.cache``;
+    ``%LOCALAPPDATA%`` on Windows)."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.environ.get("LOCALAPPDATA") or os.path.join(
+        os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jaxshade", "xla")
+
+
+def enable_compilation_cache(path: str | None = None, *, min_compile_time_s: float = 0.0) -> str:
+    """Turn on JAX's persistent compilation cache, so that a new process reuses compiled programs.
+
+    Args:
+      path: cache directory (created if missing). Default: ``$JAXSHADE_CACHE_DIR``, else the directory JAX
+        is already configured with (``JAX_COMPILATION_CACHE_DIR``), else :func:`default_cache_dir`.
+      min_compile_time_s: programs that compile faster than this are not stored (JAX's default is 1 s;
+        0 stores every program, which is what brings a second ``jaxshade render`` under a second).
+    Returns:
+      the directory used.
+
+    This changes JAX's configuration for the whole process (``jax_compilation_cache_dir`` and
+    ``jax_persistent_cache_min_compile_time_secs``): call it from an application, as the ``jaxshade``
+    command line does (``--no-compile-cache`` opts out), not from a library. The cache is trusted code:
+    do not point it at a directory others can write to.
+    """
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    path = path or os.environ.get("JAXSHADE_CACHE_DIR") or jax.config.jax_compilation_cache_dir or default_cache_dir()
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))
+    cc.set_cache_dir(path)
+    cc.reset_cache()  # JAX decides at its first compilation whether a cache is used: make it look again
+    return path

@@ -301,7 +301,21 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=_cmd_demo)
 
     _add_extensions(sub)
+    for name in CACHED_COMMANDS:
+        if name in sub.choices:
+            _add_cache_option(sub.choices[name])
     return parser
+
+
+#: Commands that turn on JAX's persistent compilation cache (``--no-compile-cache`` opts out).
+CACHED_COMMANDS = ("render", "fit", "demo")
+
+
+def _add_cache_option(p) -> None:
+    p.add_argument("--no-compile-cache", dest="compile_cache", action="store_false",
+                   help="do not use the persistent compilation cache (default: compiled programs are kept in "
+                        "$JAXSHADE_CACHE_DIR or JAX_COMPILATION_CACHE_DIR, else ~/.cache/jaxshade/xla, so that "
+                        "the next run skips XLA compilation)")
 
 
 def _add_extensions(sub) -> None:
@@ -341,6 +355,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     prog = f"{PROG} {args.command}"
     try:
+        if getattr(args, "compile_cache", False):
+            from ._jit import enable_compilation_cache  # imports jax
+
+            enable_compilation_cache()
         status = args.func(args)
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)

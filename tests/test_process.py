@@ -217,3 +217,65 @@ def test_eager_render_reads_nothing_back_on_accelerators(monkeypatch, host_reads
     finally:
         _fence.set_fences(None)
     np.testing.assert_allclose(again, first, atol=1e-5)  # compiled without the CPU options: rounding differs
+
+
+# ----------------------------------------------------------------------------- persistent compilation cache
+@pytest.fixture
+def jax_cache_config():
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    saved = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+    yield
+    jax.config.update("jax_compilation_cache_dir", saved[0])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", saved[1])
+    cc.reset_cache()
+
+
+def test_enable_compilation_cache_stores_programs(tmp_path, monkeypatch, jax_cache_config):
+    """After the call, a newly compiled program is written to the directory (created if missing)."""
+    monkeypatch.delenv("JAXSHADE_CACHE_DIR", raising=False)
+    path = str(tmp_path / "new" / "cache")
+    assert js.enable_compilation_cache(path) == path
+    assert jax.config.jax_compilation_cache_dir == path
+    jax.block_until_ready(jax.jit(lambda x: jnp.sin(x) * 3.25 + 0.125)(jnp.arange(7.0)))
+    assert os.listdir(path), "nothing was written to the cache"
+
+
+def test_cache_directory_choice(monkeypatch, jax_cache_config, tmp_path):
+    """path argument > $JAXSHADE_CACHE_DIR > JAX's configured directory > the user cache directory."""
+    monkeypatch.setenv("JAXSHADE_CACHE_DIR", str(tmp_path / "env"))
+    assert js.enable_compilation_cache(str(tmp_path / "arg")) == str(tmp_path / "arg")
+    assert js.enable_compilation_cache() == str(tmp_path / "env")
+    monkeypatch.delenv("JAXSHADE_CACHE_DIR")
+    assert js.enable_compilation_cache() == str(tmp_path / "env")  # what JAX is configured with now
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert _jit.default_cache_dir() == os.path.join(str(tmp_path / "xdg"), "jaxshade", "xla")
+
+
+def _cli_render(cache_dir, *extra):
+    import subprocess
+
+    env = U.env(JAXSHADE_CACHE_DIR=cache_dir, JAX_LOG_COMPILES="1")
+    for name in ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"):
+        env.pop(name)  # the test session's own cache: only the command line's choice counts here
+    proc = subprocess.run(U.cli("render", "--resolution", "48x48", "--out", os.path.join(cache_dir, "..", "r.png"),
+                                *extra), env=env, capture_output=True, text=True, timeout=600, cwd=U.REPO)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    seconds = float(proc.stdout.split("render time ", 1)[1].split(" s", 1)[0])
+    return proc.stderr, seconds
+
+
+@pytest.mark.slow
+def test_cli_second_render_hits_the_compilation_cache(tmp_path):
+    """`jaxshade render` turns the persistent cache on: a second run in a fresh process loads the rasterizer
+    and the shading program from it (and --no-compile-cache does not)."""
+    cache = str(tmp_path / "cache")
+    log1, first = _cli_render(cache)
+    assert "Persistent compilation cache hit for 'jit__rasterize'" not in log1
+    log2, second = _cli_render(cache)
+    for name in ("jit__rasterize", "jit__count", "jit__shade_composite"):
+        assert f"Persistent compilation cache hit for '{name}'" in log2, name
+    log3, _ = _cli_render(cache, "--no-compile-cache")
+    assert "Persistent compilation cache hit" not in log3
+    print(f"first run {first:.2f} s, second {second:.2f} s")
+    assert second < first
