@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 OUT ?= out
 
-.PHONY: venv demo test test-slow bench bench-recovery bench-fitting bench-peers bench-scaling clean
+.PHONY: venv demo test test-slow bench bench-recovery bench-fitting bench-peers bench-scaling bench-compile bench-gpu clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -31,6 +31,14 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_soft.py
 	$(BIN)/python benchmarks/bench_effects.py
 	$(BIN)/python benchmarks/accuracy_vs_time.py
+
+# program sizes and compile times per stage, and the first image in a fresh process (~3 min)
+bench-compile: $(STAMP)
+	$(BIN)/python benchmarks/compile_sizes.py
+
+# on a GPU: hard, soft and fitting benchmarks and fences on/off (skips, exit 0, without one)
+bench-gpu: $(STAMP)
+	$(BIN)/python benchmarks/gpu.py
 
 bench-recovery: $(STAMP)
 	$(BIN)/python benchmarks/recovery.py

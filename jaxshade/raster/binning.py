@@ -131,31 +131,55 @@ def window_counts(size_idx, nx, ny):
     return jax.ops.segment_sum(nx * ny, size_idx, num_segments=len(WINDOW_SIZES))
 
 
-def enumerate_windows(b: int, capacity: int, size_idx, nx, ny, bbox):
-    """The windows of size ``WINDOW_SIZES[b]``, padded to ``capacity``.
+def enumerate_windows(capacities, size_idx, nx, ny, bbox):
+    """The windows of every size with nonzero capacity, in one flat array, bucket after bucket.
 
+    Bucket ``i`` (the ``i``-th size with nonzero capacity) occupies ``[offset_i, offset_i + C_i)``.
+    One pass for all sizes (a prefix sum per size over the triangles, one scatter, one running max
+    and one set of gathers) instead of one per size: each size's pass was ~18 kernels for XLA to
+    compile (the cat at 512^2 uses 5 sizes).
+
+    Args:
+      capacities: static, windows of each size in :data:`WINDOW_SIZES`.
+      size_idx, nx, ny: int32 [T] (see :func:`window_layout`); bbox: int32 [T, 4].
     Returns:
-      t int32 [C] triangle of each window; x0, y0 int32 [C] its top-left pixel;
-      ok bool [C] a real (not padding) window; needed int32 [] windows this
-      size actually needs (``needed > capacity`` means overflow).
+      buckets: static list of (size index b, offset, capacity C) for the nonzero capacities;
+      t int32 [W] triangle of each window (W = sum of the capacities); x0, y0 int32 [W] its top-left
+      pixel; ok bool [W] a real (not padding) window; needed int32 [len(buckets)] windows each size
+      actually needs (``needed > capacity`` means overflow).
     """
-    S = WINDOW_SIZES[b]
-    T = size_idx.shape[0]
-    n = jnp.where(size_idx == b, nx * ny, 0)
-    start = jnp.cumsum(n) - n  # first window of each triangle
-    needed = start[-1] + n[-1]
-    # window k belongs to the last triangle starting at or before k: mark each
-    # start with its triangle, then a running max (O(T + C), no binary search)
-    mark = jnp.zeros((capacity,), jnp.int32).at[jnp.where(n > 0, start, capacity)].max(
-        jnp.arange(T, dtype=jnp.int32), mode="drop")
-    t = jax.lax.cummax(mark)
-    k = jnp.arange(capacity, dtype=jnp.int32)
-    ok = k < needed
-    local = k - start[t]
+    buckets, off = [], 0
+    for b, cap in enumerate(capacities):
+        if cap:
+            buckets.append((b, off, int(cap)))
+            off += int(cap)
+    W, T = off, size_idx.shape[0]
+    sizes = np.array([b for b, _, _ in buckets], np.int32)
+    n = nx * ny
+    member = size_idx[None, :] == sizes[:, None]  # [B, T]
+    cum = jnp.cumsum(jnp.where(member, n[None, :], 0), axis=1)  # per size, over the triangles
+    needed = cum[:, -1]
+    row = jnp.argmax(member, axis=0)  # the triangle's bucket (0 where its size has no capacity: not member)
+    start = jnp.take_along_axis(cum, row[None, :], axis=0)[0] - n  # first window within its bucket
+    offsets = jnp.asarray(np.array([o for _, o, _ in buckets], np.int32))
+    caps = jnp.asarray(np.array([c for _, _, c in buckets], np.int32))
+    mine = jnp.any(member, axis=0) & (n > 0) & (start < caps[row])
+    # window k belongs to the last triangle starting at or before k: mark each start with its triangle,
+    # then a running max (O(T + W), no binary search); every nonempty bucket's first window is a start,
+    # and the marks carry bucket * T + triangle so that they increase across buckets too
+    mark = jnp.zeros((W,), jnp.int32).at[jnp.where(mine, offsets[row] + start, W)].max(
+        row.astype(jnp.int32) * T + jnp.arange(T, dtype=jnp.int32), mode="drop")
+    t = jax.lax.cummax(mark) % T
+    bucket_of = np.repeat(np.arange(len(buckets)), [c for _, _, c in buckets])  # static [W]
+    local_k = jnp.asarray(np.arange(W, dtype=np.int32) - np.repeat([o for _, o, _ in buckets],
+                                                                   [c for _, _, c in buckets]).astype(np.int32))
+    ok = local_k < needed[bucket_of]
+    local = local_k - start[t]
     nxt = jnp.maximum(nx[t], 1)
+    S = jnp.asarray(np.array(WINDOW_SIZES, np.int32)[sizes[bucket_of]])
     x0 = bbox[t, 0] + (local % nxt) * S
     y0 = bbox[t, 2] + (local // nxt) * S
-    return t, x0, y0, ok, needed
+    return buckets, t, x0, y0, ok, needed
 
 
 #: compact the drawn raster triangles only when their capacity is at most this fraction of all of them
@@ -188,14 +212,15 @@ def window_pixels(xy, valid, resolution, plan: RasterPlan):
       real; overflow int32 [] windows needed beyond capacity (> 0: dropped).
     """
     size_idx, nx, ny, bbox = window_layout(xy, valid, resolution, plan.margin)
-    for b, cap in enumerate(plan.capacities):
-        if cap == 0:
-            continue
+    if plan.windows == 0:
+        return
+    buckets, t_all, x0_all, y0_all, ok_all, needed = enumerate_windows(plan.capacities, size_idx, nx, ny, bbox)
+    for i, (b, off, cap) in enumerate(buckets):
         S = WINDOW_SIZES[b]
-        t, x0, y0, ok, needed = enumerate_windows(b, cap, size_idx, nx, ny, bbox)
-        off = jnp.arange(S, dtype=jnp.int32)
-        jx = (x0[:, None] + off[None, :])[:, None, :]
-        iy = (y0[:, None] + off[None, :])[:, :, None]
+        t, x0, y0, ok = (a[off:off + cap] for a in (t_all, x0_all, y0_all, ok_all))
+        off_s = jnp.arange(S, dtype=jnp.int32)
+        jx = (x0[:, None] + off_s[None, :])[:, None, :]
+        iy = (y0[:, None] + off_s[None, :])[:, :, None]
         box = bbox[t]
         inb = ok[:, None, None] & (jx <= box[:, 1, None, None]) & (iy <= box[:, 3, None, None])
-        yield t, jx, iy, inb, jnp.maximum(needed - cap, 0)
+        yield t, jx, iy, inb, jnp.maximum(needed[i] - cap, 0)
