@@ -279,3 +279,33 @@ def test_cli_second_render_hits_the_compilation_cache(tmp_path):
     assert "Persistent compilation cache hit" not in log3
     print(f"first run {first:.2f} s, second {second:.2f} s")
     assert second < first
+
+
+# ----------------------------------------------------------------------------- benchmarks/gpu.py
+def _gpu_benchmark():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_gpu", os.path.join(U.REPO, "benchmarks", "gpu.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_gpu_benchmark_skips_without_a_gpu(monkeypatch, capsys, tmp_path):
+    bench = _gpu_benchmark()
+    monkeypatch.setattr(bench, "gpu_device", lambda: None)
+    out = tmp_path / "gpu.md"
+    assert bench.main(["--out", str(out)]) == 0
+    assert "skipped: no GPU" in capsys.readouterr().out
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_gpu_benchmark_smoke_on_the_cpu(tmp_path):
+    """--force-cpu --quick runs every section (hard, soft, fitting, fences) and writes the report."""
+    out = tmp_path / "gpu.md"
+    assert _gpu_benchmark().main(["--force-cpu", "--quick", "--out", str(out)]) == 0
+    text = out.read_text()
+    for section in ("Hard path", "Soft path", "Fitting", "Fences forced on"):
+        assert section in text
+    assert text.count("| cat (3954 tris) |") == 3
