@@ -47,6 +47,7 @@ import numpy as np
 
 import jaxshade as js
 from jaxshade import Camera, Material, Mesh, OptionError, PointLights, Scene, SceneError
+from jaxshade._jit import program_jit
 from jaxshade.raster.edges import edge_blends, plan_topology
 from jaxshade.shading import shade_points
 
@@ -82,7 +83,7 @@ class ViewSamples:
 _DENSE_LIMIT = 3e7  # pixels x faces below which the dense rasterizer (one compile per shape) is used
 
 
-@jax.jit
+@program_jit
 def _rasterize_dense(verts, faces, camera):
     # traced geometry without a plan: jaxshade's documented dense path (pixels x faces,
     # compiled once per mesh shape and resolution, shared by every camera)
@@ -124,7 +125,7 @@ def _soft_fragments(verts, faces, camera, soft, plan):
     return soft_fragments(verts, faces, camera, soft, plan)
 
 
-_soft_fragments_jit = jax.jit(_soft_fragments, static_argnames="plan")
+_soft_fragments_jit = program_jit(_soft_fragments, static_argnames="plan")
 
 
 def _pow2_plan(plan: js.RasterPlan) -> js.RasterPlan:
@@ -169,7 +170,7 @@ def soft_samples(mesh: Mesh, camera: Camera, *, raster: str = "auto", soft=None)
                        weight=frac, slot=grp.astype(np.int32))
 
 
-_edge_blends_jit = jax.jit(edge_blends, static_argnames="capacity")
+_edge_blends_jit = program_jit(edge_blends, static_argnames="capacity")
 
 
 def edge_samples(mesh: Mesh, camera: Camera, *, raster: str = "auto", soft=None) -> ViewSamples:
@@ -404,7 +405,7 @@ def predict(config: RenderConfig, data: RenderData, material: Material, lights: 
     return jax.vmap(one_view)(data.cameras, data.face_id, data.bary, data.weight, data.slot, data.bg_weight)
 
 
-_predict_jit = jax.jit(predict, static_argnames="config")
+_predict_jit = program_jit(predict, static_argnames="config")
 
 
 def bucket(count: int, minimum: int = 256) -> int:

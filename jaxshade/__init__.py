@@ -1,5 +1,4 @@
 """jaxshade: differentiable triangle-mesh shading and inverse lighting in JAX."""
-from . import _xla_flags  # noqa: F401  first: XLA:CPU settings, before any computation (see the module)
 from .errors import CapacityWarning, OptionError, SceneError
 from .types import Camera, Material, Mesh, PointLights, Scene
 from .raster import Fragments, RasterPlan, plan_raster, rasterize
@@ -16,3 +15,4 @@ from .texture import sample_bilinear
 from .validate import validate_scene
 from .raster.soft import Soft, SoftFragments, composite_soft, soft_fragments
 from .batch import ChunkPlan, map_batched, pad_meshes, pad_scenes, render_cameras, render_scenes
+from ._jit import compiler_options, enable_compilation_cache, set_xla_defaults
