@@ -28,6 +28,8 @@ by every scene with the same array shapes.
 from __future__ import annotations
 
 import dataclasses
+import itertools
+import math
 from typing import Any, Mapping, Sequence
 
 import jax
@@ -39,7 +41,8 @@ from jaxshade import Camera, Material, OptionError, PointLights, Scene
 __all__ = ["NAMES", "COEFFICIENTS", "DEFAULT_FREE", "BOUNDS", "ParamSpec", "Frame", "make_spec", "object_frame",
            "to_physical", "to_unconstrained", "physical_from_scene", "default_init", "light_starts",
            "assemble", "check_names", "check_init", "lighting_basis_guess",
-           "fibonacci_sphere"]
+           "fibonacci_sphere", "distinct_lights", "mirror_lights", "assignments", "dead_lights", "diffuse_misfit",
+           "ranked_assignments"]
 
 NAMES = ("ka", "kd", "ks", "n", "light_positions", "light_intensities", "ambient")
 COEFFICIENTS = ("ka", "kd", "ks")
@@ -347,7 +350,8 @@ def _nnls(G: np.ndarray, h: np.ndarray, iters: int = 3000) -> np.ndarray:
 
 def lighting_basis_guess(points, normals, colors, target, frame: Frame, num_lights: int, *,
                          directions: int = 128, radii: Sequence[float] = (2.0, 3.0, 4.5),
-                         separation_deg: float = 20.0, max_samples: int = 4096, seed: int = 0) -> np.ndarray | None:
+                         separation_deg: float = 20.0, max_samples: int = 4096, seed: int = 0,
+                         intensities=None) -> np.ndarray | None:
     """A data-driven first guess of the light positions: float64 [L, 3], or None.
 
     The diffuse image is linear in the intensities of lights at fixed
@@ -358,6 +362,11 @@ def lighting_basis_guess(points, normals, colors, target, frame: Frame, num_ligh
     ``num_lights`` heaviest directions, at least ``separation_deg`` apart, are
     the guess, each at its heaviest radius. Specular highlights and saturated
     pixels (left out) only perturb it: it is a starting point for the optimizer.
+
+    With ``intensities`` (float [L, 3], known and distinct: colored lights) every candidate is one of the
+    lights, ``color * I_l * max(N . L_k, 0)`` (at most 1024 samples, to
+    keep the basis small), one radius (3), twice the directions: the colors tell the lights apart, so lights closer than ``separation_deg`` are
+    found too, and light ``l`` of the guess is the heaviest candidate of light ``l`` (the assignment).
 
     Args:
       points, normals, colors, target: float [Q, 3] surface point, (unnormalized)
@@ -372,6 +381,9 @@ def lighting_basis_guess(points, normals, colors, target, frame: Frame, num_ligh
     ok = (nn > 1e-12) & (t.max(1) < 0.995)
     if ok.sum() < 8 or num_lights < 1:
         return None
+    colored = intensities is not None
+    if colored:
+        directions, radii, max_samples = 2 * directions, (3.0,), min(max_samples, 1024)
     idx = np.nonzero(ok)[0]
     if idx.size > max_samples:
         idx = np.random.default_rng(seed).choice(idx, max_samples, replace=False)
@@ -379,17 +391,27 @@ def lighting_basis_guess(points, normals, colors, target, frame: Frame, num_ligh
     c = np.asarray(frame.center, np.float64)
     R = float(frame.radius)
     dirs = fibonacci_sphere(directions)
+    tints = np.asarray(intensities, np.float64).reshape(num_lights, 3) if colored else np.ones((1, 3))
     cols = [col.reshape(-1, 1)]  # ambient basis: color (x ka * I_a)
-    for r in radii:
-        lp = c + r * R * dirs  # [K, 3]
-        L = lp[None] - p[:, None]  # [Q, K, 3]
-        L /= np.linalg.norm(L, axis=-1, keepdims=True)
-        ndl = np.maximum(np.einsum("qd,qkd->qk", n, L), 0.0)  # [Q, K]
-        cols.append((col[:, :, None] * ndl[:, None, :]).reshape(-1, directions))
+    for tint in tints:
+        for r in radii:
+            lp = c + r * R * dirs  # [K, 3]
+            L = lp[None] - p[:, None]  # [Q, K, 3]
+            L /= np.linalg.norm(L, axis=-1, keepdims=True)
+            ndl = np.maximum(np.einsum("qd,qkd->qk", n, L), 0.0)  # [Q, K]
+            cols.append(((col * tint)[:, :, None] * ndl[:, None, :]).reshape(-1, directions))
     B = np.concatenate(cols, axis=1)
     G, h = B.T @ B, B.T @ t.reshape(-1)
     w = _nnls(G, h)
-    wr = w[1:].reshape(len(radii), directions)  # [radius, direction]
+    wr = w[1:].reshape(len(tints), len(radii), directions)  # [light (or 1), radius, direction]
+    if colored:
+        out = []
+        for l in range(num_lights):
+            total = wr[l].sum(0)
+            k = int(np.argmax(total)) if np.any(total > 0) else int(np.argmax(dirs @ dirs[0]))
+            out.append(c + radii[int(np.argmax(wr[l][:, k]))] * R * dirs[k])
+        return np.stack(out) if np.any(wr > 0) else None
+    wr = wr[0]
     total = wr.sum(0)
     if not np.any(total > 0):
         return None
@@ -406,46 +428,157 @@ def lighting_basis_guess(points, normals, colors, target, frame: Frame, num_ligh
     return np.stack(out)
 
 
+def distinct_lights(spec: ParamSpec, values: Mapping[str, Any]) -> bool:
+    """Whether the lights are not interchangeable: fixed intensities that differ between lights (swapping two
+    lights' positions then changes the images, so a start is positions *and* an assignment of lights to them)."""
+    if spec.num_lights < 2 or "light_intensities" in spec.free:
+        return False
+    inten = np.asarray(values["light_intensities"], np.float64).reshape(spec.num_lights, 3)
+    scale = max(float(np.abs(inten).max()), 1e-12)
+    return bool(np.any(np.abs(inten - inten[:1]) > 1e-6 * scale))
+
+
+def mirror_lights(positions: np.ndarray, frame: Frame, cameras: Sequence[Camera]) -> np.ndarray:
+    """Every light reflected through the plane through the center perpendicular to the view axis
+    (front <-> back, the set a diffuse image confuses most easily), float64 [..., L, 3]."""
+    c = np.asarray(frame.center, np.float64)
+    axis = _view_axis(frame, cameras)
+    off = np.asarray(positions, np.float64) - c
+    return c + off - 2 * (off @ axis)[..., None] * axis
+
+
+def assignments(num_lights: int, *, limit: int = 24, seed: int = 0) -> list[tuple[int, ...]]:
+    """Orders of the lights to try: all ``L!`` permutations (identity first) when ``L! <= limit``, else the
+    identity and ``limit - 1`` distinct ones drawn with ``seed``."""
+    if math.factorial(num_lights) <= limit:
+        return list(itertools.permutations(range(num_lights)))
+    rng = np.random.default_rng(seed)
+    out = [tuple(range(num_lights))]
+    while len(out) < limit:
+        q = tuple(int(i) for i in rng.permutation(num_lights))
+        if q not in out:
+            out.append(q)
+    return out
+
+
+def dead_lights(positions, points, normals) -> np.ndarray:
+    """bool [..., L]: lights that light none of the samples (N . L <= 0 at every surface point), whose diffuse and
+    specular terms, and so their gradients, vanish.
+
+    Args:
+      positions: float [..., L, 3]; points, normals: float [Q, 3] surface samples (zero normals: padding).
+    """
+    p = np.asarray(points, np.float64)
+    n = np.asarray(normals, np.float64)
+    ok = np.linalg.norm(n, axis=1) > 1e-12
+    p, n = p[ok], n[ok]
+    pos = np.asarray(positions, np.float64)
+    if len(p) == 0:
+        return np.zeros(pos.shape[:-1], bool)
+    # N.(x - p) > 0 for some sample <=> max_q (N_q . x - N_q . p_q) > 0
+    lit = np.einsum("qd,...d->...q", n, pos) - np.sum(n * p, axis=1)
+    return ~np.any(lit > 0, axis=-1)
+
+
 def light_starts(frame: Frame, cameras: Sequence[Camera], num_lights: int, starts: int, *, seed: int = 0,
-                 shell: float = DEFAULT_SHELL, guess: np.ndarray | None = None) -> np.ndarray:
+                 shell: float = DEFAULT_SHELL, guess: np.ndarray | None = None,
+                 candidates: Sequence[np.ndarray] | None = None, surface: tuple | None = None) -> np.ndarray:
     """Initial light positions for each start: float64 [starts, L, 3].
 
-    Start 0 is ``guess`` (e.g. :func:`lighting_basis_guess`) if given, else
-    the lights spread around the direction of the cameras, 50 degrees off it,
-    on the shell of radius ``shell`` bounding radii. Every odd start is the
-    *mirror* of the previous one: each light reflected through the plane
-    through the center perpendicular to the view axis (front <-> back), the
-    candidate a diffuse image confuses most easily. With a guess, a quarter
-    of the other even starts perturb it (each light turned by about 20
-    degrees, its distance scaled by up to 1.5); the rest are random directions
-    on the shell (uniform on the sphere, seeded).
+    The leading starts are ``candidates`` (light sets [L, 3], best first, e.g. the guess under every
+    assignment of colored lights and mirrored, :func:`ranked_assignments`; at most half of the starts), else
+    ``guess`` (e.g. :func:`lighting_basis_guess`) and its *mirror* (:func:`mirror_lights`), else the lights
+    spread around the direction of the cameras, 50 degrees off it, on the shell of radius ``shell``
+    bounding radii. After them, every second start is the mirror of the previous one; with a guess or
+    candidates, a quarter of the others perturb the first (each light turned by about 20 degrees, its
+    distance scaled by up to 1.5); the rest are random directions on the shell (uniform on the sphere, seeded). With ``surface`` = (points, normals) of the visible samples, a random
+    light that would light none of them (:func:`dead_lights`: it would get no gradient) is drawn again.
     """
     c = np.asarray(frame.center, np.float64)
     R = float(frame.radius) * shell
     axis = _view_axis(frame, cameras)
     u, w = _basis(axis)
     rng = np.random.default_rng(seed)
+    lead = [np.asarray(x, np.float64).reshape(num_lights, 3) for x in (candidates or [])][:max(1, starts // 2)]
+    if guess is not None and not lead:
+        g = np.asarray(guess, np.float64).reshape(num_lights, 3)
+        lead = [g, mirror_lights(g, frame, cameras)]
+    base = lead[0] if lead else None
+
+    def random_lights():
+        out = c + R * _unit(rng.normal(size=(num_lights, 3)))
+        if surface is not None:
+            for _ in range(20):
+                dead = dead_lights(out, *surface)
+                if not dead.any():
+                    break
+                out[dead] = c + R * _unit(rng.normal(size=(int(dead.sum()), 3)))
+        return out
+
     out = []
     for s in range(starts):
-        if s == 0 and guess is not None:
-            out.append(np.asarray(guess, np.float64).reshape(num_lights, 3))
-            continue
-        if s == 0:
+        k = s - len(lead)  # index among the starts after the leading ones
+        if k < 0:
+            out.append(lead[s])
+        elif s == 0:
             ang = 2 * np.pi * (np.arange(num_lights) / max(num_lights, 1)) + np.pi / 4
             tilt = np.deg2rad(50.0) if num_lights > 0 else 0.0
             dirs = (np.cos(tilt) * axis[None] + np.sin(tilt) * (np.cos(ang)[:, None] * u + np.sin(ang)[:, None] * w))
             out.append(c + R * _unit(dirs))
-        elif s % 2 == 1:
-            prev = out[-1] - c
-            out.append(c + prev - 2 * (prev @ axis)[:, None] * axis[None])
-        elif guess is not None and s % 8 == 2:
-            g = np.asarray(guess, np.float64).reshape(num_lights, 3) - c
+        elif k % 2 == 1 or (not lead and s % 2 == 1):
+            out.append(mirror_lights(out[-1], frame, cameras))
+        elif base is not None and k % 8 == 0:
+            g = base - c
             d = np.linalg.norm(g, axis=1, keepdims=True)
             dirs = _unit(g / d + 0.35 * rng.normal(size=g.shape))
             out.append(c + dirs * d * np.exp(rng.uniform(-0.4, 0.4, (num_lights, 1))))
         else:
-            out.append(c + R * _unit(rng.normal(size=(num_lights, 3))))
+            out.append(random_lights())
     return np.stack(out) if out else np.zeros((0, num_lights, 3))
+
+
+def diffuse_misfit(points, normals, colors, target, light_sets, intensities, ambient) -> np.ndarray:
+    """How well each light set explains the target's diffuse shading: float64 [S] (mean squared residual).
+
+    For each set [L, 3] of light positions (light k with intensity ``intensities[k]``), the best
+    ``ka, kd >= 0`` of ``color * (ka * ambient + kd * sum_k I_k max(N . L_k, 0))`` is found by least squares
+    (specular highlights and saturated pixels only perturb it): a cheap score that tells the assignments of
+    colored lights apart before any optimization.
+
+    Args:
+      points, normals, colors, target: float [Q, 3] (zero normals: padding); light_sets: float [S, L, 3];
+      intensities: float [L, 3]; ambient: float [] or [3].
+    """
+    p, n, col, t = (np.asarray(x, np.float64) for x in (points, normals, colors, target))
+    nn = np.linalg.norm(n, axis=1)
+    ok = (nn > 1e-12) & (t.max(1) < 0.995)
+    p, n, col, t = p[ok], n[ok] / nn[ok, None], col[ok], t[ok]
+    sets = np.asarray(light_sets, np.float64)
+    I = np.asarray(intensities, np.float64)
+    amb = np.broadcast_to(np.asarray(ambient, np.float64), (3,))
+    L = sets[:, None] - p[None, :, None]  # [S, Q, L, 3]
+    L = L / np.maximum(np.linalg.norm(L, axis=-1, keepdims=True), 1e-300)
+    ndl = np.maximum(np.einsum("qd,sqld->sql", n, L), 0.0)
+    diff = col[None] * np.einsum("sql,lc->sqc", ndl, I)  # [S, Q, 3]
+    amb_b = (col * amb).reshape(-1)
+    out = np.empty(len(sets))
+    for s in range(len(sets)):
+        A = np.stack([amb_b, diff[s].reshape(-1)], 1)
+        coef = np.maximum(np.linalg.lstsq(A, t.reshape(-1), rcond=None)[0], 0.0)
+        r = A @ coef - t.reshape(-1)
+        out[s] = float(r @ r) / max(r.size, 1)
+    return out
+
+
+def ranked_assignments(guess, points, normals, colors, target, frame: Frame, cameras: Sequence[Camera],
+                       intensities, ambient, *, limit: int = 24, seed: int = 0) -> list[np.ndarray]:
+    """The guess's positions under every assignment of the (distinct) lights to them (:func:`assignments`),
+    and the same mirrored (:func:`mirror_lights`), best :func:`diffuse_misfit` first: list of float64 [L, 3]."""
+    g = np.asarray(guess, np.float64)
+    sets = [g[list(q)] for q in assignments(len(g), limit=limit, seed=seed)]
+    sets = np.stack(sets + [mirror_lights(s, frame, cameras) for s in sets])
+    score = diffuse_misfit(points, normals, colors, target, sets, intensities, ambient)
+    return [sets[i] for i in np.argsort(score, kind="stable")]
 
 
 def check_init(init: Any, free: Sequence[str]) -> None:
@@ -462,7 +595,8 @@ def check_init(init: Any, free: Sequence[str]) -> None:
 
 
 def default_init(spec: ParamSpec, values: Mapping[str, jnp.ndarray], frame: Frame, cameras: Sequence[Camera], *,
-                 starts: int, seed: int = 0, init: Any = None, guess: np.ndarray | None = None) -> dict:
+                 starts: int, seed: int = 0, init: Any = None, guess: np.ndarray | None = None,
+                 candidates: Sequence[np.ndarray] | None = None, surface: tuple | None = None) -> dict:
     """Physical initial values of the free parameters for every start: {name: [starts, *shape]}.
 
     Args:
@@ -473,7 +607,7 @@ def default_init(spec: ParamSpec, values: Mapping[str, jnp.ndarray], frame: Fram
         or a dict {name: value} overriding some defaults (a given
         ``light_positions`` [L, 3] is used for the first start).
       guess: optional data-driven light positions [L, 3] for the first start
-        (see :func:`light_starts`).
+        (see :func:`light_starts`); candidates, surface: see :func:`light_starts`.
     """
     check_init(init, spec.free)
     given = {}
@@ -486,7 +620,8 @@ def default_init(spec: ParamSpec, values: Mapping[str, jnp.ndarray], frame: Fram
     for n in spec.free:
         shp = spec.shape(n)
         if n == "light_positions":
-            pos = light_starts(frame, cameras, shp[0], starts, seed=seed, guess=guess)
+            pos = light_starts(frame, cameras, shp[0], starts, seed=seed, guess=guess, candidates=candidates,
+                               surface=surface)
             if n in given:
                 pos[0] = np.asarray(given[n], np.float64)
             out[n] = jnp.asarray(pos, dt)

@@ -37,7 +37,8 @@ from jaxshade import Camera, Material, Mesh, PointLights, Scene
 from .objective import rasterize_once
 from .report import Truth
 
-__all__ = ["FAMILIES", "Problem", "make_problem", "make_mesh", "render_views", "problem_set"]
+__all__ = ["FAMILIES", "Problem", "make_problem", "make_mesh", "render_views", "problem_set", "make_scene_problem",
+           "scene_mesh", "SCENE_MESHES", "LIGHT_COLORS"]
 
 FAMILIES = ("icosphere", "ellipsoid", "torus", "bumpy", "box", "capsule")
 
@@ -241,3 +242,98 @@ def make_problem(seed: int, *, family: str | None = None, resolution: tuple[int,
 def problem_set(count: int, *, seed: int = 0, **kw) -> list[Problem]:
     """``count`` problems with seeds ``seed, seed + 1, ...`` (keyword arguments as :func:`make_problem`)."""
     return [make_problem(seed + i, **kw) for i in range(count)]
+
+
+# ----------------------------------------------------------------------------- problems unlike make_problem's
+#: Light colors of :func:`make_scene_problem` with ``colored=True``: red-, green-, blue-ish and a warm white.
+LIGHT_COLORS = np.array([[1.0, 0.35, 0.25], [0.3, 1.0, 0.35], [0.3, 0.4, 1.0], [0.95, 0.85, 0.55]])
+#: Meshes :func:`make_scene_problem` builds by name (others are passed as arrays).
+SCENE_MESHES = ("cat", "blob", "torus")
+
+
+def scene_mesh(name: str, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices float64 [V, 3] and faces int32 [F, 3] of a named mesh of :data:`SCENE_MESHES`.
+
+    "cat": the bundled cat's geometry in its own coordinates; "blob": a bumpy sphere and "torus": a torus
+    (:func:`make_mesh`, drawn from ``seed``).
+    """
+    if name == "cat":
+        m = js.cat_scene(resolution=(8, 8), dtype=np.float64).mesh
+        return np.asarray(m.verts, np.float64), np.asarray(m.faces, np.int32)
+    if name in ("blob", "torus"):
+        return make_mesh("bumpy" if name == "blob" else "torus", np.random.default_rng(seed))
+    raise ValueError(f"unknown scene mesh {name!r}: choose from {SCENE_MESHES} or pass (name, verts, faces)")
+
+
+def _light_directions(rng, cam_dirs, L: int, separation_deg: float) -> np.ndarray:
+    """L unit directions on the visible side of some camera; each light after the first is exactly
+    ``separation_deg`` from a previous one (a chain of close lights, the hard case), float64 [L, 3]."""
+    out = []
+    for _ in range(10000):
+        if len(out) == L:
+            break
+        if not out:
+            d = _unit(rng.normal(size=3))
+        else:
+            base = out[rng.integers(len(out))]
+            perp = _unit(np.cross(base, rng.normal(size=3)))
+            ang = np.deg2rad(separation_deg)
+            d = _unit(np.cos(ang) * base + np.sin(ang) * perp)
+        ok_side = max(np.dot(d, e) for e in cam_dirs) > 0.3
+        ok_sep = all(np.dot(d, e) < np.cos(np.deg2rad(separation_deg) * 0.999) for e in out)
+        if ok_side and ok_sep:
+            out.append(d)
+    return np.stack(out)
+
+
+def make_scene_problem(seed: int, *, mesh="blob", num_lights: int = 3, views: int = 1, separation_deg: float = 15.0,
+                       colored: bool = True, resolution: tuple[int, int] = (128, 128), noise: float = 0.0,
+                       light_distance: tuple[float, float] = (2.0, 4.0), ambient: float = 0.2,
+                       dtype=np.float32) -> Problem:
+    """A problem unlike :func:`make_problem`'s: real meshes, colored lights close together, one or two views.
+
+    Args:
+      mesh: a name of :data:`SCENE_MESHES`, or ``(name, verts [V, 3], faces [F, 3])`` (e.g. a classic
+        ``.npy`` scene's mesh), used in its own coordinates (no normalization).
+      num_lights: 1-4; with ``colored`` their intensities are the rows of :data:`LIGHT_COLORS` (distinct
+        colors, so the lights are not interchangeable), else equal white, scaled by ``0.9 / sqrt(L)``.
+      views: cameras, the second 45-90 degrees from the first.
+      separation_deg: angle between a light and the previous one it is placed next to.
+      noise: standard deviation of Gaussian noise added to the targets (not clipped).
+    The material, light directions and distances, cameras and vertex colors are drawn from ``seed``;
+    targets are hard-path renders (:func:`render_views`).
+    """
+    rng = np.random.default_rng(seed)
+    if isinstance(mesh, str):
+        name, (verts, faces) = mesh, scene_mesh(mesh, seed)
+    else:
+        name, verts, faces = mesh
+    verts, faces = np.asarray(verts, np.float64), np.asarray(faces, np.int32)
+    used = verts[np.unique(faces)]
+    center = (used.min(0) + used.max(0)) / 2
+    radius = float(np.max(np.linalg.norm(used - center, axis=1)))
+    colors = _colors((verts - center) / radius, rng)
+    m = Mesh(verts=verts.astype(dtype), faces=faces, colors=colors.astype(dtype))
+    dirs = [_unit(rng.normal(size=3))]
+    while len(dirs) < views:
+        ang = np.deg2rad(rng.uniform(45, 90))
+        perp = _unit(np.cross(dirs[0], rng.normal(size=3)))
+        dirs.append(_unit(np.cos(ang) * dirs[0] + np.sin(ang) * perp))
+    cams = [_camera(center, radius, d, resolution, dtype, rng) for d in dirs]
+    L = int(num_lights)
+    ldirs = _light_directions(rng, dirs, L, separation_deg)
+    lpos = center + rng.uniform(*light_distance, size=L)[:, None] * radius * ldirs
+    base = LIGHT_COLORS[:L] if colored else np.ones((L, 3))
+    inten = base * 0.9 / np.sqrt(L)
+    mat = dict(ka=rng.uniform(0.05, 0.3), kd=rng.uniform(0.3, 0.9), ks=rng.uniform(0.2, 0.8),
+               n=float(np.exp(rng.uniform(np.log(3.0), np.log(60.0)))))
+    f = lambda x: np.asarray(x, dtype)  # noqa: E731
+    truth_scene = Scene(mesh=m, camera=cams[0], lights=PointLights(positions=f(lpos), intensities=f(inten)),
+                        material=Material(**{k: f(v) for k, v in mat.items()}), ambient=f(ambient),
+                        background=f((1.0, 1.0, 1.0)))
+    clean = render_views(truth_scene, cams).astype(dtype)
+    targets = clean + rng.normal(0.0, noise, clean.shape).astype(dtype) if noise > 0 else clean
+    placeholder = PointLights(positions=f(np.broadcast_to(np.asarray(cams[0].eye), (L, 3))), intensities=f(inten))
+    scene = truth_scene.replace(material=Material(), lights=placeholder)
+    return Problem(scene=scene, cameras=cams, targets=targets, clean=clean, truth=Truth.of(truth_scene),
+                   truth_scene=truth_scene, family=name, seed=seed, noise=float(noise))

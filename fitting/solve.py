@@ -293,6 +293,31 @@ def subset_data(data: FitData, renderer: Renderer, imgs, max_per_view: int | Non
                                scale=jnp.asarray(sum(renderer.counts) / sum(sub.counts), dt))
 
 
+def _light_guesses(spec: P.ParamSpec, data: FitData, values, cams, *, seed: int, use_data: bool = True):
+    """The data-driven light starts: (surface, guess, candidates).
+
+    surface: (points, normals) of the G-buffer samples (for :func:`fitting.params.dead_lights`); guess: the
+    lighting-basis guess [L, 3] (None without ``use_data`` or when it finds nothing); candidates: when the
+    lights are not interchangeable (:func:`fitting.params.distinct_lights`), the guess under every assignment
+    of the lights and mirrored, best first (:func:`fitting.params.ranked_assignments`), else None.
+    """
+    rd = data.render
+    points, normals = np.asarray(rd.mesh.verts, np.float64), np.asarray(rd.normals, np.float64)
+    surface = (points, normals)
+    if not use_data:
+        return surface, None, None
+    tgt = np.take_along_axis(np.asarray(data.target), np.asarray(rd.slot)[..., None], axis=1).reshape(-1, 3)
+    colors = np.asarray(rd.mesh.colors, np.float64)
+    distinct = P.distinct_lights(spec, values)
+    guess = P.lighting_basis_guess(points, normals, colors, tgt, data.frame, spec.num_lights, seed=seed,
+                                   intensities=values["light_intensities"] if distinct else None)
+    cands = None
+    if guess is not None and distinct:
+        cands = P.ranked_assignments(guess, points, normals, colors, tgt, data.frame, cams,
+                                     values["light_intensities"], values["ambient"], seed=seed)
+    return surface, guess, cands
+
+
 def _schedule(lr: float, steps: int):
     warm = max(1, min(20, steps // 10))
     return optax.warmup_cosine_decay_schedule(init_value=0.1 * lr, peak_value=lr, warmup_steps=warm,
@@ -497,14 +522,13 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
                                                          raster=raster, pad_to=pad_to)
     spec = static.spec
     data_adam = subset_data(data, renderer, imgs, adam_pixels, pad_to=pad_to)
-    guess = None
-    if ("light_positions" in spec.free and renderer.config.gbuffer and not init == "scene"
-            and not (isinstance(init, Mapping) and "light_positions" in init)):
-        rd = data_adam.render
-        tgt = np.take_along_axis(np.asarray(data_adam.target), np.asarray(rd.slot)[..., None], axis=1)  # per fragment
-        guess = P.lighting_basis_guess(rd.mesh.verts, rd.normals, rd.mesh.colors, tgt.reshape(-1, 3), data.frame,
-                                       spec.num_lights, seed=seed)
-    init_phys = P.default_init(spec, values, data.frame, cams, starts=starts, seed=seed, init=init, guess=guess)
+    guess = cands = surface = None
+    if "light_positions" in spec.free and renderer.config.gbuffer:
+        surface, guess, cands = _light_guesses(spec, data_adam, values, cams, seed=seed,
+                                               use_data=not (init == "scene" or (isinstance(init, Mapping)
+                                                                                 and "light_positions" in init)))
+    init_phys = P.default_init(spec, values, data.frame, cams, starts=starts, seed=seed, init=init, guess=guess,
+                               candidates=cands, surface=surface)
     dt = data.target.dtype
     u = P.to_unconstrained(init_phys, data.frame)
     u = {k: jnp.asarray(v, dt) for k, v in u.items()}
