@@ -42,7 +42,7 @@ __all__ = ["NAMES", "COEFFICIENTS", "DEFAULT_FREE", "BOUNDS", "ParamSpec", "Fram
            "to_physical", "to_unconstrained", "physical_from_scene", "default_init", "light_starts",
            "assemble", "check_names", "check_init", "lighting_basis_guess",
            "fibonacci_sphere", "distinct_lights", "mirror_lights", "assignments", "dead_lights", "diffuse_misfit",
-           "ranked_assignments"]
+           "ranked_assignments", "revive_dead_lights"]
 
 NAMES = ("ka", "kd", "ks", "n", "light_positions", "light_intensities", "ambient")
 COEFFICIENTS = ("ka", "kd", "ks")
@@ -364,9 +364,9 @@ def lighting_basis_guess(points, normals, colors, target, frame: Frame, num_ligh
     pixels (left out) only perturb it: it is a starting point for the optimizer.
 
     With ``intensities`` (float [L, 3], known and distinct: colored lights) every candidate is one of the
-    lights, ``color * I_l * max(N . L_k, 0)`` (at most 1024 samples, to
-    keep the basis small), one radius (3), twice the directions: the colors tell the lights apart, so lights closer than ``separation_deg`` are
-    found too, and light ``l`` of the guess is the heaviest candidate of light ``l`` (the assignment).
+    lights, ``color * I_l * max(N . L_k, 0)`` (at most 1024 samples, one radius (3), 1.5 x the directions):
+    the colors tell the lights apart, so lights closer than ``separation_deg`` are found too, and light ``l``
+    of the guess is the heaviest candidate of light ``l`` (the assignment).
 
     Args:
       points, normals, colors, target: float [Q, 3] surface point, (unnormalized)
@@ -383,7 +383,7 @@ def lighting_basis_guess(points, normals, colors, target, frame: Frame, num_ligh
         return None
     colored = intensities is not None
     if colored:
-        directions, radii, max_samples = 2 * directions, (3.0,), min(max_samples, 1024)
+        directions, radii, max_samples = 3 * directions // 2, (3.0,), min(max_samples, 1024)
     idx = np.nonzero(ok)[0]
     if idx.size > max_samples:
         idx = np.random.default_rng(seed).choice(idx, max_samples, replace=False)
@@ -392,17 +392,20 @@ def lighting_basis_guess(points, normals, colors, target, frame: Frame, num_ligh
     R = float(frame.radius)
     dirs = fibonacci_sphere(directions)
     tints = np.asarray(intensities, np.float64).reshape(num_lights, 3) if colored else np.ones((1, 3))
-    cols = [col.reshape(-1, 1)]  # ambient basis: color (x ka * I_a)
-    for tint in tints:
-        for r in radii:
-            lp = c + r * R * dirs  # [K, 3]
-            L = lp[None] - p[:, None]  # [Q, K, 3]
-            L /= np.linalg.norm(L, axis=-1, keepdims=True)
-            ndl = np.maximum(np.einsum("qd,qkd->qk", n, L), 0.0)  # [Q, K]
-            cols.append(((col * tint)[:, :, None] * ndl[:, None, :]).reshape(-1, directions))
-    B = np.concatenate(cols, axis=1)
-    G, h = B.T @ B, B.T @ t.reshape(-1)
-    w = _nnls(G, h)
+    ndl = []
+    for r in radii:
+        L = (c + r * R * dirs)[None] - p[:, None]  # [Q, K, 3]
+        L /= np.linalg.norm(L, axis=-1, keepdims=True)
+        ndl.append(np.maximum(np.einsum("qd,qkd->qk", n, L), 0.0))
+    ndl = np.concatenate(ndl, axis=1)  # [Q, radii * K]
+    # basis columns: ambient color, then color * tint_l * ndl_k for every (tint l, candidate k); the Gram matrix
+    # sum_c tint_lc tint_mc (ndl^T diag(color_c^2) ndl) is assembled per channel, never forming the basis
+    cc = np.stack([(ndl * col[:, ch, None] ** 2).T @ ndl for ch in range(3)])  # [3, K', K']
+    G = np.einsum("lc,mc,ckj->lkmj", tints, tints, cc).reshape(len(tints) * ndl.shape[1], -1)
+    ga = np.einsum("qc,lc,qk->lk", col * col, tints, ndl).reshape(-1)  # ambient x candidates
+    G = np.block([[np.array([[np.sum(col * col)]]), ga[None]], [ga[:, None], G]])
+    h = np.concatenate([[np.sum(col * t)], np.einsum("qc,lc,qk->lk", col * t, tints, ndl).reshape(-1)])
+    w = _nnls(G, h, iters=1500 if colored else 3000)
     wr = w[1:].reshape(len(tints), len(radii), directions)  # [light (or 1), radius, direction]
     if colored:
         out = []
@@ -478,6 +481,39 @@ def dead_lights(positions, points, normals) -> np.ndarray:
     # N.(x - p) > 0 for some sample <=> max_q (N_q . x - N_q . p_q) > 0
     lit = np.einsum("qd,...d->...q", n, pos) - np.sum(n * p, axis=1)
     return ~np.any(lit > 0, axis=-1)
+
+
+def revive_dead_lights(positions, surface: tuple, frame: Frame, *, preferred=None, shell: float = DEFAULT_SHELL,
+                       seed: int = 0) -> tuple[np.ndarray, int]:
+    """Move every dead light (:func:`dead_lights`: it lights no sample, so no gradient can move it) to a lit place.
+
+    Light ``l`` goes to ``preferred[l]`` (e.g. the best assignment of the lighting-basis guess) when that
+    lights some sample, else to a random direction on the shell of ``shell`` bounding radii that does.
+
+    Args:
+      positions: float [S, L, 3] light positions of every start; surface: (points, normals) float [Q, 3].
+      preferred: float [L, 3] or None.
+    Returns:
+      (positions float64 [S, L, 3], number of lights moved).
+    """
+    pos = np.array(positions, np.float64)
+    dead = dead_lights(pos, *surface)
+    if not dead.any():
+        return pos, 0
+    rng = np.random.default_rng(seed)
+    c = np.asarray(frame.center, np.float64)
+    R = float(frame.radius) * shell
+    pref_ok = None if preferred is None else ~dead_lights(np.asarray(preferred, np.float64), *surface)
+    for s, l in zip(*np.nonzero(dead)):
+        if pref_ok is not None and pref_ok[l]:
+            pos[s, l] = preferred[l]
+            continue
+        for _ in range(50):
+            cand = c + R * _unit(rng.normal(size=3))
+            if not dead_lights(cand[None], *surface)[0]:
+                pos[s, l] = cand
+                break
+    return pos, int(dead.sum())
 
 
 def light_starts(frame: Frame, cameras: Sequence[Camera], num_lights: int, starts: int, *, seed: int = 0,

@@ -40,7 +40,7 @@ from typing import Any, Mapping
 import numpy as np
 
 __all__ = ["Truth", "Estimate", "LightEstimate", "Report", "build_report", "assign", "DEFAULT_TOLERANCES",
-           "Z95"]
+           "Z95", "Verdict", "goodness_of_fit", "estimate_noise", "residual_structure", "QUANTIZATION_SIGMA"]
 
 Z95 = 1.959963984540054
 #: Relative tolerance per parameter (the success criteria of the recovery benchmark).
@@ -226,6 +226,164 @@ def match_lights(pos, true_pos, center, *, intensities=None, true_intensities=No
     return assign(cost)
 
 
+#: One 8-bit quantization step's standard deviation (uniform rounding error of 1/255).
+QUANTIZATION_SIGMA = 1 / 255 / math.sqrt(12)
+
+
+@dataclasses.dataclass
+class Verdict:
+    """Goodness of fit: is the optimum the answer the images call for, or a fit stuck somewhere else?
+
+    Attributes:
+      status: "converged" or "suspect" (then ``reasons`` says why, and no parameter is called identifiable).
+      reasons: list of str.
+      noise: the noise level the residuals are compared with; noise_source: "given" (``fit(noise=)``) or
+        "estimated from the target" (:func:`estimate_noise`; never from the residuals).
+      residual_rms: RMS of the residuals kept (outliers left out).
+      smooth_rms: RMS of the residual's smooth part (:func:`residual_structure`: what 4 x 4 pixel blocks
+        keep; white noise leaves almost none); smooth_limit: the level above which the fit is suspect.
+      correlation: correlation of horizontally / vertically neighboring residuals (white noise: ~0).
+      gap: the image MSE of the best other start (refined, different parameters) minus the kept one's, in
+        units of noise^2 per residual x residuals (a chi-square gap); None when no other start was refined.
+      other_loss: that start's image MSE (None likewise).
+    """
+
+    status: str
+    reasons: list
+    noise: float
+    noise_source: str
+    residual_rms: float
+    smooth_rms: float
+    smooth_limit: float
+    correlation: float
+    gap: float | None = None
+    other_loss: float | None = None
+
+    @property
+    def converged(self) -> bool:
+        return self.status == "converged"
+
+    def __str__(self) -> str:
+        head = (f"verdict: {self.status.upper()} (residual RMS {self.residual_rms:.3g}, noise {self.noise:.3g} "
+                f"{self.noise_source}; smooth residual {self.smooth_rms:.2g} (limit {self.smooth_limit:.2g}), "
+                f"neighbor correlation {self.correlation:.2f}")
+        head += (f"; gap to the best other start {self.gap:.3g} (chi-square)" if self.gap is not None else "") + ")"
+        return head + "".join(f"\n  suspect: {r}" for r in self.reasons)
+
+
+def _grid_stack(images, masks):
+    imgs = [np.asarray(x, np.float64) for x in images]
+    ms = [np.asarray(m, bool) for m in masks]
+    return imgs, ms
+
+
+def estimate_noise(images, masks) -> float:
+    """The targets' noise level from their own high-frequency content (never from a fit's residuals).
+
+    The discrete Laplacian (4 neighbors) of white noise of standard deviation ``s`` has standard deviation
+    ``s sqrt(20)``; smooth shading contributes little to it. The estimate is ``1.4826 median|lap| / sqrt(20)``
+    over the pixels whose 4 neighbors are inside the object (robust to silhouettes, texture edges and
+    highlights), at least :data:`QUANTIZATION_SIGMA` when the targets are 8-bit (all values on the 1/255 grid).
+
+    Args:
+      images: float [M, N, 3] per view; masks: bool [M, N] per view (pixels the object covers).
+    """
+    imgs, ms = _grid_stack(images, masks)
+    vals, quantized = [], True
+    for img, m in zip(imgs, ms):
+        inner = m[1:-1, 1:-1] & m[:-2, 1:-1] & m[2:, 1:-1] & m[1:-1, :-2] & m[1:-1, 2:]
+        lap = (img[:-2, 1:-1] + img[2:, 1:-1] + img[1:-1, :-2] + img[1:-1, 2:] - 4 * img[1:-1, 1:-1])
+        vals.append(np.abs(lap[inner]).reshape(-1))
+        obj = img[m]
+        quantized &= bool(obj.size) and bool(np.all(np.abs(obj * 255 - np.round(obj * 255)) < 1e-3))
+    v = np.concatenate(vals) if vals else np.zeros(0)
+    est = 1.4826 * float(np.median(v)) / math.sqrt(20) if v.size else 0.0
+    return max(est, QUANTIZATION_SIGMA) if quantized else est
+
+
+def residual_structure(residuals, keep, *, block: int = 4) -> tuple[float, float, float]:
+    """What of the residuals is not white noise: (smooth_rms, white_limit, correlation).
+
+    ``smooth_rms``: the RMS of the residual's smooth part, from the means of ``block x block`` pixel blocks
+    whose pixels are all kept: with ``b = block^2``, white noise of variance ``s^2`` gives block means of
+    variance ``s^2 / b``, a smooth misfit ``a`` keeps its ``a^2``, so ``a^2 = (mean(m^2) - mean(r^2) / b) /
+    (1 - 1 / b)`` (0 when negative). ``white_limit``: the ``smooth_rms`` that white noise of the residuals'
+    variance stays below (5 standard errors of its ``a^2``). ``correlation``: of horizontally and vertically
+    neighboring residuals.
+
+    Args:
+      residuals: float [M, N, 3] per view (fit - target); keep: bool [M, N] per view (pixels used).
+    """
+    res, ks = _grid_stack(residuals, keep)
+    means, sq, pairs_ab, pairs_aa, pairs_bb = [], [], 0.0, 0.0, 0.0
+    for r, k in zip(res, ks):
+        r = np.where(k[..., None], r, 0.0)
+        sq.append(r[k].reshape(-1))
+        for a, b, ok in ((r[:, :-1], r[:, 1:], k[:, :-1] & k[:, 1:]), (r[:-1], r[1:], k[:-1] & k[1:])):
+            a, b = a[ok], b[ok]
+            pairs_ab += float(np.sum(a * b))
+            pairs_aa += float(np.sum(a * a))
+            pairs_bb += float(np.sum(b * b))
+        M, N = (k.shape[0] // block) * block, (k.shape[1] // block) * block
+        kb = k[:M, :N].reshape(M // block, block, N // block, block).all(axis=(1, 3))
+        rb = r[:M, :N].reshape(M // block, block, N // block, block, 3).mean(axis=(1, 3))
+        means.append(rb[kb].reshape(-1))
+    m = np.concatenate(means) if means else np.zeros(0)
+    s = np.concatenate(sq) if sq else np.zeros(0)
+    corr = pairs_ab / math.sqrt(max(pairs_aa * pairs_bb, 1e-300))
+    if m.size < 4 or s.size == 0:
+        return 0.0, float("inf"), corr
+    b = block * block
+    ms2, s2 = float(np.mean(m * m)), float(np.mean(s * s))
+    a2 = max((ms2 - s2 / b) / (1 - 1 / b), 0.0)
+    se = math.sqrt(2.0 / m.size) * s2 / b / (1 - 1 / b)  # of a^2 under white noise
+    return math.sqrt(a2), math.sqrt(5 * se), corr
+
+
+def goodness_of_fit(residuals, keep, targets, masks, *, noise: float | None = None,
+                    rss_gap: float | None = None, other_loss: float | None = None, level: float = 1.5,
+                    smooth: float = 0.3, floor: float = 1e-5) -> Verdict:
+    """The verdict of a fit: "converged", or "suspect" with the reasons.
+
+    Suspect when (1) the residual RMS exceeds ``level`` times the noise (given, or :func:`estimate_noise` of
+    the targets), (2) the residuals keep a smooth part (:func:`residual_structure`) above ``smooth`` times the
+    noise, ``floor`` and what white noise leaves (its ``white_limit``): an unexplained shading or highlight pattern, or
+    (3) another start, with parameters that differ beyond the tolerances, explains the images about as well
+    (chi-square gap below 9).
+
+    Args:
+      residuals, keep: float [M, N, 3] and bool [M, N] per view (fit - target; the pixels the fit used).
+      targets, masks: float [M, N, 3] and bool [M, N] per view (the pixels the object covers).
+      noise: the targets' noise standard deviation if known.
+      rss_gap: residual sum of squares of the best other refined start whose parameters differ beyond the
+        tolerances, minus the kept one's (None: no such start); other_loss: its image MSE.
+    """
+    if noise is not None and not (np.isfinite(noise) and noise >= 0):
+        from jaxshade import OptionError
+
+        raise OptionError(f"noise must be a standard deviation >= 0, got {noise!r}")
+    source = "given" if noise is not None else "estimated from the target"
+    sigma0 = float(noise) if noise is not None else estimate_noise(targets, masks)
+    res, ks = _grid_stack(residuals, keep)
+    flat = np.concatenate([r[k].reshape(-1) for r, k in zip(res, ks)]) if res else np.zeros(0)
+    rms = math.sqrt(float(np.mean(flat * flat))) if flat.size else 0.0
+    smooth_rms, white, corr = residual_structure(res, ks)
+    limit = max(smooth * sigma0, floor, white if np.isfinite(white) else 0.0)
+    reasons = []
+    if rms > level * sigma0 + floor:
+        reasons.append(f"the residual RMS {rms:.3g} is {rms / max(sigma0, 1e-300):.3g} times the noise level "
+                       f"{sigma0:.3g} ({source})")
+    if smooth_rms > limit:
+        reasons.append(f"the residuals keep a smooth pattern of RMS {smooth_rms:.3g} (> {limit:.2g}; neighbor "
+                       f"correlation {corr:.2f}): shading or highlights the fit does not explain")
+    gap = None if rss_gap is None else float(rss_gap) / max(sigma0, 1e-6) ** 2
+    if gap is not None and gap < 9.0:
+        reasons.append(f"another start with different parameters fits about as well (chi-square gap {gap:.3g})")
+    return Verdict(status="suspect" if reasons else "converged", reasons=reasons, noise=sigma0, noise_source=source,
+                   residual_rms=rms, smooth_rms=smooth_rms, smooth_limit=limit, correlation=corr, gap=gap,
+                   other_loss=other_loss)
+
+
 @dataclasses.dataclass
 class Report:
     """Per-parameter estimates with uncertainty and identifiability (and errors, after :meth:`compare`).
@@ -240,6 +398,7 @@ class Report:
       covariance: float [p, p] physical covariance; correlation: float [p, p].
       excluded: outlier pixels left out (see :func:`fitting.solve.outlier_mask`).
       has_truth: whether errors are filled in.
+      verdict: :class:`Verdict` (goodness of fit; a suspect fit calls no parameter identifiable), or None.
     """
 
     estimates: list
@@ -259,6 +418,7 @@ class Report:
     fixed_intensities: np.ndarray | None = None
     excluded: int = 0
     has_truth: bool = False
+    verdict: Verdict | None = None
 
     # ------------------------------------------------------------------ queries
     def __getitem__(self, label: str) -> Estimate:
@@ -274,25 +434,52 @@ class Report:
         es = [e for e in self.estimates if e.name == name]
         return bool(es) and all(e.identifiable for e in es)
 
-    def failures(self) -> list[str]:
-        """With truth: the identifiable parameters whose error exceeds its tolerance (the benchmark criterion)."""
+    def failures(self, exempt=()) -> list[str]:
+        """With truth: the parameters whose error exceeds its tolerance (the benchmark's strict criterion).
+
+        Every parameter counts, whatever the fit says of its identifiability (a stuck fit that flags everything
+        is a failure), except the labels in ``exempt``: parameters the images cannot determine *at the truth*
+        (e.g. :func:`fitting.solve.truth_report`), with ``"light j"`` for the whole position of light j.
+        """
         if not self.has_truth:
             raise ValueError("no truth: call compare(truth) first")
+        exempt = set(exempt)
         out = []
         for e in self.estimates:
-            if e.name == "light_positions" or not e.identifiable:
+            if e.name == "light_positions" or e.label in exempt:
                 continue
-            if e.rel_error > self.tolerances[e.name]:
+            if not e.rel_error <= self.tolerances[e.name]:
                 out.append(f"{e.label}: error {e.rel_error:.2%} > {self.tolerances[e.name]:.0%}")
         for light in self.lights:
-            if light.identifiable and light.rel_error > self.tolerances["light_positions"]:
+            if f"light {light.truth_index}" in exempt:
+                continue
+            if not light.rel_error <= self.tolerances["light_positions"]:
                 out.append(f"light {light.index} position: error {light.rel_error:.2%} of its distance > "
                            f"{self.tolerances['light_positions']:.0%}")
         return out
 
-    def success(self) -> bool:
-        """True if every identifiable parameter is within its tolerance of the truth."""
-        return not self.failures()
+    def success(self, exempt=()) -> bool:
+        """True if every parameter (but ``exempt``, see :meth:`failures`) is within its tolerance of the truth."""
+        return not self.failures(exempt)
+
+    def confident_misses(self, *, k: float = 4.0) -> list[str]:
+        """With truth: the parameters reported identifiable whose error exceeds the tolerance and ``k`` standard
+        errors (a confident wrong answer; a light position: any coordinate)."""
+        if not self.has_truth:
+            raise ValueError("no truth: call compare(truth) first")
+        out = [e.label for e in self.estimates if e.name != "light_positions" and e.identifiable
+               and e.rel_error > self.tolerances[e.name] and abs(e.error) > k * e.se]
+        for light in self.lights:
+            es = [e for e in self.estimates if e.name == "light_positions" and e.light == light.index]
+            if light.identifiable and light.rel_error > self.tolerances["light_positions"] and any(
+                    abs(e.error) > k * e.se for e in es):
+                out.append(f"light {light.index}")
+        return out
+
+    def unidentifiable(self) -> list[str]:
+        """Labels of the parameters flagged not identifiable (``"light j"`` for a whole light position)."""
+        out = [e.label for e in self.estimates if e.name != "light_positions" and not e.identifiable]
+        return out + [f"light {light.index}" for light in self.lights if not light.identifiable]
 
     # ------------------------------------------------------------------ truth
     def compare(self, truth) -> "Report":
@@ -372,6 +559,8 @@ class Report:
             "near_null": [{"eigenvalue": clean(lam), "direction": [[lab, clean(w)] for lab, w in d]}
                           for lam, d in self.near_null],
             "tolerances": dict(self.tolerances),
+            "verdict": None if self.verdict is None else {k: clean(v) for k, v in
+                                                          dataclasses.asdict(self.verdict).items()},
             "success": (self.success() if self.has_truth else None),
         }
 
@@ -403,9 +592,11 @@ class Report:
         for lam, d in self.near_null:
             comb = " ".join(f"{w:+.2f}*{lab}" for lab, w in d)
             lines.append(f"near-null direction (image change {math.sqrt(max(lam, 0)):.2g} per tolerance): {comb}")
+        if self.verdict is not None:
+            lines.append(str(self.verdict))
         if self.has_truth:
             fails = self.failures()
-            lines.append("all identifiable parameters within tolerance" if not fails else "FAILED: " + "; ".join(fails))
+            lines.append("all parameters within tolerance" if not fails else "FAILED: " + "; ".join(fails))
         return "\n".join(lines)
 
 
@@ -425,7 +616,7 @@ def _scales(spec, phi, center) -> np.ndarray:
 
 def build_report(spec, phi, r, J, *, frame, fixed: Mapping[str, Any] | None = None, n_data: int | None = None,
                  noise_floor: float = 1 / 255, tolerances: Mapping[str, float] | None = None, z: float = Z95,
-                 null_weight: float = 0.1, excluded: int = 0) -> Report:
+                 null_weight: float = 0.1, excluded: int = 0, verdict: Verdict | None = None) -> Report:
     """The uncertainty / identifiability report at the optimum.
 
     Args:
@@ -439,6 +630,8 @@ def build_report(spec, phi, r, J, *, frame, fixed: Mapping[str, Any] | None = No
       z: interval quantile (1.96: 95%).
       null_weight: components of a near-null direction listed when |weight| exceeds this.
       excluded: number of outlier pixels left out of r and J (reported).
+      verdict: the fit's :class:`Verdict` (:func:`goodness_of_fit`); when suspect, no parameter is
+        identifiable (the curvature of a wrong optimum says nothing about the truth).
     """
     tols = dict(DEFAULT_TOLERANCES)
     if tolerances:
@@ -479,11 +672,12 @@ def build_report(spec, phi, r, J, *, frame, fixed: Mapping[str, Any] | None = No
             continue
         comps = [(labels[i], float(V[i, k])) for i in np.argsort(-np.abs(V[:, k])) if abs(V[i, k]) > null_weight]
         near.append((float(lam[k]), comps))
+    trusted = verdict is None or verdict.converged
     estimates = []
     for i, (name, j, c) in enumerate(spec.owners()):
         estimates.append(Estimate(label=labels[i], name=name, light=j, component=c, value=float(phi[i]),
                                   se=float(se[i]), lo=float(phi[i] - z * se[i]), hi=float(phi[i] + z * se[i]),
-                                  sd_tol=float(sd_tol[i]), identifiable=bool(sd_tol[i] <= 1.0)))
+                                  sd_tol=float(sd_tol[i]), identifiable=bool(sd_tol[i] <= 1.0) and trusted))
     lights = []
     if "light_positions" in spec.free:
         owners = spec.owners()
@@ -505,12 +699,12 @@ def build_report(spec, phi, r, J, *, frame, fixed: Mapping[str, Any] | None = No
                 distance_se=float(np.sqrt(max(u @ Cph @ u, 0.0))),
                 direction_se_deg=math.degrees(float(np.sqrt(max(np.linalg.eigvalsh(Pt @ Cph @ Pt).max(), 0.0)))
                                               / max(dist, 1e-300)),
-                identifiable=worst <= tol_d, distance_identifiable=d_id <= tol_d,
-                direction_identifiable=a_id <= tol_d))
+                identifiable=trusted and worst <= tol_d, distance_identifiable=trusted and d_id <= tol_d,
+                direction_identifiable=trusted and a_id <= tol_d))
     fixed_int = None
     if fixed is not None and "light_intensities" not in spec.free:
         fixed_int = np.asarray(fixed["light_intensities"], np.float64)
     return Report(estimates=estimates, lights=lights, sigma=sigma, sigma_used=sigma_used, rss=rss, n_data=n, dof=dof,
                   eigenvalues=lam, near_null=near, covariance=cov, correlation=corr, center=center, tolerances=tols,
                   intensities_free="light_intensities" in spec.free, fixed_intensities=fixed_int,
-                  excluded=int(excluded))
+                  excluded=int(excluded), verdict=verdict)

@@ -33,7 +33,7 @@ from jaxshade import Material, OptionError, PointLights, Scene
 
 from . import params as P
 from .objective import RenderConfig, RenderData, Renderer, as_camera_list, check_targets, make_renderer, predict
-from .report import Report, Truth, build_report
+from .report import Report, Truth, _scales, build_report, goodness_of_fit
 
 __all__ = ["fit", "FitResult", "StepInfo", "TRACE_COUNTS", "FitData", "FitStatic", "prepare", "adam_step",
            "residuals_and_jacobian", "loss_fn", "fit_steps", "Step", "STEP_FUNCTIONS", "run_steps"]
@@ -196,6 +196,9 @@ class FitResult:
       renderer: the deferred renderer (for :meth:`images`).
       iterations: Gauss-Newton iterations done.
       start_params: float [S, p] best free physical values each start reached in the Adam phase.
+      search: what the global search did: "assignments" (light sets from the lighting-basis guess under every
+        assignment of distinct lights, mirrored included, leading the starts; 0 for interchangeable lights),
+        "dead_lights_moved" (lights that lit no sample, moved between the phases).
     """
 
     material: Material
@@ -219,6 +222,7 @@ class FitResult:
     targets: list
     iterations: int = 0
     start_params: np.ndarray | None = None
+    search: dict | None = None
 
     def images(self) -> np.ndarray:
         """The fitted images [V, M, N, 3] (deferred renderer, identical to :func:`jaxshade.render`)."""
@@ -316,6 +320,41 @@ def _light_guesses(spec: P.ParamSpec, data: FitData, values, cams, *, seed: int,
         cands = P.ranked_assignments(guess, points, normals, colors, tgt, data.frame, cams,
                                      values["light_intensities"], values["ambient"], seed=seed)
     return surface, guess, cands
+
+
+def _revive(u: dict, frame: P.Frame, surface: tuple, preferred, seed: int):
+    """:func:`fitting.params.revive_dead_lights` on the unconstrained light positions of every start [S, L, 3]."""
+    lp = np.asarray(P.to_physical({"light_positions": u["light_positions"]}, frame)["light_positions"], np.float64)
+    new, moved = P.revive_dead_lights(lp, surface, frame, preferred=preferred, seed=seed)
+    if not moved:
+        return u, 0
+    dt = u["light_positions"].dtype
+    return {**u, "light_positions": jnp.asarray(P.to_unconstrained({"light_positions": new}, frame)["light_positions"],
+                                                dt)}, moved
+
+
+def _verdict(renderer: Renderer, imgs, r, mask, spec: P.ParamSpec, phi, frame: P.Frame, refined: list, *,
+             noise: float | None):
+    """The report's :class:`fitting.report.Verdict` from the residuals at the samples (r [V*P*3], mask [V*P*3]).
+
+    The gap is to the best other refined start whose parameters differ from the kept ones by more than two
+    tolerances in some parameter (``refined``: the refinement states, each with "phi" and "cost").
+    """
+    V, Ps = renderer.pixel.shape
+    res = renderer.images(np.asarray(r, np.float64).reshape(V, Ps, 3), background=np.zeros(3))
+    kept = renderer.images(np.asarray(mask, np.float64).reshape(V, Ps, 3), background=np.zeros(3))
+    covered = renderer.images(np.ones((V, Ps, 3)), background=np.zeros(3))
+    keep = [np.asarray(k)[..., 0] > 0.5 for k in kept]
+    masks = [np.asarray(c)[..., 0] > 0.5 for c in covered]
+    scale = _scales(spec, np.asarray(phi, np.float64), np.asarray(frame.center, np.float64))
+    best = float(np.asarray(r) @ np.asarray(r))
+    others = [lm for lm in refined if np.max(np.abs(np.asarray(lm["phi"]) - phi) / scale) > 2.0]
+    gap = other_loss = None
+    if others:
+        o = min(others, key=lambda lm: lm["cost"])
+        gap = o["cost"] - best
+        other_loss = o["hist"][-1] if o["hist"] else None
+    return goodness_of_fit(list(res), keep, imgs, masks, noise=noise, rss_gap=gap, other_loss=other_loss)
 
 
 def _schedule(lr: float, steps: int):
@@ -433,7 +472,8 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         rgb: Sequence[str] | None = None, truth=None, report: bool = True, progress: bool = True,
         callback: Callable[[StepInfo], None] | None = None, noise_floor: float = 1 / 255,
         tolerances: Mapping[str, float] | None = None, raster: str = "auto",
-        adam_pixels: int | None = 1024, robust: bool = True, polish: int = 2, pad_to: int | None = None):
+        adam_pixels: int | None = 1024, robust: bool = True, polish: int = 2, pad_to: int | None = None,
+        noise: float | None = None):
     """Recover material, light and ambient parameters from target images of known geometry.
 
     Model: the images :func:`jaxshade.render` makes of ``scene`` seen by
@@ -497,6 +537,9 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         stuck on the wrong side of a discontinuity of the model (the specular
         gate) are left out of the Gauss-Newton steps and of the report, and
         the point with the lowest full image MSE is kept.
+      noise: standard deviation of the targets' noise, if known; the report's verdict
+        (:func:`fitting.report.goodness_of_fit`) compares the residuals with it (default: estimated from
+        the targets' own high-frequency content, :func:`fitting.report.estimate_noise`).
     Returns:
       :class:`FitResult`. On KeyboardInterrupt (Ctrl-C) the best parameters
       found so far are returned with ``interrupted=True``.
@@ -555,6 +598,9 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
     start_phys = np.full((starts, spec.size), np.nan)  # best physical values of every start
     record = np.full((starts,), np.inf)  # best loss of every start (dropped ones keep theirs)
     prune_at = int(round(explore * steps)) if starts > keep else -1
+    revive_at = int(round(explore * steps))
+    preferred = cands[0] if cands else guess
+    search = {"assignments": len(cands) if cands else 0, "dead_lights_moved": 0}
     try:
         try:
             for t in range(steps):
@@ -568,6 +614,9 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
                     u, best_u, best_loss = (jax.tree_util.tree_map(take, x) for x in (u, best_u, best_loss))
                     opt_state = jax.tree_util.tree_map(take, opt_state)
                     alive = alive[order]
+                if t == revive_at and surface is not None:  # between the phases: no light left in the dark
+                    u, moved = _revive(u, data.frame, surface, preferred, seed)
+                    search["dead_lights_moved"] += moved
                 out = yield Step("adam", static, (u, opt_state, best_u, best_loss, jnp.asarray(sched(t), dt), data_adam))
                 u, opt_state, best_u, best_loss, losses, phys = out
                 losses = np.asarray(losses, np.float64)
@@ -600,7 +649,7 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         r = J = mask = None
         iterations = 0
         t1 = time.perf_counter()
-        lm_best = None
+        lm_best, refined = None, []
         if refine > 0 and not interrupted:
             # the candidates: the best `polish` starts of the Adam phase, skipping near-duplicates
             cands = [s_best]
@@ -624,6 +673,7 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
                     interrupted = True
                 if lm.get("r") is not None:
                     lm["cost"] = float(lm["r"] @ lm["r"])
+                    refined.append(lm)
                     if lm_best is None or lm["cost"] < lm_best["cost"]:
                         lm_best = lm
                 if interrupted:
@@ -658,9 +708,11 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
             if mask is None:
                 mask = outlier_mask(r, real) if robust else np.repeat(real.reshape(-1), 3)
             m = mask.astype(np.float64)
+            verdict = _verdict(renderer, imgs, r, mask, spec, phi, data.frame, refined, noise=noise)
             rep = build_report(spec, phi, r * m, J * m[:, None], frame=data.frame, fixed=values,
                                n_data=int(mask.sum()), noise_floor=noise_floor, tolerances=tolerances,
-                               excluded=int(real.sum() - mask.reshape(real.shape + (3,))[..., 0].sum()))
+                               excluded=int(real.sum() - mask.reshape(real.shape + (3,))[..., 0].sum()),
+                               verdict=verdict)
             if truth is not None:
                 rep = rep.compare(truth)
         except KeyboardInterrupt:
@@ -685,7 +737,7 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
                      timings={"prepare": t_prep, "adam": t_adam, "refine": t_refine, "report": t_report},
                      interrupted=interrupted, report=rep, spec=spec,
                      physical={k: np.asarray(v) for k, v in phys_final.items()}, renderer=renderer, targets=imgs,
-                     iterations=iterations, start_params=start_phys)
+                     iterations=iterations, start_params=start_phys, search=search)
 
 
 def fit(*args, **kwargs) -> FitResult:
