@@ -15,7 +15,8 @@ Outputs in ``--out DIR``:
   their distance to the final value, in tolerances).
 
 Ctrl-C stops the fit; the best parameters so far are written and the exit
-status is 130.
+status is 130. The report's verdict (goodness of fit) is printed; a "suspect" verdict (the
+residuals are not noise: the fit looks stuck) exits with status 3 unless ``--accept-suspect``.
 """
 from __future__ import annotations
 
@@ -25,7 +26,10 @@ import os
 import sys
 import time
 
-__all__ = ["add_parser", "main", "run_fit"]
+__all__ = ["add_parser", "main", "run_fit", "SUSPECT_STATUS"]
+
+#: Exit status of ``jaxshade fit`` when the verdict is suspect (without ``--accept-suspect``).
+SUSPECT_STATUS = 3
 
 _EPILOG = """\
 scene:
@@ -125,6 +129,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int, default=0, help="seed of the random starts")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     g.add_argument("--diff-gain", type=float, default=4.0, help="gain of the difference image")
+    g = p.add_argument_group("verdict (goodness of fit)")
+    g.add_argument("--noise", type=float, default=None, metavar="SIGMA",
+                   help="noise standard deviation of the targets, if known (default: estimated from the targets)")
+    g.add_argument("--accept-suspect", action="store_true",
+                   help="exit 0 even when the verdict is 'suspect' (the fit looks stuck; default: exit status 3)")
     p.set_defaults(func=handler)
     return p
 
@@ -329,7 +338,7 @@ def run_fit(args) -> int:
     os.makedirs(args.out, exist_ok=True)
     res = fitting.fit(scene, imgs, cameras=cams, free=free, fixed=fixed, rgb=args.rgb, steps=args.steps,
                       starts=args.starts, keep=args.keep, refine=args.refine, lr=args.lr, seed=args.seed,
-                      shader=shader, terms=terms, truth=truth, progress=not args.no_progress)
+                      shader=shader, terms=terms, truth=truth, progress=not args.no_progress, noise=args.noise)
     rep = res.report
     out = {
         "scene": os.path.abspath(args.scene), "targets": [os.path.abspath(t) for t in args.targets],
@@ -351,6 +360,15 @@ def run_fit(args) -> int:
     if res.interrupted:
         print("jaxshade fit: interrupted: wrote the best parameters found so far", file=sys.stderr)
         return 130
+    verdict = rep.verdict if rep is not None else None
+    if verdict is not None and not verdict.converged:
+        if args.accept_suspect:
+            print("jaxshade fit: the verdict is SUSPECT (accepted with --accept-suspect)", file=sys.stderr)
+            return 0
+        print("jaxshade fit: the verdict is SUSPECT: the fit looks stuck (see the reasons above); no parameter is "
+              "reported identifiable. Try more --starts or --steps, or pass --accept-suspect to accept it",
+              file=sys.stderr)
+        return SUSPECT_STATUS
     return 0
 
 

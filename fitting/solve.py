@@ -36,7 +36,7 @@ from .objective import RenderConfig, RenderData, Renderer, as_camera_list, check
 from .report import Report, Truth, _scales, build_report, goodness_of_fit
 
 __all__ = ["fit", "FitResult", "StepInfo", "TRACE_COUNTS", "FitData", "FitStatic", "prepare", "adam_step",
-           "residuals_and_jacobian", "loss_fn", "fit_steps", "Step", "STEP_FUNCTIONS", "run_steps"]
+           "residuals_and_jacobian", "loss_fn", "fit_steps", "Step", "STEP_FUNCTIONS", "run_steps", "truth_report"]
 
 #: Number of times each jitted function was traced (a Python side effect at trace time; tests use it).
 TRACE_COUNTS = {"adam_step": 0, "residuals_and_jacobian": 0}
@@ -738,6 +738,31 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
                      interrupted=interrupted, report=rep, spec=spec,
                      physical={k: np.asarray(v) for k, v in phys_final.items()}, renderer=renderer, targets=imgs,
                      iterations=iterations, start_params=start_phys, search=search)
+
+
+def truth_report(scene: Scene, targets, truth, *, free: Sequence[str] = P.DEFAULT_FREE,
+                 fixed: Mapping[str, Any] | None = None, cameras=None, rgb: Sequence[str] | None = None,
+                 shader: str = "phong", terms="combined", coverage: str = "hard", noise_floor: float = 1 / 255,
+                 tolerances: Mapping[str, float] | None = None, robust: bool = True) -> Report:
+    """The report at the *truth*: what the images can determine, from the Jacobian at the true values.
+
+    The benchmark's strict criterion exempts only what this calls not identifiable (:meth:`Report.failures`);
+    a fit's own report never decides it. Same model options as :func:`fit`; ``truth``: a Scene,
+    :class:`fitting.report.Truth` or problem. Residuals at the truth are noise (and, for targets of another
+    renderer, its differences: outlier pixels are left out as in :func:`fit`).
+    """
+    static, data, renderer, values, imgs, cams = prepare(scene, targets, free=free, fixed=fixed, cameras=cameras,
+                                                         coverage=coverage, shader=shader, terms=terms, rgb=rgb)
+    spec, t = static.spec, Truth.of(truth)
+    phi = np.concatenate([np.broadcast_to(np.asarray(getattr(t, n), np.float64), spec.shape(n)).reshape(-1)
+                          for n in spec.free])
+    rr, JJ = residuals_and_jacobian(static, jnp.asarray(phi, data.target.dtype), data)
+    r, J = np.asarray(rr, np.float64), np.asarray(JJ, np.float64)
+    real = _real_pixels(data)
+    mask = outlier_mask(r, real) if robust else np.repeat(real.reshape(-1), 3)
+    m = mask.astype(np.float64)
+    return build_report(spec, phi, r * m, J * m[:, None], frame=data.frame, fixed=values, n_data=int(mask.sum()),
+                        noise_floor=noise_floor, tolerances=tolerances).compare(t)
 
 
 def fit(*args, **kwargs) -> FitResult:
