@@ -40,7 +40,8 @@ from typing import Any, Mapping
 import numpy as np
 
 __all__ = ["Truth", "Estimate", "LightEstimate", "Report", "build_report", "assign", "DEFAULT_TOLERANCES",
-           "Z95", "Verdict", "goodness_of_fit", "estimate_noise", "residual_structure", "QUANTIZATION_SIGMA"]
+           "Z95", "Verdict", "goodness_of_fit", "estimate_noise", "residual_structure", "QUANTIZATION_SIGMA",
+           "quantized"]
 
 Z95 = 1.959963984540054
 #: Relative tolerance per parameter (the success criteria of the recovery benchmark).
@@ -289,16 +290,21 @@ def estimate_noise(images, masks) -> float:
       images: float [M, N, 3] per view; masks: bool [M, N] per view (pixels the object covers).
     """
     imgs, ms = _grid_stack(images, masks)
-    vals, quantized = [], True
+    vals = []
     for img, m in zip(imgs, ms):
         inner = m[1:-1, 1:-1] & m[:-2, 1:-1] & m[2:, 1:-1] & m[1:-1, :-2] & m[1:-1, 2:]
         lap = (img[:-2, 1:-1] + img[2:, 1:-1] + img[1:-1, :-2] + img[1:-1, 2:] - 4 * img[1:-1, 1:-1])
         vals.append(np.abs(lap[inner]).reshape(-1))
-        obj = img[m]
-        quantized &= bool(obj.size) and bool(np.all(np.abs(obj * 255 - np.round(obj * 255)) < 1e-3))
     v = np.concatenate(vals) if vals else np.zeros(0)
     est = 1.4826 * float(np.median(v)) / math.sqrt(20) if v.size else 0.0
-    return max(est, QUANTIZATION_SIGMA) if quantized else est
+    return max(est, QUANTIZATION_SIGMA) if quantized(imgs, ms) else est
+
+
+def quantized(images, masks) -> bool:
+    """Whether the targets are 8-bit images: every object pixel on the 1/255 grid (float [M, N, 3], bool [M, N])."""
+    imgs, ms = _grid_stack(images, masks)
+    obj = np.concatenate([img[m].reshape(-1) for img, m in zip(imgs, ms)]) if imgs else np.zeros(0)
+    return bool(obj.size) and bool(np.all(np.abs(obj * 255 - np.round(obj * 255)) < 1e-3))
 
 
 def residual_structure(residuals, keep, *, block: int = 4) -> tuple[float, float, float]:
@@ -347,7 +353,8 @@ def goodness_of_fit(residuals, keep, targets, masks, *, noise: float | None = No
 
     Suspect when (1) the residual RMS exceeds ``level`` times the noise (given, or :func:`estimate_noise` of
     the targets), (2) the residuals keep a smooth part (:func:`residual_structure`) above ``smooth`` times the
-    noise, ``floor`` and what white noise leaves (its ``white_limit``): an unexplained shading or highlight pattern, or
+    noise, ``floor``, what white noise leaves (its ``white_limit``) and, for 8-bit targets, half a
+    quantization level (rounding errors are smooth where the shading is flat): an unexplained shading or highlight pattern, or
     (3) another start, with parameters that differ beyond the tolerances, explains the images about as well
     (chi-square gap below 9).
 
@@ -368,7 +375,9 @@ def goodness_of_fit(residuals, keep, targets, masks, *, noise: float | None = No
     flat = np.concatenate([r[k].reshape(-1) for r, k in zip(res, ks)]) if res else np.zeros(0)
     rms = math.sqrt(float(np.mean(flat * flat))) if flat.size else 0.0
     smooth_rms, white, corr = residual_structure(res, ks)
-    limit = max(smooth * sigma0, floor, white if np.isfinite(white) else 0.0)
+    # 8-bit targets: the rounding error (at most half a level) is smooth where the shading is flat
+    limit = max(smooth * sigma0, floor, white if np.isfinite(white) else 0.0,
+                0.5 / 255 if quantized(targets, masks) else 0.0)
     reasons = []
     if rms > level * sigma0 + floor:
         reasons.append(f"the residual RMS {rms:.3g} is {rms / max(sigma0, 1e-300):.3g} times the noise level "
