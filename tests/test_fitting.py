@@ -260,7 +260,8 @@ def test_no_highlight_flags_shininess():
     assert rep["ks"].value < 1e-3
     assert not rep.identifiable("n") and rep.identifiable("kd")
     assert any("n" in [lab for lab, _ in d] for _, d in rep.near_null)
-    assert rep.success()  # the failures list skips what is not identifiable
+    assert not rep.success()  # strict: n's error counts unless the truth itself cannot determine it
+    assert rep.success(exempt=["n"])
     assert "NO" in str(rep)
 
 

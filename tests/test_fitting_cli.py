@@ -122,3 +122,24 @@ def test_fit_file_errors_exit_2(classic, tmp_path, capsys):
     assert "target image not found" in capsys.readouterr().err
     assert cli.main(["fit", npy, *pngs, f"--eye={eyes[0]}", "--out", str(tmp_path)]) == 2
     assert "one --eye per target" in capsys.readouterr().err
+
+
+def test_fit_suspect_verdict_exits_3_unless_accepted(classic, capsys):
+    """No optimization (--steps 0 --refine 0): the verdict is suspect, printed, and the exit status says so."""
+    d, npy, pngs, eyes, pb = classic
+    stuck = ["--steps", "0", "--refine", "0", "--starts", "1", "--keep", "1"]
+    assert cli.main(_args(classic, d / "out_stuck", *stuck)) == 3
+    captured = capsys.readouterr()
+    assert "verdict: SUSPECT" in captured.out and "--accept-suspect" in captured.err
+    res = json.loads((d / "out_stuck" / "params.json").read_text())
+    assert res["report"]["verdict"]["status"] == "suspect"
+    assert not any(e["identifiable"] for e in res["report"]["estimates"])
+    assert cli.main(_args(classic, d / "out_accept", *stuck, "--accept-suspect")) == 0
+    assert "accepted" in capsys.readouterr().err
+
+
+def test_fit_prints_converged_verdict_with_given_noise(classic, capsys):
+    d, npy, pngs, eyes, pb = classic
+    assert cli.main(_args(classic, d / "out_noise", "--noise", "0.002")) == 0
+    assert "verdict: CONVERGED" in capsys.readouterr().out and "given" in \
+        json.loads((d / "out_noise" / "params.json").read_text())["report"]["verdict"]["noise_source"]

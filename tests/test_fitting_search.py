@@ -1,0 +1,255 @@
+"""fitting: the search that knows light identity, the goodness-of-fit verdict, strict success, calibration,
+and recovery of free light intensities and ambient.
+
+The colored-light problems are :func:`fitting.problems.make_scene_problem` (a bumpy blob, three lights of
+distinct colors 15 degrees apart, one 48 x 48 view); the others share the shape class of
+tests/test_fitting.py (icosphere, two 32 x 32 views, one light).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import fitting
+from jaxshade import OptionError
+from fitting import params as P, problems, report as R, solve
+
+FAST = dict(steps=60, starts=8, keep=8, progress=False)
+
+
+def tiny(seed=1, **kw):
+    kw.setdefault("family", "icosphere")
+    kw.setdefault("resolution", (32, 32))
+    kw.setdefault("views", 2)
+    kw.setdefault("num_lights", 1)
+    return problems.make_problem(seed, **kw)
+
+
+def colored(seed=0, num_lights=3, **kw):
+    return problems.make_scene_problem(seed, mesh="blob", num_lights=num_lights, views=1, resolution=(48, 48), **kw)
+
+
+def fit(pb, **kw):
+    return fitting.fit(pb.scene, pb.targets, cameras=pb.cameras, truth=pb, **{"progress": False, **kw})
+
+
+def _unit(x, c):
+    d = np.asarray(x, np.float64) - c
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+# ----------------------------------------------------------------------------- the problems
+def test_scene_problem_lights_are_colored_close_and_visible():
+    pb = colored(3, num_lights=4, separation_deg=15.0)
+    t = pb.truth
+    np.testing.assert_allclose(t.light_intensities, problems.LIGHT_COLORS * 0.9 / 2.0, rtol=1e-6)
+    c = pb.scene.mesh.verts.mean(0)
+    u = _unit(t.light_positions, np.asarray(c))
+    ang = np.degrees(np.arccos(np.clip(u @ u.T, -1, 1)))
+    nearest = np.sort(ang + np.eye(4) * 1e3, axis=1)[:, 0]
+    assert np.all(np.abs(nearest - 15.0) < 1.0), ang  # each light 15 degrees from its nearest neighbor
+    assert pb.targets.shape == (1, 48, 48, 3)
+    assert problems.make_scene_problem(3, mesh="blob", num_lights=2, colored=False, resolution=(48, 48)) \
+        .truth.light_intensities.std(0).max() == 0
+
+
+# ----------------------------------------------------------------------------- light identity
+def test_assignments_all_permutations_then_sampled():
+    assert P.assignments(3) == [(0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0)]
+    assert len(P.assignments(4)) == 24
+    five = P.assignments(5, limit=24, seed=1)
+    assert len(five) == 24 == len(set(five)) and five[0] == (0, 1, 2, 3, 4)
+    assert all(sorted(q) == list(range(5)) for q in five)
+
+
+def test_distinct_lights():
+    pb = colored(0)
+    spec, values = P.make_spec(pb.scene, P.DEFAULT_FREE)
+    assert P.distinct_lights(spec, values)
+    spec_i, _ = P.make_spec(pb.scene, P.DEFAULT_FREE + ("light_intensities",))
+    assert not P.distinct_lights(spec_i, values)  # free intensities: the lights are interchangeable
+    white = tiny(2, num_lights=2)
+    assert not P.distinct_lights(*P.make_spec(white.scene, P.DEFAULT_FREE))
+
+
+def test_colored_guess_assigns_each_light_and_ranking_puts_it_first():
+    """The colored lighting-basis guess puts every light near its own true light (lights 15 degrees apart),
+    and the true assignment ranks first among all 3! assignments and their mirrors."""
+    pb = colored(0)
+    static, data, renderer, values, imgs, cams = solve.prepare(pb.scene, pb.targets, cameras=pb.cameras)
+    surface, guess, cands = solve._light_guesses(static.spec, data, values, cams, seed=0)
+    c = np.asarray(data.frame.center, np.float64)
+    cos = np.sum(_unit(guess, c) * _unit(pb.truth.light_positions, c), axis=1)
+    assert np.all(np.degrees(np.arccos(np.clip(cos, -1, 1))) < 16), cos
+    assert len(cands) == 12
+    best = cands[0]
+    assert np.array_equal(best, guess)  # the guess's own assignment explains the diffuse shading best
+    # a swapped assignment of the true positions explains the target worse than the true one
+    rd = data.render
+    tgt = np.take_along_axis(np.asarray(data.target), np.asarray(rd.slot)[..., None], axis=1).reshape(-1, 3)
+    T = pb.truth.light_positions
+    mis = P.diffuse_misfit(*surface, np.asarray(rd.mesh.colors), tgt, np.stack([T, T[[1, 0, 2]], T[[2, 1, 0]]]),
+                           values["light_intensities"], values["ambient"])
+    assert mis[0] < mis[1] and mis[0] < mis[2]
+
+
+def test_three_colored_lights_recovered():
+    """Three lights of distinct colors 15 degrees apart, one view: the fit before the assignment search
+    settled in a local minimum (ka 37% off, kd 16% off and called identifiable); now every parameter is exact."""
+    pb = colored(0)
+    res = fit(pb)
+    rep = res.report
+    assert res.search["assignments"] == 12
+    assert rep.verdict.converged, rep.verdict
+    assert rep.success(), rep.failures()  # strict: every parameter, identifiable or not
+    assert max(light.rel_error for light in rep.lights) < 1e-3
+    assert max(e.rel_error for e in rep.estimates if e.name != "light_positions") < 1e-3
+
+
+def test_dead_lights_found_and_moved():
+    pb = tiny(3, views=1)
+    static, data, renderer, values, imgs, cams = solve.prepare(pb.scene, pb.targets, cameras=pb.cameras)
+    surface = (np.asarray(data.render.mesh.verts), np.asarray(data.render.normals))
+    c = np.asarray(data.frame.center, np.float64)
+    R_ = float(data.frame.radius)
+    view = _unit(np.asarray(cams[0].eye), c)
+    behind, front = c - 3 * R_ * view, c + 3 * R_ * view
+    dead = P.dead_lights(np.stack([[behind, front]]), *surface)
+    assert dead.tolist() == [[True, False]]
+    pos, moved = P.revive_dead_lights(np.stack([[behind, front]]), surface, data.frame, preferred=None, seed=0)
+    assert moved == 1 and not P.dead_lights(pos, *surface).any()
+    np.testing.assert_array_equal(pos[0, 1], front)
+    pref = np.stack([front + 0.1, front])
+    pos, moved = P.revive_dead_lights(np.stack([[behind, front]]), surface, data.frame, preferred=pref)
+    np.testing.assert_allclose(pos[0, 0], pref[0])
+    # random starts are drawn with every light lit
+    starts = P.light_starts(data.frame, cams, 2, 16, seed=0, surface=surface)
+    assert not P.dead_lights(starts[2::2], *surface).any()
+
+
+# ----------------------------------------------------------------------------- the verdict
+def test_noise_estimate_from_the_target():
+    rng = np.random.default_rng(0)
+    y, x = np.mgrid[0:64, 0:64] / 64.0
+    smooth = np.stack([0.5 + 0.3 * np.sin(3 * x + y), 0.4 + 0.2 * x * y, 0.6 - 0.2 * y * y], -1)
+    mask = (x - 0.5) ** 2 + (y - 0.5) ** 2 < 0.2
+    assert R.estimate_noise([smooth], [mask]) < 1e-3
+    noisy = smooth + rng.normal(0, 0.01, smooth.shape)
+    assert R.estimate_noise([noisy], [mask]) == pytest.approx(0.01, rel=0.1)
+    eight = np.round(smooth * 255) / 255
+    assert R.quantized([eight], [mask]) and not R.quantized([noisy], [mask])
+    assert R.estimate_noise([eight], [mask]) >= R.QUANTIZATION_SIGMA
+
+
+def test_residual_structure_tells_a_pattern_from_noise():
+    rng = np.random.default_rng(1)
+    keep = np.ones((64, 64), bool)
+    white = rng.normal(0, 0.01, (64, 64, 3))
+    smooth_rms, limit, corr = R.residual_structure([white], [keep])
+    assert smooth_rms < limit and abs(corr) < 0.05
+    y, x = np.mgrid[0:64, 0:64] / 64.0
+    pattern = 0.01 * np.sin(4 * x)[..., None] * np.ones(3)
+    smooth_rms, limit, corr = R.residual_structure([white + pattern], [keep])
+    assert smooth_rms == pytest.approx(np.sqrt(np.mean(pattern ** 2)), rel=0.15) and smooth_rms > limit
+    v = R.goodness_of_fit([white + pattern], [keep], [0.5 + white], [keep], noise=0.01)
+    assert v.status == "suspect" and any("smooth pattern" in r for r in v.reasons)
+    v = R.goodness_of_fit([white], [keep], [0.5 + white], [keep], noise=0.01)
+    assert v.converged and not v.reasons
+    v = R.goodness_of_fit([3 * white], [keep], [0.5 + white], [keep], noise=0.01)
+    assert not v.converged and "times the noise level" in v.reasons[0]
+    with pytest.raises(OptionError, match="noise must be"):
+        R.goodness_of_fit([white], [keep], [white], [keep], noise=-1.0)
+
+
+def test_stuck_fit_is_suspect_and_calls_nothing_identifiable():
+    """No optimization from the default start: the report says the fit failed instead of reporting it."""
+    pb = tiny(1)
+    res = fit(pb, steps=0, refine=0, starts=1)
+    rep = res.report
+    assert rep.verdict.status == "suspect" and rep.verdict.reasons
+    assert not any(e.identifiable for e in rep.estimates) and not any(light.identifiable for light in rep.lights)
+    assert rep.confident_misses() == [] and not rep.success()
+    assert "SUSPECT" in str(rep) and rep.to_dict()["verdict"]["status"] == "suspect"
+    good = fit(pb, **FAST).report
+    assert good.verdict.converged and good.identifiable("kd") and good.success()
+
+
+def test_stuck_fit_with_a_given_noise_level():
+    pb = tiny(7, noise=0.01)
+    rep = fit(pb, steps=0, refine=0, starts=1, noise=0.01).report
+    assert rep.verdict.status == "suspect" and rep.verdict.noise_source == "given"
+    rep = fit(pb, noise=0.01, **FAST).report
+    assert rep.verdict.converged and rep.verdict.noise == 0.01
+    assert rep.verdict.residual_rms == pytest.approx(0.01, rel=0.1)
+
+
+def test_failures_are_strict_unless_unidentifiable_at_the_truth():
+    """No highlight (ks = 0): n is flagged by the fit, and the truth's own Jacobian agrees; only then is
+    its error exempt."""
+    pb = tiny(4, material={"ks": 0.0})
+    rep = fit(pb, **FAST).report
+    assert not rep["n"].identifiable
+    at_truth = solve.truth_report(pb.scene, pb.targets, pb, cameras=pb.cameras)
+    assert "n" in at_truth.unidentifiable() and "kd" not in at_truth.unidentifiable()
+    assert any(f.startswith("n:") for f in rep.failures()) and not rep.success()
+    assert rep.success(exempt=at_truth.unidentifiable())
+
+
+def test_confident_miss_counted():
+    pb = tiny(1)
+    rep = fit(pb, **FAST).report
+    wrong = R.Truth.of({**pb.truth.__dict__, "kd": np.asarray(pb.truth.kd * 1.2)})
+    rep_w = rep.compare(wrong)
+    assert "kd" in rep_w.confident_misses() and "kd" in " ".join(rep_w.failures())
+    assert rep.compare(pb).confident_misses() == []
+
+
+@pytest.mark.slow
+def test_intervals_calibrated_on_converged_noisy_fits():
+    """Noise sigma 0.01, default free set: the 95% intervals of the converged fits cover the truth ~95%."""
+    covered, verdicts = [], []
+    for seed in range(20, 36):
+        pb = tiny(seed, noise=0.01)
+        rep = fit(pb, **FAST).report
+        verdicts.append(rep.verdict.converged)
+        if rep.verdict.converged:
+            covered += [e.covered for e in rep.estimates if e.identifiable]
+    assert sum(verdicts) >= 14, verdicts
+    assert len(covered) >= 80
+    assert 0.88 <= np.mean(covered) <= 0.99, np.mean(covered)
+
+
+# ----------------------------------------------------------------------------- free intensities and ambient
+def _fixed_truth(pb, free):
+    t = pb.truth
+    return {k: getattr(t, k) for k in ("ka", "kd", "ks", "n", "light_positions", "light_intensities", "ambient")
+            if k not in free}
+
+
+@pytest.mark.parametrize("free", [("light_intensities",), ("ambient",)])
+def test_intensities_or_ambient_alone_recovered(free):
+    pb = tiny(2, num_lights=2)
+    rep = fit(pb, free=free, fixed=_fixed_truth(pb, free), **FAST).report
+    assert rep.verdict.converged
+    for e in rep.estimates:
+        assert e.identifiable and e.rel_error < 1e-4, (e.label, e.rel_error)
+
+
+def test_colored_intensities_with_positions_recovered():
+    """Two lights of different colors: their positions and RGB intensities (material known)."""
+    pb = colored(5, num_lights=2, separation_deg=40.0)
+    free = ("light_positions", "light_intensities")
+    rep = fit(pb, free=free, fixed=_fixed_truth(pb, free)).report
+    assert rep.verdict.converged, rep.verdict
+    assert rep.success(), rep.failures()
+    ints = [e for e in rep.estimates if e.name == "light_intensities"]
+    assert max(e.rel_error for e in ints) < 1e-3
+
+
+def test_ambient_with_positions_recovered():
+    pb = tiny(3, num_lights=2)
+    free = ("light_positions", "ambient")
+    rep = fit(pb, free=free, fixed=_fixed_truth(pb, free), **FAST).report
+    assert rep.verdict.converged
+    assert rep["ambient"].identifiable and rep["ambient"].rel_error < 1e-4
+    assert max(light.rel_error for light in rep.lights) < 1e-3
