@@ -273,7 +273,7 @@ def _save_progress(path, result, report):
     final = ph[-1] if len(ph) else None
     has_truth = report is not None and report.has_truth
     groups = {}
-    for i, (name, j, c) in enumerate(result.spec.owners()):
+    for i, (name, j, c) in enumerate(result.spec.owners() if len(ph) else ()):  # (no steps: nothing to draw)
         groups.setdefault(name if j is None else f"{name}[{j}]", []).append(i)
     for gname, idx in groups.items():
         name = gname.split("[")[0]
@@ -292,7 +292,8 @@ def _save_progress(path, result, report):
     b.set_xlabel("step")
     b.set_ylabel("relative error vs truth" if has_truth else "distance to final value (tolerances)")
     b.set_title("parameters" + (" (error against the truth)" if has_truth else ""))
-    b.legend(fontsize=7)
+    if groups:
+        b.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
