@@ -45,9 +45,13 @@ __all__ = ["Truth", "Estimate", "LightEstimate", "Report", "build_report", "assi
 Z95 = 1.959963984540054
 #: Relative tolerance per parameter (the success criteria of the recovery benchmark).
 DEFAULT_TOLERANCES = {"ka": 0.01, "kd": 0.01, "ks": 0.01, "n": 0.03, "light_positions": 0.01,
-                      "light_intensities": 0.01, "ambient": 0.01}
+                      "light_intensities": 0.01, "ambient": 0.01,
+                      # geometry (fitting.geometry): radians; camera distances; bounding radii
+                      "camera_rotation": 1e-3, "camera_translation": 1e-3, "pose_rotation": 1e-3,
+                      "pose_translation": 1e-3}
 #: Floors of the scale of a parameter whose value is near zero (absolute units).
-SCALE_FLOORS = {"ka": 0.02, "kd": 0.02, "ks": 0.02, "n": 1.0, "light_intensities": 0.02, "ambient": 0.02}
+SCALE_FLOORS = {"ka": 0.02, "kd": 0.02, "ks": 0.02, "n": 1.0, "light_intensities": 0.02, "ambient": 0.02,
+                "camera_rotation": 1.0, "camera_translation": 1.0, "pose_rotation": 1.0, "pose_translation": 1.0}
 
 
 @dataclasses.dataclass

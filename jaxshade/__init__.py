@@ -15,4 +15,5 @@ from .shading import shade
 from .texture import sample_bilinear
 from .validate import validate_scene
 from .raster.soft import Soft, SoftFragments, composite_soft, soft_fragments
+from .replan import Replanner
 from .batch import ChunkPlan, map_batched, pad_meshes, pad_scenes, render_cameras, render_scenes

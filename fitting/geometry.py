@@ -1,0 +1,973 @@
+"""Fitting geometry: camera poses, the object's pose and vertex positions, jointly with material and lights.
+
+``fitting.fit(scene, targets, cameras=cams, free=(..., "camera"))`` comes here
+whenever ``free`` names one of :data:`GEOMETRY_NAMES`:
+
+==============  ==========  ============================================================
+name            shape       parameter (physical units, the report's)
+==============  ==========  ============================================================
+``"camera"``    [V, 6]      per view, a rigid correction of the look-at camera: a
+                            rotation vector ``omega`` (radians) turning the camera about
+                            its look-at target (an orbit), then a translation ``tau`` in
+                            units of the view's initial eye-target distance ``d``:
+                            ``eye' = target + R(omega) (eye - target) + d tau``,
+                            ``target' = target + d tau``, ``up' = R(omega) up`` (every rigid
+                            pose is reachable; orbiting and shifting the image are nearly
+                            independent directions, turning about the eye and shifting
+                            sideways are not)
+``"pose"``      [6]         the object's rotation vector about its bounding-box center
+                            and translation in bounding radii:
+                            ``x' = R(omega) (x - c) + c + r t``
+``"vertices"``  [Vn, 3]     per-vertex offsets in bounding radii, regularized (see
+                            :func:`regularizer`)
+==============  ==========  ============================================================
+
+The appearance names of :mod:`fitting.params` can be free at the same time;
+they start from the scene's values (this is a local refinement: the given
+cameras, pose and appearance are the starting point).
+
+Model and loss. Each view is rendered by :func:`jaxshade.render_with_fragments`
+with soft coverage (``coverage``, default ``"soft"``; hard coverage has no
+gradient through silhouettes and is refused) and compared with its target:
+the mean squared error of every pixel and channel, averaged over the views;
+with ``masks=`` (target silhouettes in [0, 1]) plus ``silhouette_weight`` times
+the mean squared error of the rendered coverage (the same render with a
+white, unlit material on a black background); with free vertices plus
+``regularizer_weight`` times the regularizer.
+
+Optimization. A schedule of :class:`Stage` s runs Adam (optax
+``scale_by_adam``, per-group learning rates :data:`DEFAULT_LR`, cosine decay
+within each stage) from coarse to fine: a stage may render at a fraction of
+the resolution against box-downsampled targets (``scale``) and with its own
+coverage (a wide ``Soft(mode="blur")`` first, for example). Then damped
+Gauss-Newton (Levenberg-Marquardt) refines every free parameter but the
+vertices at full resolution with the last stage's coverage, and the report
+(:func:`fitting.report.build_report`) gives the uncertainty and
+identifiability of the pose parameters like the appearance ones (tolerances:
+1e-3 rad for rotations, 1e-3 of the camera distance for camera translations,
+1e-3 bounding radii for the object's translation).
+
+Capacities. Every render gets a plan (never the dense fallback). Each stage's
+step is a :class:`jaxshade.Replanner`: planned with headroom from the current
+geometry, its ``dropped`` count read after every step, and re-planned from
+the current geometry (the step discarded and re-run) when something was
+dropped, so no ``CapacityWarning`` reaches the user and the step compiles once
+per plan (:data:`TRACE_COUNTS` counts the traces; a test checks them).
+
+Robustness. After every step the new parameters are checked: non-finite
+vertices, pose, camera or appearance values, or a camera whose eye reaches
+its target, stop the fit with :class:`FitDiverged`, which names the
+parameter and the step and carries the best parameters so far (``.best``, a
+:class:`GeometryResult`). Ctrl-C returns the best so far with
+``interrupted=True``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any, Callable, Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+import jaxshade as js
+from jaxshade import Camera, Material, Mesh, OptionError, PointLights, Scene, SceneError
+from jaxshade.numerics import safe_div
+from jaxshade.render import parse_coverage
+
+from . import params as P
+from .objective import as_camera_list, check_targets
+from .report import Report, build_report
+
+__all__ = ["GEOMETRY_NAMES", "REGULARIZERS", "DEFAULT_LR", "TRACE_COUNTS", "Stage", "GeometryResult",
+           "FitDiverged", "wants_geometry", "fit_geometry", "rotation_matrix", "correct_camera", "pose_vertices",
+           "regularizer", "default_schedule", "blur_schedule", "GeometrySpec", "chamfer_and_normals"]
+
+GEOMETRY_NAMES = ("camera", "pose", "vertices")
+REGULARIZERS = ("laplacian", "cotangent", "edge")
+#: Adam learning rates per parameter group (camera and pose: radians and distances; vertices: bounding radii;
+#: appearance: the unconstrained units of fitting.params). ``lr=`` overrides any of them.
+DEFAULT_LR = {"camera": 0.01, "pose": 0.01, "vertices": 0.003, "appearance": 0.05}
+#: Traces of the jitted functions (a Python side effect at trace time; tests check one per plan).
+TRACE_COUNTS = {"geometry_step": 0, "geometry_jacobian": 0}
+
+
+class FitDiverged(RuntimeError):
+    """An optimization step produced an invalid geometry (NaN, or a camera whose eye reached its target).
+
+    Attributes: parameter (e.g. "vertices", "camera[1]"), step (index in the whole schedule), phase,
+    best (:class:`GeometryResult` with the best parameters so far).
+    """
+
+    def __init__(self, message, *, parameter, step, phase, best):
+        super().__init__(message)
+        self.parameter, self.step, self.phase, self.best = parameter, step, phase, best
+
+
+def wants_geometry(free) -> bool:
+    """Whether ``free`` names a geometry parameter (then :func:`fitting.fit` runs :func:`fit_geometry`)."""
+    names = (free,) if isinstance(free, str) else free
+    try:
+        return any(n in GEOMETRY_NAMES for n in names)
+    except TypeError:
+        return False
+
+
+# ----------------------------------------------------------------------------- rigid motions
+def rotation_matrix(omega):
+    """Rodrigues: the rotation by ``|omega|`` radians about ``omega``; float [3] -> [3, 3].
+
+    Finite value and gradient at ``omega = 0`` (series there, double ``where``).
+    """
+    th2 = jnp.sum(omega * omega)
+    small = th2 < 1e-8
+    safe = jnp.where(small, 1.0, th2)  # NaN shim: sqrt'(0) and 1/0 where the series is used
+    th = jnp.sqrt(safe)
+    a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
+    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / safe)
+    x, y, z = omega[0], omega[1], omega[2]
+    zero = jnp.zeros_like(x)
+    K = jnp.stack([jnp.stack([zero, -z, y]), jnp.stack([z, zero, -x]), jnp.stack([-y, x, zero])])
+    return jnp.eye(3, dtype=omega.dtype) + a * K + b * (K @ K)
+
+
+def correct_camera(camera: Camera, correction, distance) -> Camera:
+    """The camera after a rigid correction ``[omega (rad), tau (distances)]`` (float [6]); see the module table."""
+    R = rotation_matrix(correction[:3])
+    shift = distance * correction[3:]
+    return dataclasses.replace(camera, eye=camera.target + R @ (camera.eye - camera.target) + shift,
+                               target=camera.target + shift, up=R @ camera.up)
+
+
+def pose_vertices(verts, pose, center, radius):
+    """Vertices after the object pose ``[omega (rad), t (radii)]`` (float [6]) about ``center``. [Vn, 3]."""
+    R = rotation_matrix(pose[:3])
+    return (verts - center) @ R.T + center + radius * pose[3:]
+
+
+# ----------------------------------------------------------------------------- regularizers
+def _edges(faces: np.ndarray) -> np.ndarray:
+    """Unique undirected edges int [E, 2] of the faces (degenerate faces' repeated vertices skipped)."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.sort(e, axis=1)
+    e = e[e[:, 0] != e[:, 1]]
+    return np.unique(e, axis=0)
+
+
+def _cotangent_weights(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Edges [E, 2] and their cotangent weights [E] (``(cot a + cot b) / 2``, clamped >= 0) from the initial mesh."""
+    w = {}
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):  # the angle at k is opposite edge (i, j)
+        a, b, c = verts[faces[:, i]], verts[faces[:, j]], verts[faces[:, k]]
+        u, v = a - c, b - c
+        cot = np.sum(u * v, 1) / np.maximum(np.linalg.norm(np.cross(u, v), axis=1), 1e-12)
+        for (p, q), ct in zip(np.sort(faces[:, [i, j]], axis=1), cot):
+            if p != q:
+                w[(p, q)] = w.get((p, q), 0.0) + 0.5 * ct
+    edges = np.asarray(sorted(w), np.int64).reshape(-1, 2)
+    return edges, np.maximum(np.asarray([w[tuple(e)] for e in edges], np.float64), 0.0)
+
+
+def regularizer_data(kind: str, verts: np.ndarray, faces: np.ndarray, num_verts: int) -> dict:
+    """Precomputed arrays of a regularizer (from the initial mesh): edges, weights, rest lengths."""
+    if kind == "cotangent":
+        edges, w = _cotangent_weights(verts, faces)
+    else:
+        edges = _edges(faces)
+        w = np.ones(len(edges))
+    deg = np.zeros(num_verts)
+    np.add.at(deg, edges[:, 0], w)
+    np.add.at(deg, edges[:, 1], w)
+    rest = np.linalg.norm(verts[edges[:, 0]] - verts[edges[:, 1]], axis=1)
+    return {"edges": edges.astype(np.int32), "weights": w, "degree": deg, "rest": rest,
+            "used": (deg > 0).astype(np.float64)}
+
+
+def regularizer(kind: str, verts, reg: Mapping[str, jnp.ndarray], radius):
+    """Shape regularizer of vertex positions ``verts`` [Vn, 3] (dimensionless, ~1 per bounding radius squared).
+
+    * ``"laplacian"``: mean squared norm of the uniform Laplacian ``x_i - mean of its neighbors``;
+    * ``"cotangent"``: the same with cotangent weights (computed once, from the initial mesh);
+    * ``"edge"``: mean squared change of the edge lengths from the initial mesh.
+    Lengths are in bounding radii.
+    """
+    e, w = reg["edges"], reg["weights"]
+    d = verts[e[:, 0]] - verts[e[:, 1]]  # [E, 3]
+    if kind == "edge":
+        length = jnp.sqrt(jnp.sum(d * d, axis=1) + (1e-12 * radius) ** 2)
+        return jnp.mean(((length - reg["rest"]) / radius) ** 2)
+    acc = jnp.zeros_like(verts).at[e[:, 0]].add(w[:, None] * d).at[e[:, 1]].add(-w[:, None] * d)
+    lap = safe_div(acc, reg["degree"][:, None]) / radius  # x_i - weighted mean of the neighbors
+    return jnp.sum(reg["used"] * jnp.sum(lap * lap, axis=1)) / jnp.maximum(jnp.sum(reg["used"]), 1.0)
+
+
+# ----------------------------------------------------------------------------- schedule
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    """One stage of the coarse-to-fine schedule.
+
+    Attributes:
+      steps: Adam steps.
+      coverage: "soft" or a :class:`jaxshade.Soft` (None: the fit's ``coverage``).
+      scale: integer: render at resolution / scale against targets box-averaged by scale x scale
+        (it must divide every view's resolution).
+      lr: multiplier of the group learning rates in this stage.
+    """
+
+    steps: int
+    coverage: Any = None
+    scale: int = 1
+    lr: float = 1.0
+
+
+def _divides(k: int, cams) -> bool:
+    return all(c.resolution[0] % k == 0 and c.resolution[1] % k == 0 for c in cams)
+
+
+def default_schedule(steps: int, cameras: Sequence[Camera]) -> tuple[Stage, ...]:
+    """Resolution pyramid with the fit's coverage: 40% of the steps at 1/4 size, 30% at 1/2, 30% at full.
+
+    Box-averaged hard targets at a coarse size are what edge-antialiased soft
+    coverage models (a pixel's coverage of a box), so each level is consistent,
+    and a coarse level sees the same motion as a fraction of fewer pixels: a
+    wider basin for the same edge support, at a fraction of the cost.
+    Levels whose factor does not divide every resolution (or leaves fewer than
+    32 pixels a side) are skipped.
+    """
+    steps = int(steps)
+    small = min(min(c.resolution) for c in cameras)
+    levels = [k for k in (4, 2) if _divides(k, cameras) and small // k >= 32]
+    if len(levels) == 2:
+        n = [int(round(0.4 * steps)), int(round(0.3 * steps))]
+    elif len(levels) == 1:
+        n = [int(round(0.5 * steps))]
+    else:
+        n = []
+    out = [Stage(steps=s, scale=k) for s, k in zip(n, levels)]
+    return tuple(out) + (Stage(steps=steps - sum(n), scale=1),)
+
+
+def blur_schedule(steps: int, sigmas: Sequence[float] = (1.0, 0.5), *, gamma: float = 1e-2,
+                  final="soft") -> tuple[Stage, ...]:
+    """Decreasing blur (``Soft(mode="blur", sigma)`` for each sigma), then ``final``: equal shares of the steps.
+
+    Blur cost grows with triangles x support area (support 6.9 sigma pixels): keep sigma
+    near a pixel for meshes of thousands of triangles.
+    """
+    k = len(sigmas) + 1
+    n = [int(steps) // k] * (k - 1)
+    stages = [Stage(steps=s, coverage=_blur(sig, gamma)) for s, sig in zip(n, sigmas)]
+    return tuple(stages) + (Stage(steps=int(steps) - sum(n), coverage=final),)
+
+
+def _blur(sigma: float, gamma: float):
+    try:
+        return js.Soft(mode="blur", sigma=sigma, gamma=gamma)
+    except TypeError:  # a jaxshade whose Soft has a single mode (the blur)
+        return js.Soft(sigma=sigma, gamma=gamma)
+
+
+def _check_schedule(schedule, cams) -> tuple[Stage, ...]:
+    try:
+        stages = tuple(schedule)
+    except TypeError:
+        raise OptionError(f"schedule must be a sequence of fitting.geometry.Stage, got {schedule!r}") from None
+    if not stages or not all(isinstance(s, Stage) for s in stages):
+        raise OptionError(f"schedule must be a non-empty sequence of fitting.geometry.Stage, got {schedule!r}")
+    for i, s in enumerate(stages):
+        if int(s.steps) != s.steps or s.steps < 0:
+            raise OptionError(f"schedule stage {i}: steps must be a non-negative integer, got {s.steps!r}")
+        if int(s.scale) != s.scale or s.scale < 1 or not _divides(int(s.scale), cams):
+            raise OptionError(f"schedule stage {i}: scale {s.scale!r} must be a positive integer dividing every "
+                              f"view's resolution {[c.resolution for c in cams]}")
+        if not (float(s.lr) > 0 and math.isfinite(float(s.lr))):
+            raise OptionError(f"schedule stage {i}: lr must be a positive number, got {s.lr!r}")
+        if s.coverage is not None:
+            _soft_coverage(s.coverage, f"schedule stage {i}: coverage")
+    return stages
+
+
+def _soft_coverage(coverage, what="coverage"):
+    try:
+        soft = parse_coverage(coverage)
+    except OptionError as e:
+        raise OptionError(f"{what}: {e}") from None
+    if soft is None:
+        raise OptionError(f"{what} is 'hard': fitting geometry needs soft coverage (the hard path has no gradient "
+                          "through silhouettes): use 'soft' or a jaxshade.Soft")
+    return soft
+
+
+# ----------------------------------------------------------------------------- parameters
+@dataclasses.dataclass(frozen=True)
+class GeometrySpec:
+    """The free parameters of a geometry fit (static, hashable), with the report interface of
+    :class:`fitting.params.ParamSpec` (``owners``, ``labels``, ``unflatten``, ``free``, ``num_lights``).
+
+    Attributes:
+      appearance: :class:`fitting.params.ParamSpec` of the free appearance names (free may be empty).
+      geometry: free geometry names (order of :data:`GEOMETRY_NAMES`).
+      views: number of views; num_verts: mesh vertices.
+      reported: geometry names in the flat physical vector (``vertices`` is left out: Adam only).
+    """
+
+    appearance: P.ParamSpec
+    geometry: tuple
+    views: int
+    num_verts: int
+
+    @property
+    def free(self) -> tuple:
+        return self.appearance.free + tuple(g for g in self.geometry if g != "vertices")
+
+    @property
+    def num_lights(self) -> int:
+        return self.appearance.num_lights
+
+    def _geo_shape(self, name):
+        return (self.views, 6) if name == "camera" else (6,)
+
+    @property
+    def size(self) -> int:
+        return self.appearance.size + sum(int(np.prod(self._geo_shape(g))) for g in self.geometry if g != "vertices")
+
+    def flatten(self, phys):
+        parts = [self.appearance.flatten(phys)] if self.appearance.free else []
+        parts += [jnp.ravel(phys[g]) for g in self.geometry if g != "vertices"]
+        return jnp.concatenate(parts) if parts else jnp.zeros((0,))
+
+    def unflatten(self, vec) -> dict:
+        k = self.appearance.size
+        out = self.appearance.unflatten(vec[:k]) if self.appearance.free else {}
+        for g in self.geometry:
+            if g == "vertices":
+                continue
+            shp = self._geo_shape(g)
+            n = int(np.prod(shp))
+            out[g] = jnp.reshape(vec[k:k + n], shp)
+            k += n
+        return out
+
+    def owners(self) -> list:
+        out = list(self.appearance.owners()) if self.appearance.free else []
+        for g in self.geometry:
+            if g == "camera":
+                out += [(f"camera_{kind}", v, c) for v in range(self.views) for kind in ("rotation", "translation")
+                        for c in range(3)]
+            elif g == "pose":
+                out += [(f"pose_{kind}", None, c) for kind in ("rotation", "translation") for c in range(3)]
+        return out
+
+    def labels(self) -> list:
+        out = list(self.appearance.labels()) if self.appearance.free else []
+        for g in self.geometry:
+            views = [f"camera[{v}]" for v in range(self.views)] if g == "camera" else ["pose"] if g == "pose" else []
+            for head in views:
+                out += [f"{head}.rotation.{a}" for a in "xyz"]
+                out += [f"{head}.translation.{a}" for a in "xyz"]
+        return out
+
+    def bounds(self):
+        lo, hi = self.appearance.bounds() if self.appearance.free else (np.zeros(0), np.zeros(0))
+        extra = self.size - self.appearance.size
+        return np.concatenate([lo, np.full(extra, -np.inf)]), np.concatenate([hi, np.full(extra, np.inf)])
+
+
+def _split_free(free, fixed):
+    if isinstance(free, str):
+        free = (free,)
+    try:
+        free = tuple(free)
+    except TypeError:
+        raise OptionError(f"free must be a sequence of parameter names, got {free!r}") from None
+    bad = [n for n in free if n not in P.NAMES and n not in GEOMETRY_NAMES]
+    if bad:
+        raise OptionError(f"unknown free parameter(s) {bad}: choose from {P.NAMES + GEOMETRY_NAMES}")
+    dup = sorted({n for n in free if free.count(n) > 1})
+    if dup:
+        raise OptionError(f"parameter(s) {dup} listed more than once in free")
+    badfix = [n for n in (fixed or {}) if n in GEOMETRY_NAMES]
+    if badfix:
+        raise OptionError(f"geometry parameter(s) {badfix} cannot be fixed=: leave them out of free (the scene's "
+                          "mesh and the cameras are then held as given)")
+    app = tuple(n for n in P.NAMES if n in free)
+    geo = tuple(n for n in GEOMETRY_NAMES if n in free)
+    if app:
+        P.check_names(app, fixed)
+    else:
+        P.check_names(("ka",), {k: v for k, v in (fixed or {}).items() if k != "ka"})  # validates fixed's names
+    return app, geo
+
+
+def _check_lr(lr) -> dict:
+    out = dict(DEFAULT_LR)
+    if lr is None:
+        return out
+    if not isinstance(lr, Mapping):
+        raise OptionError(f"lr must be a dict {{group: rate}} with groups {tuple(DEFAULT_LR)}, got {lr!r}")
+    for k, v in lr.items():
+        if k not in DEFAULT_LR:
+            raise OptionError(f"unknown lr group {k!r}: choose from {tuple(DEFAULT_LR)}")
+        if not (isinstance(v, (int, float, np.floating)) and v > 0 and math.isfinite(v)):
+            raise OptionError(f"lr[{k!r}] must be a positive number, got {v!r}")
+        out[k] = float(v)
+    return out
+
+
+# ----------------------------------------------------------------------------- the model
+@dataclasses.dataclass(frozen=True)
+class _Static:
+    """The jit key of a stage besides its plans."""
+
+    spec: GeometrySpec
+    shader: str
+    terms: tuple
+    regularizer: str
+    silhouettes: bool
+    rgb: bool
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class _Data:
+    """Arrays of a stage (pytree): base mesh, base cameras at the stage resolution, targets, weights."""
+
+    mesh: Mesh
+    cameras: tuple
+    distances: jnp.ndarray
+    targets: tuple
+    masks: tuple
+    fixed: dict
+    frame: P.Frame
+    soft: Any
+    background: jnp.ndarray
+    reg: dict
+    weights: jnp.ndarray  # [3]: rgb, silhouette, regularizer
+
+
+def _physical(spec: GeometrySpec, u, frame):
+    """Unconstrained -> physical: the appearance map of fitting.params; geometry is its own unit."""
+    phys = P.to_physical({k: v for k, v in u.items() if k in P.NAMES}, frame)
+    phys.update({k: v for k, v in u.items() if k in GEOMETRY_NAMES})
+    return phys
+
+
+def _unconstrained(phys, frame):
+    u = P.to_unconstrained({k: v for k, v in phys.items() if k in P.NAMES}, frame)
+    u.update({k: v for k, v in phys.items() if k in GEOMETRY_NAMES})
+    return u
+
+
+def _geometry(spec: GeometrySpec, phys, data: _Data):
+    """(vertex positions [Vn, 3], cameras) of physical parameters."""
+    verts = data.mesh.verts
+    if "vertices" in phys:
+        verts = verts + data.frame.radius * phys["vertices"]
+    if "pose" in phys:
+        verts = pose_vertices(verts, phys["pose"], data.frame.center, data.frame.radius)
+    cams = data.cameras
+    if "camera" in phys:
+        cams = tuple(correct_camera(c, phys["camera"][v], data.distances[v]) for v, c in enumerate(cams))
+    return verts, cams
+
+
+def _views(spec: GeometrySpec, phys, data: _Data):
+    verts, cams = _geometry(spec, phys, data)
+    mesh = dataclasses.replace(data.mesh, verts=verts)
+    return [(mesh, c) for c in cams]
+
+
+def _objective(static: _Static, plans, phys, data: _Data):
+    """(loss, (dropped [V], residuals per view)) of physical parameters; residuals are weighted so that
+    ``loss = sum of squares of every residual`` (+ the regularizer)."""
+    spec = static.spec
+    mat, lights, amb = P.assemble({k: v for k, v in phys.items() if k in P.NAMES}, data.fixed)
+    views = _views(spec, phys, data)
+    V = len(views)
+    dropped, res = [], []
+    for v, ((mesh, cam), plan) in enumerate(zip(views, plans)):
+        M, N = cam.resolution
+        d = jnp.zeros((), jnp.int32)
+        parts = []
+        if static.rgb:
+            sc = Scene(mesh=mesh, camera=cam, lights=lights, material=mat, ambient=amb, background=data.background)
+            img, fr = js.render_with_fragments(sc, shader=static.shader, terms=static.terms, coverage=data.soft,
+                                               plan=plan, check_capacity=False)
+            d = d + fr.dropped
+            parts.append(jnp.sqrt(data.weights[0] / (V * M * N * 3)) * (img - data.targets[v]).reshape(-1))
+        if static.silhouettes:
+            white = Mesh(verts=mesh.verts, faces=mesh.faces)
+            dt = mesh.verts.dtype
+            sil = Scene(mesh=white, camera=cam, lights=lights, material=Material(ka=jnp.ones((), dt), kd=0.0, ks=0.0,
+                                                                                 n=1.0),
+                        ambient=jnp.ones((), dt), background=jnp.zeros((3,), dt))
+            a, fr = js.render_with_fragments(sil, shader="flat", terms="ambient", coverage=data.soft, plan=plan,
+                                             check_capacity=False)
+            d = d + fr.dropped
+            parts.append(jnp.sqrt(data.weights[1] / (V * M * N)) * (a[..., 0] - data.masks[v]).reshape(-1))
+        dropped.append(d)
+        res.append(jnp.concatenate(parts))
+    loss = sum(jnp.sum(r * r) for r in res)
+    if "vertices" in phys:
+        verts, _ = _geometry(spec, phys, data)
+        loss = loss + data.weights[2] * regularizer(static.regularizer, verts, data.reg, data.frame.radius)
+    return loss, (jnp.stack(dropped), res)
+
+
+def _residual_scale(static: _Static, cams, weights) -> np.ndarray:
+    """float [R]: the weight of each residual of :func:`_objective` (residual = weight * pixel difference)."""
+    w = np.asarray(weights, np.float64)
+    V = len(cams)
+    out = []
+    for c in cams:
+        M, N = c.resolution
+        if static.rgb:
+            out.append(np.full(M * N * 3, np.sqrt(w[0] / (V * M * N * 3))))
+        if static.silhouettes:
+            out.append(np.full(M * N, np.sqrt(w[1] / (V * M * N))))
+    return np.concatenate(out)
+
+
+def _adam_step(plans, static: _Static, u, opt_state, lrs, data: _Data):
+    TRACE_COUNTS["geometry_step"] += 1  # runs at trace time only
+
+    def loss(u):
+        val, (dropped, _) = _objective(static, plans, _physical(static.spec, u, data.frame), data)
+        return val, dropped
+
+    (val, dropped), g = jax.value_and_grad(loss, has_aux=True)(u)
+    updates, opt_state = optax.scale_by_adam().update(g, opt_state, u)
+    u_new = {k: u[k] - lrs[k] * updates[k] for k in u}
+    return (u_new, opt_state, val), dropped
+
+
+def _residuals_and_jacobian(plans, static: _Static, phi, rest, data: _Data):
+    """Residuals [R] and their Jacobian [R, p] w.r.t. the flat physical vector ``phi`` (vertices in ``rest``)."""
+    TRACE_COUNTS["geometry_jacobian"] += 1
+
+    def resid(phi):
+        phys = dict(static.spec.unflatten(phi), **rest)
+        _, (dropped, res) = _objective(static, plans, phys, data)
+        return jnp.concatenate(res), dropped
+
+    r, dropped = resid(phi)
+    J = jax.jacfwd(lambda p: resid(p)[0])(phi)
+    return (r, J), dropped
+
+
+# ----------------------------------------------------------------------------- result
+@dataclasses.dataclass
+class GeometryResult:
+    """The outcome of a geometry fit.
+
+    Attributes:
+      scene: the input scene with the fitted mesh (vertices after pose and offsets), material, lights, ambient.
+      cameras: fitted cameras, one per view.
+      material, lights, ambient: the fitted appearance (fixed values where not free).
+      physical: {name: NumPy value} of every free parameter (camera [V, 6], pose [6], vertices [Vn, 3] offsets
+        in radii, appearance names).
+      loss: objective at the returned parameters (full resolution, last stage's coverage).
+      history: float [steps + iterations] objective per Adam step (at that stage's resolution) and per
+        Gauss-Newton iteration; stage_ends: index in ``history`` after each stage; times: seconds since the
+        start at each history entry.
+      report: :class:`fitting.report.Report` of every free parameter but the vertices (None if not requested).
+      plans: the plan tuples used, per stage (and "refine"); traces: compiles of each stage's step.
+      interrupted: a KeyboardInterrupt stopped the fit (best parameters so far).
+      seconds: wall time; timings: {"prepare", "adam", "refine", "report"}.
+    """
+
+    scene: Scene
+    cameras: list
+    material: Material
+    lights: PointLights
+    ambient: Any
+    physical: dict
+    loss: float
+    history: np.ndarray
+    stage_ends: list
+    times: np.ndarray
+    report: Report | None
+    plans: dict
+    traces: dict
+    interrupted: bool
+    seconds: float
+    timings: dict
+    spec: GeometrySpec = None
+    iterations: int = 0
+
+    def camera_errors(self, true_cameras) -> np.ndarray:
+        """float [V]: distance of each fitted eye from the true one, in units of the true eye-target distance."""
+        out = []
+        for c, t in zip(self.cameras, as_camera_list(true_cameras)):
+            te, tt = np.asarray(t.eye, np.float64), np.asarray(t.target, np.float64)
+            out.append(np.linalg.norm(np.asarray(c.eye, np.float64) - te) / np.linalg.norm(te - tt))
+        return np.asarray(out)
+
+    def images(self, *, coverage="hard", shader="phong", terms="combined") -> list:
+        """The fitted scene rendered by every fitted camera (NumPy [M, N, 3] each)."""
+        return [np.asarray(js.render(self.scene.replace(camera=c), coverage=coverage, shader=shader, terms=terms))
+                for c in self.cameras]
+
+    def summary(self) -> str:
+        head = (f"geometry fit: loss {self.loss:.3e} after {self.stage_ends[-1] if self.stage_ends else 0} Adam steps "
+                f"in {len(self.stage_ends)} stage(s) + {self.iterations} Gauss-Newton iterations, {self.seconds:.1f} s"
+                + (" (INTERRUPTED: best so far)" if self.interrupted else ""))
+        return head + ("\n" + str(self.report) if self.report is not None else "")
+
+
+# ----------------------------------------------------------------------------- checks between steps
+def _check_step(spec: GeometrySpec, u, data: _Data, step: int, phase: str, best_fn):
+    """Raise :class:`FitDiverged` if the parameters after ``step`` are not finite or a camera degenerated."""
+    for name, val in u.items():
+        a = np.asarray(val)
+        if not np.all(np.isfinite(a)):
+            where = ""
+            if name == "camera":
+                where = f"[{int(np.argwhere(~np.isfinite(a))[0][0])}]"
+            label = ("vertices" if name == "vertices" else name + where)
+            raise FitDiverged(f"{phase} step {step} made {label} non-finite (NaN or Inf): the learning rate may be "
+                              f"too large for this problem; the best parameters so far are on .best",
+                              parameter=label, step=step, phase=phase, best=best_fn())
+    if "camera" in u or "pose" in u or "vertices" in u:
+        phys = _physical(spec, u, data.frame)
+        verts, cams = _geometry(spec, phys, data)
+        if not np.all(np.isfinite(np.asarray(verts))):
+            raise FitDiverged(f"{phase} step {step} made the vertices non-finite", parameter="vertices", step=step,
+                              phase=phase, best=best_fn())
+        for v, c in enumerate(cams):
+            eye, tgt = np.asarray(c.eye, np.float64), np.asarray(c.target, np.float64)
+            d = float(np.asarray(data.distances[v]))
+            if not (np.all(np.isfinite(eye)) and np.all(np.isfinite(tgt))) or np.linalg.norm(eye - tgt) <= 1e-9 * d:
+                raise FitDiverged(f"{phase} step {step} made camera[{v}] degenerate (eye {eye} equal to its target "
+                                  f"{tgt}, or not finite); the best parameters so far are on .best",
+                                  parameter=f"camera[{v}]", step=step, phase=phase, best=best_fn())
+
+
+# ----------------------------------------------------------------------------- the fit
+def _box_down(img: np.ndarray, k: int) -> np.ndarray:
+    if k == 1:
+        return img
+    M, N = img.shape[:2]
+    return img.reshape(M // k, k, N // k, k, *img.shape[2:]).mean(axis=(1, 3))
+
+
+def _scaled(cam: Camera, k: int) -> Camera:
+    M, N = cam.resolution
+    return cam if k == 1 else dataclasses.replace(cam, resolution=(M // k, N // k))
+
+
+def _check_masks(masks, cams):
+    if masks is None:
+        return None
+    arr = list(masks) if isinstance(masks, (list, tuple)) else list(np.asarray(masks)[None]
+                                                                     if np.ndim(masks) == 2 else np.asarray(masks))
+    if len(arr) != len(cams):
+        raise SceneError(f"got {len(arr)} mask(s) for {len(cams)} camera(s): give one silhouette per view")
+    out = []
+    for v, (m, c) in enumerate(zip(arr, cams)):
+        m = np.asarray(m)
+        if m.dtype == np.bool_:
+            m = m.astype(np.float64)
+        if m.ndim != 2 or m.shape != tuple(c.resolution):
+            raise SceneError(f"mask {v} must have shape {tuple(c.resolution)} (the camera resolution), got {m.shape}")
+        m = np.asarray(m, np.float64)
+        if not np.all(np.isfinite(m)) or m.min() < 0 or m.max() > 1:
+            raise SceneError(f"mask {v} must hold finite values in [0, 1]")
+        out.append(m)
+    return out
+
+
+def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[str, Any] | None = None,
+                 init: Mapping[str, Any] | None = None, cameras=None, coverage="soft", schedule=None,
+                 steps: int = 150, refine: int = 15, lr: Mapping[str, float] | None = None, masks=None,
+                 silhouette_weight: float = 1.0, regularizer: str = "laplacian", regularizer_weight: float = 1.0,
+                 shader: str = "phong", terms="combined", rgb=None, headroom: float = 1.5, report: bool = True,
+                 noise_floor: float = 1 / 255, tolerances: Mapping[str, float] | None = None,
+                 callback: Callable[[dict], None] | None = None, progress: bool = False, **unsupported):
+    """Fit cameras, pose and/or vertices (and appearance) to target images (see the module docstring).
+
+    Args:
+      scene: mesh, background, and the start of every free parameter (the camera if ``cameras`` is None).
+      targets: [M, N, 3], [V, M, N, 3] or a list, one per camera (hard renders or photographs), or None
+        with ``masks`` (silhouettes only).
+      free: names from :data:`GEOMETRY_NAMES` and :data:`fitting.params.NAMES`.
+      fixed, rgb: as :func:`fitting.fit` (appearance names only).
+      init: {appearance name: start value} (default: the scene's values).
+      cameras: the starting cameras (None: ``scene.camera``).
+      coverage: "soft" (default) or a :class:`jaxshade.Soft`: the model's coverage (stages may override).
+      schedule: sequence of :class:`Stage` (default :func:`default_schedule` of ``steps``).
+      steps: total Adam steps of the default schedule.
+      refine: Gauss-Newton iterations after Adam on every free parameter but the vertices (0: none).
+      lr: {group: Adam learning rate} overriding :data:`DEFAULT_LR`.
+      masks: optional target silhouettes [M, N] per view in [0, 1]; silhouette_weight: their weight.
+      regularizer: "laplacian" (uniform), "cotangent" or "edge" (free vertices); regularizer_weight: its weight.
+      shader, terms: the forward model (as :func:`jaxshade.render`).
+      headroom: capacity factor of every plan.
+      report: compute the uncertainty report; noise_floor, tolerances: as :func:`fitting.report.build_report`.
+      callback: called after every step with {"phase", "stage", "step", "loss"}; raising
+        KeyboardInterrupt stops the fit (best so far, ``interrupted=True``).
+    Returns:
+      :class:`GeometryResult`.
+    Raises:
+      OptionError / SceneError for bad input; :class:`FitDiverged` when a step produced an invalid geometry.
+    """
+    t_start = time.perf_counter()
+    for k in ("starts", "keep", "explore", "polish", "seed", "adam_pixels", "robust", "raster", "pad_to", "truth"):
+        unsupported.pop(k, None)  # options of the appearance fit that a geometry fit has no use for
+    if unsupported:
+        raise OptionError(f"option(s) {sorted(unsupported)} are not options of a geometry fit")
+    if not isinstance(scene, Scene):
+        raise OptionError(f"fit expects a jaxshade.Scene, got {type(scene).__name__}")
+    app_free, geo_free = _split_free(free, fixed)
+    if not geo_free:
+        raise OptionError("fit_geometry needs a geometry name in free: one of " + str(GEOMETRY_NAMES))
+    soft = _soft_coverage(coverage)
+    cams = as_camera_list(cameras, scene)
+    if len({c.near for c in cams}) > 1:
+        raise OptionError("all cameras of a fit must share one near plane")
+    if int(steps) != steps or steps < 0 or int(refine) != refine or refine < 0:
+        raise OptionError(f"need integer steps >= 0 and refine >= 0, got steps={steps!r}, refine={refine!r}")
+    if regularizer not in REGULARIZERS:
+        raise OptionError(f"unknown regularizer {regularizer!r}: choose from {REGULARIZERS}")
+    for name, w in (("regularizer_weight", regularizer_weight), ("silhouette_weight", silhouette_weight),
+                    ("headroom", headroom)):
+        if not (isinstance(w, (int, float, np.floating)) and w >= 0 and math.isfinite(w)):
+            raise OptionError(f"{name} must be a non-negative number, got {w!r}")
+    if headroom < 1:
+        raise OptionError(f"headroom must be >= 1, got {headroom!r}")
+    lrs = _check_lr(lr)
+    if init is not None and not isinstance(init, Mapping):
+        raise OptionError(f"init must be a dict {{appearance name: value}} for a geometry fit, got {init!r}")
+    if init:
+        bad = [n for n in init if n not in app_free]
+        if bad:
+            raise OptionError(f"init given for {bad}, which are not free appearance parameters")
+    imgs = None if targets is None else check_targets(targets, cams)
+    mks = _check_masks(masks, cams)
+    if imgs is None and mks is None:
+        raise OptionError("give targets, masks, or both")
+    stages = _check_schedule(default_schedule(steps, cams) if schedule is None else schedule, cams)
+    from jaxshade.shading import check_shader
+    from jaxshade.lighting import parse_terms
+
+    check_shader(shader, scene)
+    terms = parse_terms(terms)
+    for cam in cams:
+        js.validate_scene(scene.replace(camera=cam))
+
+    dt = scene.mesh.verts.dtype
+    frame = P.object_frame(scene)
+    aspec, values = P.make_spec(scene, app_free or ("ka",), fixed=fixed, rgb=rgb)
+    if not app_free:
+        aspec = dataclasses.replace(aspec, free=())
+    spec = GeometrySpec(appearance=aspec, geometry=geo_free, views=len(cams), num_verts=scene.mesh.num_verts)
+    phys0 = {n: jnp.asarray(values[n] if not (init and n in init) else
+                            P._coerce(n, init[n], aspec.shape(n), dt), dt) for n in app_free}
+    if "camera" in geo_free:
+        phys0["camera"] = jnp.zeros((len(cams), 6), dt)
+    if "pose" in geo_free:
+        phys0["pose"] = jnp.zeros((6,), dt)
+    if "vertices" in geo_free:
+        phys0["vertices"] = jnp.zeros((scene.mesh.num_verts, 3), dt)
+    fixed_vals = {k: jnp.asarray(v, dt) for k, v in values.items()}
+    reg_np = regularizer_data(regularizer, np.asarray(scene.mesh.verts, np.float64), np.asarray(scene.mesh.faces),
+                              scene.mesh.num_verts)
+    reg = {k: jnp.asarray(v, dt) if v.dtype.kind == "f" else jnp.asarray(v) for k, v in reg_np.items()}
+    distances = jnp.asarray([np.linalg.norm(np.asarray(c.eye, np.float64) - np.asarray(c.target, np.float64))
+                             for c in cams], dt)
+    weights = jnp.asarray([1.0, float(silhouette_weight), float(regularizer_weight)], dt)
+    static = _Static(spec=spec, shader=shader, terms=terms, regularizer=regularizer, silhouettes=mks is not None,
+                     rgb=imgs is not None)
+
+    def stage_data(k: int, cover):
+        return _Data(mesh=scene.mesh, cameras=tuple(_scaled(c, k) for c in cams), distances=distances,
+                     targets=tuple(jnp.asarray(_box_down(t, k), dt) for t in imgs) if imgs is not None else (),
+                     masks=tuple(jnp.asarray(_box_down(m, k), dt) for m in mks) if mks is not None else (),
+                     fixed=fixed_vals, frame=frame, soft=cover, background=jnp.asarray(scene.background, dt), reg=reg,
+                     weights=weights)
+
+    t_prep = time.perf_counter() - t_start
+    u = {k: jnp.asarray(v, dt) for k, v in _unconstrained(phys0, frame).items()}
+    group = {k: ("appearance" if k in P.NAMES else k) for k in u}
+    history, times, stage_ends, plans_used, traces = [], [], [], {}, {}
+    best = {"loss": np.inf, "u": u, "stage": None}
+    interrupted = False
+    final_data = None
+    global_step = 0
+
+    def result_of(u_best, loss, rep=None, iterations=0, timings=None):
+        phys = _physical(spec, u_best, frame)
+        verts, fitted = _geometry(spec, phys, stage_data(1, soft))
+        mat, lights, amb = P.assemble({k: v for k, v in phys.items() if k in P.NAMES}, fixed_vals)
+        sc = scene.replace(mesh=dataclasses.replace(scene.mesh, verts=verts), material=mat, lights=lights,
+                           ambient=amb, camera=fitted[0])
+        return GeometryResult(scene=sc, cameras=list(fitted), material=mat, lights=lights, ambient=amb,
+                              physical={k: np.asarray(v) for k, v in phys.items()}, loss=float(loss),
+                              history=np.asarray(history, np.float64), stage_ends=list(stage_ends),
+                              times=np.asarray(times, np.float64), report=rep, plans=dict(plans_used),
+                              traces=dict(traces), interrupted=interrupted, seconds=time.perf_counter() - t_start,
+                              timings=timings or {}, spec=spec, iterations=iterations)
+
+    def best_so_far():
+        return result_of(best["u"], best["loss"])
+
+    def notify(info):
+        if callback is not None:
+            callback(info)
+
+    t0 = time.perf_counter()
+    try:
+        for si, stage in enumerate(stages):
+            cover = soft if stage.coverage is None else _soft_coverage(stage.coverage)
+            data = stage_data(int(stage.scale), cover)
+            final_data = data
+            step = js.Replanner(lambda plans, u, o, l, d: _adam_step(plans, static, u, o, l, d),
+                                lambda u, o, l, d: _views(spec, _physical(spec, u, frame), d),
+                                coverage=cover, headroom=headroom)
+            opt_state = optax.scale_by_adam().init(u)
+            n = int(stage.steps)
+            sched = optax.cosine_decay_schedule(1.0, max(n, 1), alpha=0.05)
+            for t in range(n):
+                f = float(stage.lr) * float(sched(t))
+                lr_t = {k: jnp.asarray(lrs[group[k]] * f, dt) for k in u}
+                u_new, opt_new, val = step(u, opt_state, lr_t, data)
+                val = float(val)
+                history.append(val)
+                times.append(time.perf_counter() - t_start)
+                if val < best["loss"] or best["stage"] != si:  # a coarser stage's loss is not comparable
+                    best.update(loss=val, u=u, stage=si)
+                _check_step(spec, u_new, data, global_step, f"Adam (stage {si})", best_so_far)
+                u, opt_state = u_new, opt_new
+                global_step += 1
+                notify({"phase": "adam", "stage": si, "step": t, "loss": val})
+            plans_used[si] = list(step.plans)
+            traces[si] = step.traces
+            stage_ends.append(len(history))
+    except KeyboardInterrupt:
+        interrupted = True
+    t_adam = time.perf_counter() - t0
+
+    # final point of the Adam phase: the last iterate (its loss was not evaluated) or the best seen
+    u_fin = u if not interrupted else best["u"]
+    t1 = time.perf_counter()
+    data = stage_data(1, final_data.soft if final_data is not None else soft)
+    phys = _physical(spec, u_fin, frame)
+    rest = {k: v for k, v in phys.items() if k == "vertices"}
+    phi = np.asarray(spec.flatten(phys), np.float64)
+    jac = js.Replanner(lambda plans, phi, rest, d: _residuals_and_jacobian(plans, static, phi, rest, d),
+                       lambda phi, rest, d: _views(spec, dict(spec.unflatten(phi), **rest), d),
+                       coverage=data.soft, headroom=headroom)
+
+    def evaluate(phi):
+        r, J = jac(jnp.asarray(phi, dt), rest, data)
+        return np.asarray(r, np.float64), np.asarray(J, np.float64)
+
+    iterations = 0
+    r = J = None
+    if spec.size and not interrupted and (refine > 0 or report):
+        r, J = evaluate(phi)
+        if refine > 0:
+            try:
+                phi, r, J, iterations = _levenberg_marquardt(spec, phi, r, J, evaluate, refine, data, rest,
+                                                             global_step, best_so_far, notify, history, times,
+                                                             t_start)
+            except KeyboardInterrupt:
+                interrupted = True
+        plans_used["refine"] = list(jac.plans)
+        traces["refine"] = jac.traces
+    t_refine = time.perf_counter() - t1
+    if spec.size:
+        phys = dict(spec.unflatten(jnp.asarray(phi, dt)), **rest)
+    u_out = _unconstrained(phys, frame)
+    t2 = time.perf_counter()
+    rep = None
+    if report and r is not None and not interrupted:
+        scale = _residual_scale(static, cams, weights)  # weighted residuals -> pixel residuals
+        keep = scale > 0
+        rep = build_report(spec, phi, r[keep] / scale[keep], J[keep] / scale[keep, None], frame=frame, fixed=values,
+                           noise_floor=noise_floor, tolerances=tolerances)
+    reg_term = 0.0
+    if "vertices" in phys:
+        verts, _ = _geometry(spec, phys, data)
+        reg_term = float(regularizer_weight) * float(regularizer(static.regularizer, verts, data.reg, frame.radius))
+    loss = float(r @ r) + reg_term if r is not None else (history[-1] if history else float("nan"))
+    timings = {"prepare": t_prep, "adam": t_adam, "refine": t_refine, "report": time.perf_counter() - t2}
+    return result_of(u_out, loss, rep, iterations, timings)
+
+
+def _levenberg_marquardt(spec, phi, r, J, evaluate, iters, data, rest, step0, best_fn, notify, history, times,
+                         t_start, tol: float = 1e-12):
+    """Projected Levenberg-Marquardt (Marquardt scaling) from ``phi``; returns (phi, r, J, iterations)."""
+    lo, hi = spec.bounds()
+    cost = float(r @ r)
+    mu = 1e-3
+    it = 0
+    while it < iters:
+        g = J.T @ r
+        H = J.T @ J
+        d = np.maximum(np.diag(H).copy(), 1e-12 * max(float(np.diag(H).max(initial=0.0)), 1e-300))
+        accepted = False
+        for _ in range(10):
+            try:
+                delta = -np.linalg.solve(H + mu * np.diag(d), g)
+            except np.linalg.LinAlgError:
+                mu *= 10
+                continue
+            new = np.clip(phi + delta, lo, hi)
+            _check_step(spec, _unconstrained(dict(spec.unflatten(jnp.asarray(new)), **rest), data.frame), data,
+                        step0 + it, "Gauss-Newton", best_fn)
+            r2, J2 = evaluate(new)
+            cost2 = float(r2 @ r2)
+            if np.isfinite(cost2) and cost2 < cost:
+                accepted = True
+                break
+            mu *= 6
+        if not accepted:
+            break
+        decrease = cost - cost2
+        phi, r, J, cost = new, r2, J2, cost2
+        mu = max(mu / 4, 1e-12)
+        it += 1
+        history.append(cost)
+        times.append(time.perf_counter() - t_start)
+        notify({"phase": "refine", "stage": None, "step": it - 1, "loss": cost})
+        if decrease <= tol * max(cost, 1e-300) or cost <= 1e-20:
+            break
+    return phi, r, J, it
+
+
+# ----------------------------------------------------------------------------- shape metrics
+def chamfer_and_normals(verts_a, faces_a, verts_b, faces_b, *, samples: int = 5000, seed: int = 0):
+    """Symmetric Chamfer distance (mean squared nearest-neighbor distance, both ways, as PyTorch3D's
+    ``chamfer_distance``) and normal consistency (mean |cos| between the normals of nearest neighbors) of
+    points sampled uniformly on two meshes. NumPy; returns (chamfer, normal_consistency)."""
+    rng = np.random.default_rng(seed)
+
+    def sample(v, f):
+        v, f = np.asarray(v, np.float64), np.asarray(f)
+        a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+        cr = np.cross(b - a, c - a)
+        area = np.linalg.norm(cr, axis=1)
+        k = rng.choice(len(f), samples, p=area / area.sum())
+        s, t = rng.uniform(size=(2, samples))
+        su = np.sqrt(s)
+        pts = (1 - su)[:, None] * a[k] + (su * (1 - t))[:, None] * b[k] + (su * t)[:, None] * c[k]
+        return pts, cr[k] / np.maximum(area[k], 1e-300)[:, None]
+
+    pa, na = sample(verts_a, faces_a)
+    pb, nb = sample(verts_b, faces_b)
+
+    def nearest(p, q):
+        out = np.empty(len(p), int)
+        for i in range(0, len(p), 1024):
+            d = ((p[i:i + 1024, None, :] - q[None]) ** 2).sum(-1)
+            out[i:i + 1024] = np.argmin(d, axis=1)
+        return out
+
+    ab, ba = nearest(pa, pb), nearest(pb, pa)
+    chamfer = float(np.mean(np.sum((pa - pb[ab]) ** 2, 1)) + np.mean(np.sum((pb - pa[ba]) ** 2, 1)))
+    normal = float(0.5 * (np.mean(np.abs(np.sum(na * nb[ab], 1))) + np.mean(np.abs(np.sum(nb * na[ba], 1)))))
+    return chamfer, normal
