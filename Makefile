@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 OUT ?= out
 
-.PHONY: venv demo test test-slow bench bench-recovery bench-fitting bench-peers bench-scaling clean
+.PHONY: venv demo test test-slow bench bench-recovery bench-fitting bench-geometry bench-peers bench-scaling clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -41,6 +41,10 @@ bench-scaling: $(STAMP)
 # fitting settings versus parameter error and time: the Pareto front (~10 min)
 bench-fitting: $(STAMP)
 	$(BIN)/python benchmarks/fitting_pareto.py
+
+# cameras, pose and shape from hard targets (GEOMETRY_ARGS=--quick for a smoke run)
+bench-geometry: $(STAMP)
+	$(BIN)/python benchmarks/geometry.py $(GEOMETRY_ARGS)
 
 # opt-in: installs the peer renderers into benchmarks/.peers/ (apt-get + pip), then compares (~5 min)
 bench-peers: $(STAMP)

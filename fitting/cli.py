@@ -57,12 +57,13 @@ def _types():
 
 
 def _parse_names(text: str) -> tuple[str, ...]:
+    from fitting.geometry import GEOMETRY_NAMES
     from fitting.params import NAMES
 
     names = tuple(t.strip() for t in text.split(",") if t.strip())
-    bad = [n for n in names if n not in NAMES]
+    bad = [n for n in names if n not in NAMES + GEOMETRY_NAMES]
     if bad or not names:
-        raise argparse.ArgumentTypeError(f"{text!r}: choose a comma list of {', '.join(NAMES)}")
+        raise argparse.ArgumentTypeError(f"{text!r}: choose a comma list of {', '.join(NAMES + GEOMETRY_NAMES)}")
     return names
 
 
@@ -109,7 +110,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g = p.add_argument_group("what to fit")
     g.add_argument("--free", type=_parse_names, default=None, metavar="NAMES",
                    help="comma list of ka,kd,ks,n,light_positions,light_intensities,ambient "
-                        "(default ka,kd,ks,n,light_positions)")
+                        "(default ka,kd,ks,n,light_positions) and of the geometry names camera (a pose "
+                        "correction per view), pose (the object's rotation and translation), vertices "
+                        "(per-vertex offsets): these start from the given scene and cameras")
+    g.add_argument("--regularizer", choices=("laplacian", "cotangent", "edge"), default="laplacian",
+                   help="shape regularizer of free vertices")
+    g.add_argument("--regularizer-weight", type=float, default=1.0, help="weight of the shape regularizer")
     g.add_argument("--fix", type=_parse_fix, action="append", default=[], metavar="NAME=VALUE",
                    help="hold a parameter at a value (repeat); e.g. --fix ks=0.3 --fix kd=0.8,0.7,0.6")
     g.add_argument("--rgb", type=_parse_names, default=None, metavar="NAMES",
@@ -327,6 +333,8 @@ def run_fit(args) -> int:
     for name, val in args.fix:
         fixed[name] = val
     os.makedirs(args.out, exist_ok=True)
+    if fitting.geometry.wants_geometry(free):
+        return _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0)
     res = fitting.fit(scene, imgs, cameras=cams, free=free, fixed=fixed, rgb=args.rgb, steps=args.steps,
                       starts=args.starts, keep=args.keep, refine=args.refine, lr=args.lr, seed=args.seed,
                       shader=shader, terms=terms, truth=truth, progress=not args.no_progress)
@@ -352,6 +360,34 @@ def run_fit(args) -> int:
         print("jaxshade fit: interrupted: wrote the best parameters found so far", file=sys.stderr)
         return 130
     return 0
+
+
+def _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0) -> int:
+    """``jaxshade fit --free ...camera|pose|vertices``: params.json (cameras, pose, appearance, report) and
+    comparison.png."""
+    import fitting
+
+    res = fitting.fit(scene, imgs, cameras=cams, free=free, fixed=fixed, rgb=args.rgb, steps=args.steps,
+                      refine=args.refine, shader=shader, terms=terms, regularizer=args.regularizer,
+                      regularizer_weight=args.regularizer_weight)
+    out = {
+        "scene": os.path.abspath(args.scene), "targets": [os.path.abspath(t) for t in args.targets],
+        "free": list(free), "fixed": {k: _jsonable(v) for k, v in fixed.items()},
+        "cameras": [{k: _jsonable(getattr(c, k)) for k in ("eye", "target", "up")} for c in res.cameras],
+        "pose": _jsonable(res.physical["pose"]) if "pose" in res.physical else None,
+        "material": {k: _jsonable(getattr(res.material, k)) for k in ("ka", "kd", "ks", "n")},
+        "lights": {"positions": _jsonable(res.lights.positions), "intensities": _jsonable(res.lights.intensities)},
+        "ambient": _jsonable(res.ambient), "loss": res.loss, "seconds": res.seconds, "timings": res.timings,
+        "history": _jsonable(res.history), "interrupted": res.interrupted,
+        "report": res.report.to_dict() if res.report is not None else None,
+    }
+    with open(os.path.join(args.out, "params.json"), "w") as f:
+        json.dump(out, f, indent=2)
+    _save_comparison(os.path.join(args.out, "comparison.png"), imgs, res.images(shader=shader, terms=terms),
+                     args.diff_gain)
+    print(res.summary())
+    print(f"wrote {os.path.join(args.out, 'params.json')}, comparison.png ({time.perf_counter() - t0:.1f} s in all)")
+    return 130 if res.interrupted else 0
 
 
 def handler(args) -> int:

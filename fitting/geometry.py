@@ -558,6 +558,19 @@ def _residuals_and_jacobian(plans, static: _Static, phi, rest, data: _Data):
     return (r, J), dropped
 
 
+#: the last plans of each kind of step (static configuration, resolution, views, coverage mode): the next fit of
+#: the same kind starts from them, so a series of fits (a benchmark, a batch of images) compiles once per plan
+#: growth instead of once per fit (a plan that proves too small is re-planned as usual)
+_LAST_PLANS: dict = {}
+
+
+def _remember(key, plan):
+    if plan is not None:
+        _LAST_PLANS[key] = plan
+        while len(_LAST_PLANS) > 32:
+            _LAST_PLANS.pop(next(iter(_LAST_PLANS)))
+
+
 # ----------------------------------------------------------------------------- result
 @dataclasses.dataclass
 class GeometryResult:
@@ -707,7 +720,8 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
       shader, terms: the forward model (as :func:`jaxshade.render`).
       headroom: capacity factor of every plan.
       report: compute the uncertainty report; noise_floor, tolerances: as :func:`fitting.report.build_report`.
-      callback: called after every step with {"phase", "stage", "step", "loss"}; raising
+      callback: called after every step with {"phase", "stage", "step", "loss" (before the step),
+        "physical" (the parameters after it)}; raising
         KeyboardInterrupt stops the fit (best so far, ``interrupted=True``).
     Returns:
       :class:`GeometryResult`.
@@ -824,16 +838,16 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
             cover = soft if stage.coverage is None else _soft_coverage(stage.coverage)
             data = stage_data(int(stage.scale), cover)
             final_data = data
-            step = js.Replanner(lambda plans, u, o, l, d: _adam_step(plans, static, u, o, l, d),
-                                lambda u, o, l, d: _views(spec, _physical(spec, u, frame), d),
-                                coverage=cover, headroom=headroom)
+            key = (static, data.cameras[0].resolution, len(cams), type(cover), getattr(cover, "mode", None))
+            step = js.Replanner(_adam_step, lambda st, u, o, l, d: _views(spec, _physical(spec, u, frame), d),
+                                coverage=cover, headroom=headroom, static_argnums=(0,), plan=_LAST_PLANS.get(key))
             opt_state = optax.scale_by_adam().init(u)
             n = int(stage.steps)
             sched = optax.cosine_decay_schedule(1.0, max(n, 1), alpha=0.05)
             for t in range(n):
                 f = float(stage.lr) * float(sched(t))
                 lr_t = {k: jnp.asarray(lrs[group[k]] * f, dt) for k in u}
-                u_new, opt_new, val = step(u, opt_state, lr_t, data)
+                u_new, opt_new, val = step(static, u, opt_state, lr_t, data)
                 val = float(val)
                 history.append(val)
                 times.append(time.perf_counter() - t_start)
@@ -842,7 +856,8 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                 _check_step(spec, u_new, data, global_step, f"Adam (stage {si})", best_so_far)
                 u, opt_state = u_new, opt_new
                 global_step += 1
-                notify({"phase": "adam", "stage": si, "step": t, "loss": val})
+                notify({"phase": "adam", "stage": si, "step": t, "loss": val, "physical": _physical(spec, u, frame)})
+            _remember(key, step.plan)
             plans_used[si] = list(step.plans)
             traces[si] = step.traces
             stage_ends.append(len(history))
@@ -857,12 +872,13 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     phys = _physical(spec, u_fin, frame)
     rest = {k: v for k, v in phys.items() if k == "vertices"}
     phi = np.asarray(spec.flatten(phys), np.float64)
-    jac = js.Replanner(lambda plans, phi, rest, d: _residuals_and_jacobian(plans, static, phi, rest, d),
-                       lambda phi, rest, d: _views(spec, dict(spec.unflatten(phi), **rest), d),
-                       coverage=data.soft, headroom=headroom)
+    jkey = ("jacobian", static, cams[0].resolution, len(cams), getattr(data.soft, "mode", None))
+    jac = js.Replanner(_residuals_and_jacobian,
+                       lambda st, phi, rest, d: _views(spec, dict(spec.unflatten(phi), **rest), d),
+                       coverage=data.soft, headroom=headroom, static_argnums=(0,), plan=_LAST_PLANS.get(jkey))
 
     def evaluate(phi):
-        r, J = jac(jnp.asarray(phi, dt), rest, data)
+        r, J = jac(static, jnp.asarray(phi, dt), rest, data)
         return np.asarray(r, np.float64), np.asarray(J, np.float64)
 
     iterations = 0
@@ -876,6 +892,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                                                              t_start)
             except KeyboardInterrupt:
                 interrupted = True
+        _remember(jkey, jac.plan)
         plans_used["refine"] = list(jac.plans)
         traces["refine"] = jac.traces
     t_refine = time.perf_counter() - t1
@@ -933,7 +950,8 @@ def _levenberg_marquardt(spec, phi, r, J, evaluate, iters, data, rest, step0, be
         it += 1
         history.append(cost)
         times.append(time.perf_counter() - t_start)
-        notify({"phase": "refine", "stage": None, "step": it - 1, "loss": cost})
+        notify({"phase": "refine", "stage": None, "step": it - 1, "loss": cost,
+                "physical": dict(spec.unflatten(jnp.asarray(phi)), **rest)})
         if decrease <= tol * max(cost, 1e-300) or cost <= 1e-20:
             break
     return phi, r, J, it

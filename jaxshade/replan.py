@@ -29,7 +29,8 @@ the old one, so capacities only grow and a geometry that moves back and forth
 does not alternate between plans), and the function runs again. The jitted
 function therefore compiles once per plan (:attr:`Replanner.traces`), never per
 step, and never silently falls back to the dense path: it always receives a
-plan.
+plan. Compiled code is shared by every Replanner of the same function (define
+``fn`` once, at module level, not as a fresh closure per loop).
 """
 from __future__ import annotations
 
@@ -84,6 +85,23 @@ def plan_views(views: Sequence[tuple[Mesh, Camera]], *, soft=None, headroom: flo
     return tuple(plans)
 
 
+#: fn, static argument positions -> (jitted fn, [trace count]): Replanners of one function share compiled code
+_JITS: dict = {}
+
+
+def _jitted(fn, static_argnums: tuple):
+    key = (fn, static_argnums)
+    if key not in _JITS:
+        counter = [0]
+
+        def traced(plan, *args):
+            counter[0] += 1  # runs at trace time only: one per compile
+            return fn(plan, *args)
+
+        _JITS[key] = (jax.jit(traced, static_argnums=(0,) + tuple(i + 1 for i in static_argnums)), counter)
+    return _JITS[key]
+
+
 class Replanner:
     """A jitted function of moving geometry with capacities managed between calls (see the module docstring).
 
@@ -98,14 +116,19 @@ class Replanner:
         arguments, outside ``jit``, only when a plan is made).
       coverage: "hard", "soft" or a :class:`jaxshade.Soft`: what the plans are counted for.
       headroom: capacity factor over the counted work when planning (default 1.5).
+      static_argnums: positions in ``args`` of further static (hashable) arguments.
+      plan: a first plan to try (e.g. the last plan of a similar loop: a plan that is large enough
+        is used as is, with no counting pass and no new compile); None: counted at the first call.
       max_replans: re-plans allowed within one call before giving up (RuntimeError).
     Attributes:
       plan: the current plan (None before the first call); plans: every plan used, in order;
-      traces: how many times ``fn`` was traced (compiled), i.e. at most ``len(plans)``.
+      traces: how many times ``fn`` was traced (compiled) during this object's calls: at most
+        ``len(plans)`` (fewer when another Replanner of the same ``fn`` compiled a plan already:
+        the compiled code is shared by every Replanner of one function).
     """
 
     def __init__(self, fn: Callable[..., Any], geometry: Callable[..., Any], *, coverage="soft",
-                 headroom: float = 1.5, max_replans: int = 3):
+                 headroom: float = 1.5, static_argnums: Sequence[int] = (), plan=None, max_replans: int = 3):
         from .render import parse_coverage
 
         if not callable(fn) or not callable(geometry):
@@ -115,18 +138,15 @@ class Replanner:
         self.soft = parse_coverage(coverage)
         self.headroom = float(headroom)
         self.max_replans = int(max_replans)
-        self.plan = None
-        self.plans: list = []
+        if plan is not None and not (isinstance(plan, RasterPlan) or (
+                isinstance(plan, tuple) and plan and all(isinstance(p, RasterPlan) for p in plan))):
+            raise OptionError(f"plan must be a jaxshade.RasterPlan or a tuple of them, got {type(plan).__name__}")
+        self.plan = plan
+        self.plans: list = [] if plan is None else [plan]
         self.traces = 0
-        self._fn = fn
         self._geometry = geometry
-        self._single = None
-
-        def traced(plan, *args):
-            self.traces += 1  # runs at trace time only: one per compile
-            return fn(plan, *args)
-
-        self._jit = jax.jit(traced, static_argnums=0)
+        self._single = None if plan is None else isinstance(plan, RasterPlan)
+        self._jit, self._counter = _jitted(fn, tuple(int(i) for i in static_argnums))
 
     def replan(self, *args):
         """Count a new plan from the geometry of ``args`` (united with the current one) and make it current."""
@@ -147,7 +167,9 @@ class Replanner:
         if self.plan is None:
             self.replan(*args)
         for attempt in range(self.max_replans + 1):
+            before = self._counter[0]
             out, dropped = self._jit(self.plan, *args)
+            self.traces += self._counter[0] - before
             n = int(np.sum(np.asarray(dropped)))
             if n == 0:
                 return out

@@ -1,0 +1,309 @@
+"""Geometry benchmark: camera poses, joint camera + appearance, and shape, fitted to hard-path targets.
+
+    python benchmarks/geometry.py                 # the full run (make bench-geometry)
+    python benchmarks/geometry.py --quick         # a smoke test: 64 x 64, 2 perturbations per mesh, few steps
+    python benchmarks/geometry.py --perturbations 5 --parts pose
+
+Parts (``--parts``, default all):
+
+* **pose**: camera-pose recovery on three meshes -- the bundled cat (``jaxshade.cat_scene``), the older
+  assignment mesh (``tests/data/old_h3_2023.npy``) and a generated bumpy, vertex-colored icosphere -- each
+  with ``--perturbations`` random starts: the eye moved by 3-15% of its distance to the look-at target in
+  a random direction (target and up kept). ``fitting.fit(..., free=("camera",))`` with its defaults
+  (the resolution pyramid of the default soft coverage, then Gauss-Newton). Success: the fitted eye
+  within 0.1% of the distance of the true eye. Reported: success rate, median and worst error, median time.
+* **joint**: camera + kd + ks + light position of the cat from a 5% camera error, kd and ks off by 20%
+  and the light moved by 10% of its distance.
+* **shape**: an icosphere deformed into the generated mesh from 4 views of silhouettes and shading
+  (``free=("vertices",)``, Laplacian regularizer), with the Chamfer distance and the normal consistency
+  against the true surface (PyTorch3D's mesh-fitting figures: 5000 points sampled on each surface).
+* **schedule**: the camera error versus time of three softness schedules on one problem: the default
+  edge coverage at full resolution only, the default pyramid (1/4, 1/2, full size), and a decreasing blur
+  (``Soft(mode="blur")``, sigma 1 then 0.5 pixels) before the edge mode.
+
+Times are wall seconds per ``fit`` call, XLA compilation included where a fit brings a plan not seen
+before (the fitter reuses the last plans of a step kind, so a series of fits compiles once per plan
+growth). Writes ``benchmarks/results/geometry.{md,json,png}`` stamped with the machine and its load.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+sys.path.insert(0, ROOT)
+sys.path.insert(0, HERE)
+
+import jax.numpy as jnp  # noqa: E402
+
+import fitting  # noqa: E402
+import jaxshade as js  # noqa: E402
+from fitting import geometry as G  # noqa: E402
+from _common import machine_stamp  # noqa: E402
+
+RESULTS = os.path.join(HERE, "results")
+
+
+def blob_mesh(subdivisions: int = 3) -> js.Mesh:
+    """A generated, asymmetric, vertex-colored mesh: an icosphere with low-frequency bumps, squashed."""
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdivisions=subdivisions)
+    v = np.asarray(s.vertices)
+    v = v * (1 + 0.25 * np.sin(3 * v[:, 0]) * np.cos(2 * v[:, 1]))[:, None] * np.array([1.3, 1.0, 0.8])
+    col = 0.5 + 0.5 * np.stack([np.sin(4 * v[:, 0]), np.cos(3 * v[:, 1]), np.sin(5 * v[:, 2])], -1)
+    return js.Mesh(verts=v.astype(np.float32), faces=np.asarray(s.faces), colors=col.astype(np.float32))
+
+
+def scenes(res) -> dict:
+    """name -> scene (its camera is the truth)."""
+    blob = js.Scene(mesh=blob_mesh(), camera=js.Camera(eye=(0.0, 1.0, 5.0), target=(0.0, 0.0, 0.0),
+                                                       up=(0.0, 1.0, 0.0), focal=2.0, sensor=(1.5, 1.5),
+                                                       resolution=res),
+                    lights=js.PointLights(positions=[[2.0, 3.0, 4.0]], intensities=[[1.0, 1.0, 1.0]]),
+                    material=js.Material(ka=0.2, kd=0.7, ks=0.3, n=20.0))
+    return {"cat": js.cat_scene(resolution=res),
+            "old_h3_2023": js.load_classic_npy(os.path.join(ROOT, "tests", "data", "old_h3_2023.npy"), resolution=res),
+            "blob": blob}
+
+
+def shader_of(scene) -> str:
+    return "texture" if scene.mesh.textured else "phong"
+
+
+def perturbed(cam: js.Camera, fraction: float, rng) -> js.Camera:
+    d = rng.normal(size=3)
+    dist = float(np.linalg.norm(np.asarray(cam.eye, np.float64) - np.asarray(cam.target, np.float64)))
+    d *= fraction * dist / np.linalg.norm(d)
+    return dataclasses.replace(cam, eye=np.asarray(np.asarray(cam.eye, np.float64) + d, np.asarray(cam.eye).dtype))
+
+
+def run_pose(args, res) -> dict:
+    out = {}
+    for name, sc in scenes(res).items():
+        shader = shader_of(sc)
+        target = np.asarray(js.render(sc, shader=shader))
+        rng = np.random.default_rng(0)
+        rows = []
+        for k in range(args.perturbations):
+            frac = float(rng.uniform(0.03, 0.15))
+            start = sc.replace(camera=perturbed(sc.camera, frac, rng))
+            t = time.perf_counter()
+            r = fitting.fit(start, target, free=("camera",), shader=shader, steps=args.steps, refine=args.refine,
+                            report=False)
+            sec = time.perf_counter() - t
+            err = float(r.camera_errors(sc.camera)[0])
+            rows.append({"start": frac, "error": err, "seconds": sec, "loss": r.loss})
+            print(f"pose {name} {k}: start {frac:.3f} -> error {err:.2e} of the distance, {sec:.1f} s", flush=True)
+        e = np.asarray([r_["error"] for r_ in rows])
+        out[name] = {"faces": sc.mesh.num_faces, "rows": rows, "success": int(np.sum(e < 1e-3)), "n": len(rows),
+                     "median_error": float(np.median(e)), "worst_error": float(e.max()),
+                     "median_seconds": float(np.median([r_["seconds"] for r_ in rows]))}
+    return out
+
+
+def run_joint(args, res) -> dict:
+    sc = scenes(res)["cat"]
+    shader = shader_of(sc)
+    target = np.asarray(js.render(sc, shader=shader))
+    rng = np.random.default_rng(1)
+    rows = []
+    for k in range(max(1, args.perturbations // 4)):
+        c = np.asarray(sc.lights.positions, np.float64)
+        center = np.asarray(fitting.params.object_frame(sc).center, np.float64)
+        dirs = rng.normal(size=c.shape)
+        dirs *= 0.10 * np.linalg.norm(c - center, axis=1, keepdims=True) / np.linalg.norm(dirs, axis=1, keepdims=True)
+        m = sc.material
+        start = sc.replace(camera=perturbed(sc.camera, 0.05, rng),
+                           material=js.Material(ka=m.ka, kd=np.asarray(m.kd) * 0.8, ks=np.asarray(m.ks) * 1.2, n=m.n),
+                           lights=js.PointLights(positions=(c + dirs).astype(np.float32),
+                                                 intensities=sc.lights.intensities))
+        t = time.perf_counter()
+        r = fitting.fit(start, target, free=("kd", "ks", "light_positions", "camera"), shader=shader,
+                        steps=args.steps, refine=args.refine)
+        sec = time.perf_counter() - t
+        lp = np.asarray(r.lights.positions, np.float64)
+        light_err = float(np.max(np.linalg.norm(lp - c, axis=1) / np.linalg.norm(c - center, axis=1)))
+        row = {"camera_error": float(r.camera_errors(sc.camera)[0]),
+               "kd_error": float(abs(float(r.material.kd) - float(m.kd)) / float(m.kd)),
+               "ks_error": float(abs(float(r.material.ks) - float(m.ks)) / float(m.ks)),
+               "light_error": light_err, "seconds": sec,
+               "identifiable": {e.label: e.identifiable for e in r.report.estimates} if r.report else None}
+        rows.append(row)
+        print(f"joint {k}: {row}", flush=True)
+    return {"rows": rows}
+
+
+def run_shape(args, res) -> dict:
+    import trimesh
+
+    truth = scenes(res)["blob"]
+    sph = trimesh.creation.icosphere(subdivisions=3 if not args.quick else 2)
+    sphere = js.Mesh(verts=np.asarray(sph.vertices, np.float32), faces=np.asarray(sph.faces),
+                     colors=np.full((len(sph.vertices), 3), 0.6, np.float32))
+    eyes = [(0.0, 1.5, 5.0), (5.0, 1.5, 0.0), (0.0, 1.5, -5.0), (-5.0, 1.5, 0.0)]
+    cams = [dataclasses.replace(truth.camera, eye=np.asarray(e, np.float32)) for e in eyes]
+    white = truth.replace(mesh=js.Mesh(verts=truth.mesh.verts, faces=truth.mesh.faces), background=(0.0, 0.0, 0.0),
+                          ambient=1.0, material=js.Material(ka=1.0, kd=0.0, ks=0.0, n=1.0))
+    masks = [np.asarray(js.render(white.replace(camera=c), shader="flat", terms="ambient"))[..., 0] for c in cams]
+    # shading: the true surface colors are unknown to the fit; it sees the targets' shading with a grey material
+    grey = truth.replace(mesh=dataclasses.replace(truth.mesh, colors=np.full_like(np.asarray(truth.mesh.colors), 0.6)))
+    targets = [np.asarray(js.render(grey.replace(camera=c))) for c in cams]
+    start = grey.replace(mesh=sphere, camera=cams[0])
+    before = G.chamfer_and_normals(sphere.verts, sphere.faces, truth.mesh.verts, truth.mesh.faces)
+    t = time.perf_counter()
+    r = fitting.fit(start, targets, masks=masks, cameras=cams, free=("vertices",), regularizer="laplacian",
+                    regularizer_weight=args.regularizer_weight, steps=args.shape_steps, lr={"vertices": 0.01})
+    sec = time.perf_counter() - t
+    after = G.chamfer_and_normals(r.scene.mesh.verts, sphere.faces, truth.mesh.verts, truth.mesh.faces)
+    radius = float(fitting.params.object_frame(truth).radius)
+    out = {"views": len(cams), "sphere_vertices": int(sphere.num_verts), "target_faces": int(truth.mesh.num_faces),
+           "chamfer_before": before[0], "chamfer_after": after[0], "normal_before": before[1],
+           "normal_after": after[1], "radius": radius, "seconds": sec, "history": r.history.tolist()}
+    print(f"shape: chamfer {before[0]:.4f} -> {after[0]:.4f}, normal consistency {before[1]:.3f} -> {after[1]:.3f}, "
+          f"{sec:.1f} s", flush=True)
+    np.save(os.path.join(RESULTS, "geometry_shape_verts.npy"), np.asarray(r.scene.mesh.verts))
+    return out
+
+
+def run_schedule(args, res) -> dict:
+    sc = scenes(res)["blob"]
+    target = np.asarray(js.render(sc))
+    start = sc.replace(camera=perturbed(sc.camera, 0.10, np.random.default_rng(5)))
+    d0 = float(np.linalg.norm(np.asarray(start.camera.eye) - np.asarray(start.camera.target)))
+    schedules = {"edge, full size": [G.Stage(steps=args.steps)],
+                 "edge, pyramid (default)": None,
+                 "blur 1 -> 0.5 px, then edge": list(G.blur_schedule(args.steps, (1.0, 0.5)))}
+    out = {}
+    for name, sched in schedules.items():
+        trace = []
+        t0 = time.perf_counter()
+
+        def record(info):
+            cam = G.correct_camera(start.camera, jnp.asarray(info["physical"]["camera"][0]), d0)
+            err = float(np.linalg.norm(np.asarray(cam.eye) - np.asarray(sc.camera.eye))) / d0
+            trace.append((time.perf_counter() - t0, err, info["phase"]))
+
+        r = fitting.fit(start, target, free=("camera",), schedule=sched, steps=args.steps, refine=args.refine,
+                        report=False, callback=record)
+        out[name] = {"trace": trace, "final_error": float(r.camera_errors(sc.camera)[0]),
+                     "seconds": time.perf_counter() - t0}
+        print(f"schedule {name}: final error {out[name]['final_error']:.2e}, {out[name]['seconds']:.1f} s", flush=True)
+    return out
+
+
+def plot(results, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    a = axes[0]
+    for name, r in results.get("schedule", {}).items():
+        tr = np.asarray([(t, e) for t, e, _ in r["trace"]])
+        if len(tr):
+            a.semilogy(tr[:, 0], np.maximum(tr[:, 1], 1e-6), label=name)
+    a.axhline(1e-3, color="0.5", ls=":", label="success (0.1% of the distance)")
+    a.set_xlabel("seconds (compilation included)")
+    a.set_ylabel("eye error / camera distance")
+    a.set_title("camera error versus time, three softness schedules")
+    a.legend(fontsize=8)
+    b = axes[1]
+    for k, (name, r) in enumerate(results.get("pose", {}).items()):
+        e = np.asarray([x["error"] for x in r["rows"]])
+        s = np.asarray([x["start"] for x in r["rows"]])
+        b.loglog(s, np.maximum(e, 1e-7), "o", label=f"{name} ({r['success']}/{r['n']})")
+    b.axhline(1e-3, color="0.5", ls=":")
+    b.set_xlabel("start error / camera distance")
+    b.set_ylabel("final error / camera distance")
+    b.set_title("camera-pose recovery")
+    b.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def markdown(results, args, stamp) -> str:
+    lines = ["# Geometry benchmark (`make bench-geometry`, `benchmarks/geometry.py`)", "",
+             f"Machine: {stamp}.", "",
+             f"Settings: {args.resolution} x {args.resolution} images, {args.steps} Adam steps (default schedule) + "
+             f"up to {args.refine} Gauss-Newton iterations; times are wall seconds per fit with XLA compilation "
+             "included when a fit brings a new plan" + (" (QUICK smoke run: not the benchmark's numbers)"
+                                                        if args.quick else "") + ".", ""]
+    if "pose" in results:
+        lines += ["## Camera-pose recovery (success: eye within 0.1% of the camera distance)", "",
+                  "| mesh | faces | success | median error | worst error | median time |", "|---|---|---|---|---|---|"]
+        for name, r in results["pose"].items():
+            lines.append(f"| {name} | {r['faces']} | {r['success']}/{r['n']} ({100 * r['success'] / r['n']:.0f}%) | "
+                         f"{r['median_error']:.2e} | {r['worst_error']:.2e} | {r['median_seconds']:.1f} s |")
+        lines.append("")
+    if "joint" in results:
+        lines += ["## Joint camera + kd + ks + light position (cat)", "",
+                  "| camera error | kd error | ks error | light error (of its distance) | time |", "|---|---|---|---|---|"]
+        for r in results["joint"]["rows"]:
+            lines.append(f"| {r['camera_error']:.2e} | {r['kd_error']:.2e} | {r['ks_error']:.2e} | "
+                         f"{r['light_error']:.2e} | {r['seconds']:.1f} s |")
+        lines.append("")
+    if "shape" in results:
+        s = results["shape"]
+        lines += ["## Shape from silhouettes and shading", "",
+                  f"An icosphere of {s['sphere_vertices']} vertices deformed toward the generated mesh "
+                  f"({s['target_faces']} faces, bounding radius {s['radius']:.2f}) from {s['views']} views.", "",
+                  "| | Chamfer distance | normal consistency |", "|---|---|---|",
+                  f"| start (sphere) | {s['chamfer_before']:.4f} | {s['normal_before']:.3f} |",
+                  f"| fitted | {s['chamfer_after']:.4f} | {s['normal_after']:.3f} |", "",
+                  f"Time: {s['seconds']:.1f} s.", ""]
+    if "schedule" in results:
+        lines += ["## Softness schedules (blob, 10% start error)", "", "| schedule | final error | time |",
+                  "|---|---|---|"]
+        for name, r in results["schedule"].items():
+            lines.append(f"| {name} | {r['final_error']:.2e} | {r['seconds']:.1f} s |")
+        lines += ["", "![error versus time](geometry.png)", ""]
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="smoke test: 64 x 64, 2 perturbations, few steps")
+    ap.add_argument("--parts", default="pose,joint,shape,schedule")
+    ap.add_argument("--perturbations", type=int, default=None)
+    ap.add_argument("--resolution", type=int, default=None)
+    ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--refine", type=int, default=15)
+    ap.add_argument("--shape-steps", type=int, default=None)
+    ap.add_argument("--regularizer-weight", type=float, default=0.1)
+    ap.add_argument("--out", default=RESULTS)
+    args = ap.parse_args(argv)
+    q = args.quick
+    args.perturbations = args.perturbations or (2 if q else 20)
+    args.resolution = args.resolution or (64 if q else 128)
+    args.steps = args.steps or (30 if q else 150)
+    args.shape_steps = args.shape_steps or (30 if q else 300)
+    if q:
+        args.refine = min(args.refine, 4)
+    res = (args.resolution, args.resolution)
+    os.makedirs(args.out, exist_ok=True)
+    stamp = machine_stamp()
+    results = {"settings": vars(args), "machine": stamp}
+    parts = [p.strip() for p in args.parts.split(",") if p.strip()]
+    runners = {"pose": run_pose, "joint": run_joint, "shape": run_shape, "schedule": run_schedule}
+    for p in parts:
+        results[p] = runners[p](args, res)
+        with open(os.path.join(args.out, "geometry.json"), "w") as f:  # after every part: a partial run is kept
+            json.dump(results, f, indent=1)
+    plot(results, os.path.join(args.out, "geometry.png"))
+    with open(os.path.join(args.out, "geometry.md"), "w") as f:
+        f.write(markdown(results, args, stamp))
+    print(f"wrote {os.path.join(args.out, 'geometry.md')}, geometry.json, geometry.png")
+
+
+if __name__ == "__main__":
+    main()

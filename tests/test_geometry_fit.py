@@ -1,0 +1,265 @@
+"""fitting.fit with geometry free: cameras, object pose and vertices, from hard targets, with soft coverage.
+
+Small problems (a bumpy, colored icosphere of 320 faces at 64 x 64, few steps) so that the default suite stays
+fast; one fit per fixture, several checks on it. Recovery to the benchmark's precision is @slow
+(``benchmarks/geometry.py`` measures it on real meshes).
+"""
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fitting
+import jaxshade as js
+from fitting import geometry as G
+
+from conftest import icosphere
+
+RES = (64, 64)
+
+
+def blob(subdivisions=2):
+    """A bumpy, asymmetric, vertex-colored icosphere (no rotational symmetry)."""
+    v, f = icosphere(subdivisions, 1.0)
+    v = v * (1 + 0.25 * np.sin(3 * v[:, 0]) * np.cos(2 * v[:, 1]))[:, None] * np.array([1.3, 1.0, 0.8])
+    colors = 0.5 + 0.5 * np.stack([np.sin(4 * v[:, 0]), np.cos(3 * v[:, 1]), np.sin(5 * v[:, 2])], -1)
+    return js.Mesh(verts=v.astype(np.float32), faces=f, colors=colors.astype(np.float32))
+
+
+def camera(eye=(0.0, 1.0, 5.0), res=RES):
+    return js.Camera(eye=eye, target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), focal=2.0, sensor=(1.5, 1.5),
+                     resolution=res)
+
+
+def scene(mesh=None, cam=None):
+    return js.Scene(mesh=blob() if mesh is None else mesh, camera=camera() if cam is None else cam,
+                    lights=js.PointLights(positions=[[2.0, 3.0, 4.0]], intensities=[[1.0, 1.0, 1.0]]),
+                    material=js.Material(ka=0.2, kd=0.7, ks=0.3, n=20.0))
+
+
+def moved(cam: js.Camera, fraction: float, seed: int) -> js.Camera:
+    """The camera with its eye moved by ``fraction`` of its distance in a random direction (target kept)."""
+    d = np.random.default_rng(seed).normal(size=3)
+    d *= fraction * float(np.linalg.norm(np.asarray(cam.eye) - np.asarray(cam.target))) / np.linalg.norm(d)
+    return dataclasses.replace(cam, eye=np.asarray(cam.eye) + d.astype(np.float32))
+
+
+TRUTH = scene()
+TARGET = np.asarray(js.render(TRUTH))
+
+
+@pytest.fixture(scope="module")
+def camera_fit():
+    """Joint camera + kd + light position fit from a 3% camera error and a perturbed material and light."""
+    start = TRUTH.replace(camera=moved(TRUTH.camera, 0.03, 1),
+                          material=js.Material(ka=0.2, kd=0.6, ks=0.3, n=20.0),
+                          lights=js.PointLights(positions=[[2.4, 2.7, 4.3]], intensities=[[1.0, 1.0, 1.0]]))
+    before = dict(G.TRACE_COUNTS)
+    seen = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no CapacityWarning (or any other) may reach the user
+        res = fitting.fit(start, TARGET, free=("kd", "light_positions", "camera"),
+                          schedule=[G.Stage(steps=30, lr=2.0)], refine=6, callback=seen.append)
+    return res, start, before, dict(G.TRACE_COUNTS), seen
+
+
+def test_camera_fit_improves_pose_material_and_light(camera_fit):
+    res, start, *_ = camera_fit
+    assert isinstance(res, fitting.GeometryResult)
+    before = float(G.GeometryResult.camera_errors(dataclasses.replace(res, cameras=[start.camera]), TRUTH.camera)[0])
+    after = float(res.camera_errors(TRUTH.camera)[0])
+    assert after < 0.25 * before, (before, after)
+    assert abs(float(res.material.kd) - 0.7) < abs(0.6 - 0.7)
+    assert res.loss < res.history[0]
+
+
+def test_camera_fit_compiles_once_per_plan_not_per_step(camera_fit):
+    res, _, before, after, seen = camera_fit
+    steps = [s for s in seen if s["phase"] == "adam"]
+    assert len(steps) == 30
+    n_plans = sum(len(set(p)) for k, p in res.plans.items() if k != "refine")
+    traced = after["geometry_step"] - before["geometry_step"]
+    assert traced <= n_plans <= 3, (traced, n_plans)
+    assert after["geometry_jacobian"] - before["geometry_jacobian"] <= len(set(res.plans["refine"]))
+    assert sum(res.traces.values()) == traced + after["geometry_jacobian"] - before["geometry_jacobian"]
+
+
+def test_camera_fit_report_has_pose_uncertainty(camera_fit):
+    res, *_ = camera_fit
+    rep = res.report
+    labels = [e.label for e in rep.estimates]
+    assert labels[:1] == ["kd"] and "camera[0].rotation.x" in labels and "camera[0].translation.z" in labels
+    cam = [e for e in rep.estimates if e.name.startswith("camera_")]
+    assert len(cam) == 6 and all(np.isfinite(e.se) and e.se > 0 and e.lo < e.value < e.hi for e in cam)
+    assert rep.covariance.shape == (len(labels), len(labels))
+    assert rep.to_dict()["estimates"][-1]["label"] == "camera[0].translation.z"
+    assert "camera[0].rotation.x" in str(rep)
+
+
+def test_fitter_replans_when_a_plan_overflows(monkeypatch):
+    """The first plan of every stage is made too small: the fitter notices ``dropped`` after the step, re-plans
+    from the current geometry outside the compiled step, re-runs it, and nothing reaches the user."""
+    import jaxshade.replan as R
+
+    real = R.plan_views
+    calls = []
+
+    def stingy(views, **kw):
+        plans = real(views, **kw)
+        calls.append(len(calls))
+        if len(calls) == 1:  # the first plan: half the edge capacity, an eighth of the windows
+            plans = tuple(dataclasses.replace(p, edges=max(p.edges // 2, 1),
+                                              capacities=tuple(c // 8 for c in p.capacities)) for p in plans)
+        return plans
+
+    monkeypatch.setattr(R, "plan_views", stingy)
+    start = TRUTH.replace(camera=moved(TRUTH.camera, 0.03, 2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = fitting.fit(start, TARGET, free=("camera",), schedule=[G.Stage(steps=4)], refine=0, report=False)
+    assert len(res.plans[0]) == 2 and res.plans[0][0] != res.plans[0][1]
+    assert res.traces[0] <= 2
+    assert np.all(np.isfinite(res.history)) and len(res.history) == 4
+
+
+def test_pose_fit_recovers_the_object_rotation():
+    """The object turned by 0.05 rad and moved by 2% of its radius: free=("pose",) brings it back."""
+    truth = TRUTH
+    turned = truth.replace(mesh=dataclasses.replace(truth.mesh, verts=G.pose_vertices(
+        truth.mesh.verts, jnp.asarray([0.03, -0.04, 0.01, 0.02, 0.0, -0.01], jnp.float32),
+        jnp.asarray(fitting.params.object_frame(truth).center), fitting.params.object_frame(truth).radius)))
+    res = fitting.fit(turned, TARGET, free=("pose",), schedule=[G.Stage(steps=25, lr=2.0)], refine=6)
+    verts_err = np.max(np.linalg.norm(np.asarray(res.scene.mesh.verts) - np.asarray(truth.mesh.verts), axis=1))
+    start_err = np.max(np.linalg.norm(np.asarray(turned.mesh.verts) - np.asarray(truth.mesh.verts), axis=1))
+    assert verts_err < 0.25 * start_err, (start_err, verts_err)
+    labels = [e.label for e in res.report.estimates]
+    assert labels == [f"pose.{k}.{a}" for k in ("rotation", "translation") for a in "xyz"]
+
+
+def test_vertices_from_silhouettes_of_four_views():
+    """A sphere deformed toward the blob from four silhouettes (no shading): the silhouette error drops and the
+    regularizer keeps the mesh smooth (no vertex moves far from its neighbors)."""
+    v, f = icosphere(2, 1.0)
+    sphere = js.Mesh(verts=v.astype(np.float32), faces=f)
+    cams = [camera(eye=e, res=(48, 48)) for e in ((0, 1, 5), (5, 1, 0), (0, 1, -5), (-5, 1, 0))]
+    white = TRUTH.replace(mesh=js.Mesh(verts=TRUTH.mesh.verts, faces=TRUTH.mesh.faces))
+    masks = [np.asarray(js.render(white.replace(camera=c, background=(0.0, 0.0, 0.0), ambient=1.0,
+                                                material=js.Material(ka=1.0, kd=0.0, ks=0.0, n=1.0)),
+                                  shader="flat", terms="ambient"))[..., 0] for c in cams]
+    start = TRUTH.replace(mesh=sphere, camera=cams[0])
+    res = fitting.fit(start, None, masks=masks, cameras=cams, free=("vertices",), regularizer="laplacian",
+                      regularizer_weight=0.1, schedule=[G.Stage(steps=25)], lr={"vertices": 0.01})
+    assert res.history[-1] < 0.6 * res.history[0]
+    before, _ = G.chamfer_and_normals(sphere.verts, f, TRUTH.mesh.verts, TRUTH.mesh.faces, samples=1500)
+    after, _ = G.chamfer_and_normals(res.scene.mesh.verts, f, TRUTH.mesh.verts, TRUTH.mesh.faces, samples=1500)
+    assert after < before
+    assert res.report is None or not res.report.estimates  # vertices are not in the report
+
+
+def test_regularizers_vanish_on_their_rest_state_and_grow_with_noise():
+    v, f = icosphere(1, 1.0)
+    for kind in G.REGULARIZERS:
+        reg = {k: jnp.asarray(x) for k, x in G.regularizer_data(kind, v, f, len(v)).items()}
+        smooth = float(G.regularizer(kind, jnp.asarray(v), reg, 1.0))
+        rough = float(G.regularizer(kind, jnp.asarray(v + np.random.default_rng(0).normal(0, 0.05, v.shape)), reg,
+                                    1.0))
+        assert rough > 10 * smooth if kind != "edge" else (smooth < 1e-12 and rough > 1e-4), (kind, smooth, rough)
+
+
+def test_rotation_matrix_is_a_rotation_with_finite_gradient_at_zero():
+    import jax
+
+    w = jnp.asarray([0.3, -0.2, 0.5])
+    R = np.asarray(G.rotation_matrix(w))
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
+    np.testing.assert_allclose(R @ np.asarray(w), np.asarray(w), atol=1e-6)  # the axis is fixed
+    g = jax.jacfwd(lambda w: G.rotation_matrix(w) @ jnp.asarray([1.0, 2.0, 3.0]))(jnp.zeros(3))
+    assert np.all(np.isfinite(np.asarray(g)))
+    np.testing.assert_allclose(np.asarray(g), -np.asarray([[0, -3, 2], [3, 0, -1], [-2, 1, 0]]), atol=1e-6)  # -[p]x
+
+
+def test_a_nan_step_stops_with_the_parameter_the_step_and_the_best_so_far(monkeypatch):
+    real = G._adam_step
+
+    def poisoned(plans, static, u, opt_state, lrs, data):
+        (u_new, opt, val), dropped = real(plans, static, u, opt_state, lrs, data)
+        bad = opt_state.count >= 2  # from the third step on
+        u_new = dict(u_new, camera=jnp.where(bad, jnp.nan, u_new["camera"]))
+        return (u_new, opt, val), dropped
+
+    monkeypatch.setattr(G, "_adam_step", poisoned)
+    start = TRUTH.replace(camera=moved(TRUTH.camera, 0.03, 3))
+    with pytest.raises(G.FitDiverged, match=r"step 2 made camera\[0\] non-finite") as info:
+        fitting.fit(start, TARGET, free=("camera",), schedule=[G.Stage(steps=10)], refine=0)
+    e = info.value
+    assert e.parameter == "camera[0]" and e.step == 2
+    assert np.all(np.isfinite(e.best.physical["camera"]))
+    assert e.best.loss == min(e.best.history)
+
+
+def test_a_camera_whose_eye_reaches_its_target_is_named():
+    spec = G.GeometrySpec(appearance=fitting.params.ParamSpec(free=(), shapes=()), geometry=("camera",), views=2,
+                          num_verts=3)
+    frame = fitting.params.object_frame(TRUTH)
+    bad = dataclasses.replace(TRUTH.camera, eye=TRUTH.camera.target)  # (not validated: as a step could make it)
+    data = G._Data(mesh=TRUTH.mesh, cameras=(TRUTH.camera, bad), distances=jnp.asarray([5.0, 5.0]), targets=(),
+                   masks=(), fixed={}, frame=frame, soft=js.Soft(), background=jnp.ones(3), reg={},
+                   weights=jnp.ones(3))
+    with pytest.raises(G.FitDiverged, match=r"Adam step 7 made camera\[1\] degenerate") as info:
+        G._check_step(spec, {"camera": jnp.zeros((2, 6))}, data, 7, "Adam", lambda: "best")
+    assert info.value.parameter == "camera[1]" and info.value.best == "best"
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(free=("camera", "shape")), "unknown free parameter"),
+    (dict(free=("camera", "camera")), "more than once"),
+    (dict(free=("camera",), fixed={"pose": 0.0}), "cannot be fixed"),
+    (dict(free=("camera",), coverage="hard"), "needs soft coverage"),
+    (dict(free=("camera",), coverage="fuzzy"), "unknown coverage"),
+    (dict(free=("vertices",), regularizer="bending"), "unknown regularizer"),
+    (dict(free=("vertices",), regularizer_weight=-1.0), "regularizer_weight"),
+    (dict(free=("camera",), schedule=[G.Stage(steps=5, scale=3)]), "scale 3"),
+    (dict(free=("camera",), schedule=[]), "non-empty"),
+    (dict(free=("camera",), schedule=[G.Stage(steps=5, coverage="hard")]), "stage 0: coverage"),
+    (dict(free=("camera",), lr={"cameras": 0.1}), "unknown lr group"),
+    (dict(free=("camera",), lr={"camera": -0.1}), "positive"),
+    (dict(free=("camera",), init={"kd": 0.5}), "not free"),
+    (dict(free=("camera",), steps=-1), "steps"),
+    (dict(free=("camera",), starts_per_view=3), "not options of a geometry fit"),
+])
+def test_bad_options_name_the_problem(kw, match):
+    with pytest.raises(js.OptionError, match=match):
+        fitting.fit(TRUTH, TARGET, **kw)
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(masks=[np.zeros((10, 10))]), "mask 0 must have shape"),
+    (dict(masks=[np.zeros(RES), np.zeros(RES)]), "2 mask"),
+    (dict(masks=[np.full(RES, 2.0)]), r"\[0, 1\]"),
+])
+def test_bad_masks_name_the_problem(kw, match):
+    with pytest.raises(js.SceneError, match=match):
+        fitting.fit(TRUTH, TARGET, free=("vertices",), **kw)
+
+
+def test_no_targets_and_no_masks_is_an_error():
+    with pytest.raises(js.OptionError, match="targets, masks"):
+        fitting.fit(TRUTH, None, free=("camera",))
+
+
+def test_cli_accepts_the_geometry_names():
+    from fitting.cli import _parse_names
+
+    assert _parse_names("kd,camera,pose") == ("kd", "camera", "pose")
+    assert _parse_names("vertices") == ("vertices",)
+
+
+@pytest.mark.slow
+def test_camera_recovered_to_a_thousandth_of_the_distance():
+    start = TRUTH.replace(camera=moved(TRUTH.camera, 0.08, 0))
+    res = fitting.fit(start, TARGET, free=("camera",), steps=150, refine=15)
+    assert res.camera_errors(TRUTH.camera)[0] < 1e-3
