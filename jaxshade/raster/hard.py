@@ -185,7 +185,7 @@ def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: fl
     return plan
 
 
-@functools.partial(jax.jit, static_argnames="plan")
+@functools.partial(program_jit, static_argnames="plan")
 def _count_edges(verts, faces, camera, topology, plan):
     from .edges import count_edge_candidates
 
