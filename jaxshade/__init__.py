@@ -1,18 +1,44 @@
-"""jaxshade: differentiable triangle-mesh shading and inverse lighting in JAX."""
+"""jaxshade: differentiable triangle-mesh shading and inverse lighting in JAX.
+
+Everything a user needs is importable from here (``jaxshade.__all__``); the
+submodules hold the internals and the stage-level helpers.
+"""
 from . import _xla_flags  # noqa: F401  first: XLA:CPU settings, before any computation (see the module)
 from .errors import CapacityWarning, OptionError, SceneError
-from .types import Camera, Material, Mesh, PointLights, Scene
-from .raster import Fragments, RasterPlan, plan_raster, rasterize
+from .types import TEXTURE_WRAPS, Camera, Material, Mesh, PointLights, Scene
+from .raster import WINDOW_SIZES, Fragments, RasterPlan, plan_raster, rasterize
 
 __version__ = "0.1.0"
-from .camera import look_at, project, to_pixels, world_to_camera
+from .camera import camera_to_pixels, look_at, project, to_pixels, world_to_camera
 from .interpolate import interpolate
-from .lighting import light_factors
+from .lighting import TERMS, light_factors
 from .mesh import face_normals, load_mesh, vertex_normals
-from .render import composite, render, render_with_fragments
-from .scenes import cat_scene, default_scene, load_classic_npy
-from .shading import shade
+from .render import cast_scene, composite, render, render_with_fragments
+from .scenes import cat_scene, data_path, default_scene, load_classic_npy, uv_sphere
+from .shading import SHADERS, shade, shade_points
 from .texture import sample_bilinear
 from .validate import validate_scene
+from .raster.cull import culling_is_exact
 from .raster.soft import Soft, SoftFragments, composite_soft, soft_fragments
-from .batch import ChunkPlan, map_batched, pad_meshes, pad_scenes, render_cameras, render_scenes
+from .batch import (DEFAULT_MEMORY_BUDGET, ChunkPlan, batch_plan, map_batched, pad_meshes, pad_scenes, parse_budget,
+                    render_cameras, render_scenes)
+
+__all__ = [
+    # scene types and errors
+    "Mesh", "Camera", "PointLights", "Material", "Scene", "TEXTURE_WRAPS",
+    "SceneError", "OptionError", "CapacityWarning",
+    # rendering
+    "render", "render_with_fragments", "validate_scene", "cast_scene", "SHADERS", "TERMS",
+    # the stages
+    "rasterize", "plan_raster", "RasterPlan", "Fragments", "WINDOW_SIZES", "culling_is_exact",
+    "Soft", "SoftFragments", "soft_fragments", "composite_soft",
+    "interpolate", "shade", "shade_points", "light_factors", "sample_bilinear", "composite",
+    # cameras and meshes
+    "look_at", "world_to_camera", "project", "to_pixels", "camera_to_pixels",
+    "load_mesh", "vertex_normals", "face_normals",
+    # bundled scenes
+    "cat_scene", "default_scene", "load_classic_npy", "uv_sphere", "data_path",
+    # batches
+    "render_cameras", "render_scenes", "batch_plan", "pad_scenes", "pad_meshes", "map_batched", "ChunkPlan",
+    "parse_budget", "DEFAULT_MEMORY_BUDGET",
+]

@@ -8,6 +8,11 @@ import jax
 __all__ = ["pytree_dataclass"]
 
 
+def _replace(self, **changes):
+    """A copy with the named fields changed (through the constructor, so its checks run again)."""
+    return dataclasses.replace(self, **changes)
+
+
 def pytree_dataclass(cls=None, *, static: tuple[str, ...] = ()):
     """Make ``cls`` a frozen dataclass registered as a pytree.
 
@@ -16,6 +21,10 @@ def pytree_dataclass(cls=None, *, static: tuple[str, ...] = ()):
     ``__post_init__``, so constructors may convert and check their arguments
     without breaking JAX transformations, which rebuild nodes from arbitrary
     leaf objects.
+
+    Every such class gets ``obj.replace(**changes)``: a copy with the named
+    fields changed, built (and so checked) by the constructor, as
+    :func:`dataclasses.replace` does.
     """
 
     def wrap(cls):
@@ -42,6 +51,8 @@ def pytree_dataclass(cls=None, *, static: tuple[str, ...] = ()):
             return [getattr(obj, n) for n in data], tuple(getattr(obj, n) for n in static)
 
         jax.tree_util.register_pytree_with_keys(cls, flatten_with_keys, unflatten, flatten)
+        if "replace" not in cls.__dict__:
+            cls.replace = _replace
         return cls
 
     return wrap if cls is None else wrap(cls)

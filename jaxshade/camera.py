@@ -7,29 +7,10 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .numerics import safe_normalize
+from .conventions import look_at
 from .types import Camera
 
 __all__ = ["look_at", "world_to_camera", "project", "to_pixels", "camera_to_pixels"]
-
-
-def look_at(eye: jnp.ndarray, target: jnp.ndarray, up: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """World-to-camera rotation and translation of a look-at camera.
-
-    ``X_cam = R @ X_world + t``. Rows of R are the camera axes in world
-    coordinates: x (right) = normalize(forward x up), y (down) = forward x x,
-    z (forward) = normalize(target - eye). R is proper (det +1).
-
-    Args:
-      eye, target, up: float [3].
-    Returns:
-      R: float [3, 3]; t: float [3].
-    """
-    z = safe_normalize(target - eye)
-    x = safe_normalize(jnp.cross(z, up))
-    y = jnp.cross(z, x)
-    R = jnp.stack([x, y, z])
-    return R, -R @ eye
 
 
 def world_to_camera(points: jnp.ndarray, camera: Camera) -> jnp.ndarray:

@@ -19,7 +19,8 @@ from .lighting import parse_terms
 from .raster.binning import RasterPlan
 from .raster.soft import DEFAULT_SOFT, Soft, composite_soft, soft_fragments, soft_fragments_dense
 from .raster.cull import parse_cull
-from .raster.hard import Fragments, _rasterize, check_cull, concrete, parse_check_capacity, plan_raster, report_dropped
+from .raster.common import concrete, parse_check_capacity, report_dropped
+from .raster.hard import Fragments, _rasterize, check_cull, plan_raster
 from .shading import check_shader, shade
 from .types import Scene
 from .validate import validate_scene

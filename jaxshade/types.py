@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import conventions as C
 from ._pytree import pytree_dataclass
 from .errors import SceneError
 
@@ -104,6 +105,23 @@ def _rgb(x: Any, name: str) -> jnp.ndarray:
     if a.ndim >= 1 and a.shape[-1] not in (1, 3):
         raise SceneError(f"{name} must be a scalar or an RGB triple [3], got shape {tuple(a.shape)}")
     return a
+
+
+def _resolution(resolution) -> tuple[int, int]:
+    """(M, N) as two positive Python ints."""
+    try:
+        res = tuple(int(r) for r in resolution)
+        ok = len(res) == 2 and all(r == q for r, q in zip(res, resolution))
+    except (TypeError, ValueError):
+        ok = False
+    if not ok or min(res) < 1:
+        raise SceneError(f"Camera.resolution must be two positive integers (M, N), got {resolution!r}")
+    return res
+
+
+def _concrete_value(x) -> float | None:
+    """float(x) for a concrete scalar, None when traced."""
+    return None if isinstance(x, jax.core.Tracer) else float(np.asarray(x))
 
 
 @pytree_dataclass(static=("texture_wrap",))
@@ -193,6 +211,12 @@ class Mesh:
 class Camera:
     """A look-at pinhole camera (see the module docstring for the conventions).
 
+    Other forms convert exactly (:mod:`jaxshade.conventions`):
+    :meth:`from_matrices` / :meth:`as_matrices` (R, t, K), :meth:`from_fov`,
+    :meth:`from_opengl` / :meth:`as_opengl` and :meth:`from_pytorch3d` /
+    :meth:`as_pytorch3d`. A camera whose principal point is not the image
+    center cannot be represented: those constructors raise :class:`SceneError`.
+
     Attributes:
       eye: float [3] camera center in world space.
       target: float [3] point the optical axis passes through.
@@ -227,18 +251,111 @@ class Camera:
         if sensor.shape != (2,):
             raise SceneError(f"Camera.sensor must be (H, W), got shape {tuple(sensor.shape)}")
         set_(self, "sensor", sensor)
-        try:
-            res = tuple(int(r) for r in self.resolution)
-            ok = len(res) == 2 and all(r == q for r, q in zip(res, self.resolution))
-        except (TypeError, ValueError):
-            ok = False
-        if not ok or min(res) < 1:
-            raise SceneError(f"Camera.resolution must be two positive integers (M, N), got {self.resolution!r}")
-        set_(self, "resolution", res)
+        set_(self, "resolution", _resolution(self.resolution))
         near = float(self.near)
         if not (near > 0 and np.isfinite(near)):
             raise SceneError(f"Camera.near must be a positive finite float, got {self.near!r}")
         set_(self, "near", near)
+
+    # ------------------------------------------------------------------ other conventions
+    @classmethod
+    def _from_frame(cls, R, t, fx, fy, resolution, near) -> "Camera":
+        """The look-at camera of world-to-camera R, t (jaxshade's frame) and pixel focals fx, fy."""
+        res = _resolution(resolution)
+        eye, target, up = C.frame_from_rt(R, t)
+        sensor = jnp.stack([jnp.asarray(res[0], fy.dtype), res[1] * fy / fx])
+        return cls(eye=eye, target=target, up=up, focal=fy, sensor=sensor, resolution=res, near=near)
+
+    @classmethod
+    def from_matrices(cls, R, t, K, resolution, *, near: float = 1e-2) -> "Camera":
+        """The camera ``x ~ K (R X + t)`` in jaxshade's frame (x right, y down, z forward).
+
+        Args:
+          R: float [3, 3] world-to-camera rotation (proper); t: float [3].
+          K: float [3, 3] ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` in pixels, continuous pixel
+            coordinates (pixel (i, j) centered at (j + 0.5, i + 0.5)). cx, cy must be the image
+            center (N/2, M/2), else :class:`SceneError`; fx != fy (non-square pixels) is fine.
+          resolution: (M, N).
+        """
+        R = C._matrix(R, (3, 3), "R")
+        t = C._matrix(t, (3,), "t").astype(R.dtype)
+        K = C._matrix(K, (3, 3), "K").astype(R.dtype)
+        C.check_rotation(R)
+        res = _resolution(resolution)
+        C.check_intrinsics(K, res)
+        return cls._from_frame(R, t, K[0, 0], K[1, 1], res, near)
+
+    @classmethod
+    def from_fov(cls, eye, target, up, fov_y_degrees, resolution, *, near: float = 1e-2) -> "Camera":
+        """A look-at camera with a vertical field of view (degrees, spanning the M rows) and square pixels.
+
+        The sensor is measured in pixels: ``sensor = (M, N)``, ``focal = (M / 2) / tan(fov_y / 2)``.
+        """
+        res = _resolution(resolution)
+        fov = _float_array(fov_y_degrees, "fov_y_degrees")
+        f = _concrete_value(fov)
+        if f is not None and not 0 < f < 180:
+            raise SceneError(f"fov_y_degrees must lie in (0, 180), got {f:g}")
+        focal = (res[0] / 2) / jnp.tan(fov * (np.pi / 360))
+        return cls(eye=eye, target=target, up=up, focal=focal, sensor=jnp.asarray(res, focal.dtype),
+                   resolution=res, near=near)
+
+    @classmethod
+    def from_opengl(cls, view, proj, resolution, *, near: float | None = None) -> "Camera":
+        """The camera of an OpenGL view matrix and symmetric perspective projection (both [4, 4],
+        column-vector convention: ``clip = proj @ view @ [X, 1]``; the camera looks down -z, y up).
+
+        ``near`` defaults to the projection's near plane. An off-center frustum raises :class:`SceneError`.
+        """
+        res = _resolution(resolution)
+        R, t, fx, fy, gl_near = C.from_opengl(view, proj, res)
+        near = gl_near if near is None else near
+        if near is None:
+            raise SceneError("the projection is traced: give near= (the static near plane) explicitly")
+        return cls._from_frame(R, t, fx, fy, res, near)
+
+    @classmethod
+    def from_pytorch3d(cls, R, T, resolution, *, fov=None, focal_length=None, principal_point=None,
+                       in_ndc: bool = True, aspect_ratio=1.0, degrees: bool = True, near: float = 1e-2) -> "Camera":
+        """The camera of PyTorch3D's convention (``X_view = X_world @ R + T``; view x left, y up, z forward).
+
+        Args:
+          R: float [3, 3] (or [1, 3, 3]); T: float [3] (or [1, 3]); resolution: (M, N) = PyTorch3D's image_size.
+          fov: ``FoVPerspectiveCameras``'s field of view (degrees unless ``degrees=False``; it spans
+            the shorter image side) with its ``aspect_ratio``; or
+          focal_length: ``PerspectiveCameras``'s, a scalar or (fx, fy), in NDC units (``in_ndc=True``,
+            the shorter side spans [-1, 1]) or pixels (``in_ndc=False``), with ``principal_point``
+            (default: centered; anything else raises :class:`SceneError`).
+        """
+        res = _resolution(resolution)
+        R, t, fx, fy = C.from_pytorch3d(R, T, res, fov=fov, focal_length=focal_length,
+                                        principal_point=principal_point, in_ndc=in_ndc, aspect_ratio=aspect_ratio,
+                                        degrees=degrees)
+        return cls._from_frame(R, t, fx, fy, res, near)
+
+    def as_matrices(self) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+        """(R [3, 3], t [3], K [3, 3]): ``X_cam = R X + t`` and pixel ``(u, v, 1) ~ K X_cam`` (see :meth:`from_matrices`)."""
+        R, t = C.look_at(self.eye, self.target, self.up)
+        return R, t, C.intrinsic_matrix(*C.pixel_focals(self.focal, self.sensor, self.resolution), self.resolution)
+
+    def as_opengl(self, *, far: float, near: float | None = None) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """(view [4, 4], proj [4, 4]) in OpenGL's convention (see :meth:`from_opengl`); ``near``
+        defaults to ``self.near``."""
+        R, t = C.look_at(self.eye, self.target, self.up)
+        fx, fy = C.pixel_focals(self.focal, self.sensor, self.resolution)
+        return C.to_opengl(R, t, fx, fy, self.resolution, near=self.near if near is None else float(near),
+                           far=float(far))
+
+    def as_pytorch3d(self, *, in_ndc: bool = True) -> dict:
+        """PyTorch3D ``PerspectiveCameras`` arguments: {"R" [3, 3], "T" [3], "focal_length" [2],
+        "principal_point" [2], "image_size" (M, N), "in_ndc"} (add a leading batch axis for PyTorch3D).
+
+        For ``FoVPerspectiveCameras``: ``fov = 2 atan(1 / focal_length[1])`` (NDC) and
+        ``aspect_ratio = focal_length[1] / focal_length[0]``.
+        """
+        R, t = C.look_at(self.eye, self.target, self.up)
+        fx, fy = C.pixel_focals(self.focal, self.sensor, self.resolution)
+        return C.to_pytorch3d(R, t, fx, fy, self.resolution, in_ndc=in_ndc)
 
 
 @pytree_dataclass
@@ -334,8 +451,3 @@ class Scene:
             bg = jnp.broadcast_to(bg, (3,))
         _check_last(bg, "Scene.background", 3, 1, "[3]")
         object.__setattr__(self, "background", bg)
-
-    def replace(self, **changes) -> "Scene":
-        import dataclasses
-
-        return dataclasses.replace(self, **changes)

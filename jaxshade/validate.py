@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import SceneError
-from .raster.hard import concrete
+from .raster.common import concrete
 from .types import Scene
 
 __all__ = ["validate_scene"]

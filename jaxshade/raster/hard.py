@@ -22,29 +22,29 @@ triangle list otherwise.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
-import warnings
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from .._fence import fenced
 from .._pytree import pytree_dataclass
 from ..camera import world_to_camera
-from ..errors import CapacityWarning, OptionError
+from ..errors import OptionError
 from ..types import Camera, Mesh
 from .binning import (WINDOW_SIZES, RasterPlan, plan_from_counts, round_capacity, window_counts, window_layout,
                       window_pixels)
-from .clip import RasterTriangles, clip_near, no_clip
+from .clip import RasterTriangles
+from .common import (DENSE_CHUNK, concrete, front_facing, gather_columns, parse_check_capacity, raster_triangles,
+                     report_dropped)
 from .cull import culling_is_exact, parse_cull
 from ..numerics import safe_div
+from ..validate import validate_geometry
 from .setup import ScreenTriangles, coverage, gather_edges, pixel_centers, screen_setup
+from .soft import count_live
 
-__all__ = ["Fragments", "rasterize", "plan_raster", "raster_triangles", "front_facing", "concrete"]
-
-DENSE_CHUNK = 16
-
+__all__ = ["Fragments", "rasterize", "plan_raster"]
 
 @pytree_dataclass
 class Fragments:
@@ -68,51 +68,6 @@ class Fragments:
     def mask(self) -> jnp.ndarray:
         """bool [M, N]: pixel centers covered by some face."""
         return self.face_id >= 0
-
-
-def concrete(tree):
-    """The tree with numpy leaves if every array leaf is concrete (also under ``grad``), else None."""
-    try:
-        return jax.tree_util.tree_map(lambda x: np.asarray(jax.lax.stop_gradient(x)), tree)
-    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError,
-            jax.errors.TracerIntegerConversionError):
-        return None
-
-
-def front_facing(cam):
-    """bool [F]: faces whose right-hand-rule normal ``cross(B - A, C - A)`` points toward the eye.
-
-    Args: cam: float [F, 3, 3] camera-space vertices (the eye at the origin).
-    With the eye at the origin, the face is front-facing when
-    ``dot(normal, A) = det(A, B, C) < 0`` (the same sign as its projected area).
-    """
-    a, b, c = cam[:, 0], cam[:, 1], cam[:, 2]
-    return jnp.sum(a * jnp.cross(b, c), axis=-1) < 0
-
-
-def raster_triangles(verts, faces, camera: Camera, clip: bool = True,
-                     cull: bool = False) -> tuple[RasterTriangles, jnp.ndarray]:
-    """Faces in camera space, near-clipped.
-
-    Args:
-      verts: float [V, 3]; faces: int32 [F, 3].
-      clip: clip against the near plane (else faces crossing it are dropped and counted).
-      cull: drop back faces (see :func:`front_facing`).
-    Returns:
-      (:class:`RasterTriangles` with T = 2F if ``clip`` else F,
-       int32 [] number of faces that crossed the near plane but were not clipped).
-    """
-    cam = world_to_camera(verts, camera)[faces]
-    tris = clip_near(cam, camera.near) if clip else no_clip(cam, camera.near)
-    crossing = jnp.zeros((), jnp.int32)
-    front = front_facing(cam) if cull else True
-    # a face that repeats a vertex index is degenerate whatever the arithmetic says (padding faces are such)
-    keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2]) & front
-    tris = RasterTriangles(cam=tris.cam, basis=tris.basis, valid=tris.valid & keep[tris.parent], parent=tris.parent)
-    if not clip:  # faces cut by the near plane would be lost: count them (culled ones are not drawn anyway)
-        n_in = jnp.sum(cam[..., 2] >= camera.near, axis=-1)
-        crossing = jnp.sum((n_in > 0) & (n_in < 3) & front).astype(jnp.int32)
-    return tris, crossing
 
 
 @functools.partial(jax.jit, static_argnames="cull")
@@ -144,8 +99,6 @@ def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: fl
     Returns:
       :class:`RasterPlan`.
     """
-    import dataclasses
-
     vals = concrete((mesh.verts, mesh.faces, camera))
     if vals is None:
         raise ValueError("plan_raster needs concrete geometry: call it outside jit/vmap, on the initial scene")
@@ -159,8 +112,6 @@ def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: fl
     plan = plan_from_counts(counts, bool(needs_clip), margin, headroom, cull,
                             drawn=None if soft is not None else int(drawn), total=T)
     if soft is not None:
-        from .soft import count_live
-
         live = int(count_live(mesh.verts, mesh.faces, camera, soft, plan))
         plan = dataclasses.replace(plan, fragments=max(round_capacity(live, headroom), 8))
     return plan
@@ -235,20 +186,6 @@ def _zbuffer_dense(st: ScreenTriangles, resolution):
     return rid
 
 
-def gather_columns(table, idx):
-    """Gather rows of ``table`` [T, ...] at ``idx`` [...] as one array per trailing component.
-
-    Returns a nested list mirroring the trailing shape (e.g. [3][2] for [T, 3, 2]).
-    In differentiable code this beats one row gather: the backward pass of a row
-    gather assembles its [Q, K] cotangent by concatenating computed columns,
-    which XLA:CPU fuses into one loop that recomputes every column's whole
-    expression per element (measured 5-10x slower for vertex gradients).
-    """
-    if table.ndim == 1:
-        return table[idx]
-    return [gather_columns(table[:, k], idx) for k in range(table.shape[1])]
-
-
 def _bary_columns(x, y, iz, px, py):
     """Perspective-correct barycentrics (three arrays) and depth from per-vertex columns."""
     e = [(x[(i + 1) % 3] - x[i]) * (py - y[i]) - (y[(i + 1) % 3] - y[i]) * (px - x[i]) for i in range(3)]
@@ -309,40 +246,6 @@ def resolve(tris: RasterTriangles, st: ScreenTriangles, rid, resolution, clipped
                      dropped=jnp.zeros((), jnp.int32))
 
 
-def _warn_dropped(n):
-    n = int(np.sum(n))  # summed over a batch when called from vmapped code
-    if n > 0:
-        warnings.warn(
-            f"raster capacity exceeded: {n} windows/faces were dropped from this image; "
-            "make a new plan (jaxshade.plan_raster) with more headroom, or render without a plan",
-            CapacityWarning, stacklevel=2)
-
-
-def parse_check_capacity(value) -> bool:
-    """Validate a ``check_capacity`` value (True or False)."""
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    raise OptionError(f"check_capacity must be True or False, got {value!r}")
-
-
-def report_dropped(dropped, in_program: bool = True):
-    """Warn (:class:`CapacityWarning`) if a plan's capacities were exceeded.
-
-    Concrete counts are checked at once. Traced ones (under ``jit``/``vmap``) are
-    checked when the program runs, by a host callback that runs only if something
-    was dropped (an unconditional one cost 1-3 ms per render: it synchronizes with
-    the host); ``in_program=False`` leaves traced counts unchecked. Even unused,
-    the callback costs every call of the program: JAX's C++ dispatch fast path
-    does not run programs with host callbacks (0.4-0.9 ms per call measured, 5k
-    triangles at 256^2 and 512^2).
-    """
-    if not isinstance(dropped, jax.core.Tracer):
-        _warn_dropped(dropped)
-        return
-    if in_program:
-        jax.lax.cond(jnp.any(dropped > 0), lambda d: jax.debug.callback(_warn_dropped, d), lambda d: None, dropped)
-
-
 def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None, cull_backfaces="auto",
               check_capacity: bool = True) -> Fragments:
     """Exact hard rasterization of a mesh seen by a camera.
@@ -374,8 +277,6 @@ def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None, cul
                          depth=jnp.zeros((M, N), mesh.verts.dtype), dropped=jnp.zeros((), jnp.int32))
     is_concrete = concrete((mesh.verts, camera)) is not None
     if is_concrete:
-        from ..validate import validate_geometry
-
         validate_geometry(mesh, camera)
     if plan is None and is_concrete:
         plan = plan_raster(mesh, camera, cull_backfaces=cull)

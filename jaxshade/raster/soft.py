@@ -79,7 +79,7 @@ from ..numerics import safe_div, safe_norm, safe_reciprocal, safe_rsqrt
 from ..types import Camera
 from .binning import RasterPlan, window_pixels
 from .clip import RasterTriangles
-from .hard import DENSE_CHUNK, gather_columns, raster_triangles
+from .common import DENSE_CHUNK, gather_columns, raster_triangles
 from .setup import ScreenTriangles, pixel_centers, screen_setup
 
 __all__ = ["Soft", "SoftFragments", "soft_fragments", "composite_soft", "DEFAULT_SOFT"]
