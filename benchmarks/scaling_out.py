@@ -10,7 +10,7 @@ Configurations (each a fresh interpreter, so that XLA_FLAGS applies):
 * 2 processes: :func:`jaxshade.batch.launch_local` starts two ``jax.distributed``
   processes on 127.0.0.1 (gloo), one device each; each takes its round-robin share.
 
-Workloads: render = :func:`jaxshade.render_cameras` of the icosphere scene
+Workloads: render = :func:`jaxshade.render_cameras_numpy` of the icosphere scene
 (``benchmarks/_common.sphere_scene``) from an orbit of cameras (hard path,
 phong); fit = :func:`fitting.batch.fit_batch` of synthetic problems
 (:func:`fitting.problems.make_problem`, icosphere, one view, one light). Each is
@@ -62,7 +62,7 @@ def worker(args) -> None:
     import numpy as np
 
     from _common import max_rss_mb, sphere_scene
-    from jaxshade.batch import process_share, render_cameras
+    from jaxshade.batch import process_share, render_cameras_numpy
     from fitting.batch import fit_batch
     from fitting.problems import make_problem
 
@@ -83,11 +83,11 @@ def worker(args) -> None:
             mh.sync_global_devices(name)
 
     t = time.perf_counter()
-    _, plan = render_cameras(scene, mine, devices=devs, return_plan=True)
+    _, plan = render_cameras_numpy(scene, mine, devices=devs, return_plan=True)
     render_compile = time.perf_counter() - t
     barrier("render")
     t = time.perf_counter()
-    render_cameras(scene, mine, devices=devs)
+    render_cameras_numpy(scene, mine, devices=devs)
     render_s = time.perf_counter() - t
     t = time.perf_counter()
     fit_batch(pbs, devices=devs, progress=False, **opts)
@@ -173,7 +173,7 @@ def main(argv=None) -> int:
          for r in rows])
     intro = (("**QUICK MODE: tiny sizes, a check of the script, not a measurement.**\n\n" if args.quick else "")
              + f"Render: {cfg['cams']} cameras of the icosphere scene (subdivision {cfg['subdiv']}, "
-               f"{cfg['res']}x{cfg['res']}, hard, phong), `jaxshade.render_cameras`, warm. Fit: {cfg['problems']} "
+               f"{cfg['res']}x{cfg['res']}, hard, phong), `jaxshade.render_cameras_numpy`, warm. Fit: {cfg['problems']} "
                f"synthetic problems (icosphere, 1 view {cfg['fit_res']}x{cfg['fit_res']}, 1 light), "
                f"`fitting.batch.fit_batch` with steps={cfg['steps']}, starts={cfg['starts']}, refine={cfg['refine']}, "
                "warm (the first call, with compilation, is listed separately). 'D x P': D forced host devices per "

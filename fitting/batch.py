@@ -38,6 +38,7 @@ import numpy as np
 from jaxshade.batch import batch_mesh, shard
 
 from . import solve
+from ._progress import progress_bar
 from .objective import as_camera_list
 
 __all__ = ["fit_batch", "problem_kwargs", "drive", "BATCH_TRACE_COUNTS"]
@@ -176,7 +177,7 @@ def _pixels(kw) -> int:
 
 
 def fit_batch(problems: Sequence[Any], *, devices=None, pad_to: int | str | None = "pixels",
-              batch_size: int | None = None, progress: bool = True, on_result: Callable | None = None,
+              batch_size: int | None = None, progress: bool | None = None, on_result: Callable | None = None,
               should_stop: Callable[[], bool] | None = None, errors: str = "raise", **options) -> list:
     """Fit many independent problems; each device step of all of them is one vmapped, sharded program.
 
@@ -186,7 +187,8 @@ def fit_batch(problems: Sequence[Any], *, devices=None, pad_to: int | str | None
       pad_to: samples per view: "pixels" (the largest camera's pixel count), an int, or None (per problem).
       batch_size: problems per program (default: all; rounded up to a multiple of the device count).
         Problems are still advanced together; a group larger than this runs as several programs.
-      progress: a tqdm bar of finished problems.
+      progress: a tqdm bar of finished problems: None (default) when stderr is a terminal or a notebook,
+        True always, False never (see :mod:`fitting._progress`).
       on_result: ``on_result(i, result)`` when problem ``i`` finishes (before the others).
       should_stop: polled between steps; returning True stops (unfinished problems get None).
       errors: "raise" or "return" (a problem's exception becomes its result).
@@ -207,14 +209,7 @@ def fit_batch(problems: Sequence[Any], *, devices=None, pad_to: int | str | None
     size = int(batch_size) if batch_size else len(kws)
     size = ndev * math.ceil(max(size, 1) / ndev)
     gens = [solve.fit_steps(**{**options, **kw, "progress": False, "pad_to": kw.get("pad_to", pad_to)}) for kw in kws]
-    bar = None
-    if progress:
-        try:
-            from tqdm.auto import tqdm
-
-            bar = tqdm(total=len(gens), desc="fit-batch", unit="problem", leave=False)
-        except ImportError:
-            bar = None
+    bar = progress_bar(len(gens), desc="fit-batch", unit="problem", progress=progress)
 
     def done(i, res):
         if bar is not None:

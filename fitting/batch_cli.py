@@ -53,6 +53,8 @@ import signal
 import sys
 import time
 
+from ._progress import add_progress_flag, progress_bar
+
 __all__ = ["add_parser", "write_problem", "read_problem", "write_synthetic", "discover", "atomic_write_json",
            "run_batch", "FORMAT", "RESULT_FORMAT"]
 
@@ -304,7 +306,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--distributed", action="store_true",
                    help="start jax.distributed (cluster launcher, or 'python -m jaxshade.batch -n N --'); each "
                         "process fits its share")
-    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress_flag(g)
     g.add_argument("--throttle", type=float, default=0.0, help=argparse.SUPPRESS)  # tests: pause between batches
     g = p.add_argument_group("synthetic problems (--make-synthetic)")
     g.add_argument("--family", default="icosphere", help="mesh family of fitting.problems.FAMILIES")
@@ -384,14 +386,8 @@ def run_batch(args) -> int:
           f"{len(mine) - len(todo)} already done, {len(todo)} to fit", file=sys.stderr, flush=True)
     stop = _Stop()
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    bar = None
-    if not args.no_progress:
-        try:
-            from tqdm.auto import tqdm
-
-            bar = tqdm(total=len(todo), desc=f"fit-batch{' p' + str(index) if count > 1 else ''}", unit="problem")
-        except ImportError:
-            bar = None
+    bar = progress_bar(len(todo), desc=f"fit-batch{' p' + str(index) if count > 1 else ''}", unit="problem",
+                       progress=args.progress, leave=True)
     log = os.path.join(args.out, "fit-batch.log")
     errors = 0
     try:

@@ -25,6 +25,8 @@ import os
 import sys
 import time
 
+from ._progress import add_progress_flag
+
 __all__ = ["add_parser", "main", "run_fit"]
 
 _EPILOG = """\
@@ -123,7 +125,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--refine", type=int, default=30, help="Gauss-Newton iterations after Adam")
     g.add_argument("--lr", type=float, default=0.05, help="Adam peak learning rate (unconstrained units)")
     g.add_argument("--seed", type=int, default=0, help="seed of the random starts")
-    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress_flag(g)
     g.add_argument("--diff-gain", type=float, default=4.0, help="gain of the difference image")
     p.set_defaults(func=handler)
     return p
@@ -329,7 +331,7 @@ def run_fit(args) -> int:
     os.makedirs(args.out, exist_ok=True)
     res = fitting.fit(scene, imgs, cameras=cams, free=free, fixed=fixed, rgb=args.rgb, steps=args.steps,
                       starts=args.starts, keep=args.keep, refine=args.refine, lr=args.lr, seed=args.seed,
-                      shader=shader, terms=terms, truth=truth, progress=not args.no_progress)
+                      shader=shader, terms=terms, truth=truth, progress=args.progress)
     rep = res.report
     out = {
         "scene": os.path.abspath(args.scene), "targets": [os.path.abspath(t) for t in args.targets],

@@ -32,6 +32,7 @@ import optax
 from jaxshade import Material, OptionError, PointLights, Scene
 
 from . import params as P
+from ._progress import FitProgress
 from .objective import RenderConfig, RenderData, Renderer, as_camera_list, check_targets, make_renderer, predict
 from .report import Report, Truth, build_report
 
@@ -237,16 +238,6 @@ class FitResult:
         return head + ("\n" + str(self.report) if self.report is not None else "")
 
 
-def _progress_bar(total: int, enabled):
-    if not enabled:
-        return None
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:  # tqdm is optional (the viz / test extras)
-        return None
-    return tqdm(total=total, desc="fit", unit="step", leave=False)
-
-
 def prepare(scene: Scene, targets, *, free=P.DEFAULT_FREE, fixed=None, cameras=None, coverage="hard",
             shader="phong", terms="combined", rgb=None, raster="auto", pad_to=None):
     """Validate and set up a fit: returns (static, data, renderer, spec values, target images, cameras).
@@ -405,7 +396,7 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         init: Any = None, cameras=None, steps: int = 200, starts: int = 32, keep: int = 4, explore: float = 0.2,
         lr: float = 0.05, refine: int = 30,
         seed: int = 0, shader: str = "phong", terms="combined", coverage: str = "hard",
-        rgb: Sequence[str] | None = None, truth=None, report: bool = True, progress: bool = True,
+        rgb: Sequence[str] | None = None, truth=None, report: bool = True, progress: bool | None = None,
         callback: Callable[[StepInfo], None] | None = None, noise_floor: float = 1 / 255,
         tolerances: Mapping[str, float] | None = None, raster: str = "auto",
         adam_pixels: int | None = 1024, robust: bool = True, polish: int = 2, pad_to: int | None = None):
@@ -449,7 +440,8 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
       truth: optional ground truth (Scene, :class:`fitting.report.Truth`); the
         report then holds the error of every parameter.
       report: compute the uncertainty report.
-      progress: show a tqdm progress bar (if tqdm is installed).
+      progress: a tqdm progress bar (if tqdm is installed): None (default) when stderr is a terminal or
+        a notebook, True always, False never (see :mod:`fitting._progress`).
       callback: called with a :class:`StepInfo` after every step; raising
         KeyboardInterrupt from it stops the fit like Ctrl-C.
       noise_floor, tolerances: identifiability settings (:func:`fitting.report.build_report`).
@@ -516,13 +508,12 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
     best_loss = jnp.full((starts,), jnp.inf, dt)
     hist_starts, phys_hist = [], []
     interrupted = False
-    bar = _progress_bar(steps + refine, progress)  # (refinement of a second candidate runs past the bar's end)
+    bar = FitProgress(steps, refine, progress)
     best_seen = np.inf
 
     def notify(info: StepInfo):
         if bar is not None:
-            bar.update(1)
-            bar.set_postfix(loss=f"{info.loss:.3e}", phase=info.phase)
+            bar.step(info.phase, info.step, info.loss)
         if callback is not None:
             callback(info)
 

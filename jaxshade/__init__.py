@@ -21,7 +21,7 @@ from .validate import validate_scene
 from .raster.cull import culling_is_exact
 from .raster.soft import Soft, SoftFragments, composite_soft, soft_fragments
 from .batch import (DEFAULT_MEMORY_BUDGET, ChunkPlan, batch_plan, map_batched, pad_meshes, pad_scenes, parse_budget,
-                    render_cameras, render_scenes)
+                    render_cameras, render_cameras_numpy, render_scenes, render_scenes_numpy)
 
 __all__ = [
     # scene types and errors
@@ -39,6 +39,6 @@ __all__ = [
     # bundled scenes
     "cat_scene", "default_scene", "load_classic_npy", "uv_sphere", "data_path",
     # batches
-    "render_cameras", "render_scenes", "batch_plan", "pad_scenes", "pad_meshes", "map_batched", "ChunkPlan",
+    "render_cameras", "render_scenes", "render_cameras_numpy", "render_scenes_numpy", "batch_plan", "pad_scenes", "pad_meshes", "map_batched", "ChunkPlan",
     "parse_budget", "DEFAULT_MEMORY_BUDGET",
 ]

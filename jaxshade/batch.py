@@ -1,12 +1,19 @@
 """Batches: many cameras of one scene, many scenes of one static shape, on all local devices, in bounded memory.
 
-    images = jaxshade.render_cameras(scene, cameras)        # [B, M, N, 3] NumPy
+    images = jaxshade.render_cameras(scene, cameras)        # [B, M, N, 3] JAX array, differentiable
     images = jaxshade.render_scenes(scenes)                 # meshes of different sizes are padded
+    images = jaxshade.batch.render_cameras_numpy(scene, cameras)   # NumPy, chunks copied to the host
 
 Both ``vmap`` :func:`jaxshade.render` over the batch with one raster plan (the
 union of the items' plans), shard the batch axis over the local devices
 (:func:`batch_mesh`: a 1-D :class:`jax.sharding.Mesh` named ``"batch"``) and run
 it in chunks sized from a memory budget (:func:`map_batched`).
+``render_cameras`` and ``render_scenes`` return JAX arrays and can be
+differentiated (``jax.grad`` through them gives the unbatched renders'
+gradients; the plan is then computed from the concrete values, or pass one
+under ``jit``). ``render_cameras_numpy`` and ``render_scenes_numpy`` copy
+each chunk's images to host memory as it finishes, so a batch larger than the
+device memory fits; they cannot be differentiated.
 
 Padding rule (:func:`pad_scenes`, :func:`pad_meshes`): scenes that differ in
 sizes are brought to common shapes, invisibly:
@@ -52,6 +59,7 @@ environment variables, or a cluster's own detection such as Slurm or Open MPI),
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import math
 import os
 import signal
@@ -70,7 +78,8 @@ from .raster.hard import plan_raster, resolve_cull
 from .types import Camera, Material, Mesh, PointLights, Scene
 
 __all__ = ["DEFAULT_MEMORY_BUDGET", "parse_budget", "pad_meshes", "pad_scenes", "stack", "unstack", "batch_mesh",
-           "shard", "ChunkPlan", "map_batched", "batch_plan", "render_cameras", "render_scenes", "process_share",
+           "shard", "ChunkPlan", "map_batched", "batch_plan", "render_cameras", "render_scenes", "render_cameras_numpy",
+           "render_scenes_numpy", "process_share",
            "init_distributed", "launch_local", "program_bytes"]
 
 #: Default device memory budget per device for one chunk (bytes).
@@ -172,8 +181,10 @@ def pad_scenes(scenes: Sequence[Scene], *, dummy: str = "vertex0") -> list[Scene
         vals = {getattr(s.camera, name) for s in scenes}
         if len(vals) > 1:
             raise SceneError(f"scenes of one batch must share Camera.{name}, got {sorted(vals)}")
-    behind = [2 * np.asarray(s.camera.eye, np.float64) - np.asarray(s.camera.target, np.float64) for s in scenes]
-    meshes = pad_meshes([s.mesh for s in scenes], dummy=behind if dummy == "behind" else None)
+    behind = None
+    if dummy == "behind":
+        behind = [2 * np.asarray(s.camera.eye, np.float64) - np.asarray(s.camera.target, np.float64) for s in scenes]
+    meshes = pad_meshes([s.mesh for s in scenes], dummy=behind)
     L = max(s.lights.num_lights for s in scenes)
     coeffs = {k: _rgb_if_any([getattr(s.material, k) for s in scenes]) for k in ("ka", "kd", "ks")}
     ambient = _rgb_if_any([s.ambient for s in scenes])
@@ -186,8 +197,14 @@ def pad_scenes(scenes: Sequence[Scene], *, dummy: str = "vertex0") -> list[Scene
     return out
 
 
+def _traced(tree) -> bool:
+    """Whether any leaf is a tracer (under jit, vmap or grad)."""
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
+
+
 def stack(trees: Sequence[Any]):
-    """Pytrees of one structure (static fields included) -> one pytree with a leading batch axis."""
+    """Pytrees of one structure (static fields included) -> one pytree with a leading batch axis
+    (NumPy leaves; JAX ones when any leaf is traced, so that the stack is differentiable)."""
     trees = list(trees)
     if not trees:
         raise OptionError("cannot stack an empty batch")
@@ -198,6 +215,8 @@ def stack(trees: Sequence[Any]):
     shapes = {tuple(np.shape(x) for x in jax.tree_util.tree_leaves(t)) for t in trees}
     if len(shapes) > 1:
         raise SceneError("the items of a batch differ in array shapes: pad them (jaxshade.pad_scenes)")
+    if _traced(trees):
+        return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
     return jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees)
 
 
@@ -232,7 +251,7 @@ def program_bytes(compiled) -> int:
 
 
 def _tree_bytes(tree) -> int:
-    return int(sum(np.asarray(x).nbytes for x in jax.tree_util.tree_leaves(tree)))
+    return int(sum(math.prod(np.shape(x)) * np.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(tree)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -279,11 +298,20 @@ def _signature(tree):
 
 
 def _take(batch, idx):
-    return jax.tree_util.tree_map(lambda x: np.asarray(x)[idx], batch)
+    """Items ``idx`` of a batch: a host copy of concrete leaves, a (differentiable) gather of traced ones."""
+    return jax.tree_util.tree_map(lambda x: x[idx] if isinstance(x, jax.core.Tracer) else np.asarray(x)[idx], batch)
+
+
+def _abstract(tree, sharding, rows: int | None = None):
+    """ShapeDtypeStructs of a tree's leaves (leading axis ``rows`` if given) placed with ``sharding``."""
+    def leaf(x):
+        shape = np.shape(x) if rows is None else (rows,) + np.shape(x)[1:]
+        return jax.ShapeDtypeStruct(shape, jax.dtypes.canonicalize_dtype(x.dtype), sharding=sharding)
+    return jax.tree_util.tree_map(leaf, tree)
 
 
 def map_batched(fn: Callable, shared, batch, *, key: Hashable = None, chunk: int | None = None,
-                memory_budget: int | str | None = None, devices: Sequence | None = None):
+                memory_budget: int | str | None = None, devices: Sequence | None = None, numpy: bool = False):
     """``vmap(fn, in_axes=(None, 0))(shared, batch)`` in chunks, sharded over devices; returns (outputs, ChunkPlan).
 
     Args:
@@ -293,56 +321,73 @@ def map_batched(fn: Callable, shared, batch, *, key: Hashable = None, chunk: int
       key: hashable identity of ``fn`` (its options) for the compile cache (default: ``fn`` itself).
       chunk: items per run (all devices together; rounded up to a multiple of the device count).
         Default: chosen from ``memory_budget`` (see the module docstring).
-      memory_budget: bytes per device (int or "512M"); see :func:`parse_budget`.
+      memory_budget: bytes per device (int or "512M"); see :func:`parse_budget`. It sizes the forward
+        program; a gradient through it needs more (the backward pass keeps every chunk's residuals).
       devices: devices to split the batch over (default: all local devices).
+      numpy: copy each chunk's outputs to host memory as it finishes (NumPy outputs: device memory stays
+        bounded by one chunk, but nothing can be differentiated). Default: JAX outputs, differentiable
+        (``shared`` and ``batch`` may be traced by ``grad`` or ``jit``).
     Returns:
-      (outputs: NumPy pytree with leading axis B, :class:`ChunkPlan`).
+      (outputs: pytree with leading axis B, :class:`ChunkPlan`).
     """
     mesh = batch_mesh(devices)
     ndev = mesh.devices.size
     n = int(jax.tree_util.tree_leaves(batch)[0].shape[0])
     if n == 0:
         raise OptionError("empty batch")
+    traced = _traced((shared, batch))
+    if numpy and traced:
+        raise OptionError("numpy=True copies outputs to the host: it cannot run on traced inputs (under jit or "
+                          "grad); use the JAX outputs (numpy=False)")
     budget = parse_budget(memory_budget)
     jitted = _vmapped(fn if key is None else key, fn)
+    cplan, comp = _plan_chunks(jitted, shared, batch, n, mesh, key if key is not None else fn, chunk, budget)
+    run = jitted if traced else comp  # a compiled executable takes concrete arrays only
     shared_dev = shard(shared, mesh, batched=False)
-    shared_sig = _signature(shared)
-    item_sig = _signature(_take(batch, slice(0, 1)))
+    outs = []
+    for start in range(0, n, cplan.chunk):
+        idx = np.minimum(np.arange(start, start + cplan.chunk), n - 1)  # pad with the last item
+        res = run(shared_dev, shard(_take(batch, idx), mesh))
+        real = min(cplan.chunk, n - start)
+        outs.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:real] if numpy else x[:real], res))
+    cat = np.concatenate if numpy else jnp.concatenate
+    out = jax.tree_util.tree_map(lambda *xs: cat(xs), *outs) if len(outs) > 1 else outs[0]
+    return out, cplan
+
+
+def _plan_chunks(jitted, shared, batch, n: int, mesh, key, chunk, budget) -> tuple[ChunkPlan, Any]:
+    """The chunk size (the given one, else the largest whose compiled program fits ``budget``) and its
+    compiled program. Programs are compiled from shapes alone (no data), cached by signature."""
+    ndev = mesh.devices.size
+    spec = jax.sharding.PartitionSpec
+    shared_abs = _abstract(shared, jax.sharding.NamedSharding(mesh, spec()))
+    shared_sig, item_sig = _signature(shared), _signature(_abstract(batch, None, rows=1))
     dev_ids = tuple(d.id for d in mesh.devices.flat)
 
     def compiled_for(per_dev):
-        ck = (key if key is not None else fn, per_dev, dev_ids, shared_sig, item_sig)
+        ck = (key, per_dev, dev_ids, shared_sig, item_sig)
         if ck not in _COMPILED:
-            example = shard(_take(batch, np.zeros(per_dev * ndev, int)), mesh)
-            _COMPILED[ck] = jitted.lower(shared_dev, example).compile()
+            example = _abstract(batch, jax.sharding.NamedSharding(mesh, spec("batch")), rows=per_dev * ndev)
+            _COMPILED[ck] = jitted.lower(shared_abs, example).compile()
         return _COMPILED[ck]
 
     full = -(-n // ndev)
     if chunk is not None:
         per_dev = max(1, -(-int(chunk) // ndev))
         comp = compiled_for(per_dev)
-        plan = ChunkPlan(per_dev * ndev, per_dev, ndev, budget, program_bytes(comp), 0, -1)
-    else:
-        comp = compiled_for(full)
-        whole = program_bytes(comp)
-        per_dev, item = full, 0
-        if whole > budget and full > 1:
-            base = _tree_bytes(shared)
-            item = max(1, -(-(whole - base) // full))
-            per_dev = int(max(1, min(full - 1, (budget - base) // item)))
+        return ChunkPlan(per_dev * ndev, per_dev, ndev, budget, program_bytes(comp), 0, -1), comp
+    comp = compiled_for(full)
+    whole = program_bytes(comp)
+    per_dev, item = full, 0
+    if whole > budget and full > 1:
+        base = _tree_bytes(shared)
+        item = max(1, -(-(whole - base) // full))
+        per_dev = int(max(1, min(full - 1, (budget - base) // item)))
+        comp = compiled_for(per_dev)
+        while program_bytes(comp) > budget and per_dev > 1:
+            per_dev = max(1, min(per_dev - 1, int(per_dev * budget / program_bytes(comp))))
             comp = compiled_for(per_dev)
-            while program_bytes(comp) > budget and per_dev > 1:
-                per_dev = max(1, min(per_dev - 1, int(per_dev * budget / program_bytes(comp))))
-                comp = compiled_for(per_dev)
-        plan = ChunkPlan(per_dev * ndev, per_dev, ndev, budget, program_bytes(comp), item, whole)
-    outs = []
-    for start in range(0, n, plan.chunk):
-        idx = np.minimum(np.arange(start, start + plan.chunk), n - 1)  # pad with the last item
-        res = comp(shared_dev, shard(_take(batch, idx), mesh))
-        real = min(plan.chunk, n - start)
-        outs.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:real], res))
-    out = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *outs) if len(outs) > 1 else outs[0]
-    return out, plan
+    return ChunkPlan(per_dev * ndev, per_dev, ndev, budget, program_bytes(comp), item, whole), comp
 
 
 # ----------------------------------------------------------------------------- rendering
@@ -392,7 +437,7 @@ def _as_cameras(cameras) -> list[Camera]:
 
 
 def _render_batch(shared, items, key_items, *, cameras: bool, shader, terms, coverage, plan, tint_specular,
-                  gate_specular, chunk, memory_budget, devices, return_plan):
+                  gate_specular, chunk, memory_budget, devices, return_plan, numpy: bool = False):
     from .lighting import parse_terms
     from .render import parse_coverage
     from .shading import check_shader
@@ -413,15 +458,33 @@ def _render_batch(shared, items, key_items, *, cameras: bool, shader, terms, cov
     dt = scenes[0].mesh.verts.dtype
     batch = stack([cast_scene(x, dt) for x in key_items])
     images, cplan = map_batched(lambda sh, it: _render_item(opts, sh, it), None if shared is None else cast_scene(
-        shared, dt), batch, key=opts, chunk=chunk, memory_budget=memory_budget, devices=devices)
+        shared, dt), batch, key=opts, chunk=chunk, memory_budget=memory_budget, devices=devices, numpy=numpy)
     return (images, cplan) if return_plan else images
+
+
+def _numpy_variant(public, impl):
+    """The variant of ``render_cameras`` / ``render_scenes`` whose images are NumPy, copied to the host chunk by chunk."""
+    sig = inspect.signature(public)
+    first = next(iter(sig.parameters))
+
+    def variant(items, *args, **options):
+        bound = sig.bind(items, *args, **options)
+        bound.apply_defaults()
+        return impl(**bound.arguments, numpy=True)
+
+    variant.__name__ = variant.__qualname__ = public.__name__ + "_numpy"
+    variant.__signature__ = sig
+    variant.__doc__ = (f"As :func:`{public.__name__}`, with NumPy images: each chunk is copied to host memory "
+                       f"as it finishes, so device memory holds one chunk (for batches larger than it); not "
+                       f"differentiable. ``{first}`` and the options are those of :func:`{public.__name__}`.")
+    return variant
 
 
 def render_cameras(scene: Scene, cameras, *, shader: str = "phong", terms="combined", coverage="hard",
                    plan: RasterPlan | None = None, tint_specular: bool = False, gate_specular: bool = True,
                    chunk: int | None = None, memory_budget: int | str | None = None, devices=None,
                    return_plan: bool = False):
-    """Images of one scene from many cameras: float NumPy [B, M, N, 3].
+    """Images of one scene from many cameras: float JAX array [B, M, N, 3], differentiable.
 
     Args:
       scene: the scene (its own camera is not used).
@@ -431,19 +494,23 @@ def render_cameras(scene: Scene, cameras, *, shader: str = "phong", terms="combi
       chunk, memory_budget, devices: see :func:`map_batched`.
       return_plan: also return the :class:`ChunkPlan`.
     Returns:
-      images equal to ``[render(scene.replace(camera=c), ...) for c in cameras]`` (hard path: exactly).
+      images equal to ``[render(scene.replace(camera=c), ...) for c in cameras]`` (hard path: exactly),
+      and ``jax.grad`` through them equals the loop's (the scene and the cameras may be traced; under
+      ``jit`` pass ``plan``). :func:`render_cameras_numpy` returns NumPy images instead.
     """
+    return _cameras_batch(**locals())
+
+
+def _cameras_batch(scene, cameras, *, numpy=False, **options):
     cams = _as_cameras(cameras)
-    return _render_batch(scene, cams, cams, cameras=True, shader=shader, terms=terms, coverage=coverage, plan=plan,
-                         tint_specular=tint_specular, gate_specular=gate_specular, chunk=chunk,
-                         memory_budget=memory_budget, devices=devices, return_plan=return_plan)
+    return _render_batch(scene, cams, cams, cameras=True, numpy=numpy, **options)
 
 
 def render_scenes(scenes: Sequence[Scene], *, pad: bool = True, shader: str = "phong", terms="combined",
                   coverage="hard", plan: RasterPlan | None = None, tint_specular: bool = False,
                   gate_specular: bool = True, chunk: int | None = None, memory_budget: int | str | None = None,
                   devices=None, return_plan: bool = False):
-    """Images of many scenes of one static shape: float NumPy [B, M, N, 3].
+    """Images of many scenes of one static shape: float JAX array [B, M, N, 3], differentiable.
 
     Args:
       scenes: list of :class:`Scene` (one resolution and near plane).
@@ -453,14 +520,21 @@ def render_scenes(scenes: Sequence[Scene], *, pad: bool = True, shader: str = "p
     Returns:
       images equal to ``[render(s, ...) for s in scenes]``: the same coverage; colors to a few
       float32 ulps (XLA:CPU vectorizes shading batched over geometry differently; the padding
-      itself changes nothing, bit for bit).
+      itself changes nothing, bit for bit). Differentiable as :func:`render_cameras`;
+      :func:`render_scenes_numpy` returns NumPy images instead.
     """
+    return _scenes_batch(**locals())
+
+
+def _scenes_batch(scenes, *, pad=True, numpy=False, **options):
     scenes = list(scenes)
     if pad:
         scenes = pad_scenes(scenes)
-    return _render_batch(None, scenes, scenes, cameras=False, shader=shader, terms=terms, coverage=coverage,
-                         plan=plan, tint_specular=tint_specular, gate_specular=gate_specular, chunk=chunk,
-                         memory_budget=memory_budget, devices=devices, return_plan=return_plan)
+    return _render_batch(None, scenes, scenes, cameras=False, numpy=numpy, **options)
+
+
+render_cameras_numpy = _numpy_variant(render_cameras, _cameras_batch)
+render_scenes_numpy = _numpy_variant(render_scenes, _scenes_batch)
 
 
 # ----------------------------------------------------------------------------- processes

@@ -47,12 +47,23 @@ def vertex_normals(verts: jnp.ndarray, faces: jnp.ndarray) -> jnp.ndarray:
     return safe_normalize(acc)
 
 
+def _placeholder_image(img) -> bool:
+    """trimesh's stand-in for "uvs but no image" (a PLY without a TextureFile, an OBJ without its texture):
+    a 2 x 2 image of (100, 100, 100, 255). Taken as no texture, not as a grey one."""
+    if img.size != (2, 2):
+        return False
+    return bool(np.all(np.asarray(img.convert("RGBA")) == (100, 100, 100, 255)))
+
+
 def load_mesh(path: str | os.PathLike, *, dtype=None) -> Mesh:
     """Load a triangle mesh file (OBJ, PLY, GLB/glTF, OFF, STL, ...) with trimesh.
 
     Scenes with several geometries are concatenated. Vertex colors, uvs and a
-    texture image are kept when the file has them. Polygonal faces are
-    triangulated by trimesh.
+    texture image are kept when the file has them (a PLY names its texture
+    with a ``comment TextureFile NAME`` header line; uvs without an image give
+    a mesh with uvs and no texture). The files' v axis points up (OpenGL); it
+    is flipped to jaxshade's rows-down texture convention. Polygonal faces are
+    triangulated by trimesh. OFF files carry geometry only.
 
     Raises:
       SceneError: the file is missing, unreadable, or holds no triangles.
@@ -85,7 +96,7 @@ def load_mesh(path: str | os.PathLike, *, dtype=None) -> Mesh:
         uvs[:, 1] = 1.0 - uvs[:, 1]  # files store v up (OpenGL); jaxshade samples rows top-down
         mat = getattr(visual, "material", None)
         img = getattr(mat, "image", None) or getattr(mat, "baseColorTexture", None)
-        if img is not None:
+        if img is not None and not _placeholder_image(img):
             texture = np.asarray(img.convert("RGB"), dtype=np.float32) / 255.0
     elif getattr(visual, "kind", None) == "vertex":
         colors = np.asarray(visual.vertex_colors, dtype=np.float32)[:, :3] / 255.0

@@ -5,8 +5,8 @@ reference compiles once; the batch compiles once unchunked and once chunked.
 """
 from __future__ import annotations
 
-import dataclasses
-
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import trimesh
@@ -33,7 +33,7 @@ SCENE = sphere(2)  # 320 faces, two lights, scalar kd
 SMALL = sphere(1, colors=False, lights=3, kd=np.array([0.7, 0.6, 0.5], np.float32))  # 80 faces, white, RGB kd
 EYES = np.array([[0, 0, 3], [0.6, 0.2, 2.9], [1.2, -0.3, 2.6], [-1.0, 0.8, 2.7], [0.1, 1.4, 2.5], [-1.5, 0, 2.5],
                  [0.3, -1.2, 2.7]], np.float32)
-CAMS = [dataclasses.replace(SCENE.camera, eye=e) for e in EYES]
+CAMS = [SCENE.camera.replace(eye=e) for e in EYES]
 SMALL = SMALL.replace(camera=CAMS[1])
 
 
@@ -60,6 +60,57 @@ def test_render_cameras_equals_loop_and_chunks_in_budget(loop):
     again = js.render_cameras(SCENE, CAMS[:-1], plan=plan, chunk=cp.chunk)
     np.testing.assert_array_equal(again, ref[:-1])
     assert len(B._COMPILED) == n
+
+
+def test_numpy_variants_return_host_arrays(loop):
+    plan, ref = loop
+    imgs = js.render_cameras_numpy(SCENE, CAMS, plan=plan)  # the compiled program of the test above
+    assert type(imgs) is np.ndarray
+    np.testing.assert_array_equal(imgs, ref)
+    with pytest.raises(TypeError, match="unexpected keyword"):
+        js.render_cameras_numpy(SCENE, CAMS, plan=plan, shading="phong")
+
+
+def test_memory_budget_from_the_environment(loop, monkeypatch):
+    """``JAXSHADE_MEMORY_BUDGET`` is the budget when none is given: half the unchunked program's bytes chunks."""
+    plan, ref = loop
+    _, whole = js.render_cameras_numpy(SCENE, CAMS, plan=plan, return_plan=True)
+    monkeypatch.setenv("JAXSHADE_MEMORY_BUDGET", "3M")
+    assert B.parse_budget() == 3 << 20 and B.parse_budget("1k") == 1024  # an argument wins over the variable
+    monkeypatch.setenv("JAXSHADE_MEMORY_BUDGET", str(int(0.5 * whole.unchunked_bytes)))
+    imgs, cp = js.render_cameras_numpy(SCENE, CAMS, plan=plan, return_plan=True)
+    assert cp.budget == int(0.5 * whole.unchunked_bytes) and cp.chunked and cp.chunk < len(CAMS), cp
+    np.testing.assert_array_equal(imgs, ref)
+    monkeypatch.setenv("JAXSHADE_MEMORY_BUDGET", "lots")
+    with pytest.raises(js.OptionError, match="byte count"):
+        B.parse_budget()
+
+
+def test_render_cameras_is_differentiable(loop):
+    """jax.grad through the batch (scene leaves and camera eyes traced) equals the sum of the unbatched
+    renders' gradients. Gouraud diffuse (a small program: the compiles dominate this test)."""
+    plan, _ = loop
+    cams = CAMS[:3]
+    w = np.random.default_rng(0).uniform(size=(len(cams),) + RES + (3,)).astype(np.float32)
+    opts = dict(plan=plan, shader="gouraud", terms="diffuse")
+
+    def batched(lights, eyes):
+        imgs = js.render_cameras(SCENE.replace(lights=lights), [c.replace(eye=e) for c, e in zip(cams, eyes)],
+                                 chunk=len(cams), **opts)
+        return jnp.sum(w * imgs)
+
+    def loop_loss(lights, eyes):
+        return sum(jnp.sum(w[i] * js.render(SCENE.replace(lights=lights, camera=c.replace(eye=eyes[i])), **opts))
+                   for i, c in enumerate(cams))
+
+    args = (SCENE.lights, jnp.asarray(EYES[:3]))
+    gb = jax.grad(batched, argnums=(0, 1))(*args)
+    gl = jax.grad(loop_loss, argnums=(0, 1))(*args)
+    for a, b in zip(jax.tree_util.tree_leaves(gb), jax.tree_util.tree_leaves(gl)):
+        assert np.any(np.asarray(b) != 0)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+    with pytest.raises(js.OptionError, match="cannot run on traced"):
+        jax.grad(lambda li: jnp.sum(js.render_cameras_numpy(SCENE.replace(lights=li), CAMS, plan=plan)))(SCENE.lights)
 
 
 def test_padded_scenes_equal_unpadded_exactly(loop):
@@ -96,7 +147,7 @@ def test_batch_errors_and_budget_parsing():
     assert B.parse_budget("512M") == 512 << 20 and B.parse_budget("2g") == 2 << 30 and B.parse_budget(1000) == 1000
     with pytest.raises(js.OptionError, match="byte count"):
         B.parse_budget("lots")
-    other = SCENE.replace(camera=dataclasses.replace(SCENE.camera, resolution=(8, 8)))
+    other = SCENE.replace(camera=SCENE.camera.replace(resolution=(8, 8)))
     with pytest.raises(js.SceneError, match="Camera.resolution"):
         js.pad_scenes([SCENE, other])
     with pytest.raises(js.SceneError, match="pad them"):

@@ -118,12 +118,40 @@ def test_render_plain_obj_default_camera_and_lights(tmp_path, capsys):
     assert 0.2 < covered.mean() < 0.8
 
 
-def test_render_cull_backfaces_same_image_for_closed_mesh(tmp_path):
+def _render_args(path, out, *extra):
+    return ["render", str(path), "--resolution", f"{RES}x{RES + 8}", "--out", str(out), *extra]
+
+
+def test_render_cull_backfaces_auto_culls_a_closed_mesh_only(tmp_path, capsys):
+    """"auto" culls the closed sphere seen from outside (exact: the image of "on"), and does not cull an open
+    bowl seen from its open side, whose visible faces are all back faces ("on" would erase it)."""
     path = _write_obj(tmp_path, textured=False)
-    a, b = tmp_path / "all.png", tmp_path / "culled.png"
-    for out, extra in ((a, []), (b, ["--cull-backfaces"])):
-        assert cli.main(["render", str(path), "--resolution", f"{RES}x{RES + 8}", "--out", str(out)] + extra) == 0
+    a, b = tmp_path / "auto.png", tmp_path / "culled.png"
+    assert cli.main(_render_args(path, a)) == 0
+    assert "back faces culled (auto: exact for this view)" in capsys.readouterr().out
+    assert cli.main(_render_args(path, b, "--cull-backfaces")) == 0
     np.testing.assert_array_equal(_read(a), _read(b))
+
+    import trimesh
+
+    sphere = trimesh.load(path, force="mesh")
+    center = sphere.vertices.mean(0)
+    far_half = sphere.triangles_center[:, 2] < center[2]  # seen from +z: we look into the bowl
+    bowl = trimesh.Trimesh(sphere.vertices, sphere.faces[far_half], process=False)
+    bowl_path = tmp_path / "bowl.obj"
+    bowl.export(bowl_path)
+    view = ["--eye", ",".join(map(str, center + (0.0, 0.0, 9.0))), "--target", ",".join(map(str, center))]
+    imgs = {}
+    for mode in ("auto", "off", "on"):
+        out = tmp_path / f"bowl_{mode}.png"
+        assert cli.main(_render_args(bowl_path, out, *view, "--cull-backfaces", mode)) == 0
+        assert "back faces culled" not in capsys.readouterr().out or mode == "on"
+        imgs[mode] = _read(out)
+    np.testing.assert_array_equal(imgs["auto"], imgs["off"])
+    bg = np.round(np.asarray(demo.MESH_BACKGROUND) * 255).astype(int)
+    inside = np.any(imgs["off"].astype(int) != bg, -1)
+    assert inside.mean() > 0.1  # the bowl's inside is drawn
+    assert not np.any(np.any(imgs["on"].astype(int) != bg, -1)[inside])  # and it is all back faces
 
 
 def test_render_textured_obj_uses_texture(tmp_path, capsys):

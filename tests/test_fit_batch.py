@@ -52,14 +52,18 @@ def test_fit_batch_equals_fit_per_problem(kwargs):
 
 def test_fit_batch_errors_and_stop(kwargs):
     bad = dict(kwargs[0], targets=np.zeros((8, 8, 3)))  # wrong size: this problem's error, not the batch's
-    done = []
+    done, polls = [], []
+
+    def stop():  # stop at the third round, long before the fits end (16 Adam steps + refinement)
+        polls.append(len(done))
+        return len(polls) == 3
+
     before = dict(FB.BATCH_TRACE_COUNTS)
     res = FB.fit_batch([kwargs[0], bad, kwargs[1]], progress=False, errors="return", batch_size=2,
-                       on_result=lambda i, r: done.append(i), should_stop=lambda: 0 in done or 2 in done,
-                       **U.FIT_OPTIONS)
+                       on_result=lambda i, r: done.append(i), should_stop=stop, **U.FIT_OPTIONS)
     assert isinstance(res[1], SceneError) and "8x8 pixels" in str(res[1])
-    assert any(isinstance(r, fitting.FitResult) for r in (res[0], res[2]))
-    assert all(r is None or isinstance(r, fitting.FitResult) for r in (res[0], res[2]))
+    # should_stop acted: polled three times, then the unfinished fits were dropped (no result, no callback)
+    assert len(polls) == 3 and res[0] is None and res[2] is None and done == [1], (polls, done, res)
     # the shapes of the test above (batch 2): traced at most once per session
     assert all(FB.BATCH_TRACE_COUNTS[k] - before[k] <= 1 for k in before)
     with pytest.raises(SceneError):

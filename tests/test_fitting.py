@@ -327,15 +327,32 @@ def test_lights_matched_by_assignment():
 
 
 def test_report_compare_uses_matching(full_fit, pb):
-    t = pb.truth
-    two = R.Truth(**{**t.__dict__})
-    rep = full_fit.report.compare(two)
-    assert rep.lights[0].truth_index == 0 and rep.lights[0].rel_error < 1e-3
-    d = rep.to_dict()
-    assert d["success"] is True and d["estimates"][0]["label"] == "ka"
+    """A report of two lights (the fitted one, and a copy moved far from it) against a truth listing them in the
+    other order: each is paired with its own true light (truth indices 1, 0), not by index."""
+    import dataclasses
     import json
 
+    rep, t = full_fit.report, pb.truth
+    light = rep.lights[0]
+    shift = np.array([0.0, 0.0, -2.0]) * np.linalg.norm(light.position - np.asarray(rep.center))
+    moved = dataclasses.replace(light, index=1, position=light.position + shift)
+    extra = [dataclasses.replace(e, light=1, label=e.label.replace("[0]", "[1]"), value=e.value + shift[e.component],
+                                 lo=e.lo + shift[e.component], hi=e.hi + shift[e.component])
+             for e in rep.estimates if e.name == "light_positions"]
+    assert len(extra) == 3
+    two = dataclasses.replace(rep, lights=[light, moved], estimates=rep.estimates + extra)
+    truth = R.Truth(**{**t.__dict__, "light_positions": np.stack([t.light_positions[0] + shift, t.light_positions[0]]),
+                       "light_intensities": np.repeat(np.asarray(t.light_intensities).reshape(1, 3), 2, axis=0)})
+    cmp = two.compare(truth)
+    assert [li.truth_index for li in cmp.lights] == [1, 0]
+    assert all(li.rel_error < 1e-3 for li in cmp.lights), [li.rel_error for li in cmp.lights]
+    for e in cmp.estimates:
+        if e.name == "light_positions":
+            assert abs(e.error) < 1e-3 * np.linalg.norm(shift), e
+    d = rep.compare(pb).to_dict()
+    assert d["success"] is True and d["estimates"][0]["label"] == "ka"
     json.dumps(d)
+    json.dumps(cmp.to_dict())
 
 
 # ----------------------------------------------------------------------------- problems and helpers

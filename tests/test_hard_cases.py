@@ -661,18 +661,25 @@ def nan_uv_scene(dtype=np.float64):
 
 
 def test_nan_uv_in_render():
-    """Through render (texture shader, both paths): finite image, NaN-uv faces sample texel (0, 0), finite
-    gradients for the shading parameters and texels."""
+    """Through render (texture shader, both paths), with NaN checking on: every face has the NaN-uv vertex, so
+    every fragment samples texel (0, 0): the image equals that of a texture filled with texel (0, 0) (and
+    differs from the finite-uv image); the shading parameters' and texels' gradients are finite."""
     with use_dtype(np.float64):
         sc, uvs = nan_uv_scene()
         jax.config.update("jax_debug_nans", False)  # the NaN input is flagged as soon as it is an array
         q = G.params(sc)
         q["uvs"] = jnp.asarray(uvs)
+        jax.config.update("jax_debug_nans", True)  # nothing inside the programs may produce a NaN
+        tex00 = np.asarray(sc.mesh.texture)[0, 0]
+        flat = dict(G.params(sc), tex=jnp.asarray(np.broadcast_to(tex00, sc.mesh.texture.shape)))  # finite uvs
         for path in PATHS:
             shaders = shaders_of(path, np.float64)
             img, _, jac = G.probe(sc, path, shaders, q=q)
             k = shaders.index("texture")
             assert np.all(np.isfinite(img[k]))
+            ref = G.probe(sc, path, shaders, q=flat)[0][k]
+            np.testing.assert_allclose(img[k], ref, rtol=0, atol=1e-12, err_msg=path)
+            assert np.abs(G.probe(sc, path, shaders)[0][k] - ref).max() > 0.05, path  # finite uvs: other texels
             for g in ("ka", "kd", "ks", "n", "lpos", "lint", "amb", "tex", "uvs"):
                 assert np.all(np.isfinite(jac[g][k])), (path, g)
 
