@@ -180,6 +180,21 @@ def test_batched_camera_equals_list(pb, full_fit):
 
 
 # ----------------------------------------------------------------------------- compile once, no rasterization
+def test_progress_bar_auto_and_forced(pb, full_fit, capsys):
+    """Auto (the default): no bar when stderr is not a terminal (here: captured); True: a bar that ends at
+    its total, never past it."""
+    import re
+
+    kw = dict(cameras=pb.cameras, **{**FAST, "progress": None})
+    fitting.fit(pb.scene, pb.targets, **kw)
+    assert "fit:" not in capsys.readouterr().err
+    res = fitting.fit(pb.scene, pb.targets, **{**kw, "progress": True})
+    frames = [(int(a), int(b)) for a, b in re.findall(r"(\d+)/(\d+) ", capsys.readouterr().err)]
+    assert frames and all(n <= t for n, t in frames), frames
+    # ends full: every Adam step and every Gauss-Newton iteration of every refined candidate
+    assert frames[-1][0] == frames[-1][1] >= FAST["steps"] + res.iterations, (frames[-1], res.iterations)
+
+
 def test_step_compiles_once(pb, full_fit):
     # a start count not used elsewhere: the step is traced at the first step only, not at the 39 others
     n0 = solve.TRACE_COUNTS["adam_step"]
