@@ -46,12 +46,14 @@ Locally: ``python -m jaxshade.batch -n 2 -- jaxshade fit-batch PROBLEMS --out OU
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import os
 import signal
 import sys
 import time
+from typing import Any
 
 from ._progress import add_progress_flag, progress_bar
 
@@ -341,13 +343,44 @@ def _gather(records: list, index: int, count: int) -> list:
 
 
 def run_batch(args) -> int:
-    """Run ``jaxshade fit-batch`` (the handler's work). Returns the exit status."""
+    """Run ``jaxshade fit-batch`` (the handler's work). Returns the exit status.
+
+    Steps: write synthetic problems and stop (``--make-synthetic``); start the processes; find this
+    process's share and what is already done (:func:`_plan_share`); fit the rest in batches, writing
+    each result as it finishes (:func:`_fit_share`); gather every process's results and write the
+    summary (:func:`_write_summary`).
+    """
     if args.make_synthetic is not None:
         paths = write_synthetic(args.problems, args.make_synthetic, seed=args.seed, family=args.family,
                                 resolution=(args.resolution, args.resolution), views=args.views,
                                 num_lights=args.lights, noise=args.noise)
         print(f"wrote {len(paths)} problems and manifest.json into {args.problems}")
         return 0
+    index, count = _start_processes(args)
+    share = _plan_share(args, index, count)
+    tag = f"[process {index}/{count}] " if count > 1 else ""
+    print(f"jaxshade fit-batch: {tag}{len(share.paths)} problems, {len(share.mine)} in this process's share, "
+          f"{len(share.mine) - len(share.todo)} already done, {len(share.todo)} to fit", file=sys.stderr, flush=True)
+    stop = _Stop()
+    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        errors = _fit_share(args, share, index, count, stop)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    every = _write_summary(args, share, index, count)
+    left = len(share.paths) - len(every)
+    print(f"jaxshade fit-batch: {tag}{len(share.records)} of {len(share.mine)} done"
+          + (f", {errors} failed" if errors else "")
+          + (f"; {left} of {len(share.paths)} left, rerun the same command to resume" if left else
+             f"; results in {args.out}"), file=sys.stderr, flush=True)
+    if stop:
+        return 128 + stop.signum
+    return 1 if errors else 0
+
+
+def _start_processes(args) -> tuple[int, int]:
+    """(process index, process count): ``jax.distributed`` started with ``--distributed``, else (0, 1)."""
     index, count = 0, 1
     if args.distributed:
         from jaxshade.batch import init_distributed
@@ -357,63 +390,85 @@ def run_batch(args) -> int:
         from jaxshade import OptionError
 
         raise OptionError(f"--batch-size must be >= 1, got {args.batch_size}")
-    from jaxshade.batch import process_share
+    return index, count
 
-    from .batch import fit_batch
+
+@dataclasses.dataclass
+class _Share:
+    """This process's part of a run: all problem paths, its indices, their fingerprints, the finished records
+    (filled in as results arrive) and the (index, name) pairs left to fit."""
+
+    paths: list
+    opts: dict
+    mine: Any
+    fingerprints: dict
+    records: dict
+    todo: list
+
+
+def _plan_share(args, index: int, count: int) -> _Share:
+    """Discover the problems, take this process's share, and skip those with a result for these options."""
+    from jaxshade.batch import process_share
 
     paths = discover(args.problems)
     os.makedirs(args.out, exist_ok=True)
     opts = _fit_options(args)
     salt = json.dumps(opts, sort_keys=True)
     mine = process_share(len(paths), index, count)
-    infos, records, todo = {}, {}, []
+    fingerprints, records, todo = {}, {}, []
     for i in mine:
         with open(paths[i], "rb") as f:
             raw = f.read()
-        infos[i] = hashlib.sha256(raw + salt.encode()).hexdigest()
+        fingerprints[i] = hashlib.sha256(raw + salt.encode()).hexdigest()
         try:
             name = json.loads(raw).get("name")
         except ValueError:
             name = None
         name = name or os.path.basename(os.path.dirname(os.path.abspath(paths[i])))
-        rec = _finished(args.out, name, infos[i])
+        rec = _finished(args.out, name, fingerprints[i])
         if rec is not None:
             records[i] = rec
         else:
             todo.append((i, name))
-    tag = f"[process {index}/{count}] " if count > 1 else ""
-    print(f"jaxshade fit-batch: {tag}{len(paths)} problems, {len(mine)} in this process's share, "
-          f"{len(mine) - len(todo)} already done, {len(todo)} to fit", file=sys.stderr, flush=True)
-    stop = _Stop()
-    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    bar = progress_bar(len(todo), desc=f"fit-batch{' p' + str(index) if count > 1 else ''}", unit="problem",
+    return _Share(paths=paths, opts=opts, mine=mine, fingerprints=fingerprints, records=records, todo=todo)
+
+
+def _fit_share(args, share: _Share, index: int, count: int, stop: _Stop) -> int:
+    """Fit the share's problems left to fit, ``--batch-size`` at a time, writing each result (and a log line) as
+    it finishes; stops between steps once ``stop`` is set. Returns the number of failed problems."""
+    from .batch import fit_batch
+
+    bar = progress_bar(len(share.todo), desc=f"fit-batch{' p' + str(index) if count > 1 else ''}", unit="problem",
                        progress=args.progress, leave=True)
     log = os.path.join(args.out, "fit-batch.log")
     errors = 0
+
+    def write(i, rec):
+        atomic_write_json(os.path.join(args.out, f"{rec['name']}.json"), rec)
+        share.records[i] = rec
+
     try:
-        for b in range(0, len(todo), args.batch_size):
+        for b in range(0, len(share.todo), args.batch_size):
             if stop:
                 break
-            chunk = todo[b:b + args.batch_size]
+            batch = b // args.batch_size
             loaded, kws = [], []
-            for i, name in chunk:
+            for i, name in share.todo[b:b + args.batch_size]:
                 try:
-                    pr = read_problem(paths[i])
+                    pr = read_problem(share.paths[i])
                     loaded.append((i, name))
-                    kws.append({**opts, **pr["kwargs"]})
+                    kws.append({**share.opts, **pr["kwargs"]})
                 except Exception as e:  # noqa: BLE001 - a broken problem file is that problem's result
-                    records[i] = _record(name, infos[i], e, b // args.batch_size, index)
-                    atomic_write_json(os.path.join(args.out, f"{name}.json"), records[i])
+                    write(i, _record(name, share.fingerprints[i], e, batch, index))
                     errors += 1
 
-            def on_result(j, res, loaded=loaded, batch=b // args.batch_size):
+            def on_result(j, res, loaded=loaded, batch=batch):
                 nonlocal errors
                 i, name = loaded[j]
                 if not isinstance(res, BaseException) and res.interrupted:
                     return  # stopped midway: not a result
-                rec = _record(name, infos[i], res, batch, index)
-                atomic_write_json(os.path.join(args.out, f"{name}.json"), rec)
-                records[i] = rec
+                rec = _record(name, share.fingerprints[i], res, batch, index)
+                write(i, rec)
                 errors += rec["status"] == "error"
                 with open(log, "a") as f:
                     f.write(f"{rec['finished_at']} pid={os.getpid()} process={index} batch={batch} done {name} "
@@ -429,25 +484,22 @@ def run_batch(args) -> int:
     finally:
         if bar is not None:
             bar.close()
-        for s, h in old.items():
-            signal.signal(s, h)
-    every = _gather([records[i] for i in sorted(records)], index, count)
+    return errors
+
+
+def _write_summary(args, share: _Share, index: int, count: int) -> list:
+    """Every process's records (gathered); process 0 writes those missing here, and ``summary.json`` once
+    every problem has a result. Returns the gathered records."""
+    every = _gather([share.records[i] for i in sorted(share.records)], index, count)
     if index == 0:
         for rec in every:
             path = os.path.join(args.out, f"{rec['name']}.json")
             if not os.path.exists(path):  # a process whose output folder is not this one's
                 atomic_write_json(path, rec)
-        if len(every) == len(paths):
+        if len(every) == len(share.paths):
             atomic_write_json(os.path.join(args.out, "summary.json"),
-                              {"format": RESULT_FORMAT, "problems": len(paths), "results": every})
-    left = len(paths) - len(every)
-    print(f"jaxshade fit-batch: {tag}{len(records)} of {len(mine)} done"
-          + (f", {errors} failed" if errors else "")
-          + (f"; {left} of {len(paths)} left, rerun the same command to resume" if left else
-             f"; results in {args.out}"), file=sys.stderr, flush=True)
-    if stop:
-        return 128 + stop.signum
-    return 1 if errors else 0
+                              {"format": RESULT_FORMAT, "problems": len(share.paths), "results": every})
+    return every
 
 
 def handler(args) -> int:

@@ -38,6 +38,7 @@ shade the real mesh (vertex normals precomputed).
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import Callable, Sequence
 
 import jax
@@ -464,15 +465,35 @@ def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader:
     Returns:
       :class:`Renderer`.
     """
-    import time
-
     t0 = time.perf_counter()
-    if not isinstance(scene, Scene):
-        raise OptionError(f"fit expects a jaxshade.Scene, got {type(scene).__name__}")
-    cover = coverage_function(coverage)
+    cover, terms, cams = _checked_inputs(scene, cameras, coverage, shader, terms)
+    views = [cover(scene.mesh, cam, raster=raster) for cam in cams]
+    packed = _pack_views(views, pad_to)
+    data_mesh, normals, face_id, bary, run_shader = _shading_inputs(scene.mesh, shader, packed)
+    dt = scene.mesh.verts.dtype
+    data = RenderData(mesh=data_mesh, normals=jnp.asarray(normals, dt), cameras=stack_cameras(cams),
+                      face_id=jnp.asarray(face_id), bary=jnp.asarray(bary, dt), weight=jnp.asarray(packed.weight, dt),
+                      slot=jnp.asarray(packed.slot), bg_weight=jnp.asarray(packed.bg_weight, dt),
+                      real=jnp.asarray(packed.real), background=jnp.asarray(scene.background, dt))
+    jax.block_until_ready(data)
+    config = RenderConfig(shader=run_shader, terms=terms, gbuffer=shader in GBUFFER_SHADERS,
+                          tint_specular=tint_specular, gate_specular=gate_specular, one_per_sample=packed.one)
+    return Renderer(config=config, data=data, pixel=packed.pixel, counts=tuple(len(v.pixel) for v in views),
+                    resolutions=tuple(tuple(c.resolution) for c in cams), seconds=time.perf_counter() - t0)
+
+
+#: shaders whose per-sample inputs (point, normal, color) are precomputed: the step runs "phong" on a G-buffer
+GBUFFER_SHADERS = ("phong", "texture")
+
+
+def _checked_inputs(scene: Scene, cameras, coverage, shader: str, terms):
+    """Step 1 of :func:`make_renderer`: validate the scene, views and options; (coverage function, terms, cameras)."""
     from jaxshade.lighting import parse_terms
     from jaxshade.shading import check_shader
 
+    if not isinstance(scene, Scene):
+        raise OptionError(f"fit expects a jaxshade.Scene, got {type(scene).__name__}")
+    cover = coverage_function(coverage)
     check_shader(shader, scene)
     terms = parse_terms(terms)
     cams = as_camera_list(cameras, scene)
@@ -481,16 +502,36 @@ def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader:
         js.validate_scene(scene.replace(camera=cam))
     if len({c.near for c in cams}) > 1:
         raise OptionError("all cameras of a fit must share one near plane")
-    mesh = scene.mesh
-    dt = mesh.verts.dtype
-    views = [cover(mesh, cam, raster=raster) for cam in cams]
+    return cover, terms, cams
+
+
+@dataclasses.dataclass(frozen=True)
+class _PackedViews:
+    """The views' samples padded to one size (NumPy): V views, P samples and K fragments per view.
+
+    face_id int32 [V, K], bary float64 [V, K, 3], weight float64 [V, K], slot int32 [V, K]; bg_weight
+    float64 [V, P], real bool [V, P], pixel int32 [V, P] (-1 for padding); one: hard coverage (K == P).
+    """
+
+    face_id: np.ndarray
+    bary: np.ndarray
+    weight: np.ndarray
+    slot: np.ndarray
+    bg_weight: np.ndarray
+    real: np.ndarray
+    pixel: np.ndarray
+    one: bool
+
+
+def _pack_views(views: Sequence[ViewSamples], pad_to: int | None) -> _PackedViews:
+    """Step 2 of :func:`make_renderer`: pad every view's samples to P (``pad_to`` or a bucket) and fragments to K."""
     one = all(v.one_per_sample for v in views)
     most = max(len(v.pixel) for v in views)
     P = pad_to or bucket(most)
     if P < most:
         raise OptionError(f"pad_to={P} is smaller than the largest view's {most} samples")
     K = P if one else bucket(max(len(v.face_id) for v in views), minimum=P)
-    V = len(cams)
+    V = len(views)
     fid = np.zeros((V, K), np.int32)
     bary = np.full((V, K, 3), 1.0 / 3.0, np.float64)
     w = np.zeros((V, K), np.float64)
@@ -504,42 +545,38 @@ def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader:
         if not one:
             slot[v, :k] = s_.slot
         bgw[v, :n], real[v, :n], pixel[v, :n] = s_.bg_weight, True, s_.pixel
-    gbuffer = shader in ("phong", "texture")
-    if gbuffer:
-        vn = js.vertex_normals(mesh.verts, mesh.faces)
-        f = jnp.asarray(fid.reshape(-1))
-        b = jnp.asarray(bary.reshape(-1, 3), dt)
-        points = js.interpolate(mesh.verts, mesh.faces, f, b)
-        nrm = js.interpolate(vn, mesh.faces, f, b)
-        if shader == "texture":
-            from jaxshade.interpolate import interpolate_corners
+    return _PackedViews(face_id=fid, bary=bary, weight=w, slot=slot, bg_weight=bgw, real=real, pixel=pixel, one=one)
 
-            uv = interpolate_corners(mesh.uvs[mesh.face_uvs], f, b)
-            colors = js.sample_bilinear(mesh.texture.astype(dt), uv, wrap=mesh.texture_wrap)
-        elif mesh.colors is not None:
-            colors = js.interpolate(mesh.colors.astype(dt), mesh.faces, f, b)
-        else:
-            colors = jnp.ones_like(points)
-        live = jnp.asarray(w.reshape(-1) > 0)[:, None]
-        points, nrm, colors = (jnp.where(live, x, 0.0) for x in (points, nrm, colors))
-        Q = points.shape[0]
-        q = np.arange(Q, dtype=np.int32)
-        gmesh = Mesh(verts=points, faces=np.stack([q, q, q], -1), colors=colors)
-        data_mesh, normals = gmesh, nrm
-        fid = q.reshape(V, K)
-        bary = np.zeros((V, K, 3))
-        bary[..., 0] = 1.0
-        run_shader = "phong"
+
+def _shading_inputs(mesh: Mesh, shader: str, packed: _PackedViews):
+    """Step 3 of :func:`make_renderer`: what each step shades, (mesh, vertex normals, face_id, bary, shader).
+
+    ``phong`` / ``texture``: a G-buffer point mesh, one vertex per fragment holding its surface point, normal
+    and color (texel), shaded with "phong" at barycentrics (1, 0, 0); ``gouraud`` / ``flat``: the scene's mesh.
+    """
+    if shader not in GBUFFER_SHADERS:
+        return (Mesh(verts=mesh.verts, faces=mesh.faces, colors=mesh.colors), js.vertex_normals(mesh.verts, mesh.faces),
+                packed.face_id, packed.bary, shader)
+    dt = mesh.verts.dtype
+    V, K = packed.face_id.shape
+    vn = js.vertex_normals(mesh.verts, mesh.faces)
+    f = jnp.asarray(packed.face_id.reshape(-1))
+    b = jnp.asarray(packed.bary.reshape(-1, 3), dt)
+    points = js.interpolate(mesh.verts, mesh.faces, f, b)
+    nrm = js.interpolate(vn, mesh.faces, f, b)
+    if shader == "texture":
+        from jaxshade.interpolate import interpolate_corners
+
+        uv = interpolate_corners(mesh.uvs[mesh.face_uvs], f, b)
+        colors = js.sample_bilinear(mesh.texture.astype(dt), uv, wrap=mesh.texture_wrap)
+    elif mesh.colors is not None:
+        colors = js.interpolate(mesh.colors.astype(dt), mesh.faces, f, b)
     else:
-        data_mesh = Mesh(verts=mesh.verts, faces=mesh.faces, colors=mesh.colors)
-        normals = js.vertex_normals(mesh.verts, mesh.faces)
-        run_shader = shader
-    data = RenderData(mesh=data_mesh, normals=jnp.asarray(normals, dt), cameras=stack_cameras(cams),
-                      face_id=jnp.asarray(fid), bary=jnp.asarray(bary, dt), weight=jnp.asarray(w, dt),
-                      slot=jnp.asarray(slot), bg_weight=jnp.asarray(bgw, dt), real=jnp.asarray(real),
-                      background=jnp.asarray(scene.background, dt))
-    jax.block_until_ready(data)
-    config = RenderConfig(shader=run_shader, terms=terms, gbuffer=gbuffer, tint_specular=tint_specular,
-                          gate_specular=gate_specular, one_per_sample=one)
-    return Renderer(config=config, data=data, pixel=pixel, counts=tuple(len(v.pixel) for v in views),
-                    resolutions=tuple(tuple(c.resolution) for c in cams), seconds=time.perf_counter() - t0)
+        colors = jnp.ones_like(points)
+    live = jnp.asarray(packed.weight.reshape(-1) > 0)[:, None]
+    points, nrm, colors = (jnp.where(live, x, 0.0) for x in (points, nrm, colors))
+    q = np.arange(points.shape[0], dtype=np.int32)
+    gmesh = Mesh(verts=points, faces=np.stack([q, q, q], -1), colors=colors)
+    bary = np.zeros((V, K, 3))
+    bary[..., 0] = 1.0
+    return gmesh, nrm, q.reshape(V, K), bary, "phong"
