@@ -28,8 +28,8 @@ from fitting.batch_cli import discover, read_problem
 
 devs = jax.devices()
 assert len(devs) == 4, devs
-sharded, plan4 = B.render_cameras(SCENE, CAMS, devices=devs, return_plan=True)
-single, plan1 = B.render_cameras(SCENE, CAMS, devices=devs[:1], return_plan=True)
+sharded, plan4 = B.render_cameras_numpy(SCENE, CAMS, devices=devs, return_plan=True)
+single, plan1 = B.render_cameras_numpy(SCENE, CAMS, devices=devs[:1], return_plan=True)
 kws = [read_problem(p)["kwargs"] for p in discover(sys.argv[1])][:4]
 opts = dict(U.FIT_OPTIONS, refine=0, report=False)  # Adam only: two programs to compile, not four
 r4 = fit_batch(kws, devices=devs, progress=False, **opts)
