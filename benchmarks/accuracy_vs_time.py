@@ -46,7 +46,6 @@ XLA compilation.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import glob
 import json
 import os
@@ -134,7 +133,7 @@ def erode(mask, k: int):
 
 
 def with_verts(scene, verts):
-    return scene.replace(mesh=dataclasses.replace(scene.mesh, verts=verts))
+    return scene.replace(mesh=scene.mesh.replace(verts=verts))
 
 
 def figure(ncols: int, title: str, nrows: int = 1):
@@ -296,7 +295,7 @@ def section_supersampling(ctx):
     scene0 = js.cat_scene((base, base))
 
     def at(f):
-        return scene0.replace(camera=dataclasses.replace(scene0.camera, resolution=(base * f, base * f)))
+        return scene0.replace(camera=scene0.camera.replace(resolution=(base * f, base * f)))
 
     def program(f):
         sc = at(f)

@@ -22,7 +22,6 @@ recompilation either.
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import statistics
@@ -171,7 +170,7 @@ def build_scene(path=None, *, texture=None, resolution=None, eye=None, target=No
         scene = default_scene(resolution=(M, N))
         if (M, N) != (512, 512) and sensor is None:  # keep square pixels
             h = float(scene.camera.sensor[0])
-            scene = scene.replace(camera=dataclasses.replace(scene.camera, sensor=np.array([h, h * N / M], np.float32)))
+            scene = scene.replace(camera=scene.camera.replace(sensor=np.array([h, h * N / M], np.float32)))
         source = "default scene"
     elif not is_mesh:
         scene = load_classic_npy(path, texture=texture, resolution=resolution)
@@ -188,7 +187,7 @@ def build_scene(path=None, *, texture=None, resolution=None, eye=None, target=No
         if not scene.mesh.textured:
             raise SceneError(f"a texture image was given but {source} has no uvs to map it with")
         if is_mesh or path is None:  # (load_classic_npy has read it already)
-            scene = scene.replace(mesh=dataclasses.replace(scene.mesh, texture=_load_texture(texture)))
+            scene = scene.replace(mesh=scene.mesh.replace(texture=_load_texture(texture)))
     dt = np.asarray(scene.mesh.verts).dtype.type
     if not is_mesh:
         cam_changes = {k: np.asarray(v, dt) for k, v in (("eye", eye), ("target", target), ("up", up)) if v is not None}
@@ -197,7 +196,7 @@ def build_scene(path=None, *, texture=None, resolution=None, eye=None, target=No
         if sensor is not None:
             cam_changes["sensor"] = np.asarray(sensor, dt)
         if cam_changes:
-            scene = scene.replace(camera=dataclasses.replace(scene.camera, **cam_changes))
+            scene = scene.replace(camera=scene.camera.replace(**cam_changes))
     if lights:
         scene = scene.replace(lights=PointLights(positions=np.asarray([p for p, _ in lights], dt),
                                                  intensities=np.asarray([i for _, i in lights], dt)))
@@ -205,13 +204,13 @@ def build_scene(path=None, *, texture=None, resolution=None, eye=None, target=No
     if n is not None:
         mat["n"] = float(n)
     if mat:
-        scene = scene.replace(material=dataclasses.replace(scene.material, **mat))
+        scene = scene.replace(material=scene.material.replace(**mat))
     if ambient is not None:
         scene = scene.replace(ambient=_rgb_arg(ambient))
     if background is not None:
         scene = scene.replace(background=np.broadcast_to(np.asarray(background, dt), (3,)).copy())
     if texture_wrap is not None:
-        scene = scene.replace(mesh=dataclasses.replace(scene.mesh, texture_wrap=texture_wrap))
+        scene = scene.replace(mesh=scene.mesh.replace(texture_wrap=texture_wrap))
     validate_scene(scene)
     return scene, source
 

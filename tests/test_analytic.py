@@ -4,8 +4,6 @@ The scenes come from the small scene class in conftest (shared compiles).
 """
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 
@@ -65,7 +63,7 @@ def _grid_checks(sc, pxy, min_on_vertex, min_on_edge):
     masks = []
     for keep in (np.arange(C.F_PAD) % 2 == 0, np.arange(C.F_PAD) % 2 == 1):
         half = np.where((keep & (np.arange(C.F_PAD) < F))[:, None], faces, 0)
-        sch = sc.replace(mesh=dataclasses.replace(sc.mesh, faces=half, face_uvs=half))
+        sch = sc.replace(mesh=sc.mesh.replace(faces=half, face_uvs=half))
         _, fh, _, _ = C.render_small(sch)
         masks.append(fh >= 0)
         assert np.array_equal(fh[fh >= 0], fid[fh >= 0])

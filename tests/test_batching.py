@@ -1,8 +1,6 @@
 """render is jit-able and vmap-able: batched cameras and jitted calls equal the eager loop."""
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,7 +13,7 @@ EYES = jnp.array([[-4, 4, 9], [4, 4, 9], [0, 5, 9]], jnp.float32)
 
 
 def _view(eye):
-    return SCENE.replace(camera=dataclasses.replace(SCENE.camera, eye=eye))
+    return SCENE.replace(camera=SCENE.camera.replace(eye=eye))
 
 
 @pytest.mark.parametrize("coverage", ["hard", js.Soft()], ids=["hard", "soft"])
@@ -73,15 +71,15 @@ def test_eager_renders_plan_once_per_geometry(monkeypatch):
     calls = []
     real = render_mod.plan_raster
     monkeypatch.setattr(render_mod, "plan_raster", lambda *a, **k: calls.append(1) or real(*a, **k))
-    scene = SCENE.replace(mesh=dataclasses.replace(SCENE.mesh, verts=SCENE.mesh.verts + 0.0))  # fresh leaves
+    scene = SCENE.replace(mesh=SCENE.mesh.replace(verts=SCENE.mesh.verts + 0.0))  # fresh leaves
     first = js.render(scene)
     for kd in (0.3, 0.5):
         js.render(scene.replace(material=js.Material(ka=0.1, kd=kd, ks=0.2, n=5.0)))
     assert len(calls) == 1
     np.testing.assert_array_equal(np.asarray(js.render(scene)), np.asarray(first))
-    js.render(scene.replace(mesh=dataclasses.replace(scene.mesh, verts=scene.mesh.verts * 1.01)))
+    js.render(scene.replace(mesh=scene.mesh.replace(verts=scene.mesh.verts * 1.01)))
     assert len(calls) == 2
-    js.render(scene.replace(camera=dataclasses.replace(scene.camera, eye=scene.camera.eye + 0.1)))
+    js.render(scene.replace(camera=scene.camera.replace(eye=scene.camera.eye + 0.1)))
     assert len(calls) == 3
     with pytest.raises(js.SceneError, match="kd"):
         js.render(scene.replace(material=js.Material(ka=0.1, kd=float("nan"), ks=0.2, n=5.0)))

@@ -31,7 +31,7 @@ def without_back_faces(scene):
     """The same scene with back faces replaced by degenerate faces (same shapes, same face ids)."""
     faces = np.asarray(scene.mesh.faces).copy()
     faces[~host_front_faces(scene)] = 0
-    return scene.replace(mesh=dataclasses.replace(scene.mesh, faces=faces))
+    return scene.replace(mesh=scene.mesh.replace(faces=faces))
 
 
 def culled_plan(dtype):
@@ -92,7 +92,7 @@ def test_soft_gradients_finite_with_culling():
     scene = closed_outside()
 
     def loss(v):
-        return js.render(scene.replace(mesh=dataclasses.replace(scene.mesh, verts=v)), coverage="soft",
+        return js.render(scene.replace(mesh=scene.mesh.replace(verts=v)), coverage="soft",
                          cull_backfaces=True).sum()
 
     g = jax.grad(loss)(scene.mesh.verts)
@@ -229,7 +229,7 @@ def test_compacted_triangles_same_vertex_gradients(build, cull):
     compact, full = _compact_and_full(scene, cull)
 
     def loss(v, p):
-        return js.render(scene.replace(mesh=dataclasses.replace(scene.mesh, verts=v)), plan=p,
+        return js.render(scene.replace(mesh=scene.mesh.replace(verts=v)), plan=p,
                          cull_backfaces=cull).sum()
 
     ga, gb = (np.asarray(jax.grad(loss)(scene.mesh.verts, p)) for p in (compact, full))

@@ -496,7 +496,7 @@ def test_huge_light_intensity():
             sc = lit(dtype)
             colors = np.asarray(sc.mesh.colors).copy()
             colors[:, 0] = 0.0  # a black red channel
-            return sc.replace(mesh=dataclasses.replace(sc.mesh, colors=jnp.asarray(colors)))
+            return sc.replace(mesh=sc.mesh.replace(colors=jnp.asarray(colors)))
 
         tex = G.texture().copy()
         tex[..., 0] = 0.0  # and a black red channel in the texture
@@ -625,7 +625,7 @@ def test_large_coordinates_float32_soft_and_gradients():
     np.testing.assert_allclose(soft32, soft64, atol=1e-4)
     for cov in ("hard", "soft"):
         def loss(verts, kd, lpos):
-            s = sc.replace(mesh=dataclasses.replace(sc.mesh, verts=verts),
+            s = sc.replace(mesh=sc.mesh.replace(verts=verts),
                            material=dataclasses.replace(sc.material, kd=kd),
                            lights=js.PointLights(lpos, sc.lights.intensities))
             return jnp.sum(js.render(s, coverage=cov))

@@ -19,7 +19,6 @@ cat at 512 x 512 (and 128 x 128 in float64) with every shader.
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
 
 import jax
@@ -202,7 +201,7 @@ def test_texture_clamp_matches_reference(x64):
     v = ("combined", False, True)
     for name in ("soup0", "mesh0", "closed_outside"):
         sc = scene_of(name, np.float64)
-        sc = sc.replace(mesh=dataclasses.replace(sc.mesh, texture_wrap="clamp"))
+        sc = sc.replace(mesh=sc.mesh.replace(texture_wrap="clamp"))
         _, fid, bary, _ = hard_path(name, np.float64)
         img = shade_variants(sc, fid, bary, "texture", (v,))[v]
         R = ref_raster(name, np.float64)
@@ -302,7 +301,7 @@ def _permuted(sc, seed):
     perm = np.concatenate([np.random.default_rng(seed).permutation(F), np.arange(F, C.F_PAD)])
     faces = np.asarray(sc.mesh.faces)[perm]
     face_uvs = np.asarray(sc.mesh.face_uvs)[perm]
-    return sc.replace(mesh=dataclasses.replace(sc.mesh, faces=faces, face_uvs=face_uvs)), perm
+    return sc.replace(mesh=sc.mesh.replace(faces=faces, face_uvs=face_uvs)), perm
 
 
 ORDER_SCENES = ("soup0", "mesh0", "mesh1", "intersecting", "near_plane", "closed_outside", "closed_inside",

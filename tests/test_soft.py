@@ -15,8 +15,6 @@ plan: no extra compile); see its module docstring.
 """
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -124,7 +122,7 @@ def test_soft_windowed_equals_dense_fallback(tent):
 
     @jax.jit
     def dense(verts):
-        return js.render(tent.replace(mesh=dataclasses.replace(tent.mesh, verts=verts)), coverage=soft)
+        return js.render(tent.replace(mesh=tent.mesh.replace(verts=verts)), coverage=soft)
 
     img_dense = np.asarray(dense(tent.mesh.verts))
     img_win = soft_image(tent, 0.3, 1e-2)
@@ -161,7 +159,7 @@ def test_soft_independent_of_face_order(tent):
     F = G.TENT_FACES
     faces = np.asarray(tent.mesh.faces).copy()
     faces[:F] = faces[:F][np.random.default_rng(0).permutation(F)]
-    other = tent.replace(mesh=dataclasses.replace(tent.mesh, faces=jnp.asarray(faces)))
+    other = tent.replace(mesh=tent.mesh.replace(faces=jnp.asarray(faces)))
     a = soft_image(tent, 0.3, 1e-2)
     b = soft_image(other, 0.3, 1e-2)
     np.testing.assert_allclose(a, b, atol=2e-6)
@@ -224,7 +222,7 @@ def test_soft_gradient_in_sigma_eager(tent):
 @pytest.mark.slow
 def test_soft_gradient_in_sigma_and_vertices_eager_render(tent):
     def loss(verts, s):
-        sc = tent.replace(mesh=dataclasses.replace(tent.mesh, verts=verts))
+        sc = tent.replace(mesh=tent.mesh.replace(verts=verts))
         return jnp.sum(js.render(sc, shader="flat", terms="diffuse", coverage=js.Soft(sigma=s, gamma=1e-2)))
 
     gv, gs = jax.grad(loss, argnums=(0, 1))(tent.mesh.verts, jnp.float32(0.3))
