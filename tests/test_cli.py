@@ -130,6 +130,7 @@ def test_render_cull_backfaces_auto_culls_a_closed_mesh_only(tmp_path, capsys):
     assert cli.main(_render_args(path, a)) == 0
     assert "back faces culled (auto: exact for this view)" in capsys.readouterr().out
     assert cli.main(_render_args(path, b, "--cull-backfaces")) == 0
+    capsys.readouterr()
     np.testing.assert_array_equal(_read(a), _read(b))
 
     import trimesh
@@ -167,6 +168,16 @@ def test_render_textured_obj_uses_texture(tmp_path, capsys):
     assert red.sum() > 10 and blue.sum() > 10
     # the texture's left half (u < 0.5) is on the object's -x side: the left of the image
     assert np.nonzero(red)[1].mean() < np.nonzero(blue)[1].mean()
+    # the values: the independent NumPy reference renderer (tests/reference.py) of the scene the command built,
+    # to the PNG's 8-bit rounding, wherever the visible face is unambiguous
+    import reference
+
+    scene, _ = demo.build_scene(str(path), resolution=(RES, RES + 8), ks=(0.0,))
+    want = reference.render_reference(scene, "texture")
+    ok = want.raster.reliable(px_tol=1e-3)
+    assert ok.mean() > 0.9
+    diff = np.abs(img - np.round(np.clip(want.image, 0, 1) * 255))[ok]
+    assert diff.max() <= 1, diff.max()
 
 
 def test_render_image_is_jaxshade_render():

@@ -656,7 +656,7 @@ def test_nan_uv_texture_lookup():
 def nan_uv_scene(dtype=np.float64):
     sc = G.tent(dtype)
     uvs = np.asarray(sc.mesh.uvs).copy()
-    uvs[4] = (np.nan, 0.3)  # the center vertex: used by every face
+    uvs[[2, 4, 6]] = (np.nan, 0.3)  # every face has one of these corners (six have the center vertex 4)
     return sc, uvs
 
 
