@@ -60,7 +60,7 @@ from .errors import SceneError
 from .numerics import safe_normalize
 
 __all__ = ["look_at", "frame_from_rt", "pixel_focals", "intrinsic_matrix", "to_opengl", "from_opengl",
-           "to_pytorch3d", "from_pytorch3d", "check_rotation", "check_principal_point"]
+           "to_pytorch3d", "from_pytorch3d", "check_rotation", "check_principal_point", "check_intrinsics", "matrix_arg"]
 
 #: camera frame -> OpenGL eye frame (y up, z backward)
 GL_FLIP = (1.0, -1.0, -1.0)
@@ -94,7 +94,7 @@ def _concrete(x):
     return np.asarray(x, np.float64)
 
 
-def _matrix(x, shape, name) -> jnp.ndarray:
+def matrix_arg(x, shape, name) -> jnp.ndarray:
     """A float JAX array of ``shape`` (a leading batch axis of one is dropped)."""
     a = jnp.asarray(x)
     if a.ndim == len(shape) + 1 and a.shape[0] == 1:
@@ -199,8 +199,8 @@ def to_opengl(R, t, fx, fy, resolution, *, near: float, far: float) -> tuple[jnp
 
 def from_opengl(view, proj, resolution):
     """(R, t, fx, fy, near) of an OpenGL view [4, 4] and symmetric perspective proj [4, 4]."""
-    view = _matrix(view, (4, 4), "the OpenGL view matrix")
-    proj = _matrix(proj, (4, 4), "the OpenGL projection matrix")
+    view = matrix_arg(view, (4, 4), "the OpenGL view matrix")
+    proj = matrix_arg(proj, (4, 4), "the OpenGL projection matrix")
     v, p = _concrete(view), _concrete(proj)
     if v is not None and np.max(np.abs(v[3] - (0, 0, 0, 1))) > 1e-6:
         raise SceneError(f"the OpenGL view matrix's last row must be (0, 0, 0, 1), got {v[3].tolist()}")
@@ -245,8 +245,8 @@ def to_pytorch3d(R, t, fx, fy, resolution, *, in_ndc: bool = True) -> dict:
 def from_pytorch3d(R, T, resolution, *, fov=None, focal_length=None, principal_point=None, in_ndc: bool = True,
                    aspect_ratio=1.0, degrees: bool = True):
     """(R, t, fx, fy) of a PyTorch3D camera (see :meth:`jaxshade.Camera.from_pytorch3d`)."""
-    R = _matrix(R, (3, 3), "PyTorch3D's R")
-    T = _matrix(T, (3,), "PyTorch3D's T").astype(R.dtype)
+    R = matrix_arg(R, (3, 3), "PyTorch3D's R")
+    T = matrix_arg(T, (3,), "PyTorch3D's T").astype(R.dtype)
     check_rotation(R, "PyTorch3D's R")
     G = _diag(P3D_FLIP, R.dtype)
     M, N = resolution

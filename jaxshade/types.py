@@ -277,9 +277,9 @@ class Camera:
             center (N/2, M/2), else :class:`SceneError`; fx != fy (non-square pixels) is fine.
           resolution: (M, N).
         """
-        R = C._matrix(R, (3, 3), "R")
-        t = C._matrix(t, (3,), "t").astype(R.dtype)
-        K = C._matrix(K, (3, 3), "K").astype(R.dtype)
+        R = C.matrix_arg(R, (3, 3), "R")
+        t = C.matrix_arg(t, (3,), "t").astype(R.dtype)
+        K = C.matrix_arg(K, (3, 3), "K").astype(R.dtype)
         C.check_rotation(R)
         res = _resolution(resolution)
         C.check_intrinsics(K, res)
