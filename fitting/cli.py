@@ -26,6 +26,8 @@ import os
 import sys
 import time
 
+from ._progress import add_progress_flag
+
 __all__ = ["add_parser", "main", "run_fit", "SUSPECT_STATUS"]
 
 #: Exit status of ``jaxshade fit`` when the verdict is suspect (without ``--accept-suspect``).
@@ -133,7 +135,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--refine", type=int, default=30, help="Gauss-Newton iterations after Adam")
     g.add_argument("--lr", type=float, default=0.05, help="Adam peak learning rate (unconstrained units)")
     g.add_argument("--seed", type=int, default=0, help="seed of the random starts")
-    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress_flag(g)
     g.add_argument("--diff-gain", type=float, default=4.0, help="gain of the difference image")
     g = p.add_argument_group("verdict (goodness of fit)")
     g.add_argument("--noise", type=float, default=None, metavar="SIGMA",
@@ -347,7 +349,7 @@ def run_fit(args) -> int:
         return _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0)
     res = fitting.fit(scene, imgs, cameras=cams, free=free, fixed=fixed, rgb=args.rgb, steps=args.steps,
                       starts=args.starts, keep=args.keep, refine=args.refine, lr=args.lr, seed=args.seed,
-                      shader=shader, terms=terms, truth=truth, progress=not args.no_progress, noise=args.noise)
+                      shader=shader, terms=terms, truth=truth, progress=args.progress, noise=args.noise)
     rep = res.report
     out = {
         "scene": os.path.abspath(args.scene), "targets": [os.path.abspath(t) for t in args.targets],

@@ -23,9 +23,9 @@ from .lighting import parse_terms
 from .raster.binning import RasterPlan
 from .raster.soft import DEFAULT_SOFT, Soft, composite_soft, soft_fragments, soft_fragments_dense
 from .raster.cull import parse_cull
+from .raster.common import is_concrete, parse_check_capacity, report_dropped
 from .raster.edges import antialias, plan_topology
-from .raster.hard import (Fragments, _rasterize, check_cull, is_concrete, parse_check_capacity, plan_raster,
-                          report_dropped)
+from .raster.hard import Fragments, _rasterize, check_cull, plan_raster
 from .shading import check_shader, shade
 from .types import Scene
 from .validate import validate_scene
