@@ -36,8 +36,9 @@ def main():
     # hard versus soft coverage, with a zoomed edge crop
     small = js.cat_scene((256, 256))
     rows = []
-    settings = [("hard", "hard"), ("soft sigma=0.3 (default)", js.Soft()), ("soft sigma=1", js.Soft(mode="blur", sigma=1.0)),
-                ("soft sigma=3, gamma=0.05", js.Soft(mode="blur", sigma=3.0, gamma=0.05))]
+    settings = [("hard", "hard"), ("soft (default): edge", js.Soft()),
+                ("blur sigma=1", js.Soft(mode="blur", sigma=1.0)),
+                ("blur sigma=3, gamma=0.05", js.Soft(mode="blur", sigma=3.0, gamma=0.05))]
     for name, cov in settings:
         img = to8(js.render(small, coverage=cov))
         full = img[15:175, 90:210]
