@@ -309,10 +309,13 @@ def test_silhouette_gradient_is_finite_and_nonzero_at_edges(cat):
 
 # ----------------------------------------------------------------------------- paths, capacities, errors
 def test_dense_traced_path_equals_planned(cat):
-    """Under jit with traced vertices and no plan, every pixel pair is examined (no compaction): same image."""
-    planned = js.render(cat, coverage="soft")
-    dense = jax.jit(lambda v: js.render(with_verts(cat, v), coverage="soft"))(cat.mesh.verts)
-    assert np.array_equal(np.asarray(planned), np.asarray(dense))
+    """Under jit with traced vertices and no plan, every pixel pair is examined (no compaction): the same image
+    (to float32 rounding: the two programs fuse the shading differently)."""
+    planned = np.asarray(js.render(cat, coverage="soft"))
+    dense = np.asarray(jax.jit(lambda v: js.render(with_verts(cat, v), coverage="soft"))(cat.mesh.verts))
+    hard = np.asarray(js.render(cat))
+    np.testing.assert_allclose(dense, planned, rtol=0, atol=2e-5)
+    assert np.abs(planned - hard).max() > 0.1  # the edges were antialiased on both
 
 
 def test_edge_capacity_overflow_is_reported(cat):

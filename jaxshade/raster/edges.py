@@ -29,7 +29,7 @@ edge*, in the spirit of nvdiffrast's ``antialias`` (Laine et al. 2020):
    leaves it (the nearest crossing edge in that direction). If that edge is a
    silhouette edge, closer to perpendicular to the segment than parallel (an
    edge is handled by horizontal pairs or by vertical ones, never both), and
-   crosses at distance ``dc`` in [0, 1] (1/16 px of slack), each pixel is
+   crosses at distance ``dc`` in [0, 1] (:data:`CROSSING_SLACK` of slack), each pixel is
    treated as a box of width ``w = Soft.width`` along the segment:
 
        other pixel:  c_o += f_o (c_t - c_o),  f_o = clip((dc - 1 + w/2) / w, 0, 1)
@@ -74,8 +74,11 @@ __all__ = ["edge_topology", "register_topology", "plan_topology", "silhouette_ed
 #: across the non-silhouette edges of one surface (faces smaller than a pixel cover no pixel center)
 WALK_HOPS = 4
 
-#: crossings up to this far beyond the segment's ends still count (float32 slack, in pixels)
-CROSSING_SLACK = 1.0 / 16.0
+#: crossings up to this far beyond the segment's ends still count (rounding slack, in pixels). Kept tiny: a
+#: crossing well beyond the other pixel's center means that pixel shows a surface in front of the walked one
+#: (which the hard image resolved), and blending it would keep the image from converging to the hard one as
+#: the width goes to 0 (measured: 5% of the cat's blended pairs at 96^2 with nvdiffrast's 1/16 px)
+CROSSING_SLACK = 1e-3
 
 _topology = IdentityCache(size=8)
 
