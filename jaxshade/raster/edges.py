@@ -63,6 +63,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._cache import IdentityCache
+from .._fence import fenced
 from ..camera import camera_to_pixels, world_to_camera
 from ..numerics import safe_div
 from ..types import Camera
@@ -397,8 +398,10 @@ def antialias(image, face_id, depth, verts, faces, camera: Camera, topology, *, 
     """
     M, N = face_id.shape
     P = M * N
-    dst, src, f, dropped = edge_blends(face_id, depth, verts, faces, camera, topology, width=width,
-                                       capacity=capacity)
+    # materialized before the scatter (jaxshade._fence): fused into its update computation, XLA:CPU may re-run
+    # the walk once per pixel pair and channel
+    dst, src, f, dropped = fenced(lambda *a: edge_blends(*a, width=width, capacity=capacity))(
+        face_id, depth, verts, faces, camera, topology)
     flat = image.reshape(P, 3)
     delta = f.astype(image.dtype)[:, None] * (flat[src] - flat[jnp.minimum(dst, P - 1)])
     out = flat.at[dst].add(delta, mode="drop")
