@@ -25,6 +25,16 @@ and n with no visible highlight (their columns of J vanish), ka with a free
 ambient (only the product is seen), the distance of a far light (only its
 direction is seen).
 
+Goodness of fit (:func:`goodness_of_fit`, the report's :class:`Verdict`). The curvature at an optimum
+says nothing when the optimum is the wrong one, and the residual variance of a stuck fit absorbs the
+misfit. So the verdict compares the residuals with a noise level that does not come from them -- given
+(``fit(noise=)``) or estimated from the targets' own high-frequency content (:func:`estimate_noise`:
+robust MAD of the Laplacian inside the object) -- and looks at their structure: white noise leaves no
+smooth pattern (:func:`residual_structure`: 4 x 4 block means), a misplaced light or a wrong shininess
+does. A fit whose residual level exceeds 1.5 times the noise, whose residuals keep a smooth pattern, or
+which another start with different parameters matches about as well (chi-square gap < 9) is
+**suspect**, and then no parameter is called identifiable.
+
 Errors against the truth. Lights are matched to the true lights by an
 optimal assignment (:func:`assign`, Hungarian algorithm) of relative
 position distance; lights whose intensities differ are not interchangeable

@@ -4,15 +4,25 @@ Algorithm (every step documented in :func:`fit`):
 
 1. Validate the options and the targets; rasterize every view once
    (:func:`fitting.objective.make_renderer`).
-2. Multi-start Adam (optax ``scale_by_adam`` with a warm-up + cosine learning
+2. Light starts that know light identity (:func:`_light_guesses`): a lighting-basis guess of the
+   positions from the target's diffuse shading; when the lights are not interchangeable (fixed
+   intensities that differ: colored lights) the guess is colored (one candidate set per light) and a
+   start is positions *and* an assignment of lights to them: the guess under every assignment (all
+   ``L!`` for L <= 4, sampled beyond) and mirrored, ranked by a diffuse least-squares misfit, lead the
+   starts (:func:`fitting.params.ranked_assignments`); random starts are drawn with every light lit.
+3. Multi-start Adam (optax ``scale_by_adam`` with a warm-up + cosine learning
    rate schedule) on the unconstrained parameters (:mod:`fitting.params`),
    all starts at once (``vmap``) in one jitted step, tracking the best
-   parameters of every start.
-3. The best start is refined by projected, damped Gauss-Newton
+   parameters of every start. Between the exploration and the rest, the weaker
+   starts are dropped and every *dead* light (one that lights no sample, so it
+   gets no gradient) is moved to a lit place (:func:`fitting.params.revive_dead_lights`).
+4. The best starts are refined by projected, damped Gauss-Newton
    (Levenberg-Marquardt with Marquardt scaling) on the physical parameters,
    using the Jacobian of the residuals (``jax.jacfwd``): near the optimum it
    converges quadratically, which is what recovery to 1% needs.
-4. The report (:mod:`fitting.report`) uses the same Jacobian at the optimum.
+5. The report (:mod:`fitting.report`) uses the same Jacobian at the optimum, and its verdict
+   (:func:`fitting.report.goodness_of_fit`: converged or suspect) the residual images, a noise level
+   given or estimated from the targets, and the gap to the best other refined start.
 
 Loss: mean squared error over all pixels and channels of all views (see
 :mod:`fitting.objective`).
