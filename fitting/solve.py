@@ -367,6 +367,20 @@ def _verdict(renderer: Renderer, imgs, r, mask, spec: P.ParamSpec, phi, frame: P
     return goodness_of_fit(list(res), keep, imgs, masks, noise=noise, rss_gap=gap, other_loss=other_loss)
 
 
+def _polish_candidates(s_best: int, losses: np.ndarray, start_phys: np.ndarray, polish: int) -> list[int]:
+    """The starts the refinement polishes: the kept one, then the best others by Adam loss ``losses`` [S],
+    skipping near-duplicates of a chosen one (all physical values ``start_phys`` [S, p] within 0.1%), at most
+    ``polish`` in all."""
+    out = [s_best]
+    for s in np.argsort(np.where(np.isfinite(losses), losses, np.inf)):
+        if len(out) >= max(1, int(polish)) or not np.isfinite(losses[s]):
+            break
+        if all(np.max(np.abs(start_phys[s] - start_phys[c]) / np.maximum(np.abs(start_phys[c]), 1e-2)) > 1e-3
+               for c in out):
+            out.append(int(s))
+    return out
+
+
 def _schedule(lr: float, steps: int):
     warm = max(1, min(20, steps // 10))
     return optax.warmup_cosine_decay_schedule(init_value=0.1 * lr, peak_value=lr, warmup_steps=warm,
@@ -661,20 +675,12 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         t1 = time.perf_counter()
         lm_best, refined = None, []
         if refine > 0 and not interrupted:
-            # the candidates: the best `polish` starts of the Adam phase, skipping near-duplicates
-            cands = [s_best]
-            if steps > 0:
-                for s in np.argsort(np.where(np.isfinite(bl), bl, np.inf)):
-                    if len(cands) >= max(1, int(polish)) or not np.isfinite(bl[s]):
-                        break
-                    if all(np.max(np.abs(start_phys[s] - start_phys[c]) / np.maximum(np.abs(start_phys[c]), 1e-2))
-                           > 1e-3 for c in cands):
-                        cands.append(int(s))
+            polish_starts = _polish_candidates(s_best, bl, start_phys, polish) if steps > 0 else [s_best]
 
             def on_refine(it, loss):
                 notify(StepInfo("refine", it, min(best_seen, loss)))
 
-            for s in cands:
+            for s in polish_starts:
                 start = phi if s == s_best else start_phys[s]
                 lm = {"phi": start, "hist": [], "phist": [], "iterations": 0, "start": s}
                 try:
