@@ -43,7 +43,7 @@ from jaxshade import Material, OptionError, PointLights, Scene
 
 from . import params as P
 from .objective import RenderConfig, RenderData, Renderer, as_camera_list, check_targets, make_renderer, predict
-from .report import Report, Truth, _scales, build_report, goodness_of_fit
+from .report import Report, Truth, _scales, assign, build_report, goodness_of_fit
 
 __all__ = ["fit", "FitResult", "StepInfo", "TRACE_COUNTS", "FitData", "FitStatic", "prepare", "adam_step",
            "residuals_and_jacobian", "loss_fn", "fit_steps", "Step", "STEP_FUNCTIONS", "run_steps", "truth_report"]
@@ -343,12 +343,26 @@ def _revive(u: dict, frame: P.Frame, surface: tuple, preferred, seed: int):
                                                 dt)}, moved
 
 
+def _match_lights_to(spec: P.ParamSpec, other: np.ndarray, phi: np.ndarray, interchangeable: bool) -> np.ndarray:
+    """``other`` [p] with its lights reordered to match those of ``phi`` [p] (nearest positions, optimal
+    assignment) when the lights are interchangeable (a permutation of them is the same solution)."""
+    if not interchangeable or "light_positions" not in spec.free or spec.num_lights < 2:
+        return other
+    a, b = spec.unflatten(np.asarray(other)), spec.unflatten(np.asarray(phi))
+    pa, pb = np.asarray(a["light_positions"]), np.asarray(b["light_positions"])
+    perm = assign(np.linalg.norm(pb[:, None] - pa[None], axis=-1))  # light i of phi <-> light perm[i] of other
+    out = {n: (np.asarray(v)[perm] if n in ("light_positions", "light_intensities") else np.asarray(v))
+           for n, v in a.items()}
+    return np.concatenate([out[n].reshape(-1) for n in spec.free])
+
+
 def _verdict(renderer: Renderer, imgs, r, mask, spec: P.ParamSpec, phi, frame: P.Frame, refined: list, *,
-             noise: float | None):
+             noise: float | None, interchangeable: bool = False):
     """The report's :class:`fitting.report.Verdict` from the residuals at the samples (r [V*P*3], mask [V*P*3]).
 
     The gap is to the best other refined start whose parameters differ from the kept ones by more than two
-    tolerances in some parameter (``refined``: the refinement states, each with "phi" and "cost").
+    tolerances in some parameter (``refined``: the refinement states, each with "phi" and "cost"), lights
+    matched first when they are ``interchangeable`` (the same solution with two lights swapped is no other).
     """
     V, Ps = renderer.pixel.shape
     res = renderer.images(np.asarray(r, np.float64).reshape(V, Ps, 3), background=np.zeros(3))
@@ -358,7 +372,8 @@ def _verdict(renderer: Renderer, imgs, r, mask, spec: P.ParamSpec, phi, frame: P
     masks = [np.asarray(c)[..., 0] > 0.5 for c in covered]
     scale = _scales(spec, np.asarray(phi, np.float64), np.asarray(frame.center, np.float64))
     best = float(np.asarray(r) @ np.asarray(r))
-    others = [lm for lm in refined if np.max(np.abs(np.asarray(lm["phi"]) - phi) / scale) > 2.0]
+    others = [lm for lm in refined
+              if np.max(np.abs(_match_lights_to(spec, np.asarray(lm["phi"]), phi, interchangeable) - phi) / scale) > 2.0]
     gap = other_loss = None
     if others:
         o = min(others, key=lambda lm: lm["cost"])
@@ -724,7 +739,8 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
             if mask is None:
                 mask = outlier_mask(r, real) if robust else np.repeat(real.reshape(-1), 3)
             m = mask.astype(np.float64)
-            verdict = _verdict(renderer, imgs, r, mask, spec, phi, data.frame, refined, noise=noise)
+            verdict = _verdict(renderer, imgs, r, mask, spec, phi, data.frame, refined, noise=noise,
+                               interchangeable=not P.distinct_lights(spec, values))
             rep = build_report(spec, phi, r * m, J * m[:, None], frame=data.frame, fixed=values,
                                n_data=int(mask.sum()), noise_floor=noise_floor, tolerances=tolerances,
                                excluded=int(real.sum() - mask.reshape(real.shape + (3,))[..., 0].sum()),

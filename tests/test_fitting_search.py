@@ -253,3 +253,16 @@ def test_ambient_with_positions_recovered():
     assert rep.verdict.converged
     assert rep["ambient"].identifiable and rep["ambient"].rel_error < 1e-4
     assert max(light.rel_error for light in rep.lights) < 1e-3
+
+
+def test_swapped_interchangeable_lights_are_the_same_solution():
+    """Two white lights swapped explain the images equally: not 'another start' for the verdict's gap."""
+    pb = tiny(2, num_lights=2)
+    spec, _ = P.make_spec(pb.scene, P.DEFAULT_FREE)
+    t = pb.truth
+    phi = np.concatenate([np.ravel(t.ka), np.ravel(t.kd), np.ravel(t.ks), np.ravel(t.n),
+                          t.light_positions.reshape(-1)])
+    swapped = phi.copy()
+    swapped[4:] = t.light_positions[::-1].reshape(-1)
+    np.testing.assert_allclose(solve._match_lights_to(spec, swapped, phi, True), phi)
+    np.testing.assert_allclose(solve._match_lights_to(spec, swapped, phi, False), swapped)
