@@ -478,9 +478,11 @@ def dead_lights(positions, points, normals) -> np.ndarray:
     pos = np.asarray(positions, np.float64)
     if len(p) == 0:
         return np.zeros(pos.shape[:-1], bool)
-    # N.(x - p) > 0 for some sample <=> max_q (N_q . x - N_q . p_q) > 0
-    lit = np.einsum("qd,...d->...q", n, pos) - np.sum(n * p, axis=1)
-    return ~np.any(lit > 0, axis=-1)
+    # N.(x - p) > 0 for some sample <=> max_q (N_q . x - N_q . p_q) > 0; one light at a time (memory O(Q))
+    offset = np.sum(n * p, axis=1)
+    flat = pos.reshape(-1, 3)
+    lit = np.array([bool(np.any(n @ x > offset)) for x in flat], bool)
+    return ~lit.reshape(pos.shape[:-1])
 
 
 def revive_dead_lights(positions, surface: tuple, frame: Frame, *, preferred=None, shell: float = DEFAULT_SHELL,
@@ -573,7 +575,8 @@ def light_starts(frame: Frame, cameras: Sequence[Camera], num_lights: int, start
     return np.stack(out) if out else np.zeros((0, num_lights, 3))
 
 
-def diffuse_misfit(points, normals, colors, target, light_sets, intensities, ambient) -> np.ndarray:
+def diffuse_misfit(points, normals, colors, target, light_sets, intensities, ambient, *, max_samples: int = 2048,
+                   seed: int = 0) -> np.ndarray:
     """How well each light set explains the target's diffuse shading: float64 [S] (mean squared residual).
 
     For each set [L, 3] of light positions (light k with intensity ``intensities[k]``), the best
@@ -584,11 +587,14 @@ def diffuse_misfit(points, normals, colors, target, light_sets, intensities, amb
     Args:
       points, normals, colors, target: float [Q, 3] (zero normals: padding); light_sets: float [S, L, 3];
       intensities: float [L, 3]; ambient: float [] or [3].
+      max_samples: at most this many samples are used (drawn with ``seed``).
     """
     p, n, col, t = (np.asarray(x, np.float64) for x in (points, normals, colors, target))
     nn = np.linalg.norm(n, axis=1)
-    ok = (nn > 1e-12) & (t.max(1) < 0.995)
-    p, n, col, t = p[ok], n[ok] / nn[ok, None], col[ok], t[ok]
+    idx = np.nonzero((nn > 1e-12) & (t.max(1) < 0.995))[0]
+    if idx.size > max_samples:
+        idx = np.random.default_rng(seed).choice(idx, max_samples, replace=False)
+    p, n, col, t = p[idx], n[idx] / nn[idx, None], col[idx], t[idx]
     sets = np.asarray(light_sets, np.float64)
     I = np.asarray(intensities, np.float64)
     amb = np.broadcast_to(np.asarray(ambient, np.float64), (3,))
