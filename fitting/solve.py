@@ -512,7 +512,7 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         callback: Callable[[StepInfo], None] | None = None, noise_floor: float = 1 / 255,
         tolerances: Mapping[str, float] | None = None, raster: str = "auto",
         adam_pixels: int | None = 1024, robust: bool = True, polish: int = 2, pad_to: int | None = None,
-        noise: float | None = None):
+        noise: float | None = None, restarts: int = 1):
     """Recover material, light and ambient parameters from target images of known geometry.
 
     Model: the images :func:`jaxshade.render` makes of ``scene`` seen by
@@ -579,6 +579,9 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
       noise: standard deviation of the targets' noise, if known; the report's verdict
         (:func:`fitting.report.goodness_of_fit`) compares the residuals with it (default: estimated from
         the targets' own high-frequency content, :func:`fitting.report.estimate_noise`).
+      restarts: when the verdict is suspect, the whole search runs again with the next seed (other random
+        starts and samples), up to this many times; the result with the lowest loss is returned
+        (``FitResult.search["restarts"]`` counts the rounds run).
     Returns:
       :class:`FitResult`. On KeyboardInterrupt (Ctrl-C) the best parameters
       found so far are returned with ``interrupted=True``.
@@ -588,7 +591,10 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         fixed, bad option values. jaxshade.SceneError: targets that do not match
         the cameras or hold NaN.
     """
+    options = dict(locals())  # (the arguments, for a restart)
     t_start = time.perf_counter()
+    if int(restarts) < 0:
+        raise OptionError(f"restarts must be >= 0, got {restarts!r}")
     if int(steps) < 0 or int(starts) < 1 or int(refine) < 0:
         raise OptionError(f"need steps >= 0, starts >= 1, refine >= 0; got steps={steps}, starts={starts}, "
                           f"refine={refine}")
@@ -639,7 +645,7 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
     prune_at = int(round(explore * steps)) if starts > keep else -1
     revive_at = int(round(explore * steps))
     preferred = cands[0] if cands else guess
-    search = {"assignments": len(cands) if cands else 0, "dead_lights_moved": 0}
+    search = {"assignments": len(cands) if cands else 0, "dead_lights_moved": 0, "restarts": 0}
     try:
         try:
             for t in range(steps):
@@ -759,8 +765,8 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
     loss = float(np.nanmin(bl)) if np.isfinite(bl).any() else float(np.nan)
     if r is not None:
         loss = (float(np.asarray(r) @ np.asarray(r)) + float(data.const)) / float(data.count)
-    return FitResult(material=mat, lights=lights, ambient=amb, scene=scene.replace(material=mat, lights=lights,
-                                                                                   ambient=amb),
+    result = FitResult(material=mat, lights=lights, ambient=amb, scene=scene.replace(material=mat, lights=lights,
+                                                                                     ambient=amb),
                      loss=loss, history=np.asarray(history, np.float64),
                      history_starts=np.asarray(hist_starts, np.float64).reshape(-1, starts),
                      param_history=np.asarray(param_history, np.float64).reshape(-1, spec.size),
@@ -770,6 +776,14 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
                      interrupted=interrupted, report=rep, spec=spec,
                      physical={k: np.asarray(v) for k, v in phys_final.items()}, renderer=renderer, targets=imgs,
                      iterations=iterations, start_params=start_phys, search=search)
+    if (int(restarts) > 0 and not interrupted and steps > 0 and rep is not None and rep.verdict is not None
+            and not rep.verdict.converged):  # a deterministic restart: the next seed
+        again = yield from fit_steps(**{**options, "seed": int(seed) + 1, "restarts": int(restarts) - 1})
+        if not again.interrupted and again.loss < result.loss:
+            result = again
+        result.search["restarts"] = again.search["restarts"] + 1
+        result.seconds = time.perf_counter() - t_start
+    return result
 
 
 def truth_report(scene: Scene, targets, truth, *, free: Sequence[str] = P.DEFAULT_FREE,

@@ -266,3 +266,25 @@ def test_swapped_interchangeable_lights_are_the_same_solution():
     swapped[4:] = t.light_positions[::-1].reshape(-1)
     np.testing.assert_allclose(solve._match_lights_to(spec, swapped, phi, True), phi)
     np.testing.assert_allclose(solve._match_lights_to(spec, swapped, phi, False), swapped)
+
+
+def test_suspect_fit_restarts_with_the_next_seed(monkeypatch):
+    """restarts=1: a suspect verdict runs the search again with seed + 1; the lower loss is kept."""
+    pb = tiny(1)
+    seeds = []
+    real = solve.fit_steps
+
+    def spy(*a, **k):
+        seeds.append(k.get("seed"))
+        return real(*a, **k)
+
+    monkeypatch.setattr(solve, "fit_steps", spy)
+    # steps=2 from the default start: far from converged, so suspect, then one restart
+    res = solve.run_steps(solve.fit_steps(pb.scene, pb.targets, cameras=pb.cameras, truth=pb, progress=False,
+                                          steps=2, starts=2, keep=2, refine=0, seed=5))
+    assert seeds == [5, 6] and res.search["restarts"] == 1
+    none = fitting.fit(pb.scene, pb.targets, cameras=pb.cameras, progress=False, steps=2, starts=2, keep=2, refine=0,
+                       restarts=0)
+    assert none.search["restarts"] == 0 and not none.report.verdict.converged
+    with pytest.raises(OptionError, match="restarts"):
+        fitting.fit(pb.scene, pb.targets, cameras=pb.cameras, restarts=-1)
