@@ -529,7 +529,8 @@ def light_starts(frame: Frame, cameras: Sequence[Camera], num_lights: int, start
     spread around the direction of the cameras, 50 degrees off it, on the shell of radius ``shell``
     bounding radii. After them, every second start is the mirror of the previous one; with a guess or
     candidates, a quarter of the others perturb the first (each light turned by about 20 degrees, its
-    distance scaled by up to 1.5); the rest are random directions on the shell (uniform on the sphere, seeded). With ``surface`` = (points, normals) of the visible samples, a random
+    distance scaled by up to 1.5); the rest are random directions on the shell (uniform on the sphere,
+    seeded). With ``surface`` = (points, normals) of the visible samples, a random
     light that would light none of them (:func:`dead_lights`: it would get no gradient) is drawn again.
     """
     c = np.asarray(frame.center, np.float64)

@@ -364,7 +364,8 @@ def goodness_of_fit(residuals, keep, targets, masks, *, noise: float | None = No
     Suspect when (1) the residual RMS exceeds ``level`` times the noise (given, or :func:`estimate_noise` of
     the targets), (2) the residuals keep a smooth part (:func:`residual_structure`) above ``smooth`` times the
     noise, ``floor``, what white noise leaves (its ``white_limit``) and, for 8-bit targets, half a
-    quantization level (rounding errors are smooth where the shading is flat): an unexplained shading or highlight pattern, or
+    quantization level (rounding errors are smooth where the shading is flat): an unexplained shading or
+    highlight pattern, or
     (3) another start, with parameters that differ beyond the tolerances, explains the images about as well
     (chi-square gap below 9).
 

@@ -372,8 +372,8 @@ def _verdict(renderer: Renderer, imgs, r, mask, spec: P.ParamSpec, phi, frame: P
     masks = [np.asarray(c)[..., 0] > 0.5 for c in covered]
     scale = _scales(spec, np.asarray(phi, np.float64), np.asarray(frame.center, np.float64))
     best = float(np.asarray(r) @ np.asarray(r))
-    others = [lm for lm in refined
-              if np.max(np.abs(_match_lights_to(spec, np.asarray(lm["phi"]), phi, interchangeable) - phi) / scale) > 2.0]
+    others = [lm for lm in refined if np.max(
+        np.abs(_match_lights_to(spec, np.asarray(lm["phi"]), phi, interchangeable) - phi) / scale) > 2.0]
     gap = other_loss = None
     if others:
         o = min(others, key=lambda lm: lm["cost"])
