@@ -25,6 +25,16 @@ and n with no visible highlight (their columns of J vanish), ka with a free
 ambient (only the product is seen), the distance of a far light (only its
 direction is seen).
 
+Goodness of fit (:func:`goodness_of_fit`, the report's :class:`Verdict`). The curvature at an optimum
+says nothing when the optimum is the wrong one, and the residual variance of a stuck fit absorbs the
+misfit. So the verdict compares the residuals with a noise level that does not come from them -- given
+(``fit(noise=)``) or estimated from the targets' own high-frequency content (:func:`estimate_noise`:
+robust MAD of the Laplacian inside the object) -- and looks at their structure: white noise leaves no
+smooth pattern (:func:`residual_structure`: 4 x 4 block means), a misplaced light or a wrong shininess
+does. A fit whose residual level exceeds 1.5 times the noise, whose residuals keep a smooth pattern, or
+which another start with different parameters matches about as well (chi-square gap < 9) is
+**suspect**, and then no parameter is called identifiable.
+
 Errors against the truth. Lights are matched to the true lights by an
 optimal assignment (:func:`assign`, Hungarian algorithm) of relative
 position distance; lights whose intensities differ are not interchangeable
@@ -358,7 +368,8 @@ def goodness_of_fit(residuals, keep, targets, masks, *, noise: float | None = No
     Suspect when (1) the residual RMS exceeds ``level`` times the noise (given, or :func:`estimate_noise` of
     the targets), (2) the residuals keep a smooth part (:func:`residual_structure`) above ``smooth`` times the
     noise, ``floor``, what white noise leaves (its ``white_limit``) and, for 8-bit targets, half a
-    quantization level (rounding errors are smooth where the shading is flat): an unexplained shading or highlight pattern, or
+    quantization level (rounding errors are smooth where the shading is flat): an unexplained shading or
+    highlight pattern, or
     (3) another start, with parameters that differ beyond the tolerances, explains the images about as well
     (chi-square gap below 9).
 

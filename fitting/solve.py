@@ -4,15 +4,25 @@ Algorithm (every step documented in :func:`fit`):
 
 1. Validate the options and the targets; rasterize every view once
    (:func:`fitting.objective.make_renderer`).
-2. Multi-start Adam (optax ``scale_by_adam`` with a warm-up + cosine learning
+2. Light starts that know light identity (:func:`_light_guesses`): a lighting-basis guess of the
+   positions from the target's diffuse shading; when the lights are not interchangeable (fixed
+   intensities that differ: colored lights) the guess is colored (one candidate set per light) and a
+   start is positions *and* an assignment of lights to them: the guess under every assignment (all
+   ``L!`` for L <= 4, sampled beyond) and mirrored, ranked by a diffuse least-squares misfit, lead the
+   starts (:func:`fitting.params.ranked_assignments`); random starts are drawn with every light lit.
+3. Multi-start Adam (optax ``scale_by_adam`` with a warm-up + cosine learning
    rate schedule) on the unconstrained parameters (:mod:`fitting.params`),
    all starts at once (``vmap``) in one jitted step, tracking the best
-   parameters of every start.
-3. The best start is refined by projected, damped Gauss-Newton
+   parameters of every start. Between the exploration and the rest, the weaker
+   starts are dropped and every *dead* light (one that lights no sample, so it
+   gets no gradient) is moved to a lit place (:func:`fitting.params.revive_dead_lights`).
+4. The best starts are refined by projected, damped Gauss-Newton
    (Levenberg-Marquardt with Marquardt scaling) on the physical parameters,
    using the Jacobian of the residuals (``jax.jacfwd``): near the optimum it
    converges quadratically, which is what recovery to 1% needs.
-4. The report (:mod:`fitting.report`) uses the same Jacobian at the optimum.
+5. The report (:mod:`fitting.report`) uses the same Jacobian at the optimum, and its verdict
+   (:func:`fitting.report.goodness_of_fit`: converged or suspect) the residual images, a noise level
+   given or estimated from the targets, and the gap to the best other refined start.
 
 Loss: mean squared error over all pixels and channels of all views (see
 :mod:`fitting.objective`).
@@ -35,7 +45,7 @@ from jaxshade._jit import program_jit
 from . import params as P
 from ._progress import FitProgress
 from .objective import RenderConfig, RenderData, Renderer, as_camera_list, check_targets, make_renderer, predict
-from .report import Report, Truth, _scales, build_report, goodness_of_fit
+from .report import Report, Truth, _scales, assign, build_report, goodness_of_fit
 
 __all__ = ["fit", "FitResult", "StepInfo", "TRACE_COUNTS", "FitData", "FitStatic", "prepare", "adam_step",
            "residuals_and_jacobian", "loss_fn", "fit_steps", "Step", "STEP_FUNCTIONS", "run_steps", "truth_report"]
@@ -325,12 +335,26 @@ def _revive(u: dict, frame: P.Frame, surface: tuple, preferred, seed: int):
                                                 dt)}, moved
 
 
+def _match_lights_to(spec: P.ParamSpec, other: np.ndarray, phi: np.ndarray, interchangeable: bool) -> np.ndarray:
+    """``other`` [p] with its lights reordered to match those of ``phi`` [p] (nearest positions, optimal
+    assignment) when the lights are interchangeable (a permutation of them is the same solution)."""
+    if not interchangeable or "light_positions" not in spec.free or spec.num_lights < 2:
+        return other
+    a, b = spec.unflatten(np.asarray(other)), spec.unflatten(np.asarray(phi))
+    pa, pb = np.asarray(a["light_positions"]), np.asarray(b["light_positions"])
+    perm = assign(np.linalg.norm(pb[:, None] - pa[None], axis=-1))  # light i of phi <-> light perm[i] of other
+    out = {n: (np.asarray(v)[perm] if n in ("light_positions", "light_intensities") else np.asarray(v))
+           for n, v in a.items()}
+    return np.concatenate([out[n].reshape(-1) for n in spec.free])
+
+
 def _verdict(renderer: Renderer, imgs, r, mask, spec: P.ParamSpec, phi, frame: P.Frame, refined: list, *,
-             noise: float | None):
+             noise: float | None, interchangeable: bool = False):
     """The report's :class:`fitting.report.Verdict` from the residuals at the samples (r [V*P*3], mask [V*P*3]).
 
     The gap is to the best other refined start whose parameters differ from the kept ones by more than two
-    tolerances in some parameter (``refined``: the refinement states, each with "phi" and "cost").
+    tolerances in some parameter (``refined``: the refinement states, each with "phi" and "cost"), lights
+    matched first when they are ``interchangeable`` (the same solution with two lights swapped is no other).
     """
     V, Ps = renderer.pixel.shape
     res = renderer.images(np.asarray(r, np.float64).reshape(V, Ps, 3), background=np.zeros(3))
@@ -340,13 +364,28 @@ def _verdict(renderer: Renderer, imgs, r, mask, spec: P.ParamSpec, phi, frame: P
     masks = [np.asarray(c)[..., 0] > 0.5 for c in covered]
     scale = _scales(spec, np.asarray(phi, np.float64), np.asarray(frame.center, np.float64))
     best = float(np.asarray(r) @ np.asarray(r))
-    others = [lm for lm in refined if np.max(np.abs(np.asarray(lm["phi"]) - phi) / scale) > 2.0]
+    others = [lm for lm in refined if np.max(
+        np.abs(_match_lights_to(spec, np.asarray(lm["phi"]), phi, interchangeable) - phi) / scale) > 2.0]
     gap = other_loss = None
     if others:
         o = min(others, key=lambda lm: lm["cost"])
         gap = o["cost"] - best
         other_loss = o["hist"][-1] if o["hist"] else None
     return goodness_of_fit(list(res), keep, imgs, masks, noise=noise, rss_gap=gap, other_loss=other_loss)
+
+
+def _polish_candidates(s_best: int, losses: np.ndarray, start_phys: np.ndarray, polish: int) -> list[int]:
+    """The starts the refinement polishes: the kept one, then the best others by Adam loss ``losses`` [S],
+    skipping near-duplicates of a chosen one (all physical values ``start_phys`` [S, p] within 0.1%), at most
+    ``polish`` in all."""
+    out = [s_best]
+    for s in np.argsort(np.where(np.isfinite(losses), losses, np.inf)):
+        if len(out) >= max(1, int(polish)) or not np.isfinite(losses[s]):
+            break
+        if all(np.max(np.abs(start_phys[s] - start_phys[c]) / np.maximum(np.abs(start_phys[c]), 1e-2)) > 1e-3
+               for c in out):
+            out.append(int(s))
+    return out
 
 
 def _schedule(lr: float, steps: int):
@@ -465,7 +504,7 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         callback: Callable[[StepInfo], None] | None = None, noise_floor: float = 1 / 255,
         tolerances: Mapping[str, float] | None = None, raster: str = "auto",
         adam_pixels: int | None = 1024, robust: bool = True, polish: int = 2, pad_to: int | None = None,
-        noise: float | None = None):
+        noise: float | None = None, restarts: int = 1):
     """Recover material, light and ambient parameters from target images of known geometry.
 
     Model: the images :func:`jaxshade.render` makes of ``scene`` seen by
@@ -533,6 +572,9 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
       noise: standard deviation of the targets' noise, if known; the report's verdict
         (:func:`fitting.report.goodness_of_fit`) compares the residuals with it (default: estimated from
         the targets' own high-frequency content, :func:`fitting.report.estimate_noise`).
+      restarts: when the verdict is suspect, the whole search runs again with the next seed (other random
+        starts and samples), up to this many times; the result with the lowest loss is returned
+        (``FitResult.search["restarts"]`` counts the rounds run).
     Returns:
       :class:`FitResult`. On KeyboardInterrupt (Ctrl-C) the best parameters
       found so far are returned with ``interrupted=True``.
@@ -542,7 +584,10 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         fixed, bad option values. jaxshade.SceneError: targets that do not match
         the cameras or hold NaN.
     """
+    options = dict(locals())  # (the arguments, for a restart)
     t_start = time.perf_counter()
+    if int(restarts) < 0:
+        raise OptionError(f"restarts must be >= 0, got {restarts!r}")
     if int(steps) < 0 or int(starts) < 1 or int(refine) < 0:
         raise OptionError(f"need steps >= 0, starts >= 1, refine >= 0; got steps={steps}, starts={starts}, "
                           f"refine={refine}")
@@ -592,7 +637,7 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
     prune_at = int(round(explore * steps)) if starts > keep else -1
     revive_at = int(round(explore * steps))
     preferred = cands[0] if cands else guess
-    search = {"assignments": len(cands) if cands else 0, "dead_lights_moved": 0}
+    search = {"assignments": len(cands) if cands else 0, "dead_lights_moved": 0, "restarts": 0}
     try:
         try:
             for t in range(steps):
@@ -643,20 +688,12 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         t1 = time.perf_counter()
         lm_best, refined = None, []
         if refine > 0 and not interrupted:
-            # the candidates: the best `polish` starts of the Adam phase, skipping near-duplicates
-            cands = [s_best]
-            if steps > 0:
-                for s in np.argsort(np.where(np.isfinite(bl), bl, np.inf)):
-                    if len(cands) >= max(1, int(polish)) or not np.isfinite(bl[s]):
-                        break
-                    if all(np.max(np.abs(start_phys[s] - start_phys[c]) / np.maximum(np.abs(start_phys[c]), 1e-2))
-                           > 1e-3 for c in cands):
-                        cands.append(int(s))
+            polish_starts = _polish_candidates(s_best, bl, start_phys, polish) if steps > 0 else [s_best]
 
             def on_refine(it, loss):
                 notify(StepInfo("refine", it, min(best_seen, loss)))
 
-            for s in cands:
+            for s in polish_starts:
                 start = phi if s == s_best else start_phys[s]
                 lm = {"phi": start, "hist": [], "phist": [], "iterations": 0, "start": s}
                 try:
@@ -700,7 +737,8 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
             if mask is None:
                 mask = outlier_mask(r, real) if robust else np.repeat(real.reshape(-1), 3)
             m = mask.astype(np.float64)
-            verdict = _verdict(renderer, imgs, r, mask, spec, phi, data.frame, refined, noise=noise)
+            verdict = _verdict(renderer, imgs, r, mask, spec, phi, data.frame, refined, noise=noise,
+                               interchangeable=not P.distinct_lights(spec, values))
             rep = build_report(spec, phi, r * m, J * m[:, None], frame=data.frame, fixed=values,
                                n_data=int(mask.sum()), noise_floor=noise_floor, tolerances=tolerances,
                                excluded=int(real.sum() - mask.reshape(real.shape + (3,))[..., 0].sum()),
@@ -719,8 +757,8 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
     loss = float(np.nanmin(bl)) if np.isfinite(bl).any() else float(np.nan)
     if r is not None:
         loss = (float(np.asarray(r) @ np.asarray(r)) + float(data.const)) / float(data.count)
-    return FitResult(material=mat, lights=lights, ambient=amb, scene=scene.replace(material=mat, lights=lights,
-                                                                                   ambient=amb),
+    result = FitResult(material=mat, lights=lights, ambient=amb, scene=scene.replace(material=mat, lights=lights,
+                                                                                     ambient=amb),
                      loss=loss, history=np.asarray(history, np.float64),
                      history_starts=np.asarray(hist_starts, np.float64).reshape(-1, starts),
                      param_history=np.asarray(param_history, np.float64).reshape(-1, spec.size),
@@ -730,6 +768,14 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
                      interrupted=interrupted, report=rep, spec=spec,
                      physical={k: np.asarray(v) for k, v in phys_final.items()}, renderer=renderer, targets=imgs,
                      iterations=iterations, start_params=start_phys, search=search)
+    if (int(restarts) > 0 and not interrupted and steps > 0 and rep is not None and rep.verdict is not None
+            and not rep.verdict.converged):  # a deterministic restart: the next seed
+        again = yield from fit_steps(**{**options, "seed": int(seed) + 1, "restarts": int(restarts) - 1})
+        if not again.interrupted and again.loss < result.loss:
+            result = again
+        result.search["restarts"] = again.search["restarts"] + 1
+        result.seconds = time.perf_counter() - t_start
+    return result
 
 
 def truth_report(scene: Scene, targets, truth, *, free: Sequence[str] = P.DEFAULT_FREE,
