@@ -120,10 +120,13 @@ class _Program:
         return jitted
 
     def __call__(self, *args, **kwargs):
-        jitted = self._current()
+        # inside another jit's trace, compiler options belong to the outer program (XLA takes them there only)
+        staged = any(isinstance(x, jax.core.Tracer) and x.to_concrete_value() is None
+                     for x in jax.tree_util.tree_leaves((args, kwargs)))
+        jitted = self._current(nested=staged)
         try:
             return jitted(*args, **kwargs)
-        except ValueError as e:  # inside another jit's trace: compiler options belong to the outer program
+        except ValueError as e:  # staged with constant arguments only (closed over by the outer jit)
             if "compiler_options" not in str(e) or jitted is self._current(nested=True):
                 raise
         return self._current(nested=True)(*args, **kwargs)

@@ -110,6 +110,21 @@ def test_options_gate(defaults_restored, monkeypatch, setting, expected):
     assert _jit.compiler_options() == (_jit.CPU_OPTIONS if expected else None)
 
 
+def test_program_inside_a_users_jit(defaults_restored):
+    """Called inside another jit (traced or only constant arguments), a jaxshade program is part of the
+    outer program (XLA rejects options on an inner jit) and gives the same values; called eagerly under
+    grad it keeps its options."""
+    fn, (x, y) = _reduction_grad()
+    prog = program_jit(lambda x, y: fn(x, y) * 2)
+    ref = prog(x, y)
+    np.testing.assert_allclose(jax.jit(lambda y: prog(x, y))(y), ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(jax.jit(lambda: prog(x, y))(), ref, rtol=1e-5, atol=1e-6)  # constants only
+    g = jax.grad(lambda y: jnp.sum(prog(x, y)))(y)
+    np.testing.assert_allclose(g, jax.grad(lambda y: jnp.sum(fn(x, y) * 2))(y), rtol=1e-4, atol=1e-5)
+    keys = {k[0] for k in prog._jitted}
+    assert None in keys and (_jit.compiler_options() is None or len(keys) == 2)
+
+
 def test_set_xla_defaults_rejects_non_bool():
     with pytest.raises(js.OptionError, match="True, False or None"):
         _jit.set_xla_defaults("no")
