@@ -34,7 +34,7 @@ def machine_stamp() -> str:
         load = ""
     return (f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, Python {platform.python_version()}, "
             f"jax {jax.__version__} ({jax.default_backend()}), numpy {np.__version__}, "
-            f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}; "
+            f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, jaxshade compiler options {js.compiler_options()}; "
             f"{datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}{load}")
 
 

@@ -73,7 +73,9 @@ def measure(fn, *args, repeats: int, budget_s: float = 4.0):
     about ``budget_s``."""
     import jax
 
-    c_s, compiled = compile_s(jax.jit(fn), *args)
+    import jaxshade as js
+
+    c_s, compiled = compile_s(jax.jit(fn, compiler_options=js.compiler_options()), *args)
     t = time.perf_counter()
     jax.block_until_ready(compiled(*args))
     reps = max(3, min(repeats, int(budget_s / max(time.perf_counter() - t, 1e-6))))

@@ -91,7 +91,8 @@ def bench_scene(name, scene, textured, repeats, quick=False):
     plan = js.plan_raster(scene.mesh, scene.camera)
     runs = []
     for label, shader, terms, sc in variants(scene, textured, quick):
-        fn = jax.jit(lambda s, shader=shader, terms=terms: _render_hard(s, shader, terms, plan, False)[0])
+        fn = jax.jit(lambda s, shader=shader, terms=terms: _render_hard(s, shader, terms, plan, False)[0],
+                     compiler_options=js.compiler_options())
         c_s, compiled = compile_s(fn, sc)
         jax.block_until_ready(compiled(sc))  # warm
         ops = hlo_ops(compiled)

@@ -31,7 +31,8 @@ def bench(scene, shader, repeats, cull="auto"):
     t = time.perf_counter()
     plan = js.plan_raster(scene.mesh, scene.camera, cull_backfaces=cull)
     plan_s = time.perf_counter() - t
-    fn = jax.jit(lambda s: _render_hard(s, shader, TERMS, plan, False, True, plan.cull)[0])
+    fn = jax.jit(lambda s: _render_hard(s, shader, TERMS, plan, False, True, plan.cull)[0],
+                 compiler_options=js.compiler_options())
     c_s, compiled = compile_s(fn, scene)
     ms = warm_ms(compiled, scene, repeats=repeats)
     return ms, c_s, program_bytes(compiled), plan, plan_s

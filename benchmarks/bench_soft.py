@@ -41,8 +41,8 @@ def case(name, scene, soft, repeats):
             return jnp.mean((img(*a) - target) ** 2)
 
         args = (scene.material, scene.lights.positions + 0.05, mesh.verts)
-        fwd = jax.jit(img)
-        bwd = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))
+        fwd = jax.jit(img, compiler_options=js.compiler_options())
+        bwd = jax.jit(jax.grad(loss, argnums=(0, 1, 2)), compiler_options=js.compiler_options())
         c_f, fwd_c = compile_s(fwd, *args)
         c_b, bwd_c = compile_s(bwd, *args)
         f_ms = warm_ms(fwd_c, *args, repeats=repeats)

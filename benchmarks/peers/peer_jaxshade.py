@@ -85,7 +85,7 @@ def renderer_of(sub: int, res: int, soft: bool):
             return js.render(sc.replace(material=m, lights=js.PointLights(p, sc.lights.intensities)),
                              coverage=coverage, plan=plan, cull_backfaces=CULL, shader=SHADER, check_capacity=False)
 
-        _RENDERS[key] = (scene, img, jax.jit(img))
+        _RENDERS[key] = (scene, img, jax.jit(img, compiler_options=js.compiler_options()))
     return _RENDERS[key]
 
 
@@ -111,12 +111,13 @@ def run(kind, sub, res, repeats):
             pred = predict(cfg, data, m, js.PointLights(p, scene.lights.intensities), scene.ambient)
             return jnp.sum(real * (pred - target) ** 2) / (3 * res * res)  # background pixels: constant error 0
 
-        step = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+        step = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)), compiler_options=js.compiler_options())
         first, ms, (_, g) = W.time_calls(lambda: jax.block_until_ready(step(mat, lpos)), repeats)
         return {"ms": ms, "first_s": first, "setup_s": renderer.seconds, "samples": renderer.counts[0],
                 "grad": flat_grad(g), "computes": "fitting step with fixed geometry: deferred phong shading of the "
                                                   "covered pixels (no rasterization), MSE + gradient"}
-    grad = jax.jit(jax.grad(lambda sc, m, p: jnp.mean((img(sc, m, p) - true) ** 2), argnums=(1, 2)))
+    grad = jax.jit(jax.grad(lambda sc, m, p: jnp.mean((img(sc, m, p) - true) ** 2), argnums=(1, 2)),
+                   compiler_options=js.compiler_options())
     first, ms, g = W.time_calls(lambda: jax.block_until_ready(grad(scene, mat, lpos)), repeats)
     return {"ms": ms, "first_s": first, "grad": flat_grad(g),
             "computes": ("soft coverage" if soft else "hard z-buffer") + f", {SHADER} shader, float32; "
