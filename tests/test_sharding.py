@@ -67,7 +67,7 @@ print("RESULT " + json.dumps({"images_equal": bool(np.array_equal(sharded, singl
 
 
 def test_sharded_hard_images_bit_identical_without_the_xla_setting():
-    """The 1.8e-6 above is the XLA:CPU setting jaxshade applies at import (jaxshade/_xla_flags.py), not the
+    """The 1.8e-6 above is the XLA:CPU option of jaxshade's compiled programs (jaxshade/_jit.py), not the
     sharding: without it the sharded hard images are bit-identical to the single-device ones."""
     proc = U.run_python(RENDER_ONLY, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAXSHADE_XLA_DEFAULTS="0")
     assert proc.returncode == 0, proc.stderr[-3000:]
