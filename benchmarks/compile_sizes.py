@@ -107,6 +107,7 @@ if sys.argv[1]:
     js.enable_compilation_cache(sys.argv[1])
 R = sys.modules["jaxshade.render"]
 out = {"import": t_import}
+c0 = time.process_time()
 t = time.perf_counter(); scene = js.cat_scene(resolution=(512, 512)); out["scene"] = time.perf_counter() - t
 t = time.perf_counter(); js.validate_scene(scene); out["validate"] = time.perf_counter() - t
 t = time.perf_counter(); plan = js.plan_raster(scene.mesh, scene.camera); out["plan"] = time.perf_counter() - t
@@ -117,6 +118,7 @@ t = time.perf_counter(); lowered = traced.lower(); out["lower"] = time.perf_coun
 t = time.perf_counter(); compiled = lowered.compile(); out["compile"] = time.perf_counter() - t
 t = time.perf_counter(); jax.block_until_ready(compiled(sc)); out["run"] = time.perf_counter() - t
 out["first_image"] = sum(v for k, v in out.items() if k != "import")
+out["first_image_cpu"] = time.process_time() - c0
 # the public call, as a user makes it, in a second fresh process (see first_image_public)
 print("RESULT " + json.dumps(out))
 """
@@ -142,7 +144,7 @@ def child(code: str, cache: str) -> dict:
 
 
 def first_image_rows() -> list:
-    keys = ("scene", "validate", "plan", "trace", "lower", "compile", "run", "first_image")
+    keys = ("scene", "validate", "plan", "trace", "lower", "compile", "run", "first_image", "first_image_cpu")
     rows = []
     with tempfile.TemporaryDirectory() as cache:
         cold = child(CHILD, "")
@@ -164,7 +166,8 @@ def main(argv=None):
     stamp = machine_stamp()
     print(stamp, flush=True)
     first = md_table(["fresh process", "scene s", "validate s", "plan s", "trace s", "lower s", "compile s", "run s",
-                      "first image s (sum)", "js.render(cat_scene) s", "import jaxshade s"],
+                      "first image s (sum)", "first image CPU s",
+                      "js.render(cat_scene) s", "import jaxshade s"],
                      [] if args.quick else first_image_rows())
     print(first, flush=True)
     table = md_table(["program", "jaxpr equations", "StableHLO KiB", "optimized HLO instructions",
@@ -174,7 +177,8 @@ def main(argv=None):
         return
     write_report(args.out, "Program sizes, compile times and the first image", stamp,
                  "Command: `python benchmarks/compile_sizes.py`. First image: the cat at 512^2, Phong, in a fresh "
-                 "interpreter, stage by stage (the last columns: the plain `jaxshade.render(jaxshade.cat_scene("
+                 "interpreter, stage by stage, wall seconds (and the CPU seconds of the whole, a better measure on "
+                 "a loaded machine; the last columns: the plain `jaxshade.render(jaxshade.cat_scene("
                  "resolution=(512, 512)))` call in another fresh interpreter, and the import). Sizes: this process, "
                  "no cache; times are wall seconds with CPU seconds in parentheses.\n\n" + first,
                  "Sizes per stage:\n\n" + table)
