@@ -280,6 +280,15 @@ def _cli_render(cache_dir, *extra):
     return proc.stderr, seconds
 
 
+@pytest.mark.parametrize("cmd", [["render"], ["demo", "--out", "d"], ["fit", "scene.npy", "target.png"]])
+def test_cli_commands_use_the_cache_unless_opted_out(cmd):
+    from jaxshade.cli import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(cmd).compile_cache is True
+    assert parser.parse_args(cmd + ["--no-compile-cache"]).compile_cache is False
+
+
 @pytest.mark.slow
 def test_cli_second_render_hits_the_compilation_cache(tmp_path):
     """`jaxshade render` turns the persistent cache on: a second run in a fresh process loads the rasterizer
