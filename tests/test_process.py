@@ -332,4 +332,5 @@ def test_gpu_benchmark_smoke_on_the_cpu(tmp_path):
     text = out.read_text()
     for section in ("Hard path", "Soft path", "Fitting", "Fences forced on"):
         assert section in text
-    assert text.count("| cat (3954 tris) |") == 3
+    assert text.count("| cat (3954 tris) |") == 2  # hard and soft rows
+    assert "| hard render, phong |" in text and "| soft forward+backward |" in text
