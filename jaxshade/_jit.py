@@ -36,6 +36,7 @@ import functools
 import os
 
 import jax
+import numpy as np
 
 __all__ = ["program_jit", "platform", "compiler_options", "set_xla_defaults", "CPU_OPTIONS",
            "enable_compilation_cache", "default_cache_dir"]
@@ -98,6 +99,19 @@ def compiler_options(target: str | None = None) -> dict | None:
     return dict(CPU_OPTIONS)
 
 
+def _staged(x) -> bool:
+    """Whether ``x`` is being staged into another program (traced by ``jit``), not computed eagerly
+    (possibly under an eager ``vmap`` or ``grad``, whose tracers wrap values)."""
+    while isinstance(x, jax.core.Tracer):
+        if x.to_concrete_value() is not None:
+            return False
+        inner = getattr(x, "val", getattr(x, "primal", None))  # vmap's and grad's tracers wrap a value
+        if not isinstance(inner, (jax.core.Tracer, jax.Array, np.ndarray, np.generic, int, float, complex)):
+            return True  # jit's tracers hold a variable of the program being built
+        x = inner
+    return False
+
+
 class _Program:
     """A jitted function compiled per setting: (compiler options, fences), both chosen at call time.
 
@@ -121,8 +135,7 @@ class _Program:
 
     def __call__(self, *args, **kwargs):
         # inside another jit's trace, compiler options belong to the outer program (XLA takes them there only)
-        staged = any(isinstance(x, jax.core.Tracer) and x.to_concrete_value() is None
-                     for x in jax.tree_util.tree_leaves((args, kwargs)))
+        staged = any(_staged(x) for x in jax.tree_util.tree_leaves((args, kwargs)))
         jitted = self._current(nested=staged)
         try:
             return jitted(*args, **kwargs)

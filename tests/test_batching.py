@@ -31,7 +31,8 @@ def test_vmap_over_cameras_equals_loop(coverage):
 
 def test_jit_with_plan_equals_eager():
     plan = js.plan_raster(SCENE.mesh, SCENE.camera, headroom=1.5)
-    jitted = jax.jit(lambda s: js.render(s, plan=plan))(SCENE)
+    # the user's jit with the options jaxshade's own programs get: the same XLA program, bit for bit
+    jitted = jax.jit(lambda s: js.render(s, plan=plan), compiler_options=js.compiler_options())(SCENE)
     np.testing.assert_array_equal(np.asarray(jitted), np.asarray(js.render(SCENE)))
 
 
