@@ -40,7 +40,9 @@ def programs(scene, cov, plan, target):
         return jnp.mean((img(*a) - target) ** 2)
 
     args = (scene.material, scene.lights.positions + 0.05, mesh.verts)
-    return jax.jit(img), jax.jit(jax.grad(loss, argnums=(0, 1, 2))), args
+    opts = js.compiler_options()  # jaxshade's per-program XLA options (its own programs get them)
+    return (jax.jit(img, compiler_options=opts), jax.jit(jax.grad(loss, argnums=(0, 1, 2)), compiler_options=opts),
+            args)
 
 
 def case(name, scene, coverages, repeats):

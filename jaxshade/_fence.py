@@ -68,6 +68,9 @@ def fences_on() -> bool:
     return mode == "on" or (mode == "auto" and _jit.platform() == "cpu")
 
 
+_jit.TRACE_SETTINGS.append(fences_on)  # the fences are traced in: a program per setting
+
+
 def fenced(f):
     """``f`` with its outputs materialized (a fusion boundary on CPU; ``f`` itself elsewhere)."""
 

@@ -36,6 +36,7 @@ import functools
 import os
 
 import jax
+import numpy as np
 
 __all__ = ["program_jit", "platform", "compiler_options", "set_xla_defaults", "CPU_OPTIONS",
            "enable_compilation_cache", "default_cache_dir"]
@@ -98,6 +99,23 @@ def compiler_options(target: str | None = None) -> dict | None:
     return dict(CPU_OPTIONS)
 
 
+def _staged(x) -> bool:
+    """Whether ``x`` is being staged into another program (traced by ``jit``), not computed eagerly
+    (possibly under an eager ``vmap`` or ``grad``, whose tracers wrap values)."""
+    while isinstance(x, jax.core.Tracer):
+        if x.to_concrete_value() is not None:
+            return False
+        inner = getattr(x, "val", getattr(x, "primal", None))  # vmap's and grad's tracers wrap a value
+        if not isinstance(inner, (jax.core.Tracer, jax.Array, np.ndarray, np.generic, int, float, complex)):
+            return True  # jit's tracers hold a variable of the program being built
+        x = inner
+    return False
+
+
+#: settings read while tracing (the fences: jaxshade._fence registers ``fences_on``): one program per value
+TRACE_SETTINGS: list = []
+
+
 class _Program:
     """A jitted function compiled per setting: (compiler options, fences), both chosen at call time.
 
@@ -110,20 +128,20 @@ class _Program:
         functools.update_wrapper(self, fn)
 
     def _current(self, nested: bool = False):
-        from ._fence import fences_on  # the fences are traced in: one program per setting
-
         opts = None if nested else compiler_options()
-        key = (None if opts is None else tuple(sorted(opts.items())), fences_on())
+        key = (None if opts is None else tuple(sorted(opts.items())), tuple(setting() for setting in TRACE_SETTINGS))
         jitted = self._jitted.get(key)
         if jitted is None:
             jitted = self._jitted[key] = jax.jit(self._fn, compiler_options=opts, **self._kw)
         return jitted
 
     def __call__(self, *args, **kwargs):
-        jitted = self._current()
+        # inside another jit's trace, compiler options belong to the outer program (XLA takes them there only)
+        staged = any(_staged(x) for x in jax.tree_util.tree_leaves((args, kwargs)))
+        jitted = self._current(nested=staged)
         try:
             return jitted(*args, **kwargs)
-        except ValueError as e:  # inside another jit's trace: compiler options belong to the outer program
+        except ValueError as e:  # staged with constant arguments only (closed over by the outer jit)
             if "compiler_options" not in str(e) or jitted is self._current(nested=True):
                 raise
         return self._current(nested=True)(*args, **kwargs)

@@ -110,6 +110,21 @@ def test_options_gate(defaults_restored, monkeypatch, setting, expected):
     assert _jit.compiler_options() == (_jit.CPU_OPTIONS if expected else None)
 
 
+def test_program_inside_a_users_jit(defaults_restored):
+    """Called inside another jit (traced or only constant arguments), a jaxshade program is part of the
+    outer program (XLA rejects options on an inner jit) and gives the same values; called eagerly under
+    grad it keeps its options."""
+    fn, (x, y) = _reduction_grad()
+    prog = program_jit(lambda x, y: fn(x, y) * 2)
+    ref = prog(x, y)
+    np.testing.assert_allclose(jax.jit(lambda y: prog(x, y))(y), ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(jax.jit(lambda: prog(x, y))(), ref, rtol=1e-5, atol=1e-6)  # constants only
+    g = jax.grad(lambda y: jnp.sum(prog(x, y)))(y)
+    np.testing.assert_allclose(g, jax.grad(lambda y: jnp.sum(fn(x, y) * 2))(y), rtol=1e-4, atol=1e-5)
+    keys = {k[0] for k in prog._jitted}
+    assert None in keys and (_jit.compiler_options() is None or len(keys) == 2)
+
+
 def test_set_xla_defaults_rejects_non_bool():
     with pytest.raises(js.OptionError, match="True, False or None"):
         _jit.set_xla_defaults("no")
@@ -265,6 +280,15 @@ def _cli_render(cache_dir, *extra):
     return proc.stderr, seconds
 
 
+@pytest.mark.parametrize("cmd", [["render"], ["demo", "--out", "d"], ["fit", "scene.npy", "target.png"]])
+def test_cli_commands_use_the_cache_unless_opted_out(cmd):
+    from jaxshade.cli import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(cmd).compile_cache is True
+    assert parser.parse_args(cmd + ["--no-compile-cache"]).compile_cache is False
+
+
 @pytest.mark.slow
 def test_cli_second_render_hits_the_compilation_cache(tmp_path):
     """`jaxshade render` turns the persistent cache on: a second run in a fresh process loads the rasterizer
@@ -308,4 +332,5 @@ def test_gpu_benchmark_smoke_on_the_cpu(tmp_path):
     text = out.read_text()
     for section in ("Hard path", "Soft path", "Fitting", "Fences forced on"):
         assert section in text
-    assert text.count("| cat (3954 tris) |") == 3
+    assert text.count("| cat (3954 tris) |") == 2  # hard and soft rows
+    assert "| hard render, phong |" in text and "| soft forward+backward |" in text
