@@ -262,7 +262,8 @@ class ChunkPlan:
       chunk: items per program run (all devices); per_device: items per device per run.
       devices: number of devices the batch axis is split over.
       budget: the memory budget (bytes per device).
-      program_bytes: XLA's memory analysis of the chunk's compiled program (bytes per device).
+      program_bytes: XLA's memory analysis of the chunk's compiled program (bytes per device; -1 when
+        ``chunk`` was given and the inputs are traced: nothing was compiled to size it).
       item_bytes: estimated bytes per item per device (0 when the batch fits without chunking).
       unchunked_bytes: the memory analysis of the whole batch as one program (per device; -1 when
         ``chunk`` was given).
@@ -341,7 +342,8 @@ def map_batched(fn: Callable, shared, batch, *, key: Hashable = None, chunk: int
                           "grad); use the JAX outputs (numpy=False)")
     budget = parse_budget(memory_budget)
     jitted = _vmapped(fn if key is None else key, fn)
-    cplan, comp = _plan_chunks(jitted, shared, batch, n, mesh, key if key is not None else fn, chunk, budget)
+    cplan, comp = _plan_chunks(jitted, shared, batch, n, mesh, key if key is not None else fn, chunk, budget,
+                               compile_chunk=not traced)
     run = jitted if traced else comp  # a compiled executable takes concrete arrays only
     shared_dev = shard(shared, mesh, batched=False)
     outs = []
@@ -355,9 +357,12 @@ def map_batched(fn: Callable, shared, batch, *, key: Hashable = None, chunk: int
     return out, cplan
 
 
-def _plan_chunks(jitted, shared, batch, n: int, mesh, key, chunk, budget) -> tuple[ChunkPlan, Any]:
+def _plan_chunks(jitted, shared, batch, n: int, mesh, key, chunk, budget, *,
+                 compile_chunk: bool = True) -> tuple[ChunkPlan, Any]:
     """The chunk size (the given one, else the largest whose compiled program fits ``budget``) and its
-    compiled program. Programs are compiled from shapes alone (no data), cached by signature."""
+    compiled program. Programs are compiled from shapes alone (no data), cached by signature.
+    ``compile_chunk=False`` with a given ``chunk``: nothing is compiled (traced inputs run ``jitted``);
+    the plan's ``program_bytes`` is then -1."""
     ndev = mesh.devices.size
     spec = jax.sharding.PartitionSpec
     shared_abs = _abstract(shared, jax.sharding.NamedSharding(mesh, spec()))
@@ -374,6 +379,8 @@ def _plan_chunks(jitted, shared, batch, n: int, mesh, key, chunk, budget) -> tup
     full = -(-n // ndev)
     if chunk is not None:
         per_dev = max(1, -(-int(chunk) // ndev))
+        if not compile_chunk:
+            return ChunkPlan(per_dev * ndev, per_dev, ndev, budget, -1, 0, -1), None
         comp = compiled_for(per_dev)
         return ChunkPlan(per_dev * ndev, per_dev, ndev, budget, program_bytes(comp), 0, -1), comp
     comp = compiled_for(full)

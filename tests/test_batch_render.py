@@ -86,6 +86,7 @@ def test_memory_budget_from_the_environment(loop, monkeypatch):
         B.parse_budget()
 
 
+@pytest.mark.slow  # four compiles (forward and backward, batched and not): 460 s on the loaded 2-core machine
 def test_render_cameras_is_differentiable(loop):
     """jax.grad through the batch (scene leaves and camera eyes traced) equals the sum of the unbatched
     renders' gradients. Gouraud diffuse (a small program: the compiles dominate this test)."""
