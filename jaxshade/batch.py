@@ -304,10 +304,15 @@ def _take(batch, idx):
 
 
 def _abstract(tree, sharding, rows: int | None = None):
-    """ShapeDtypeStructs of a tree's leaves (leading axis ``rows`` if given) placed with ``sharding``."""
+    """ShapeDtypeStructs of a tree's leaves (leading axis ``rows`` if given) placed with ``sharding``.
+
+    Weak types are kept (a Python-scalar leaf such as ``Material(ka=0.2)`` is weakly typed): the program
+    compiled from these must be the one the arrays themselves would compile to.
+    """
     def leaf(x):
-        shape = np.shape(x) if rows is None else (rows,) + np.shape(x)[1:]
-        return jax.ShapeDtypeStruct(shape, jax.dtypes.canonicalize_dtype(x.dtype), sharding=sharding)
+        aval = jax.api_util.shaped_abstractify(x)
+        shape = aval.shape if rows is None else (rows,) + aval.shape[1:]
+        return jax.ShapeDtypeStruct(shape, aval.dtype, sharding=sharding, weak_type=aval.weak_type)
     return jax.tree_util.tree_map(leaf, tree)
 
 
