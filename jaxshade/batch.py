@@ -348,7 +348,7 @@ def map_batched(fn: Callable, shared, batch, *, key: Hashable = None, chunk: int
     budget = parse_budget(memory_budget)
     jitted = _vmapped(fn if key is None else key, fn)
     cplan, comp = _plan_chunks(jitted, shared, batch, n, mesh, key if key is not None else fn, chunk, budget,
-                               compile_chunk=not traced)
+                               traced=traced)
     run = jitted if traced else comp  # a compiled executable takes concrete arrays only
     shared_dev = shard(shared, mesh, batched=False)
     outs = []
@@ -363,11 +363,11 @@ def map_batched(fn: Callable, shared, batch, *, key: Hashable = None, chunk: int
 
 
 def _plan_chunks(jitted, shared, batch, n: int, mesh, key, chunk, budget, *,
-                 compile_chunk: bool = True) -> tuple[ChunkPlan, Any]:
+                 traced: bool = False) -> tuple[ChunkPlan, Any]:
     """The chunk size (the given one, else the largest whose compiled program fits ``budget``) and its
-    compiled program. Programs are compiled from shapes alone (no data), cached by signature.
-    ``compile_chunk=False`` with a given ``chunk``: nothing is compiled (traced inputs run ``jitted``);
-    the plan's ``program_bytes`` is then -1."""
+    compiled program, cached by signature. Concrete inputs compile from example chunks of the arrays
+    (the program that then runs); traced ones from their shapes alone, only to size the chunk (they run
+    ``jitted``), and with a given ``chunk`` nothing is compiled (``program_bytes`` is then -1)."""
     ndev = mesh.devices.size
     spec = jax.sharding.PartitionSpec
     shared_abs = _abstract(shared, jax.sharding.NamedSharding(mesh, spec()))
@@ -375,16 +375,20 @@ def _plan_chunks(jitted, shared, batch, n: int, mesh, key, chunk, budget, *,
     dev_ids = tuple(d.id for d in mesh.devices.flat)
 
     def compiled_for(per_dev):
-        ck = (key, per_dev, dev_ids, shared_sig, item_sig)
+        ck = (key, per_dev, dev_ids, shared_sig, item_sig, traced)
         if ck not in _COMPILED:
-            example = _abstract(batch, jax.sharding.NamedSharding(mesh, spec("batch")), rows=per_dev * ndev)
-            _COMPILED[ck] = jitted.lower(shared_abs, example).compile()
+            if traced:
+                example = _abstract(batch, jax.sharding.NamedSharding(mesh, spec("batch")), rows=per_dev * ndev)
+                _COMPILED[ck] = jitted.lower(shared_abs, example).compile()
+            else:
+                example = shard(_take(batch, np.zeros(per_dev * ndev, int)), mesh)
+                _COMPILED[ck] = jitted.lower(shard(shared, mesh, batched=False), example).compile()
         return _COMPILED[ck]
 
     full = -(-n // ndev)
     if chunk is not None:
         per_dev = max(1, -(-int(chunk) // ndev))
-        if not compile_chunk:
+        if traced:
             return ChunkPlan(per_dev * ndev, per_dev, ndev, budget, -1, 0, -1), None
         comp = compiled_for(per_dev)
         return ChunkPlan(per_dev * ndev, per_dev, ndev, budget, program_bytes(comp), 0, -1), comp
