@@ -263,7 +263,8 @@ class ChunkPlan:
       chunk: items per program run (all devices); per_device: items per device per run.
       devices: number of devices the batch axis is split over.
       budget: the memory budget (bytes per device).
-      program_bytes: XLA's memory analysis of the chunk's compiled program (bytes per device).
+      program_bytes: XLA's memory analysis of the chunk's compiled program (bytes per device; -1 when
+        ``chunk`` was given and the inputs are traced: nothing was compiled to size it).
       item_bytes: estimated bytes per item per device (0 when the batch fits without chunking).
       unchunked_bytes: the memory analysis of the whole batch as one program (per device; -1 when
         ``chunk`` was given).
@@ -304,10 +305,15 @@ def _take(batch, idx):
 
 
 def _abstract(tree, sharding, rows: int | None = None):
-    """ShapeDtypeStructs of a tree's leaves (leading axis ``rows`` if given) placed with ``sharding``."""
+    """ShapeDtypeStructs of a tree's leaves (leading axis ``rows`` if given) placed with ``sharding``.
+
+    Weak types are kept (a Python-scalar leaf such as ``Material(ka=0.2)`` is weakly typed): the program
+    compiled from these must be the one the arrays themselves would compile to.
+    """
     def leaf(x):
-        shape = np.shape(x) if rows is None else (rows,) + np.shape(x)[1:]
-        return jax.ShapeDtypeStruct(shape, jax.dtypes.canonicalize_dtype(x.dtype), sharding=sharding)
+        aval = jax.api_util.shaped_abstractify(x)
+        shape = aval.shape if rows is None else (rows,) + aval.shape[1:]
+        return jax.ShapeDtypeStruct(shape, aval.dtype, sharding=sharding, weak_type=aval.weak_type)
     return jax.tree_util.tree_map(leaf, tree)
 
 
@@ -342,7 +348,8 @@ def map_batched(fn: Callable, shared, batch, *, key: Hashable = None, chunk: int
                           "grad); use the JAX outputs (numpy=False)")
     budget = parse_budget(memory_budget)
     jitted = _vmapped(fn if key is None else key, fn)
-    cplan, comp = _plan_chunks(jitted, shared, batch, n, mesh, key if key is not None else fn, chunk, budget)
+    cplan, comp = _plan_chunks(jitted, shared, batch, n, mesh, key if key is not None else fn, chunk, budget,
+                               traced=traced)
     run = jitted if traced else comp  # a compiled executable takes concrete arrays only
     shared_dev = shard(shared, mesh, batched=False)
     outs = []
@@ -356,9 +363,12 @@ def map_batched(fn: Callable, shared, batch, *, key: Hashable = None, chunk: int
     return out, cplan
 
 
-def _plan_chunks(jitted, shared, batch, n: int, mesh, key, chunk, budget) -> tuple[ChunkPlan, Any]:
+def _plan_chunks(jitted, shared, batch, n: int, mesh, key, chunk, budget, *,
+                 traced: bool = False) -> tuple[ChunkPlan, Any]:
     """The chunk size (the given one, else the largest whose compiled program fits ``budget``) and its
-    compiled program. Programs are compiled from shapes alone (no data), cached by signature."""
+    compiled program, cached by signature. Concrete inputs compile from example chunks of the arrays
+    (the program that then runs); traced ones from their shapes alone, only to size the chunk (they run
+    ``jitted``), and with a given ``chunk`` nothing is compiled (``program_bytes`` is then -1)."""
     ndev = mesh.devices.size
     spec = jax.sharding.PartitionSpec
     shared_abs = _abstract(shared, jax.sharding.NamedSharding(mesh, spec()))
@@ -366,15 +376,21 @@ def _plan_chunks(jitted, shared, batch, n: int, mesh, key, chunk, budget) -> tup
     dev_ids = tuple(d.id for d in mesh.devices.flat)
 
     def compiled_for(per_dev):
-        ck = (key, per_dev, dev_ids, shared_sig, item_sig)
+        ck = (key, per_dev, dev_ids, shared_sig, item_sig, traced)
         if ck not in _COMPILED:
-            example = _abstract(batch, jax.sharding.NamedSharding(mesh, spec("batch")), rows=per_dev * ndev)
-            _COMPILED[ck] = jitted.lower(shared_abs, example).compile()
+            if traced:
+                example = _abstract(batch, jax.sharding.NamedSharding(mesh, spec("batch")), rows=per_dev * ndev)
+                _COMPILED[ck] = jitted.lower(shared_abs, example).compile()
+            else:
+                example = shard(_take(batch, np.zeros(per_dev * ndev, int)), mesh)
+                _COMPILED[ck] = jitted.lower(shard(shared, mesh, batched=False), example).compile()
         return _COMPILED[ck]
 
     full = -(-n // ndev)
     if chunk is not None:
         per_dev = max(1, -(-int(chunk) // ndev))
+        if traced:
+            return ChunkPlan(per_dev * ndev, per_dev, ndev, budget, -1, 0, -1), None
         comp = compiled_for(per_dev)
         return ChunkPlan(per_dev * ndev, per_dev, ndev, budget, program_bytes(comp), 0, -1), comp
     comp = compiled_for(full)
