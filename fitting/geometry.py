@@ -88,9 +88,9 @@ __all__ = ["GEOMETRY_NAMES", "REGULARIZERS", "DEFAULT_LR", "TRACE_COUNTS", "Stag
 
 GEOMETRY_NAMES = ("camera", "pose", "vertices")
 REGULARIZERS = ("laplacian", "cotangent", "edge")
-#: Adam learning rates per parameter group (camera and pose: radians and distances; vertices: bounding radii;
-#: appearance: the unconstrained units of fitting.params). ``lr=`` overrides any of them.
-DEFAULT_LR = {"camera": 0.01, "pose": 0.01, "vertices": 0.003, "appearance": 0.05}
+#: Adam learning rates per parameter group: geometry in pixels of image motion per step at the stage's
+#: resolution (see _pixel_scales); appearance in the unconstrained units of fitting.params. ``lr=`` overrides them.
+DEFAULT_LR = {"camera": 0.3, "pose": 0.3, "vertices": 0.1, "appearance": 0.05}
 #: Traces of the jitted functions (a Python side effect at trace time; tests check one per plan).
 TRACE_COUNTS = {"geometry_step": 0, "geometry_jacobian": 0}
 
@@ -446,18 +446,47 @@ class _Data:
     background: jnp.ndarray
     reg: dict
     weights: jnp.ndarray  # [3]: rgb, silhouette, regularizer
+    pixels: dict  # geometry name -> pixels of image motion per physical unit (Adam's units, see _pixel_scales)
 
 
-def _physical(spec: GeometrySpec, u, frame):
-    """Unconstrained -> physical: the appearance map of fitting.params; geometry is its own unit."""
-    phys = P.to_physical({k: v for k, v in u.items() if k in P.NAMES}, frame)
-    phys.update({k: v for k, v in u.items() if k in GEOMETRY_NAMES})
+def _pixel_scales(spec: GeometrySpec, cams, frame: P.Frame, distances) -> dict:
+    """Pixels of image motion per physical unit of each geometry parameter, at the resolution of ``cams``.
+
+    Adam moves every coordinate by about its learning rate per step, so its units decide the
+    balance between parameters: a camera translation of 1% of the distance shifts the image about
+    four times more than an orbit of 0.01 rad for an object of radius d/4. In pixel units
+    (``u = p * scale``) the learning rates are pixels per step for every parameter and every level of
+    the resolution pyramid (a coarse level moves more of the full-size image per step). Per view:
+    ``f N / W`` pixels per camera translation unit (the distance), ``r f N / (d W)`` per radian of an
+    orbit, per radian of the object's rotation and per bounding radius of its translation or a vertex
+    offset (``f`` focal, ``N`` columns, ``W`` sensor width, ``d`` distance, ``r`` bounding radius).
+    """
+    r = float(frame.radius)
+    per = []
+    for c, d in zip(cams, np.asarray(distances, np.float64)):
+        f, W, N = float(c.focal), float(c.sensor[1]), c.resolution[1]
+        per.append((f * N / W, r * f * N / (d * W)))
+    per = np.asarray(per)
+    out = {}
+    if "camera" in spec.geometry:
+        out["camera"] = np.concatenate([np.repeat(per[:, 1:2], 3, 1), np.repeat(per[:, 0:1], 3, 1)], axis=1)
+    if "pose" in spec.geometry:
+        out["pose"] = np.full(6, per[:, 1].mean())
+    if "vertices" in spec.geometry:
+        out["vertices"] = np.asarray(per[:, 1].mean())
+    return out
+
+
+def _physical(spec: GeometrySpec, u, data: "_Data"):
+    """Adam's units -> physical: the appearance map of fitting.params; geometry divided by its pixel scale."""
+    phys = P.to_physical({k: v for k, v in u.items() if k in P.NAMES}, data.frame)
+    phys.update({k: v / data.pixels[k] for k, v in u.items() if k in GEOMETRY_NAMES})
     return phys
 
 
-def _unconstrained(phys, frame):
-    u = P.to_unconstrained({k: v for k, v in phys.items() if k in P.NAMES}, frame)
-    u.update({k: v for k, v in phys.items() if k in GEOMETRY_NAMES})
+def _unconstrained(phys, data: "_Data"):
+    u = P.to_unconstrained({k: v for k, v in phys.items() if k in P.NAMES}, data.frame)
+    u.update({k: v * data.pixels[k] for k, v in phys.items() if k in GEOMETRY_NAMES})
     return u
 
 
@@ -535,7 +564,7 @@ def _adam_step(plans, static: _Static, u, opt_state, lrs, data: _Data):
     TRACE_COUNTS["geometry_step"] += 1  # runs at trace time only
 
     def loss(u):
-        val, (dropped, _) = _objective(static, plans, _physical(static.spec, u, data.frame), data)
+        val, (dropped, _) = _objective(static, plans, _physical(static.spec, u, data), data)
         return val, dropped
 
     (val, dropped), g = jax.value_and_grad(loss, has_aux=True)(u)
@@ -632,9 +661,9 @@ class GeometryResult:
 
 
 # ----------------------------------------------------------------------------- checks between steps
-def _check_step(spec: GeometrySpec, u, data: _Data, step: int, phase: str, best_fn):
-    """Raise :class:`FitDiverged` if the parameters after ``step`` are not finite or a camera degenerated."""
-    for name, val in u.items():
+def _check_step(spec: GeometrySpec, phys, data: _Data, step: int, phase: str, best_fn):
+    """Raise :class:`FitDiverged` if the physical parameters after ``step`` are not finite or a camera degenerated."""
+    for name, val in phys.items():
         a = np.asarray(val)
         if not np.all(np.isfinite(a)):
             where = ""
@@ -644,8 +673,7 @@ def _check_step(spec: GeometrySpec, u, data: _Data, step: int, phase: str, best_
             raise FitDiverged(f"{phase} step {step} made {label} non-finite (NaN or Inf): the learning rate may be "
                               f"too large for this problem; the best parameters so far are on .best",
                               parameter=label, step=step, phase=phase, best=best_fn())
-    if "camera" in u or "pose" in u or "vertices" in u:
-        phys = _physical(spec, u, data.frame)
+    if "camera" in phys or "pose" in phys or "vertices" in phys:
         verts, cams = _geometry(spec, phys, data)
         if not np.all(np.isfinite(np.asarray(verts))):
             raise FitDiverged(f"{phase} step {step} made the vertices non-finite", parameter="vertices", step=step,
@@ -797,23 +825,24 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                      rgb=imgs is not None)
 
     def stage_data(k: int, cover):
-        return _Data(mesh=scene.mesh, cameras=tuple(_scaled(c, k) for c in cams), distances=distances,
+        scaled = tuple(_scaled(c, k) for c in cams)
+        pixels = {n: jnp.asarray(v, dt) for n, v in _pixel_scales(spec, scaled, frame, distances).items()}
+        return _Data(mesh=scene.mesh, cameras=scaled, distances=distances,
                      targets=tuple(jnp.asarray(_box_down(t, k), dt) for t in imgs) if imgs is not None else (),
                      masks=tuple(jnp.asarray(_box_down(m, k), dt) for m in mks) if mks is not None else (),
                      fixed=fixed_vals, frame=frame, soft=cover, background=jnp.asarray(scene.background, dt), reg=reg,
-                     weights=weights)
+                     weights=weights, pixels=pixels)
 
     t_prep = time.perf_counter() - t_start
-    u = {k: jnp.asarray(v, dt) for k, v in _unconstrained(phys0, frame).items()}
-    group = {k: ("appearance" if k in P.NAMES else k) for k in u}
+    phys = {k: jnp.asarray(v, dt) for k, v in phys0.items()}  # the state between stages (physical)
+    group = {k: ("appearance" if k in P.NAMES else k) for k in phys}
     history, times, stage_ends, plans_used, traces = [], [], [], {}, {}
-    best = {"loss": np.inf, "u": u, "stage": None}
+    best = {"loss": np.inf, "phys": phys, "stage": None}
     interrupted = False
     final_data = None
     global_step = 0
 
-    def result_of(u_best, loss, rep=None, iterations=0, timings=None):
-        phys = _physical(spec, u_best, frame)
+    def result_of(phys, loss, rep=None, iterations=0, timings=None):
         verts, fitted = _geometry(spec, phys, stage_data(1, soft))
         mat, lights, amb = P.assemble({k: v for k, v in phys.items() if k in P.NAMES}, fixed_vals)
         sc = scene.replace(mesh=dataclasses.replace(scene.mesh, verts=verts), material=mat, lights=lights,
@@ -826,7 +855,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                               timings=timings or {}, spec=spec, iterations=iterations)
 
     def best_so_far():
-        return result_of(best["u"], best["loss"])
+        return result_of(best["phys"], best["loss"])
 
     def notify(info):
         if callback is not None:
@@ -839,8 +868,9 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
             data = stage_data(int(stage.scale), cover)
             final_data = data
             key = (static, data.cameras[0].resolution, len(cams), type(cover), getattr(cover, "mode", None))
-            step = js.Replanner(_adam_step, lambda st, u, o, l, d: _views(spec, _physical(spec, u, frame), d),
+            step = js.Replanner(_adam_step, lambda st, u, o, l, d: _views(spec, _physical(spec, u, d), d),
                                 coverage=cover, headroom=headroom, static_argnums=(0,), plan=_LAST_PLANS.get(key))
+            u = {k: jnp.asarray(v, dt) for k, v in _unconstrained(phys, data).items()}
             opt_state = optax.scale_by_adam().init(u)
             n = int(stage.steps)
             sched = optax.cosine_decay_schedule(1.0, max(n, 1), alpha=0.05)
@@ -852,11 +882,12 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                 history.append(val)
                 times.append(time.perf_counter() - t_start)
                 if val < best["loss"] or best["stage"] != si:  # a coarser stage's loss is not comparable
-                    best.update(loss=val, u=u, stage=si)
-                _check_step(spec, u_new, data, global_step, f"Adam (stage {si})", best_so_far)
-                u, opt_state = u_new, opt_new
+                    best.update(loss=val, phys=phys, stage=si)
+                phys_new = _physical(spec, u_new, data)
+                _check_step(spec, phys_new, data, global_step, f"Adam (stage {si})", best_so_far)
+                u, opt_state, phys = u_new, opt_new, phys_new
                 global_step += 1
-                notify({"phase": "adam", "stage": si, "step": t, "loss": val, "physical": _physical(spec, u, frame)})
+                notify({"phase": "adam", "stage": si, "step": t, "loss": val, "physical": phys})
             _remember(key, step.plan)
             plans_used[si] = list(step.plans)
             traces[si] = step.traces
@@ -866,10 +897,9 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     t_adam = time.perf_counter() - t0
 
     # final point of the Adam phase: the last iterate (its loss was not evaluated) or the best seen
-    u_fin = u if not interrupted else best["u"]
+    phys = phys if not interrupted else best["phys"]
     t1 = time.perf_counter()
     data = stage_data(1, final_data.soft if final_data is not None else soft)
-    phys = _physical(spec, u_fin, frame)
     rest = {k: v for k, v in phys.items() if k == "vertices"}
     phi = np.asarray(spec.flatten(phys), np.float64)
     jkey = ("jacobian", static, cams[0].resolution, len(cams), getattr(data.soft, "mode", None))
@@ -898,7 +928,6 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     t_refine = time.perf_counter() - t1
     if spec.size:
         phys = dict(spec.unflatten(jnp.asarray(phi, dt)), **rest)
-    u_out = _unconstrained(phys, frame)
     t2 = time.perf_counter()
     rep = None
     if report and r is not None and not interrupted:
@@ -912,7 +941,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
         reg_term = float(regularizer_weight) * float(regularizer(static.regularizer, verts, data.reg, frame.radius))
     loss = float(r @ r) + reg_term if r is not None else (history[-1] if history else float("nan"))
     timings = {"prepare": t_prep, "adam": t_adam, "refine": t_refine, "report": time.perf_counter() - t2}
-    return result_of(u_out, loss, rep, iterations, timings)
+    return result_of(phys, loss, rep, iterations, timings)
 
 
 def _levenberg_marquardt(spec, phi, r, J, evaluate, iters, data, rest, step0, best_fn, notify, history, times,
@@ -934,8 +963,8 @@ def _levenberg_marquardt(spec, phi, r, J, evaluate, iters, data, rest, step0, be
                 mu *= 10
                 continue
             new = np.clip(phi + delta, lo, hi)
-            _check_step(spec, _unconstrained(dict(spec.unflatten(jnp.asarray(new)), **rest), data.frame), data,
-                        step0 + it, "Gauss-Newton", best_fn)
+            _check_step(spec, dict(spec.unflatten(jnp.asarray(new)), **rest), data, step0 + it, "Gauss-Newton",
+                        best_fn)
             r2, J2 = evaluate(new)
             cost2 = float(r2 @ r2)
             if np.isfinite(cost2) and cost2 < cost:

@@ -25,8 +25,9 @@ RES = (64, 64)
 def blob(subdivisions=2):
     """A bumpy, asymmetric, vertex-colored icosphere (no rotational symmetry)."""
     v, f = icosphere(subdivisions, 1.0)
-    v = v * (1 + 0.25 * np.sin(3 * v[:, 0]) * np.cos(2 * v[:, 1]))[:, None] * np.array([1.3, 1.0, 0.8])
-    colors = 0.5 + 0.5 * np.stack([np.sin(4 * v[:, 0]), np.cos(3 * v[:, 1]), np.sin(5 * v[:, 2])], -1)
+    v = v * (1 + 0.3 * np.sin(4 * v[:, 0]) * np.cos(3 * v[:, 1]) + 0.15 * np.sin(5 * v[:, 2]))[:, None] \
+        * np.array([1.3, 1.0, 0.8])
+    colors = 0.5 + 0.5 * np.stack([np.sin(7 * v[:, 0] + 1), np.cos(6 * v[:, 1]), np.sin(9 * v[:, 2])], -1)
     return js.Mesh(verts=v.astype(np.float32), faces=f, colors=colors.astype(np.float32))
 
 
@@ -63,7 +64,7 @@ def camera_fit():
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no CapacityWarning (or any other) may reach the user
         res = fitting.fit(start, TARGET, free=("kd", "light_positions", "camera"),
-                          schedule=[G.Stage(steps=30, lr=2.0)], refine=6, callback=seen.append)
+                          schedule=[G.Stage(steps=30)], refine=6, callback=seen.append)
     return res, start, before, dict(G.TRACE_COUNTS), seen
 
 
@@ -132,7 +133,7 @@ def test_pose_fit_recovers_the_object_rotation():
     turned = truth.replace(mesh=dataclasses.replace(truth.mesh, verts=G.pose_vertices(
         truth.mesh.verts, jnp.asarray([0.03, -0.04, 0.01, 0.02, 0.0, -0.01], jnp.float32),
         jnp.asarray(fitting.params.object_frame(truth).center), fitting.params.object_frame(truth).radius)))
-    res = fitting.fit(turned, TARGET, free=("pose",), schedule=[G.Stage(steps=25, lr=2.0)], refine=6)
+    res = fitting.fit(turned, TARGET, free=("pose",), schedule=[G.Stage(steps=25)], refine=6)
     verts_err = np.max(np.linalg.norm(np.asarray(res.scene.mesh.verts) - np.asarray(truth.mesh.verts), axis=1))
     start_err = np.max(np.linalg.norm(np.asarray(turned.mesh.verts) - np.asarray(truth.mesh.verts), axis=1))
     assert verts_err < 0.25 * start_err, (start_err, verts_err)
@@ -152,7 +153,7 @@ def test_vertices_from_silhouettes_of_four_views():
                                   shader="flat", terms="ambient"))[..., 0] for c in cams]
     start = TRUTH.replace(mesh=sphere, camera=cams[0])
     res = fitting.fit(start, None, masks=masks, cameras=cams, free=("vertices",), regularizer="laplacian",
-                      regularizer_weight=0.1, schedule=[G.Stage(steps=25)], lr={"vertices": 0.01})
+                      regularizer_weight=0.1, schedule=[G.Stage(steps=25)])
     assert res.history[-1] < 0.6 * res.history[0]
     before, _ = G.chamfer_and_normals(sphere.verts, f, TRUTH.mesh.verts, TRUTH.mesh.faces, samples=1500)
     after, _ = G.chamfer_and_normals(res.scene.mesh.verts, f, TRUTH.mesh.verts, TRUTH.mesh.faces, samples=1500)
@@ -208,7 +209,7 @@ def test_a_camera_whose_eye_reaches_its_target_is_named():
     bad = dataclasses.replace(TRUTH.camera, eye=TRUTH.camera.target)  # (not validated: as a step could make it)
     data = G._Data(mesh=TRUTH.mesh, cameras=(TRUTH.camera, bad), distances=jnp.asarray([5.0, 5.0]), targets=(),
                    masks=(), fixed={}, frame=frame, soft=js.Soft(), background=jnp.ones(3), reg={},
-                   weights=jnp.ones(3))
+                   weights=jnp.ones(3), pixels={})
     with pytest.raises(G.FitDiverged, match=r"Adam step 7 made camera\[1\] degenerate") as info:
         G._check_step(spec, {"camera": jnp.zeros((2, 6))}, data, 7, "Adam", lambda: "best")
     assert info.value.parameter == "camera[1]" and info.value.best == "best"

@@ -63,14 +63,21 @@ def test_replanner_replans_a_moving_camera_once_per_plan(no_dense):
     the returned values are those of a render with enough capacity, and the function compiles once per plan."""
     step = js.Replanner(_loss_and_grad, lambda eye: (SCENE.mesh, _at(eye).camera), coverage="soft", headroom=1.2)
     eye0 = np.asarray(SCENE.camera.eye)
+    eyes = [jnp.asarray(eye0 * (1.0 - 0.09 * k), jnp.float32) for k in range(6)]  # 6 -> 3.3: the object doubles
+    # reference: one generous plan for every eye (the union of the plans of all of them)
+    big = None
+    for eye in eyes:
+        (big,) = plan_views([(SCENE.mesh, _at(eye).camera)], soft=js.Soft(), headroom=1.5,
+                            previous=None if big is None else (big,))
+    reference = jax.jit(_loss_and_grad, static_argnums=0)
     values = []
-    for k in range(6):
-        eye = jnp.asarray(eye0 * (1.0 - 0.09 * k), jnp.float32)  # 6 -> 3.3 units: the silhouette doubles
+    for eye in eyes:
         value, grad = step(eye)
         assert np.all(np.isfinite(np.asarray(grad)))
-        # the value equals an eager render with its own automatic plan (nothing dropped)
-        ref = float(jnp.mean((js.render(_at(eye), coverage="soft") - TARGET) ** 2))
-        np.testing.assert_allclose(float(value), ref, rtol=1e-5, atol=1e-8)
+        (ref, ref_grad), dropped = reference(big, eye)
+        assert int(dropped) == 0
+        np.testing.assert_allclose(float(value), float(ref), rtol=1e-5, atol=1e-8)  # nothing was dropped
+        np.testing.assert_allclose(np.asarray(grad), np.asarray(ref_grad), rtol=1e-4, atol=1e-7)
         values.append(float(value))
     assert len(step.plans) >= 2, "the approach should overflow the first plan"
     assert step.traces == len(step.plans)
