@@ -160,7 +160,7 @@ def run_shape(args, res) -> dict:
     before = G.chamfer_and_normals(sphere.verts, sphere.faces, truth.mesh.verts, truth.mesh.faces)
     t = time.perf_counter()
     r = fitting.fit(start, targets, masks=masks, cameras=cams, free=("vertices",), regularizer="laplacian",
-                    regularizer_weight=args.regularizer_weight, steps=args.shape_steps, lr={"vertices": 0.01})
+                    regularizer_weight=args.regularizer_weight, steps=args.shape_steps)
     sec = time.perf_counter() - t
     after = G.chamfer_and_normals(r.scene.mesh.verts, sphere.faces, truth.mesh.verts, truth.mesh.faces)
     radius = float(fitting.params.object_frame(truth).radius)

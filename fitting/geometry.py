@@ -37,7 +37,9 @@ white, unlit material on a black background); with free vertices plus
 
 Optimization. A schedule of :class:`Stage` s runs Adam (optax
 ``scale_by_adam``, per-group learning rates :data:`DEFAULT_LR`, cosine decay
-within each stage) from coarse to fine: a stage may render at a fraction of
+within each stage; geometry in units of pixels of image motion, so that one
+learning rate balances orbit and translation, pose and vertices, at every
+resolution) from coarse to fine: a stage may render at a fraction of
 the resolution against box-downsampled targets (``scale``) and with its own
 coverage (a wide ``Soft(mode="blur")`` first, for example). Then damped
 Gauss-Newton (Levenberg-Marquardt) refines every free parameter but the
