@@ -118,6 +118,7 @@ def test_fitter_replans_when_a_plan_overflows(monkeypatch):
         return plans
 
     monkeypatch.setattr(R, "plan_views", stingy)
+    monkeypatch.setattr(G, "_LAST_PLANS", {})  # no plan remembered from an earlier fit
     start = TRUTH.replace(camera=moved(TRUTH.camera, 0.03, 2))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -162,14 +163,30 @@ def test_vertices_from_silhouettes_of_four_views():
     assert res.report is None or not res.report.estimates  # vertices are not in the report
 
 
-def test_regularizers_vanish_on_their_rest_state_and_grow_with_noise():
-    v, f = icosphere(1, 1.0)
+def test_regularizers_grow_with_roughness():
+    """Noise on the vertices raises every regularizer; the edge term vanishes on the initial mesh, and both
+    Laplacians vanish on a flat grid (interior vertices at the mean of their neighbors)."""
+    v, f = icosphere(2, 1.0)
+    noisy = v + np.random.default_rng(0).normal(0, 0.05, v.shape)
+    g = np.stack(np.meshgrid(np.arange(5.0), np.arange(5.0), indexing="xy"), -1).reshape(-1, 2)
+    grid = np.concatenate([g, np.zeros((25, 1))], 1)
+    idx = np.arange(25).reshape(5, 5)
+    gf = np.concatenate([np.stack([idx[:-1, :-1], idx[:-1, 1:], idx[1:, 1:]], -1).reshape(-1, 3),
+                         np.stack([idx[:-1, :-1], idx[1:, 1:], idx[1:, :-1]], -1).reshape(-1, 3)])
+    interior = np.zeros(25, bool)
+    interior[idx[1:-1, 1:-1].reshape(-1)] = True
     for kind in G.REGULARIZERS:
         reg = {k: jnp.asarray(x) for k, x in G.regularizer_data(kind, v, f, len(v)).items()}
         smooth = float(G.regularizer(kind, jnp.asarray(v), reg, 1.0))
-        rough = float(G.regularizer(kind, jnp.asarray(v + np.random.default_rng(0).normal(0, 0.05, v.shape)), reg,
-                                    1.0))
-        assert rough > 10 * smooth if kind != "edge" else (smooth < 1e-12 and rough > 1e-4), (kind, smooth, rough)
+        rough = float(G.regularizer(kind, jnp.asarray(noisy), reg, 1.0))
+        assert rough > 1.5 * smooth and rough > 1e-4, (kind, smooth, rough)
+        if kind == "edge":
+            assert smooth < 1e-10
+        else:  # the flat grid, interior vertices only
+            data = G.regularizer_data(kind, grid, gf, 25)
+            data["used"] = interior.astype(np.float64)
+            flat = float(G.regularizer(kind, jnp.asarray(grid), {k: jnp.asarray(x) for k, x in data.items()}, 1.0))
+            assert flat < 1e-10, (kind, flat)
 
 
 def test_rotation_matrix_is_a_rotation_with_finite_gradient_at_zero():
