@@ -759,7 +759,8 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
       OptionError / SceneError for bad input; :class:`FitDiverged` when a step produced an invalid geometry.
     """
     t_start = time.perf_counter()
-    for k in ("starts", "keep", "explore", "polish", "seed", "adam_pixels", "robust", "raster", "pad_to", "truth"):
+    for k in ("starts", "keep", "explore", "polish", "seed", "adam_pixels", "robust", "raster", "pad_to", "truth",
+              "noise"):
         unsupported.pop(k, None)  # options of the appearance fit that a geometry fit has no use for
     if unsupported:
         raise OptionError(f"option(s) {sorted(unsupported)} are not options of a geometry fit")

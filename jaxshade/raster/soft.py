@@ -75,6 +75,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._fence import fenced
+from .._jit import program_jit
 from .._pytree import pytree_dataclass
 from ..camera import world_to_camera
 from ..errors import OptionError
@@ -82,7 +83,7 @@ from ..numerics import safe_div, safe_norm, safe_reciprocal, safe_rsqrt
 from ..types import Camera
 from .binning import RasterPlan, window_pixels
 from .clip import RasterTriangles
-from .hard import DENSE_CHUNK, gather_columns, raster_triangles
+from .common import DENSE_CHUNK, gather_columns, raster_triangles
 from .setup import ScreenTriangles, pixel_centers, screen_setup
 
 __all__ = ["Soft", "SOFT_MODES", "SoftFragments", "soft_fragments", "composite_soft", "DEFAULT_SOFT"]
@@ -315,7 +316,7 @@ def _count_live(verts, faces, camera, soft, plan):
     return jnp.sum(_candidates(verts, faces, camera, soft, plan)[6])
 
 
-count_live = jax.jit(_count_live, static_argnames="plan")
+count_live = program_jit(_count_live, static_argnames="plan")
 
 
 def soft_fragments(verts, faces, camera: Camera, soft: Soft, plan: RasterPlan) -> SoftFragments:
