@@ -266,10 +266,7 @@ def blur_schedule(steps: int, sigmas: Sequence[float] = (1.0, 0.5), *, gamma: fl
 
 
 def _blur(sigma: float, gamma: float):
-    try:
-        return js.Soft(mode="blur", sigma=sigma, gamma=gamma)
-    except TypeError:  # a jaxshade whose Soft has a single mode (the blur)
-        return js.Soft(sigma=sigma, gamma=gamma)
+    return js.Soft(mode="blur", sigma=sigma, gamma=gamma)
 
 
 def _check_schedule(schedule, cams) -> tuple[Stage, ...]:
