@@ -62,13 +62,18 @@ def test_sharded_equals_unsharded():
 
 
 RENDER_ONLY = SCRIPT.split("kws = ")[0] + r"""
-print("RESULT " + json.dumps({"images_equal": bool(np.array_equal(sharded, single))}))
+cover = lambda im: np.any(im != 1.0, axis=-1)  # covered pixels (the background is white)
+print("RESULT " + json.dumps({"coverage_equal": bool(np.array_equal(cover(sharded), cover(single))),
+                              "image_diff": float(np.abs(sharded - single).max())}))
 """
 
 
-def test_sharded_hard_images_bit_identical_without_the_xla_setting():
-    """The 1.8e-6 above is the XLA:CPU option of jaxshade's compiled programs (jaxshade/_jit.py), not the
-    sharding: without it the sharded hard images are bit-identical to the single-device ones."""
+def test_sharded_hard_images_without_the_xla_setting():
+    """Without jaxshade's XLA:CPU option the sharded hard images have the single-device coverage and colors
+    within float32 rounding. (They were bit-identical on the Intel Xeon the project ran on before; on an AMD
+    EPYC they are not: XLA:CPU vectorizes the per-device programs of different batch sizes differently on
+    different CPUs, so bit identity across partitions is not a property of the renderer to assert.)"""
     proc = U.run_python(RENDER_ONLY, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAXSHADE_XLA_DEFAULTS="0")
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert json.loads(proc.stdout.split("RESULT ", 1)[1])["images_equal"]
+    res = json.loads(proc.stdout.split("RESULT ", 1)[1])
+    assert res["coverage_equal"] and res["image_diff"] <= 1e-5, res
