@@ -1,4 +1,6 @@
 """The classic compatibility layer (jaxshade.seed) against hand computations and the core pipeline."""
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -419,14 +421,19 @@ def test_render_object_shaders_match_reference(cat, cat_frags, shader, option, p
     np.testing.assert_allclose(img, want, atol=2e-4)
 
 
-@jax.jit
+# compiled with jaxshade's own per-program XLA options (jaxshade.compiler_options), as seed's programs are, so
+# that the comparison below can be exact
+_core_jit = functools.partial(jax.jit, compiler_options=jaxshade.compiler_options())
+
+
+@_core_jit
 def _core_classic(scene, face_id, bary):
     colors = jaxshade.shade(scene, face_id, bary, shader="phong", terms=TERMS["Combined"], tint_specular=True,
                             gate_specular=False)
     return jaxshade.composite(colors, face_id >= 0, scene.background)
 
 
-@jax.jit
+@_core_jit
 def _core_main_ambient_diffuse(scene, face_id, bary):
     return [jaxshade.composite(jaxshade.shade(scene, face_id, bary, shader="phong", terms=(t,)), face_id >= 0,
                                scene.background) for t in ("ambient", "diffuse")]
