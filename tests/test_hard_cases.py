@@ -511,7 +511,7 @@ def test_huge_light_intensity():
 
 def test_saturated_pixels_and_their_gradient():
     """Everything lit beyond 1 is clipped: the image is white and the shading parameters get gradient 0 there
-    (on the soft path the coverage still moves with the vertices)."""
+    (on the soft paths the coverage still moves with the vertices)."""
     res = run(lit, lint=np.full((2, 3), 100.0))
     covered = rasterize_f32(lit(np.float32)) >= 0
     for (dt, path), (sc, imgs, grads) in res.items():
@@ -520,7 +520,10 @@ def test_saturated_pixels_and_their_gradient():
                 assert np.all(img[covered] == 1.0), (dt, s)
             for k in ("ka", "kd", "ks", "n", "lpos", "lint", "amb", "colors", "tex"):
                 assert np.all(grads[s][k] == 0), (dt, path, s, k)
-            assert (path == "soft") == bool(np.any(grads[s]["verts"] != 0)), (dt, path, s)
+            # the blur moves coverage with the vertices; the edge mode moves the silhouette between the white
+            # surface and the background (no gradient if the background is white too); hard coverage does not
+            moves = path == "soft" or (path == "edge" and not np.all(np.asarray(sc.background) == 1.0))
+            assert moves == bool(np.any(grads[s]["verts"] != 0)), (dt, path, s)
 
 
 # ----------------------------------------------------------------------------- size and softness extremes
