@@ -938,7 +938,9 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     reg_term = 0.0
     if "vertices" in phys:
         verts, _ = _geometry(spec, phys, data)
-        reg_term = float(regularizer_weight) * float(regularizer(static.regularizer, verts, data.reg, frame.radius))
+        # the module's regularizer function (the argument of the same name is its kind)
+        reg_term = float(regularizer_weight) * float(globals()["regularizer"](static.regularizer, verts, data.reg,
+                                                                              frame.radius))
     loss = float(r @ r) + reg_term if r is not None else (history[-1] if history else float("nan"))
     timings = {"prepare": t_prep, "adam": t_adam, "refine": t_refine, "report": time.perf_counter() - t2}
     return result_of(phys, loss, rep, iterations, timings)
