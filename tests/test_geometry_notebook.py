@@ -11,6 +11,7 @@ import pytest
 NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "05_pose_and_shape.ipynb"
 
 
+@pytest.mark.slow  # ~10 minutes on the 2-core machine (a camera fit and a shape fit, each compiled)
 def test_pose_and_shape_notebook_executes():
     pytest.importorskip("nbclient")
     pytest.importorskip("ipykernel")
