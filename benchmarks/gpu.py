@@ -34,7 +34,7 @@ import jax.numpy as jnp
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 sys.path.insert(0, HERE)
-from _common import machine_stamp, md_table, sphere_scene, write_report  # noqa: E402
+from _common import machine_stamp, md_table, sphere_scene, warm_ms, write_report  # noqa: E402
 
 import jaxshade as js  # noqa: E402
 from jaxshade import _fence  # noqa: E402
@@ -49,17 +49,6 @@ def gpu_device():
     except RuntimeError:
         return None
     return devices[0] if devices else None
-
-
-def timed_ms(fn, *args, repeats: int) -> float:
-    """Median warm wall time of ``fn(*args)`` in ms (results blocked on; one untimed call first)."""
-    jax.block_until_ready(fn(*args))
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t)
-    return 1e3 * statistics.median(ts)
 
 
 def compiled(fn, *args, fences: str | None = None):
@@ -91,8 +80,8 @@ def hard_rows(scenes, repeats):
     for name, scene in scenes:
         plan = js.plan_raster(scene.mesh, scene.camera)
         c, prog = compiled(lambda mat: js.render(scene.replace(material=mat), plan=plan), scene.material)
-        warm = timed_ms(prog, scene.material, repeats=repeats)
-        eager = timed_ms(lambda s: js.render(s), scene, repeats=repeats)
+        warm = warm_ms(prog, scene.material, repeats=repeats)
+        eager = warm_ms(lambda s: js.render(s), scene, repeats=repeats)
         M, N = scene.camera.resolution
         rows.append((name, f"{M}x{N}", f"{warm:.2f}", f"{eager:.2f}", f"{c:.1f}"))
         print(rows[-1], flush=True)
@@ -122,8 +111,8 @@ def soft_rows(scenes, repeats):
         c_f, fwd = compiled(image, *args)
         c_b, bwd = compiled(grad, *args)
         M, N = scene.camera.resolution
-        rows.append((name, f"{M}x{N}", f"{timed_ms(fwd, *args, repeats=repeats):.2f}",
-                     f"{timed_ms(bwd, *args, repeats=repeats):.2f}", f"{c_f:.1f} / {c_b:.1f}"))
+        rows.append((name, f"{M}x{N}", f"{warm_ms(fwd, *args, repeats=repeats):.2f}",
+                     f"{warm_ms(bwd, *args, repeats=repeats):.2f}", f"{c_f:.1f} / {c_b:.1f}"))
         print(rows[-1], flush=True)
     return rows
 
