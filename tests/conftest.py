@@ -26,6 +26,38 @@ RES = (32, 32)
 NEAR = 0.1
 
 
+_INITIAL_CACHE_CONFIG = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _cli_cache_directory(tmp_path_factory):
+    """The command line's default persistent-cache directory is a temporary one during the tests.
+
+    The CLI turns JAX's persistent compilation cache on for the whole process (``enable_compilation_cache``),
+    and the CLI tests run it in-process (some from module-scoped fixtures): it must not fill the user's cache.
+    """
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("JAXSHADE_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "xla-cache"))
+        yield
+
+
+@pytest.fixture(autouse=True)
+def _isolated_compilation_cache():
+    """JAX's persistent-cache settings are back to the session's initial ones after every test.
+
+    Otherwise every test after a CLI test would write its programs into the cache (and one float64
+    gradient program crashed a whole run inside JAX's executable serialization).
+    """
+    yield
+    now = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+    if now != _INITIAL_CACHE_CONFIG:
+        from jax.experimental.compilation_cache import compilation_cache as cc
+
+        jax.config.update("jax_compilation_cache_dir", _INITIAL_CACHE_CONFIG[0])
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", _INITIAL_CACHE_CONFIG[1])
+        cc.reset_cache()
+
+
 @pytest.fixture
 def x64():
     """Enable float64 for one test and restore the previous setting afterwards."""

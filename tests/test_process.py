@@ -236,18 +236,7 @@ def test_eager_render_reads_nothing_back_on_accelerators(monkeypatch, host_reads
 
 
 # ----------------------------------------------------------------------------- persistent compilation cache
-@pytest.fixture
-def jax_cache_config():
-    from jax.experimental.compilation_cache import compilation_cache as cc
-
-    saved = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
-    yield
-    jax.config.update("jax_compilation_cache_dir", saved[0])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", saved[1])
-    cc.reset_cache()
-
-
-def test_enable_compilation_cache_stores_programs(tmp_path, monkeypatch, jax_cache_config):
+def test_enable_compilation_cache_stores_programs(tmp_path, monkeypatch):
     """After the call, a newly compiled program is written to the directory (created if missing)."""
     monkeypatch.delenv("JAXSHADE_CACHE_DIR", raising=False)
     path = str(tmp_path / "new" / "cache")
@@ -257,7 +246,7 @@ def test_enable_compilation_cache_stores_programs(tmp_path, monkeypatch, jax_cac
     assert os.listdir(path), "nothing was written to the cache"
 
 
-def test_cache_directory_choice(monkeypatch, jax_cache_config, tmp_path):
+def test_cache_directory_choice(monkeypatch, tmp_path):
     """path argument > $JAXSHADE_CACHE_DIR > JAX's configured directory > the user cache directory."""
     monkeypatch.setenv("JAXSHADE_CACHE_DIR", str(tmp_path / "env"))
     assert js.enable_compilation_cache(str(tmp_path / "arg")) == str(tmp_path / "arg")
