@@ -496,6 +496,269 @@ def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, 
     state.update(phi=phi, r=r, J=J, mask=outlier_mask(r, real) if robust else np.repeat(real.reshape(-1), 3))
 
 
+def _check_options(*, restarts, steps, starts, refine, keep, lr, explore, free, fixed, init):
+    """Check :func:`fit_steps`' options (OptionError naming the bad one); returns (steps, starts, refine, keep)
+    as ints (keep at least 1)."""
+    if int(restarts) < 0:
+        raise OptionError(f"restarts must be >= 0, got {restarts!r}")
+    if int(steps) < 0 or int(starts) < 1 or int(refine) < 0:
+        raise OptionError(f"need steps >= 0, starts >= 1, refine >= 0; got steps={steps}, starts={starts}, "
+                          f"refine={refine}")
+    if not (lr > 0 and np.isfinite(lr)):
+        raise OptionError(f"lr must be a positive number, got {lr!r}")
+    free_c, _ = P.check_names(free, fixed)
+    P.check_init(init, free_c)
+    steps, starts, refine, keep = int(steps), int(starts), int(refine), max(1, int(keep))
+    if not 0.0 <= explore <= 1.0:
+        raise OptionError(f"explore must be a fraction in [0, 1], got {explore!r}")
+    return steps, starts, refine, keep
+
+
+@dataclasses.dataclass
+class _Setup:
+    """A prepared fit (:func:`_setup`): what :func:`prepare` returns, the Adam phase's data (a pixel subset of
+    ``data``, :func:`subset_data`), the light starts of :func:`_light_guesses` (None where light positions are
+    not free or the renderer has no G-buffer) and the initial unconstrained values ``u`` ({name: [S, ...]})."""
+
+    static: FitStatic
+    data: FitData
+    data_adam: FitData
+    renderer: Renderer
+    values: dict
+    imgs: list
+    cams: list
+    surface: tuple | None
+    guess: np.ndarray | None
+    cands: list | None
+    u: dict
+
+
+def _setup(scene: Scene, targets, *, free, fixed, cameras, coverage, shader, terms, rgb, raster, pad_to,
+           adam_pixels, init, starts: int, seed: int) -> _Setup:
+    """Prepare a fit (:func:`prepare`) and draw its ``starts`` initial values (:func:`fitting.params.default_init`)."""
+    static, data, renderer, values, imgs, cams = prepare(scene, targets, free=free, fixed=fixed, cameras=cameras,
+                                                         coverage=coverage, shader=shader, terms=terms, rgb=rgb,
+                                                         raster=raster, pad_to=pad_to)
+    spec = static.spec
+    data_adam = subset_data(data, renderer, imgs, adam_pixels, pad_to=pad_to)
+    guess = cands = surface = None
+    if "light_positions" in spec.free and renderer.config.gbuffer:
+        surface, guess, cands = _light_guesses(spec, data_adam, values, cams, seed=seed,
+                                               use_data=not (init == "scene" or (isinstance(init, Mapping)
+                                                                                 and "light_positions" in init)))
+    init_phys = P.default_init(spec, values, data.frame, cams, starts=starts, seed=seed, init=init, guess=guess,
+                               candidates=cands, surface=surface)
+    dt = data.target.dtype
+    u = P.to_unconstrained(init_phys, data.frame)
+    u = {k: jnp.asarray(v, dt) for k, v in u.items()}
+    return _Setup(static=static, data=data, data_adam=data_adam, renderer=renderer, values=values, imgs=imgs,
+                  cams=cams, surface=surface, guess=guess, cands=cands, u=u)
+
+
+def _start_values(spec: P.ParamSpec, frame: P.Frame, u: dict) -> np.ndarray:
+    """float64 [S, p]: the free physical values of every start of the unconstrained ``u`` ({name: [S, ...]})."""
+    return np.asarray(jax.vmap(lambda ui: spec.flatten(P.to_physical(ui, frame)))(u), np.float64)
+
+
+@dataclasses.dataclass
+class _Search:
+    """What the Adam phase (:func:`_adam_search`) leaves; S starts, S' of them still optimized at the end.
+
+    Attributes:
+      u, best_u: {name: [S', ...]} current and best unconstrained values of the starts still optimized;
+        best_loss: [S'] the best loss of each; alive: int [S'] their indices among all S starts.
+      start_phys: float [S, p] best physical values of every start (NaN: not yet recorded; the kept
+        starts' are recorded by :func:`_kept_start`); record: float [S] best loss of every start.
+      hist_starts: per step float [S] loss of every start (NaN: dropped); phys_hist: per step [S, p].
+      best_seen: lowest loss seen (all starts); search: the counts of ``FitResult.search``;
+      interrupted: a KeyboardInterrupt stopped the phase.
+    """
+
+    u: dict
+    best_u: dict
+    best_loss: jnp.ndarray
+    alive: np.ndarray
+    start_phys: np.ndarray
+    record: np.ndarray
+    hist_starts: list
+    phys_hist: list
+    best_seen: float
+    search: dict
+    interrupted: bool
+
+
+def _adam_search(setup: _Setup, *, steps: int, starts: int, keep: int, explore: float, lr: float, seed: int,
+                 notify):
+    """The multi-start Adam phase (a generator of :class:`Step` requests; returns a :class:`_Search`).
+
+    All ``starts`` run together for the first ``explore`` fraction of the ``steps``, then only the ``keep``
+    best continue (successive halving); between the phases every dead light is moved to a lit place
+    (:func:`_revive`). ``notify`` receives a :class:`StepInfo` after every step. A KeyboardInterrupt (at a
+    step or from ``notify``) ends the phase with the best values so far.
+    """
+    static, data, data_adam, surface = setup.static, setup.data, setup.data_adam, setup.surface
+    spec, dt = static.spec, data.target.dtype
+    sched = _schedule(lr, steps)
+    u = setup.u
+    opt_state = optax.scale_by_adam().init(u)
+    best_u = u
+    best_loss = jnp.full((starts,), jnp.inf, dt)
+    hist_starts, phys_hist = [], []
+    interrupted = False
+    best_seen = np.inf
+    alive = np.arange(starts)  # original index of every start still optimized
+    start_phys = np.full((starts, spec.size), np.nan)  # best physical values of every start
+    record = np.full((starts,), np.inf)  # best loss of every start (dropped ones keep theirs)
+    prune_at = int(round(explore * steps)) if starts > keep else -1
+    revive_at = int(round(explore * steps))
+    preferred = setup.cands[0] if setup.cands else setup.guess
+    search = {"assignments": len(setup.cands) if setup.cands else 0, "dead_lights_moved": 0, "restarts": 0}
+    try:
+        for t in range(steps):
+            if t == prune_at:  # successive halving: keep the `keep` best starts
+                bl = np.asarray(best_loss, np.float64)
+                order = np.argsort(bl)[:keep]
+                sel = jnp.asarray(order)
+                take = lambda x: x[sel] if getattr(x, "ndim", 0) >= 1 else x  # noqa: E731
+                start_phys[alive] = _start_values(spec, data.frame, best_u)
+                u, best_u, best_loss = (jax.tree_util.tree_map(take, x) for x in (u, best_u, best_loss))
+                opt_state = jax.tree_util.tree_map(take, opt_state)
+                alive = alive[order]
+            if t == revive_at and surface is not None:  # between the phases: no light left in the dark
+                u, moved = _revive(u, data.frame, surface, preferred, seed)
+                search["dead_lights_moved"] += moved
+            out = yield Step("adam", static, (u, opt_state, best_u, best_loss, jnp.asarray(sched(t), dt), data_adam))
+            u, opt_state, best_u, best_loss, losses, phys = out
+            losses = np.asarray(losses, np.float64)
+            row = np.full((starts,), np.nan)
+            row[alive] = losses
+            hist_starts.append(row)
+            prow = np.full((starts, spec.size), np.nan)
+            prow[alive] = np.asarray(phys, np.float64)
+            phys_hist.append(prow)
+            record[alive] = np.minimum(record[alive], losses)
+            best_seen = min(best_seen, float(losses.min()))
+            notify(StepInfo("adam", t, best_seen, row))
+    except KeyboardInterrupt:
+        interrupted = True
+    return _Search(u=u, best_u=best_u, best_loss=best_loss, alive=alive, start_phys=start_phys, record=record,
+                   hist_starts=hist_starts, phys_hist=phys_hist, best_seen=best_seen, search=search,
+                   interrupted=interrupted)
+
+
+def _kept_start(spec: P.ParamSpec, frame: P.Frame, found: _Search, steps: int):
+    """The start the Adam phase keeps: (index, its physical values phi [p], start losses [S] (NaN: none)).
+
+    Records the best physical values of the starts still optimized in ``found.start_phys``.
+    """
+    bl = np.asarray(found.best_loss, np.float64)
+    if steps > 0 and np.isfinite(bl).any():
+        k_best = int(np.argmin(bl))
+        s_best = int(found.alive[k_best])
+        u_best = jax.tree_util.tree_map(lambda x: x[k_best], found.best_u)
+    else:
+        s_best = 0
+        u_best = jax.tree_util.tree_map(lambda x: x[0], found.u)
+    start_losses = np.where(np.isfinite(found.record), found.record, np.nan)
+    if steps > 0:
+        found.start_phys[found.alive] = _start_values(spec, frame, found.best_u)
+    phi = np.asarray(spec.flatten(P.to_physical(u_best, frame)), np.float64)
+    return s_best, phi, start_losses
+
+
+def _polish(static: FitStatic, data: FitData, candidates: list[int], s_best: int, phi: np.ndarray,
+            start_phys: np.ndarray, *, refine: int, robust: bool, noise_floor: float, on_step):
+    """Gauss-Newton refinement (:func:`_refine`) of the ``candidates`` (start indices, the kept one ``s_best``
+    from ``phi`` [p], the others from ``start_phys`` [S, p]) in turn, until one reproduces the images to a
+    tenth of ``noise_floor`` (a generator of :class:`Step` requests).
+
+    Returns (best, refined, interrupted): the refinement state of the lowest cost (None if none ran),
+    all of them (each a dict with "phi", "r", "J", "mask", "hist", "phist", "iterations", "start", "cost"),
+    and whether a KeyboardInterrupt stopped it.
+    """
+    lm_best, refined, interrupted = None, [], False
+    for s in candidates:
+        start = phi if s == s_best else start_phys[s]
+        lm = {"phi": start, "hist": [], "phist": [], "iterations": 0, "start": s}
+        try:
+            yield from _refine(static, data, lm, refine, on_step, robust=robust)
+        except KeyboardInterrupt:
+            interrupted = True
+        if lm.get("r") is not None:
+            lm["cost"] = float(lm["r"] @ lm["r"])
+            refined.append(lm)
+            if lm_best is None or lm["cost"] < lm_best["cost"]:
+                lm_best = lm
+        if interrupted:
+            break
+        # the images are reproduced to a tenth of the noise floor (an 8-bit level): no other start can do
+        # meaningfully better, skip the remaining candidates
+        n_res = max(int(lm_best["mask"].sum()), 1) if lm_best is not None and "mask" in lm_best else 1
+        if lm_best is not None and np.sqrt(lm_best["cost"] / n_res) < 0.1 * noise_floor:
+            break
+    return lm_best, refined, interrupted
+
+
+def _report_steps(setup: _Setup, phi: np.ndarray, r, J, mask, refined: list, *, robust: bool, noise,
+                  noise_floor: float, tolerances, truth):
+    """The uncertainty report at ``phi`` [p] (a generator of :class:`Step` requests: the Jacobian when ``J``
+    is None). ``r``, ``J``, ``mask``: the refinement's residuals [V*P*3], Jacobian and kept entries (or None).
+
+    Returns (report, r, interrupted): the :class:`fitting.report.Report` (None if interrupted), the
+    residuals at ``phi`` (those computed here when there were none) and whether a KeyboardInterrupt stopped it.
+    """
+    static, data, spec = setup.static, setup.data, setup.static.spec
+    try:
+        if J is None:
+            rr, JJ = yield Step("jacobian", static, (jnp.asarray(phi, data.target.dtype), data))
+            r, J = np.asarray(rr, np.float64), np.asarray(JJ, np.float64)
+        real = _real_pixels(data)
+        if mask is None:
+            mask = outlier_mask(r, real) if robust else np.repeat(real.reshape(-1), 3)
+        m = mask.astype(np.float64)
+        verdict = _verdict(setup.renderer, setup.imgs, r, mask, spec, phi, data.frame, refined, noise=noise,
+                           interchangeable=not P.distinct_lights(spec, setup.values))
+        rep = build_report(spec, phi, r * m, J * m[:, None], frame=data.frame, fixed=setup.values,
+                           n_data=int(mask.sum()), noise_floor=noise_floor, tolerances=tolerances,
+                           excluded=int(real.sum() - mask.reshape(real.shape + (3,))[..., 0].sum()),
+                           verdict=verdict)
+        if truth is not None:
+            rep = rep.compare(truth)
+    except KeyboardInterrupt:
+        return None, r, True
+    return rep, r, False
+
+
+def _result(scene: Scene, setup: _Setup, found: _Search, start_losses: np.ndarray, s_best: int, phi: np.ndarray,
+            r, lm_best: dict | None, *, starts: int, report: Report | None, interrupted: bool, timings: dict,
+            seconds: float) -> FitResult:
+    """The :class:`FitResult` of the kept point ``phi`` [p] (start ``s_best``; ``r``: its residuals or None,
+    ``lm_best``: its refinement state or None)."""
+    spec, data = setup.static.spec, setup.data
+    history = [h[s_best] for h in found.hist_starts]
+    param_history = [p[s_best] for p in found.phys_hist]
+    if lm_best is not None:
+        history += lm_best["hist"]
+        param_history += lm_best["phist"]
+    phys_final = spec.unflatten(jnp.asarray(phi, data.target.dtype))
+    mat, lights, amb = P.assemble(phys_final, data.fixed)
+    # the loss of the returned parameters: the last Gauss-Newton residuals, else the best Adam loss (on the
+    # Adam pixel subset when one was used)
+    loss = float(np.nanmin(start_losses)) if np.isfinite(start_losses).any() else float(np.nan)
+    if r is not None:
+        loss = (float(np.asarray(r) @ np.asarray(r)) + float(data.const)) / float(data.count)
+    return FitResult(material=mat, lights=lights, ambient=amb,
+                     scene=scene.replace(material=mat, lights=lights, ambient=amb),
+                     loss=loss, history=np.asarray(history, np.float64),
+                     history_starts=np.asarray(found.hist_starts, np.float64).reshape(-1, starts),
+                     param_history=np.asarray(param_history, np.float64).reshape(-1, spec.size),
+                     labels=spec.labels(), start_losses=start_losses, best_start=s_best, seconds=seconds,
+                     timings=timings, interrupted=interrupted, report=report, spec=spec,
+                     physical={k: np.asarray(v) for k, v in phys_final.items()}, renderer=setup.renderer,
+                     targets=setup.imgs, iterations=lm_best["iterations"] if lm_best is not None else 0,
+                     start_params=found.start_phys, search=found.search)
+
+
 def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: Mapping[str, Any] | None = None,
         init: Any = None, cameras=None, steps: int = 200, starts: int = 32, keep: int = 4, explore: float = 0.2,
         lr: float = 0.05, refine: int = 30,
@@ -586,43 +849,15 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
     """
     options = dict(locals())  # (the arguments, for a restart)
     t_start = time.perf_counter()
-    if int(restarts) < 0:
-        raise OptionError(f"restarts must be >= 0, got {restarts!r}")
-    if int(steps) < 0 or int(starts) < 1 or int(refine) < 0:
-        raise OptionError(f"need steps >= 0, starts >= 1, refine >= 0; got steps={steps}, starts={starts}, "
-                          f"refine={refine}")
-    if not (lr > 0 and np.isfinite(lr)):
-        raise OptionError(f"lr must be a positive number, got {lr!r}")
-    free_c, _ = P.check_names(free, fixed)
-    P.check_init(init, free_c)
-    steps, starts, refine, keep = int(steps), int(starts), int(refine), max(1, int(keep))
-    if not 0.0 <= explore <= 1.0:
-        raise OptionError(f"explore must be a fraction in [0, 1], got {explore!r}")
-    static, data, renderer, values, imgs, cams = prepare(scene, targets, free=free, fixed=fixed, cameras=cameras,
-                                                         coverage=coverage, shader=shader, terms=terms, rgb=rgb,
-                                                         raster=raster, pad_to=pad_to)
-    spec = static.spec
-    data_adam = subset_data(data, renderer, imgs, adam_pixels, pad_to=pad_to)
-    guess = cands = surface = None
-    if "light_positions" in spec.free and renderer.config.gbuffer:
-        surface, guess, cands = _light_guesses(spec, data_adam, values, cams, seed=seed,
-                                               use_data=not (init == "scene" or (isinstance(init, Mapping)
-                                                                                 and "light_positions" in init)))
-    init_phys = P.default_init(spec, values, data.frame, cams, starts=starts, seed=seed, init=init, guess=guess,
-                               candidates=cands, surface=surface)
-    dt = data.target.dtype
-    u = P.to_unconstrained(init_phys, data.frame)
-    u = {k: jnp.asarray(v, dt) for k, v in u.items()}
+    steps, starts, refine, keep = _check_options(restarts=restarts, steps=steps, starts=starts, refine=refine,
+                                                 keep=keep, lr=lr, explore=explore, free=free, fixed=fixed,
+                                                 init=init)
+    setup = _setup(scene, targets, free=free, fixed=fixed, cameras=cameras, coverage=coverage, shader=shader,
+                   terms=terms, rgb=rgb, raster=raster, pad_to=pad_to, adam_pixels=adam_pixels, init=init,
+                   starts=starts, seed=seed)
+    static, data = setup.static, setup.data
     t_prep = time.perf_counter() - t_start
-
-    sched = _schedule(lr, steps)
-    opt_state = optax.scale_by_adam().init(u)
-    best_u = u
-    best_loss = jnp.full((starts,), jnp.inf, dt)
-    hist_starts, phys_hist = [], []
-    interrupted = False
     bar = FitProgress(steps, refine, progress)
-    best_seen = np.inf
 
     def notify(info: StepInfo):
         if bar is not None:
@@ -631,96 +866,25 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
             callback(info)
 
     t0 = time.perf_counter()
-    alive = np.arange(starts)  # original index of every start still optimized
-    start_phys = np.full((starts, spec.size), np.nan)  # best physical values of every start
-    record = np.full((starts,), np.inf)  # best loss of every start (dropped ones keep theirs)
-    prune_at = int(round(explore * steps)) if starts > keep else -1
-    revive_at = int(round(explore * steps))
-    preferred = cands[0] if cands else guess
-    search = {"assignments": len(cands) if cands else 0, "dead_lights_moved": 0, "restarts": 0}
     try:
-        try:
-            for t in range(steps):
-                if t == prune_at:  # successive halving: keep the `keep` best starts
-                    bl = np.asarray(best_loss, np.float64)
-                    order = np.argsort(bl)[:keep]
-                    sel = jnp.asarray(order)
-                    take = lambda x: x[sel] if getattr(x, "ndim", 0) >= 1 else x  # noqa: E731
-                    start_phys[alive] = np.asarray(jax.vmap(lambda ui: spec.flatten(P.to_physical(ui, data.frame)))(
-                        best_u), np.float64)
-                    u, best_u, best_loss = (jax.tree_util.tree_map(take, x) for x in (u, best_u, best_loss))
-                    opt_state = jax.tree_util.tree_map(take, opt_state)
-                    alive = alive[order]
-                if t == revive_at and surface is not None:  # between the phases: no light left in the dark
-                    u, moved = _revive(u, data.frame, surface, preferred, seed)
-                    search["dead_lights_moved"] += moved
-                out = yield Step("adam", static, (u, opt_state, best_u, best_loss, jnp.asarray(sched(t), dt), data_adam))
-                u, opt_state, best_u, best_loss, losses, phys = out
-                losses = np.asarray(losses, np.float64)
-                row = np.full((starts,), np.nan)
-                row[alive] = losses
-                hist_starts.append(row)
-                prow = np.full((starts, spec.size), np.nan)
-                prow[alive] = np.asarray(phys, np.float64)
-                phys_hist.append(prow)
-                record[alive] = np.minimum(record[alive], losses)
-                best_seen = min(best_seen, float(losses.min()))
-                notify(StepInfo("adam", t, best_seen, row))
-        except KeyboardInterrupt:
-            interrupted = True
+        found = yield from _adam_search(setup, steps=steps, starts=starts, keep=keep, explore=explore, lr=lr,
+                                        seed=seed, notify=notify)
+        interrupted = found.interrupted
         t_adam = time.perf_counter() - t0
-        # the kept start
-        bl = np.asarray(best_loss, np.float64)
-        if steps > 0 and np.isfinite(bl).any():
-            k_best = int(np.argmin(bl))
-            s_best = int(alive[k_best])
-            u_best = jax.tree_util.tree_map(lambda x: x[k_best], best_u)
-        else:
-            s_best = 0
-            u_best = jax.tree_util.tree_map(lambda x: x[0], u)
-        bl = np.where(np.isfinite(record), record, np.nan)
-        if steps > 0:
-            start_phys[alive] = np.asarray(jax.vmap(lambda ui: spec.flatten(P.to_physical(ui, data.frame)))(best_u),
-                                           np.float64)
-        phi = np.asarray(spec.flatten(P.to_physical(u_best, data.frame)), np.float64)
+        s_best, phi, start_losses = _kept_start(static.spec, data.frame, found, steps)
         r = J = mask = None
-        iterations = 0
         t1 = time.perf_counter()
         lm_best, refined = None, []
         if refine > 0 and not interrupted:
-            polish_starts = _polish_candidates(s_best, bl, start_phys, polish) if steps > 0 else [s_best]
-
-            def on_refine(it, loss):
-                notify(StepInfo("refine", it, min(best_seen, loss)))
-
-            for s in polish_starts:
-                start = phi if s == s_best else start_phys[s]
-                lm = {"phi": start, "hist": [], "phist": [], "iterations": 0, "start": s}
-                try:
-                    yield from _refine(static, data, lm, refine, on_refine, robust=robust)
-                except KeyboardInterrupt:
-                    interrupted = True
-                if lm.get("r") is not None:
-                    lm["cost"] = float(lm["r"] @ lm["r"])
-                    refined.append(lm)
-                    if lm_best is None or lm["cost"] < lm_best["cost"]:
-                        lm_best = lm
-                if interrupted:
-                    break
-                # the images are reproduced to a tenth of the noise floor (an 8-bit level): no other start can do
-                # meaningfully better, skip the remaining candidates
-                n_res = max(int(lm_best["mask"].sum()), 1) if lm_best is not None and "mask" in lm_best else 1
-                if lm_best is not None and np.sqrt(lm_best["cost"] / n_res) < 0.1 * noise_floor:
-                    break
+            candidates = (_polish_candidates(s_best, start_losses, found.start_phys, polish) if steps > 0
+                          else [s_best])
+            lm_best, refined, interrupted = yield from _polish(
+                static, data, candidates, s_best, phi, found.start_phys, refine=refine, robust=robust,
+                noise_floor=noise_floor,
+                on_step=lambda it, loss: notify(StepInfo("refine", it, min(found.best_seen, loss))))
         if lm_best is not None:
-            s_best = lm_best["start"]
-            phi, r, J, iterations = lm_best["phi"], lm_best["r"], lm_best["J"], lm_best["iterations"]
-            mask = lm_best.get("mask")
-        history = [h[s_best] for h in hist_starts]
-        param_history = [p[s_best] for p in phys_hist]
-        if lm_best is not None:
-            history += lm_best["hist"]
-            param_history += lm_best["phist"]
+            s_best, phi, r, J, mask = (lm_best["start"], lm_best["phi"], lm_best["r"], lm_best["J"],
+                                       lm_best.get("mask"))
         t_refine = time.perf_counter() - t1
     finally:
         if bar is not None:
@@ -729,45 +893,12 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
     t2 = time.perf_counter()
     rep = None
     if report and not interrupted:
-        try:
-            if J is None:
-                rr, JJ = yield Step("jacobian", static, (jnp.asarray(phi, dt), data))
-                r, J = np.asarray(rr, np.float64), np.asarray(JJ, np.float64)
-            real = _real_pixels(data)
-            if mask is None:
-                mask = outlier_mask(r, real) if robust else np.repeat(real.reshape(-1), 3)
-            m = mask.astype(np.float64)
-            verdict = _verdict(renderer, imgs, r, mask, spec, phi, data.frame, refined, noise=noise,
-                               interchangeable=not P.distinct_lights(spec, values))
-            rep = build_report(spec, phi, r * m, J * m[:, None], frame=data.frame, fixed=values,
-                               n_data=int(mask.sum()), noise_floor=noise_floor, tolerances=tolerances,
-                               excluded=int(real.sum() - mask.reshape(real.shape + (3,))[..., 0].sum()),
-                               verdict=verdict)
-            if truth is not None:
-                rep = rep.compare(truth)
-        except KeyboardInterrupt:
-            interrupted = True
-            rep = None
+        rep, r, interrupted = yield from _report_steps(setup, phi, r, J, mask, refined, robust=robust, noise=noise,
+                                                       noise_floor=noise_floor, tolerances=tolerances, truth=truth)
     t_report = time.perf_counter() - t2
-
-    phys_final = spec.unflatten(jnp.asarray(phi, dt))
-    mat, lights, amb = P.assemble(phys_final, data.fixed)
-    # the loss of the returned parameters: the last Gauss-Newton residuals, else the best Adam loss (on the
-    # Adam pixel subset when one was used)
-    loss = float(np.nanmin(bl)) if np.isfinite(bl).any() else float(np.nan)
-    if r is not None:
-        loss = (float(np.asarray(r) @ np.asarray(r)) + float(data.const)) / float(data.count)
-    result = FitResult(material=mat, lights=lights, ambient=amb, scene=scene.replace(material=mat, lights=lights,
-                                                                                     ambient=amb),
-                     loss=loss, history=np.asarray(history, np.float64),
-                     history_starts=np.asarray(hist_starts, np.float64).reshape(-1, starts),
-                     param_history=np.asarray(param_history, np.float64).reshape(-1, spec.size),
-                     labels=spec.labels(), start_losses=bl, best_start=s_best,
-                     seconds=time.perf_counter() - t_start,
-                     timings={"prepare": t_prep, "adam": t_adam, "refine": t_refine, "report": t_report},
-                     interrupted=interrupted, report=rep, spec=spec,
-                     physical={k: np.asarray(v) for k, v in phys_final.items()}, renderer=renderer, targets=imgs,
-                     iterations=iterations, start_params=start_phys, search=search)
+    result = _result(scene, setup, found, start_losses, s_best, phi, r, lm_best, starts=starts, report=rep,
+                     interrupted=interrupted, seconds=time.perf_counter() - t_start,
+                     timings={"prepare": t_prep, "adam": t_adam, "refine": t_refine, "report": t_report})
     if (int(restarts) > 0 and not interrupted and steps > 0 and rep is not None and rep.verdict is not None
             and not rep.verdict.converged):  # a deterministic restart: the next seed
         again = yield from fit_steps(**{**options, "seed": int(seed) + 1, "restarts": int(restarts) - 1})
