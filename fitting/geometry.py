@@ -81,6 +81,7 @@ from jaxshade.numerics import safe_div
 from jaxshade.render import parse_coverage
 
 from . import params as P
+from ._lm import damped_steps
 from .objective import as_camera_list, check_targets
 from .report import Report, build_report
 
@@ -954,26 +955,15 @@ def _levenberg_marquardt(spec, phi, r, J, evaluate, iters, data, rest, step0, be
     mu = 1e-3
     it = 0
     while it < iters:
-        g = J.T @ r
-        H = J.T @ J
-        d = np.maximum(np.diag(H).copy(), 1e-12 * max(float(np.diag(H).max(initial=0.0)), 1e-300))
-        accepted = False
-        for _ in range(10):
-            try:
-                delta = -np.linalg.solve(H + mu * np.diag(d), g)
-            except np.linalg.LinAlgError:
-                mu *= 10
-                continue
+        for delta, mu in damped_steps(J, r, mu, tries=10):
             new = np.clip(phi + delta, lo, hi)
             _check_step(spec, dict(spec.unflatten(jnp.asarray(new)), **rest), data, step0 + it, "Gauss-Newton",
                         best_fn)
             r2, J2 = evaluate(new)
             cost2 = float(r2 @ r2)
             if np.isfinite(cost2) and cost2 < cost:
-                accepted = True
-                break
-            mu *= 6
-        if not accepted:
+                break  # accepted
+        else:  # no damping decreases the cost
             break
         decrease = cost - cost2
         phi, r, J, cost = new, r2, J2, cost2

@@ -43,6 +43,7 @@ from jaxshade import Material, OptionError, PointLights, Scene
 from jaxshade._jit import program_jit
 
 from . import params as P
+from ._lm import damped_steps
 from ._progress import FitProgress
 from .objective import RenderConfig, RenderData, Renderer, as_camera_list, check_targets, make_renderer, predict
 from .report import Report, Truth, _scales, assign, build_report, goodness_of_fit
@@ -451,26 +452,13 @@ def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, 
         cost = float((r * m) @ (r * m))
         mu = 1e-3
         while it_total < iters:
-            rm, Jm = r * m, J * m[:, None]
-            g = Jm.T @ rm
-            H = Jm.T @ Jm
-            d = np.diag(H).copy()
-            d = np.maximum(d, 1e-12 * max(float(d.max(initial=0.0)), 1e-300))
-            accepted = False
-            for _ in range(12):
-                try:
-                    delta = -np.linalg.solve(H + mu * np.diag(d), g)
-                except np.linalg.LinAlgError:
-                    mu *= 10
-                    continue
+            for delta, mu in damped_steps(J * m[:, None], r * m, mu, tries=12):
                 new = np.clip(phi + delta, lo, hi)
                 r2, J2 = yield from evaluate(new)
                 cost2 = float((r2 * m) @ (r2 * m))
                 if np.isfinite(cost2) and cost2 < cost:
-                    accepted = True
-                    break
-                mu *= 6
-            if not accepted:
+                    break  # accepted
+            else:  # no damping decreases the cost
                 break
             decrease = cost - cost2
             step = np.abs(new - phi) / np.maximum(np.abs(new), 1e-3)
