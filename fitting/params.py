@@ -146,6 +146,14 @@ class ParamSpec:
         return np.asarray(lo, np.float64), np.asarray(hi, np.float64)
 
 
+def _check_known(names, role: str) -> None:
+    """Raise OptionError naming the entries of ``names`` (an iterable of parameter names given as ``role``:
+    "free", "fixed", "init") that are not in :data:`NAMES`."""
+    bad = [n for n in names if n not in NAMES]
+    if bad:
+        raise OptionError(f"unknown {role} parameter(s) {bad}: choose from {NAMES}")
+
+
 def check_names(free: Sequence[str], fixed: Mapping[str, Any] | None) -> tuple[tuple, dict]:
     """Validate ``free`` and ``fixed``; returns (free in canonical order, fixed dict).
 
@@ -159,12 +167,8 @@ def check_names(free: Sequence[str], fixed: Mapping[str, Any] | None) -> tuple[t
     except TypeError:
         raise OptionError(f"free must be a sequence of parameter names from {NAMES}, got {free!r}") from None
     fixed = dict(fixed or {})
-    bad = [n for n in free if n not in NAMES]
-    if bad:
-        raise OptionError(f"unknown free parameter(s) {bad}: choose from {NAMES}")
-    bad = [n for n in fixed if n not in NAMES]
-    if bad:
-        raise OptionError(f"unknown fixed parameter(s) {bad}: choose from {NAMES}")
+    _check_known(free, "free")
+    _check_known(fixed, "fixed")
     dup = sorted({n for n in free if free.count(n) > 1})
     if dup:
         raise OptionError(f"parameter(s) {dup} listed more than once in free")
@@ -629,9 +633,7 @@ def check_init(init: Any, free: Sequence[str]) -> None:
     if init is not None and not (isinstance(init, str) and init == "scene") and not isinstance(init, Mapping):
         raise OptionError(f"init must be None, 'scene' or a dict {{name: value}}, got {init!r}")
     if isinstance(init, Mapping):
-        bad = [n for n in init if n not in NAMES]
-        if bad:
-            raise OptionError(f"unknown init parameter(s) {bad}: choose from {NAMES}")
+        _check_known(init, "init")
         notfree = [n for n in init if n not in free]
         if notfree:
             raise OptionError(f"init given for parameter(s) {notfree} that are not free (use fixed= for those)")
