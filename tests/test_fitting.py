@@ -142,9 +142,12 @@ def test_deferred_renderer_and_problem_targets_equal_render(pb):
     render = jax.jit(js.render)  # traced geometry: render's documented dense path (same fragments, one compile)
     for v, cam in enumerate(pb.cameras):
         ref = np.asarray(render(truth.replace(camera=cam)))
-        # equal up to float32 rounding: XLA fuses the composed stages differently from render's one program
-        np.testing.assert_allclose(imgs[v], ref, atol=2e-6)
-        np.testing.assert_allclose(pb.clean[v], ref, atol=2e-6)
+        # equal up to float32 rounding: XLA fuses the composed stages differently from render's one program,
+        # and the specular power n (up to ~60 here) multiplies a relative rounding error of cos by n:
+        # 64 float32 ulps of 1.0 (one pixel of 3072 measured 2.15e-6 on one machine, 18 ulps)
+        tol = 64 * np.finfo(np.float32).eps
+        np.testing.assert_allclose(imgs[v], ref, atol=tol)
+        np.testing.assert_allclose(pb.clean[v], ref, atol=tol)
         # the same pixels are covered
         bg = np.all(ref == np.asarray(truth.background), axis=-1)
         np.testing.assert_array_equal(np.all(pb.clean[v] == np.asarray(truth.background), axis=-1), bg)
