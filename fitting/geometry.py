@@ -35,13 +35,15 @@ the mean squared error of the rendered coverage (the same render with a
 white, unlit material on a black background); with free vertices plus
 ``regularizer_weight`` times the regularizer.
 
-Optimization. A schedule of :class:`Stage` s runs Adam (optax
+Optimization. A schedule of :class:`Stage` s runs damped Gauss-Newton or Adam (optax
 ``scale_by_adam``, per-group learning rates :data:`DEFAULT_LR`, cosine decay
 within each stage; geometry in units of pixels of image motion, so that one
 learning rate balances orbit and translation, pose and vertices, at every
 resolution) from coarse to fine: a stage may render at a fraction of
 the resolution against box-downsampled targets (``scale``) and with its own
-coverage (a wide ``Soft(mode="blur")`` first, for example). Then damped
+coverage (a wide ``Soft(mode="blur")`` first, for example) and a Gaussian blur of the
+residual images (``blur``). The default (:func:`default_schedule`) is Gauss-Newton at every level
+of the pyramid for cameras and pose, Adam when vertices are free. Then damped
 Gauss-Newton (Levenberg-Marquardt) refines every free parameter but the
 vertices at full resolution with the last stage's coverage, and the report
 (:func:`fitting.report.build_report`) gives the uncertainty and
@@ -85,12 +87,14 @@ from ._lm import damped_steps
 from .objective import as_camera_list, check_targets
 from .report import Report, build_report
 
-__all__ = ["GEOMETRY_NAMES", "REGULARIZERS", "DEFAULT_LR", "TRACE_COUNTS", "Stage", "GeometryResult",
+__all__ = ["GEOMETRY_NAMES", "REGULARIZERS", "STAGE_METHODS", "DEFAULT_LR", "TRACE_COUNTS", "Stage", "GeometryResult",
            "FitDiverged", "wants_geometry", "fit_geometry", "rotation_matrix", "correct_camera", "pose_vertices",
-           "regularizer", "default_schedule", "blur_schedule", "GeometrySpec", "chamfer_and_normals"]
+           "regularizer", "default_schedule", "blur_schedule", "GeometrySpec", "chamfer_and_normals", "gaussian_kernel",
+           "blur_image"]
 
 GEOMETRY_NAMES = ("camera", "pose", "vertices")
 REGULARIZERS = ("laplacian", "cotangent", "edge")
+STAGE_METHODS = ("adam", "gauss-newton")
 #: Adam learning rates per parameter group: geometry in pixels of image motion per step at the stage's
 #: resolution (see _pixel_scales); appearance in the unconstrained units of fitting.params. ``lr=`` overrides them.
 DEFAULT_LR = {"camera": 0.3, "pose": 0.3, "vertices": 0.1, "appearance": 0.05}
@@ -213,25 +217,38 @@ class Stage:
     """One stage of the coarse-to-fine schedule.
 
     Attributes:
-      steps: Adam steps.
+      steps: Adam steps, or the most Gauss-Newton iterations (``method="gauss-newton"``).
       coverage: "soft" or a :class:`jaxshade.Soft` (None: the fit's ``coverage``).
       scale: integer: render at resolution / scale against targets box-averaged by scale x scale
         (it must divide every view's resolution).
-      lr: multiplier of the group learning rates in this stage.
+      lr: multiplier of the group learning rates in this stage (Adam).
+      method: "adam" or "gauss-newton" (damped Gauss-Newton, Levenberg-Marquardt, on every free parameter
+        but the vertices, which it leaves as they are; it stops early when no damping lowers the loss).
+      blur: standard deviation, in pixels of the stage's resolution, of a Gaussian that blurs the residual
+        images (model minus target, both channels and silhouettes) before they are squared: a wider basin
+        for every edge and texture feature, not only silhouettes (0: none).
     """
 
     steps: int
     coverage: Any = None
     scale: int = 1
     lr: float = 1.0
+    method: str = "adam"
+    blur: float = 0.0
 
 
 def _divides(k: int, cams) -> bool:
     return all(c.resolution[0] % k == 0 and c.resolution[1] % k == 0 for c in cams)
 
 
-def default_schedule(steps: int, cameras: Sequence[Camera]) -> tuple[Stage, ...]:
-    """Resolution pyramid with the fit's coverage: 40% of the steps at 1/4 size, 30% at 1/2, 30% at full.
+def _levels(cameras: Sequence[Camera]) -> list:
+    """The coarse levels (4, 2) whose factor divides every resolution and leaves at least 32 pixels a side."""
+    small = min(min(c.resolution) for c in cameras)
+    return [k for k in (4, 2) if _divides(k, cameras) and small // k >= 32]
+
+
+def default_schedule(steps: int, cameras: Sequence[Camera], *, method: str = "adam") -> tuple[Stage, ...]:
+    """The default coarse-to-fine schedule: a resolution pyramid with the fit's coverage.
 
     Box-averaged hard targets at a coarse size are what edge-antialiased soft
     coverage models (a pixel's coverage of a box), so each level is consistent,
@@ -239,10 +256,25 @@ def default_schedule(steps: int, cameras: Sequence[Camera]) -> tuple[Stage, ...]
     wider basin for the same edge support, at a fraction of the cost.
     Levels whose factor does not divide every resolution (or leaves fewer than
     32 pixels a side) are skipped.
+
+    * ``method="adam"`` (the fitter's choice when vertices are free): 40% of the ``steps`` at 1/4 size,
+      30% at 1/2, 30% at full size.
+    * ``method="gauss-newton"`` (cameras and pose, a few parameters each): Levenberg-Marquardt at every
+      level, each coarse level first against residuals blurred by a Gaussian of 2 pixels at 1/4 size and
+      1 pixel at 1/2 (:attr:`Stage.blur`), then unblurred; at most ``max(10, steps // 4)`` iterations a
+      stage (each stops once no damping lowers the loss). Measured (``benchmarks/geometry.py``) it
+      reaches the basin of the truth from eye errors where the Adam pyramid stays in another.
     """
     steps = int(steps)
-    small = min(min(c.resolution) for c in cameras)
-    levels = [k for k in (4, 2) if _divides(k, cameras) and small // k >= 32]
+    levels = _levels(cameras)
+    if method == "gauss-newton":
+        n = max(10, steps // 4)
+        out = []
+        for k in levels:
+            out += [Stage(steps=n, scale=k, blur=k / 2, method=method), Stage(steps=n, scale=k, method=method)]
+        return tuple(out) + (Stage(steps=n, scale=1, method=method),)
+    if method != "adam":
+        raise OptionError(f"unknown method {method!r}: choose from {STAGE_METHODS}")
     if len(levels) == 2:
         n = [int(round(0.4 * steps)), int(round(0.3 * steps))]
     elif len(levels) == 1:
@@ -285,6 +317,10 @@ def _check_schedule(schedule, cams) -> tuple[Stage, ...]:
                               f"view's resolution {[c.resolution for c in cams]}")
         if not (float(s.lr) > 0 and math.isfinite(float(s.lr))):
             raise OptionError(f"schedule stage {i}: lr must be a positive number, got {s.lr!r}")
+        if not (float(s.blur) >= 0 and math.isfinite(float(s.blur))):
+            raise OptionError(f"schedule stage {i}: blur must be a non-negative number of pixels, got {s.blur!r}")
+        if s.method not in STAGE_METHODS:
+            raise OptionError(f"schedule stage {i}: unknown method {s.method!r}: choose from {STAGE_METHODS}")
         if s.coverage is not None:
             _soft_coverage(s.coverage, f"schedule stage {i}: coverage")
     return stages
@@ -447,6 +483,31 @@ class _Data:
     reg: dict
     weights: jnp.ndarray  # [3]: rgb, silhouette, regularizer
     pixels: dict  # geometry name -> pixels of image motion per physical unit (Adam's units, see _pixel_scales)
+    kernel: jnp.ndarray  # [K]: the stage's normalized Gaussian residual blur ([1.0]: none)
+
+
+def gaussian_kernel(sigma: float) -> np.ndarray:
+    """Normalized 1-D Gaussian taps float64 [2 ceil(3 sigma) + 1] (``[1.0]`` for sigma 0)."""
+    if sigma <= 0:
+        return np.ones(1)
+    x = np.arange(-math.ceil(3 * sigma), math.ceil(3 * sigma) + 1, dtype=np.float64)
+    w = np.exp(-0.5 * (x / sigma) ** 2)
+    return w / w.sum()
+
+
+def blur_image(img, kernel):
+    """Separable convolution of ``img`` [M, N, ...] with the taps ``kernel`` [K] on both axes (zero outside)."""
+    K = kernel.shape[0]
+    if K == 1:
+        return img
+    h = K // 2
+    for axis in (0, 1):
+        pad = [(0, 0)] * img.ndim
+        pad[axis] = (h, h)
+        p = jnp.pad(img, pad)
+        n = img.shape[axis]
+        img = sum(kernel[k] * jax.lax.slice_in_dim(p, k, k + n, axis=axis) for k in range(K))
+    return img
 
 
 def _pixel_scales(spec: GeometrySpec, cams, frame: P.Frame, distances) -> dict:
@@ -526,7 +587,8 @@ def _objective(static: _Static, plans, phys, data: _Data):
             img, fr = js.render_with_fragments(sc, shader=static.shader, terms=static.terms, coverage=data.soft,
                                                plan=plan, check_capacity=False)
             d = d + fr.dropped
-            parts.append(jnp.sqrt(data.weights[0] / (V * M * N * 3)) * (img - data.targets[v]).reshape(-1))
+            diff = blur_image(img - data.targets[v], data.kernel)
+            parts.append(jnp.sqrt(data.weights[0] / (V * M * N * 3)) * diff.reshape(-1))
         if static.silhouettes:
             white = Mesh(verts=mesh.verts, faces=mesh.faces)
             dt = mesh.verts.dtype
@@ -536,7 +598,8 @@ def _objective(static: _Static, plans, phys, data: _Data):
             a, fr = js.render_with_fragments(sil, shader="flat", terms="ambient", coverage=data.soft, plan=plan,
                                              check_capacity=False)
             d = d + fr.dropped
-            parts.append(jnp.sqrt(data.weights[1] / (V * M * N)) * (a[..., 0] - data.masks[v]).reshape(-1))
+            diff = blur_image(a[..., 0] - data.masks[v], data.kernel)
+            parts.append(jnp.sqrt(data.weights[1] / (V * M * N)) * diff.reshape(-1))
         dropped.append(d)
         res.append(jnp.concatenate(parts))
     loss = sum(jnp.sum(r * r) for r in res)
@@ -654,7 +717,7 @@ class GeometryResult:
                 for c in self.cameras]
 
     def summary(self) -> str:
-        head = (f"geometry fit: loss {self.loss:.3e} after {self.stage_ends[-1] if self.stage_ends else 0} Adam steps "
+        head = (f"geometry fit: loss {self.loss:.3e} after {self.stage_ends[-1] if self.stage_ends else 0} steps "
                 f"in {len(self.stage_ends)} stage(s) + {self.iterations} Gauss-Newton iterations, {self.seconds:.1f} s"
                 + (" (INTERRUPTED: best so far)" if self.interrupted else ""))
         return head + ("\n" + str(self.report) if self.report is not None else "")
@@ -739,7 +802,8 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
       init: {appearance name: start value} (default: the scene's values).
       cameras: the starting cameras (None: ``scene.camera``).
       coverage: "soft" (default) or a :class:`jaxshade.Soft`: the model's coverage (stages may override).
-      schedule: sequence of :class:`Stage` (default :func:`default_schedule` of ``steps``).
+      schedule: sequence of :class:`Stage` (default :func:`default_schedule` of ``steps``: Gauss-Newton
+        stages for cameras and pose, Adam stages when vertices are free).
       steps: total Adam steps of the default schedule.
       refine: Gauss-Newton iterations after Adam on every free parameter but the vertices (0: none).
       lr: {group: Adam learning rate} overriding :data:`DEFAULT_LR`.
@@ -792,7 +856,8 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     mks = _check_masks(masks, cams)
     if imgs is None and mks is None:
         raise OptionError("give targets, masks, or both")
-    stages = _check_schedule(default_schedule(steps, cams) if schedule is None else schedule, cams)
+    method = "adam" if "vertices" in geo_free else "gauss-newton"
+    stages = _check_schedule(default_schedule(steps, cams, method=method) if schedule is None else schedule, cams)
     from jaxshade.shading import check_shader
     from jaxshade.lighting import parse_terms
 
@@ -825,14 +890,14 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     static = _Static(spec=spec, shader=shader, terms=terms, regularizer=regularizer, silhouettes=mks is not None,
                      rgb=imgs is not None)
 
-    def stage_data(k: int, cover):
+    def stage_data(k: int, cover, blur: float = 0.0):
         scaled = tuple(_scaled(c, k) for c in cams)
         pixels = {n: jnp.asarray(v, dt) for n, v in _pixel_scales(spec, scaled, frame, distances).items()}
         return _Data(mesh=scene.mesh, cameras=scaled, distances=distances,
                      targets=tuple(jnp.asarray(_box_down(t, k), dt) for t in imgs) if imgs is not None else (),
                      masks=tuple(jnp.asarray(_box_down(m, k), dt) for m in mks) if mks is not None else (),
                      fixed=fixed_vals, frame=frame, soft=cover, background=jnp.asarray(scene.background, dt), reg=reg,
-                     weights=weights, pixels=pixels)
+                     weights=weights, pixels=pixels, kernel=jnp.asarray(gaussian_kernel(float(blur)), dt))
 
     t_prep = time.perf_counter() - t_start
     phys = {k: jnp.asarray(v, dt) for k, v in phys0.items()}  # the state between stages (physical)
@@ -862,12 +927,46 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
         if callback is not None:
             callback(info)
 
+    def gauss_newton(data, phys, iters, stage):
+        """Levenberg-Marquardt from ``phys`` on ``data``'s level: (phi, residuals, Jacobian, iterations)."""
+        rest = {k: v for k, v in phys.items() if k == "vertices"}
+        res = data.cameras[0].resolution
+        jkey = ("jacobian", static, res, len(cams), type(data.soft), getattr(data.soft, "mode", None))
+        jac = js.Replanner(_residuals_and_jacobian,
+                           lambda st, phi, rest, d: _views(spec, dict(spec.unflatten(phi), **rest), d),
+                           coverage=data.soft, headroom=headroom, static_argnums=(0,), plan=_LAST_PLANS.get(jkey))
+
+        def evaluate(phi):
+            r, J = jac(static, jnp.asarray(phi, dt), rest, data)
+            return np.asarray(r, np.float64), np.asarray(J, np.float64)
+
+        phi = np.asarray(spec.flatten(phys), np.float64)
+        try:
+            r, J = evaluate(phi)
+            it = 0
+            if iters > 0:
+                phi, r, J, it = _levenberg_marquardt(spec, phi, r, J, evaluate, iters, data, rest, global_step,
+                                                     best_so_far, notify, history, times, t_start, stage=stage)
+        finally:
+            _remember(jkey, jac.plan)
+            plans_used[stage] = list(jac.plans)
+            traces[stage] = jac.traces
+        return phi, r, J, it
+
     t0 = time.perf_counter()
     try:
         for si, stage in enumerate(stages):
             cover = soft if stage.coverage is None else _soft_coverage(stage.coverage)
-            data = stage_data(int(stage.scale), cover)
+            data = stage_data(int(stage.scale), cover, float(stage.blur))
             final_data = data
+            if stage.method == "gauss-newton":
+                if spec.size:
+                    phi, *_, it = gauss_newton(data, phys, int(stage.steps), si)
+                    phys = dict(spec.unflatten(jnp.asarray(phi, dt)), **{k: v for k, v in phys.items()
+                                                                        if k == "vertices"})
+                    global_step += it
+                stage_ends.append(len(history))
+                continue
             key = (static, data.cameras[0].resolution, len(cams), type(cover), getattr(cover, "mode", None))
             step = js.Replanner(_adam_step, lambda st, u, o, l, d: _views(spec, _physical(spec, u, d), d),
                                 coverage=cover, headroom=headroom, static_argnums=(0,), plan=_LAST_PLANS.get(key))
@@ -903,29 +1002,13 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     data = stage_data(1, final_data.soft if final_data is not None else soft)
     rest = {k: v for k, v in phys.items() if k == "vertices"}
     phi = np.asarray(spec.flatten(phys), np.float64)
-    jkey = ("jacobian", static, cams[0].resolution, len(cams), getattr(data.soft, "mode", None))
-    jac = js.Replanner(_residuals_and_jacobian,
-                       lambda st, phi, rest, d: _views(spec, dict(spec.unflatten(phi), **rest), d),
-                       coverage=data.soft, headroom=headroom, static_argnums=(0,), plan=_LAST_PLANS.get(jkey))
-
-    def evaluate(phi):
-        r, J = jac(static, jnp.asarray(phi, dt), rest, data)
-        return np.asarray(r, np.float64), np.asarray(J, np.float64)
-
     iterations = 0
     r = J = None
     if spec.size and not interrupted and (refine > 0 or report):
-        r, J = evaluate(phi)
-        if refine > 0:
-            try:
-                phi, r, J, iterations = _levenberg_marquardt(spec, phi, r, J, evaluate, refine, data, rest,
-                                                             global_step, best_so_far, notify, history, times,
-                                                             t_start)
-            except KeyboardInterrupt:
-                interrupted = True
-        _remember(jkey, jac.plan)
-        plans_used["refine"] = list(jac.plans)
-        traces["refine"] = jac.traces
+        try:
+            phi, r, J, iterations = gauss_newton(data, phys, refine, "refine")
+        except KeyboardInterrupt:
+            interrupted = True
     t_refine = time.perf_counter() - t1
     if spec.size:
         phys = dict(spec.unflatten(jnp.asarray(phi, dt)), **rest)
@@ -948,7 +1031,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
 
 
 def _levenberg_marquardt(spec, phi, r, J, evaluate, iters, data, rest, step0, best_fn, notify, history, times,
-                         t_start, tol: float = 1e-12):
+                         t_start, tol: float = 1e-12, stage=None):
     """Projected Levenberg-Marquardt (Marquardt scaling) from ``phi``; returns (phi, r, J, iterations)."""
     lo, hi = spec.bounds()
     cost = float(r @ r)
@@ -971,7 +1054,7 @@ def _levenberg_marquardt(spec, phi, r, J, evaluate, iters, data, rest, step0, be
         it += 1
         history.append(cost)
         times.append(time.perf_counter() - t_start)
-        notify({"phase": "refine", "stage": None, "step": it - 1, "loss": cost,
+        notify({"phase": "refine", "stage": None if stage == "refine" else stage, "step": it - 1, "loss": cost,
                 "physical": dict(spec.unflatten(jnp.asarray(phi)), **rest)})
         if decrease <= tol * max(cost, 1e-300) or cost <= 1e-20:
             break

@@ -128,6 +128,38 @@ def test_fitter_replans_when_a_plan_overflows(monkeypatch):
     assert np.all(np.isfinite(res.history)) and len(res.history) == 4
 
 
+def test_gauss_newton_stages_refine_the_camera_coarse_to_fine():
+    """A schedule of Gauss-Newton stages (half size, then full) moves the camera toward the truth; each stage's
+    iterations are reported with their stage index, and the loss never rises within a stage."""
+    start = TRUTH.replace(camera=moved(TRUTH.camera, 0.03, 2))
+    seen = []
+    res = fitting.fit(start, TARGET, free=("camera",), schedule=[G.Stage(steps=8, scale=2, method="gauss-newton"),
+                                                                 G.Stage(steps=8, method="gauss-newton")],
+                      refine=0, report=False, callback=seen.append)
+    err0 = float(np.linalg.norm(np.asarray(start.camera.eye) - np.asarray(TRUTH.camera.eye))
+                 / np.linalg.norm(np.asarray(TRUTH.camera.eye) - np.asarray(TRUTH.camera.target)))
+    assert res.camera_errors(TRUTH.camera)[0] < 0.3 * err0
+    stages = [s["stage"] for s in seen]
+    assert set(stages) == {0, 1} and stages == sorted(stages) and all(s["phase"] == "refine" for s in seen)
+    assert len(res.stage_ends) == 2 and res.stage_ends[1] == len(res.history)
+    for lo, hi in ((0, res.stage_ends[0]), (res.stage_ends[0], res.stage_ends[1])):
+        assert np.all(np.diff(res.history[lo:hi]) < 0)
+    assert set(res.traces) == {0, 1}  # one Jacobian program per level, compiled once per plan
+    assert all(res.traces[k] <= len(res.plans[k]) for k in (0, 1))
+
+
+def test_residual_blur_is_a_separable_normalized_gaussian():
+    k = G.gaussian_kernel(1.5)
+    assert k.shape == (11,) and k.sum() == pytest.approx(1.0) and np.argmax(k) == 5
+    np.testing.assert_array_equal(G.gaussian_kernel(0.0), [1.0])
+    img = np.zeros((15, 17, 3))
+    img[7, 8] = (1.0, 2.0, 3.0)
+    out = np.asarray(G.blur_image(jnp.asarray(img), jnp.asarray(k)))
+    np.testing.assert_allclose(out[2:13, 3:14, 1], 2.0 * np.outer(k, k), rtol=1e-6, atol=1e-9)  # float32
+    assert out.sum() == pytest.approx(6.0, rel=1e-6)
+    np.testing.assert_array_equal(np.asarray(G.blur_image(jnp.asarray(img), jnp.ones(1))), img)
+
+
 def test_pose_fit_recovers_the_object_rotation():
     """The object turned by 0.05 rad and moved by 2% of its radius: free=("pose",) brings it back."""
     truth = TRUTH
@@ -227,7 +259,7 @@ def test_a_camera_whose_eye_reaches_its_target_is_named():
     bad = dataclasses.replace(TRUTH.camera, eye=TRUTH.camera.target)  # (not validated: as a step could make it)
     data = G._Data(mesh=TRUTH.mesh, cameras=(TRUTH.camera, bad), distances=jnp.asarray([5.0, 5.0]), targets=(),
                    masks=(), fixed={}, frame=frame, soft=js.Soft(), background=jnp.ones(3), reg={},
-                   weights=jnp.ones(3), pixels={})
+                   weights=jnp.ones(3), pixels={}, kernel=jnp.ones(1))
     with pytest.raises(G.FitDiverged, match=r"Adam step 7 made camera\[1\] degenerate") as info:
         G._check_step(spec, {"camera": jnp.zeros((2, 6))}, data, 7, "Adam", lambda: "best")
     assert info.value.parameter == "camera[1]" and info.value.best == "best"
@@ -244,6 +276,8 @@ def test_a_camera_whose_eye_reaches_its_target_is_named():
     (dict(free=("camera",), schedule=[G.Stage(steps=5, scale=3)]), "scale 3"),
     (dict(free=("camera",), schedule=[]), "non-empty"),
     (dict(free=("camera",), schedule=[G.Stage(steps=5, coverage="hard")]), "stage 0: coverage"),
+    (dict(free=("camera",), schedule=[G.Stage(steps=5, method="newton")]), "stage 0: unknown method 'newton'"),
+    (dict(free=("camera",), schedule=[G.Stage(steps=5, blur=-1.0)]), "stage 0: blur must be"),
     (dict(free=("camera",), lr={"cameras": 0.1}), "unknown lr group"),
     (dict(free=("camera",), lr={"camera": -0.1}), "positive"),
     (dict(free=("camera",), init={"kd": 0.5}), "not free"),
