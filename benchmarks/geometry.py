@@ -7,9 +7,10 @@
 Parts (``--parts``, default all):
 
 * **pose**: camera-pose recovery on three meshes -- the bundled cat (``jaxshade.cat_scene``), the older
-  assignment mesh (``tests/data/old_h3_2023.npy``) and a generated bumpy, vertex-colored icosphere -- each
+  assignment mesh (``tests/data/old_h3_2023.npy``, seen by a perspective camera: :func:`perspective_camera`)
+  and a generated bumpy, vertex-colored icosphere -- each
   with ``--perturbations`` random starts: the eye moved by 3-15% of its distance to the look-at target in
-  a random direction (target and up kept). ``fitting.fit(..., free=("camera",))`` with its defaults
+  a random direction (target and up kept). ``fitting.fit(..., free=("camera",))`` with its defaults and the target's hard silhouette (``--silhouette-weight``)
   (the resolution pyramid of the default soft coverage, then Gauss-Newton). Success: the fitted eye
   within 0.1% of the distance of the true eye. Reported: success rate, median and worst error, median time.
 * **joint**: camera + kd + ks + light position of the cat from a 5% camera error, kd and ks off by 20%
@@ -69,9 +70,25 @@ def scenes(res) -> dict:
                                                        resolution=res),
                     lights=js.PointLights(positions=[[2.0, 3.0, 4.0]], intensities=[[1.0, 1.0, 1.0]]),
                     material=js.Material(ka=0.2, kd=0.7, ks=0.3, n=20.0))
-    return {"cat": js.cat_scene(resolution=res),
-            "old_h3_2023": js.load_classic_npy(os.path.join(ROOT, "tests", "data", "old_h3_2023.npy"), resolution=res),
+    old = js.load_classic_npy(os.path.join(ROOT, "tests", "data", "old_h3_2023.npy"), resolution=res)
+    return {"cat": js.cat_scene(resolution=res), "old_h3_2023": old.replace(camera=perspective_camera(old.mesh, res)),
             "blob": blob}
+
+
+def perspective_camera(mesh: js.Mesh, res) -> js.Camera:
+    """A look-at camera 4 bounding radii from the mesh's center, slightly above it, with the object filling
+    about two thirds of the frame.
+
+    The classic file's own camera stands 15000 units away with a 70/15 lens, almost orthographic: there
+    the eye's position along the orbit-versus-sideways-shift direction changes no image measurably, so
+    no fit can recover it to 0.1% of the distance (measured: every start ended 8-11% away).
+    """
+    v = np.asarray(mesh.verts, np.float64)
+    center = 0.5 * (v.min(0) + v.max(0))
+    radius = 0.5 * float(np.linalg.norm(v.max(0) - v.min(0)))
+    view = np.array([0.25, 0.35, 1.0]) / np.linalg.norm([0.25, 0.35, 1.0])
+    return js.Camera(eye=(center + 4 * radius * view).astype(np.float32), target=center.astype(np.float32),
+                     up=(0.0, 1.0, 0.0), focal=2.0, sensor=(1.5, 1.5), resolution=res)
 
 
 def shader_of(scene) -> str:
@@ -83,6 +100,18 @@ def perturbed(cam: js.Camera, fraction: float, rng) -> js.Camera:
     dist = float(np.linalg.norm(np.asarray(cam.eye, np.float64) - np.asarray(cam.target, np.float64)))
     d *= fraction * dist / np.linalg.norm(d)
     return dataclasses.replace(cam, eye=np.asarray(np.asarray(cam.eye, np.float64) + d, np.asarray(cam.eye).dtype))
+
+
+def silhouette(scene) -> np.ndarray:
+    """The hard-path silhouette float [M, N] of ``scene``: its mesh, white and unlit, on black."""
+    white = scene.replace(mesh=js.Mesh(verts=scene.mesh.verts, faces=scene.mesh.faces), background=(0.0, 0.0, 0.0),
+                          ambient=1.0, material=js.Material(ka=1.0, kd=0.0, ks=0.0, n=1.0))
+    return np.asarray(js.render(white, shader="flat", terms="ambient"))[..., 0]
+
+
+def silhouettes_of(truth, weight: float) -> dict:
+    """fit options that add the true silhouette (a hard render, like the target) with ``weight``."""
+    return {"masks": [silhouette(truth)], "silhouette_weight": float(weight)} if weight > 0 else {}
 
 
 def run_pose(args, res) -> dict:
@@ -97,13 +126,14 @@ def run_pose(args, res) -> dict:
             start = sc.replace(camera=perturbed(sc.camera, frac, rng))
             t = time.perf_counter()
             r = fitting.fit(start, target, free=("camera",), shader=shader, steps=args.steps, refine=args.refine,
-                            report=False)
+                            report=False, **silhouettes_of(sc, args.silhouette_weight))
             sec = time.perf_counter() - t
             err = float(r.camera_errors(sc.camera)[0])
             rows.append({"start": frac, "error": err, "seconds": sec, "loss": r.loss})
             print(f"pose {name} {k}: start {frac:.3f} -> error {err:.2e} of the distance, {sec:.1f} s", flush=True)
         e = np.asarray([r_["error"] for r_ in rows])
         out[name] = {"faces": sc.mesh.num_faces, "rows": rows, "success": int(np.sum(e < 1e-3)), "n": len(rows),
+                     "within_0.5%": int(np.sum(e < 5e-3)), "within_1%": int(np.sum(e < 1e-2)),
                      "median_error": float(np.median(e)), "worst_error": float(e.max()),
                      "median_seconds": float(np.median([r_["seconds"] for r_ in rows]))}
     return out
@@ -150,9 +180,7 @@ def run_shape(args, res) -> dict:
                      colors=np.full((len(sph.vertices), 3), 0.6, np.float32))
     eyes = [(0.0, 1.5, 5.0), (5.0, 1.5, 0.0), (0.0, 1.5, -5.0), (-5.0, 1.5, 0.0)]
     cams = [dataclasses.replace(truth.camera, eye=np.asarray(e, np.float32)) for e in eyes]
-    white = truth.replace(mesh=js.Mesh(verts=truth.mesh.verts, faces=truth.mesh.faces), background=(0.0, 0.0, 0.0),
-                          ambient=1.0, material=js.Material(ka=1.0, kd=0.0, ks=0.0, n=1.0))
-    masks = [np.asarray(js.render(white.replace(camera=c), shader="flat", terms="ambient"))[..., 0] for c in cams]
+    masks = [silhouette(truth.replace(camera=c)) for c in cams]
     # shading: the true surface colors are unknown to the fit; it sees the targets' shading with a grey material
     grey = truth.replace(mesh=dataclasses.replace(truth.mesh, colors=np.full_like(np.asarray(truth.mesh.colors), 0.6)))
     targets = [np.asarray(js.render(grey.replace(camera=c))) for c in cams]
@@ -234,15 +262,19 @@ def plot(results, path):
 def markdown(results, args, stamp) -> str:
     lines = ["# Geometry benchmark (`make bench-geometry`, `benchmarks/geometry.py`)", "",
              f"Machine: {stamp}.", "",
-             f"Settings: {args.resolution} x {args.resolution} images, {args.steps} Adam steps (default schedule) + "
-             f"up to {args.refine} Gauss-Newton iterations; times are wall seconds per fit with XLA compilation "
-             "included when a fit brings a new plan" + (" (QUICK smoke run: not the benchmark's numbers)"
-                                                        if args.quick else "") + ".", ""]
+             f"Settings: {args.resolution} x {args.resolution} images, the default schedule of `steps={args.steps}` "
+             "(cameras and pose: Gauss-Newton at 1/4, 1/2 and full size, coarse levels blurred first; vertices: "
+             f"Adam) + up to {args.refine} Gauss-Newton iterations; camera fits also see the target's silhouette "
+             f"(a hard render of the true mesh, white on black) with weight {args.silhouette_weight:g} (0: shading alone); "
+             "times are wall seconds per fit with XLA compilation included when a fit brings a new plan"
+             + (" (QUICK smoke run: not the benchmark's numbers)" if args.quick else "") + ".", ""]
     if "pose" in results:
         lines += ["## Camera-pose recovery (success: eye within 0.1% of the camera distance)", "",
-                  "| mesh | faces | success | median error | worst error | median time |", "|---|---|---|---|---|---|"]
+                  "| mesh | faces | success (< 0.1%) | < 0.5% | < 1% | median error | worst error | median time |",
+                  "|---|---|---|---|---|---|---|---|"]
         for name, r in results["pose"].items():
             lines.append(f"| {name} | {r['faces']} | {r['success']}/{r['n']} ({100 * r['success'] / r['n']:.0f}%) | "
+                         f"{r['within_0.5%']}/{r['n']} | {r['within_1%']}/{r['n']} | "
                          f"{r['median_error']:.2e} | {r['worst_error']:.2e} | {r['median_seconds']:.1f} s |")
         lines.append("")
     if "joint" in results:
@@ -280,6 +312,8 @@ def main(argv=None):
     ap.add_argument("--refine", type=int, default=15)
     ap.add_argument("--shape-steps", type=int, default=None)
     ap.add_argument("--regularizer-weight", type=float, default=0.1)
+    ap.add_argument("--silhouette-weight", type=float, default=10.0,
+                    help="weight of the target silhouette in camera fits (0: shading alone)")
     ap.add_argument("--out", default=RESULTS)
     args = ap.parse_args(argv)
     q = args.quick

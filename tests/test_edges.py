@@ -13,6 +13,7 @@
 """
 from __future__ import annotations
 
+import os
 import warnings
 
 import jax
@@ -269,9 +270,27 @@ def test_gradient_matches_supersampled_hard(what):
     assert float(g) == pytest.approx(fd, rel=0.1)
 
 
-@pytest.mark.usefixtures("x64")
 def test_gradient_matches_soft_finite_differences():
-    """Vertex and eye gradients of a shaded loss (float64) against central differences of the soft image."""
+    """Vertex and eye gradients of a shaded loss (float64) against central differences of the soft image.
+
+    Run in a fresh interpreter: in a full test run, after the earlier tests, XLA:CPU crashed the whole process
+    (a segmentation fault inside its compiler or its executable serialization) compiling this float64
+    program; alone it passes. The check itself is :func:`check_soft_finite_differences`.
+    """
+    import subprocess
+    import sys
+
+    code = "import jax; jax.config.update('jax_enable_x64', True); import test_edges; " \
+           "test_edges.check_soft_finite_differences(); print('ok')"
+    here = os.path.dirname(os.path.abspath(__file__))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([here, os.path.dirname(here), os.environ.get("PYTHONPATH", "")]))
+    p = subprocess.run([sys.executable, "-c", code], cwd=here, env=env, capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0 and p.stdout.strip().endswith("ok"), p.stdout[-3000:] + p.stderr[-3000:]
+
+
+def check_soft_finite_differences():
+    """The float64 check of :func:`test_gradient_matches_soft_finite_differences` (x64 must be on)."""
+    assert jax.config.jax_enable_x64
     sc = blob_scene(subdivisions=3, resolution=(64, 64), dtype=np.float64)
     sc = cast_scene(sc, jnp.float64)
     W = _weights((64, 64)).astype(jnp.float64)
