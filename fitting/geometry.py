@@ -247,7 +247,8 @@ def _levels(cameras: Sequence[Camera]) -> list:
     return [k for k in (4, 2) if _divides(k, cameras) and small // k >= 32]
 
 
-def default_schedule(steps: int, cameras: Sequence[Camera], *, method: str = "adam") -> tuple[Stage, ...]:
+def default_schedule(steps: int, cameras: Sequence[Camera], *, method: str = "adam",
+                     coverage=None) -> tuple[Stage, ...]:
     """The default coarse-to-fine schedule: a resolution pyramid with the fit's coverage.
 
     Box-averaged hard targets at a coarse size are what edge-antialiased soft
@@ -262,8 +263,12 @@ def default_schedule(steps: int, cameras: Sequence[Camera], *, method: str = "ad
     * ``method="gauss-newton"`` (cameras and pose, a few parameters each): Levenberg-Marquardt at every
       level, each coarse level first against residuals blurred by a Gaussian of 2 pixels at 1/4 size and
       1 pixel at 1/2 (:attr:`Stage.blur`), then unblurred; at most ``max(10, steps // 4)`` iterations a
-      stage (each stops once no damping lowers the loss). Measured (``benchmarks/geometry.py``) it
-      reaches the basin of the truth from eye errors where the Adam pyramid stays in another.
+      stage (each stops once no damping lowers the loss). With edge-mode ``coverage`` (the default), a
+      last full-size stage uses it with ``straight_through=True``: the hard image's value with the
+      antialiased derivative, whose loss against a hard target is exactly 0 at the truth (the
+      antialiased model's own minimum lies a fraction of a pixel away). Measured
+      (``benchmarks/geometry.py``) it reaches the basin of the truth from eye errors where the Adam
+      pyramid stays in another.
     """
     steps = int(steps)
     levels = _levels(cameras)
@@ -272,7 +277,11 @@ def default_schedule(steps: int, cameras: Sequence[Camera], *, method: str = "ad
         out = []
         for k in levels:
             out += [Stage(steps=n, scale=k, blur=k / 2, method=method), Stage(steps=n, scale=k, method=method)]
-        return tuple(out) + (Stage(steps=n, scale=1, method=method),)
+        out.append(Stage(steps=n, scale=1, method=method))
+        soft = None if coverage is None else _soft_coverage(coverage)
+        if soft is not None and soft.mode == "edge" and not soft.straight_through:
+            out.append(Stage(steps=n, scale=1, method=method, coverage=soft.replace(straight_through=True)))
+        return tuple(out)
     if method != "adam":
         raise OptionError(f"unknown method {method!r}: choose from {STAGE_METHODS}")
     if len(levels) == 2:
@@ -857,7 +866,8 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     if imgs is None and mks is None:
         raise OptionError("give targets, masks, or both")
     method = "adam" if "vertices" in geo_free else "gauss-newton"
-    stages = _check_schedule(default_schedule(steps, cams, method=method) if schedule is None else schedule, cams)
+    stages = _check_schedule(default_schedule(steps, cams, method=method, coverage=soft) if schedule is None
+                             else schedule, cams)
     from jaxshade.shading import check_shader
     from jaxshade.lighting import parse_terms
 

@@ -220,6 +220,9 @@ COVERAGES: dict[str, Callable[..., ViewSamples]] = {"hard": hard_samples, "soft"
 def coverage_function(coverage) -> Callable[..., ViewSamples]:
     """``"hard"``, ``"soft"`` or a :class:`jaxshade.Soft` -> the coverage function (see :data:`COVERAGES`)."""
     if isinstance(coverage, js.Soft):
+        if coverage.straight_through:
+            raise OptionError("Soft(straight_through=True) is for fits that move geometry (its value is the hard "
+                              "image): with fixed geometry use coverage='hard'")
         samples = edge_samples if coverage.mode == "edge" else soft_samples
         return lambda mesh, cam, raster="auto": samples(mesh, cam, raster=raster, soft=coverage)
     if isinstance(coverage, str) and coverage in COVERAGES:

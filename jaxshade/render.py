@@ -70,7 +70,8 @@ def _render_soft(scene: Scene, soft: Soft, topology, shader, terms, plan, tint_s
     if soft.mode == "edge":  # the exact hard image, antialiased at silhouette edges (jaxshade.raster.edges)
         img, frags = _render_hard(scene, plan=plan, cull=cull, **kw)
         img, over = antialias(img, frags.face_id, frags.depth, mesh.verts, mesh.faces, cam, topology,
-                              width=soft.width, capacity=None if plan is None else plan.edges)
+                              width=soft.width, capacity=None if plan is None else plan.edges,
+                              straight_through=soft.straight_through)
         return img, dataclasses.replace(frags, dropped=frags.dropped + over)
     if plan is None:  # traced geometry without a plan: the dense, chunked fallback
         img = soft_fragments_dense(mesh.verts, mesh.faces, cam, soft,

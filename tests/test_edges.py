@@ -351,7 +351,7 @@ def test_edge_capacity_overflow_is_reported(cat):
 
 def test_soft_option_errors(cat):
     with pytest.raises(js.OptionError, match="mode='blur'"):
-        js.Soft(sigma=0.3)
+        js.Soft(sigma=0.7)
     with pytest.raises(js.OptionError, match="mode='edge'"):
         js.Soft(mode="blur", width=0.5)
     with pytest.raises(js.OptionError, match="unknown Soft mode"):
@@ -395,3 +395,52 @@ def test_adam_recovers_the_camera_from_a_hard_target(cat128, scale):
         eye, state, dropped = step(eye, state)
         assert int(dropped) == 0
     assert np.linalg.norm(np.asarray(eye, np.float64) - eye0) / dist < 1e-3
+
+
+# ----------------------------------------------------------------------------- straight-through
+def test_straight_through_value_is_hard_and_derivative_is_antialiased():
+    """Soft(straight_through=True): the value is the hard image bit for bit, the vertex gradient the default's."""
+    sc = blob_scene(subdivisions=2, resolution=(32, 32))
+    plan = js.plan_raster(sc.mesh, sc.camera, soft=js.Soft())
+    st = js.Soft(straight_through=True)
+    np.testing.assert_array_equal(np.asarray(js.render(sc, coverage=st, plan=plan)),
+                                  np.asarray(js.render(sc, plan=plan)))
+    W = _weights((32, 32))
+
+    def grad(cover):
+        return np.asarray(jax.grad(lambda v: jnp.sum(W * js.render(with_verts(sc, v), coverage=cover, plan=plan)))(
+            sc.mesh.verts))
+
+    g_st, g_aa = grad(st), grad("soft")
+    assert np.abs(g_aa).max() > 0
+    np.testing.assert_allclose(g_st, g_aa, rtol=1e-5, atol=1e-6 * np.abs(g_aa).max())
+
+
+@pytest.mark.parametrize("kw, match", [(dict(mode="blur", straight_through=True), "setting of mode='edge'"),
+                                       (dict(straight_through="yes"), "True or False")])
+def test_straight_through_option_errors(kw, match):
+    with pytest.raises(js.OptionError, match=match):
+        js.Soft(**kw)
+
+
+def test_soft_replace_keeps_the_mode_and_its_settings():
+    s = js.Soft().replace(width=0.5, straight_through=True)
+    assert (s.mode, s.width, s.straight_through) == ("edge", 0.5, True)
+    assert js.Soft(mode="blur").replace(sigma=1.0).sigma == 1.0
+    with pytest.raises(js.OptionError, match="setting of mode='blur'"):
+        js.Soft().replace(sigma=2.0)
+
+
+def test_straight_through_is_refused_for_fixed_geometry_and_ends_the_default_camera_schedule():
+    import fitting
+    from fitting import geometry as G
+
+    sc = blob_scene(subdivisions=1, resolution=(32, 32))
+    with pytest.raises(js.OptionError, match="fits that move geometry"):
+        fitting.fit(sc, np.zeros((32, 32, 3)), free=("kd",), coverage=js.Soft(straight_through=True))
+    cams = [with_camera(sc, resolution=(128, 128)).camera]
+    sched = G.default_schedule(40, cams, method="gauss-newton", coverage="soft")
+    assert [(s.scale, s.blur) for s in sched] == [(4, 2.0), (4, 0.0), (2, 1.0), (2, 0.0), (1, 0.0), (1, 0.0)]
+    assert all(s.method == "gauss-newton" for s in sched) and sched[-1].coverage.straight_through
+    assert not G.default_schedule(40, cams, method="gauss-newton", coverage=js.Soft(mode="blur"))[-1].coverage
+    assert [s.scale for s in G.default_schedule(40, cams)] == [4, 2, 1]

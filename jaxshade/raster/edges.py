@@ -382,7 +382,8 @@ def edge_blends(face_id, depth, verts, faces, camera: Camera, topology, *, width
     return dst, jnp.concatenate([pt, po]), jnp.concatenate([f_o, f_t]), dropped
 
 
-def antialias(image, face_id, depth, verts, faces, camera: Camera, topology, *, width, capacity: int | None):
+def antialias(image, face_id, depth, verts, faces, camera: Camera, topology, *, width, capacity: int | None,
+              straight_through: bool = False):
     """Analytic antialiasing of silhouette edges (see the module docstring).
 
     Args:
@@ -393,6 +394,7 @@ def antialias(image, face_id, depth, verts, faces, camera: Camera, topology, *, 
       topology: int32 [2, F, 3] from :func:`edge_topology`;
       width: float [] box-filter width in pixels, in (0, 1];
       capacity: static number of candidate pairs processed (None: all 2 M N pairs, no compaction).
+      straight_through: static: return ``image`` itself as the value, with the antialiased image's derivative.
     Returns:
       (image float [M, N, 3] in [0, 1], int32 [] candidate pairs dropped for lack of capacity).
     """
@@ -405,4 +407,7 @@ def antialias(image, face_id, depth, verts, faces, camera: Camera, topology, *, 
     flat = image.reshape(P, 3)
     delta = f.astype(image.dtype)[:, None] * (flat[src] - flat[jnp.minimum(dst, P - 1)])
     out = flat.at[dst].add(delta, mode="drop")
-    return jnp.clip(out, 0.0, 1.0).reshape(M, N, 3), dropped
+    aa = jnp.clip(out, 0.0, 1.0).reshape(M, N, 3)
+    if straight_through:  # value: image + 0 exactly; derivative: the antialiased image's
+        aa = jax.lax.stop_gradient(image) + (aa - jax.lax.stop_gradient(aa))
+    return aa, dropped
