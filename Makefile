@@ -20,11 +20,12 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/jaxshade demo --out $(OUT)/demo --npy jaxshade/data/cat_h3.npy --name cat
 
+# one fresh interpreter per test file (tests/run_isolated.py says why), two files at a time
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python tests/run_isolated.py
 
 test-slow: $(STAMP)
-	$(BIN)/python -m pytest -q -m slow
+	$(BIN)/python tests/run_isolated.py -m slow
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_hard.py
