@@ -89,9 +89,9 @@ def test_unused_terms_drop_their_material_coefficients():
 
 def test_hard_coverage_has_no_soft_masks():
     assert "logistic" not in _primitives(_hard(("ambient", "diffuse", "specular"))[0])
-    soft = js.Soft()
+    soft = js.Soft(mode="blur")  # the blur's sigmoid coverage masks (edge mode has none: it has no topology here)
     plan = js.plan_raster(SCENE.mesh, SCENE.camera, soft=soft)
-    jaxpr, _ = _jaxpr(lambda s, so: _render_soft(s, so, "phong", ("diffuse",), plan, False)[0], SCENE, soft)
+    jaxpr, _ = _jaxpr(lambda s, so: _render_soft(s, so, None, "phong", ("diffuse",), plan, False)[0], SCENE, soft)
     assert "logistic" in _primitives(jaxpr)
 
 
