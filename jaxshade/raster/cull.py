@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import hashlib
 
-import jax
 import numpy as np
 
 from .._cache import IdentityCache
@@ -147,6 +146,14 @@ def _outward_components(verts, faces):
 _topology = IdentityCache(8)
 
 
+def _depths(points, camera) -> np.ndarray:
+    """float64 [P] depth (camera Z: along the unit view direction) of points float [P, 3], on the host
+    (this check runs outside any program; JAX's eager operations would each compile on first use)."""
+    eye = np.asarray(camera.eye, np.float64)
+    z = np.asarray(camera.target, np.float64) - eye
+    return (points - eye) @ (z / np.linalg.norm(z))
+
+
 def culling_is_exact(verts, faces, camera) -> bool:
     """True when skipping back faces cannot change the hard image (see the module docstring).
 
@@ -155,13 +162,11 @@ def culling_is_exact(verts, faces, camera) -> bool:
     The topology is examined once per face array and vertex values (cached);
     each camera then costs one pass over the faces.
     """
-    from ..camera import world_to_camera
-
     verts = np.asarray(verts, np.float64)
     if len(faces) == 0:
         return False
     used = np.unique(np.asarray(faces))
-    depth = np.asarray(world_to_camera(verts, jax.tree_util.tree_map(np.asarray, camera)))[used, 2]
+    depth = _depths(verts[used], camera)
     if not np.all(depth > float(camera.near)):
         return False  # the near plane cuts the mesh: its inside may show
     digest = hashlib.blake2b(verts.tobytes(), digest_size=16).digest()
