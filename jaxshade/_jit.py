@@ -6,18 +6,27 @@ compiled with options of its own (``jax.jit(..., compiler_options=...)``),
 chosen when it is called:
 
 * on the CPU backend, with a jaxlib it was measured on (0.10.x; XLA rejects
-  options it does not know), :data:`CPU_OPTIONS` switches off jaxlib's YNN
-  reduction fusions. A renderer's backward pass is full of small reductions
-  (every ``[L, Q]`` per-light quantity reduced back over the L lights), which
-  those fusions turn into loops that recompute the fused expression: measured
-  in one process, interleaved, the backward of normalized light directions for
-  131k fragments and 3 lights took 150 ms with them and 8 ms without;
+  options it does not know), :data:`CPU_OPTIONS`:
+
+  - ``xla_cpu_experimental_ynn_fusion_type=""`` switches off jaxlib's YNN
+    reduction fusions. A renderer's backward pass is full of small reductions
+    (every ``[L, Q]`` per-light quantity reduced back over the L lights), which
+    those fusions turn into loops that recompute the fused expression: measured
+    in one process, interleaved, the backward of normalized light directions for
+    131k fragments and 3 lights took 150 ms with them and 8 ms without;
+  - ``xla_cpu_use_fusion_emitters=False`` emits XLA:CPU's loop fusions with its
+    older elemental emitter instead of the MLIR fusion emitters, which spend far
+    longer compiling a program of many small fusions (the rasterizer's window
+    buckets, the shading's per-light terms). Measured on an idle 2-core machine
+    (``benchmarks/compile_sizes.py``): compile CPU time -35 to -55% (the cat's
+    hard render at 512^2 6.4 -> 4.2 s, the soft forward+backward 20.0 -> 14.6 s),
+    warm times unchanged within noise (interleaved in one process);
 * on any other backend, or when switched off, no option at all.
 
 Switch: the environment variable ``JAXSHADE_XLA_DEFAULTS=0`` (read, never
 written) or :func:`set_xla_defaults` (``False`` off, ``True`` on, ``None``
-back to the variable). A user's own ``XLA_FLAGS`` that mentions the option
-wins (jaxshade then adds nothing). The options apply to the programs jaxshade
+back to the variable). An option that the user's own ``XLA_FLAGS`` mentions
+is theirs (jaxshade then leaves that one out). The options apply to the programs jaxshade
 compiles itself (its functions called eagerly, also under an eager ``grad`` or
 ``vmap``). A jaxshade function called inside the user's own ``jax.jit`` is part
 of the user's program, compiled with the user's options: pass
@@ -41,8 +50,8 @@ import numpy as np
 __all__ = ["program_jit", "platform", "compiler_options", "set_xla_defaults", "CPU_OPTIONS",
            "enable_compilation_cache", "default_cache_dir"]
 
-#: the XLA:CPU options (empty value: no YNN fusions at all)
-CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+#: the XLA:CPU options (see the module docstring; an empty YNN type: no YNN fusions at all)
+CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_use_fusion_emitters": False}
 #: [lower, upper) of the jaxlib (major, minor) versions the options were measured on
 TESTED_JAXLIB = ((0, 10), (0, 11))
 
@@ -85,18 +94,17 @@ def _jaxlib_version():
         return None
 
 
-def _user_sets_it() -> bool:
-    return any(name in os.environ.get("XLA_FLAGS", "") for name in CPU_OPTIONS)
-
-
 def compiler_options(target: str | None = None) -> dict | None:
-    """The options a jaxshade program gets on ``target`` (default: :func:`platform`), or None."""
-    if (target or platform()) != "cpu" or not _enabled() or _user_sets_it():
+    """The options a jaxshade program gets on ``target`` (default: :func:`platform`), or None.
+
+    Those of :data:`CPU_OPTIONS` that the user's ``XLA_FLAGS`` does not mention (theirs win)."""
+    if (target or platform()) != "cpu" or not _enabled():
         return None
     v = _jaxlib_version()
     if v is None or not TESTED_JAXLIB[0] <= v < TESTED_JAXLIB[1]:
         return None
-    return dict(CPU_OPTIONS)
+    flags = os.environ.get("XLA_FLAGS", "")
+    return {k: v for k, v in CPU_OPTIONS.items() if k not in flags} or None
 
 
 def _staged(x) -> bool:

@@ -87,19 +87,25 @@ def test_program_compiled_without_ynn_fusions_and_opt_out(defaults_restored, mon
     np.testing.assert_allclose(prog(*args), jax.jit(fn)(*args), rtol=1e-5, atol=1e-6)
 
 
+YNN = "xla_cpu_experimental_ynn_fusion_type"
+EMITTERS = "xla_cpu_use_fusion_emitters"
+
+
 @pytest.mark.parametrize("setting, expected", [
-    (dict(), True),
-    (dict(env={"JAXSHADE_XLA_DEFAULTS": "0"}), False),
-    (dict(env={"JAXSHADE_XLA_DEFAULTS": "0"}, call=True), True),  # the function wins over the variable
-    (dict(call=False), False),
-    (dict(env={"XLA_FLAGS": "--xla_cpu_experimental_ynn_fusion_type=LIBRARY_FUSION_TYPE_REDUCE"}), False),
-    (dict(platform="gpu"), False),
-    (dict(version=(0, 9)), False),
-    (dict(version=(0, 11)), False),
-    (dict(version=None), False),
+    (dict(), (YNN, EMITTERS)),
+    (dict(env={"JAXSHADE_XLA_DEFAULTS": "0"}), None),
+    (dict(env={"JAXSHADE_XLA_DEFAULTS": "0"}, call=True), (YNN, EMITTERS)),  # the function wins over the variable
+    (dict(call=False), None),
+    (dict(env={"XLA_FLAGS": f"--{YNN}=LIBRARY_FUSION_TYPE_REDUCE"}), (EMITTERS,)),  # the user's flag wins
+    (dict(env={"XLA_FLAGS": f"--{YNN}=LIBRARY_FUSION_TYPE_REDUCE --{EMITTERS}=true"}), None),
+    (dict(platform="gpu"), None),
+    (dict(version=(0, 9)), None),
+    (dict(version=(0, 11)), None),
+    (dict(version=None), None),
 ])
 def test_options_gate(defaults_restored, monkeypatch, setting, expected):
-    """Options on the CPU backend, on a measured jaxlib, unless switched off or set by the user's XLA_FLAGS."""
+    """Options on the CPU backend, on a measured jaxlib, unless switched off; an option the user's
+    XLA_FLAGS sets is left out."""
     monkeypatch.delenv("JAXSHADE_XLA_DEFAULTS", raising=False)
     monkeypatch.delenv("XLA_FLAGS", raising=False)
     for k, v in setting.get("env", {}).items():
@@ -108,7 +114,8 @@ def test_options_gate(defaults_restored, monkeypatch, setting, expected):
     monkeypatch.setattr(_jit, "_jaxlib_version", lambda: setting.get("version", (0, 10)))
     if "call" in setting:
         _jit.set_xla_defaults(setting["call"])
-    assert _jit.compiler_options() == (_jit.CPU_OPTIONS if expected else None)
+    want = None if expected is None else {k: _jit.CPU_OPTIONS[k] for k in expected}
+    assert _jit.compiler_options() == want
 
 
 def test_program_inside_a_users_jit(defaults_restored):

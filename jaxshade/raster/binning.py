@@ -23,7 +23,13 @@ from .setup import pixel_bbox
 
 __all__ = ["WINDOW_SIZES", "RasterPlan", "window_layout", "enumerate_windows", "window_pixels", "round_capacity"]
 
-WINDOW_SIZES = (1, 2, 4, 8, 16, 32, 64)
+#: Window sizes, a factor of 4 apart. Each size a plan uses is one bucket of the compiled rasterizer
+#: (its own candidate, z-buffer and id passes): ~0.3-0.6 CPU s of XLA:CPU compile time per bucket.
+#: Measured against (1, 2, 4, 8, 16, 32, 64) on an idle 2-core machine, interleaved in one process
+#: (hard render; the cat at 512^2 and 1024^2, spheres of 5k and 80k triangles, a 320-face sphere
+#: seen from close by): compile 9-41% less CPU time, warm renders within +-5% except the 5k
+#: sphere at 256^2 (3.05 -> 3.42 ms); soft forward+backward: compile 2-9% less, warm -6 to +6%.
+WINDOW_SIZES = (1, 4, 16, 64)
 WINDOW_OVERHEAD = 12  # per-window cost in candidate-pixel units (gathers, index math)
 
 
