@@ -90,8 +90,10 @@ def sizes(quick: bool) -> list:
         small = js.cat_scene(resolution=(256, 256))
         soft = js.Soft()
         soft_plan = js.plan_raster(small.mesh, small.camera, soft=soft)
+        topology = RENDER.plan_topology(soft_plan, small.mesh.faces)
         rows.append(("cat 256^2: render, soft, phong",
-                     stage(RENDER._render_soft_jit, small, soft, "phong", TERMS, soft_plan, False, True, False)))
+                     stage(RENDER._render_soft_jit, small, soft, topology, "phong", TERMS, soft_plan, False, True,
+                           soft_plan.cull)))
     return [(name, r["eqns"], f"{r['stablehlo_kb']:.0f}", r["hlo"], str(r["trace"]), str(r["lower"]), str(r["compile"]))
             for name, r in rows]
 

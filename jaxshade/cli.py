@@ -417,11 +417,11 @@ def _cmd_render(args) -> int:
         raise UsageError(f"--shader texture needs uvs and a texture, and {source} has none"
                          + (" (give --texture IMAGE)" if args.input and args.input.endswith(".npy") else ""))
     cull = {"auto": "auto", "on": True, "off": False}[args.cull_backfaces]
-    image, first = demo.render_image(scene, shader=shader, terms=args.terms, cull_backfaces=cull)
+    image, first = demo.render_timed(scene, shader=shader, terms=args.terms, cull_backfaces=cull)
     warm = []
     for _ in range(args.repeat):
-        info = demo.render_image(scene, shader=shader, terms=args.terms, plan=first["plan"], cull_backfaces=cull)[1]
-        warm.append(info["raster_s"] + info["shade_s"])
+        warm.append(demo.render_timed(scene, shader=shader, terms=args.terms, plan=first["plan"],
+                                      cull_backfaces=cull)[1]["render_s"])
     demo.save_png(image, out)
     M, N = scene.camera.resolution
     print(f"wrote {out} ({M}x{N}, {source}: {_plural(scene.mesh.num_faces, 'triangle')}, "
@@ -429,8 +429,8 @@ def _cmd_render(args) -> int:
           f"shader {shader}, terms {_terms_label(args.terms)}"
           + (", back faces culled" + (" (auto: exact for this view)" if cull == "auto" else "")
              if first["plan"].cull else "") + ")")
-    line = (f"render time {first['raster_s'] + first['shade_s']:.3f} s (first call, includes XLA compilation: "
-            f"rasterize {first['raster_s']:.3f} s, shade {first['shade_s']:.3f} s); scene set-up {t_load:.3f} s")
+    line = (f"render time {first['plan_s'] + first['render_s']:.3f} s (first call, includes XLA compilation: "
+            f"plan {first['plan_s']:.3f} s, render {first['render_s']:.3f} s); scene set-up {t_load:.3f} s")
     if warm:
         line += f"; warm median {sorted(warm)[len(warm) // 2] * 1e3:.1f} ms over {len(warm)} re-renders"
     print(line)

@@ -37,7 +37,7 @@ from .errors import SceneError
 from .lighting import parse_terms
 from .mesh import load_mesh
 from .raster import plan_raster, rasterize
-from .render import cast_scene, composite
+from .render import cast_scene, composite, render
 from .scenes import default_scene, load_classic_npy
 from .shading import check_shader, shade
 from .types import Camera, Material, PointLights, Scene
@@ -260,6 +260,24 @@ def render_image(scene: Scene, *, shader="phong", terms="combined", classic=Fals
     t_raster = time.perf_counter() - t
     img, t_shade = _timed(lambda: _shade_jit(scene, frags.face_id, frags.bary, frags.mask, shader, terms, classic))
     return np.asarray(img), dict(raster_s=t_raster, shade_s=t_shade, plan=plan)
+
+
+def render_timed(scene: Scene, *, shader="phong", terms="combined", plan=None, cull_backfaces="auto"):
+    """One :func:`jaxshade.render` call (one compiled program, as a user makes it), timed.
+
+    Validation and planning (skipped when ``plan`` is given) are timed apart from the render.
+
+    Returns:
+      (image float [M, N, 3] as NumPy, {"plan_s": seconds, "render_s": seconds, "plan": the RasterPlan}).
+    """
+    check_shader(shader, scene)
+    t = time.perf_counter()
+    if plan is None:
+        validate_scene(scene)
+        plan = plan_raster(scene.mesh, scene.camera, cull_backfaces=cull_backfaces)
+    t_plan = time.perf_counter() - t
+    img, t_render = _timed(lambda: render(scene, shader=shader, terms=terms, plan=plan, cull_backfaces=cull_backfaces))
+    return np.asarray(img), dict(plan_s=t_plan, render_s=t_render, plan=plan)
 
 
 def to_uint8(image) -> np.ndarray:
