@@ -167,6 +167,8 @@ def run_one(spec: dict, pb: problems.Problem, targets, kind: str) -> dict:
         "confident_misses": rep.confident_misses(), "verdict": None if v is None else v.status,
         "verdict_reasons": [] if v is None else v.reasons, "noise_estimate": None if v is None else v.noise,
         "gap": None if v is None else v.gap, "flagged_unidentifiable": rep.unidentifiable(),
+        "residual": None if v is None else {"rms": v.residual_rms, "smooth_rms": v.smooth_rms,
+                                            "smooth_limit": v.smooth_limit, "correlation": v.correlation},
         "covered": [bool(e.covered) for e in ident] if converged else [],
         "max_rel_error": {g: max([e.rel_error for e in rep.estimates if e.name == g], default=None)
                           for g in ("ka", "kd", "ks", "n")} | {

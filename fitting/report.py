@@ -51,7 +51,7 @@ import numpy as np
 
 __all__ = ["Truth", "Estimate", "LightEstimate", "Report", "build_report", "assign", "DEFAULT_TOLERANCES",
            "Z95", "Verdict", "goodness_of_fit", "estimate_noise", "residual_structure", "QUANTIZATION_SIGMA",
-           "quantized"]
+           "quantized", "quantization_patterns"]
 
 Z95 = 1.959963984540054
 #: Relative tolerance per parameter (the success criteria of the recovery benchmark).
@@ -321,6 +321,40 @@ def quantized(images, masks) -> bool:
     return bool(obj.size) and bool(np.all(np.abs(obj * 255 - np.round(obj * 255)) < 1e-3))
 
 
+def quantization_patterns(target, model, real, *, samples: int = 16, seed: int = 0) -> np.ndarray | None:
+    """The rounding errors 8-bit targets like these carry, as error patterns; None when they are not 8-bit.
+
+    Rounding to 8 bits makes an error of up to half a level per pixel, but not an independent one: pixels
+    of equal true value (a flat ambient-only region, a saturated highlight) share it, and along a shading
+    gradient it follows the gradient; it does not average out over pixels as noise does, and it biases the
+    parameters those pixels determine (ka from a region of 14 levels: up to 4%). Its patterns are drawn
+    from the model image itself: ``e_k = round(x_k) - x_k`` for ``x_k = model + u_k``, where ``u_k`` is a
+    sub-level offset per view and channel (the unknown phase of the rounding), uniform in half a level.
+
+    Args:
+      target: float [V, P, 3] target samples; model: float [V, P, 3] the model's values there (at the
+        estimate, or at the truth); real: bool [V, P] samples that are pixels.
+      samples: number of patterns.
+    Returns:
+      float [V*P*3, samples]: pattern k is ``e_k / sqrt(samples)`` (so that the patterns' outer products
+      sum to the errors' second moment), 0 off the real samples.
+    """
+    t = np.asarray(target, np.float64)
+    real = np.asarray(real, bool)
+    vals = t[real]
+    if not vals.size or not np.all(np.abs(vals * 255 - np.round(vals * 255)) < 1e-3):
+        return None
+    x = np.clip(np.asarray(model, np.float64), 0.0, 1.0) * 255  # in levels
+    V = real.shape[0]
+    rng = np.random.default_rng(seed)
+    cols = []
+    for _ in range(samples):
+        xk = x + rng.uniform(-0.5, 0.5, (V, 1, 3))
+        e = (np.clip(np.round(xk), 0, 255) - xk) / 255
+        cols.append(np.where(real[..., None], e, 0.0).reshape(-1))
+    return np.stack(cols, axis=1) / math.sqrt(samples)
+
+
 def residual_structure(residuals, keep, *, block: int = 4) -> tuple[float, float, float]:
     """What of the residuals is not white noise: (smooth_rms, white_limit, correlation).
 
@@ -371,7 +405,12 @@ def goodness_of_fit(residuals, keep, targets, masks, *, noise: float | None = No
     quantization level (rounding errors are smooth where the shading is flat): an unexplained shading or
     highlight pattern, or
     (3) another start, with parameters that differ beyond the tolerances, explains the images about as well
-    (chi-square gap below 9).
+    (chi-square gap below 9), or (4) the noise level was estimated and the residual RMS is below half of
+    it -- white noise of that level would leave about all of it, so the estimate holds image structure (a
+    finely faceted mesh at a low resolution), not noise, and says nothing -- while the residuals, above
+    ``floor`` and, for 8-bit targets, twice the rounding error :data:`QUANTIZATION_SIGMA`, are
+    correlated between neighboring pixels (above 0.2 and 5 standard errors of white noise's): a pattern
+    the fit leaves, as a light in a wrong place does on a faceted surface.
 
     Args:
       residuals, keep: float [M, N, 3] and bool [M, N] per view (fit - target; the pixels the fit used).
@@ -403,6 +442,12 @@ def goodness_of_fit(residuals, keep, targets, masks, *, noise: float | None = No
     gap = None if rss_gap is None else float(rss_gap) / max(sigma0, 1e-6) ** 2
     if gap is not None and gap < 9.0:
         reasons.append(f"another start with different parameters fits about as well (chi-square gap {gap:.3g})")
+    quant = 2 * QUANTIZATION_SIGMA if quantized(targets, masks) else 0.0
+    if (noise is None and rms < 0.5 * sigma0 and rms > max(floor, quant) and np.isfinite(corr)
+            and corr > max(0.2, 5 / math.sqrt(max(flat.size, 1)))):
+        reasons.append(f"the residual RMS {rms:.3g} is far below the noise level estimated from the target "
+                       f"({sigma0:.3g}: image structure, not noise) and the residuals are correlated between "
+                       f"neighboring pixels ({corr:.2f}): a pattern the fit does not explain")
     return Verdict(status="suspect" if reasons else "converged", reasons=reasons, noise=sigma0, noise_source=source,
                    residual_rms=rms, smooth_rms=smooth_rms, smooth_limit=limit, correlation=corr, gap=gap,
                    other_loss=other_loss)
@@ -640,7 +685,8 @@ def _scales(spec, phi, center) -> np.ndarray:
 
 def build_report(spec, phi, r, J, *, frame, fixed: Mapping[str, Any] | None = None, n_data: int | None = None,
                  noise_floor: float = 1 / 255, tolerances: Mapping[str, float] | None = None, z: float = Z95,
-                 null_weight: float = 0.1, excluded: int = 0, verdict: Verdict | None = None) -> Report:
+                 null_weight: float = 0.1, excluded: int = 0, verdict: Verdict | None = None,
+                 systematic: np.ndarray | None = None) -> Report:
     """The uncertainty / identifiability report at the optimum.
 
     Args:
@@ -656,6 +702,10 @@ def build_report(spec, phi, r, J, *, frame, fixed: Mapping[str, Any] | None = No
       excluded: number of outlier pixels left out of r and J (reported).
       verdict: the fit's :class:`Verdict` (:func:`goodness_of_fit`); when suspect, no parameter is
         identifiable (the curvature of a wrong optimum says nothing about the truth).
+      systematic: float [R, B] error patterns that do not average out over pixels (each column an
+        independent error of unit weight, e.g. :func:`quantization_patterns`); their effect on the
+        least-squares estimate, ``(J^T J)^-1 J^T S``, is added to the covariance and to the
+        identifiability half-widths. None: the residuals are independent noise.
     """
     tols = dict(DEFAULT_TOLERANCES)
     if tolerances:
@@ -684,8 +734,12 @@ def build_report(spec, phi, r, J, *, frame, fixed: Mapping[str, Any] | None = No
     cut = lam_max * 1e-14
     inv = np.where(lam > cut, 1.0 / np.maximum(lam, cut), 1.0 / cut)
     Cs = (V * inv[None, :]) @ V.T  # covariance in tolerance units per unit noise
-    sd_tol = z * sigma_used * np.sqrt(np.maximum(np.diag(Cs), 0.0))
-    cov = sigma ** 2 * tol_scale[:, None] * Cs * tol_scale[None, :]
+    Ss = np.zeros_like(Cs)  # covariance of the systematic errors' effect, tolerance units
+    if systematic is not None and systematic.size:
+        Gs = Cs @ ((J * tol_scale[None, :]).T @ np.asarray(systematic, np.float64))  # [p, B]
+        Ss = Gs @ Gs.T
+    sd_tol = z * np.sqrt(np.maximum(sigma_used ** 2 * np.diag(Cs) + np.diag(Ss), 0.0))
+    cov = tol_scale[:, None] * (sigma ** 2 * Cs + Ss) * tol_scale[None, :]
     se = np.sqrt(np.maximum(np.diag(cov), 0.0))
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.maximum(np.outer(se, se), 1e-300)
@@ -711,7 +765,8 @@ def build_report(spec, phi, r, J, *, frame, fixed: Mapping[str, Any] | None = No
             off = pos - center
             dist = float(np.linalg.norm(off))
             u = off / max(dist, 1e-300)
-            Cid = (z * sigma_used) ** 2 * (tol_scale[idx][:, None] * Cs[np.ix_(idx, idx)] * tol_scale[idx][None, :])
+            Cid = z ** 2 * (tol_scale[idx][:, None] * (sigma_used ** 2 * Cs[np.ix_(idx, idx)] + Ss[np.ix_(idx, idx)])
+                            * tol_scale[idx][None, :])
             Cph = cov[np.ix_(idx, idx)]
             Pt = np.eye(3) - np.outer(u, u)
             tol_d = tols["light_positions"] * dist

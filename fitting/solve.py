@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import math
 import time
 from typing import Any, Callable, Mapping, Sequence
 
@@ -46,10 +47,11 @@ from . import params as P
 from ._lm import damped_steps
 from ._progress import FitProgress
 from .objective import RenderConfig, RenderData, Renderer, as_camera_list, check_targets, make_renderer, predict
-from .report import Report, Truth, _scales, assign, build_report, goodness_of_fit
+from .report import Report, Truth, _scales, assign, build_report, goodness_of_fit, quantization_patterns
 
 __all__ = ["fit", "FitResult", "StepInfo", "TRACE_COUNTS", "FitData", "FitStatic", "prepare", "adam_step",
-           "residuals_and_jacobian", "loss_fn", "fit_steps", "Step", "STEP_FUNCTIONS", "run_steps", "truth_report"]
+           "residuals_and_jacobian", "loss_fn", "fit_steps", "Step", "STEP_FUNCTIONS", "run_steps", "truth_report",
+           "default_starts", "robust_cost"]
 
 #: Number of times each jitted function was traced (a Python side effect at trace time; tests use it).
 TRACE_COUNTS = {"adam_step": 0, "residuals_and_jacobian": 0}
@@ -395,9 +397,24 @@ def _schedule(lr: float, steps: int):
                                               decay_steps=max(steps, warm + 1), end_value=0.02 * lr)
 
 
+def _systematic(data: FitData, r: np.ndarray, real: np.ndarray, m: np.ndarray) -> np.ndarray | None:
+    """The 8-bit rounding patterns of the targets (:func:`fitting.report.quantization_patterns`, drawn from
+    the model ``target + r``) on the kept residual entries ``m`` [V*P*3]; None for targets not 8-bit."""
+    target = np.asarray(data.target, np.float64)
+    S = quantization_patterns(target, target + np.asarray(r, np.float64).reshape(target.shape), real)
+    return None if S is None else S * m[:, None]
+
+
 def _real_pixels(data: FitData) -> np.ndarray:
     """bool [V, P]: samples that are pixels (not padding)."""
     return np.asarray(data.render.real)
+
+
+def _outlier_threshold(pix: np.ndarray, real: np.ndarray, k: float, floor: float) -> float:
+    """``max(k * sigma, floor)``, ``sigma = 1.4826 * median`` of the real pixels' largest channel residual ``pix``."""
+    vals = pix[real]
+    sigma = 1.4826 * float(np.median(vals)) if vals.size else 0.0
+    return max(k * sigma, floor)
 
 
 def outlier_mask(r: np.ndarray, real: np.ndarray, *, k: float = 6.0, floor: float = 5 / 255) -> np.ndarray:
@@ -408,10 +425,22 @@ def outlier_mask(r: np.ndarray, real: np.ndarray, *, k: float = 6.0, floor: floa
     largest channel residuals (a robust noise scale).
     """
     pix = np.abs(r.reshape(real.shape + (3,))).max(-1)
-    vals = pix[real]
-    sigma = 1.4826 * float(np.median(vals)) if vals.size else 0.0
-    keep = real & (pix <= max(k * sigma, floor))
+    keep = real & (pix <= _outlier_threshold(pix, real, k, floor))
     return np.repeat(keep.reshape(-1), 3)
+
+
+def robust_cost(r: np.ndarray, real: np.ndarray, *, k: float = 6.0, floor: float = 5 / 255) -> float:
+    """Sum over the real residual entries of ``min(r^2, tau^2)``, ``tau`` the threshold of :func:`outlier_mask`.
+
+    What refinements and starts are compared by: a pixel the model cannot reproduce whatever its
+    parameters (an edge pixel another renderer rasterized differently) costs at most ``tau^2``, so a
+    point that bends every other pixel toward it does not win; pixels on the wrong side of a jump of the
+    model (the specular gate) cost their full error up to ``tau`` and still count.
+    """
+    pix = np.abs(r.reshape(real.shape + (3,))).max(-1)
+    tau = _outlier_threshold(pix, real, k, floor)
+    rr = np.where(np.repeat(real.reshape(-1), 3), r, 0.0)
+    return float(np.sum(np.minimum(rr * rr, tau * tau)))
 
 
 def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, *, robust: bool = True,
@@ -430,7 +459,7 @@ def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, 
     of a jump that no gradient sees, and hold the least-squares fit away from
     the optimum. After the iterations converge, pixels whose residual is an
     outlier (:func:`outlier_mask`) are left out and the iterations resume;
-    the point with the lowest *full* image error (the loss) is kept.
+    the point with the lowest :func:`robust_cost` (without ``robust``: the lowest full image error) is kept.
     """
     lo, hi = static.spec.bounds()
     dt = data.target.dtype
@@ -445,7 +474,8 @@ def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, 
     r, J = yield from evaluate(phi)
     mask = np.repeat(real.reshape(-1), 3)
     state.update(phi=phi, r=r, J=J, mask=mask)
-    best = (float(r @ r), phi, r, J)
+    score = (lambda r: robust_cost(r, real)) if robust else (lambda r: float(r @ r))
+    best = (score(r), phi, r, J)
     it_total = 0
     for _round in range(rounds if robust else 1):
         m = mask.astype(np.float64)
@@ -466,8 +496,8 @@ def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, 
             mu = max(mu / 4, 1e-12)
             it_total += 1
             full = float(r @ r)
-            if full < best[0]:
-                best = (full, phi, r, J)
+            if score(r) < best[0]:
+                best = (score(r), phi, r, J)
             state["hist"].append((full + const) / count)
             state["phist"].append(phi.copy())
             state.update(phi=phi, r=r, J=J, iterations=it_total)
@@ -482,6 +512,22 @@ def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, 
         mask = new_mask
     _, phi, r, J = best
     state.update(phi=phi, r=r, J=J, mask=outlier_mask(r, real) if robust else np.repeat(real.reshape(-1), 3))
+
+
+def _kept_rms(lm: dict) -> float:
+    """RMS of a refinement state's kept residual entries."""
+    m = lm["mask"]
+    return math.sqrt(float(np.sum(np.where(m, lm["r"], 0.0) ** 2)) / max(int(m.sum()), 1))
+
+
+def default_starts(num_lights: int) -> int:
+    """The default number of starts of :func:`fit`: 32, and 16 per light for more than two lights.
+
+    The light positions' search space grows with the number of lights (each start is a set of them): on
+    the recovery benchmark (48 problems, 1-4 lights) 32 starts recovered every problem but one with four
+    white lights in one view, whose default search settled in a local minimum; 64 found the truth.
+    """
+    return max(32, 16 * int(num_lights))
 
 
 def _check_options(*, restarts, steps, starts, refine, keep, lr, explore, free, fixed, init):
@@ -673,7 +719,7 @@ def _polish(static: FitStatic, data: FitData, candidates: list[int], s_best: int
         except KeyboardInterrupt:
             interrupted = True
         if lm.get("r") is not None:
-            lm["cost"] = float(lm["r"] @ lm["r"])
+            lm["cost"] = robust_cost(lm["r"], _real_pixels(data)) if robust else float(lm["r"] @ lm["r"])
             refined.append(lm)
             if lm_best is None or lm["cost"] < lm_best["cost"]:
                 lm_best = lm
@@ -681,8 +727,7 @@ def _polish(static: FitStatic, data: FitData, candidates: list[int], s_best: int
             break
         # the images are reproduced to a tenth of the noise floor (an 8-bit level): no other start can do
         # meaningfully better, skip the remaining candidates
-        n_res = max(int(lm_best["mask"].sum()), 1) if lm_best is not None and "mask" in lm_best else 1
-        if lm_best is not None and np.sqrt(lm_best["cost"] / n_res) < 0.1 * noise_floor:
+        if lm_best is not None and _kept_rms(lm_best) < 0.1 * noise_floor:
             break
     return lm_best, refined, interrupted
 
@@ -709,7 +754,7 @@ def _report_steps(setup: _Setup, phi: np.ndarray, r, J, mask, refined: list, *, 
         rep = build_report(spec, phi, r * m, J * m[:, None], frame=data.frame, fixed=setup.values,
                            n_data=int(mask.sum()), noise_floor=noise_floor, tolerances=tolerances,
                            excluded=int(real.sum() - mask.reshape(real.shape + (3,))[..., 0].sum()),
-                           verdict=verdict)
+                           verdict=verdict, systematic=_systematic(data, r, real, m))
         if truth is not None:
             rep = rep.compare(truth)
     except KeyboardInterrupt:
@@ -748,7 +793,7 @@ def _result(scene: Scene, setup: _Setup, found: _Search, start_losses: np.ndarra
 
 
 def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: Mapping[str, Any] | None = None,
-        init: Any = None, cameras=None, steps: int = 200, starts: int = 32, keep: int = 4, explore: float = 0.2,
+        init: Any = None, cameras=None, steps: int = 200, starts: int | None = None, keep: int = 4, explore: float = 0.2,
         lr: float = 0.05, refine: int = 30,
         seed: int = 0, shader: str = "phong", terms="combined", coverage: str = "hard",
         rgb: Sequence[str] | None = None, truth=None, report: bool = True, progress: bool | None = None,
@@ -780,7 +825,9 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
       cameras: None, a :class:`jaxshade.Camera` (optionally with a leading
         batch axis of views), or a list of cameras.
       steps: Adam steps. starts: number of starts (light positions differ
-        between starts, see :func:`fitting.params.light_starts`); all run
+        between starts, see :func:`fitting.params.light_starts`); default
+        :func:`default_starts` (32, and 16 per light for more than two lights:
+        measured, one 4-light problem of the recovery benchmark's 48 needed 64); all run
         together (one vmapped step) for the first ``explore`` fraction of the
         steps, then only the ``keep`` best continue (successive halving).
       lr: peak learning rate of Adam in unconstrained units (warm-up + cosine decay).
@@ -823,8 +870,8 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
       noise: standard deviation of the targets' noise, if known; the report's verdict
         (:func:`fitting.report.goodness_of_fit`) compares the residuals with it (default: estimated from
         the targets' own high-frequency content, :func:`fitting.report.estimate_noise`).
-      restarts: when the verdict is suspect, the whole search runs again with the next seed (other random
-        starts and samples), up to this many times; the result with the lowest loss is returned
+      restarts: when the verdict is suspect, the whole search runs again with the next seed and twice the
+        starts (other random starts and samples), up to this many times; the result with the lowest loss is returned
         (``FitResult.search["restarts"]`` counts the rounds run).
     Returns:
       :class:`FitResult`. On KeyboardInterrupt (Ctrl-C) the best parameters
@@ -837,6 +884,8 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
     """
     options = dict(locals())  # (the arguments, for a restart)
     t_start = time.perf_counter()
+    if starts is None:
+        starts = default_starts(scene.lights.num_lights)
     steps, starts, refine, keep = _check_options(restarts=restarts, steps=steps, starts=starts, refine=refine,
                                                  keep=keep, lr=lr, explore=explore, free=free, fixed=fixed,
                                                  init=init)
@@ -888,8 +937,9 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
                      interrupted=interrupted, seconds=time.perf_counter() - t_start,
                      timings={"prepare": t_prep, "adam": t_adam, "refine": t_refine, "report": t_report})
     if (int(restarts) > 0 and not interrupted and steps > 0 and rep is not None and rep.verdict is not None
-            and not rep.verdict.converged):  # a deterministic restart: the next seed
-        again = yield from fit_steps(**{**options, "seed": int(seed) + 1, "restarts": int(restarts) - 1})
+            and not rep.verdict.converged):  # a deterministic restart: the next seed, twice the starts
+        again = yield from fit_steps(**{**options, "seed": int(seed) + 1, "starts": 2 * starts,
+                                        "restarts": int(restarts) - 1})
         if not again.interrupted and again.loss < result.loss:
             result = again
         result.search["restarts"] = again.search["restarts"] + 1
@@ -919,7 +969,8 @@ def truth_report(scene: Scene, targets, truth, *, free: Sequence[str] = P.DEFAUL
     mask = outlier_mask(r, real) if robust else np.repeat(real.reshape(-1), 3)
     m = mask.astype(np.float64)
     return build_report(spec, phi, r * m, J * m[:, None], frame=data.frame, fixed=values, n_data=int(mask.sum()),
-                        noise_floor=noise_floor, tolerances=tolerances).compare(t)
+                        noise_floor=noise_floor, tolerances=tolerances,
+                        systematic=_systematic(data, r, real, m)).compare(t)
 
 
 def fit(*args, **kwargs) -> FitResult:

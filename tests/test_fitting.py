@@ -405,6 +405,20 @@ def test_outlier_mask():
     assert keep.reshape(1, 100, 3)[0, 7].sum() == 0 and keep.sum() == 99 * 3
 
 
+def test_robust_cost_caps_outliers():
+    """Each real residual entry costs min(r^2, tau^2), tau the outlier threshold; padding costs nothing."""
+    real = np.ones((1, 100), bool)
+    real[0, 90:] = False
+    r = np.random.default_rng(0).normal(0, 0.01, (1, 100, 3))
+    r[0, 7, 1] = 0.5
+    r[0, 95] = 9.0  # padding
+    pix = np.abs(r).max(-1)[real]
+    tau = max(6 * 1.4826 * np.median(pix), 5 / 255)
+    want = np.sum(np.minimum(r[real] ** 2, tau ** 2))
+    assert solve.robust_cost(r.reshape(-1), real) == pytest.approx(want)
+    assert want == pytest.approx(np.sum(r[real] ** 2) - 0.25 + tau ** 2)
+
+
 def test_lighting_basis_guess_finds_the_light_directions():
     p0 = tiny(6, num_lights=2, views=2, material={"ks": 0.0})
     static, data, renderer, values, imgs, cams = solve.prepare(p0.scene, p0.targets, cameras=p0.cameras)

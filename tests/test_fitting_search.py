@@ -7,10 +7,13 @@ tests/test_fitting.py (icosphere, two 32 x 32 views, one light).
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
 import fitting
+import jaxshade as js
 from jaxshade import OptionError
 from fitting import params as P, problems, report as R, solve
 
@@ -100,6 +103,7 @@ def test_three_colored_lights_recovered():
     res = fit(pb)
     rep = res.report
     assert res.search["assignments"] == 12
+    assert len(res.start_losses) == solve.default_starts(3) == 48  # 16 per light beyond two
     assert rep.verdict.converged, rep.verdict
     assert rep.success(), rep.failures()  # strict: every parameter, identifiable or not
     assert max(light.rel_error for light in rep.lights) < 1e-3
@@ -159,6 +163,71 @@ def test_residual_structure_tells_a_pattern_from_noise():
     assert not v.converged and "times the noise level" in v.reasons[0]
     with pytest.raises(OptionError, match="noise must be"):
         R.goodness_of_fit([white], [keep], [white], [keep], noise=-1.0)
+
+
+def test_default_starts_grow_with_the_lights():
+    assert [solve.default_starts(k) for k in (0, 1, 2, 3, 4, 8)] == [32, 32, 32, 48, 64, 128]
+
+
+def test_structure_in_the_noise_estimate_does_not_hide_a_correlated_misfit():
+    """A finely faceted target inflates the noise estimate (its Laplacian is structure, not noise); a fit
+    whose residuals sit far below that estimate but form a pattern (neighbors correlated) is suspect, one
+    whose residuals are white at the same level is not, and neither when the noise level is given."""
+    rng = np.random.default_rng(3)
+    keep = np.ones((64, 64), bool)
+    target = 0.5 + 0.05 * rng.choice([-1.0, 1.0], (64, 64, 1)) * np.ones(3)  # a checker of facets
+    assert R.estimate_noise([target], [keep]) > 0.04
+    yy, xx = np.mgrid[0:64, 0:64]
+    facets = ((yy // 3 + xx // 3) % 2 * 2 - 1.0)[..., None] * np.ones(3)  # a misfit constant on 3 x 3 facets
+    white = rng.normal(0, 0.003, (64, 64, 3))
+    v = R.goodness_of_fit([0.003 * facets], [keep], [target], [keep])
+    assert v.status == "suspect" and any("correlated between neighboring pixels" in r for r in v.reasons), v
+    assert v.correlation > 0.3 and v.residual_rms < 0.5 * v.noise
+    assert R.goodness_of_fit([white], [keep], [target], [keep]).converged
+    assert R.goodness_of_fit([0.003 * facets], [keep], [target], [keep], noise=0.04).converged
+    # 8-bit targets: rounding alone leaves correlated residuals of ~QUANTIZATION_SIGMA; not a misfit
+    eight = np.round(target * 255) / 255
+    rounding = R.QUANTIZATION_SIGMA * facets
+    assert R.goodness_of_fit([rounding], [keep], [eight], [keep]).converged
+    assert not R.goodness_of_fit([3 * rounding], [keep], [eight], [keep]).converged
+
+
+def test_a_few_pixels_another_renderer_drew_differently_do_not_bend_the_fit():
+    """Silhouette pixels of the target replaced (another rasterizer's edge rule): the refinement leaves them
+    out and keeps that point, though bending the parameters toward them lowers the full image error."""
+    pb = tiny(2)
+    targets = np.array(pb.targets)
+    for v, cam in enumerate(pb.cameras):
+        inside = np.asarray(js.rasterize(pb.truth_scene.mesh, cam).mask)
+        edge = inside & ~(np.roll(inside, 1, 0) & np.roll(inside, -1, 0) & np.roll(inside, 1, 1) & np.roll(inside, -1, 1))
+        for i, j in np.argwhere(edge)[::7][:4]:
+            targets[v, i, j] = 1.0
+    rep = fitting.fit(pb.scene, targets, cameras=pb.cameras, truth=pb, **FAST).report
+    assert rep.excluded >= 4 and rep.success(), rep.failures()
+    assert max(e.rel_error for e in rep.estimates if e.name != "light_positions") < 2e-3
+
+
+def test_eight_bit_targets_carry_the_rounding_error_in_the_intervals(monkeypatch):
+    """8-bit targets: rounding is shared by pixels of equal value and does not average out. The older
+    assignment mesh (tests/data) with one white light at 96^2 has a flat ambient-only region of ~14 levels,
+    whose rounding moves ka by 3.2%: taken for white noise, that was a confident miss at 26 standard errors.
+    The report's standard errors now include the rounding's effect (patterns drawn from the model image)."""
+    old = js.load_classic_npy(os.path.join(os.path.dirname(__file__), "data", "old_h3_2023.npy"), resolution=(8, 8))
+    pb = problems.make_scene_problem(29, mesh=("old_h3_2023", np.asarray(old.mesh.verts), np.asarray(old.mesh.faces)),
+                                     num_lights=1, views=1, separation_deg=15.0, colored=False, resolution=(96, 96))
+    eight = np.round(np.asarray(pb.targets, np.float64) * 255) / 255
+    rep = fitting.fit(pb.scene, eight, cameras=pb.cameras, truth=pb, **FAST).report
+    assert rep["ka"].rel_error > 0.02  # the rounding's bias is real ...
+    assert rep.confident_misses() == []  # ... and the report says how large it can be
+    for e in rep.estimates:
+        assert abs(e.value - e.truth) <= 4 * e.se, e
+    real = np.ones((2, 5), bool)
+    assert R.quantization_patterns(np.full((2, 5, 3), 0.3), np.full((2, 5, 3), 0.3), real) is None
+    S = R.quantization_patterns(np.full((2, 5, 3), 77 / 255), np.full((2, 5, 3), 0.3), real, samples=8)
+    assert S.shape == (30, 8) and np.abs(S).max() <= 0.5 / 255 / np.sqrt(8) + 1e-12
+    monkeypatch.setattr(solve, "_systematic", lambda *a: None)  # the same fit, rounding taken for white noise
+    white = fitting.fit(pb.scene, eight, cameras=pb.cameras, truth=pb, **FAST).report
+    assert "ka" in white.confident_misses() and rep["ka"].se > 5 * white["ka"].se
 
 
 def test_stuck_fit_is_suspect_and_calls_nothing_identifiable():
@@ -271,18 +340,19 @@ def test_swapped_interchangeable_lights_are_the_same_solution():
 def test_suspect_fit_restarts_with_the_next_seed(monkeypatch):
     """restarts=1: a suspect verdict runs the search again with seed + 1; the lower loss is kept."""
     pb = tiny(1)
-    seeds = []
+    seeds, starts = [], []
     real = solve.fit_steps
 
     def spy(*a, **k):
         seeds.append(k.get("seed"))
+        starts.append(k.get("starts"))
         return real(*a, **k)
 
     monkeypatch.setattr(solve, "fit_steps", spy)
     # steps=2 from the default start: far from converged, so suspect, then one restart
     res = solve.run_steps(solve.fit_steps(pb.scene, pb.targets, cameras=pb.cameras, truth=pb, progress=False,
                                           steps=2, starts=2, keep=2, refine=0, seed=5))
-    assert seeds == [5, 6] and res.search["restarts"] == 1
+    assert seeds == [5, 6] and starts == [2, 4] and res.search["restarts"] == 1  # twice the starts
     none = fitting.fit(pb.scene, pb.targets, cameras=pb.cameras, progress=False, steps=2, starts=2, keep=2, refine=0,
                        restarts=0)
     assert none.search["restarts"] == 0 and not none.report.verdict.converged
