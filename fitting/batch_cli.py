@@ -68,9 +68,7 @@ _TRUTH_FIELDS = ("ka", "kd", "ks", "n", "light_positions", "light_intensities", 
 _VOLATILE = ("seconds", "timings", "finished_at", "process", "batch")  # fields that differ between equal runs
 
 #: fit options of the command: (flag, type, default, help), as ``jaxshade fit``.
-_OPTIMIZER = (("--steps", int, 200, "Adam steps"),
-              ("--starts", int, None, "multi-start: number of light-position starts (default: 32, 16 per light "
-                                      "beyond two)"),
+_OPTIMIZER = (("--steps", int, 200, "Adam steps"), ("--starts", int, 32, "multi-start: number of light-position starts"),
               ("--keep", int, 4, "starts kept after the exploration fifth of the steps"),
               ("--refine", int, 30, "Gauss-Newton iterations after Adam"),
               ("--lr", float, 0.05, "Adam peak learning rate"), ("--seed", int, 0, "seed of the random starts"))

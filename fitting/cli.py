@@ -130,8 +130,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="report errors against the scene file's own material and lights (synthetic targets)")
     g = p.add_argument_group("optimizer")
     g.add_argument("--steps", type=int, default=200, help="Adam steps")
-    g.add_argument("--starts", type=int, default=None,
-                   help="multi-start: number of light-position starts (default: 32, 16 per light beyond two)")
+    g.add_argument("--starts", type=int, default=32, help="multi-start: number of light-position starts")
     g.add_argument("--keep", type=int, default=4, help="starts kept after the exploration fifth of the steps")
     g.add_argument("--refine", type=int, default=30, help="Gauss-Newton iterations after Adam")
     g.add_argument("--lr", type=float, default=0.05, help="Adam peak learning rate (unconstrained units)")

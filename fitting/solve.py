@@ -51,7 +51,7 @@ from .report import Report, Truth, _scales, assign, build_report, goodness_of_fi
 
 __all__ = ["fit", "FitResult", "StepInfo", "TRACE_COUNTS", "FitData", "FitStatic", "prepare", "adam_step",
            "residuals_and_jacobian", "loss_fn", "fit_steps", "Step", "STEP_FUNCTIONS", "run_steps", "truth_report",
-           "default_starts", "robust_cost"]
+           "robust_cost"]
 
 #: Number of times each jitted function was traced (a Python side effect at trace time; tests use it).
 TRACE_COUNTS = {"adam_step": 0, "residuals_and_jacobian": 0}
@@ -520,16 +520,6 @@ def _kept_rms(lm: dict) -> float:
     return math.sqrt(float(np.sum(np.where(m, lm["r"], 0.0) ** 2)) / max(int(m.sum()), 1))
 
 
-def default_starts(num_lights: int) -> int:
-    """The default number of starts of :func:`fit`: 32, and 16 per light for more than two lights.
-
-    The light positions' search space grows with the number of lights (each start is a set of them): on
-    the recovery benchmark (48 problems, 1-4 lights) 32 starts recovered every problem but one with four
-    white lights in one view, whose default search settled in a local minimum; 64 found the truth.
-    """
-    return max(32, 16 * int(num_lights))
-
-
 def _check_options(*, restarts, steps, starts, refine, keep, lr, explore, free, fixed, init):
     """Check :func:`fit_steps`' options (OptionError naming the bad one); returns (steps, starts, refine, keep)
     as ints (keep at least 1)."""
@@ -793,14 +783,14 @@ def _result(scene: Scene, setup: _Setup, found: _Search, start_losses: np.ndarra
 
 
 def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fixed: Mapping[str, Any] | None = None,
-        init: Any = None, cameras=None, steps: int = 200, starts: int | None = None, keep: int = 4, explore: float = 0.2,
+        init: Any = None, cameras=None, steps: int = 200, starts: int = 32, keep: int = 4, explore: float = 0.2,
         lr: float = 0.05, refine: int = 30,
         seed: int = 0, shader: str = "phong", terms="combined", coverage: str = "hard",
         rgb: Sequence[str] | None = None, truth=None, report: bool = True, progress: bool | None = None,
         callback: Callable[[StepInfo], None] | None = None, noise_floor: float = 1 / 255,
         tolerances: Mapping[str, float] | None = None, raster: str = "auto",
         adam_pixels: int | None = 1024, robust: bool = True, polish: int = 2, pad_to: int | None = None,
-        noise: float | None = None, restarts: int = 1):
+        noise: float | None = None, restarts: int = 4):
     """Recover material, light and ambient parameters from target images of known geometry.
 
     Model: the images :func:`jaxshade.render` makes of ``scene`` seen by
@@ -825,9 +815,7 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
       cameras: None, a :class:`jaxshade.Camera` (optionally with a leading
         batch axis of views), or a list of cameras.
       steps: Adam steps. starts: number of starts (light positions differ
-        between starts, see :func:`fitting.params.light_starts`); default
-        :func:`default_starts` (32, and 16 per light for more than two lights:
-        measured, one 4-light problem of the recovery benchmark's 48 needed 64); all run
+        between starts, see :func:`fitting.params.light_starts`); all run
         together (one vmapped step) for the first ``explore`` fraction of the
         steps, then only the ``keep`` best continue (successive halving).
       lr: peak learning rate of Adam in unconstrained units (warm-up + cosine decay).
@@ -870,9 +858,12 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
       noise: standard deviation of the targets' noise, if known; the report's verdict
         (:func:`fitting.report.goodness_of_fit`) compares the residuals with it (default: estimated from
         the targets' own high-frequency content, :func:`fitting.report.estimate_noise`).
-      restarts: when the verdict is suspect, the whole search runs again with the next seed and twice the
-        starts (other random starts and samples), up to this many times; the result with the lowest loss is returned
-        (``FitResult.search["restarts"]`` counts the rounds run).
+      restarts: when the verdict is suspect, the whole search runs again with the next seed (other random
+        starts and samples), up to this many times (default 4: on the recovery benchmark's 4-light problems
+        a search lands in the true basin or not by the luck of its random starts, about one search in three
+        or four for the hardest; more starts per search did not help, since successive halving then keeps
+        the wrong basins' early leaders; a converged fit pays for no restart); the result with
+        the lowest loss is returned (``FitResult.search["restarts"]`` counts the rounds run).
     Returns:
       :class:`FitResult`. On KeyboardInterrupt (Ctrl-C) the best parameters
       found so far are returned with ``interrupted=True``.
@@ -884,8 +875,6 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
     """
     options = dict(locals())  # (the arguments, for a restart)
     t_start = time.perf_counter()
-    if starts is None:
-        starts = default_starts(scene.lights.num_lights)
     steps, starts, refine, keep = _check_options(restarts=restarts, steps=steps, starts=starts, refine=refine,
                                                  keep=keep, lr=lr, explore=explore, free=free, fixed=fixed,
                                                  init=init)
@@ -937,9 +926,8 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
                      interrupted=interrupted, seconds=time.perf_counter() - t_start,
                      timings={"prepare": t_prep, "adam": t_adam, "refine": t_refine, "report": t_report})
     if (int(restarts) > 0 and not interrupted and steps > 0 and rep is not None and rep.verdict is not None
-            and not rep.verdict.converged):  # a deterministic restart: the next seed, twice the starts
-        again = yield from fit_steps(**{**options, "seed": int(seed) + 1, "starts": 2 * starts,
-                                        "restarts": int(restarts) - 1})
+            and not rep.verdict.converged):  # a deterministic restart: the next seed
+        again = yield from fit_steps(**{**options, "seed": int(seed) + 1, "restarts": int(restarts) - 1})
         if not again.interrupted and again.loss < result.loss:
             result = again
         result.search["restarts"] = again.search["restarts"] + 1

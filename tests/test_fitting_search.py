@@ -103,7 +103,6 @@ def test_three_colored_lights_recovered():
     res = fit(pb)
     rep = res.report
     assert res.search["assignments"] == 12
-    assert len(res.start_losses) == solve.default_starts(3) == 48  # 16 per light beyond two
     assert rep.verdict.converged, rep.verdict
     assert rep.success(), rep.failures()  # strict: every parameter, identifiable or not
     assert max(light.rel_error for light in rep.lights) < 1e-3
@@ -163,10 +162,6 @@ def test_residual_structure_tells_a_pattern_from_noise():
     assert not v.converged and "times the noise level" in v.reasons[0]
     with pytest.raises(OptionError, match="noise must be"):
         R.goodness_of_fit([white], [keep], [white], [keep], noise=-1.0)
-
-
-def test_default_starts_grow_with_the_lights():
-    assert [solve.default_starts(k) for k in (0, 1, 2, 3, 4, 8)] == [32, 32, 32, 48, 64, 128]
 
 
 def test_structure_in_the_noise_estimate_does_not_hide_a_correlated_misfit():
@@ -338,7 +333,8 @@ def test_swapped_interchangeable_lights_are_the_same_solution():
 
 
 def test_suspect_fit_restarts_with_the_next_seed(monkeypatch):
-    """restarts=1: a suspect verdict runs the search again with seed + 1; the lower loss is kept."""
+    """restarts=4 (the default): a suspect verdict runs the search again with seed + 1, up to four times; the
+    lowest loss is kept."""
     pb = tiny(1)
     seeds, starts = [], []
     real = solve.fit_steps
@@ -352,7 +348,7 @@ def test_suspect_fit_restarts_with_the_next_seed(monkeypatch):
     # steps=2 from the default start: far from converged, so suspect, then one restart
     res = solve.run_steps(solve.fit_steps(pb.scene, pb.targets, cameras=pb.cameras, truth=pb, progress=False,
                                           steps=2, starts=2, keep=2, refine=0, seed=5))
-    assert seeds == [5, 6] and starts == [2, 4] and res.search["restarts"] == 1  # twice the starts
+    assert seeds == [5, 6, 7, 8, 9] and starts == [2] * 5 and res.search["restarts"] == 4
     none = fitting.fit(pb.scene, pb.targets, cameras=pb.cameras, progress=False, steps=2, starts=2, keep=2, refine=0,
                        restarts=0)
     assert none.search["restarts"] == 0 and not none.report.verdict.converged
