@@ -41,6 +41,28 @@ def test_plan_overflow_under_jit_warns():
         jax.block_until_ready(img)
 
 
+@pytest.mark.parametrize("coverage", ["hard", js.Soft()], ids=["hard", "soft"])
+def test_a_reused_plan_without_capacity_for_a_window_size_counts_what_it_drops(coverage):
+    """A plan made for a small triangle has capacity for small windows only; the grown triangle's windows are
+    of a size the plan has none of (and a plan made while nothing was in view has no window at all). Its
+    pixels cannot be drawn, but they are counted as dropped and warned about: never a silently empty image."""
+    V = np.array([[-0.05, -0.05, 0], [0.05, -0.05, 0], [0, 0.05, 0]], np.float32)
+    F = np.array([[0, 1, 2]], np.int32)
+    cam = js.Camera(eye=(0, 0, 5.0), target=(0, 0, 0), up=(0, 1.0, 0), focal=50.0, sensor=(24.0, 24.0),
+                    resolution=(64, 64))
+    soft = None if coverage == "hard" else coverage
+    small = js.plan_raster(js.Mesh(verts=V, faces=F), cam, soft=soft)
+    behind = js.plan_raster(js.Mesh(verts=V + np.float32([0, 0, 9]), faces=F), cam, soft=soft)
+    assert small.windows > 0 and behind.windows == 0
+    scene = js.Scene(mesh=js.Mesh(verts=V * 20, faces=F), camera=cam,
+                     lights=js.PointLights(positions=[[0.0, 0.0, 5.0]], intensities=[[1.0, 1.0, 1.0]]))
+    assert int(np.asarray(js.render_with_fragments(scene, coverage=coverage)[1].face_id >= 0).sum()) > 1000
+    for plan in (small, behind):
+        with pytest.warns(js.CapacityWarning, match="dropped"):
+            _, frags = js.render_with_fragments(scene, coverage=coverage, plan=plan)
+        assert int(frags.dropped) > 0
+
+
 def test_capacity_check_inside_the_program_can_be_left_out():
     """check_capacity=False: no host callback in the program (JAX's fast dispatch path stays on), no
     warning; the count stays available on the fragments. Concrete results are checked regardless."""

@@ -162,7 +162,9 @@ def enumerate_windows(capacities, size_idx, nx, ny, bbox):
       buckets: static list of (size index b, offset, capacity C) for the nonzero capacities;
       t int32 [W] triangle of each window (W = sum of the capacities); x0, y0 int32 [W] its top-left
       pixel; ok bool [W] a real (not padding) window; needed int32 [len(buckets)] windows each size
-      actually needs (``needed > capacity`` means overflow).
+      actually needs (``needed > capacity`` means overflow); orphans int32 [] windows needed by triangles
+      whose size has no capacity at all (a reused plan whose view or geometry has changed): dropped, and
+      counted.
     """
     buckets, off = [], 0
     for b, cap in enumerate(capacities):
@@ -175,6 +177,7 @@ def enumerate_windows(capacities, size_idx, nx, ny, bbox):
     member = size_idx[None, :] == sizes[:, None]  # [B, T]
     cum = jnp.cumsum(jnp.where(member, n[None, :], 0), axis=1)  # per size, over the triangles
     needed = cum[:, -1]
+    orphans = jnp.sum(jnp.where(jnp.any(member, axis=0), 0, n)).astype(jnp.int32)
     row = jnp.argmax(member, axis=0)  # the triangle's bucket (0 where its size has no capacity: not member)
     start = jnp.take_along_axis(cum, row[None, :], axis=0)[0] - n  # first window within its bucket
     offsets = jnp.asarray(np.array([o for _, o, _ in buckets], np.int32))
@@ -195,7 +198,7 @@ def enumerate_windows(capacities, size_idx, nx, ny, bbox):
     S = jnp.asarray(np.array(WINDOW_SIZES, np.int32)[sizes[bucket_of]])
     x0 = bbox[t, 0] + (local % nxt) * S
     y0 = bbox[t, 2] + (local // nxt) * S
-    return buckets, t, x0, y0, ok, needed
+    return buckets, t, x0, y0, ok, needed, orphans
 
 
 #: compact the drawn raster triangles only when their capacity is at most this fraction of all of them
@@ -225,12 +228,18 @@ def window_pixels(xy, valid, resolution, plan: RasterPlan):
       t int32 [C] triangle of each window; jx int32 [C, 1, S] and iy int32
       [C, S, 1] pixel column and row indices; inb bool [C, S, S] the pixel is in
       its triangle's (margin-expanded, image-clipped) box and the window is
-      real; overflow int32 [] windows needed beyond capacity (> 0: dropped).
+      real; overflow int32 [] windows needed beyond capacity (> 0: dropped; the first bucket's also counts
+      the windows of sizes the plan has no capacity for).
+    A plan without any window yields one empty bucket (C = 0, S = 1) whose overflow counts every window
+    the view needs.
     """
     size_idx, nx, ny, bbox = window_layout(xy, valid, resolution, plan.margin)
     if plan.windows == 0:
+        empty = jnp.zeros((0, 1, 1), jnp.int32)
+        yield jnp.zeros((0,), jnp.int32), empty, empty, empty > 0, jnp.sum(nx * ny).astype(jnp.int32)
         return
-    buckets, t_all, x0_all, y0_all, ok_all, needed = enumerate_windows(plan.capacities, size_idx, nx, ny, bbox)
+    buckets, t_all, x0_all, y0_all, ok_all, needed, orphans = enumerate_windows(plan.capacities, size_idx, nx, ny,
+                                                                               bbox)
     for i, (b, off, cap) in enumerate(buckets):
         S = WINDOW_SIZES[b]
         t, x0, y0, ok = (a[off:off + cap] for a in (t_all, x0_all, y0_all, ok_all))
@@ -239,4 +248,4 @@ def window_pixels(xy, valid, resolution, plan: RasterPlan):
         iy = (y0[:, None] + off_s[None, :])[:, :, None]
         box = bbox[t]
         inb = ok[:, None, None] & (jx <= box[:, 1, None, None]) & (iy <= box[:, 3, None, None])
-        yield t, jx, iy, inb, jnp.maximum(needed[i] - cap, 0)
+        yield t, jx, iy, inb, jnp.maximum(needed[i] - cap, 0) + (orphans if i == 0 else 0)
