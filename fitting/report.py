@@ -318,7 +318,13 @@ def quantized(images, masks) -> bool:
     """Whether the targets are 8-bit images: every object pixel on the 1/255 grid (float [M, N, 3], bool [M, N])."""
     imgs, ms = _grid_stack(images, masks)
     obj = np.concatenate([img[m].reshape(-1) for img, m in zip(imgs, ms)]) if imgs else np.zeros(0)
-    return bool(obj.size) and bool(np.all(np.abs(obj * 255 - np.round(obj * 255)) < 1e-3))
+    return _on_8bit_grid(obj)
+
+
+def _on_8bit_grid(values) -> bool:
+    """Whether there are values and every one is on the 1/255 grid."""
+    v = np.asarray(values, np.float64)
+    return bool(v.size) and bool(np.all(np.abs(v * 255 - np.round(v * 255)) < 1e-3))
 
 
 def quantization_patterns(target, model, real, *, samples: int = 16, seed: int = 0) -> np.ndarray | None:
@@ -339,10 +345,8 @@ def quantization_patterns(target, model, real, *, samples: int = 16, seed: int =
       float [V*P*3, samples]: pattern k is ``e_k / sqrt(samples)`` (so that the patterns' outer products
       sum to the errors' second moment), 0 off the real samples.
     """
-    t = np.asarray(target, np.float64)
     real = np.asarray(real, bool)
-    vals = t[real]
-    if not vals.size or not np.all(np.abs(vals * 255 - np.round(vals * 255)) < 1e-3):
+    if not _on_8bit_grid(np.asarray(target, np.float64)[real]):
         return None
     x = np.clip(np.asarray(model, np.float64), 0.0, 1.0) * 255  # in levels
     V = real.shape[0]
@@ -430,8 +434,8 @@ def goodness_of_fit(residuals, keep, targets, masks, *, noise: float | None = No
     rms = math.sqrt(float(np.mean(flat * flat))) if flat.size else 0.0
     smooth_rms, white, corr = residual_structure(res, ks)
     # 8-bit targets: the rounding error (at most half a level) is smooth where the shading is flat
-    limit = max(smooth * sigma0, floor, white if np.isfinite(white) else 0.0,
-                0.5 / 255 if quantized(targets, masks) else 0.0)
+    eight_bit = quantized(targets, masks)
+    limit = max(smooth * sigma0, floor, white if np.isfinite(white) else 0.0, 0.5 / 255 if eight_bit else 0.0)
     reasons = []
     if rms > level * sigma0 + floor:
         reasons.append(f"the residual RMS {rms:.3g} is {rms / max(sigma0, 1e-300):.3g} times the noise level "
@@ -442,7 +446,7 @@ def goodness_of_fit(residuals, keep, targets, masks, *, noise: float | None = No
     gap = None if rss_gap is None else float(rss_gap) / max(sigma0, 1e-6) ** 2
     if gap is not None and gap < 9.0:
         reasons.append(f"another start with different parameters fits about as well (chi-square gap {gap:.3g})")
-    quant = 2 * QUANTIZATION_SIGMA if quantized(targets, masks) else 0.0
+    quant = 2 * QUANTIZATION_SIGMA if eight_bit else 0.0
     if (noise is None and rms < 0.5 * sigma0 and rms > max(floor, quant) and np.isfinite(corr)
             and corr > max(0.2, 5 / math.sqrt(max(flat.size, 1)))):
         reasons.append(f"the residual RMS {rms:.3g} is far below the noise level estimated from the target "

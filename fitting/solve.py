@@ -366,13 +366,12 @@ def _verdict(renderer: Renderer, imgs, r, mask, spec: P.ParamSpec, phi, frame: P
     keep = [np.asarray(k)[..., 0] > 0.5 for k in kept]
     masks = [np.asarray(c)[..., 0] > 0.5 for c in covered]
     scale = _scales(spec, np.asarray(phi, np.float64), np.asarray(frame.center, np.float64))
-    best = float(np.asarray(r) @ np.asarray(r))
     others = [lm for lm in refined if np.max(
         np.abs(_match_lights_to(spec, np.asarray(lm["phi"]), phi, interchangeable) - phi) / scale) > 2.0]
     gap = other_loss = None
     if others:
         o = min(others, key=lambda lm: lm["cost"])
-        gap = o["cost"] - best
+        gap = o["cost"] - min(lm["cost"] for lm in refined)  # on one measure: the refinements' scores
         other_loss = o["hist"][-1] if o["hist"] else None
     return goodness_of_fit(list(res), keep, imgs, masks, noise=noise, rss_gap=gap, other_loss=other_loss)
 
@@ -473,9 +472,9 @@ def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, 
     phi = np.clip(np.asarray(state["phi"], np.float64), lo, hi)
     r, J = yield from evaluate(phi)
     mask = np.repeat(real.reshape(-1), 3)
-    state.update(phi=phi, r=r, J=J, mask=mask)
     score = (lambda r: robust_cost(r, real)) if robust else (lambda r: float(r @ r))
     best = (score(r), phi, r, J)
+    state.update(phi=phi, r=r, J=J, mask=mask, cost=best[0])
     it_total = 0
     for _round in range(rounds if robust else 1):
         m = mask.astype(np.float64)
@@ -495,12 +494,12 @@ def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, 
             phi, r, J, cost = new, r2, J2, cost2
             mu = max(mu / 4, 1e-12)
             it_total += 1
-            full = float(r @ r)
-            if score(r) < best[0]:
-                best = (score(r), phi, r, J)
+            full, sc = float(r @ r), score(r)
+            if sc < best[0]:
+                best = (sc, phi, r, J)
             state["hist"].append((full + const) / count)
             state["phist"].append(phi.copy())
-            state.update(phi=phi, r=r, J=J, iterations=it_total)
+            state.update(phi=phi, r=r, J=J, iterations=it_total, cost=sc)
             on_step(it_total - 1, state["hist"][-1])
             if decrease <= tol * cost or float(step.max(initial=0.0)) < 1e-9 or cost <= 1e-16 * count:
                 break
@@ -510,8 +509,9 @@ def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, 
         if np.array_equal(new_mask, mask):
             break
         mask = new_mask
-    _, phi, r, J = best
-    state.update(phi=phi, r=r, J=J, mask=outlier_mask(r, real) if robust else np.repeat(real.reshape(-1), 3))
+    cost, phi, r, J = best
+    state.update(phi=phi, r=r, J=J, cost=cost,
+                 mask=outlier_mask(r, real) if robust else np.repeat(real.reshape(-1), 3))
 
 
 def _kept_rms(lm: dict) -> float:
@@ -708,8 +708,7 @@ def _polish(static: FitStatic, data: FitData, candidates: list[int], s_best: int
             yield from _refine(static, data, lm, refine, on_step, robust=robust)
         except KeyboardInterrupt:
             interrupted = True
-        if lm.get("r") is not None:
-            lm["cost"] = robust_cost(lm["r"], _real_pixels(data)) if robust else float(lm["r"] @ lm["r"])
+        if lm.get("r") is not None:  # its "cost": _refine's score of the point it kept
             refined.append(lm)
             if lm_best is None or lm["cost"] < lm_best["cost"]:
                 lm_best = lm

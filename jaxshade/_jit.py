@@ -17,10 +17,12 @@ chosen when it is called:
   - ``xla_cpu_use_fusion_emitters=False`` emits XLA:CPU's loop fusions with its
     older elemental emitter instead of the MLIR fusion emitters, which spend far
     longer compiling a program of many small fusions (the rasterizer's window
-    buckets, the shading's per-light terms). Measured on an idle 2-core machine
-    (``benchmarks/compile_sizes.py``): compile CPU time -35 to -55% (the cat's
-    hard render at 512^2 6.4 -> 4.2 s, the soft forward+backward 20.0 -> 14.6 s),
-    warm times unchanged within noise (interleaved in one process);
+    buckets, the shading's per-light terms). A trade, measured on an idle 2-core
+    machine, each program compiled both ways in one process and timed
+    interleaved: compile CPU time -30 to -45% (the cat's hard render at 512^2
+    5.86 -> 3.46 s, soft forward+backward of an 80k sphere 21.5 -> 15.3 s), warm
+    hard renders 6-38% slower (the cat 7.4 -> 7.8 ms, the 80k sphere 16.3 ->
+    20.2 ms), soft forward+backward -8% / +11% (see the README);
 * on any other backend, or when switched off, no option at all.
 
 Switch: the environment variable ``JAXSHADE_XLA_DEFAULTS=0`` (read, never
