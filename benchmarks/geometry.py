@@ -6,7 +6,9 @@
 
 Parts (``--parts``, default all):
 
-* **pose**: camera-pose recovery on three meshes -- the bundled cat (``jaxshade.cat_scene``), the older
+* **pose**: camera-pose recovery on three meshes -- the bundled cat (``jaxshade.cat_scene``: its own
+  camera, a 12-degree telephoto view in which the cat is about 35 pixels wide at 128^2, and
+  ``cat_framed``: the same scene seen by :func:`perspective_camera`), the older
   assignment mesh (``tests/data/old_h3_2023.npy``, seen by a perspective camera: :func:`perspective_camera`)
   and a generated bumpy, vertex-colored icosphere -- each
   with ``--perturbations`` random starts: the eye moved by 3-15% of its distance to the look-at target in
@@ -71,8 +73,9 @@ def scenes(res) -> dict:
                     lights=js.PointLights(positions=[[2.0, 3.0, 4.0]], intensities=[[1.0, 1.0, 1.0]]),
                     material=js.Material(ka=0.2, kd=0.7, ks=0.3, n=20.0))
     old = js.load_classic_npy(os.path.join(ROOT, "tests", "data", "old_h3_2023.npy"), resolution=res)
-    return {"cat": js.cat_scene(resolution=res), "old_h3_2023": old.replace(camera=perspective_camera(old.mesh, res)),
-            "blob": blob}
+    cat = js.cat_scene(resolution=res)
+    return {"cat": cat, "cat_framed": cat.replace(camera=perspective_camera(cat.mesh, res)),
+            "old_h3_2023": old.replace(camera=perspective_camera(old.mesh, res)), "blob": blob}
 
 
 def perspective_camera(mesh: js.Mesh, res) -> js.Camera:

@@ -28,7 +28,8 @@ cameras, pose and appearance are the starting point).
 
 Model and loss. Each view is rendered by :func:`jaxshade.render_with_fragments`
 with soft coverage (``coverage``, default ``"soft"``; hard coverage has no
-gradient through silhouettes and is refused) and compared with its target:
+gradient through silhouettes: only a Gauss-Newton stage may use it, to refine
+the pixels no silhouette edge blends) and compared with its target:
 the mean squared error of every pixel and channel, averaged over the views;
 with ``masks=`` (target silhouettes in [0, 1]) plus ``silhouette_weight`` times
 the mean squared error of the rendered coverage (the same render with a
@@ -43,7 +44,8 @@ resolution) from coarse to fine: a stage may render at a fraction of
 the resolution against box-downsampled targets (``scale``) and with its own
 coverage (a wide ``Soft(mode="blur")`` first, for example) and a Gaussian blur of the
 residual images (``blur``). The default (:func:`default_schedule`) is Gauss-Newton at every level
-of the pyramid for cameras and pose, Adam when vertices are free. Then damped
+of the pyramid for cameras and pose, then straight-through and hard stages at full size; Adam
+when vertices are free. Then damped
 Gauss-Newton (Levenberg-Marquardt) refines every free parameter but the
 vertices at full resolution with the last stage's coverage, and the report
 (:func:`fitting.report.build_report`) gives the uncertainty and
@@ -218,7 +220,9 @@ class Stage:
 
     Attributes:
       steps: Adam steps, or the most Gauss-Newton iterations (``method="gauss-newton"``).
-      coverage: "soft" or a :class:`jaxshade.Soft` (None: the fit's ``coverage``).
+      coverage: "soft" or a :class:`jaxshade.Soft` (None: the fit's ``coverage``), or "hard" in a
+        Gauss-Newton stage: it fits the pixels the last soft coverage does not blend
+        (:func:`_interior_rows`), in rounds (:data:`HARD_ROUNDS`) as those pixels change.
       scale: integer: render at resolution / scale against targets box-averaged by scale x scale
         (it must divide every view's resolution).
       lr: multiplier of the group learning rates in this stage (Adam).
@@ -268,7 +272,11 @@ def default_schedule(steps: int, cameras: Sequence[Camera], *, method: str = "ad
       antialiased derivative, whose loss against a hard target is exactly 0 at the truth (the
       antialiased model's own minimum lies a fraction of a pixel away). Measured
       (``benchmarks/geometry.py``) it reaches the basin of the truth from eye errors where the Adam
-      pyramid stays in another.
+      pyramid stays in another. Last, a hard stage (``coverage="hard"``): once the silhouettes are right
+      to a fraction of a pixel, the remaining error lies along directions the silhouettes barely see (an
+      orbit of a round object, a distant object's shift against a turn), which the shading inside the
+      object decides; a hard stage fits the pixels no silhouette edge blends (:func:`_interior_rows`),
+      where the hard image is smooth and its Jacobian exact. The final refinement (``refine``) continues with the last stage's coverage.
     """
     steps = int(steps)
     levels = _levels(cameras)
@@ -281,6 +289,7 @@ def default_schedule(steps: int, cameras: Sequence[Camera], *, method: str = "ad
         soft = None if coverage is None else _soft_coverage(coverage)
         if soft is not None and soft.mode == "edge" and not soft.straight_through:
             out.append(Stage(steps=n, scale=1, method=method, coverage=soft.replace(straight_through=True)))
+        out.append(Stage(steps=n, scale=1, method=method, coverage="hard"))
         return tuple(out)
     if method != "adam":
         raise OptionError(f"unknown method {method!r}: choose from {STAGE_METHODS}")
@@ -331,19 +340,26 @@ def _check_schedule(schedule, cams) -> tuple[Stage, ...]:
         if s.method not in STAGE_METHODS:
             raise OptionError(f"schedule stage {i}: unknown method {s.method!r}: choose from {STAGE_METHODS}")
         if s.coverage is not None:
-            _soft_coverage(s.coverage, f"schedule stage {i}: coverage")
+            _soft_coverage(s.coverage, f"schedule stage {i}: coverage", hard=s.method == "gauss-newton")
     return stages
 
 
-def _soft_coverage(coverage, what="coverage"):
+def _soft_coverage(coverage, what="coverage", *, hard: bool = False):
+    """The :class:`jaxshade.Soft` of ``coverage``; None for ``"hard"`` where ``hard`` allows it (a Gauss-Newton
+    stage), else an error."""
     try:
         soft = parse_coverage(coverage)
     except OptionError as e:
         raise OptionError(f"{what}: {e}") from None
-    if soft is None:
-        raise OptionError(f"{what} is 'hard': fitting geometry needs soft coverage (the hard path has no gradient "
-                          "through silhouettes): use 'soft' or a jaxshade.Soft")
+    if soft is None and not hard:
+        raise OptionError(f"{what} is 'hard': the hard path has no gradient through silhouettes, so only a "
+                          "Gauss-Newton stage (a last refinement) may use it; use 'soft' or a jaxshade.Soft")
     return soft
+
+
+def _coverage_arg(soft):
+    """The ``coverage=`` argument of a stage's :class:`jaxshade.Soft` or None (hard)."""
+    return "hard" if soft is None else soft
 
 
 # ----------------------------------------------------------------------------- parameters
@@ -593,8 +609,8 @@ def _objective(static: _Static, plans, phys, data: _Data):
         parts = []
         if static.rgb:
             sc = Scene(mesh=mesh, camera=cam, lights=lights, material=mat, ambient=amb, background=data.background)
-            img, fr = js.render_with_fragments(sc, shader=static.shader, terms=static.terms, coverage=data.soft,
-                                               plan=plan, check_capacity=False)
+            img, fr = js.render_with_fragments(sc, shader=static.shader, terms=static.terms,
+                                               coverage=_coverage_arg(data.soft), plan=plan, check_capacity=False)
             d = d + fr.dropped
             diff = blur_image(img - data.targets[v], data.kernel)
             parts.append(jnp.sqrt(data.weights[0] / (V * M * N * 3)) * diff.reshape(-1))
@@ -604,8 +620,8 @@ def _objective(static: _Static, plans, phys, data: _Data):
             sil = Scene(mesh=white, camera=cam, lights=lights, material=Material(ka=jnp.ones((), dt), kd=0.0, ks=0.0,
                                                                                  n=1.0),
                         ambient=jnp.ones((), dt), background=jnp.zeros((3,), dt))
-            a, fr = js.render_with_fragments(sil, shader="flat", terms="ambient", coverage=data.soft, plan=plan,
-                                             check_capacity=False)
+            a, fr = js.render_with_fragments(sil, shader="flat", terms="ambient", coverage=_coverage_arg(data.soft),
+                                             plan=plan, check_capacity=False)
             d = d + fr.dropped
             diff = blur_image(a[..., 0] - data.masks[v], data.kernel)
             parts.append(jnp.sqrt(data.weights[1] / (V * M * N)) * diff.reshape(-1))
@@ -916,6 +932,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     best = {"loss": np.inf, "phys": phys, "stage": None}
     interrupted = False
     final_data = None
+    last_soft = soft  # the coverage of the last soft stage (the report's Jacobian after a hard one)
     global_step = 0
 
     def result_of(phys, loss, rep=None, iterations=0, timings=None):
@@ -937,14 +954,16 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
         if callback is not None:
             callback(info)
 
-    def gauss_newton(data, phys, iters, stage):
-        """Levenberg-Marquardt from ``phys`` on ``data``'s level: (phi, residuals, Jacobian, iterations)."""
+    def gauss_newton(data, phys, iters, stage, k=1):
+        """Levenberg-Marquardt from ``phys`` on ``data``'s level (scale ``k``): (phi, residuals, Jacobian,
+        iterations). A hard stage uses the interior rows of the start (:func:`_interior_rows`)."""
         rest = {k: v for k, v in phys.items() if k == "vertices"}
         res = data.cameras[0].resolution
         jkey = ("jacobian", static, res, len(cams), type(data.soft), getattr(data.soft, "mode", None))
         jac = js.Replanner(_residuals_and_jacobian,
                            lambda st, phi, rest, d: _views(spec, dict(spec.unflatten(phi), **rest), d),
-                           coverage=data.soft, headroom=headroom, static_argnums=(0,), plan=_LAST_PLANS.get(jkey))
+                           coverage=_coverage_arg(data.soft), headroom=headroom, static_argnums=(0,),
+                           plan=_LAST_PLANS.get(jkey))
 
         def evaluate(phi):
             r, J = jac(static, jnp.asarray(phi, dt), rest, data)
@@ -954,9 +973,25 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
         try:
             r, J = evaluate(phi)
             it = 0
-            if iters > 0:
+            if iters > 0 and data.soft is not None:
                 phi, r, J, it = _levenberg_marquardt(spec, phi, r, J, evaluate, iters, data, rest, global_step,
                                                      best_so_far, notify, history, times, t_start, stage=stage)
+            elif iters > 0:  # a hard stage: rounds of interior rows (the rows change as the fit moves)
+                edge = _soft_coverage(last_soft).replace(straight_through=False)
+                keep = None
+                for _ in range(HARD_ROUNDS):
+                    _, r_soft, _, _ = gauss_newton(stage_data(k, edge), dict(spec.unflatten(jnp.asarray(phi, dt)),
+                                                                             **rest), 0, f"{stage} (edges)", k)
+                    new_keep = _interior_rows(r, r_soft, _residual_scale(static, data.cameras, weights))
+                    if keep is not None and np.array_equal(new_keep, keep):
+                        break
+                    keep = new_keep
+                    phi, r, J, n = _levenberg_marquardt(spec, phi, r, J, evaluate, iters - it, data, rest,
+                                                        global_step + it, best_so_far, notify, history, times,
+                                                        t_start, stage=stage, keep=keep)
+                    it += n
+                    if it >= iters:
+                        break
         finally:
             _remember(jkey, jac.plan)
             plans_used[stage] = list(jac.plans)
@@ -966,12 +1001,13 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     t0 = time.perf_counter()
     try:
         for si, stage in enumerate(stages):
-            cover = soft if stage.coverage is None else _soft_coverage(stage.coverage)
+            cover = soft if stage.coverage is None else _soft_coverage(stage.coverage, hard=True)
             data = stage_data(int(stage.scale), cover, float(stage.blur))
             final_data = data
+            last_soft = last_soft if cover is None else cover
             if stage.method == "gauss-newton":
                 if spec.size:
-                    phi, *_, it = gauss_newton(data, phys, int(stage.steps), si)
+                    phi, *_, it = gauss_newton(data, phys, int(stage.steps), si, int(stage.scale))
                     phys = dict(spec.unflatten(jnp.asarray(phi, dt)), **{k: v for k, v in phys.items()
                                                                         if k == "vertices"})
                     global_step += it
@@ -1024,6 +1060,10 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
         phys = dict(spec.unflatten(jnp.asarray(phi, dt)), **rest)
     t2 = time.perf_counter()
     rep = None
+    if report and r is not None and not interrupted and data.soft is None:
+        # the hard image's Jacobian has no silhouette term: the report's comes from the last soft coverage
+        # (with straight_through, the residuals are the same hard-image ones)
+        _, r, J, _ = gauss_newton(stage_data(1, last_soft), phys, 0, "report")
     if report and r is not None and not interrupted:
         scale = _residual_scale(static, cams, weights)  # weighted residuals -> pixel residuals
         keep = scale > 0
@@ -1040,20 +1080,52 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     return result_of(phys, loss, rep, iterations, timings)
 
 
+#: rounds of a hard stage: its rows are chosen again where the last round converged (at most this many rounds)
+HARD_ROUNDS = 3
+#: a hard stage leaves out residuals above ``max(k sigma, floor)`` (pixel units; sigma: 1.4826 times the
+#: median of the interior nonzero ones): pixels that show another face than the target's
+HARD_OUTLIER_K, HARD_OUTLIER_FLOOR = 6.0, 0.1
+
+
+def _interior_rows(r_hard, r_soft, scale, tol: float = 1e-6):
+    """bool [n]: the residuals of pixels no silhouette edge blends (soft equals hard to ``tol`` in pixel units)
+    and not outliers (:data:`HARD_OUTLIER_K`: a sub-pixel part on the wrong side of a pixel center, which
+    no edge blend sees).
+
+    What a hard stage fits: there the hard image is smooth in the geometry and its Jacobian exact (the
+    shading of each pixel), and its residuals vanish at the truth. Pixels next to a silhouette are left out:
+    a pixel on the wrong side of one has a large residual and no gradient toward the change, and its
+    neighbors' (soft) rows with residual 0 would pin every step (measured on the generated blob: the
+    straight-through stage moves 7% of the remaining error per iteration; one hard iteration brings it from
+    1.6e-3 to 5e-5 of the distance).
+    """
+    safe = np.where(scale > 0, scale, 1.0)
+    interior = (np.abs(r_hard - r_soft) <= tol * scale) & (scale > 0)
+    px = np.abs(r_hard) / safe
+    nz = px[interior & (px > 0)]
+    sigma = 1.4826 * float(np.median(nz)) if nz.size else 0.0
+    return interior & (px <= max(HARD_OUTLIER_K * sigma, HARD_OUTLIER_FLOOR))
+
+
 def _levenberg_marquardt(spec, phi, r, J, evaluate, iters, data, rest, step0, best_fn, notify, history, times,
-                         t_start, tol: float = 1e-12, stage=None):
-    """Projected Levenberg-Marquardt (Marquardt scaling) from ``phi``; returns (phi, r, J, iterations)."""
+                         t_start, tol: float = 1e-12, stage=None, keep=None):
+    """Projected Levenberg-Marquardt (Marquardt scaling) from ``phi``; returns (phi, r, J, iterations).
+
+    ``keep``: None (every residual), or bool [n]: the residuals the cost and the steps use (a hard stage's
+    interior pixels, see :func:`_interior_rows`); ``history`` records the full cost either way.
+    """
     lo, hi = spec.bounds()
-    cost = float(r @ r)
+    w = np.ones_like(r) if keep is None else keep.astype(np.float64)
+    cost = float((r * w) @ (r * w))
     mu = 1e-3
     it = 0
     while it < iters:
-        for delta, mu in damped_steps(J, r, mu, tries=10):
+        for delta, mu in damped_steps(J * w[:, None], r * w, mu, tries=10):
             new = np.clip(phi + delta, lo, hi)
             _check_step(spec, dict(spec.unflatten(jnp.asarray(new)), **rest), data, step0 + it, "Gauss-Newton",
                         best_fn)
             r2, J2 = evaluate(new)
-            cost2 = float(r2 @ r2)
+            cost2 = float((r2 * w) @ (r2 * w))
             if np.isfinite(cost2) and cost2 < cost:
                 break  # accepted
         else:  # no damping decreases the cost
@@ -1062,10 +1134,10 @@ def _levenberg_marquardt(spec, phi, r, J, evaluate, iters, data, rest, step0, be
         phi, r, J, cost = new, r2, J2, cost2
         mu = max(mu / 4, 1e-12)
         it += 1
-        history.append(cost)
+        history.append(float(r @ r))
         times.append(time.perf_counter() - t_start)
-        notify({"phase": "refine", "stage": None if stage == "refine" else stage, "step": it - 1, "loss": cost,
-                "physical": dict(spec.unflatten(jnp.asarray(phi)), **rest)})
+        notify({"phase": "refine", "stage": None if stage == "refine" else stage, "step": it - 1,
+                "loss": history[-1], "physical": dict(spec.unflatten(jnp.asarray(phi)), **rest)})
         if decrease <= tol * max(cost, 1e-300) or cost <= 1e-20:
             break
     return phi, r, J, it

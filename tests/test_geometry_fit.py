@@ -148,6 +148,33 @@ def test_gauss_newton_stages_refine_the_camera_coarse_to_fine():
     assert all(res.traces[k] <= len(res.plans[k]) for k in (0, 1))
 
 
+def test_a_hard_stage_fits_what_the_silhouette_rows_pin():
+    """Near the truth the silhouettes are right and the rest of the error lies along directions they barely
+    see; the straight-through stage's silhouette rows (residual 0, Jacobian not) hold it there, and a hard
+    stage (interior pixels, exact Jacobian) removes most of what is left, without raising the hard loss."""
+    start = TRUTH.replace(camera=moved(TRUTH.camera, 0.03, 4))
+    st = [G.Stage(steps=6, scale=2, method="gauss-newton"),
+          G.Stage(steps=8, method="gauss-newton", coverage=js.Soft(straight_through=True))]
+    a = fitting.fit(start, TARGET, free=("camera",), schedule=st, refine=0, report=False)
+    b = fitting.fit(start, TARGET, free=("camera",), refine=0, report=False,
+                    schedule=st + [G.Stage(steps=8, method="gauss-newton", coverage="hard")])
+    ea, eb = a.camera_errors(TRUTH.camera)[0], b.camera_errors(TRUTH.camera)[0]
+    assert eb < 0.5 * ea, (ea, eb)
+    hard_loss = [float(np.mean((np.asarray(js.render(r.scene)) - TARGET) ** 2)) for r in (a, b)]
+    assert hard_loss[1] <= hard_loss[0]
+    assert G.default_schedule(150, [TRUTH.camera], method="gauss-newton", coverage="soft")[-1].coverage == "hard"
+
+
+def test_interior_rows_leave_out_blended_pixels_and_outliers():
+    scale = np.full(8, 0.5)
+    hard = np.array([0.0, 0.01, 0.02, 0.5, 0.01, 0.0, -0.01, 0.0]) * 0.5
+    soft = hard.copy()
+    soft[1] += 0.1 * 0.5  # an edge blend changed this pixel
+    keep = G._interior_rows(hard, soft, scale)
+    assert keep.tolist() == [True, False, True, False, True, True, True, True]  # index 3: a 0.5 outlier
+    assert G._interior_rows(hard, soft, np.zeros(8)).sum() == 0  # rows without weight are never kept
+
+
 def test_residual_blur_is_a_separable_normalized_gaussian():
     k = G.gaussian_kernel(1.5)
     assert k.shape == (11,) and k.sum() == pytest.approx(1.0) and np.argmax(k) == 5
@@ -269,7 +296,7 @@ def test_a_camera_whose_eye_reaches_its_target_is_named():
     (dict(free=("camera", "shape")), "unknown free parameter"),
     (dict(free=("camera", "camera")), "more than once"),
     (dict(free=("camera",), fixed={"pose": 0.0}), "cannot be fixed"),
-    (dict(free=("camera",), coverage="hard"), "needs soft coverage"),
+    (dict(free=("camera",), coverage="hard"), "only a Gauss-Newton stage"),
     (dict(free=("camera",), coverage="fuzzy"), "unknown coverage"),
     (dict(free=("vertices",), regularizer="bending"), "unknown regularizer"),
     (dict(free=("vertices",), regularizer_weight=-1.0), "regularizer_weight"),
