@@ -154,8 +154,10 @@ def run_joint(args, res) -> dict:
         dirs = rng.normal(size=c.shape)
         dirs *= 0.10 * np.linalg.norm(c - center, axis=1, keepdims=True) / np.linalg.norm(dirs, axis=1, keepdims=True)
         m = sc.material
-        start = sc.replace(camera=perturbed(sc.camera, 0.05, rng),
-                           material=js.Material(ka=m.ka, kd=np.asarray(m.kd) * 0.8, ks=np.asarray(m.ks) * 1.2, n=m.n),
+        ks = np.asarray(m.ks)
+        start = sc.replace(camera=perturbed(sc.camera, 0.05, rng),  # ks 20% up, or down where that leaves [0, 1]
+                           material=js.Material(ka=m.ka, kd=np.asarray(m.kd) * 0.8,
+                                                ks=ks * np.where(ks * 1.2 <= 1, 1.2, 0.8), n=m.n),
                            lights=js.PointLights(positions=(c + dirs).astype(np.float32),
                                                  intensities=sc.lights.intensities))
         t = time.perf_counter()
@@ -264,13 +266,18 @@ def plot(results, path):
 
 def markdown(results, args, stamp) -> str:
     lines = ["# Geometry benchmark (`make bench-geometry`, `benchmarks/geometry.py`)", "",
-             f"Machine: {stamp}.", "",
-             f"Settings: {args.resolution} x {args.resolution} images, the default schedule of `steps={args.steps}` "
-             "(cameras and pose: Gauss-Newton at 1/4, 1/2 and full size, coarse levels blurred first; vertices: "
-             f"Adam) + up to {args.refine} Gauss-Newton iterations; camera fits also see the target's silhouette "
-             f"(a hard render of the true mesh, white on black) with weight {args.silhouette_weight:g} (0: shading alone); "
-             "times are wall seconds per fit with XLA compilation included when a fit brings a new plan"
-             + (" (QUICK smoke run: not the benchmark's numbers)" if args.quick else "") + ".", ""]
+             f"Machine: {stamp}.", ""]
+    machines = results.get("machines", {})
+    if len(set(machines.values())) > 1:  # parts measured by separate runs (``--parts``)
+        lines += ["Parts were measured in separate runs: " + "; ".join(f"{p}: {m}" for p, m in machines.items()) + ".",
+                  ""]
+    lines += [f"Settings: {args.resolution} x {args.resolution} images, the default schedule of `steps={args.steps}` "
+              "(cameras and pose: Gauss-Newton at 1/4, 1/2 and full size, coarse levels blurred first, then a "
+              "straight-through stage and a hard stage at full size; vertices: "
+              f"Adam) + up to {args.refine} Gauss-Newton iterations; camera fits also see the target's silhouette "
+              f"(a hard render of the true mesh, white on black) with weight {args.silhouette_weight:g} "
+              "(0: shading alone); times are wall seconds per fit with XLA compilation included when a fit brings a "
+              "new plan" + (" (QUICK smoke run: not the benchmark's numbers)" if args.quick else "") + ".", ""]
     if "pose" in results:
         lines += ["## Camera-pose recovery (success: eye within 0.1% of the camera distance)", "",
                   "| mesh | faces | success (< 0.1%) | < 0.5% | < 1% | median error | worst error | median time |",
@@ -305,6 +312,23 @@ def markdown(results, args, stamp) -> str:
     return "\n".join(lines)
 
 
+def _earlier(path, args, parts) -> dict:
+    """The parts of an earlier run (same resolution and quick setting) that this run does not redo, each with
+    the machine stamp it was measured on; {} when there is none."""
+    try:
+        with open(path) as f:
+            old = json.load(f)
+    except (OSError, ValueError):
+        return {}
+    same = {k: old.get("settings", {}).get(k) for k in ("resolution", "quick")} == \
+        {"resolution": args.resolution, "quick": args.quick}
+    if not same:
+        return {}
+    stamps = old.get("machines") or {p: old.get("machine") for p in ("pose", "joint", "shape", "schedule") if p in old}
+    kept = {p: old[p] for p in ("pose", "joint", "shape", "schedule") if p in old and p not in parts}
+    return dict(kept, machines={p: stamps.get(p) for p in kept}) if kept else {}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="smoke test: 64 x 64, 2 perturbations, few steps")
@@ -329,11 +353,16 @@ def main(argv=None):
     res = (args.resolution, args.resolution)
     os.makedirs(args.out, exist_ok=True)
     stamp = machine_stamp()
-    results = {"settings": vars(args), "machine": stamp}
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
     runners = {"pose": run_pose, "joint": run_joint, "shape": run_shape, "schedule": run_schedule}
+    bad = [p for p in parts if p not in runners]
+    if bad:
+        ap.error(f"unknown part(s) {bad}: choose from {sorted(runners)}")
+    results = _earlier(os.path.join(args.out, "geometry.json"), args, parts)
+    results.update(settings=vars(args), machine=stamp)
     for p in parts:
         results[p] = runners[p](args, res)
+        results.setdefault("machines", {})[p] = stamp
         with open(os.path.join(args.out, "geometry.json"), "w") as f:  # after every part: a partial run is kept
             json.dump(results, f, indent=1)
     plot(results, os.path.join(args.out, "geometry.png"))

@@ -268,11 +268,12 @@ def default_schedule(steps: int, cameras: Sequence[Camera], *, method: str = "ad
       level, each coarse level first against residuals blurred by a Gaussian of 2 pixels at 1/4 size and
       1 pixel at 1/2 (:attr:`Stage.blur`), then unblurred; at most ``max(10, steps // 4)`` iterations a
       stage (each stops once no damping lowers the loss). With edge-mode ``coverage`` (the default), a
-      last full-size stage uses it with ``straight_through=True``: the hard image's value with the
+      full-size stage uses it with ``straight_through=True``: the hard image's value with the
       antialiased derivative, whose loss against a hard target is exactly 0 at the truth (the
-      antialiased model's own minimum lies a fraction of a pixel away). Measured
-      (``benchmarks/geometry.py``) it reaches the basin of the truth from eye errors where the Adam
-      pyramid stays in another. Last, a hard stage (``coverage="hard"``): once the silhouettes are right
+      antialiased model's own minimum lies a fraction of a pixel away), first against residuals
+      blurred by 1 pixel, then unblurred. The blur lets the Jacobian rows of a pixel's neighbors see a
+      flip the soft model does not blend (a part thinner than a pixel): measured on the cat, a start
+      that the unblurred stage left 0.16% of the distance away ended at 1e-7. Last, a hard stage (``coverage="hard"``): once the silhouettes are right
       to a fraction of a pixel, the remaining error lies along directions the silhouettes barely see (an
       orbit of a round object, a distant object's shift against a turn), which the shading inside the
       object decides; a hard stage fits the pixels no silhouette edge blends (:func:`_interior_rows`),
@@ -288,7 +289,9 @@ def default_schedule(steps: int, cameras: Sequence[Camera], *, method: str = "ad
         out.append(Stage(steps=n, scale=1, method=method))
         soft = None if coverage is None else _soft_coverage(coverage)
         if soft is not None and soft.mode == "edge" and not soft.straight_through:
-            out.append(Stage(steps=n, scale=1, method=method, coverage=soft.replace(straight_through=True)))
+            st = soft.replace(straight_through=True)
+            out += [Stage(steps=n, scale=1, method=method, coverage=st, blur=1.0),
+                    Stage(steps=n, scale=1, method=method, coverage=st)]
         out.append(Stage(steps=n, scale=1, method=method, coverage="hard"))
         return tuple(out)
     if method != "adam":
