@@ -273,11 +273,12 @@ def default_schedule(steps: int, cameras: Sequence[Camera], *, method: str = "ad
       antialiased model's own minimum lies a fraction of a pixel away), first against residuals
       blurred by 1 pixel, then unblurred. The blur lets the Jacobian rows of a pixel's neighbors see a
       flip the soft model does not blend (a part thinner than a pixel): measured on the cat, a start
-      that the unblurred stage left 0.16% of the distance away ended at 1e-7. Last, a hard stage (``coverage="hard"``): once the silhouettes are right
-      to a fraction of a pixel, the remaining error lies along directions the silhouettes barely see (an
-      orbit of a round object, a distant object's shift against a turn), which the shading inside the
-      object decides; a hard stage fits the pixels no silhouette edge blends (:func:`_interior_rows`),
-      where the hard image is smooth and its Jacobian exact. The final refinement (``refine``) continues with the last stage's coverage.
+      that the unblurred stage left 0.16% of the distance away ended at 1e-7. Last, a hard stage
+      (``coverage="hard"``): once the silhouettes are right to a fraction of a pixel, the remaining
+      error lies along directions the silhouettes barely see (an orbit of a round object, a distant
+      object's shift against a turn), which the shading inside the object decides; a hard stage fits
+      the pixels no silhouette edge blends (:func:`_interior_rows`), where the hard image is smooth and
+      its Jacobian exact. The final refinement (``refine``) continues with the last stage's coverage.
     """
     steps = int(steps)
     levels = _levels(cameras)
@@ -957,9 +958,9 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
         if callback is not None:
             callback(info)
 
-    def gauss_newton(data, phys, iters, stage, k=1):
-        """Levenberg-Marquardt from ``phys`` on ``data``'s level (scale ``k``): (phi, residuals, Jacobian,
-        iterations). A hard stage uses the interior rows of the start (:func:`_interior_rows`)."""
+    def gauss_newton(data, phys, iters, stage, level=(1, 0.0)):
+        """Levenberg-Marquardt from ``phys`` on ``data``, made by ``stage_data(*level)`` (scale, blur):
+        (phi, residuals, Jacobian, iterations). A hard stage fits interior rows (:func:`_interior_rows`)."""
         rest = {k: v for k, v in phys.items() if k == "vertices"}
         res = data.cameras[0].resolution
         jkey = ("jacobian", static, res, len(cams), type(data.soft), getattr(data.soft, "mode", None))
@@ -983,8 +984,9 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                 edge = _soft_coverage(last_soft).replace(straight_through=False)
                 keep = None
                 for _ in range(HARD_ROUNDS):
-                    _, r_soft, _, _ = gauss_newton(stage_data(k, edge), dict(spec.unflatten(jnp.asarray(phi, dt)),
-                                                                             **rest), 0, f"{stage} (edges)", k)
+                    at = dict(spec.unflatten(jnp.asarray(phi, dt)), **rest)
+                    _, r_soft, _, _ = gauss_newton(stage_data(level[0], edge, level[1]), at, 0, f"{stage} (edges)",
+                                                   level)
                     new_keep = _interior_rows(r, r_soft, _residual_scale(static, data.cameras, weights))
                     if keep is not None and np.array_equal(new_keep, keep):
                         break
@@ -1010,7 +1012,8 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
             last_soft = last_soft if cover is None else cover
             if stage.method == "gauss-newton":
                 if spec.size:
-                    phi, *_, it = gauss_newton(data, phys, int(stage.steps), si, int(stage.scale))
+                    phi, *_, it = gauss_newton(data, phys, int(stage.steps), si,
+                                               (int(stage.scale), float(stage.blur)))
                     phys = dict(spec.unflatten(jnp.asarray(phi, dt)), **{k: v for k, v in phys.items()
                                                                         if k == "vertices"})
                     global_step += it
