@@ -431,7 +431,7 @@ def test_soft_replace_keeps_the_mode_and_its_settings():
         js.Soft().replace(sigma=2.0)
 
 
-def test_straight_through_is_refused_for_fixed_geometry_and_ends_the_default_camera_schedule():
+def test_straight_through_is_refused_for_fixed_geometry_and_ends_the_default_camera_schedule_before_hard():
     import fitting
     from fitting import geometry as G
 
@@ -440,7 +440,10 @@ def test_straight_through_is_refused_for_fixed_geometry_and_ends_the_default_cam
         fitting.fit(sc, np.zeros((32, 32, 3)), free=("kd",), coverage=js.Soft(straight_through=True))
     cams = [with_camera(sc, resolution=(128, 128)).camera]
     sched = G.default_schedule(40, cams, method="gauss-newton", coverage="soft")
-    assert [(s.scale, s.blur) for s in sched] == [(4, 2.0), (4, 0.0), (2, 1.0), (2, 0.0), (1, 0.0), (1, 0.0)]
-    assert all(s.method == "gauss-newton" for s in sched) and sched[-1].coverage.straight_through
-    assert not G.default_schedule(40, cams, method="gauss-newton", coverage=js.Soft(mode="blur"))[-1].coverage
+    assert [(s.scale, s.blur) for s in sched] == [(4, 2.0), (4, 0.0), (2, 1.0), (2, 0.0), (1, 0.0), (1, 1.0),
+                                                  (1, 0.0), (1, 0.0)]
+    assert all(s.method == "gauss-newton" for s in sched)
+    assert [getattr(s.coverage, "straight_through", s.coverage) for s in sched[4:]] == [None, True, True, "hard"]
+    blur = G.default_schedule(40, cams, method="gauss-newton", coverage=js.Soft(mode="blur"))
+    assert [s.coverage for s in blur[-2:]] == [None, "hard"]  # no straight-through for the blur mode
     assert [s.scale for s in G.default_schedule(40, cams)] == [4, 2, 1]
