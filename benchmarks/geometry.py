@@ -273,7 +273,8 @@ def markdown(results, args, stamp) -> str:
                   ""]
     lines += [f"Settings: {args.resolution} x {args.resolution} images, the default schedule of `steps={args.steps}` "
               "(cameras and pose: Gauss-Newton at 1/4, 1/2 and full size, coarse levels blurred first, then "
-              "straight-through stages (residuals blurred by 1 px, then unblurred) and a hard stage at full size; vertices: "
+              "straight-through stages (residuals blurred by 1 px, then unblurred) and a hard stage at full "
+              "size; vertices: "
               f"Adam) + up to {args.refine} Gauss-Newton iterations; camera fits also see the target's silhouette "
               f"(a hard render of the true mesh, white on black) with weight {args.silhouette_weight:g} "
               "(0: shading alone); times are wall seconds per fit with XLA compilation included when a fit brings a "
