@@ -981,13 +981,16 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                 phi, r, J, it = _levenberg_marquardt(spec, phi, r, J, evaluate, iters, data, rest, global_step,
                                                      best_so_far, notify, history, times, t_start, stage=stage)
             elif iters > 0:  # a hard stage: rounds of interior rows (the rows change as the fit moves)
-                edge = _soft_coverage(last_soft).replace(straight_through=False)
+                edge = last_soft.replace(straight_through=False)
+                scale = _residual_scale(static, data.cameras, weights)
                 keep = None
                 for _ in range(HARD_ROUNDS):
                     at = dict(spec.unflatten(jnp.asarray(phi, dt)), **rest)
+                    # the soft residuals through the soft stages' compiled Jacobian program (its Jacobian is
+                    # not needed; a residual-only program would cost a compile of its own)
                     _, r_soft, _, _ = gauss_newton(stage_data(level[0], edge, level[1]), at, 0, f"{stage} (edges)",
                                                    level)
-                    new_keep = _interior_rows(r, r_soft, _residual_scale(static, data.cameras, weights))
+                    new_keep = _interior_rows(r, r_soft, scale)
                     if keep is not None and np.array_equal(new_keep, keep):
                         break
                     keep = new_keep
@@ -1102,8 +1105,8 @@ def _interior_rows(r_hard, r_soft, scale, tol: float = 1e-6):
     shading of each pixel), and its residuals vanish at the truth. Pixels next to a silhouette are left out:
     a pixel on the wrong side of one has a large residual and no gradient toward the change, and its
     neighbors' (soft) rows with residual 0 would pin every step (measured on the generated blob: the
-    straight-through stage moves 7% of the remaining error per iteration; one hard iteration brings it from
-    1.6e-3 to 5e-5 of the distance).
+    straight-through stage moves 7% of the remaining error per iteration; one hard iteration on every pixel,
+    a first version of this stage, brought it from 1.6e-3 to 5e-5 of the distance).
     """
     safe = np.where(scale > 0, scale, 1.0)
     interior = (np.abs(r_hard - r_soft) <= tol * scale) & (scale > 0)
