@@ -134,7 +134,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--keep", type=int, default=4, help="starts kept after the exploration fifth of the steps")
     g.add_argument("--refine", type=int, default=30, help="Gauss-Newton iterations after Adam")
     g.add_argument("--lr", type=float, default=0.05, help="Adam peak learning rate (unconstrained units)")
-    g.add_argument("--seed", type=int, default=0, help="seed of the random starts")
+    g.add_argument("--seed", type=int, default=0, help="seed of the random starts (geometry: of the restarts' moves)")
     add_progress_flag(g)
     g.add_argument("--diff-gain", type=float, default=4.0, help="gain of the difference image")
     g = p.add_argument_group("verdict (goodness of fit)")
@@ -390,7 +390,7 @@ def _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0) -> in
 
     res = fitting.fit(scene, imgs, cameras=cams, free=free, fixed=fixed, rgb=args.rgb, steps=args.steps,
                       refine=args.refine, shader=shader, terms=terms, regularizer=args.regularizer,
-                      regularizer_weight=args.regularizer_weight)
+                      regularizer_weight=args.regularizer_weight, seed=args.seed)
     out = {
         "scene": os.path.abspath(args.scene), "targets": [os.path.abspath(t) for t in args.targets],
         "free": list(free), "fixed": {k: _jsonable(v) for k, v in fixed.items()},
@@ -399,7 +399,7 @@ def _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0) -> in
         "material": {k: _jsonable(getattr(res.material, k)) for k in ("ka", "kd", "ks", "n")},
         "lights": {"positions": _jsonable(res.lights.positions), "intensities": _jsonable(res.lights.intensities)},
         "ambient": _jsonable(res.ambient), "loss": res.loss, "seconds": res.seconds, "timings": res.timings,
-        "history": _jsonable(res.history), "interrupted": res.interrupted,
+        "history": _jsonable(res.history), "restarts": res.restarts, "interrupted": res.interrupted,
         "report": res.report.to_dict() if res.report is not None else None,
     }
     with open(os.path.join(args.out, "params.json"), "w") as f:

@@ -47,7 +47,10 @@ residual images (``blur``). The default (:func:`default_schedule`) is Gauss-Newt
 of the pyramid for cameras and pose, then straight-through and hard stages at full size; Adam
 when vertices are free. Then damped
 Gauss-Newton (Levenberg-Marquardt) refines every free parameter but the
-vertices at full resolution with the last stage's coverage, and the report
+vertices at full resolution with the last stage's coverage; for cameras and pose,
+restarts of the last stages from the best point moved by a fraction of a pixel
+(``restarts``, :func:`_restart_stages`) while the loss is above the noise floor
+leave the local minima a sub-pixel part or an aliased texture makes; and the report
 (:func:`fitting.report.build_report`) gives the uncertainty and
 identifiability of the pose parameters like the appearance ones (tolerances:
 1e-3 rad for rotations, 1e-3 of the camera distance for camera translations,
@@ -710,7 +713,8 @@ class GeometryResult:
       report: :class:`fitting.report.Report` of every free parameter but the vertices (None if not requested).
       plans: the plan tuples used, per stage (and "refine"); traces: compiles of each stage's step.
       interrupted: a KeyboardInterrupt stopped the fit (best parameters so far).
-      seconds: wall time; timings: {"prepare", "adam", "refine", "report"}.
+      seconds: wall time; timings: {"prepare", "adam", "refine", "restarts", "report"}.
+      restarts: how many restarts of the last stages ran (see ``restarts`` of :func:`fit_geometry`).
     """
 
     scene: Scene
@@ -731,6 +735,7 @@ class GeometryResult:
     timings: dict
     spec: GeometrySpec = None
     iterations: int = 0
+    restarts: int = 0
 
     def camera_errors(self, true_cameras) -> np.ndarray:
         """float [V]: distance of each fitted eye from the true one, in units of the true eye-target distance."""
@@ -747,7 +752,8 @@ class GeometryResult:
 
     def summary(self) -> str:
         head = (f"geometry fit: loss {self.loss:.3e} after {self.stage_ends[-1] if self.stage_ends else 0} steps "
-                f"in {len(self.stage_ends)} stage(s) + {self.iterations} Gauss-Newton iterations, {self.seconds:.1f} s"
+                f"in {len(self.stage_ends)} stage(s) + {self.iterations} Gauss-Newton iterations"
+                + (f", {self.restarts} restart(s)" if self.restarts else "") + f", {self.seconds:.1f} s"
                 + (" (INTERRUPTED: best so far)" if self.interrupted else ""))
         return head + ("\n" + str(self.report) if self.report is not None else "")
 
@@ -819,7 +825,8 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                  silhouette_weight: float = 1.0, regularizer: str = "laplacian", regularizer_weight: float = 1.0,
                  shader: str = "phong", terms="combined", rgb=None, headroom: float = 1.5, report: bool = True,
                  noise_floor: float = 1 / 255, tolerances: Mapping[str, float] | None = None,
-                 callback: Callable[[dict], None] | None = None, progress: bool = False, **unsupported):
+                 callback: Callable[[dict], None] | None = None, progress: bool = False, restarts: int = 4,
+                 restart_pixels: float = 0.3, seed: int = 0, **unsupported):
     """Fit cameras, pose and/or vertices (and appearance) to target images (see the module docstring).
 
     Args:
@@ -841,6 +848,12 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
       shader, terms: the forward model (as :func:`jaxshade.render`).
       headroom: capacity factor of every plan.
       report: compute the uncertainty report; noise_floor, tolerances: as :func:`fitting.report.build_report`.
+      restarts: cameras and pose: while the loss is above ``(0.1 * noise_floor) ** 2`` (a residual RMS
+        of a tenth of the noise floor), run the schedule's last stages (:func:`_restart_stages`) and the
+        refinement again, at most this many times, each from the best point so far moved by a random
+        ``restart_pixels`` (standard deviation, pixels of image motion per coordinate); the lowest loss
+        is kept (0: none). A fit of a noisy photograph never reaches that loss, so it runs them all.
+      seed: the restarts' random moves.
       callback: called after every step with {"phase", "stage", "step", "loss" (before the step),
         "physical" (the parameters after it)}; raising
         KeyboardInterrupt stops the fit (best so far, ``interrupted=True``).
@@ -850,7 +863,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
       OptionError / SceneError for bad input; :class:`FitDiverged` when a step produced an invalid geometry.
     """
     t_start = time.perf_counter()
-    for k in ("starts", "keep", "explore", "polish", "seed", "adam_pixels", "robust", "raster", "pad_to", "truth",
+    for k in ("starts", "keep", "explore", "polish", "adam_pixels", "robust", "raster", "pad_to", "truth",
               "noise"):
         unsupported.pop(k, None)  # options of the appearance fit that a geometry fit has no use for
     if unsupported:
@@ -875,6 +888,10 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     if headroom < 1:
         raise OptionError(f"headroom must be >= 1, got {headroom!r}")
     lrs = _check_lr(lr)
+    if int(restarts) != restarts or restarts < 0:
+        raise OptionError(f"restarts must be an integer >= 0, got {restarts!r}")
+    if not (isinstance(restart_pixels, (int, float, np.floating)) and 0 < restart_pixels < math.inf):
+        raise OptionError(f"restart_pixels must be a positive number, got {restart_pixels!r}")
     if init is not None and not isinstance(init, Mapping):
         raise OptionError(f"init must be a dict {{appearance name: value}} for a geometry fit, got {init!r}")
     if init:
@@ -939,7 +956,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     last_soft = soft  # the coverage of the last soft stage (the report's Jacobian after a hard one)
     global_step = 0
 
-    def result_of(phys, loss, rep=None, iterations=0, timings=None):
+    def result_of(phys, loss, rep=None, iterations=0, timings=None, restarts_run=0):
         verts, fitted = _geometry(spec, phys, stage_data(1, soft))
         mat, lights, amb = P.assemble({k: v for k, v in phys.items() if k in P.NAMES}, fixed_vals)
         sc = scene.replace(mesh=dataclasses.replace(scene.mesh, verts=verts), material=mat, lights=lights,
@@ -949,7 +966,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                               history=np.asarray(history, np.float64), stage_ends=list(stage_ends),
                               times=np.asarray(times, np.float64), report=rep, plans=dict(plans_used),
                               traces=dict(traces), interrupted=interrupted, seconds=time.perf_counter() - t_start,
-                              timings=timings or {}, spec=spec, iterations=iterations)
+                              timings=timings or {}, spec=spec, iterations=iterations, restarts=restarts_run)
 
     def best_so_far():
         return result_of(best["phys"], best["loss"])
@@ -1006,9 +1023,10 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
             traces[stage] = jac.traces
         return phi, r, J, it
 
-    t0 = time.perf_counter()
-    try:
-        for si, stage in enumerate(stages):
+    def run_stages(indexed, phys):
+        """Run the stages ``[(index, Stage)]`` from ``phys``; returns the parameters after the last."""
+        nonlocal final_data, last_soft, global_step
+        for si, stage in indexed:
             cover = soft if stage.coverage is None else _soft_coverage(stage.coverage, hard=True)
             data = stage_data(int(stage.scale), cover, float(stage.blur))
             final_data = data
@@ -1047,6 +1065,11 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
             plans_used[si] = list(step.plans)
             traces[si] = step.traces
             stage_ends.append(len(history))
+        return phys
+
+    t0 = time.perf_counter()
+    try:
+        phys = run_stages(list(enumerate(stages)), phys)
     except KeyboardInterrupt:
         interrupted = True
     t_adam = time.perf_counter() - t0
@@ -1065,6 +1088,36 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
         except KeyboardInterrupt:
             interrupted = True
     t_refine = time.perf_counter() - t1
+    t_restart = time.perf_counter()
+    restarts_run = 0
+    tail = _restart_stages(stages)
+    restart_below = (0.1 * float(noise_floor)) ** 2
+    if (restarts and tail and r is not None and not interrupted and "vertices" not in geo_free
+            and float(r @ r) > restart_below):
+        # the last stages again from the best point moved by about restart_pixels of image motion: a stop a
+        # fraction of a pixel from the truth (a part thinner than a pixel on the wrong side of a pixel
+        # center, a bump of an aliased texture) is a local minimum, and a new start nearby often leaves it
+        rng = np.random.default_rng(seed)
+        best_fit = (float(r @ r), phi, r, J)
+        try:
+            for _ in range(int(restarts)):
+                start = dict(spec.unflatten(jnp.asarray(best_fit[1], dt)))
+                for k in ("camera", "pose"):
+                    if k in start:
+                        jump = rng.normal(size=start[k].shape) * float(restart_pixels) / np.asarray(data.pixels[k])
+                        start[k] = start[k] + jnp.asarray(jump, dt)
+                moved = run_stages(tail, start)
+                phi2, r2, J2, it2 = gauss_newton(data, moved, refine, "refine")
+                iterations += it2
+                restarts_run += 1
+                if float(r2 @ r2) < best_fit[0]:
+                    best_fit = (float(r2 @ r2), phi2, r2, J2)
+                if best_fit[0] <= restart_below:
+                    break
+        except KeyboardInterrupt:
+            interrupted = True
+        _, phi, r, J = best_fit
+    t_restart = time.perf_counter() - t_restart
     if spec.size:
         phys = dict(spec.unflatten(jnp.asarray(phi, dt)), **rest)
     t2 = time.perf_counter()
@@ -1085,8 +1138,27 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
         reg_term = float(regularizer_weight) * float(globals()["regularizer"](static.regularizer, verts, data.reg,
                                                                               frame.radius))
     loss = float(r @ r) + reg_term if r is not None else (history[-1] if history else float("nan"))
-    timings = {"prepare": t_prep, "adam": t_adam, "refine": t_refine, "report": time.perf_counter() - t2}
-    return result_of(phys, loss, rep, iterations, timings)
+    timings = {"prepare": t_prep, "adam": t_adam, "refine": t_refine, "restarts": t_restart,
+               "report": time.perf_counter() - t2}
+    return result_of(phys, loss, rep, iterations, timings, restarts_run)
+
+
+def _restart_stages(stages) -> list:
+    """[(index, Stage)]: what a restart runs again: the trailing full-size Gauss-Newton stages, from the first
+    of them with straight-through or hard coverage (the default schedule's last three) if there is one."""
+    tail = []
+    for si in range(len(stages) - 1, -1, -1):
+        st = stages[si]
+        if st.method != "gauss-newton" or int(st.scale) != 1:
+            break
+        tail.insert(0, (si, st))
+
+    def sharp(st):
+        cov = None if st.coverage is None else _soft_coverage(st.coverage, hard=True)
+        return st.coverage is not None and (cov is None or bool(getattr(cov, "straight_through", False)))
+
+    first = next((i for i, (_, st) in enumerate(tail) if sharp(st)), 0)
+    return tail[first:]
 
 
 #: rounds of a hard stage: its rows are chosen again where the last round converged (at most this many rounds)

@@ -135,7 +135,7 @@ def test_gauss_newton_stages_refine_the_camera_coarse_to_fine():
     seen = []
     res = fitting.fit(start, TARGET, free=("camera",), schedule=[G.Stage(steps=8, scale=2, method="gauss-newton"),
                                                                  G.Stage(steps=8, method="gauss-newton")],
-                      refine=0, report=False, callback=seen.append)
+                      refine=0, report=False, callback=seen.append, restarts=0)
     err0 = float(np.linalg.norm(np.asarray(start.camera.eye) - np.asarray(TRUTH.camera.eye))
                  / np.linalg.norm(np.asarray(TRUTH.camera.eye) - np.asarray(TRUTH.camera.target)))
     assert res.camera_errors(TRUTH.camera)[0] < 0.3 * err0
@@ -155,14 +155,36 @@ def test_a_hard_stage_fits_what_the_silhouette_rows_pin():
     start = TRUTH.replace(camera=moved(TRUTH.camera, 0.03, 4))
     st = [G.Stage(steps=6, scale=2, method="gauss-newton"),
           G.Stage(steps=8, method="gauss-newton", coverage=js.Soft(straight_through=True))]
-    a = fitting.fit(start, TARGET, free=("camera",), schedule=st, refine=0, report=False)
-    b = fitting.fit(start, TARGET, free=("camera",), refine=0, report=False,
+    a = fitting.fit(start, TARGET, free=("camera",), schedule=st, refine=0, report=False, restarts=0)
+    b = fitting.fit(start, TARGET, free=("camera",), refine=0, report=False, restarts=0,
                     schedule=st + [G.Stage(steps=8, method="gauss-newton", coverage="hard")])
     ea, eb = a.camera_errors(TRUTH.camera)[0], b.camera_errors(TRUTH.camera)[0]
     assert eb < 0.5 * ea, (ea, eb)
     hard_loss = [float(np.mean((np.asarray(js.render(r.scene)) - TARGET) ** 2)) for r in (a, b)]
     assert hard_loss[1] <= hard_loss[0]
     assert G.default_schedule(150, [TRUTH.camera], method="gauss-newton", coverage="soft")[-1].coverage == "hard"
+
+
+def test_restarts_rerun_the_last_stages_from_the_best_point_and_keep_the_lowest_loss():
+    """A restart runs the schedule's last full-size Gauss-Newton stages again (from the first straight-through
+    or hard one) from the best point moved by a fraction of a pixel; restarts run while the loss is above a
+    tenth of the noise floor squared, and the result is never worse than without them."""
+    default = G.default_schedule(150, [TRUTH.camera], method="gauss-newton", coverage="soft")
+    tail = G._restart_stages(default)
+    assert [si for si, _ in tail] == [len(default) - 3, len(default) - 2, len(default) - 1]
+    assert [st.coverage.straight_through for _, st in tail[:2]] == [True, True] and tail[2][1].coverage == "hard"
+    assert G._restart_stages([G.Stage(steps=5)]) == []  # Adam stages: none
+    two = [G.Stage(steps=4, scale=2, method="gauss-newton"), G.Stage(steps=4, method="gauss-newton")]
+    assert [si for si, _ in G._restart_stages(two)] == [1]
+    noisy = TARGET + 0.02 * np.random.default_rng(0).normal(size=TARGET.shape)  # its loss stays above the floor
+    start = TRUTH.replace(camera=moved(TRUTH.camera, 0.02, 3))
+    kw = dict(free=("camera",), schedule=two, refine=2, report=False)
+    a = fitting.fit(start, noisy, restarts=0, **kw)
+    b = fitting.fit(start, noisy, restarts=2, seed=1, **kw)
+    assert a.restarts == 0 and b.restarts == 2 and len(b.stage_ends) == 2 + 2  # each restart reruns stage 1
+    assert b.loss <= a.loss and len(b.history) > len(a.history)
+    c = fitting.fit(start, noisy, restarts=2, noise_floor=0.5, **kw)  # already below (0.05)^2: none run
+    assert c.restarts == 0 and c.loss == a.loss
 
 
 def test_interior_rows_leave_out_blended_pixels_and_outliers():
@@ -309,6 +331,8 @@ def test_a_camera_whose_eye_reaches_its_target_is_named():
     (dict(free=("camera",), lr={"camera": -0.1}), "positive"),
     (dict(free=("camera",), init={"kd": 0.5}), "not free"),
     (dict(free=("camera",), steps=-1), "steps"),
+    (dict(free=("camera",), restarts=-1), "restarts must be"),
+    (dict(free=("camera",), restart_pixels=0.0), "restart_pixels must be"),
     (dict(free=("camera",), starts_per_view=3), "not options of a geometry fit"),
 ])
 def test_bad_options_name_the_problem(kw, match):

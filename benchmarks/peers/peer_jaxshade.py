@@ -5,7 +5,7 @@
 forward: the hard path (plan from ``jaxshade.plan_raster`` computed once and checked to fit), jitted with
 ``check_capacity=False``, phong shader (per-pixel lighting, perspective-correct interpolation), float32.
 fwd+bwd: jitted ``jax.grad`` of the image MSE w.r.t. material and light positions through the same render.
-soft forward / soft fwd+bwd: the same with ``coverage=jaxshade.Soft()`` (default sigma, gamma).
+soft forward / soft fwd+bwd: the same with ``coverage=jaxshade.Soft()`` (the default edge mode).
 fit step: what the fitter runs per step with fixed geometry -- the MSE and its gradient through
 ``fitting.objective.predict`` (deferred shading of the fragments rasterized once by ``make_renderer``).
 
@@ -96,7 +96,8 @@ def run(kind, sub, res, repeats):
     if kind.endswith("forward"):  # timed first: its first call includes the compile
         first, ms, _ = W.time_calls(lambda: jax.block_until_ready(fwd(scene, mat, lpos)), repeats)
         return {"ms": ms, "first_s": first, "image": np.asarray(fwd(scene, scene.material, scene.lights.positions)),
-                "computes": ("soft coverage (jaxshade.Soft(): sigma 0.3 px, gamma 0.01)" if soft else "hard z-buffer")
+                "computes": (f"soft coverage (jaxshade.Soft(): edge mode, width {js.Soft().width} px, on the exact z-buffer)" if soft
+                 else "hard z-buffer")
                 + f", {SHADER} shader ({_LIT[SHADER]}), float32, jitted with a precomputed plan (checked once to fit)"}
     true = fwd(scene, scene.material, scene.lights.positions)  # compiled already when the forward workload ran
     if kind == "fit step":
@@ -125,7 +126,9 @@ def run(kind, sub, res, repeats):
 
 
 def main(argv=None):
-    hard_only = lambda key: VARIANT == "jaxshade" or key.startswith(("forward", "fwd+bwd"))  # noqa: E731
+    # the soft rows: the default (Phong) and the Gouraud variant (DEODR's shading model, the like-for-like row)
+    hard_only = lambda key: (VARIANT == "jaxshade" or key.startswith(("forward", "fwd+bwd"))  # noqa: E731
+                             or (VARIANT == "jaxshade_gouraud" and key.startswith("soft")))
     return W.runner_main(VARIANT, run, hard_only,
                          {"jaxshade": getattr(js, "__version__", "dev"), "jax": jax.__version__,
                           "backend": jax.default_backend()}, argv)

@@ -56,8 +56,7 @@ RUNNABLE = ("jaxshade", "jaxshade_nocull", "jaxshade_gouraud", "moderngl", "deod
 OURS = {"jaxshade": {}, "jaxshade_nocull": {"JAXSHADE_PEER_NOCULL": "1"},
         "jaxshade_gouraud": {"JAXSHADE_PEER_SHADER": "gouraud"}}
 NOT_APPLICABLE = {"moderngl": "n/a (not differentiable)", "mitsuba": "n/a (no soft rasterizer)",
-                  "jaxrenderer": "n/a (no soft rasterizer)", "deodr": "n/a", "jaxshade_nocull": "(hard path only)",
-                  "jaxshade_gouraud": "(hard path only)"}
+                  "jaxrenderer": "n/a (no soft rasterizer)", "deodr": "n/a", "jaxshade_nocull": "(hard path only)"}
 BY_DESIGN = {
     "jaxshade_nocull": "same renderer drawing back faces too: identical by construction for a closed sphere",
     "jaxshade_gouraud": "Phong lit per vertex and interpolated (Gouraud) instead of per pixel, as DEODR",
@@ -263,7 +262,9 @@ def report(docs, status, images, args, stamp, total_s):
     span = f"{min(calls)}-{max(calls)}" if calls else "/".join(str(r) for r in sorted(repeats))
     intro = (("**QUICK RUN** (smoke test: one workload per peer, 2 repeats; timings are not results).\n\n"
               if args.quick else "") +
-             f"Command: `make bench-peers` (`python benchmarks/peers/run_all.py`); total {total_s:.0f} s. "
+             (f"Command: `python benchmarks/peers/run_all.py --peers {','.join(args.peers)}`"
+              if args.peers != list(RUNNABLE) else "Command: `make bench-peers` (`python benchmarks/peers/run_all.py`)")
+             + f"; total {total_s:.0f} s. "
              f"Every peer runs all its workloads in one process, in its own virtual environment; each number is "
              f"the median of {span} warm calls (at least {'/'.join(str(r) for r in sorted(repeats))}, then as many "
              f"as fit in {W.TIME_BUDGET_S:g} s, at most {W.MAX_CALLS}; first call excluded and listed separately). "
