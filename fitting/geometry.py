@@ -48,7 +48,7 @@ of the pyramid for cameras and pose, then straight-through and hard stages at fu
 when vertices are free. Then damped
 Gauss-Newton (Levenberg-Marquardt) refines every free parameter but the
 vertices at full resolution with the last stage's coverage; for cameras and pose,
-restarts of the last stages from the best point moved by a fraction of a pixel
+restarts of the last stages from the best point moved a little
 (``restarts``, :func:`_restart_stages`) while the loss is above the noise floor
 leave the local minima a sub-pixel part or an aliased texture makes; and the report
 (:func:`fitting.report.build_report`) gives the uncertainty and
@@ -826,7 +826,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                  shader: str = "phong", terms="combined", rgb=None, headroom: float = 1.5, report: bool = True,
                  noise_floor: float = 1 / 255, tolerances: Mapping[str, float] | None = None,
                  callback: Callable[[dict], None] | None = None, progress: bool = False, restarts: int = 4,
-                 restart_pixels: float = 0.3, seed: int = 0, **unsupported):
+                 restart_scale: float = 5e-4, seed: int = 0, **unsupported):
     """Fit cameras, pose and/or vertices (and appearance) to target images (see the module docstring).
 
     Args:
@@ -851,8 +851,9 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
       restarts: cameras and pose: while the loss is above ``(0.1 * noise_floor) ** 2`` (a residual RMS
         of a tenth of the noise floor), run the schedule's last stages (:func:`_restart_stages`) and the
         refinement again, at most this many times, each from the best point so far moved by a random
-        ``restart_pixels`` (standard deviation, pixels of image motion per coordinate); the lowest loss
-        is kept (0: none). A fit of a noisy photograph never reaches that loss, so it runs them all.
+        ``restart_scale`` per coordinate (standard deviation, physical units: radians, camera distances,
+        bounding radii; 5e-4 moves an eye by about 1e-3 of its distance); the lowest loss is kept (0: none).
+        A fit of a noisy photograph never reaches that loss, so it runs them all.
       seed: the restarts' random moves.
       callback: called after every step with {"phase", "stage", "step", "loss" (before the step),
         "physical" (the parameters after it)}; raising
@@ -890,8 +891,8 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     lrs = _check_lr(lr)
     if int(restarts) != restarts or restarts < 0:
         raise OptionError(f"restarts must be an integer >= 0, got {restarts!r}")
-    if not (isinstance(restart_pixels, (int, float, np.floating)) and 0 < restart_pixels < math.inf):
-        raise OptionError(f"restart_pixels must be a positive number, got {restart_pixels!r}")
+    if not (isinstance(restart_scale, (int, float, np.floating)) and 0 < restart_scale < math.inf):
+        raise OptionError(f"restart_scale must be a positive number, got {restart_scale!r}")
     if init is not None and not isinstance(init, Mapping):
         raise OptionError(f"init must be a dict {{appearance name: value}} for a geometry fit, got {init!r}")
     if init:
@@ -1094,7 +1095,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     restart_below = (0.1 * float(noise_floor)) ** 2
     if (restarts and tail and r is not None and not interrupted and "vertices" not in geo_free
             and float(r @ r) > restart_below):
-        # the last stages again from the best point moved by about restart_pixels of image motion: a stop a
+        # the last stages again from the best point moved by about restart_scale (physical units): a stop a
         # fraction of a pixel from the truth (a part thinner than a pixel on the wrong side of a pixel
         # center, a bump of an aliased texture) is a local minimum, and a new start nearby often leaves it
         rng = np.random.default_rng(seed)
@@ -1104,7 +1105,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                 start = dict(spec.unflatten(jnp.asarray(best_fit[1], dt)))
                 for k in ("camera", "pose"):
                     if k in start:
-                        jump = rng.normal(size=start[k].shape) * float(restart_pixels) / np.asarray(data.pixels[k])
+                        jump = rng.normal(size=start[k].shape) * float(restart_scale)
                         start[k] = start[k] + jnp.asarray(jump, dt)
                 moved = run_stages(tail, start)
                 phi2, r2, J2, it2 = gauss_newton(data, moved, refine, "refine")

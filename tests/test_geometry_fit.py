@@ -167,7 +167,7 @@ def test_a_hard_stage_fits_what_the_silhouette_rows_pin():
 
 def test_restarts_rerun_the_last_stages_from_the_best_point_and_keep_the_lowest_loss():
     """A restart runs the schedule's last full-size Gauss-Newton stages again (from the first straight-through
-    or hard one) from the best point moved by a fraction of a pixel; restarts run while the loss is above a
+    or hard one) from the best point moved a little; restarts run while the loss is above a
     tenth of the noise floor squared, and the result is never worse than without them."""
     default = G.default_schedule(150, [TRUTH.camera], method="gauss-newton", coverage="soft")
     tail = G._restart_stages(default)
@@ -332,7 +332,7 @@ def test_a_camera_whose_eye_reaches_its_target_is_named():
     (dict(free=("camera",), init={"kd": 0.5}), "not free"),
     (dict(free=("camera",), steps=-1), "steps"),
     (dict(free=("camera",), restarts=-1), "restarts must be"),
-    (dict(free=("camera",), restart_pixels=0.0), "restart_pixels must be"),
+    (dict(free=("camera",), restart_scale=0.0), "restart_scale must be"),
     (dict(free=("camera",), starts_per_view=3), "not options of a geometry fit"),
 ])
 def test_bad_options_name_the_problem(kw, match):
