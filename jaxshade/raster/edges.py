@@ -276,12 +276,21 @@ def edge_candidates(face_id, depth, near_silhouette):
     return (front >= 0) & near_silhouette[jnp.maximum(front, 0)]
 
 
+def _grow(near, face_ok, sil, neighbors):
+    across = near[jnp.maximum(neighbors, 0)] & (neighbors >= 0) & ~sil  # [F, 3]
+    return near | (face_ok & jnp.any(across, axis=1))
+
+
 def near_silhouettes(face_ok, sil, neighbors, hops: int):
-    """bool [F]: faces at most ``hops`` neighbors (across non-silhouette edges) from a silhouette edge."""
+    """bool [F]: faces at most ``hops`` neighbors (across non-silhouette edges) from a silhouette edge.
+
+    Each hop is materialized (:func:`jaxshade._fence.fenced`, the CPU backend only): fused, XLA:CPU
+    recomputes the previous hop once per gathered neighbor, 3^hops times the silhouette test per face
+    (measured on the 5k sphere at 256^2, 4 hops: the edge pass 15.3 -> 3.2 ms).
+    """
     near = face_ok & jnp.any(sil, axis=1)
     for _ in range(hops):
-        across = near[jnp.maximum(neighbors, 0)] & (neighbors >= 0) & ~sil  # [F, 3]
-        near = near | (face_ok & jnp.any(across, axis=1))
+        near = fenced(_grow)(near, face_ok, sil, neighbors)
     return near
 
 
