@@ -96,8 +96,8 @@ def run(kind, sub, res, repeats):
     if kind.endswith("forward"):  # timed first: its first call includes the compile
         first, ms, _ = W.time_calls(lambda: jax.block_until_ready(fwd(scene, mat, lpos)), repeats)
         return {"ms": ms, "first_s": first, "image": np.asarray(fwd(scene, scene.material, scene.lights.positions)),
-                "computes": (f"soft coverage (jaxshade.Soft(): edge mode, width {js.Soft().width} px, on the exact z-buffer)" if soft
-                 else "hard z-buffer")
+                "computes": (f"soft coverage (jaxshade.Soft(): edge mode, width {js.Soft().width} px, on the exact "
+                             "z-buffer)" if soft else "hard z-buffer")
                 + f", {SHADER} shader ({_LIT[SHADER]}), float32, jitted with a precomputed plan (checked once to fit)"}
     true = fwd(scene, scene.material, scene.lights.positions)  # compiled already when the forward workload ran
     if kind == "fit step":
