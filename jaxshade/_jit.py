@@ -123,6 +123,7 @@ def _staged(x) -> bool:
 
 
 #: settings read while tracing (the fences: jaxshade._fence registers ``fences_on``): one program per value
+#: (and per :func:`platform`, which the CPU-only code paths read while tracing)
 TRACE_SETTINGS: list = []
 
 
@@ -139,7 +140,8 @@ class _Program:
 
     def _current(self, nested: bool = False):
         opts = None if nested else compiler_options()
-        key = (None if opts is None else tuple(sorted(opts.items())), tuple(setting() for setting in TRACE_SETTINGS))
+        key = (None if opts is None else tuple(sorted(opts.items())), platform(),
+               tuple(setting() for setting in TRACE_SETTINGS))
         jitted = self._jitted.get(key)
         if jitted is None:
             jitted = self._jitted[key] = jax.jit(self._fn, compiler_options=opts, **self._kw)

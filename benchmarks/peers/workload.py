@@ -41,7 +41,8 @@ SUBDIVISIONS = {4: "5k", 5: "20k", 6: "80k"}
 #: (key, kind, subdivisions, resolution) in table order; kind in forward, fwd+bwd, soft forward, soft fwd+bwd, fit step
 WORKLOADS = [(f"forward {SUBDIVISIONS[s]} {r}^2", "forward", s, r) for s in (4, 5, 6) for r in (256, 512)]
 WORKLOADS += [(f"fwd+bwd {SUBDIVISIONS[s]} {r}^2", "fwd+bwd", s, r) for s, r in ((4, 256), (5, 512), (6, 512))]
-WORKLOADS += [("soft forward 5k 256^2", "soft forward", 4, 256), ("soft fwd+bwd 5k 256^2", "soft fwd+bwd", 4, 256)]
+WORKLOADS += [(f"soft {k} {SUBDIVISIONS[s]} {r}^2", f"soft {k}", s, r) for k in ("forward", "fwd+bwd")
+              for s, r in ((4, 256), (5, 512), (6, 512))]
 WORKLOADS += [(f"fit step {SUBDIVISIONS[s]} {r}^2", "fit step", s, r) for s, r in ((4, 256), (5, 512), (6, 512))]
 CHECK_KEY = "forward 5k 256^2"  # the workload whose image is saved for the cross-check
 GRAD_KEY = "fwd+bwd 5k 256^2"  # the workload whose gradient is reported

@@ -4,6 +4,7 @@
   without copying anything;
 * :func:`raster_triangles`, :func:`front_facing`: faces in camera space, near-clipped, optionally culled;
 * :func:`gather_columns`: per-column gathers with a fast backward on CPU;
+* :func:`compact`: the indices of a mask's true entries, in order, padded to a static capacity;
 * :data:`DENSE_CHUNK`: triangles per step of the dense (plan-free) scans;
 * :func:`parse_check_capacity`, :func:`report_dropped`: the capacity check of a plan.
 """
@@ -15,12 +16,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _jit
 from ..camera import world_to_camera
 from ..errors import CapacityWarning, OptionError
 from ..types import Camera
 from .clip import RasterTriangles, clip_near, no_clip
 
-__all__ = ["DENSE_CHUNK", "concrete", "is_concrete", "front_facing", "raster_triangles", "gather_columns", "parse_check_capacity",
+__all__ = ["DENSE_CHUNK", "compact", "concrete", "is_concrete", "front_facing", "raster_triangles", "gather_columns", "parse_check_capacity",
            "report_dropped"]
 
 #: triangles per step of the dense scans (hard and soft)
@@ -41,6 +43,32 @@ def is_concrete(tree) -> bool:
     values count as concrete). Copies nothing: on an accelerator :func:`concrete` is a device-to-host copy."""
     return all(not isinstance(x, jax.core.Tracer) or x.to_concrete_value() is not None
                for x in jax.tree_util.tree_leaves(tree))
+
+
+def compact(mask, capacity: int, fill: int = 0):
+    """The indices of ``mask``'s true entries in increasing order, padded with ``fill`` to ``capacity``.
+
+    Args: mask: bool [n]; capacity: static int; fill: the index of the padding entries.
+    Returns: (idx int32 [capacity], count int32 []: true entries, which may exceed the capacity --
+    those beyond it are left out).
+
+    A scatter of every entry to its rank in the prefix sum; on the CPU backend, when the capacity is small
+    against n (``capacity * log2(n) <= n``), a binary search for each rank in the prefix sum instead:
+    XLA:CPU runs a scatter as a serial loop over its n updates. Measured, jitted alone, idle 2-core
+    machine: the edge pass's 2 x 512^2 pixel pairs into 2560, scatter 4.3-4.6 ms, search 1.1-1.5 ms
+    (``jnp.nonzero(size=...)``: 3.8-3.9 ms); 20480 triangles into 12000, scatter 0.28-0.30 ms, search
+    0.45-0.67 ms.
+    """
+    n = mask.shape[0]
+    c = jnp.cumsum(mask, dtype=jnp.int32)
+    count = c[-1] if n else jnp.zeros((), jnp.int32)
+    if _jit.platform() == "cpu" and 0 < capacity * max(int(np.ceil(np.log2(max(n, 2)))), 1) <= n:
+        k = jnp.arange(1, capacity + 1, dtype=jnp.int32)
+        idx = jnp.searchsorted(c, k, side="left", method="scan_unrolled").astype(jnp.int32)  # first i: c[i] >= k
+        return jnp.where(k <= count, idx, jnp.int32(fill)), count
+    idx = jnp.full((capacity,), fill, jnp.int32).at[jnp.where(mask, c - 1, capacity)].set(
+        jnp.arange(n, dtype=jnp.int32), mode="drop")
+    return idx, count
 
 
 def front_facing(cam):

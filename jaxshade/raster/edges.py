@@ -67,6 +67,7 @@ from .._fence import fenced
 from ..camera import camera_to_pixels, world_to_camera
 from ..numerics import safe_div
 from ..types import Camera
+from .common import compact
 
 __all__ = ["edge_topology", "register_topology", "plan_topology", "silhouette_edges", "edge_candidates", "near_silhouettes", "edge_blends", "antialias",
            "count_edge_candidates"]
@@ -230,7 +231,8 @@ def silhouette_edges(xy, front_ok, faces, opposites):
     x, y = [p[:, i, 0] for i in range(3)], [p[:, i, 1] for i in range(3)]
     area = _cross2(x[1] - x[0], y[1] - y[0], x[2] - x[0], y[2] - y[0])
     distinct = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
-    face_ok = jnp.all(front_ok[faces], axis=1) & distinct & (area != 0)
+    ok = front_ok[faces]
+    face_ok = ok[:, 0] & ok[:, 1] & ok[:, 2] & distinct & (area != 0)
     has = opposites >= 0
     o = jnp.maximum(opposites, 0)
     ox, oy = xy[o, 0], xy[o, 1]  # [F, 3]
@@ -278,7 +280,7 @@ def edge_candidates(face_id, depth, near_silhouette):
 
 def _grow(near, face_ok, sil, neighbors):
     across = near[jnp.maximum(neighbors, 0)] & (neighbors >= 0) & ~sil  # [F, 3]
-    return near | (face_ok & jnp.any(across, axis=1))
+    return near | (face_ok & _any3(across))
 
 
 def near_silhouettes(face_ok, sil, neighbors, hops: int):
@@ -290,7 +292,7 @@ def near_silhouettes(face_ok, sil, neighbors, hops: int):
     in the whole soft render, idle machine, the forward stayed at 11.5 ms and the forward+backward went
     from 13.8 to 10.7 ms, two runs apart).
     """
-    near = face_ok & jnp.any(sil, axis=1)
+    near = face_ok & _any3(sil)
     for _ in range(hops):
         near = fenced(_grow)(near, face_ok, sil, neighbors)
     return near
@@ -306,6 +308,18 @@ def _view(face_id, depth, verts, faces, camera, topology):
 def count_edge_candidates(face_id, depth, verts, faces, camera, topology):
     """int32 []: candidate pixel pairs of a view (the ``edges`` capacity a plan needs)."""
     return jnp.sum(_view(face_id, depth, verts, faces, camera, topology)[3]).astype(jnp.int32)
+
+
+def _pick3(a, edge):
+    """``a[k, edge[k]]`` of a [K, 3] array (or of a list of three [K] arrays) as selects: XLA:CPU runs a
+    gather or a reduction over an axis of 3 as a loop of its own (about 0.1 ms per use for 2560 pairs)."""
+    a0, a1, a2 = (a[:, i] for i in range(3)) if hasattr(a, "shape") else a
+    return jnp.where(edge == 0, a0, jnp.where(edge == 1, a1, a2))
+
+
+def _any3(a):
+    """bool [K]: any of the three columns of a bool [K, 3] (see :func:`_pick3`)."""
+    return a[:, 0] | a[:, 1] | a[:, 2]
 
 
 def _exit_crossing(xy, faces, f, cx, cy, down, ds):
@@ -328,12 +342,12 @@ def _exit_crossing(xy, faces, f, cx, cy, down, ds):
         ts.append(jnp.where(c, ds * inter, 0.0))
         crosses.append(c)
         steep.append(jnp.abs(dv) >= jnp.abs(du))
-    ts, crosses, steep = jnp.stack(ts, 1), jnp.stack(crosses, 1), jnp.stack(steep, 1)
-    # the point leaving toward the other pixel has the largest signed intercept
-    edge = jnp.argmax(jnp.where(crosses, jax.lax.stop_gradient(ts), -jnp.inf), axis=1)
-    onehot = jax.nn.one_hot(edge, 3, dtype=bool)
-    t = jnp.sum(jnp.where(onehot, ts, 0.0), axis=1)
-    return t, edge, jnp.any(onehot & steep, axis=1), jnp.any(crosses, axis=1)
+    # the point leaving toward the other pixel has the largest signed intercept (the first on ties)
+    m = [jnp.where(c, jax.lax.stop_gradient(t), -jnp.inf) for c, t in zip(crosses, ts)]
+    edge = jnp.where(m[1] > m[0], 1, 0)
+    edge = jnp.where(m[2] > jnp.maximum(m[0], m[1]), 2, edge).astype(jnp.int32)
+    found = crosses[0] | crosses[1] | crosses[2]
+    return _pick3(ts, edge), edge, found & _pick3(steep, edge), found
 
 
 def edge_blends(face_id, depth, verts, faces, camera: Camera, topology, *, width, capacity: int | None):
@@ -356,10 +370,9 @@ def edge_blends(face_id, depth, verts, faces, camera: Camera, topology, *, width
         real = cand
         dropped = jnp.zeros((), jnp.int32)
     else:
-        (q,) = jnp.nonzero(cand, size=capacity, fill_value=0)
-        q = q.astype(jnp.int32)
-        real = jnp.arange(capacity) < jnp.sum(cand)
-        dropped = jnp.maximum(jnp.sum(cand) - capacity, 0).astype(jnp.int32)
+        q, n = compact(cand, capacity)
+        real = jnp.arange(capacity) < n
+        dropped = jnp.maximum(n - capacity, 0)
     down = q >= P  # the pair's direction: (p, p + N) instead of (p, p + 1)
     p0 = q % P
     p1 = p0 + jnp.where(down, N, 1)
@@ -376,11 +389,11 @@ def edge_blends(face_id, depth, verts, faces, camera: Camera, topology, *, width
     dc = jnp.zeros(q.shape, dt)
     for _ in range(WALK_HOPS + 1):
         t, edge, steep, crossing = _exit_crossing(xy, faces, f, cx, cy, down, ds)
-        at = jnp.take_along_axis(sil[f], edge[:, None], axis=1)[:, 0]
+        at = _pick3(sil[f], edge)
         new = alive & crossing & at
         hit = hit | (new & steep)
         dc = jnp.where(new, t, dc)
-        nxt = jnp.take_along_axis(topology[0][f], edge[:, None], axis=1)[:, 0]
+        nxt = _pick3(topology[0][f], edge)
         alive = alive & crossing & ~at & (nxt >= 0) & (jax.lax.stop_gradient(t) < 1.0 + CROSSING_SLACK)
         f = jnp.maximum(nxt, 0)
         alive = alive & face_ok[f]

@@ -37,7 +37,7 @@ from ..types import Camera, Mesh
 from .binning import (WINDOW_SIZES, RasterPlan, plan_from_counts, round_capacity, window_counts, window_layout,
                       window_pixels)
 from .clip import RasterTriangles
-from .common import (DENSE_CHUNK, concrete, front_facing, gather_columns, is_concrete, parse_check_capacity,
+from .common import (DENSE_CHUNK, compact, concrete, front_facing, gather_columns, is_concrete, parse_check_capacity,
                      raster_triangles, report_dropped)
 from .cull import culling_is_exact, parse_cull
 from ..numerics import safe_div
@@ -333,11 +333,7 @@ def compact_triangles(tris: RasterTriangles, capacity: int) -> tuple[RasterTrian
     Order is kept, so the depth tie-break by raster id is unchanged.
     Returns: (:class:`RasterTriangles` [capacity], int32 [] valid triangles beyond the capacity).
     """
-    T = tris.valid.shape[0]
-    pos = jnp.cumsum(tris.valid.astype(jnp.int32)) - 1
-    n = pos[-1] + 1
-    idx = jnp.zeros((capacity,), jnp.int32).at[jnp.where(tris.valid, pos, capacity)].set(
-        jnp.arange(T, dtype=jnp.int32), mode="drop")
+    idx, n = compact(tris.valid, capacity)
     ok = jnp.arange(capacity, dtype=jnp.int32) < n
     return (RasterTriangles(cam=tris.cam[idx], basis=tris.basis[idx], valid=ok, parent=tris.parent[idx]),
             jnp.maximum(n - capacity, 0).astype(jnp.int32))

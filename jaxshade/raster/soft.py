@@ -83,7 +83,7 @@ from ..numerics import safe_div, safe_norm, safe_reciprocal, safe_rsqrt
 from ..types import Camera
 from .binning import RasterPlan, window_pixels
 from .clip import RasterTriangles
-from .common import DENSE_CHUNK, gather_columns, raster_triangles
+from .common import DENSE_CHUNK, compact, gather_columns, raster_triangles
 from .setup import ScreenTriangles, pixel_centers, screen_setup
 
 __all__ = ["Soft", "SOFT_MODES", "SoftFragments", "soft_fragments", "composite_soft", "DEFAULT_SOFT"]
@@ -350,8 +350,8 @@ def soft_fragments(verts, faces, camera: Camera, soft: Soft, plan: RasterPlan) -
     tris, st, t, pixel, px, py, live, zrange, dropped = _candidates(verts, faces, camera, soft, plan)
     if plan.fragments > 0:
         Q = t.shape[0]
-        (idx,) = jnp.nonzero(live, size=plan.fragments, fill_value=Q)
-        dropped = dropped + jnp.maximum(jnp.sum(live) - plan.fragments, 0).astype(jnp.int32)
+        idx, n = compact(live, plan.fragments, fill=Q)
+        dropped = dropped + jnp.maximum(n - plan.fragments, 0)
         keep = idx < Q
         idx = jnp.minimum(idx, Q - 1)
         t, px, py = t[idx], px[idx], py[idx]
