@@ -169,7 +169,7 @@ def run_joint(args, res) -> dict:
         row = {"camera_error": float(r.camera_errors(sc.camera)[0]),
                "kd_error": float(abs(float(r.material.kd) - float(m.kd)) / float(m.kd)),
                "ks_error": float(abs(float(r.material.ks) - float(m.ks)) / float(m.ks)),
-               "light_error": light_err, "seconds": sec,
+               "light_error": light_err, "seconds": sec, "light_search_seconds": r.timings.get("light_search"),
                "identifiable": {e.label: e.identifiable for e in r.report.estimates} if r.report else None}
         rows.append(row)
         print(f"joint {k}: {row}", flush=True)

@@ -396,7 +396,7 @@ class GeometrySpec:
         return self.appearance.num_lights
 
     def _geo_shape(self, name):
-        return (self.views, 6) if name == "camera" else (6,)
+        return {"camera": (self.views, 6), "pose": (6,), "vertices": (self.num_verts, 3)}[name]
 
     @property
     def size(self) -> int:
@@ -715,6 +715,8 @@ class GeometryResult:
       interrupted: a KeyboardInterrupt stopped the fit (best parameters so far).
       seconds: wall time; timings: {"prepare", "adam", "refine", "restarts", "report"}.
       restarts: how many restarts of the last stages ran (see ``restarts`` of :func:`fit_geometry`).
+      search: with ``light_search`` (free light positions), the losses of its first two fits and their
+        seconds (:func:`_search_lights_first`); None otherwise.
     """
 
     scene: Scene
@@ -736,6 +738,7 @@ class GeometryResult:
     spec: GeometrySpec = None
     iterations: int = 0
     restarts: int = 0
+    search: dict | None = None
 
     def camera_errors(self, true_cameras) -> np.ndarray:
         """float [V]: distance of each fitted eye from the true one, in units of the true eye-target distance."""
@@ -798,6 +801,18 @@ def _scaled(cam: Camera, k: int) -> Camera:
     return cam if k == 1 else dataclasses.replace(cam, resolution=(M // k, N // k))
 
 
+def _geometry_init(name: str, value, shape: tuple, dtype) -> jnp.ndarray:
+    """The start of a geometry parameter: zeros (no correction) or ``value`` (OptionError if malformed)."""
+    if value is None:
+        return jnp.zeros(shape, dtype)
+    a = np.asarray(value, np.float64)
+    if a.shape != shape:
+        raise OptionError(f"init for {name} must have shape {shape}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise OptionError(f"init for {name} must be finite, got {value!r}")
+    return jnp.asarray(a, dtype)
+
+
 def _check_masks(masks, cams):
     if masks is None:
         return None
@@ -826,7 +841,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                  shader: str = "phong", terms="combined", rgb=None, headroom: float = 1.5, report: bool = True,
                  noise_floor: float = 1 / 255, tolerances: Mapping[str, float] | None = None,
                  callback: Callable[[dict], None] | None = None, progress: bool = False, restarts: int = 4,
-                 restart_scale: float = 5e-4, seed: int = 0, **unsupported):
+                 restart_scale: float = 5e-4, seed: int = 0, light_search: bool = True, **unsupported):
     """Fit cameras, pose and/or vertices (and appearance) to target images (see the module docstring).
 
     Args:
@@ -835,7 +850,8 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
         with ``masks`` (silhouettes only).
       free: names from :data:`GEOMETRY_NAMES` and :data:`fitting.params.NAMES`.
       fixed, rgb: as :func:`fitting.fit` (appearance names only).
-      init: {appearance name: start value} (default: the scene's values).
+      init: {name: start value} of free parameters (default: the scene's values; for "camera" [V, 6],
+        "pose" [6] and "vertices" [Vn, 3], zeros: the corrections of ``physical``).
       cameras: the starting cameras (None: ``scene.camera``).
       coverage: "soft" (default) or a :class:`jaxshade.Soft`: the model's coverage (stages may override).
       schedule: sequence of :class:`Stage` (default :func:`default_schedule` of ``steps``: Gauss-Newton
@@ -854,7 +870,12 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
         ``restart_scale`` per coordinate (standard deviation, physical units: radians, camera distances,
         bounding radii; 5e-4 moves an eye by about 1e-3 of its distance); the lowest loss is kept (0: none).
         A fit of a noisy photograph never reaches that loss, so it runs them all.
-      seed: the restarts' random moves.
+      seed: the restarts' random moves (and the light search's starts).
+      light_search: with free light positions, cameras or pose, and target images: first fit everything
+        but the light positions from the scene's lights, then search the appearance (lights included) with
+        :func:`fitting.fit`'s global light search on the views so found, then fit everything from there
+        (the schedule's last stages, :func:`_restart_stages`): see :func:`_search_lights_first`.
+        False: one local fit of everything from the scene's values.
       callback: called after every step with {"phase", "stage", "step", "loss" (before the step),
         "physical" (the parameters after it)}; raising
         KeyboardInterrupt stops the fit (best so far, ``interrupted=True``).
@@ -896,9 +917,9 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     if init is not None and not isinstance(init, Mapping):
         raise OptionError(f"init must be a dict {{appearance name: value}} for a geometry fit, got {init!r}")
     if init:
-        bad = [n for n in init if n not in app_free]
+        bad = [n for n in init if n not in app_free and n not in geo_free]
         if bad:
-            raise OptionError(f"init given for {bad}, which are not free appearance parameters")
+            raise OptionError(f"init given for {bad}, which are not free parameters")
     imgs = None if targets is None else check_targets(targets, cams)
     mks = _check_masks(masks, cams)
     if imgs is None and mks is None:
@@ -913,6 +934,15 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     terms = parse_terms(terms)
     for cam in cams:
         js.validate_scene(scene.replace(camera=cam))
+    if not isinstance(light_search, bool):
+        raise OptionError(f"light_search must be True or False, got {light_search!r}")
+    if light_search and "light_positions" in app_free and "vertices" not in geo_free and imgs is not None:
+        return _search_lights_first(
+            scene, targets, t_start=t_start, stages=stages, free=free, fixed=fixed, init=init, cameras=cams,
+            coverage=coverage, steps=steps, refine=refine, lr=lr, masks=masks, silhouette_weight=silhouette_weight,
+            shader=shader, terms=terms, rgb=rgb, headroom=headroom, report=report, noise_floor=noise_floor,
+            tolerances=tolerances, callback=callback, progress=progress, restarts=restarts,
+            restart_scale=restart_scale, seed=seed)
 
     dt = scene.mesh.verts.dtype
     frame = P.object_frame(scene)
@@ -922,12 +952,8 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     spec = GeometrySpec(appearance=aspec, geometry=geo_free, views=len(cams), num_verts=scene.mesh.num_verts)
     phys0 = {n: jnp.asarray(values[n] if not (init and n in init) else
                             P._coerce(n, init[n], aspec.shape(n), dt), dt) for n in app_free}
-    if "camera" in geo_free:
-        phys0["camera"] = jnp.zeros((len(cams), 6), dt)
-    if "pose" in geo_free:
-        phys0["pose"] = jnp.zeros((6,), dt)
-    if "vertices" in geo_free:
-        phys0["vertices"] = jnp.zeros((scene.mesh.num_verts, 3), dt)
+    for n in geo_free:
+        phys0[n] = _geometry_init(n, (init or {}).get(n), spec._geo_shape(n), dt)
     fixed_vals = {k: jnp.asarray(v, dt) for k, v in values.items()}
     reg_np = regularizer_data(regularizer, np.asarray(scene.mesh.verts, np.float64), np.asarray(scene.mesh.faces),
                               scene.mesh.num_verts)
@@ -1142,6 +1168,49 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     timings = {"prepare": t_prep, "adam": t_adam, "refine": t_refine, "restarts": t_restart,
                "report": time.perf_counter() - t2}
     return result_of(phys, loss, rep, iterations, timings, restarts_run)
+
+
+def _search_lights_first(scene: Scene, targets, *, t_start: float, stages, free, fixed, init, cameras, seed,
+                         report, progress, callback, restarts, **options) -> "GeometryResult":
+    """A geometry fit with free light positions in three fits (``light_search=True`` of :func:`fit_geometry`).
+
+    A local fit of lights and geometry together stalls where a light's start is wrong: the camera or pose
+    turns to explain the light's highlights and shadows, and both stop in a wrong minimum (measured on the
+    cat, a 5% camera error and lights moved by 10%: 4 of 5 starts failed, with lights off by 28% to 800x
+    of their distance). Instead:
+
+    1. everything but the light positions, from the scene's lights (the schedule ``stages``, no restarts:
+       with wrong lights the loss does not reach the restart threshold): silhouettes and shading place
+       the views to a fraction of a pixel;
+    2. the appearance (all free appearance names) on the views of 1, by :func:`fitting.fit`: its global
+       light search (lighting-basis guesses, many starts) does not start from the scene's lights;
+    3. everything, from 1's geometry and 2's appearance: the last stages of the schedule
+       (:func:`_restart_stages`, all of it if none) and the refinement, restarts and report as usual.
+
+    Returns 3's :class:`GeometryResult`, with ``seconds`` of all three, ``timings["light_search"]`` (1 and
+    2) and ``search`` {"geometry_loss", "appearance_loss", "seconds"}.
+    """
+    from .solve import fit as fit_appearance
+
+    first = tuple(n for n in free if n != "light_positions")
+    init = dict(init or {})
+    common = dict(options, fixed=fixed, cameras=cameras, light_search=False, seed=seed, progress=progress,
+                  callback=callback)
+    geo = fit_geometry(scene, targets, free=first, init={k: v for k, v in init.items() if k in first} or None,
+                       schedule=stages, report=False, restarts=0, **common)
+    app_free = tuple(n for n in free if n in P.NAMES)
+    app = fit_appearance(geo.scene, targets, free=app_free, fixed=fixed, cameras=geo.cameras,
+                         shader=options["shader"], terms=options["terms"], rgb=options["rgb"], seed=seed,
+                         report=False, progress=progress)
+    t_search = time.perf_counter() - t_start
+    start = scene.replace(material=app.material, lights=app.lights, ambient=app.ambient)
+    tail = [st for _, st in _restart_stages(stages)] or list(stages)
+    out = fit_geometry(start, targets, free=free, init={k: geo.physical[k] for k in geo.physical
+                                                        if k in GEOMETRY_NAMES},
+                       schedule=tail, report=report, restarts=restarts, **common)
+    return dataclasses.replace(out, seconds=time.perf_counter() - t_start,
+                               timings=dict(out.timings, light_search=t_search),
+                               search={"geometry_loss": geo.loss, "appearance_loss": app.loss, "seconds": t_search})
 
 
 def _restart_stages(stages) -> list:

@@ -64,7 +64,7 @@ def camera_fit():
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no CapacityWarning (or any other) may reach the user
         res = fitting.fit(start, TARGET, free=("kd", "light_positions", "camera"),
-                          schedule=[G.Stage(steps=30)], refine=6, callback=seen.append)
+                          schedule=[G.Stage(steps=30)], refine=6, callback=seen.append, light_search=False)
     return res, start, before, dict(G.TRACE_COUNTS), seen
 
 
@@ -185,6 +185,40 @@ def test_restarts_rerun_the_last_stages_from_the_best_point_and_keep_the_lowest_
     assert b.loss <= a.loss and len(b.history) > len(a.history)
     c = fitting.fit(start, noisy, restarts=2, noise_floor=0.5, **kw)  # already below (0.05)^2: none run
     assert c.restarts == 0 and c.loss == a.loss
+
+
+def test_light_search_fits_geometry_then_appearance_then_everything():
+    """With free light positions the geometry fit first fits the camera from the scene's (wrong) light, then
+    searches the appearance globally on that view, then fits everything from there: a light started on the
+    wrong side of the object, which a local joint fit does not bring back, is recovered."""
+    start = TRUTH.replace(camera=moved(TRUTH.camera, 0.02, 4),
+                          material=js.Material(ka=0.2, kd=0.5, ks=0.3, n=20.0),
+                          lights=js.PointLights(positions=[[-3.0, -2.0, 4.0]], intensities=[[1.0, 1.0, 1.0]]))
+    kw = dict(free=("kd", "light_positions", "camera"), schedule=[G.Stage(steps=6, method="gauss-newton")],
+              refine=4, report=False, restarts=0)
+    seen = []
+    a = fitting.fit(start, TARGET, light_search=False, **kw)
+    b = fitting.fit(start, TARGET, callback=seen.append, **kw)
+    truth = np.asarray(TRUTH.lights.positions[0], np.float64)
+    err = [np.linalg.norm(np.asarray(r.lights.positions[0], np.float64) - truth) / np.linalg.norm(truth)
+           for r in (a, b)]
+    assert a.search is None and set(b.search) == {"geometry_loss", "appearance_loss", "seconds"}
+    assert b.loss < b.search["geometry_loss"] and b.loss < a.loss, (a.loss, b.search, b.loss)
+    assert err[1] < 0.02 < err[0], err
+    assert b.camera_errors(TRUTH.camera)[0] < 1e-3
+    assert 0 < b.timings["light_search"] < b.seconds
+    assert seen and {s["phase"] for s in seen} == {"refine"}  # the geometry fits' steps reach the callback
+
+
+def test_geometry_init_starts_from_a_given_correction():
+    """init={"camera": ...} starts the correction there (the light search's third fit uses it)."""
+    start = TRUTH.replace(camera=moved(TRUTH.camera, 0.02, 3))
+    kw = dict(free=("camera",), schedule=[G.Stage(steps=6, method="gauss-newton")], refine=2, report=False,
+              restarts=0)
+    a = fitting.fit(start, TARGET, **kw)
+    b = fitting.fit(start, TARGET, init={"camera": a.physical["camera"]}, **dict(kw, refine=0))
+    assert b.history[0] <= a.history[0] * 1e-2
+    assert b.camera_errors(TRUTH.camera)[0] <= a.camera_errors(TRUTH.camera)[0] * 1.01
 
 
 def test_interior_rows_leave_out_blended_pixels_and_outliers():
@@ -334,6 +368,9 @@ def test_a_camera_whose_eye_reaches_its_target_is_named():
     (dict(free=("camera",), restarts=-1), "restarts must be"),
     (dict(free=("camera",), restart_scale=0.0), "restart_scale must be"),
     (dict(free=("camera",), starts_per_view=3), "not options of a geometry fit"),
+    (dict(free=("camera",), init={"camera": np.zeros((2, 6))}), r"init for camera must have shape \(1, 6\)"),
+    (dict(free=("pose",), init={"pose": [np.nan] * 6}), "init for pose must be finite"),
+    (dict(free=("camera", "light_positions"), light_search="yes"), "light_search must be True or False"),
 ])
 def test_bad_options_name_the_problem(kw, match):
     with pytest.raises(js.OptionError, match=match):
