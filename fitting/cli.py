@@ -122,6 +122,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--regularizer", choices=("laplacian", "cotangent", "edge"), default="laplacian",
                    help="shape regularizer of free vertices")
     g.add_argument("--regularizer-weight", type=float, default=1.0, help="weight of the shape regularizer")
+    g.add_argument("--no-light-search", dest="light_search", action="store_false",
+                   help="geometry fits with free light positions: one local fit of everything from the given "
+                        "lights, instead of fitting the geometry, then searching the lights, then both")
     g.add_argument("--fix", type=_parse_fix, action="append", default=[], metavar="NAME=VALUE",
                    help="hold a parameter at a value (repeat); e.g. --fix ks=0.3 --fix kd=0.8,0.7,0.6")
     g.add_argument("--rgb", type=_parse_names, default=None, metavar="NAMES",
@@ -390,7 +393,7 @@ def _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0) -> in
 
     res = fitting.fit(scene, imgs, cameras=cams, free=free, fixed=fixed, rgb=args.rgb, steps=args.steps,
                       refine=args.refine, shader=shader, terms=terms, regularizer=args.regularizer,
-                      regularizer_weight=args.regularizer_weight, seed=args.seed)
+                      regularizer_weight=args.regularizer_weight, seed=args.seed, light_search=args.light_search)
     out = {
         "scene": os.path.abspath(args.scene), "targets": [os.path.abspath(t) for t in args.targets],
         "free": list(free), "fixed": {k: _jsonable(v) for k, v in fixed.items()},
@@ -400,7 +403,7 @@ def _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0) -> in
         "lights": {"positions": _jsonable(res.lights.positions), "intensities": _jsonable(res.lights.intensities)},
         "ambient": _jsonable(res.ambient), "loss": res.loss, "seconds": res.seconds, "timings": res.timings,
         "history": _jsonable(res.history), "restarts": res.restarts, "interrupted": res.interrupted,
-        "report": res.report.to_dict() if res.report is not None else None,
+        "search": res.search, "report": res.report.to_dict() if res.report is not None else None,
     }
     with open(os.path.join(args.out, "params.json"), "w") as f:
         json.dump(out, f, indent=2)

@@ -24,7 +24,8 @@ name            shape       parameter (physical units, the report's)
 
 The appearance names of :mod:`fitting.params` can be free at the same time;
 they start from the scene's values (this is a local refinement: the given
-cameras, pose and appearance are the starting point).
+cameras, pose and appearance are the starting point), except free light
+positions, which are searched first (``light_search``, :func:`_search_lights_first`).
 
 Model and loss. Each view is rendered by :func:`jaxshade.render_with_fragments`
 with soft coverage (``coverage``, default ``"soft"``; hard coverage has no

@@ -397,6 +397,13 @@ def test_cli_accepts_the_geometry_names():
 
     assert _parse_names("kd,camera,pose") == ("kd", "camera", "pose")
     assert _parse_names("vertices") == ("vertices",)
+    import argparse
+
+    from fitting.cli import add_parser
+
+    p = add_parser(argparse.ArgumentParser().add_subparsers())
+    assert p.parse_args(["s.json", "t.png"]).light_search is True
+    assert p.parse_args(["s.json", "t.png", "--no-light-search"]).light_search is False
 
 
 @pytest.mark.slow

@@ -54,17 +54,20 @@ def compact(mask, capacity: int, fill: int = 0):
 
     A scatter of every entry to its rank in the prefix sum; on the CPU backend, when the capacity is small
     against n (``capacity * log2(n) <= n``), a binary search for each rank in the prefix sum instead:
-    XLA:CPU runs a scatter as a serial loop over its n updates. Measured, jitted alone, idle 2-core
-    machine: the edge pass's 2 x 512^2 pixel pairs into 2560, scatter 4.3-4.6 ms, search 1.1-1.5 ms
-    (``jnp.nonzero(size=...)``: 3.8-3.9 ms); 20480 triangles into 12000, scatter 0.28-0.30 ms, search
-    0.45-0.67 ms.
+    XLA:CPU runs a scatter as a serial loop over its n updates. Measured, jitted alone, the 2-core machine
+    under load: 2 x 512^2 pixel pairs into 2560 (the edge pass), scatter 6.3-6.7 ms, search 1.9-2.5 ms
+    (``jnp.nonzero(size=...)``: 5.4-5.8 ms), and the edge pass's blends of the 20k sphere at 512^2 9.4 ->
+    4.9 ms (interleaved in one process); 20480 triangles into 12000, scatter 0.28-0.30 ms, search
+    0.45-0.67 ms. The search is a loop of log2(n) steps (``searchsorted(method="scan")``): unrolled it
+    ran 0.3-0.5 ms faster, but its 1.5k HLO instructions per use took the cat's soft forward at 256^2
+    from 16.6k to 23.4k instructions and its compile from 5.4 to 7.7 s.
     """
     n = mask.shape[0]
     c = jnp.cumsum(mask, dtype=jnp.int32)
     count = c[-1] if n else jnp.zeros((), jnp.int32)
     if _jit.platform() == "cpu" and 0 < capacity * max(int(np.ceil(np.log2(max(n, 2)))), 1) <= n:
         k = jnp.arange(1, capacity + 1, dtype=jnp.int32)
-        idx = jnp.searchsorted(c, k, side="left", method="scan_unrolled").astype(jnp.int32)  # first i: c[i] >= k
+        idx = jnp.searchsorted(c, k, side="left", method="scan").astype(jnp.int32)  # first i: c[i] >= k
         return jnp.where(k <= count, idx, jnp.int32(fill)), count
     idx = jnp.full((capacity,), fill, jnp.int32).at[jnp.where(mask, c - 1, capacity)].set(
         jnp.arange(n, dtype=jnp.int32), mode="drop")
