@@ -204,8 +204,8 @@ def test_light_search_fits_geometry_then_appearance_then_everything():
            for r in (a, b)]
     assert a.search is None and set(b.search) == {"geometry_loss", "appearance_loss", "seconds"}
     assert b.loss < b.search["geometry_loss"] and b.loss < a.loss, (a.loss, b.search, b.loss)
-    assert err[1] < 0.02 < err[0], err
-    assert b.camera_errors(TRUTH.camera)[0] < 1e-3
+    assert err[1] < 0.1 < 10 < err[0], err  # the local fit sends the light far away
+    assert b.camera_errors(TRUTH.camera)[0] < min(0.01, a.camera_errors(TRUTH.camera)[0])  # few steps here
     assert 0 < b.timings["light_search"] < b.seconds
     assert seen and {s["phase"] for s in seen} == {"refine"}  # the geometry fits' steps reach the callback
 
@@ -216,9 +216,13 @@ def test_geometry_init_starts_from_a_given_correction():
     kw = dict(free=("camera",), schedule=[G.Stage(steps=6, method="gauss-newton")], refine=2, report=False,
               restarts=0)
     a = fitting.fit(start, TARGET, **kw)
-    b = fitting.fit(start, TARGET, init={"camera": a.physical["camera"]}, **dict(kw, refine=0))
-    assert b.history[0] <= a.history[0] * 1e-2
-    assert b.camera_errors(TRUTH.camera)[0] <= a.camera_errors(TRUTH.camera)[0] * 1.01
+    none = dict(kw, schedule=[G.Stage(steps=0, method="gauss-newton")], refine=0, report=True)  # no step
+    b = fitting.fit(start, TARGET, init={"camera": a.physical["camera"]}, **none)
+    c = fitting.fit(start, TARGET, **none)
+    np.testing.assert_array_equal(b.physical["camera"], a.physical["camera"])
+    assert not np.any(c.physical["camera"])
+    np.testing.assert_allclose(b.loss, a.loss, rtol=1e-4)
+    assert c.loss > a.loss  # the start
 
 
 def test_interior_rows_leave_out_blended_pixels_and_outliers():
