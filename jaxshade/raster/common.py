@@ -22,8 +22,8 @@ from ..errors import CapacityWarning, OptionError
 from ..types import Camera
 from .clip import RasterTriangles, clip_near, no_clip
 
-__all__ = ["DENSE_CHUNK", "compact", "concrete", "is_concrete", "front_facing", "raster_triangles", "gather_columns", "parse_check_capacity",
-           "report_dropped"]
+__all__ = ["DENSE_CHUNK", "compact", "concrete", "is_concrete", "front_facing", "raster_triangles",
+           "gather_columns", "parse_check_capacity", "report_dropped"]
 
 #: triangles per step of the dense scans (hard and soft)
 DENSE_CHUNK = 16

@@ -69,8 +69,8 @@ from ..numerics import safe_div
 from ..types import Camera
 from .common import compact
 
-__all__ = ["edge_topology", "register_topology", "plan_topology", "silhouette_edges", "edge_candidates", "near_silhouettes", "edge_blends", "antialias",
-           "count_edge_candidates"]
+__all__ = ["edge_topology", "register_topology", "plan_topology", "silhouette_edges", "edge_candidates",
+           "near_silhouettes", "edge_blends", "antialias", "count_edge_candidates"]
 
 #: silhouette edges are searched this many faces beyond the front face along a pixel pair's segment,
 #: across the non-silhouette edges of one surface (faces smaller than a pixel cover no pixel center)
