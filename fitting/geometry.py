@@ -916,7 +916,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     if not (isinstance(restart_scale, (int, float, np.floating)) and 0 < restart_scale < math.inf):
         raise OptionError(f"restart_scale must be a positive number, got {restart_scale!r}")
     if init is not None and not isinstance(init, Mapping):
-        raise OptionError(f"init must be a dict {{appearance name: value}} for a geometry fit, got {init!r}")
+        raise OptionError(f"init must be a dict {{name: value}} for a geometry fit, got {init!r}")
     if init:
         bad = [n for n in init if n not in app_free and n not in geo_free]
         if bad:
@@ -1189,7 +1189,7 @@ def _search_lights_first(scene: Scene, targets, *, t_start: float, stages, free,
        (:func:`_restart_stages`, all of it if none) and the refinement, restarts and report as usual.
 
     Returns 3's :class:`GeometryResult`, with ``seconds`` of all three, ``timings["light_search"]`` (1 and
-    2) and ``search`` {"geometry_loss", "appearance_loss", "seconds"}.
+    2) and ``search`` {"geometry_loss", "appearance_loss", "seconds"}; after an interrupt in 1, 1's.
     """
     from .solve import fit as fit_appearance
 
@@ -1199,6 +1199,8 @@ def _search_lights_first(scene: Scene, targets, *, t_start: float, stages, free,
                   callback=callback)
     geo = fit_geometry(scene, targets, free=first, init={k: v for k, v in init.items() if k in first} or None,
                        schedule=stages, report=False, restarts=0, **common)
+    if geo.interrupted:  # a KeyboardInterrupt (the callback's): the best so far, lights as given
+        return dataclasses.replace(geo, seconds=time.perf_counter() - t_start)
     app_free = tuple(n for n in free if n in P.NAMES)
     app = fit_appearance(geo.scene, targets, free=app_free, fixed=fixed, cameras=geo.cameras,
                          shader=options["shader"], terms=options["terms"], rgb=options["rgb"], seed=seed,

@@ -209,6 +209,12 @@ def test_light_search_fits_geometry_then_appearance_then_everything():
     assert 0 < b.timings["light_search"] < b.seconds
     assert seen and {s["phase"] for s in seen} == {"refine"}  # the geometry fits' steps reach the callback
 
+    def stop(info):
+        raise KeyboardInterrupt
+
+    c = fitting.fit(start, TARGET, callback=stop, **kw)  # interrupted in the first fit: its best so far
+    assert c.interrupted and c.search is None
+
 
 def test_geometry_init_starts_from_a_given_correction():
     """init={"camera": ...} starts the correction there (the light search's third fit uses it)."""
