@@ -202,7 +202,8 @@ def test_render_program_per_backend_same_image(monkeypatch):
     assert not {"cond", "rng_uniform"} & _primitive_names(lambda s: render_module._render_hard(s, *args[1:]), sc)
     gpu = render_module._render_hard_jit(*args)[0]
     np.testing.assert_allclose(gpu, cpu, atol=1e-6)
-    assert (None, (False,)) in render_module._render_hard_jit._jitted  # (options, trace-time settings: fences)
+    # (options, platform, trace-time settings: fences)
+    assert (None, "gpu", (False,)) in render_module._render_hard_jit._jitted
 
 
 # ----------------------------------------------------------------------------- no host reads per eager render
