@@ -65,7 +65,7 @@ def compact(mask, capacity: int, fill: int = 0):
     n = mask.shape[0]
     c = jnp.cumsum(mask, dtype=jnp.int32)
     count = c[-1] if n else jnp.zeros((), jnp.int32)
-    if _jit.platform() == "cpu" and 0 < capacity * max(int(np.ceil(np.log2(max(n, 2)))), 1) <= n:
+    if _jit.platform() == "cpu" and 0 < capacity * int(np.ceil(np.log2(max(n, 2)))) <= n:
         k = jnp.arange(1, capacity + 1, dtype=jnp.int32)
         idx = jnp.searchsorted(c, k, side="left", method="scan").astype(jnp.int32)  # first i: c[i] >= k
         return jnp.where(k <= count, idx, jnp.int32(fill)), count

@@ -289,8 +289,8 @@ def near_silhouettes(face_ok, sil, neighbors, hops: int):
     Each hop is materialized (:func:`jaxshade._fence.fenced`, the CPU backend only): fused, XLA:CPU
     recomputes the previous hop once per gathered neighbor, 3^hops times the silhouette test per face
     (measured on the 5k sphere at 256^2, 4 hops, the pass jitted alone on a loaded machine: 15.3 -> 3.2 ms;
-    in the whole soft render, idle machine, the forward stayed at 11.5 ms and the forward+backward went
-    from 13.8 to 10.7 ms, two runs apart).
+    in the whole soft render on the idle machine the forward+backward went from 13.8 to 10.7 ms, two runs
+    apart).
     """
     near = face_ok & _any3(sil)
     for _ in range(hops):
