@@ -6,13 +6,13 @@
 1. First image: a fresh interpreter renders the cat at 512^2 (``jaxshade.cat_scene``,
    ``jaxshade.render``) with no compilation cache, then a second one with JAX's persistent
    cache filled by a first run (``jaxshade.enable_compilation_cache``); each split into scene
-   set-up, validation, planning (the counting pass) and the render program's trace / lower /
-   compile / run.
+   set-up, validation, planning (on the host, with the fewest window sizes, as ``render`` plans) and
+   the render program's trace / lower / compile / run.
 2. Sizes per stage (this process): jaxpr equations (sub-jaxprs included), StableHLO text size,
    instructions of the optimized HLO, and trace / lower / compile seconds (wall; CPU seconds in
-   parentheses, a better measure on a loaded machine), for the counting pass, the rasterizer,
-   the whole render program (rasterizer + shading + compositing), a soft render and the
-   ambient-only render of a 320-face sphere.
+   parentheses, a better measure on a loaded machine), for the compiled counting pass, the
+   rasterizer, the whole render program (rasterizer + shading + compositing) with every window size
+   and with the fewest, a soft render and the ambient-only render of a 320-face sphere.
 """
 from __future__ import annotations
 
@@ -75,13 +75,16 @@ def sizes(quick: bool) -> list:
     cat = js.cat_scene(resolution=(512, 512))
     cat = RENDER.cast_scene(cat, cat.mesh.verts.dtype)
     # measured before plan_raster runs it: each program's first trace, lowering and compile in this process
-    rows = [("cat 512^2: counting pass (plan_raster)",
+    rows = [("cat 512^2: compiled counting pass (plan_raster off the CPU or at the near plane)",
              stage(H._count, cat.mesh.verts, cat.mesh.faces, cat.camera, 0.0, False))]
     plan = js.plan_raster(cat.mesh, cat.camera)
+    fewest = js.plan_raster(cat.mesh, cat.camera, window_sizes="fewest")
     rows += [("cat 512^2: rasterizer (windows of " + str(sum(c > 0 for c in plan.capacities)) + " sizes)",
               stage(H._rasterize_jit, cat.mesh.verts, cat.mesh.faces, cat.camera, plan, False)),
-             ("cat 512^2: render, phong (rasterize + shade + composite)",
-              stage(RENDER._render_hard_jit, cat, "phong", TERMS, plan, False, True, False))]
+             ("cat 512^2: render, phong (rasterize + shade + composite), every window size",
+              stage(RENDER._render_hard_jit, cat, "phong", TERMS, plan, False, True, False)),
+             (f"cat 512^2: render, phong, the fewest window sizes ({len(fewest.sizes)}; eager render's plan)",
+              stage(RENDER._render_hard_jit, cat, "phong", TERMS, fewest, False, True, False))]
     sphere = sphere_scene(2, 256)
     splan = js.plan_raster(sphere.mesh, sphere.camera)
     rows.append(("sphere 320 faces 256^2: render, flat, ambient only",
@@ -112,7 +115,7 @@ out = {"import": t_import}
 c0 = time.process_time()
 t = time.perf_counter(); scene = js.cat_scene(resolution=(512, 512)); out["scene"] = time.perf_counter() - t
 t = time.perf_counter(); js.validate_scene(scene); out["validate"] = time.perf_counter() - t
-t = time.perf_counter(); plan = js.plan_raster(scene.mesh, scene.camera); out["plan"] = time.perf_counter() - t
+t = time.perf_counter(); plan = js.plan_raster(scene.mesh, scene.camera, window_sizes="fewest"); out["plan"] = time.perf_counter() - t
 sc = R.cast_scene(scene, scene.mesh.verts.dtype)
 args = (sc, "phong", ("ambient", "diffuse", "specular"), plan, False, True, False)
 t = time.perf_counter(); traced = R._render_hard_jit.trace(*args); out["trace"] = time.perf_counter() - t

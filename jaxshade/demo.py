@@ -255,7 +255,7 @@ def render_image(scene: Scene, *, shader="phong", terms="combined", classic=Fals
     t = time.perf_counter()
     if plan is None:
         validate_scene(scene)
-        plan = plan_raster(scene.mesh, scene.camera, cull_backfaces=cull_backfaces)
+        plan = plan_raster(scene.mesh, scene.camera, cull_backfaces=cull_backfaces, window_sizes="fewest")  # as render
     frags = _block(rasterize(scene.mesh, scene.camera, plan=plan, cull_backfaces=cull_backfaces))
     t_raster = time.perf_counter() - t
     img, t_shade = _timed(lambda: _shade_jit(scene, frags.face_id, frags.bary, frags.mask, shader, terms, classic))
@@ -274,7 +274,7 @@ def render_timed(scene: Scene, *, shader="phong", terms="combined", plan=None, c
     t = time.perf_counter()
     if plan is None:
         validate_scene(scene)
-        plan = plan_raster(scene.mesh, scene.camera, cull_backfaces=cull_backfaces)
+        plan = plan_raster(scene.mesh, scene.camera, cull_backfaces=cull_backfaces, window_sizes="fewest")  # as render
     t_plan = time.perf_counter() - t
     img, t_render = _timed(lambda: render(scene, shader=shader, terms=terms, plan=plan, cull_backfaces=cull_backfaces))
     return np.asarray(img), dict(plan_s=t_plan, render_s=t_render, plan=plan)
@@ -405,7 +405,7 @@ def _render_scene_grid(name, scene, out_dir, *, classic, progress, stream):
     scene = cast_scene(scene, scene.mesh.verts.dtype)
     validate_scene(scene)
     mesh, cam = scene.mesh, scene.camera
-    plan = plan_raster(mesh, cam)
+    plan = plan_raster(mesh, cam, window_sizes="fewest")
     frags, t_r0 = _timed(lambda: rasterize(mesh, cam, plan=plan))
     frags, t_r1 = _timed(lambda: rasterize(mesh, cam, plan=plan))
     mask = frags.mask

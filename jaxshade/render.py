@@ -128,7 +128,8 @@ def _prepare(scene: Scene, shader, terms, coverage, plan, cull="auto"):
     if plan is None and scene.mesh.num_faces > 0:
         geometry, softness = (given.mesh.verts, given.mesh.faces, given.camera), _softness_key(soft)
         plan = _plans.get((geometry, softness[0]), (softness[1], cull),
-                          lambda: plan_raster(scene.mesh, scene.camera, soft=soft, cull_backfaces=cull))
+                          lambda: plan_raster(scene.mesh, scene.camera, soft=soft, cull_backfaces=cull,
+                                              window_sizes="fewest"))
     return scene, terms, soft, plan, True
 
 

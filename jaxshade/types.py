@@ -35,26 +35,37 @@ __all__ = ["Mesh", "Camera", "PointLights", "Material", "Scene", "TEXTURE_WRAPS"
 TEXTURE_WRAPS = ("repeat", "clamp")
 
 
+def _host_to_device(a: np.ndarray) -> jnp.ndarray:
+    """A NumPy array on JAX's default device, in JAX's canonical dtype (float64 -> float32 unless x64 is on).
+
+    ``jax.device_put`` compiles nothing; ``jnp.asarray`` of host data compiles a small copy program per shape
+    and dtype (~15 ms each: the cat scene's construction compiled seven of them).
+    """
+    return jax.device_put(a.astype(jax.dtypes.canonicalize_dtype(a.dtype), copy=False))
+
+
 def _float_array(x: Any, name: str) -> jnp.ndarray:
     """Convert to a floating JAX array; integers become the default float dtype."""
     if x is None:
         raise SceneError(f"{name} is required")
-    if not isinstance(x, jax.Array):
+    if isinstance(x, jax.Array):  # device arrays and tracers
+        a = x
+    elif isinstance(x, (int, float)) and not isinstance(x, bool):
+        return jax.device_put(float(x))  # a weakly typed scalar, as jnp.asarray(float) gives
+    else:
         try:
-            kind = np.asarray(x).dtype.kind
-        except (TypeError, ValueError):
-            kind = None
-        if kind in ("U", "S"):
-            raise SceneError(f"{name} must be numeric, got strings (dtype {np.asarray(x).dtype})")
-    try:
-        a = jnp.asarray(x)
-    except (TypeError, ValueError) as e:
-        raise SceneError(f"{name} could not be converted to an array: {e}") from None
-    if a.dtype == jnp.bool_ or not (jnp.issubdtype(a.dtype, jnp.floating) or jnp.issubdtype(a.dtype, jnp.integer)):
+            a = np.asarray(x)
+        except jax.errors.TracerArrayConversionError:  # a sequence holding traced values
+            a = jnp.asarray(x)
+        except (TypeError, ValueError) as e:
+            raise SceneError(f"{name} could not be converted to an array: {e}") from None
+        if a.dtype.kind in ("U", "S"):
+            raise SceneError(f"{name} must be numeric, got strings (dtype {a.dtype})")
+    if a.dtype == np.bool_ or not (jnp.issubdtype(a.dtype, jnp.floating) or jnp.issubdtype(a.dtype, jnp.integer)):
         raise SceneError(f"{name} must be numeric, got dtype {a.dtype}")
     if not jnp.issubdtype(a.dtype, jnp.floating):
         a = a.astype(jnp.result_type(float))
-    return a
+    return _host_to_device(a) if isinstance(a, np.ndarray) else a
 
 
 def _int_array(x: Any, name: str) -> jnp.ndarray:
@@ -71,6 +82,8 @@ def _int_array(x: Any, name: str) -> jnp.ndarray:
         lim = np.iinfo(np.int32)
         if an.size and (an.min() < lim.min or an.max() > lim.max):  # the int32 cast would wrap silently
             raise SceneError(f"{name} has index {an.max() if an.max() > lim.max else an.min()} outside the int32 range")
+    if isinstance(a, np.ndarray):
+        return _host_to_device(a.astype(np.int32, copy=False))
     return jnp.asarray(a, dtype=jnp.int32)
 
 

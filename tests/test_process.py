@@ -289,14 +289,14 @@ def test_cli_commands_use_the_cache_unless_opted_out(cmd):
 
 @pytest.mark.slow
 def test_cli_second_render_hits_the_compilation_cache(tmp_path):
-    """`jaxshade render` turns the persistent cache on: a second run in a fresh process loads the counting
-    pass and the render program from it (and --no-compile-cache does not)."""
+    """`jaxshade render` turns the persistent cache on: a second run in a fresh process loads the render
+    program from it (and --no-compile-cache does not); the plan is counted on the host, compiling nothing."""
     cache = str(tmp_path / "cache")
     log1, first = _cli_render(cache)
     assert "Persistent compilation cache hit for 'jit__render_hard'" not in log1
     log2, second = _cli_render(cache)
-    for name in ("jit__render_hard", "jit__count"):
-        assert f"Persistent compilation cache hit for '{name}'" in log2, name
+    assert "Persistent compilation cache hit for 'jit__render_hard'" in log2
+    assert "jit__count" not in log1 + log2
     log3, _ = _cli_render(cache, "--no-compile-cache")
     assert "Persistent compilation cache hit" not in log3
     print(f"first run {first:.2f} s, second {second:.2f} s")

@@ -21,7 +21,8 @@ import numpy as np
 
 from .setup import pixel_bbox
 
-__all__ = ["WINDOW_SIZES", "RasterPlan", "window_layout", "enumerate_windows", "window_pixels", "round_capacity"]
+__all__ = ["WINDOW_SIZES", "ALL_SIZES", "RasterPlan", "window_layout", "enumerate_windows", "window_pixels",
+           "round_capacity"]
 
 #: Window sizes, a factor of 4 apart. Each size a plan uses is one bucket of the compiled rasterizer
 #: (its own candidate, z-buffer and id passes): ~0.3-0.6 CPU s of XLA:CPU compile time per bucket.
@@ -31,6 +32,8 @@ __all__ = ["WINDOW_SIZES", "RasterPlan", "window_layout", "enumerate_windows", "
 #: sphere at 256^2 (3.05 -> 3.42 ms); soft forward+backward: compile 2-9% less, warm -6 to +6%.
 WINDOW_SIZES = (1, 4, 16, 64)
 WINDOW_OVERHEAD = 12  # per-window cost in candidate-pixel units (gathers, index math)
+#: indices into :data:`WINDOW_SIZES` of every size: a plan's default :attr:`RasterPlan.sizes`
+ALL_SIZES = tuple(range(len(WINDOW_SIZES)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +59,9 @@ class RasterPlan:
         plan was not made for edge-mode soft coverage.
       topology: edge mode: the digest of the mesh's welded topology
         (:func:`jaxshade.raster.edges.register_topology`); "" for none.
+      sizes: indices into :data:`WINDOW_SIZES` of the sizes a triangle may use (default: all; each picks
+        the cheapest of them). ``plan_raster(..., window_sizes="fewest")`` leaves out sizes that barely
+        cut the cost: fewer buckets, a smaller program to compile. Capacities of the other sizes are 0.
     """
 
     capacities: tuple
@@ -66,8 +72,15 @@ class RasterPlan:
     triangles: int = 0
     edges: int = 0
     topology: str = ""
+    sizes: tuple = ALL_SIZES
 
     def __post_init__(self):
+        sizes = tuple(self.sizes)
+        if not sizes or list(sizes) != sorted(set(sizes)) or not set(sizes) <= set(ALL_SIZES):
+            raise ValueError(f"RasterPlan.sizes must be increasing indices into WINDOW_SIZES {ALL_SIZES}, got {self.sizes}")
+        object.__setattr__(self, "sizes", sizes)
+        if any(c for b, c in enumerate(self.capacities) if b not in sizes):
+            raise ValueError(f"RasterPlan.capacities {self.capacities} has windows of a size outside sizes={sizes}")
         if len(self.capacities) != len(WINDOW_SIZES) or any(int(c) != c or c < 0 for c in self.capacities):
             raise ValueError(f"RasterPlan.capacities must be {len(WINDOW_SIZES)} non-negative integers, got {self.capacities}")
         if int(self.triangles) != self.triangles or self.triangles < 0:
@@ -89,12 +102,15 @@ class RasterPlan:
         if self.cull != other.cull:
             raise ValueError("cannot unite a plan that culls back faces with one that does not: make every plan "
                              "with the same explicit cull_backfaces=True or False (jaxshade.batch.batch_plan does)")
+        if self.sizes != other.sizes:  # a triangle's size depends on the sizes allowed: the counts would not hold
+            raise ValueError(f"cannot unite plans counted with different window sizes ({self.sizes} and "
+                             f"{other.sizes}): make every plan with plan_raster(..., window_sizes='all'), the default")
         # 0 triangles means "no compaction" (all of them), which covers any capacity
         triangles = 0 if 0 in (self.triangles, other.triangles) else max(self.triangles, other.triangles)
         return RasterPlan(tuple(max(a, b) for a, b in zip(self.capacities, other.capacities)),
                           self.clip or other.clip, max(self.margin, other.margin), max(self.fragments, other.fragments),
                           self.cull, triangles, max(self.edges, other.edges),
-                          self.topology if self.topology == other.topology else "")
+                          self.topology if self.topology == other.topology else "", self.sizes)
 
 
 def round_capacity(count: int, headroom: float = 1.0) -> int:
@@ -114,11 +130,12 @@ def round_capacity(count: int, headroom: float = 1.0) -> int:
     return 2 * base  # unreachable
 
 
-def window_layout(xy, valid, resolution, margin=0.0):
+def window_layout(xy, valid, resolution, margin=0.0, sizes=ALL_SIZES):
     """Per-triangle window size index, window grid and pixel box.
 
     Args:
       xy: float [T, 3, 2]; valid: bool [T].
+      sizes: static indices into :data:`WINDOW_SIZES` a triangle may choose from (the cheapest wins).
     Returns:
       size_idx int32 [T]; nx, ny int32 [T] windows across / down (0 if empty);
       bbox int32 [T, 4] (jmin, jmax, imin, imax).
@@ -129,7 +146,8 @@ def window_layout(xy, valid, resolution, margin=0.0):
     # Unrolled argmin over the sizes (first minimum wins): elementwise integer
     # ops only, which vectorize; an argmin over a [T, S] array does not.
     best = None
-    for b, S in enumerate(WINDOW_SIZES):
+    for b in sizes:
+        S = WINDOW_SIZES[b]
         shift = S.bit_length() - 1  # sizes are powers of two
         nx, ny = (w + S - 1) >> shift, (h + S - 1) >> shift
         cand = ((nx * ny).astype(jnp.float32) * float(S * S + WINDOW_OVERHEAD), jnp.full_like(w, b), nx, ny)
@@ -207,15 +225,16 @@ COMPACT_FRACTION = 0.75
 
 
 def plan_from_counts(counts, clip: bool, margin: float, headroom: float, cull: bool = False,
-                     drawn: int | None = None, total: int = 0) -> RasterPlan:
-    """A plan from window counts and, optionally, the number of drawn raster triangles of ``total``."""
+                     drawn: int | None = None, total: int = 0, sizes: tuple = ALL_SIZES) -> RasterPlan:
+    """A plan from window counts (of the window ``sizes`` used) and, optionally, the number of drawn raster
+    triangles of ``total``."""
     counts = np.asarray(counts)
     triangles = 0
     if drawn is not None:
         triangles = max(round_capacity(int(drawn), headroom), 8)
         triangles = triangles if triangles <= COMPACT_FRACTION * total else 0
     return RasterPlan(tuple(round_capacity(int(c), headroom) for c in counts), bool(clip), float(margin), cull=cull,
-                      triangles=triangles)
+                      triangles=triangles, sizes=tuple(sizes))
 
 
 def window_pixels(xy, valid, resolution, plan: RasterPlan):
@@ -233,7 +252,7 @@ def window_pixels(xy, valid, resolution, plan: RasterPlan):
     A plan without any window yields one empty bucket (C = 0, S = 1) whose overflow counts every window
     the view needs.
     """
-    size_idx, nx, ny, bbox = window_layout(xy, valid, resolution, plan.margin)
+    size_idx, nx, ny, bbox = window_layout(xy, valid, resolution, plan.margin, plan.sizes)
     if plan.windows == 0:
         empty = jnp.zeros((0, 1, 1), jnp.int32)
         yield jnp.zeros((0,), jnp.int32), empty, empty, empty > 0, jnp.sum(nx * ny).astype(jnp.int32)

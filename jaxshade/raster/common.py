@@ -125,7 +125,8 @@ def gather_columns(table, idx):
 
 
 def _warn_dropped(n):
-    n = int(np.sum(n))  # summed over a batch when called from vmapped code
+    # summed over a batch when called from vmapped code, on the host (np.sum(n) would compile n.sum())
+    n = int(n) if np.ndim(n) == 0 else int(np.asarray(n).sum())
     if n > 0:
         warnings.warn(
             f"raster capacity exceeded: {n} windows/faces were dropped from this image; "

@@ -27,15 +27,18 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from .. import _jit
 from .._fence import fenced
 from .._jit import program_jit
 from .._pytree import pytree_dataclass
 from ..camera import world_to_camera
 from ..errors import OptionError
 from ..types import Camera, Mesh
-from .binning import (WINDOW_SIZES, RasterPlan, plan_from_counts, round_capacity, window_counts, window_layout,
-                      window_pixels)
+from .binning import (ALL_SIZES, WINDOW_SIZES, RasterPlan, plan_from_counts, round_capacity, window_counts,
+                      window_layout, window_pixels)
+from .hostplan import WINDOW_SIZE_MODES, host_counts
 from .clip import RasterTriangles
 from .common import (DENSE_CHUNK, compact, concrete, front_facing, gather_columns, is_concrete, parse_check_capacity,
                      raster_triangles, report_dropped)
@@ -83,8 +86,12 @@ def _count(verts, faces, camera, margin, cull=False):
 
 
 def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: float = 0.0, soft=None,
-                cull_backfaces="auto") -> RasterPlan:
-    """Count the windows a view needs (a cheap jitted pass) and return static capacities.
+                cull_backfaces="auto", window_sizes: str = "all") -> RasterPlan:
+    """Count the windows a view needs and return static capacities.
+
+    On the CPU backend the count runs on the host in NumPy, as an upper bound of the device's
+    (:mod:`jaxshade.raster.hostplan`); where that bound does not apply (a face near or across the near
+    plane, other backends) a compiled counting pass counts exactly.
 
     Args:
       mesh, camera: concrete (not traced) geometry.
@@ -101,9 +108,15 @@ def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: fl
         change the hard image (:func:`jaxshade.raster.cull.culling_is_exact`;
         also for edge-mode soft coverage, which antialiases the hard image;
         never for blur-mode soft coverage). The decision is recorded in ``plan.cull``.
+      window_sizes: "all" (default): every triangle picks the cheapest of every window size; plans can be
+        united (:meth:`RasterPlan.union`). "fewest": only the fewest sizes within 5% of the best candidate
+        cost (:func:`jaxshade.raster.hostplan.choose_sizes`), for a smaller program that compiles faster
+        (eager renders plan so); with the host count only, else every size.
     Returns:
       :class:`RasterPlan`.
     """
+    if window_sizes not in WINDOW_SIZE_MODES:
+        raise OptionError(f"unknown window_sizes {window_sizes!r}: choose one of {WINDOW_SIZE_MODES}")
     vals = concrete((mesh.verts, mesh.faces, camera))
     if vals is None:
         raise ValueError("plan_raster needs concrete geometry: call it outside jit/vmap, on the initial scene")
@@ -113,10 +126,19 @@ def plan_raster(mesh: Mesh, camera: Camera, *, headroom: float = 1.0, margin: fl
     cull = resolve_cull(cull_backfaces, mesh, camera, soft=blur)
     if mesh.num_faces == 0:
         return RasterPlan((0,) * len(WINDOW_SIZES), False, float(margin), cull=cull)
-    counts, needs_clip, drawn = _count(mesh.verts, mesh.faces, camera, float(margin), cull)
-    T = mesh.num_faces * (2 if bool(needs_clip) else 1)
-    plan = plan_from_counts(counts, bool(needs_clip), margin, headroom, cull,
-                            drawn=None if blur else int(drawn), total=T)
+    dtypes = [x.dtype for x in jax.tree_util.tree_leaves((vals[0], vals[2])) if jnp.issubdtype(x.dtype, jnp.floating)]
+    counted = None
+    if _jit.platform() == "cpu":
+        counted = host_counts(vals[0], vals[1], vals[2], float(margin), cull,
+                              max(dtypes, key=lambda d: np.finfo(d).eps), window_sizes)
+    if counted is None:  # the compiled pass: exact, every window size
+        counts, needs_clip, drawn = _count(mesh.verts, mesh.faces, camera, float(margin), cull)
+        needs_clip, sizes = bool(needs_clip), ALL_SIZES
+    else:
+        (counts, drawn, sizes), needs_clip = counted, False
+    T = mesh.num_faces * (2 if needs_clip else 1)
+    plan = plan_from_counts(counts, needs_clip, margin, headroom, cull, drawn=None if blur else int(drawn), total=T,
+                            sizes=sizes)
     if blur:
         live = int(count_live(mesh.verts, mesh.faces, camera, soft, plan))
         plan = dataclasses.replace(plan, fragments=max(round_capacity(live, headroom), 8))
@@ -299,7 +321,7 @@ def rasterize(mesh: Mesh, camera: Camera, *, plan: RasterPlan | None = None, cul
     if known:
         validate_geometry(mesh, camera)
     if plan is None and known:
-        plan = plan_raster(mesh, camera, cull_backfaces=cull)
+        plan = plan_raster(mesh, camera, cull_backfaces=cull, window_sizes="fewest")
     frags = _rasterize_jit(mesh.verts, mesh.faces, camera, plan, cull is True)
     if plan is not None:
         report_dropped(frags.dropped, check_capacity)
