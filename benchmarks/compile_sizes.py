@@ -115,7 +115,8 @@ out = {"import": t_import}
 c0 = time.process_time()
 t = time.perf_counter(); scene = js.cat_scene(resolution=(512, 512)); out["scene"] = time.perf_counter() - t
 t = time.perf_counter(); js.validate_scene(scene); out["validate"] = time.perf_counter() - t
-t = time.perf_counter(); plan = js.plan_raster(scene.mesh, scene.camera, window_sizes="fewest"); out["plan"] = time.perf_counter() - t
+t = time.perf_counter(); plan = js.plan_raster(scene.mesh, scene.camera, window_sizes="fewest")  # as render plans
+out["plan"] = time.perf_counter() - t
 sc = R.cast_scene(scene, scene.mesh.verts.dtype)
 args = (sc, "phong", ("ambient", "diffuse", "specular"), plan, False, True, False)
 t = time.perf_counter(); traced = R._render_hard_jit.trace(*args); out["trace"] = time.perf_counter() - t

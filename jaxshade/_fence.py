@@ -5,14 +5,21 @@ per-pixel barycentrics) into every consumer loop, and the per-light loops then
 recompute them per light and per channel (measured 2-3x slower for the cat
 scene at 512 x 512). ``optimization_barrier`` does not help: the CPU pipeline
 strips it before fusion. A conditional's branch is a separate computation, so
-``fenced(f)(*args)`` evaluates ``f`` inside a branch of a ``lax.cond``
-whose predicate XLA cannot fold: ``r == r or r != r`` (true for every value,
-NaN included) on a scalar drawn by XLA's stateful RNG op, which constant
-folding never evaluates. Its outputs are then materialized; the other branch
-(never taken) returns zeros. (With ``f`` in both branches every fenced
-function, and every fence nested in it, was traced and compiled twice: the cat
-at 512^2, Phong, traced to 7731 jaxpr equations and 23.7k optimized HLO
-instructions, now 2420 and 7.8k; compile time -27%, warm time unchanged.) (A predicate
+``fenced(f)(*args)`` evaluates ``f`` inside a branch of a conditional
+(``lax.switch``) whose index XLA cannot fold: 0 where ``r == r or r != r``
+(true for every value, NaN included) on a scalar drawn by XLA's stateful RNG
+op, which constant folding never evaluates. Its outputs are then materialized;
+the other branch (never taken) returns zeros. (With ``f`` in both branches
+every fenced function, and every fence nested in it, was traced and compiled
+twice: the cat at 512^2, Phong, traced to 7731 jaxpr equations and 23.7k
+optimized HLO instructions, then 2420 and 7.8k; compile time -27%, warm time
+unchanged.) ``f`` is traced once, as the taken branch (it was traced to a
+jaxpr first and then replayed into the branch), and the fences of one trace
+share one index (each RNG op expands into ~150 HLO instructions on the CPU):
+the cat at 512^2 with the fewest window sizes, 4626 -> 3712 optimized HLO
+instructions, trace 0.49-0.66 -> 0.43 s; the edge-mode soft cat at 256^2,
+13324 -> 11493 and 0.88-0.96 -> 0.43-0.56 s; compile -3 to -15%, warm time
+unchanged (interleaved, a loaded machine). (A predicate
 computed from the arguments is folded when they are constants -- a scene
 closed over by a jitted function -- and the fence vanishes: measured 2-3x
 slower renders; a cond whose branches are the identity is simplified away.)
@@ -34,11 +41,12 @@ from __future__ import annotations
 
 import functools
 import os
+import weakref
 
 import jax
-import jax.extend
 import jax.numpy as jnp
 import numpy as np
+from jax._src import core as _core
 
 from . import _jit
 
@@ -71,26 +79,50 @@ def fences_on() -> bool:
 _jit.TRACE_SETTINGS.append(fences_on)  # the fences are traced in: a program per setting
 
 
+def _taken_index():
+    """int32 [] 0, from a value XLA cannot know in advance: ``r == r or r != r`` (true for every value,
+    NaN included) on a scalar of XLA's stateful RNG op, which constant folding never evaluates.
+
+    One per trace (the fences of one function share it): each RNG op expands into ~150 HLO instructions
+    of random-bit arithmetic on the CPU. A nested trace (a fence inside a fenced function) makes its own.
+    """
+    trace = getattr(_core.trace_ctx, "trace", None)  # JAX's current trace (internal: None disables sharing)
+    hit = _indices.get(trace) if trace is not None else None
+    if hit is None:
+        r = jax.lax.rng_uniform(jnp.float32(0), jnp.float32(1), ())
+        hit = jnp.where((r == r) | (r != r), 0, 1).astype(jnp.int32)
+        if trace is not None:
+            _indices[trace] = hit
+    return hit
+
+
+_indices = weakref.WeakKeyDictionary()  # trace -> its index (a tracer of that trace)
+
+
 def fenced(f):
     """``f`` with its outputs materialized (a fusion boundary on CPU; ``f`` itself elsewhere)."""
 
     @functools.wraps(f)
     def wrapper(*args):
-        if not fences_on() or not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args)):
+        leaves, tree = jax.tree_util.tree_flatten(args)
+        if not fences_on() or not any(isinstance(x, jax.core.Tracer) for x in leaves):
             return f(*args)  # constants (e.g. closed over by jit): evaluated once, while tracing
-        # traced once: the taken branch evaluates f's jaxpr, the other (never taken) returns zeros -- two
-        # copies of f would double the program (and every fence nested in f again)
-        closed, shapes = jax.make_jaxpr(f, return_shape=True)(*args)
-        out_tree = jax.tree_util.tree_structure(shapes)
+        # f is traced once, as the taken branch; the other (never taken) returns zeros of f's output shapes,
+        # recorded when the taken branch was traced (switch traces its branches in order) -- two copies of
+        # f would double the program (and every fence nested in f again)
+        shapes = []
 
         def taken(*leaves):
-            return jax.tree_util.tree_unflatten(out_tree, jax.extend.core.jaxpr_as_fun(closed)(*leaves))
+            out = f(*jax.tree_util.tree_unflatten(tree, leaves))
+            shapes.append(jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)), out))
+            return out
 
         def never(*leaves):
-            return jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+            if not shapes:  # the branches were traced in another order: f's shapes by a trace of their own
+                shapes.append(jax.eval_shape(f, *jax.tree_util.tree_unflatten(tree, leaves)))
+            return jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes[0])
 
-        r = jax.lax.rng_uniform(jnp.float32(0), jnp.float32(1), ())  # a value XLA cannot know in advance
-        return jax.lax.cond((r == r) | (r != r), taken, never, *jax.tree_util.tree_leaves(args))
+        return jax.lax.switch(_taken_index(), (taken, never), *leaves)
 
     return wrapper
 

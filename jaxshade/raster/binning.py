@@ -77,7 +77,8 @@ class RasterPlan:
     def __post_init__(self):
         sizes = tuple(self.sizes)
         if not sizes or list(sizes) != sorted(set(sizes)) or not set(sizes) <= set(ALL_SIZES):
-            raise ValueError(f"RasterPlan.sizes must be increasing indices into WINDOW_SIZES {ALL_SIZES}, got {self.sizes}")
+            raise ValueError(f"RasterPlan.sizes must be increasing indices into WINDOW_SIZES {ALL_SIZES}, "
+                             f"got {self.sizes}")
         object.__setattr__(self, "sizes", sizes)
         if any(c for b, c in enumerate(self.capacities) if b not in sizes):
             raise ValueError(f"RasterPlan.capacities {self.capacities} has windows of a size outside sizes={sizes}")

@@ -215,7 +215,7 @@ def host_counts(verts, faces, camera, margin: float, cull: bool, dtype, window_s
     for dw, dh in itertools.product(range(MAX_CASES), repeat=2):
         w, h = w_min + dw, h_min + dh
         b, n = _chosen(w, h, sizes)
-        most = np.maximum(most, np.where(((w <= w_max) & (h <= h_max))[None] & (b[None] == np.arange(len(most))[:, None]),
-                                         n[None], 0))
+        case = (w <= w_max) & (h <= h_max)
+        most = np.maximum(most, np.where(case[None] & (b[None] == np.arange(len(most))[:, None]), n[None], 0))
     counts += most.sum(axis=1)
     return counts, int(np.sum(drawn)), sizes
