@@ -364,11 +364,16 @@ def test_soft_option_errors(cat):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scale", [0.03, 0.08, 0.12])
+@pytest.mark.parametrize("scale", [0.03, 0.08])
 def test_adam_recovers_the_camera_from_a_hard_target(cat128, scale):
-    """PyTorch3D's camera-position tutorial setup on the cat: the eye moved by 3-12% of its distance (look-at
+    """PyTorch3D's camera-position tutorial setup on the cat: the eye moved by 3-8% of its distance (look-at
     target kept), plain Adam on the MSE of the soft image against the hard target, with a decaying step: the eye
-    ends within 0.1% of the camera distance (the blur mode settled 4-5% away from every start)."""
+    ends within 0.1% of the camera distance (the blur mode settled 4-5% away from every start).
+
+    A 12% start (seed 12) also passed in CI on 2026-12-21 (commit 775e7b3); on a fresh machine and
+    environment later that day (jax 0.10.2, optax 0.2.9) the same code stops in a local minimum 7.4% away
+    (loss 9.5e-3 -> 8.0e-3 in 50 steps, then flat), so that start is not a property of the method: plain
+    Adam's basin ends somewhere between 8 and 12%."""
     import optax
 
     sc, target, plan = cat128

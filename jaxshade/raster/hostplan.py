@@ -1,9 +1,9 @@
 """The counting pass of :func:`jaxshade.plan_raster` on the host: NumPy, float64, an upper bound.
 
 A plan's capacities must be at least the windows of each size that the compiled rasterizer needs
-(:mod:`jaxshade.raster.binning`). The compiled counting pass gives them exactly, but compiling it cost more
-than rendering (0.35 s of XLA:CPU time for the cat scene, a third of its first image); NumPy counts the
-cat in milliseconds. NumPy's float64 pixel coordinates are not the device's float32 ones, though: a box
+(:mod:`jaxshade.raster.binning`). The compiled counting pass gives them exactly, but compiling it took
+0.35 s for the cat scene (planning was 0.7 s of its 3.4 s first image on the idle 2-core machine); NumPy
+counts the cat in 5-10 ms. NumPy's float64 pixel coordinates are not the device's float32 ones, though: a box
 side within float32 rounding of a pixel-center threshold may fall either way. So this count is an upper
 bound, and the compiled pass remains for what it cannot bound:
 
@@ -18,8 +18,8 @@ bound, and the compiled pass remains for what it cannot bound:
   certainly a back face when culling); zero-area and non-finite triangles count too (the device drops them).
 
 :func:`host_counts` returns None, and the compiled pass counts exactly, when a face may cross the near
-plane (clipping; the clipped vertices' rounding is not bounded here), when a box's width or height is
-uncertain by more than 2 pixels, for dtypes other than float32 and float64, and off the CPU backend (a
+plane (clipping; the clipped vertices' rounding is not bounded here), when a box's width or height may
+take more than :data:`MAX_CASES` values, for dtypes other than float32 and float64, and off the CPU backend (a
 GPU may run float32 products in TF32).
 
 ``window_sizes="fewest"`` (:func:`choose_sizes`): the fewest window sizes whose candidate cost is within
@@ -41,7 +41,8 @@ __all__ = ["host_counts", "choose_sizes", "SIZE_SLACK", "WINDOW_SIZE_MODES"]
 WINDOW_SIZE_MODES = ("all", "fewest")
 #: a window size is left out when using it cuts the candidate cost by at most this fraction
 SIZE_SLACK = 0.05
-#: roundings allowed per arithmetic step of the device's pixel coordinates (a generous count; see _pixel_error)
+#: the multiple of the dtype's epsilon that bounds each rounding chain of the device's pixel coordinates, at the
+#: magnitudes it carries (counting the look-at frame's and the transform's roundings gives ~19; see _pixel_error)
 ULPS = 32
 #: roundings allowed in the device's determinant of a face's camera points (culling): 3 products and sums
 #: for the cross product, 3 and 2 for the dot product: about 6.5 at most (|a| |b| |c| units)
