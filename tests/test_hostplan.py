@@ -112,8 +112,7 @@ def test_near_plane_views_count_on_the_device():
     sc = near_plane()
     assert _host(sc.mesh, sc.camera) is None
     plan = js.plan_raster(sc.mesh, sc.camera, cull_backfaces=False, window_sizes="fewest")
-    counts, clip, drawn = _exact(sc.mesh, sc.camera)
-    assert plan.clip and clip and plan.sizes == ALL_SIZES
+    assert plan.clip and _exact(sc.mesh, sc.camera)[1] and plan.sizes == ALL_SIZES
 
 
 def test_fewest_sizes():

@@ -3,7 +3,7 @@
 A plan's capacities must be at least the windows of each size that the compiled rasterizer needs
 (:mod:`jaxshade.raster.binning`). The compiled counting pass gives them exactly, but compiling it took
 0.35 s for the cat scene (planning was 0.7 s of its 3.4 s first image on the idle 2-core machine); NumPy
-counts the cat in 5-10 ms. NumPy's float64 pixel coordinates are not the device's float32 ones, though: a box
+counts the cat in 5-20 ms. NumPy's float64 pixel coordinates are not the device's float32 ones, though: a box
 side within float32 rounding of a pixel-center threshold may fall either way. So this count is an upper
 bound, and the compiled pass remains for what it cannot bound:
 
@@ -25,7 +25,8 @@ GPU may run float32 products in TF32).
 ``window_sizes="fewest"`` (:func:`choose_sizes`): the fewest window sizes whose candidate cost is within
 :data:`SIZE_SLACK` of the best. Each size a plan uses is one bucket of the compiled rasterizer, whose
 compile it lengthens (the cat at 512^2: its 3 sizes 1.63-1.76 s, the 1 size of ``"fewest"`` 1.29-1.33 s,
-warm render 12.7 ms both), while warm renders follow the candidate cost.
+warm render 12.7 ms both; measured with the same one-size plan, (0, 12288, 0, 0), before this option
+existed), while warm renders follow the candidate cost.
 """
 from __future__ import annotations
 
