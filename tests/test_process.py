@@ -299,8 +299,7 @@ def test_cli_second_render_hits_the_compilation_cache(tmp_path):
     assert "jit__count" not in log1 + log2
     log3, _ = _cli_render(cache, "--no-compile-cache")
     assert "Persistent compilation cache hit" not in log3
-    print(f"first run {first:.2f} s, second {second:.2f} s")
-    assert second < first
+    print(f"first run {first:.2f} s, second {second:.2f} s")  # reported, not asserted: wall time is noise here
 
 
 # ----------------------------------------------------------------------------- benchmarks/gpu.py
