@@ -4,7 +4,7 @@ Everything a user needs is importable from here (``jaxshade.__all__``); the
 submodules hold the internals and the stage-level helpers.
 """
 from .errors import CapacityWarning, OptionError, SceneError
-from .types import TEXTURE_WRAPS, Camera, Material, Mesh, PointLights, Scene
+from .types import FALLOFFS, TEXTURE_WRAPS, Camera, DirectionalLights, Environment, Material, Mesh, PointLights, Scene
 from .raster import WINDOW_SIZES, Fragments, RasterPlan, plan_raster, rasterize
 
 __version__ = "0.1.0"
@@ -24,13 +24,17 @@ from .replan import Replanner
 from .batch import (DEFAULT_MEMORY_BUDGET, ChunkPlan, batch_plan, map_batched, pad_meshes, pad_scenes, parse_budget,
                     render_cameras, render_cameras_numpy, render_scenes, render_scenes_numpy)
 from ._jit import compiler_options, enable_compilation_cache, set_xla_defaults
+from .color import ENCODINGS, linear_to_srgb, srgb_to_linear
 
 __all__ = [
     # scene types and errors
-    "Mesh", "Camera", "PointLights", "Material", "Scene", "TEXTURE_WRAPS",
+    "Mesh", "Camera", "PointLights", "DirectionalLights", "Environment", "Material", "Scene", "TEXTURE_WRAPS",
+    "FALLOFFS",
     "SceneError", "OptionError", "CapacityWarning",
     # rendering
     "render", "render_with_fragments", "validate_scene", "cast_scene", "SHADERS", "TERMS",
+    # color encodings
+    "ENCODINGS", "linear_to_srgb", "srgb_to_linear",
     # the stages
     "rasterize", "plan_raster", "RasterPlan", "Fragments", "WINDOW_SIZES", "culling_is_exact",
     "Soft", "SOFT_MODES", "SoftFragments", "soft_fragments", "composite_soft",

@@ -18,6 +18,7 @@ from ._cache import IdentityCache
 from ._fence import fenced
 from . import _jit
 from ._jit import program_jit
+from .color import check_encoding, encode
 from .errors import CapacityWarning, OptionError
 from .lighting import parse_terms
 from .raster.binning import RasterPlan
@@ -50,21 +51,22 @@ def composite(colors, mask, background):
     return jnp.where(mask[..., None], jnp.clip(colors, 0.0, 1.0), background.astype(colors.dtype))
 
 
-def _render_hard(scene: Scene, shader, terms, plan, tint_specular, gate_specular=True, cull=False):
+def _render_hard(scene: Scene, shader, terms, plan, tint_specular, gate_specular=True, cull=False,
+                 encoding="linear"):
     """(image float [M, N, 3], :class:`Fragments`) of the hard path (un-jitted)."""
     mesh, cam = scene.mesh, scene.camera
     frags = fenced(lambda v, f, c: _rasterize(v, f, c, plan, cull))(mesh.verts, mesh.faces, cam)  # see jaxshade._fence
     colors = shade(scene, frags.face_id, frags.bary, shader=shader, terms=terms, tint_specular=tint_specular,
                    gate_specular=gate_specular)
-    return composite(colors, frags.mask, scene.background), frags
+    return encode(composite(colors, frags.mask, scene.background), encoding), frags
 
 
-_STATIC = ("shader", "terms", "plan", "tint_specular", "gate_specular", "cull")
+_STATIC = ("shader", "terms", "plan", "tint_specular", "gate_specular", "cull", "encoding")
 _render_hard_jit = program_jit(_render_hard, static_argnames=_STATIC)
 
 
 def _render_soft(scene: Scene, soft: Soft, topology, shader, terms, plan, tint_specular, gate_specular=True,
-                 cull=False):
+                 cull=False, encoding="linear"):
     mesh, cam = scene.mesh, scene.camera
     kw = dict(shader=shader, terms=terms, tint_specular=tint_specular, gate_specular=gate_specular)
     if soft.mode == "edge":  # the exact hard image, antialiased at silhouette edges (jaxshade.raster.edges)
@@ -72,14 +74,14 @@ def _render_soft(scene: Scene, soft: Soft, topology, shader, terms, plan, tint_s
         img, over = antialias(img, frags.face_id, frags.depth, mesh.verts, mesh.faces, cam, topology,
                               width=soft.width, capacity=None if plan is None else plan.edges,
                               straight_through=soft.straight_through)
-        return img, dataclasses.replace(frags, dropped=frags.dropped + over)
+        return encode(img, encoding), dataclasses.replace(frags, dropped=frags.dropped + over)
     if plan is None:  # traced geometry without a plan: the dense, chunked fallback
         img = soft_fragments_dense(mesh.verts, mesh.faces, cam, soft,
                                    lambda fid, bary: shade(scene, fid, bary, **kw), scene.background, cull)
-        return img, None
+        return encode(img, encoding), None
     frags = fenced(lambda v, f, c, s: soft_fragments(v, f, c, s, plan))(mesh.verts, mesh.faces, cam, soft)
     colors = shade(scene, frags.face_id, frags.bary, **kw)
-    return composite_soft(colors, frags, scene.background, soft, cam.resolution), frags
+    return encode(composite_soft(colors, frags, scene.background, soft, cam.resolution), encoding), frags
 
 
 _render_soft_jit = program_jit(_render_soft, static_argnames=_STATIC)
@@ -147,7 +149,8 @@ def _softness_key(soft):
 
 def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | Iterable[str] = "combined",
                           coverage: str = "hard", plan: RasterPlan | None = None, tint_specular: bool = False,
-                          gate_specular: bool = True, cull_backfaces="auto", check_capacity: bool = True):
+                          gate_specular: bool = True, cull_backfaces="auto", check_capacity: bool = True,
+                          encoding: str = "linear"):
     """Like :func:`render`, also returning the fragments.
 
     ``tint_specular`` and ``gate_specular`` select the color model (see
@@ -161,21 +164,22 @@ def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | I
     """
     cull = parse_cull(cull_backfaces)
     check_capacity = parse_check_capacity(check_capacity)
+    check_encoding(encoding)
     user_plan = plan is not None
     scene, terms, soft, plan, _ = _prepare(scene, shader, terms, coverage, plan, cull)
     cull = cull is True  # without a plan (traced geometry) "auto" draws every face; a plan carries its own
     M, N = scene.camera.resolution
     if scene.mesh.num_faces == 0:
         dt = scene.mesh.verts.dtype
-        img = jnp.broadcast_to(scene.background.astype(dt), (M, N, 3))
+        img = jnp.broadcast_to(encode(scene.background.astype(dt), encoding), (M, N, 3))
         return img, Fragments(face_id=jnp.full((M, N), -1, jnp.int32), bary=jnp.full((M, N, 3), 1 / 3, dt),
                               depth=jnp.zeros((M, N), dt), dropped=jnp.zeros((), jnp.int32))
     if soft is None:
-        img, frags = _render_hard_jit(scene, shader, terms, plan, tint_specular, gate_specular, cull)
+        img, frags = _render_hard_jit(scene, shader, terms, plan, tint_specular, gate_specular, cull, encoding)
     else:
         topology = plan_topology(plan, scene.mesh.faces) if soft.mode == "edge" else None
         img, frags = _render_soft_jit(scene, soft, topology, shader, terms, plan, tint_specular, gate_specular,
-                                      cull)
+                                      cull, encoding)
     # an automatic plan fits by construction: its count is not read back (a host synchronization) on accelerators
     if plan is not None and (user_plan or _jit.platform() == "cpu"):
         report_dropped(frags.dropped, check_capacity)
@@ -184,7 +188,7 @@ def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | I
 
 def render(scene: Scene, *, shader: str = "phong", terms: str | Iterable[str] = "combined",
            coverage: str = "hard", plan: RasterPlan | None = None, cull_backfaces="auto",
-           check_capacity: bool = True) -> jnp.ndarray:
+           check_capacity: bool = True, encoding: str = "linear") -> jnp.ndarray:
     """Render a scene.
 
     Args:
@@ -210,8 +214,10 @@ def render(scene: Scene, *, shader: str = "phong", terms: str | Iterable[str] = 
         512^2). Pass False in a hot loop whose plan is known to fit and check
         ``render_with_fragments(...)[1].dropped`` yourself. Concrete results
         (no outer ``jit``) are always checked, at no cost.
+      encoding: "linear" (default: the shaded radiance, clipped to [0, 1]) or "srgb" (that image sRGB-encoded,
+        as an 8-bit file or a display expects it; see :mod:`jaxshade.color`). Static.
     Returns:
       float [M, N, 3] in [0, 1], the dtype of ``scene.mesh.verts``.
     """
     return render_with_fragments(scene, shader=shader, terms=terms, coverage=coverage, plan=plan,
-                                 cull_backfaces=cull_backfaces, check_capacity=check_capacity)[0]
+                                 cull_backfaces=cull_backfaces, check_capacity=check_capacity, encoding=encoding)[0]

@@ -63,7 +63,8 @@ def shade_points(scene: Scene, points, normals, colors, *, terms=("ambient", "di
       float [..., 3], unclipped.
     """
     f = light_factors(points, normals, scene.camera.eye, scene.lights, scene.material, scene.ambient,
-                      terms=parse_terms(terms), gate_specular=gate_specular)
+                      terms=parse_terms(terms), gate_specular=gate_specular, directional=scene.directional,
+                      environment=scene.environment)
     return _combine(f, colors, tint_specular)
 
 

@@ -20,17 +20,18 @@ concrete data (NaN, index ranges) live in :mod:`jaxshade.validate`, which
 """
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import conventions as C
+from . import environment as ENV
 from ._pytree import pytree_dataclass
 from .errors import SceneError
 
-__all__ = ["Mesh", "Camera", "PointLights", "Material", "Scene", "TEXTURE_WRAPS"]
+__all__ = ["Mesh", "Camera", "PointLights", "DirectionalLights", "Environment", "Material", "Scene", "TEXTURE_WRAPS", "FALLOFFS"]
 
 TEXTURE_WRAPS = ("repeat", "clamp")
 
@@ -371,40 +372,125 @@ class Camera:
         return C.to_pytorch3d(R, t, fx, fy, self.resolution, in_ndc=in_ndc)
 
 
+#: named point-light falloffs (``PointLights(attenuation=...)``): (constant, linear, quadratic) coefficients
+FALLOFFS = {"inverse_square": (0.0, 0.0, 1.0)}
+
+
+def _light_rgb(x: Any, name: str, shape: tuple) -> jnp.ndarray:
+    """Per-light RGB of ``shape`` ([..., L, 3], that of the positions or directions) from a scalar (grey, every
+    light), an [L] (grey per light) or a [3] (one light)."""
+    a = _float_array(x, name)
+    if a.ndim == 0:
+        a = jnp.broadcast_to(a, shape)
+    elif a.ndim == 1 and shape[-2] == 1 and a.shape[0] == 3:
+        a = a[None]
+    elif a.ndim == 1:
+        a = jnp.broadcast_to(a[:, None], a.shape + (3,))
+    if a.shape != tuple(shape):
+        raise SceneError(f"{name} must have shape [L, 3] = {tuple(shape)}, got {tuple(a.shape)}")
+    return a
+
+
+def _attenuation(x: Any, shape: tuple, dtype) -> Optional[jnp.ndarray]:
+    """None (no falloff), a name of :data:`FALLOFFS`, or (constant, linear, quadratic) [3] / [L, 3]."""
+    if x is None or (isinstance(x, str) and x == "none"):
+        return None
+    if isinstance(x, str):
+        if x not in FALLOFFS:
+            raise SceneError(f"PointLights.attenuation: unknown falloff {x!r}: choose None, 'none', "
+                             f"{', '.join(repr(k) for k in FALLOFFS)} or (constant, linear, quadratic) coefficients")
+        x = np.asarray(FALLOFFS[x], np.dtype(dtype))
+    a = _float_array(x, "PointLights.attenuation")
+    if a.ndim == 1 and a.shape[0] == 3:
+        a = jnp.broadcast_to(a, shape)
+    if a.shape != tuple(shape):
+        raise SceneError("PointLights.attenuation must be (constant, linear, quadratic) [3] or one row per light "
+                         f"[L, 3] = {tuple(shape)}, got shape {tuple(a.shape)}")
+    v = None if isinstance(a, jax.core.Tracer) else np.asarray(a)
+    if v is not None and v.size:
+        if not np.all(np.isfinite(v)) or np.any(v < 0):
+            raise SceneError(f"PointLights.attenuation coefficients must be finite and non-negative, got {v.tolist()}")
+        if np.any(np.all(v == 0, axis=-1)):
+            raise SceneError("PointLights.attenuation: a light has all three coefficients zero (1 / 0 at every "
+                             "distance); use None for no falloff or 'inverse_square'")
+    return a
+
+
 @pytree_dataclass
 class PointLights:
-    """Point lights.
+    """Point lights, optionally with distance falloff.
+
+    A light at distance d from a surface point delivers ``intensity * a(d)``, with
+    ``a(d) = 1 / (c + l d + q d^2)`` for ``attenuation`` rows ``(c, l, q)`` and ``a = 1`` without
+    attenuation (the classic model, the default).
 
     Attributes:
       positions: float [L, 3] world-space positions.
       intensities: float [L, 3] RGB intensities (a [L] or scalar input is grey).
+      attenuation: optional float [L, 3] ``(constant, linear, quadratic)`` coefficients, non-negative and not
+        all zero; ``"inverse_square"`` is ``(0, 0, 1)`` (physical falloff: ``intensity`` is then a radiant
+        intensity, the irradiance at distance 1 facing the light). None (default): no falloff, and no
+        distance is computed.
     """
 
     positions: jnp.ndarray
     intensities: jnp.ndarray
+    attenuation: Optional[jnp.ndarray] = None
 
     def __post_init__(self):
         pos = _float_array(self.positions, "PointLights.positions")
         if pos.ndim == 1:
             pos = pos[None]
         _check_last(pos, "PointLights.positions", 3, 2, "[L, 3]")
-        inten = _float_array(self.intensities, "PointLights.intensities")
-        if inten.ndim == 0:
-            inten = jnp.broadcast_to(inten, pos.shape)
-        elif inten.ndim == 1 and pos.shape[-2] == 1 and inten.shape[0] == 3:
-            inten = inten[None]
-        elif inten.ndim == 1:
-            inten = jnp.broadcast_to(inten[:, None], inten.shape + (3,))
-        if inten.shape != pos.shape:
-            raise SceneError(
-                f"PointLights.intensities must have shape [L, 3] = {tuple(pos.shape)}, got {tuple(inten.shape)}"
-            )
         object.__setattr__(self, "positions", pos)
-        object.__setattr__(self, "intensities", inten)
+        object.__setattr__(self, "intensities", _light_rgb(self.intensities, "PointLights.intensities", pos.shape))
+        object.__setattr__(self, "attenuation", _attenuation(self.attenuation, pos.shape, pos.dtype))
 
     @property
     def num_lights(self) -> int:
         return self.positions.shape[-2]
+
+    @classmethod
+    def empty(cls, dtype=None) -> "PointLights":
+        """No point lights (a scene lit by directional lights or an environment only)."""
+        dt = np.dtype(dtype or jax.dtypes.canonicalize_dtype(np.float64))
+        return cls(positions=np.zeros((0, 3), dt), intensities=np.zeros((0, 3), dt))
+
+
+@pytree_dataclass
+class DirectionalLights:
+    """Lights at infinity: the same direction and irradiance at every surface point (the sun).
+
+    Attributes:
+      directions: float [L, 3] direction *towards* each light, from the surface (PyTorch3D's convention;
+        Mitsuba's ``directional`` emitter takes the opposite, the direction the light travels). Need not be
+        unit length; a zero direction is an error.
+      intensities: float [L, 3] RGB irradiance on a surface facing the light (a [L] or scalar input is grey).
+    """
+
+    directions: jnp.ndarray
+    intensities: jnp.ndarray
+
+    def __post_init__(self):
+        d = _float_array(self.directions, "DirectionalLights.directions")
+        if d.ndim == 1:
+            d = d[None]
+        _check_last(d, "DirectionalLights.directions", 3, 2, "[L, 3]")
+        v = None if isinstance(d, jax.core.Tracer) else np.asarray(d)
+        if v is not None and v.size:
+            if not np.all(np.isfinite(v)):
+                raise SceneError("DirectionalLights.directions contains NaN or Inf")
+            zero = np.linalg.norm(v.astype(np.float64), axis=-1) == 0
+            if zero.any():
+                raise SceneError(f"DirectionalLights.directions[{int(np.argmax(zero))}] is the zero vector: "
+                                 "a direction towards the light is needed")
+        object.__setattr__(self, "directions", d)
+        object.__setattr__(self, "intensities",
+                           _light_rgb(self.intensities, "DirectionalLights.intensities", d.shape))
+
+    @property
+    def num_lights(self) -> int:
+        return self.directions.shape[-2]
 
 
 @pytree_dataclass
@@ -431,6 +517,51 @@ class Material:
 
 
 @pytree_dataclass
+class Environment:
+    """Distant light from every direction: order-2 spherical-harmonic radiance (see :mod:`jaxshade.environment`).
+
+    Attributes:
+      sh: float [9, 3] RGB coefficients ``L_lm`` of the radiance, in the module's order.
+
+    Build one from coefficients, or with :meth:`constant` or :meth:`from_function`.
+    """
+
+    sh: jnp.ndarray
+
+    def __post_init__(self):
+        sh = _float_array(self.sh, "Environment.sh")
+        if sh.ndim == 1 and sh.shape[0] == 9:  # grey
+            sh = jnp.broadcast_to(sh[:, None], (9, 3))
+        if sh.shape != (9, 3):
+            raise SceneError(f"Environment.sh must have shape [9, 3] (bands 0-2, RGB), got {tuple(sh.shape)}")
+        object.__setattr__(self, "sh", sh)
+
+    @classmethod
+    def constant(cls, radiance) -> "Environment":
+        """The environment of constant radiance (a scalar or RGB [3]) from every direction."""
+        return cls(sh=ENV.constant_coefficients(radiance))
+
+    @classmethod
+    def from_function(cls, radiance: Callable[[np.ndarray], np.ndarray], samples: int = 20000) -> "Environment":
+        """Project ``radiance(w)`` (unit directions float64 [K, 3] -> RGB [K, 3] or grey [K]) onto bands 0-2.
+
+        Quadrature on ``samples`` Fibonacci-sphere directions (equal areas ``4 pi / samples``): the error of a
+        smooth environment's coefficients falls like ``1 / samples``.
+        """
+        return cls(sh=ENV.project_function(radiance, samples))
+
+    def radiance(self, directions) -> jnp.ndarray:
+        """The (band-limited) radiance [..., 3] from unit directions [..., 3]."""
+        d = jnp.asarray(directions, self.sh.dtype)
+        return jnp.einsum("k...,kc->...c", jnp.stack(ENV.sh_basis(d[..., 0], d[..., 1], d[..., 2])), self.sh)
+
+    def irradiance(self, normals) -> jnp.ndarray:
+        """Irradiance ``E(n)`` [..., 3] at unit normals [..., 3]."""
+        n = jnp.asarray(normals, self.sh.dtype)
+        return ENV.sh_irradiance(self.sh, n[..., 0], n[..., 1], n[..., 2])
+
+
+@pytree_dataclass
 class Scene:
     """Everything ``render`` needs.
 
@@ -441,16 +572,33 @@ class Scene:
       material: :class:`Material`.
       ambient: float [] or [3]: ambient light intensity I_a.
       background: float [3]: RGB of pixels no triangle covers.
+      directional: optional :class:`DirectionalLights`.
+      environment: optional :class:`Environment` (distant light from every direction, as
+        spherical harmonics; its diffuse irradiance joins the diffuse term).
+
+    ``lights=None`` is a scene without point lights (:meth:`PointLights.empty`). A light kind a scene does not
+    have (no point lights, no directional lights, no environment) is absent from its compiled programs.
     """
 
     mesh: Mesh
     camera: Camera
-    lights: PointLights
+    lights: PointLights = None
     material: Material = None
     ambient: jnp.ndarray = 0.2
     background: jnp.ndarray = (1.0, 1.0, 1.0)
+    directional: Optional[DirectionalLights] = None
+    environment: Optional[Environment] = None
 
     def __post_init__(self):
+        if self.lights is None:
+            object.__setattr__(self, "lights", PointLights.empty())
+        if self.directional is not None and not isinstance(self.directional, DirectionalLights):
+            raise SceneError("Scene.directional must be a jaxshade.DirectionalLights or None, got "
+                             f"{type(self.directional).__name__}")
+        if self.environment is not None:
+            if not isinstance(self.environment, Environment):
+                raise SceneError("Scene.environment must be a jaxshade.Environment or None, got "
+                                 f"{type(self.environment).__name__}")
         for name, cls in (("mesh", Mesh), ("camera", Camera), ("lights", PointLights)):
             if not isinstance(getattr(self, name), cls):
                 raise SceneError(f"Scene.{name} must be a jaxshade.{cls.__name__}, got {type(getattr(self, name)).__name__}")

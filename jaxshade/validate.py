@@ -84,6 +84,14 @@ def validate_scene(scene: Scene) -> bool:
     _finite("PointLights.intensities", s.lights.intensities)
     if np.any(np.asarray(s.lights.intensities) < 0):
         raise SceneError("PointLights.intensities must be non-negative")
+    if s.lights.attenuation is not None:
+        _finite("PointLights.attenuation", s.lights.attenuation)
+    if s.directional is not None:
+        _finite("DirectionalLights.intensities", s.directional.intensities)
+        if np.any(np.asarray(s.directional.intensities) < 0):
+            raise SceneError("DirectionalLights.intensities must be non-negative")
+    if s.environment is not None:
+        _finite("Environment.sh", s.environment.sh)
     for name in ("ka", "kd", "ks", "n"):
         v = getattr(s.material, name)
         _finite(f"Material.{name}", v)

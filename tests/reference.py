@@ -20,6 +20,9 @@ Conventions (the documented ones, reimplemented from the text):
 * barycentrics: the 3D point where the pixel's viewing ray meets the face's
   plane, expressed in barycentrics of the (unclipped) face -- the perspective
   correct barycentrics, computed a different way than screen weights / Z.
+* lights: point lights with optional falloff 1 / (c + l d + q d^2), directional lights (direction towards
+  the light), and an environment of spherical-harmonic radiance whose irradiance is integrated numerically
+  over the sphere (not by the clamped cosine's closed form) and added to the diffuse term as E / pi.
 * shaders flat / gouraud / phong / texture, any subset of the light terms, the
   main color model (specular not tinted, gated by N.L > 0) or the classic one
   (``tint_specular=True, gate_specular=False``), clip to [0, 1], background.
@@ -321,23 +324,62 @@ def _parse_terms(terms):
     return terms
 
 
+def sh_basis_reference(w):
+    """The 9 real spherical harmonics of bands 0-2 (Ramamoorthi and Hanrahan's order) at unit w [K, 3] -> [K, 9]."""
+    x, y, z = w[:, 0], w[:, 1], w[:, 2]
+    return np.stack([np.full_like(x, 0.282095), 0.488603 * y, 0.488603 * z, 0.488603 * x, 1.092548 * x * y,
+                     1.092548 * y * z, 0.315392 * (3 * z * z - 1), 1.092548 * x * z, 0.546274 * (x * x - y * y)], -1)
+
+
+def sphere_directions(count):
+    """Near-uniform unit directions [count, 3] (a Fibonacci lattice; equal solid angles 4 pi / count)."""
+    k = np.arange(count) + 0.5
+    z = 1 - 2 * k / count
+    phi = k * np.pi * (3 - np.sqrt(5))
+    r = np.sqrt(1 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], -1)
+
+
+def irradiance_by_integration(sh, normals, samples=40000):
+    """E(n) [K, 3] = integral of the band-limited radiance sum_k sh_k Y_k(w) times max(n . w, 0), by quadrature
+    (no use of the clamped cosine's closed form)."""
+    w = sphere_directions(samples)
+    radiance = sh_basis_reference(w) @ sh  # [S, 3]
+    out = np.zeros((len(normals), 3))
+    for i in range(0, len(normals), 256):
+        cos = np.maximum(normals[i:i + 256] @ w.T, 0.0)  # [k, S]
+        out[i:i + 256] = cos @ radiance * (4 * np.pi / samples)
+    return out
+
+
 def _light(P, Nrm, color, a, terms, tint_specular, gate_specular):
     """Lit color at points P [K, 3] with normals Nrm [K, 3] and colors [K, 3] (unclipped)."""
+    zero_normal = np.linalg.norm(Nrm, axis=-1) == 0
     Nrm = _normalize(Nrm)
     V = _normalize(a["eye"] - P)
     amb = np.broadcast_to(a["ka"] * a["ambient"], P.shape)
     dif = np.zeros_like(P)
     spe = np.zeros_like(P)
-    for lpos, lint in zip(a["light_pos"], a["light_int"]):
-        L = _normalize(lpos - P)
+    lights = []
+    for j, (lpos, lint) in enumerate(zip(a["light_pos"], a["light_int"])):
+        d = np.linalg.norm(lpos - P, axis=-1)
+        fall = 1.0 if a.get("light_att") is None else 1.0 / (a["light_att"][j] @ np.stack([d ** 0, d, d * d]))
+        lights.append((_normalize(lpos - P), lint, fall))
+    if a.get("dir_dirs") is not None:
+        for ddir, dint in zip(a["dir_dirs"], a["dir_int"]):
+            lights.append((np.broadcast_to(ddir / np.linalg.norm(ddir), P.shape), dint, 1.0))
+    for L, lint, fall in lights:
         ndl = np.sum(Nrm * L, axis=-1)
-        dif = dif + lint * np.maximum(ndl, 0.0)[:, None]
+        dif = dif + lint * (fall * np.maximum(ndl, 0.0))[:, None]
         R = 2 * ndl[:, None] * Nrm - L
         rv = np.maximum(np.sum(R * V, axis=-1), 0.0)
         s = rv ** a["n"]
         if gate_specular:
             s = np.where(ndl > 0, s, 0.0)
-        spe = spe + lint * s[:, None]
+        spe = spe + lint * (fall * s)[:, None]
+    if a.get("env_sh") is not None and "diffuse" in terms:
+        E = irradiance_by_integration(a["env_sh"], Nrm)
+        dif = dif + np.where(zero_normal[:, None], 0.0, np.maximum(E, 0.0)) / np.pi
     dif = a["kd"] * dif
     spe = a["ks"] * spe
     tinted = np.zeros_like(P)
@@ -421,7 +463,10 @@ def scene_arrays(scene):
         focal=float(np.asarray(c.focal)), sensor=tuple(float(s) for s in np.asarray(c.sensor)),
         resolution=tuple(c.resolution), near=float(c.near), light_pos=_f64(l.positions),
         light_int=_f64(l.intensities), ka=_f64(mat.ka), kd=_f64(mat.kd), ks=_f64(mat.ks), n=float(np.asarray(mat.n)),
-        ambient=_f64(scene.ambient), background=_f64(scene.background))
+        ambient=_f64(scene.ambient), background=_f64(scene.background),
+        light_att=opt(l.attenuation), env_sh=None if scene.environment is None else _f64(scene.environment.sh),
+        dir_dirs=None if scene.directional is None else _f64(scene.directional.directions),
+        dir_int=None if scene.directional is None else _f64(scene.directional.intensities))
 
 
 @dataclasses.dataclass

@@ -6,6 +6,8 @@ primitive, and an input that is not needed is not used at all.
 """
 from __future__ import annotations
 
+import collections
+
 import jax
 import jax.extend  # noqa: F401  (jax.extend.core.Jaxpr)
 import numpy as np
@@ -25,16 +27,21 @@ def _jaxpr(fn, *args):
     return jaxpr, used
 
 
-def _primitives(jaxpr, acc=None):
-    acc = set() if acc is None else acc
+def primitive_counts(jaxpr, acc=None) -> collections.Counter:
+    """{primitive name: number of equations} of a jaxpr and its sub-jaxprs."""
+    acc = collections.Counter() if acc is None else acc
     for eqn in jaxpr.eqns:
-        acc.add(eqn.primitive.name)
+        acc[eqn.primitive.name] += 1
         for p in eqn.params.values():
             for sub in (p if isinstance(p, (tuple, list)) else (p,)):
                 inner = getattr(sub, "jaxpr", sub)
                 if isinstance(inner, jax.extend.core.Jaxpr):
-                    _primitives(inner, acc)
+                    primitive_counts(inner, acc)
     return acc
+
+
+def _primitives(jaxpr):
+    return set(primitive_counts(jaxpr))
 
 
 def _hard(terms, shader="phong", scene=SCENE):
