@@ -49,6 +49,7 @@ import numpy as np
 import jaxshade as js
 from jaxshade import Camera, Material, Mesh, OptionError, PointLights, Scene, SceneError
 from jaxshade._jit import program_jit
+from jaxshade.color import check_encoding, encode, linear_to_srgb_numpy
 from jaxshade.raster.edges import edge_blends, plan_topology
 from jaxshade.shading import shade_points
 
@@ -243,6 +244,9 @@ class RenderConfig:
       one_per_sample: fragment k is sample k (hard coverage): no blending step.
       tint_specular, gate_specular: the color model (see :func:`jaxshade.shade`; the
         classic assignment's is True, False).
+      encoding: the targets' encoding (:data:`jaxshade.color.ENCODINGS`): predictions are shaded in linear
+        radiance, then encoded, so that residuals are in the targets' own values (8-bit rounding stays
+        uniform noise).
     """
 
     shader: str
@@ -251,6 +255,7 @@ class RenderConfig:
     tint_specular: bool = False
     gate_specular: bool = True
     one_per_sample: bool = True
+    encoding: str = "linear"
 
 
 @jax.tree_util.register_dataclass
@@ -317,8 +322,9 @@ class Renderer:
         return out
 
     def images(self, values, background=None) -> np.ndarray:
-        """Full images [V, M, N, 3] (NumPy) from sample values [V, P, 3]; other pixels show the background."""
-        bg = np.asarray(self.data.background if background is None else background)
+        """Full images [V, M, N, 3] (NumPy) from sample values [V, P, 3]; other pixels show the background
+        (by default the scene's, in the renderer's encoding)."""
+        bg = self.background() if background is None else np.asarray(background)
         vals = np.asarray(values)
         out = []
         for v, (M, N) in enumerate(self.resolutions):
@@ -327,6 +333,11 @@ class Renderer:
             img[self.pixel[v, :k]] = vals[v, :k]
             out.append(img.reshape(M, N, 3))
         return np.stack(out) if len({r for r in self.resolutions}) == 1 else out
+
+    def background(self) -> np.ndarray:
+        """The background color float64 [3] in the renderer's encoding (what uncovered target pixels hold)."""
+        bg = np.asarray(self.data.background, np.float64)
+        return linear_to_srgb_numpy(bg) if self.config.encoding == "srgb" else bg
 
     def subset(self, max_per_view: int, pad_to: int | None = None) -> "Renderer":
         """A renderer of at most ``max_per_view`` samples per view: every k-th sample in raster order.
@@ -383,7 +394,7 @@ class Renderer:
 
 
 def predict(config: RenderConfig, data: RenderData, material: Material, lights: PointLights, ambient):
-    """Colors of the samples of every view: float [V, P, 3].
+    """Colors of the samples of every view, in ``config.encoding``: float [V, P, 3].
 
     Per view: ``jaxshade.shade`` of the stored fragments, then
     ``jaxshade.composite`` (clip to [0, 1]) per fragment, then the coverage
@@ -404,7 +415,7 @@ def predict(config: RenderConfig, data: RenderData, material: Material, lights: 
         col = w[:, None] * js.composite(col, w > 0, data.background)
         if not config.one_per_sample:  # soft coverage: sum the fragments of each sample
             col = jax.ops.segment_sum(col, slot, num_segments=bgw.shape[0])
-        return col + bgw[:, None] * data.background
+        return encode(col + bgw[:, None] * data.background, config.encoding)
 
     return jax.vmap(one_view)(data.cameras, data.face_id, data.bary, data.weight, data.slot, data.bg_weight)
 
@@ -497,7 +508,7 @@ def check_targets(targets, cameras: Sequence[Camera]) -> list[np.ndarray]:
 
 def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader: str = "phong",
                   terms="combined", raster: str = "auto", pad_to: int | None = None,
-                  tint_specular: bool = False, gate_specular: bool = True) -> Renderer:
+                  tint_specular: bool = False, gate_specular: bool = True, encoding: str = "linear") -> Renderer:
     """Rasterize every view once and prepare deferred shading.
 
     Args:
@@ -511,10 +522,12 @@ def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader:
       raster: rasterizer choice for hard coverage (see :func:`rasterize_once`).
       pad_to: samples per view after padding (default: :func:`bucket` of the
         largest view's count, so that similar problems share compiled code).
+      encoding: the targets' encoding, "linear" or "srgb" (see :class:`RenderConfig`).
     Returns:
       :class:`Renderer`.
     """
     t0 = time.perf_counter()
+    check_encoding(encoding)
     cover, terms, cams = _checked_inputs(scene, cameras, coverage, shader, terms)
     views = [cover(scene.mesh, cam, raster=raster) for cam in cams]
     packed = _pack_views(views, pad_to)
@@ -526,7 +539,8 @@ def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader:
                       real=jnp.asarray(packed.real), background=jnp.asarray(scene.background, dt))
     jax.block_until_ready(data)
     config = RenderConfig(shader=run_shader, terms=terms, gbuffer=shader in GBUFFER_SHADERS,
-                          tint_specular=tint_specular, gate_specular=gate_specular, one_per_sample=packed.one)
+                          tint_specular=tint_specular, gate_specular=gate_specular, one_per_sample=packed.one,
+                          encoding=encoding)
     return Renderer(config=config, data=data, pixel=packed.pixel, counts=tuple(len(v.pixel) for v in views),
                     resolutions=tuple(tuple(c.resolution) for c in cams), seconds=time.perf_counter() - t0)
 

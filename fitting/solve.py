@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from jaxshade.color import srgb_to_linear_numpy
 from jaxshade import Material, OptionError, PointLights, Scene
 from jaxshade._jit import program_jit
 
@@ -257,7 +258,7 @@ class FitResult:
 
 
 def prepare(scene: Scene, targets, *, free=P.DEFAULT_FREE, fixed=None, cameras=None, coverage="hard",
-            shader="phong", terms="combined", rgb=None, raster="auto", pad_to=None):
+            shader="phong", terms="combined", rgb=None, raster="auto", pad_to=None, encoding="linear"):
     """Validate and set up a fit: returns (static, data, renderer, spec values, target images, cameras).
 
     Exposed for tests and benchmarks; :func:`fit` calls it.
@@ -266,10 +267,10 @@ def prepare(scene: Scene, targets, *, free=P.DEFAULT_FREE, fixed=None, cameras=N
     cams = as_camera_list(cameras, scene)
     imgs = check_targets(targets, cams)
     renderer = make_renderer(scene, cams, coverage=coverage, shader=shader, terms=terms, raster=raster,
-                             pad_to=pad_to)
+                             pad_to=pad_to, encoding=encoding)
     dt = scene.mesh.verts.dtype
     tgt = renderer.samples_of(imgs)
-    bg = np.asarray(scene.background, np.float64)
+    bg = renderer.background()
     const, count = 0.0, 0
     for v, img in enumerate(imgs):
         flat = img.reshape(-1, 3)
@@ -302,7 +303,8 @@ def subset_data(data: FitData, renderer: Renderer, imgs, max_per_view: int | Non
                                scale=jnp.asarray(sum(renderer.counts) / sum(sub.counts), dt))
 
 
-def _light_guesses(spec: P.ParamSpec, data: FitData, values, cams, *, seed: int, use_data: bool = True):
+def _light_guesses(spec: P.ParamSpec, data: FitData, values, cams, *, seed: int, use_data: bool = True,
+                   encoding: str = "linear"):
     """The data-driven light starts: (surface, guess, candidates).
 
     surface: (points, normals) of the G-buffer samples (for :func:`fitting.params.dead_lights`); guess: the
@@ -316,6 +318,8 @@ def _light_guesses(spec: P.ParamSpec, data: FitData, values, cams, *, seed: int,
     if not use_data:
         return surface, None, None
     tgt = np.take_along_axis(np.asarray(data.target), np.asarray(rd.slot)[..., None], axis=1).reshape(-1, 3)
+    if encoding == "srgb":  # the lighting basis is linear in radiance
+        tgt = srgb_to_linear_numpy(tgt)
     colors = np.asarray(rd.mesh.colors, np.float64)
     distinct = P.distinct_lights(spec, values)
     guess = P.lighting_basis_guess(points, normals, colors, tgt, data.frame, spec.num_lights, seed=seed,
@@ -558,16 +562,16 @@ class _Setup:
 
 
 def _setup(scene: Scene, targets, *, free, fixed, cameras, coverage, shader, terms, rgb, raster, pad_to,
-           adam_pixels, init, starts: int, seed: int) -> _Setup:
+           adam_pixels, init, starts: int, seed: int, encoding: str = "linear") -> _Setup:
     """Prepare a fit (:func:`prepare`) and draw its ``starts`` initial values (:func:`fitting.params.default_init`)."""
     static, data, renderer, values, imgs, cams = prepare(scene, targets, free=free, fixed=fixed, cameras=cameras,
                                                          coverage=coverage, shader=shader, terms=terms, rgb=rgb,
-                                                         raster=raster, pad_to=pad_to)
+                                                         raster=raster, pad_to=pad_to, encoding=encoding)
     spec = static.spec
     data_adam = subset_data(data, renderer, imgs, adam_pixels, pad_to=pad_to)
     guess = cands = surface = None
     if "light_positions" in spec.free and renderer.config.gbuffer:
-        surface, guess, cands = _light_guesses(spec, data_adam, values, cams, seed=seed,
+        surface, guess, cands = _light_guesses(spec, data_adam, values, cams, seed=seed, encoding=encoding,
                                                use_data=not (init == "scene" or (isinstance(init, Mapping)
                                                                                  and "light_positions" in init)))
     init_phys = P.default_init(spec, values, data.frame, cams, starts=starts, seed=seed, init=init, guess=guess,
@@ -789,7 +793,7 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         callback: Callable[[StepInfo], None] | None = None, noise_floor: float = 1 / 255,
         tolerances: Mapping[str, float] | None = None, raster: str = "auto",
         adam_pixels: int | None = 1024, robust: bool = True, polish: int = 2, pad_to: int | None = None,
-        noise: float | None = None, restarts: int = 4):
+        noise: float | None = None, restarts: int = 4, encoding: str = "linear"):
     """Recover material, light and ambient parameters from target images of known geometry.
 
     Model: the images :func:`jaxshade.render` makes of ``scene`` seen by
@@ -863,6 +867,9 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         or four for the hardest; more starts per search did not help, since successive halving then keeps
         the wrong basins' early leaders; a converged fit pays for no restart); the result with
         the lowest loss is returned (``FitResult.search["restarts"]`` counts the rounds run).
+      encoding: the targets' color encoding (:data:`jaxshade.color.ENCODINGS`): "linear" (float renders, EXR)
+        or "srgb" (8-bit PNG/JPEG values divided by 255). The model shades in linear radiance and is
+        encoded before it is compared, so residuals, noise and the verdict are in the targets' values.
     Returns:
       :class:`FitResult`. On KeyboardInterrupt (Ctrl-C) the best parameters
       found so far are returned with ``interrupted=True``.
@@ -879,7 +886,7 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
                                                  init=init)
     setup = _setup(scene, targets, free=free, fixed=fixed, cameras=cameras, coverage=coverage, shader=shader,
                    terms=terms, rgb=rgb, raster=raster, pad_to=pad_to, adam_pixels=adam_pixels, init=init,
-                   starts=starts, seed=seed)
+                   starts=starts, seed=seed, encoding=encoding)
     static, data = setup.static, setup.data
     t_prep = time.perf_counter() - t_start
     bar = FitProgress(steps, refine, progress)

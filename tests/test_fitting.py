@@ -166,14 +166,15 @@ def test_material_recovery_tight(pb):
         assert e.rel_error < 1e-4, (e.label, e.value, e.truth)
 
 
-def test_light_and_material_recovery(full_fit):
+def test_light_and_material_recovery(pb, full_fit):
     rep = full_fit.report
     assert full_fit.loss < 1e-12
     assert all(e.identifiable for e in rep.estimates) and rep.lights[0].identifiable
     assert rep.success(), rep.failures()
     assert max(e.rel_error for e in rep.estimates) < 1e-3
     assert rep.lights[0].rel_error < 1e-3
-    np.testing.assert_allclose(np.asarray(full_fit.lights.intensities), np.asarray(full_fit.scene.lights.intensities))
+    # intensities are not free here: the fit keeps the problem's true ones (its scene holds them)
+    np.testing.assert_allclose(np.asarray(full_fit.lights.intensities), pb.truth.light_intensities, rtol=1e-6)
 
 
 def test_batched_camera_equals_list(pb, full_fit):

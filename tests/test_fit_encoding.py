@@ -31,8 +31,9 @@ def test_srgb_targets_are_recovered_with_the_srgb_encoding(srgb_problem):
     res = fitting.fit(pb.scene, targets, cameras=pb.cameras, truth=pb, encoding="srgb", **FAST)
     rep = res.report
     assert rep.verdict.converged, rep.verdict
-    assert max(e.rel_error for e in rep.estimates) < 0.02, [(e.label, e.rel_error) for e in rep.estimates]
-    assert rep.lights[0].rel_error < 0.02
+    # measured 2e-4 - 5e-4 (8-bit rounding is the only noise): a tenfold margin
+    assert max(e.rel_error for e in rep.estimates) < 5e-3, [(e.label, e.rel_error) for e in rep.estimates]
+    assert rep.lights[0].rel_error < 5e-3
     # the residual is the 8-bit rounding: uniform on [-1/510, 1/510], RMS 1/(255 sqrt 12)
     assert np.sqrt(res.loss) < 2.0 / (255 * np.sqrt(12))
     # the fitted model, rendered and encoded, reproduces the targets
@@ -46,6 +47,8 @@ def test_srgb_targets_taken_as_linear_are_not_called_converged(srgb_problem):
     good = fitting.fit(pb.scene, targets, cameras=pb.cameras, truth=pb, encoding="srgb", **FAST, restarts=0)
     assert res.loss > 10 * good.loss
     assert not res.report.verdict.converged
+    # and the answer is wrong (measured: ka 4x, kd 56% and the light 53% of its distance off)
+    assert max(e.rel_error for e in res.report.estimates) > 0.1
 
 
 def test_bad_encoding_is_named():
