@@ -53,7 +53,14 @@ examples:
 
 
 class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """Keep the epilog's layout and show defaults."""
+    """Keep the epilog's layout and show defaults, except for on/off flags (whose "default: True" of a
+    ``--no-...`` flag reads as the opposite of what happens) and helps that state their default themselves."""
+
+    def _get_help_string(self, action):
+        flag = isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction))
+        if flag or "default" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
 
 
 def _types():

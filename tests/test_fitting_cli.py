@@ -143,3 +143,19 @@ def test_fit_prints_converged_verdict_with_given_noise(classic, capsys):
     assert cli.main(_args(classic, d / "out_noise", "--noise", "0.002")) == 0
     assert "verdict: CONVERGED" in capsys.readouterr().out and "given" in \
         json.loads((d / "out_noise" / "params.json").read_text())["report"]["verdict"]["noise_source"]
+
+
+@pytest.mark.parametrize("command", ["fit", "fit-batch"])
+def test_help_states_each_default_once_and_never_for_flags(command, capsys):
+    """`--no-compile-cache` once read "(default: True)", the opposite of what it does."""
+    from jaxshade.cli import main
+
+    try:
+        assert main([command, "--help"]) in (0, None)
+    except SystemExit as e:  # argparse's own exit, where the command line does not catch it
+        assert e.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default: True)" not in text and "(default: False)" not in text
+    if command == "fit":
+        assert "--no-compile-cache do not use the persistent compilation cache (default: compiled programs" in text
+    assert "(default: estimated from the targets) (default: None)" not in text
