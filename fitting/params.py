@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxshade import Camera, Material, OptionError, PointLights, Scene
+from jaxshade.environment import fibonacci_directions
 
 __all__ = ["NAMES", "COEFFICIENTS", "DEFAULT_FREE", "BOUNDS", "ParamSpec", "Frame", "make_spec", "object_frame",
            "to_physical", "to_unconstrained", "physical_from_scene", "default_init", "light_starts",
@@ -324,13 +325,8 @@ def _basis(axis):
     return u, w
 
 
-def fibonacci_sphere(k: int) -> np.ndarray:
-    """``k`` nearly uniform unit vectors, float64 [k, 3]."""
-    i = np.arange(k) + 0.5
-    z = 1 - 2 * i / k
-    phi = np.pi * (1 + 5 ** 0.5) * i
-    rho = np.sqrt(1 - z * z)
-    return np.stack([rho * np.cos(phi), rho * np.sin(phi), z], -1)
+#: ``k`` nearly uniform unit vectors, float64 [k, 3] (a Fibonacci lattice)
+fibonacci_sphere = fibonacci_directions
 
 
 def _nnls(G: np.ndarray, h: np.ndarray, iters: int = 3000) -> np.ndarray:

@@ -40,9 +40,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxshade.color import srgb_to_linear_numpy
 from jaxshade import Material, OptionError, PointLights, Scene
 from jaxshade._jit import program_jit
+from jaxshade.color import srgb_to_linear_numpy
 
 from . import params as P
 from ._lm import damped_steps

@@ -26,7 +26,7 @@ import numpy as np
 
 from .errors import SceneError
 
-__all__ = ["sh_basis", "sh_irradiance", "project_function", "constant_coefficients", "fibonacci_directions",
+__all__ = ["sh_basis", "sh_radiance", "sh_irradiance", "project_function", "constant_coefficients", "fibonacci_directions",
            "SH_BAND_WEIGHTS"]
 
 #: the clamped cosine's band weights A_0, A_1, A_2 (Ramamoorthi and Hanrahan 2001, eq. 8)
@@ -46,11 +46,15 @@ def sh_basis(x, y, z, xp=jnp):
             _C22 * (x * x - y * y)]
 
 
+def sh_radiance(sh, x, y, z):
+    """The band-limited radiance ``sum_k sh_k Y_k(w)`` [..., 3] from unit directions (x, y, z) [...]."""
+    return jnp.einsum("k...,kc->...c", jnp.stack(sh_basis(x, y, z)), sh)
+
+
 def sh_irradiance(sh, x, y, z):
     """Irradiance ``E(n)`` [..., 3] at unit normals (x, y, z) [...] of the environment ``sh`` [9, 3]."""
-    basis = sh_basis(x, y, z)
     weights = jnp.asarray([SH_BAND_WEIGHTS[b] for b in _BAND], sh.dtype)
-    return jnp.einsum("k...,kc->...c", jnp.stack(basis), weights[:, None] * sh)
+    return sh_radiance(weights[:, None] * sh, x, y, z)
 
 
 def project_function(radiance: Callable[[np.ndarray], np.ndarray], samples: int) -> np.ndarray:
@@ -78,9 +82,10 @@ def constant_coefficients(radiance) -> np.ndarray:
 
 
 def fibonacci_directions(count: int) -> np.ndarray:
-    """``count`` near-uniform unit directions float64 [count, 3] (a Fibonacci lattice, equal areas)."""
-    k = np.arange(count) + 0.5
-    z = 1 - 2 * k / count
-    r = np.sqrt(np.maximum(0.0, 1 - z * z))
-    phi = k * math.pi * (3 - math.sqrt(5))
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1)
+    """``count`` near-uniform unit directions float64 [count, 3] (a Fibonacci lattice, equal areas; also the
+    light-search directions of :mod:`fitting.params`)."""
+    i = np.arange(count) + 0.5
+    z = 1 - 2 * i / count
+    phi = np.pi * (1 + 5 ** 0.5) * i
+    rho = np.sqrt(1 - z * z)
+    return np.stack([rho * np.cos(phi), rho * np.sin(phi), z], -1)

@@ -34,7 +34,6 @@ from __future__ import annotations
 from typing import Iterable
 
 import jax.numpy as jnp
-import numpy as np
 
 from .environment import sh_irradiance
 from .errors import OptionError
@@ -157,6 +156,7 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
     # NaN shim: the sum over lights may overflow to inf; capped before any product that could be 0 * inf
     mix = lambda w, I: _cap(jnp.einsum("l...,lc->...c", w, I))  # noqa: E731  [L, ...] -> [..., 3]
     weighted = lambda x, w: x if w is None else x * w  # noqa: E731
+
     def total(parts):
         if not parts:
             return jnp.zeros(points.shape, dt)
@@ -168,7 +168,7 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
         if environment is not None:
             n0 = [c[0] for c in Nrm]
             irr = sh_irradiance(environment.sh.astype(dt), *n0)  # a zero normal (n0 = 0) gets no light:
-            parts.append(_cap(jnp.where((_dot(n0, n0) > 0)[..., None], jnp.maximum(irr, 0) / np.pi, 0.0)))
+            parts.append(_cap(jnp.where((_dot(n0, n0) > 0)[..., None], jnp.maximum(irr, 0) / jnp.pi, 0.0)))
         out["diffuse"] = _cap(jnp.asarray(material.kd, dt) * total(parts))
     if want_s:
         V = _normalize([eye[k].astype(dt) - P[k] for k in range(3)])

@@ -31,7 +31,8 @@ from . import environment as ENV
 from ._pytree import pytree_dataclass
 from .errors import SceneError
 
-__all__ = ["Mesh", "Camera", "PointLights", "DirectionalLights", "Environment", "Material", "Scene", "TEXTURE_WRAPS", "FALLOFFS"]
+__all__ = ["Mesh", "Camera", "PointLights", "DirectionalLights", "Environment", "Material", "Scene", "TEXTURE_WRAPS",
+           "FALLOFFS"]
 
 TEXTURE_WRAPS = ("repeat", "clamp")
 
@@ -553,7 +554,7 @@ class Environment:
     def radiance(self, directions) -> jnp.ndarray:
         """The (band-limited) radiance [..., 3] from unit directions [..., 3]."""
         d = jnp.asarray(directions, self.sh.dtype)
-        return jnp.einsum("k...,kc->...c", jnp.stack(ENV.sh_basis(d[..., 0], d[..., 1], d[..., 2])), self.sh)
+        return ENV.sh_radiance(self.sh, d[..., 0], d[..., 1], d[..., 2])
 
     def irradiance(self, normals) -> jnp.ndarray:
         """Irradiance ``E(n)`` [..., 3] at unit normals [..., 3]."""
@@ -592,13 +593,10 @@ class Scene:
     def __post_init__(self):
         if self.lights is None:
             object.__setattr__(self, "lights", PointLights.empty())
-        if self.directional is not None and not isinstance(self.directional, DirectionalLights):
-            raise SceneError("Scene.directional must be a jaxshade.DirectionalLights or None, got "
-                             f"{type(self.directional).__name__}")
-        if self.environment is not None:
-            if not isinstance(self.environment, Environment):
-                raise SceneError("Scene.environment must be a jaxshade.Environment or None, got "
-                                 f"{type(self.environment).__name__}")
+        for name, cls in (("directional", DirectionalLights), ("environment", Environment)):
+            if getattr(self, name) is not None and not isinstance(getattr(self, name), cls):
+                raise SceneError(f"Scene.{name} must be a jaxshade.{cls.__name__} or None, got "
+                                 f"{type(getattr(self, name)).__name__}")
         for name, cls in (("mesh", Mesh), ("camera", Camera), ("lights", PointLights)):
             if not isinstance(getattr(self, name), cls):
                 raise SceneError(f"Scene.{name} must be a jaxshade.{cls.__name__}, got {type(getattr(self, name)).__name__}")
