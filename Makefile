@@ -5,9 +5,10 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
+DOCS_STAMP := $(VENV)/.docs-stamp
 OUT ?= out
 
-.PHONY: venv demo test test-slow bench bench-recovery bench-fitting bench-geometry bench-peers bench-scaling bench-compile bench-gpu clean
+.PHONY: venv demo test test-slow docs bench bench-recovery bench-fitting bench-geometry bench-peers bench-scaling bench-compile bench-gpu clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -16,6 +17,15 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 venv: $(STAMP)
+
+$(DOCS_STAMP): pyproject.toml $(STAMP)
+	$(BIN)/python -m pip install -q -e '.[docs]'
+	touch $(DOCS_STAMP)
+
+# the documentation site (mkdocs.yml), offline, strict: a broken reference or a public name missing from the
+# API reference fails; the pages open from out/site/index.html
+docs: $(DOCS_STAMP)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
 
 demo: $(STAMP)
 	$(BIN)/jaxshade demo --out $(OUT)/demo --npy jaxshade/data/cat_h3.npy --name cat

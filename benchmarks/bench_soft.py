@@ -92,7 +92,7 @@ def main(argv=None):
     print(stamp, flush=True)
     edge, blur = js.Soft(), js.Soft(mode="blur")
     small = [("hard", "hard"), ("soft (edge, default)", edge)] + ([] if args.no_blur else [("soft (blur)", blur)])
-    large = [("hard", "hard"), ("soft (edge, default)", edge)]  # the blur needs GBs here (see the README)
+    large = [("hard", "hard"), ("soft (edge, default)", edge)]  # the blur needs GBs here (see docs/performance.md)
     rows = []
     sizes = (256,) if args.quick else (256, 512)
     for res in sizes:

@@ -1,4 +1,4 @@
-"""Regenerate the README figures: python docs/make_figures.py (writes docs/images/*.png)."""
+"""Regenerate the documentation figures (README and docs/): python docs/make_figures.py (writes docs/images/*.png)."""
 from __future__ import annotations
 
 import os

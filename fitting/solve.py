@@ -179,9 +179,10 @@ class StepInfo:
     """What a progress callback receives after every step.
 
     Attributes:
-      phase: "adam" or "refine"; step: index within the phase; loss: best loss
-      so far (all starts); losses: float [S] current loss of every start (adam)
-      or None.
+      phase: "adam" or "refine".
+      step: index within the phase.
+      loss: best loss so far (all starts).
+      losses: float [S] current loss of every start (adam), or None.
     """
 
     phase: str

@@ -22,7 +22,7 @@ chosen when it is called:
     interleaved: compile CPU time -30 to -45% (the cat's hard render at 512^2
     5.86 -> 3.46 s, soft forward+backward of an 80k sphere 21.5 -> 15.3 s), warm
     hard renders 6-38% slower (the cat 7.4 -> 7.8 ms, the 80k sphere 16.3 ->
-    20.2 ms), soft forward+backward -8% / +11% (see the README);
+    20.2 ms), soft forward+backward -8% / +11% (see docs/performance.md);
 * on any other backend, or when switched off, no option at all.
 
 Switch: the environment variable ``JAXSHADE_XLA_DEFAULTS=0`` (read, never

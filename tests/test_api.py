@@ -35,6 +35,16 @@ def _notebook_code() -> dict:
     return out
 
 
+def _docs() -> dict:
+    """{path: text} of README.md and the documentation pages in docs/."""
+    out = {"README.md": _readme()}
+    for name in sorted(os.listdir(os.path.join(ROOT, "docs"))):
+        if name.endswith(".md"):
+            with open(os.path.join(ROOT, "docs", name)) as f:
+                out[os.path.join("docs", name)] = f.read()
+    return out
+
+
 def _python_blocks(markdown: str) -> list[str]:
     return re.findall(r"```python\n(.*?)```", markdown, flags=re.S)
 
@@ -67,7 +77,7 @@ def test_names_users_need_are_exported():
 def test_readme_and_notebook_names_resolve():
     """Every import and every ``js.X`` / ``jaxshade.X`` / ``fitting.X`` in the README's python blocks and the
     notebooks' code refers to something that exists."""
-    sources = {"README.md": "\n".join(_python_blocks(_readme())), **_notebook_code()}
+    sources = {**{path: "\n".join(_python_blocks(text)) for path, text in _docs().items()}, **_notebook_code()}
     checked = 0
     for where, code in sources.items():
         tree = ast.parse("\n".join(line for line in code.splitlines() if not line.lstrip().startswith(("%", "!"))))
@@ -174,6 +184,24 @@ def test_no_import_cycles():
             visit(m, [m])
 
 
+def test_documentation_links_resolve():
+    """Every relative link and image of README.md and docs/*.md points at a file or folder of the repository."""
+    checked = 0
+    for path, text in _docs().items():
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", text):
+            if "://" in target:
+                continue
+            full = os.path.normpath(os.path.join(ROOT, os.path.dirname(path), target))
+            assert os.path.exists(full), f"{path}: link to {target} points at nothing"
+            checked += 1
+    assert checked > 20
+
+
+def test_readme_is_a_front_door():
+    """The README stays short (measurement logs and design notes live in docs/)."""
+    assert len(_readme().splitlines()) <= 220
+
+
 @pytest.mark.slow
 def test_readme_snippet_runs():
     """The README's first python block, at 24 x 24 pixels."""
@@ -184,3 +212,19 @@ def test_readme_snippet_runs():
     assert ns["image"].shape == (24, 24, 3) and ns["soft"].shape == (24, 24, 3)
     grads = jax.tree_util.tree_leaves(ns["grad"])
     assert grads and all(np.all(np.isfinite(np.asarray(g))) for g in grads)
+
+
+@pytest.mark.slow
+def test_readme_fit_examples_run(capsys):
+    """The README's fit examples, as written (material and lights; a camera), with the results they claim:
+    every parameter recovered with the verdict converged, and the eye back to within 1e-5 of its distance
+    (3.6e-7 measured)."""
+    render, appearance, camera = _python_blocks(_readme())
+    ns: dict = {}
+    exec(compile(render.replace("(512, 512)", "(24, 24)"), "README.md", "exec"), ns)
+    exec(compile(appearance, "README.md", "exec"), ns)
+    rep = ns["res"].report
+    assert rep.verdict.converged and max(e.rel_error for e in rep.estimates) < 1e-5
+    exec(compile(camera, "README.md", "exec"), ns)
+    assert ns["res"].camera_errors(ns["cam"])[0] < 1e-5
+    assert "camera[0].rotation.x" in capsys.readouterr().out

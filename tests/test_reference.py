@@ -324,7 +324,7 @@ def test_fragments_do_not_depend_on_face_order(name):
     assert np.abs(img2 - img).max() <= 1e-5
 
 
-@pytest.mark.xfail(strict=True, reason="known, documented limitation (README, 'Two coverage modes'): vertex "
+@pytest.mark.xfail(strict=True, reason="known, documented limitation (docs/concepts.md, 'Two coverage modes'): vertex "
                    "normals are float sums in face-list order, so permuting faces changes phong/gouraud colors "
                    "by <= 2e-6 in float32; coverage, depth and barycentrics are bit-identical under permutation "
                    "(asserted by the tests above). Strict, so an order-independent sum will flag this test.")

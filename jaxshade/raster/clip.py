@@ -1,6 +1,6 @@
 """Near-plane clipping of triangles in camera space.
 
-Rule (documented in the README): every triangle is clipped against the plane
+Rule (documented in docs/concepts.md): every triangle is clipped against the plane
 ``Z = camera.near``; the part in front is kept, the part behind is discarded.
 A triangle with one vertex in front becomes one smaller triangle, one with two
 vertices in front becomes a quad split into two triangles, one with no vertex
