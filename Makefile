@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed-stamp
 DOCS_STAMP := $(VENV)/.docs-stamp
 OUT ?= out
 
-.PHONY: venv demo test test-slow docs bench bench-recovery bench-fitting bench-geometry bench-peers bench-scaling bench-compile bench-gpu clean
+.PHONY: venv demo test test-slow docs lint bench bench-recovery bench-fitting bench-geometry bench-peers bench-scaling bench-compile bench-gpu clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -21,6 +21,10 @@ venv: $(STAMP)
 $(DOCS_STAMP): pyproject.toml $(STAMP)
 	$(BIN)/python -m pip install -q -e '.[docs]'
 	touch $(DOCS_STAMP)
+
+# pycodestyle (120 columns), pyflakes, import order and bugbear ([tool.ruff] in pyproject.toml)
+lint: $(STAMP)
+	$(BIN)/ruff check .
 
 # the documentation site (mkdocs.yml), offline, strict: a broken reference or a public name missing from the
 # API reference fails; the pages open from out/site/index.html

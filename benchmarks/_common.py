@@ -32,7 +32,8 @@ def machine_stamp() -> str:
         load = ", load average %.2f %.2f %.2f" % os.getloadavg()
     except OSError:
         load = ""
-    return (f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, Python {platform.python_version()}, "
+    return (f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, "
+            f"Python {platform.python_version()}, "
             f"jax {jax.__version__} ({jax.default_backend()}), numpy {np.__version__}, "
             f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, jaxshade compiler options {js.compiler_options()}; "
             f"{datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}{load}")

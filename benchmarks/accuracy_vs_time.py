@@ -170,7 +170,8 @@ def report(ctx, name, title, intro, tables, plots, data):
     quick = "QUICK (smoke) RUN: sizes reduced, timings meaningless. " if ctx.quick else ""
     body = "\n\n".join(tables) + "\n\n" + "\n".join(f"![{p}]({p})" for p in plots)
     write_report(os.path.join(ctx.out, f"accuracy_{name}.md"), title, ctx.stamp,
-                 f"{quick}{intro}\n\nCommand: `{cmd}` (or every section: `python benchmarks/accuracy_vs_time.py`).", body)
+                 f"{quick}{intro}\n\nCommand: `{cmd}` (or every section: "
+                 "`python benchmarks/accuracy_vs_time.py`).", body)
     with open(os.path.join(ctx.out, f"accuracy_{name}.json"), "w") as f:
         json.dump(dict(stamp=ctx.stamp, command=cmd, quick=ctx.quick, **data), f, indent=1, default=float)
 
@@ -245,7 +246,7 @@ def section_soft(ctx):
                          f"{d['mean_abs']:.4f}", f"{d['interior_mean']:.4f}", f"{d['interior_max']:.3f}",
                          f"{f_ms:.1f}", f"{b_ms:.1f}", f"{c_f:.1f} / {c_b:.1f}"))
             print("soft", rows[-1], flush=True)
-    rows += [(f"{sg:g}", f"{e:g}", f"{js.Soft(mode="blur", sigma=sg, eps=e).support():.2f}",
+    rows += [(f"{sg:g}", f"{e:g}", f"{js.Soft(mode='blur', sigma=sg, eps=e).support():.2f}",
               f"not run: plan needs {n} live fragments (> --max-fragments)", "-", "", "", "", "", "", "")
              for sg, e, n in skipped]
     rows.append(("hard", "-", "0", "1", 1, "0", "0", "0", f"{h_ms:.1f}", f"{h_bms:.1f}", f"{h_c:.1f} / {h_cb:.1f}"))
@@ -253,7 +254,7 @@ def section_soft(ctx):
                       "mean abs err (all px)", "mean abs err (interior)", "max abs err (interior)", "forward ms",
                       "fwd+bwd ms (w.r.t. vertices)", "compile s (fwd / fwd+bwd)"], rows)
 
-    fig, ax = figure(2, f"Soft coverage vs hard: cat scene {M}x{N}, gamma = {js.Soft(mode="blur").gamma}", nrows=2)
+    fig, ax = figure(2, f"Soft coverage vs hard: cat scene {M}x{N}, gamma = {js.Soft(mode='blur').gamma}", nrows=2)
     for eps, color in zip(epss, ("C0", "C1", "C2")):
         ds = [d for d in data if d["eps"] == eps]
         s = [d["sigma"] for d in ds]
@@ -277,8 +278,9 @@ def section_soft(ctx):
               ylabel="mean |soft - hard|, all pixels", title="Error vs time (labels: sigma px)")
     plots = [save(fig, ctx.out, "accuracy_soft.png", ctx.stamp, legend_size=6)]
     report(ctx, "soft", "Soft coverage: sigma and support versus error and time",
-           f"Cat scene ({scene.mesh.num_faces} triangles) at {M}x{N}, Phong, combined terms, Soft(mode="blur", sigma, gamma="
-           f"{js.Soft(mode="blur").gamma}, eps). Every fragment within the support radius r = sigma ln((1-eps)/eps) is blended "
+           f"Cat scene ({scene.mesh.num_faces} triangles) at {M}x{N}, Phong, combined terms, "
+           f"Soft(mode='blur', sigma, gamma={js.Soft(mode='blur').gamma}, eps). Every fragment within the support "
+           "radius r = sigma ln((1-eps)/eps) is blended "
            "(no top-K): effective K is measured, not set. Error against the hard render; interior = hard-covered "
            "pixels more than 2 px from any uncovered pixel. Backward: gradient of the mean squared difference to the "
            "hard image w.r.t. the vertex positions. Last row: the hard path for comparison.", [table], plots,
@@ -339,7 +341,8 @@ def section_supersampling(ctx):
         ax[0].plot(fs, [d[key] for d in data], st, label=f"{lab} (slope {slope(fs, [d[key] for d in data]):.2f})")
         ax[1].plot([d["ms"] for d in data], [d[key] for d in data], st, label=lab)
     for d in data:
-        ax[1].annotate(f"{d['factor']}x", (d["ms"], d["edge_mean"]), fontsize=7, xytext=(3, 3), textcoords="offset points")
+        ax[1].annotate(f"{d['factor']}x", (d["ms"], d["edge_mean"]), fontsize=7, xytext=(3, 3),
+                       textcoords="offset points")
     ax[0].set(xscale="log", yscale="log", xlabel="supersampling factor (per axis)", ylabel="|image - reference| (0..1)",
               title="Error vs factor")
     ax[0].set_xticks(fs, [str(f) for f in fs])
@@ -395,7 +398,8 @@ def dtype_worker(dtype: str, out_path: str, quick: bool, repeats: int):
 
     times, out = {}, {}
     for name, fn, args in (("hard forward", hard_img, (scene,)), ("soft forward", soft_img, (sphere,)),
-                           ("hard fwd+bwd (material, lights)", jax.grad(hard_functional, argnums=(0, 1)), (mat0, light0)),
+                           ("hard fwd+bwd (material, lights)", jax.grad(hard_functional, argnums=(0, 1)),
+                            (mat0, light0)),
                            ("soft fwd+bwd (vertices)", jax.grad(soft_functional), (verts0,))):
         c_s, ms, compiled = measure(fn, *args, repeats=repeats)
         out["time/" + name] = np.array([ms, c_s])
@@ -456,7 +460,8 @@ def section_dtype(ctx):
     tables = [md_table(["image", "mean abs (f32 - f64)", "max abs", "max in 8-bit levels"], img_rows),
               md_table(["gradient of sum(W * image) / pixels w.r.t.", "directions", "FD floor (h vs h/4)",
                         "float64 autodiff rel. error", "float32 autodiff rel. error"], grad_rows),
-              md_table(["program", "float32 warm ms", "float64 warm ms", "f64 / f32", "compile s (f32 / f64)"], time_rows)]
+              md_table(["program", "float32 warm ms", "float64 warm ms", "f64 / f32", "compile s (f32 / f64)"],
+                       time_rows)]
     fig, ax = figure(2, "float32 vs float64 (hard: cat scene; soft: icosphere)")
     names = list(data["gradients"])
     x = np.arange(len(names))
@@ -531,7 +536,8 @@ def section_scaling(ctx):
         for path in ("hard", "soft"):
             p = [q for q in pts if path in q]
             if len(p) >= 2:
-                fits[sweep][path] = {m: slope([q[key] for q in p], [q[path][m] for q in p]) for m in ("ms", "program_mb")}
+                fits[sweep][path] = {m: slope([q[key] for q in p], [q[path][m] for q in p])
+                                     for m in ("ms", "program_mb")}
         rows = []
         for q in pts:
             s = q.get("soft")
@@ -565,7 +571,8 @@ def section_scaling(ctx):
         plots.append(save(fig, ctx.out, f"scaling_{sweep}.png", ctx.stamp))
     report(ctx, "scaling", "Scaling: time and peak memory versus triangles and pixels",
            "Icosphere workload (vertex colors, Phong, 3 lights). Hard: the forward render. Soft: forward + backward "
-           f"of an L2 image loss w.r.t. the vertex positions, default Soft() (support {soft.support():.2f} px). Memory: "
+           "of an L2 image loss w.r.t. the vertex positions, default Soft() "
+           f"(support {soft.support():.2f} px). Memory: "
            "XLA's memory analysis of the compiled program (arguments + outputs + temporaries) and the growth of the "
            "process's RSS while compiling and timing that point (peak minus the RSS before; what earlier points "
            "left allocated is not counted again). Growth exponent: least-squares slope in log-log over all points "

@@ -74,7 +74,8 @@ COMB = "combined, 3 lights, vertex colors"
 
 def variants(scene: js.Scene, textured: bool, quick: bool = False):
     """(label, shader, terms, scene) for one scene (``quick``: one of each kind of variant)."""
-    out = [(f"terms={t}", "phong", (t,), scene) for t in (("diffuse",) if quick else ("ambient", "diffuse", "specular"))]
+    single = ("diffuse",) if quick else ("ambient", "diffuse", "specular")
+    out = [(f"terms={t}", "phong", (t,), scene) for t in single]
     out.append((COMB, "phong", COMBINED, scene))
     out += [(f"lights={n}", "phong", COMBINED, with_lights(scene, n)) for n in ((8,) if quick else (1, 8))]
     if textured:
@@ -96,7 +97,8 @@ def bench_scene(name, scene, textured, repeats, quick=False):
         c_s, compiled = compile_s(fn, sc)
         jax.block_until_ready(compiled(sc))  # warm
         ops = hlo_ops(compiled)
-        runs.append(dict(scene=name, variant=label, shader=shader, terms=list(terms), lights=int(sc.lights.positions.shape[0]),
+        runs.append(dict(scene=name, variant=label, shader=shader, terms=list(terms),
+                         lights=int(sc.lights.positions.shape[0]),
                          compile_s=c_s, program_bytes=program_bytes(compiled), compiled=compiled, arg=sc,
                          ops={k: ops[k] for k in ("power", "exponential", "log", "gather", "scatter", "dot", "fusion")},
                          instructions=sum(ops.values()), times=[]))
@@ -151,9 +153,11 @@ def main(argv=None):
                                ("lights=1", COMB), (COMB, "lights=8"), (COMB, "texture")):
             if faster in have and slower in have:
                 ratios.append(dict(scene=name, **ratio(rs, faster, slower)))
-    rows = [(r["scene"], f"{res}^2", r["variant"], r["lights"], f"{r['ms']:.1f}", f"{r['ms_q1']:.1f} - {r['ms_q3']:.1f}",
-             f"{r['compile_s']:.2f}", r["ops"]["power"] + r["ops"]["exponential"] + r["ops"]["log"], r["ops"]["gather"],
-             r["ops"]["scatter"], r["ops"]["dot"], r["instructions"], f"{r['program_bytes'] / 2**20:.0f}") for r in runs]
+    rows = [(r["scene"], f"{res}^2", r["variant"], r["lights"], f"{r['ms']:.1f}",
+             f"{r['ms_q1']:.1f} - {r['ms_q3']:.1f}", f"{r['compile_s']:.2f}",
+             r["ops"]["power"] + r["ops"]["exponential"] + r["ops"]["log"], r["ops"]["gather"],
+             r["ops"]["scatter"], r["ops"]["dot"], r["instructions"], f"{r['program_bytes'] / 2**20:.0f}")
+            for r in runs]
     table = md_table(["scene", "pixels", "variant (phong shader)", "lights", "warm ms (median)", "IQR ms", "compile s",
                       "pow/exp/log", "gather", "scatter", "dot", "instructions", "program MiB"], rows)
     rtable = md_table(["scene", "faster", "slower", "time ratio slower / faster (median)", "IQR", "rounds faster wins",

@@ -18,8 +18,7 @@ import time
 import jax
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _common import (compile_s, machine_stamp, max_rss_mb, md_table, program_bytes, sphere_scene, warm_ms,  # noqa: E402
-                     write_report)
+from _common import compile_s, machine_stamp, max_rss_mb, md_table, program_bytes, sphere_scene, warm_ms, write_report  # noqa: E402
 
 import jaxshade as js  # noqa: E402
 from jaxshade.render import _render_hard  # noqa: E402

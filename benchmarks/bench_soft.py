@@ -66,7 +66,7 @@ def case(name, scene, coverages, repeats):
                 jax.block_until_ready(fn(*args))
                 times[label][k].append(1e3 * (time.perf_counter() - t))
     hard_b = statistics.median(times["hard"][1])
-    for label, cov, plan, fwd_c, bwd_c, args, c_f, c_b in compiled:
+    for label, cov, plan, _fwd_c, bwd_c, _args, c_f, c_b in compiled:
         f_ms, b_ms = (statistics.median(t) for t in times[label])
         mem = program_bytes(bwd_c)
         if cov == "hard":

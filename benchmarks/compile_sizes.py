@@ -158,7 +158,8 @@ def first_image_rows() -> list:
         child(PUBLIC, cache)  # fills the cache (jaxshade.render's programs)
         warm = child(CHILD, cache)
         public_warm = child(PUBLIC, cache)
-    rows.append(["no cache"] + [f"{cold[k]:.2f}" for k in keys] + [f"{public_cold['render']:.2f}", f"{cold['import']:.2f}"])
+    rows.append(["no cache"] + [f"{cold[k]:.2f}" for k in keys]
+                + [f"{public_cold['render']:.2f}", f"{cold['import']:.2f}"])
     rows.append(["persistent cache filled"] + [f"{warm[k]:.2f}" for k in keys]
                 + [f"{public_warm['render']:.2f}", f"{warm['import']:.2f}"])
     return rows

@@ -61,11 +61,11 @@ sys.path.insert(0, HERE)
 
 import jax  # noqa: E402
 import jax.monitoring  # noqa: E402
+from _common import machine_stamp, md_table  # noqa: E402
 
 import fitting  # noqa: E402
 from fitting import problems  # noqa: E402
 from fitting.report import DEFAULT_TOLERANCES  # noqa: E402
-from _common import machine_stamp, md_table  # noqa: E402
 
 FREE = tuple(fitting.DEFAULT_FREE)
 
@@ -351,7 +351,7 @@ def markdown(args, command, stamp, settings, labels, summ, front, i_default, i_r
                    f"{100 * summ[i_rec]['success']:.0f}% vs {100 * summ[i_default]['success']:.0f}%).")
     prob_rows = [[pb.seed, pb.family, pb.num_lights, ", ".join(r["not_identifiable"]) or "-"] for pb, r in
                  zip(pbs, refs)]
-    L = [f"# Fitting settings: parameter error versus wall time", "",
+    L = ["# Fitting settings: parameter error versus wall time", "",
          f"Machine: {stamp}", "",
          f"Command: `{command}` ({total_s / 60:.1f} min in all).", "",
          ("**QUICK MODE: tiny sizes, for checking the script only; the numbers mean nothing.**\n"

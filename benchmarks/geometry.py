@@ -12,7 +12,8 @@ Parts (``--parts``, default all):
   assignment mesh (``tests/data/old_h3_2023.npy``, seen by a perspective camera: :func:`perspective_camera`)
   and a generated bumpy, vertex-colored icosphere -- each
   with ``--perturbations`` random starts: the eye moved by 3-15% of its distance to the look-at target in
-  a random direction (target and up kept). ``fitting.fit(..., free=("camera",))`` with its defaults and the target's hard silhouette (``--silhouette-weight``)
+  a random direction (target and up kept). ``fitting.fit(..., free=("camera",))`` with its defaults and the
+  target's hard silhouette (``--silhouette-weight``)
   (the resolution pyramid of the default soft coverage, then Gauss-Newton). Success: the fitted eye
   within 0.1% of the distance of the true eye. Reported: success rate, median and worst error, median time.
 * **joint**: camera + kd + ks + light position of the cat from a 5% camera error, kd and ks off by 20%
@@ -45,11 +46,11 @@ sys.path.insert(0, ROOT)
 sys.path.insert(0, HERE)
 
 import jax.numpy as jnp  # noqa: E402
+from _common import machine_stamp  # noqa: E402
 
 import fitting  # noqa: E402
 import jaxshade as js  # noqa: E402
 from fitting import geometry as G  # noqa: E402
-from _common import machine_stamp  # noqa: E402
 
 RESULTS = os.path.join(HERE, "results")
 
@@ -250,7 +251,7 @@ def plot(results, path):
     a.set_title("camera error versus time, three softness schedules")
     a.legend(fontsize=8)
     b = axes[1]
-    for k, (name, r) in enumerate(results.get("pose", {}).items()):
+    for _k, (name, r) in enumerate(results.get("pose", {}).items()):
         e = np.asarray([x["error"] for x in r["rows"]])
         s = np.asarray([x["start"] for x in r["rows"]])
         b.loglog(s, np.maximum(e, 1e-7), "o", label=f"{name} ({r['success']}/{r['n']})")
@@ -290,7 +291,8 @@ def markdown(results, args, stamp) -> str:
         lines.append("")
     if "joint" in results:
         lines += ["## Joint camera + kd + ks + light position (cat)", "",
-                  "| camera error | kd error | ks error | light error (of its distance) | time |", "|---|---|---|---|---|"]
+                  "| camera error | kd error | ks error | light error (of its distance) | time |",
+                  "|---|---|---|---|---|"]
         for r in results["joint"]["rows"]:
             lines.append(f"| {r['camera_error']:.2e} | {r['kd_error']:.2e} | {r['ks_error']:.2e} | "
                          f"{r['light_error']:.2e} | {r['seconds']:.1f} s |")

@@ -22,7 +22,6 @@ no fences, and eager renders read nothing back.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import statistics
 import sys

@@ -50,8 +50,8 @@ sys.path.insert(0, ROOT)
 
 import jax  # noqa: E402
 
-import jaxshade as js  # noqa: E402
 import fitting  # noqa: E402
+import jaxshade as js  # noqa: E402
 from fitting import problems, solve  # noqa: E402
 
 sys.path.insert(0, HERE)
@@ -248,7 +248,8 @@ def markdown(m: dict, runs: dict, rows_by: dict, skipped: dict, args, loads: tup
         if name not in runs:
             continue
         s = runs[name]
-        cov = "-" if not name.startswith("noise ") or s["coverage"] is None else             f"{_fmt(s['coverage'])} of {s['coverage_n']}"
+        cov = ("-" if not name.startswith("noise ") or s["coverage"] is None
+               else f"{_fmt(s['coverage'])} of {s['coverage_n']}")
         L.append(f"| {name} | {s['count']} | **{s['success']}/{s['count']} ({100 * s['success'] / s['count']:.0f}%)** "
                  f"| {s['confident_misses']} | {s['suspect']} ({s['suspect_failed']}) | {s['converged_failed']} | "
                  f"{s['median_s']:.2f} s | {_fmt(s['median_warm_s'], False)} s ({_fmt(s['median_warm_cpu_s'], False)}"
@@ -269,7 +270,8 @@ def markdown(m: dict, runs: dict, rows_by: dict, skipped: dict, args, loads: tup
             e = r["max_rel_error"]
             errs = " / ".join(_fmt(e[g]) for g in ("ka", "kd", "ks", "n", "light position"))
             L.append(f"| {r['seed']} | {r['mesh']} | {r['num_lights']} | {'yes' if r['colored'] else 'no'} | "
-                     f"{r['separation_deg']:g} | {r['views']} | {r['seconds']:.1f} s{' (c)' if r['compiled'] else ''} | "
+                     f"{r['separation_deg']:g} | {r['views']} | "
+                     f"{r['seconds']:.1f} s{' (c)' if r['compiled'] else ''} | "
                      f"{r['search']['assignments']} | {r['verdict']} | {'yes' if r['success'] else 'NO'} | {errs} | "
                      f"{', '.join(r['exempt']) or '-'} | {'; '.join(r['failures']) or '-'}"
                      f"{' CONFIDENT MISS: ' + ', '.join(r['confident_misses']) if r['confident_misses'] else ''} |")

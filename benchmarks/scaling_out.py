@@ -60,11 +60,11 @@ def worker(args) -> None:
         init_distributed()
     import jax
     import numpy as np
-
     from _common import max_rss_mb, sphere_scene
-    from jaxshade.batch import process_share, render_cameras_numpy
+
     from fitting.batch import fit_batch
     from fitting.problems import make_problem
+    from jaxshade.batch import process_share, render_cameras_numpy
 
     cfg = json.loads(args.config)
     index, count = jax.process_index(), jax.process_count()
@@ -167,13 +167,15 @@ def main(argv=None) -> int:
     table = md_table(
         ["devices x processes", "images/s (render)", "speed-up", "problems/min (fit-batch)", "speed-up",
          "first call s (render / fit)", "render program MB (per device)", "peak RSS MB"],
-        [[f"{r['devices']} x {r['processes']}", f"{r['images_per_s']:.1f}", f"{r['images_per_s'] / base['images_per_s']:.2f}",
+        [[f"{r['devices']} x {r['processes']}", f"{r['images_per_s']:.1f}",
+          f"{r['images_per_s'] / base['images_per_s']:.2f}",
           f"{r['problems_per_min']:.1f}", f"{r['problems_per_min'] / base['problems_per_min']:.2f}",
           f"{r['render_first_s']:.1f} / {r['fit_first_s']:.1f}", f"{r['render_program_mb']:.1f}", f"{r['rss_mb']:.0f}"]
          for r in rows])
     intro = (("**QUICK MODE: tiny sizes, a check of the script, not a measurement.**\n\n" if args.quick else "")
              + f"Render: {cfg['cams']} cameras of the icosphere scene (subdivision {cfg['subdiv']}, "
-               f"{cfg['res']}x{cfg['res']}, hard, phong), `jaxshade.render_cameras_numpy`, warm. Fit: {cfg['problems']} "
+               f"{cfg['res']}x{cfg['res']}, hard, phong), `jaxshade.render_cameras_numpy`, warm. "
+               f"Fit: {cfg['problems']} "
                f"synthetic problems (icosphere, 1 view {cfg['fit_res']}x{cfg['fit_res']}, 1 light), "
                f"`fitting.batch.fit_batch` with steps={cfg['steps']}, starts={cfg['starts']}, refine={cfg['refine']}, "
                "warm (the first call, with compilation, is listed separately). 'D x P': D forced host devices per "

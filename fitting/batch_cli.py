@@ -68,7 +68,8 @@ _TRUTH_FIELDS = ("ka", "kd", "ks", "n", "light_positions", "light_intensities", 
 _VOLATILE = ("seconds", "timings", "finished_at", "process", "batch")  # fields that differ between equal runs
 
 #: fit options of the command: (flag, type, default, help), as ``jaxshade fit``.
-_OPTIMIZER = (("--steps", int, 200, "Adam steps"), ("--starts", int, 32, "multi-start: number of light-position starts"),
+_OPTIMIZER = (("--steps", int, 200, "Adam steps"),
+              ("--starts", int, 32, "multi-start: number of light-position starts"),
               ("--keep", int, 4, "starts kept after the exploration fifth of the steps"),
               ("--refine", int, 30, "Gauss-Newton iterations after Adam"),
               ("--lr", float, 0.05, "Adam peak learning rate"), ("--seed", int, 0, "seed of the random starts"))
@@ -289,8 +290,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "fit-batch", help="fit a folder or manifest of problems in batches (resumable, one result per problem)",
         description="Fit many independent problems (scene + target images each, see the on-disk format in\n"
-                    "the fitting.batch_cli docstring) as vmapped batches sharded over all local devices; write one result\n"
-                    "JSON per problem as it finishes; rerun the same command to resume after an interruption.",
+                    "the fitting.batch_cli docstring) as vmapped batches sharded over all local devices; write\n"
+                    "one result JSON per problem as it finishes; rerun the same command to resume after an\n"
+                    "interruption.",
         epilog=_EPILOG, formatter_class=_Formatter)
     p.add_argument("problems", metavar="PROBLEMS", help="folder of problem folders, a problem folder, or a manifest")
     p.add_argument("--out", "-o", default="fit_batch_out", metavar="DIR", help="output folder (created)")

@@ -291,7 +291,7 @@ def _save_progress(path, result, report):
     final = ph[-1] if len(ph) else None
     has_truth = report is not None and report.has_truth
     groups = {}
-    for i, (name, j, c) in enumerate(result.spec.owners() if len(ph) else ()):  # (no steps: nothing to draw)
+    for i, (name, j, _c) in enumerate(result.spec.owners() if len(ph) else ()):  # (no steps: nothing to draw)
         groups.setdefault(name if j is None else f"{name}[{j}]", []).append(i)
     for gname, idx in groups.items():
         name = gname.split("[")[0]
@@ -326,7 +326,6 @@ def _jsonable(x):
 
 def run_fit(args) -> int:
     """Run ``jaxshade fit`` (the handler's work). Returns the exit status."""
-    import numpy as np
 
     import fitting
     from fitting.params import DEFAULT_FREE

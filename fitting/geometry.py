@@ -928,8 +928,8 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     method = "adam" if "vertices" in geo_free else "gauss-newton"
     stages = _check_schedule(default_schedule(steps, cams, method=method, coverage=soft) if schedule is None
                              else schedule, cams)
-    from jaxshade.shading import check_shader
     from jaxshade.lighting import parse_terms
+    from jaxshade.shading import check_shader
 
     check_shader(shader, scene)
     terms = parse_terms(terms)
@@ -1274,7 +1274,7 @@ def _levenberg_marquardt(spec, phi, r, J, evaluate, iters, data, rest, step0, be
     mu = 1e-3
     it = 0
     while it < iters:
-        for delta, mu in damped_steps(J * w[:, None], r * w, mu, tries=10):
+        for delta, mu in damped_steps(J * w[:, None], r * w, mu, tries=10):  # noqa: B007, B020 (the damping carries over)
             new = np.clip(phi + delta, lo, hi)
             _check_step(spec, dict(spec.unflatten(jnp.asarray(new)), **rest), data, step0 + it, "Gauss-Newton",
                         best_fn)

@@ -18,8 +18,8 @@ per covered pixel. Soft coverage (``coverage="soft"`` or a :class:`jaxshade.Soft
 pixel it changes, the fragments it blends with their weights: :func:`edge_samples`
 for the default edge mode (a silhouette pixel blends its own and a neighbor's
 fragment), :func:`soft_samples` for the blur mode (every fragment in the support);
-with fixed geometry either soft image is a fixed linear combination of the clipped fragment colors and the background, so
-:func:`predict` computes ``sum_c w_c clip(color_c) + w_bg background`` for both.
+with fixed geometry either soft image is a fixed linear combination of the clipped fragment colors and the
+background, so :func:`predict` computes ``sum_c w_c clip(color_c) + w_bg background`` for both.
 
 Loss. The loss is the mean squared error over all pixels and channels of all
 views, ``sum_v sum_pixels sum_rgb (image - target)^2 / (V M N 3)``. Pixels that
@@ -54,7 +54,8 @@ from jaxshade.raster.edges import edge_blends, plan_topology
 from jaxshade.shading import shade_points
 
 __all__ = ["ViewSamples", "Renderer", "RenderConfig", "RenderData", "COVERAGES", "make_renderer", "predict",
-           "hard_samples", "soft_samples", "edge_samples", "coverage_function", "check_targets", "bucket", "stack_cameras", "as_camera_list"]
+           "hard_samples", "soft_samples", "edge_samples", "coverage_function", "check_targets", "bucket",
+           "stack_cameras", "as_camera_list"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -447,7 +448,8 @@ def as_camera_list(cameras, scene: Scene | None = None) -> list[Camera]:
     try:
         cams = list(cameras)
     except TypeError:
-        raise OptionError(f"cameras must be a jaxshade.Camera or a list of them, got {type(cameras).__name__}") from None
+        raise OptionError(f"cameras must be a jaxshade.Camera or a list of them, "
+                          f"got {type(cameras).__name__}") from None
     if not cams or not all(isinstance(c, Camera) for c in cams):
         raise OptionError("cameras must be a non-empty list of jaxshade.Camera")
     out = []

@@ -654,7 +654,8 @@ class Report:
         for light in self.lights:
             row = (f"light {light.index}: distance {light.distance:.4g} +- {light.distance_se:.2g} "
                    f"({'identifiable' if light.distance_identifiable else 'NOT identifiable'}), direction +- "
-                   f"{light.direction_se_deg:.2g} deg ({'identifiable' if light.direction_identifiable else 'NOT identifiable'})")
+                   f"{light.direction_se_deg:.2g} deg "
+                   f"({'identifiable' if light.direction_identifiable else 'NOT identifiable'})")
             if self.has_truth:
                 row += (f"; matched to true light {light.truth_index}: position error {light.rel_error:.3%} of its "
                         f"distance, direction error {light.direction_error_deg:.3g} deg")
@@ -677,7 +678,7 @@ def _scales(spec, phi, center) -> np.ndarray:
     """Tolerance scale of every free scalar (physical units): tol * max(|value|, floor) or tol * light distance."""
     out = []
     vals = spec.unflatten(np.asarray(phi))
-    for (name, j, c), v in zip(spec.owners(), phi):
+    for (name, j, _c), v in zip(spec.owners(), phi):
         tol = DEFAULT_TOLERANCES[name]
         if name == "light_positions":
             d = float(np.linalg.norm(np.asarray(vals[name])[j] - center))

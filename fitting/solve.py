@@ -486,7 +486,7 @@ def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, 
         cost = float((r * m) @ (r * m))
         mu = 1e-3
         while it_total < iters:
-            for delta, mu in damped_steps(J * m[:, None], r * m, mu, tries=12):
+            for delta, mu in damped_steps(J * m[:, None], r * m, mu, tries=12):  # noqa: B007, B020 (the damping carries over)
                 new = np.clip(phi + delta, lo, hi)
                 r2, J2 = yield from evaluate(new)
                 cost2 = float((r2 * m) @ (r2 * m))

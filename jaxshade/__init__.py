@@ -3,28 +3,38 @@
 Everything a user needs is importable from here (``jaxshade.__all__``); the
 submodules hold the internals and the stage-level helpers.
 """
-from .errors import CapacityWarning, OptionError, SceneError
-from .types import FALLOFFS, TEXTURE_WRAPS, Camera, DirectionalLights, Environment, Material, Mesh, PointLights, Scene
-from .raster import WINDOW_SIZES, Fragments, RasterPlan, plan_raster, rasterize
-
-__version__ = "0.1.0"
+from ._jit import compiler_options, enable_compilation_cache, set_xla_defaults
+from .batch import (
+    DEFAULT_MEMORY_BUDGET,
+    ChunkPlan,
+    batch_plan,
+    map_batched,
+    pad_meshes,
+    pad_scenes,
+    parse_budget,
+    render_cameras,
+    render_cameras_numpy,
+    render_scenes,
+    render_scenes_numpy,
+)
 from .camera import camera_to_pixels, look_at, project, to_pixels, world_to_camera
+from .color import ENCODINGS, linear_to_srgb, srgb_to_linear
+from .errors import CapacityWarning, OptionError, SceneError
 from .interpolate import interpolate
 from .lighting import TERMS, light_factors
 from .mesh import face_normals, load_mesh, vertex_normals
+from .raster import WINDOW_SIZES, Fragments, RasterPlan, plan_raster, rasterize
+from .raster.cull import culling_is_exact
+from .raster.soft import SOFT_MODES, Soft, SoftFragments, composite_soft, soft_fragments
 from .render import cast_scene, composite, render, render_with_fragments
+from .replan import Replanner
 from .scenes import cat_scene, data_path, default_scene, load_classic_npy, uv_sphere
 from .shading import SHADERS, shade, shade_points
 from .texture import sample_bilinear
+from .types import FALLOFFS, TEXTURE_WRAPS, Camera, DirectionalLights, Environment, Material, Mesh, PointLights, Scene
 from .validate import validate_scene
-from .raster.cull import culling_is_exact
-from .raster.soft import Soft, SoftFragments, composite_soft, soft_fragments
-from .raster.soft import SOFT_MODES
-from .replan import Replanner
-from .batch import (DEFAULT_MEMORY_BUDGET, ChunkPlan, batch_plan, map_batched, pad_meshes, pad_scenes, parse_budget,
-                    render_cameras, render_cameras_numpy, render_scenes, render_scenes_numpy)
-from ._jit import compiler_options, enable_compilation_cache, set_xla_defaults
-from .color import ENCODINGS, linear_to_srgb, srgb_to_linear
+
+__version__ = "0.1.0"
 
 __all__ = [
     # scene types and errors

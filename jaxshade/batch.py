@@ -99,7 +99,8 @@ def parse_budget(value: int | str | None = None) -> int:
         try:
             value = float(text[:-1] if unit else text) * _UNITS[unit]
         except ValueError:
-            raise OptionError(f"memory budget {value!r} is not a byte count such as 800000000, '512M' or '2G'") from None
+            raise OptionError(f"memory budget {value!r} is not a byte count such as 800000000, '512M' "
+                              "or '2G'") from None
     if not value > 0:
         raise OptionError(f"memory budget must be positive, got {value!r}")
     return int(value)
@@ -338,7 +339,6 @@ def map_batched(fn: Callable, shared, batch, *, key: Hashable = None, chunk: int
       (outputs: pytree with leading axis B, :class:`ChunkPlan`).
     """
     mesh = batch_mesh(devices)
-    ndev = mesh.devices.size
     n = int(jax.tree_util.tree_leaves(batch)[0].shape[0])
     if n == 0:
         raise OptionError("empty batch")
@@ -480,7 +480,8 @@ def _render_batch(shared, items, key_items, *, cameras: bool, shader, terms, cov
 
 
 def _numpy_variant(public, impl):
-    """The variant of ``render_cameras`` / ``render_scenes`` whose images are NumPy, copied to the host chunk by chunk."""
+    """The variant of ``render_cameras`` / ``render_scenes`` whose images are NumPy, copied to the host chunk by
+    chunk."""
     sig = inspect.signature(public)
     first = next(iter(sig.parameters))
 

@@ -60,7 +60,8 @@ from .errors import SceneError
 from .numerics import safe_normalize
 
 __all__ = ["look_at", "frame_from_rt", "pixel_focals", "intrinsic_matrix", "to_opengl", "from_opengl",
-           "to_pytorch3d", "from_pytorch3d", "check_rotation", "check_principal_point", "check_intrinsics", "matrix_arg"]
+           "to_pytorch3d", "from_pytorch3d", "check_rotation", "check_principal_point", "check_intrinsics",
+           "matrix_arg"]
 
 #: camera frame -> OpenGL eye frame (y up, z backward)
 GL_FLIP = (1.0, -1.0, -1.0)

@@ -26,8 +26,8 @@ import numpy as np
 
 from .errors import SceneError
 
-__all__ = ["sh_basis", "sh_radiance", "sh_irradiance", "project_function", "constant_coefficients", "fibonacci_directions",
-           "SH_BAND_WEIGHTS"]
+__all__ = ["sh_basis", "sh_radiance", "sh_irradiance", "project_function", "constant_coefficients",
+           "fibonacci_directions", "SH_BAND_WEIGHTS"]
 
 #: the clamped cosine's band weights A_0, A_1, A_2 (Ramamoorthi and Hanrahan 2001, eq. 8)
 SH_BAND_WEIGHTS = (math.pi, 2 * math.pi / 3, math.pi / 4)

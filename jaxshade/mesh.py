@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import os
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -76,7 +75,8 @@ def load_mesh(path: str | os.PathLike, *, dtype=None) -> Mesh:
     try:
         loaded = trimesh.load(path, process=False)
     except ImportError:  # trimesh falls back to optional text decoders on undecodable bytes
-        raise SceneError(f"could not read mesh file {path}: its content is not a mesh format trimesh can decode") from None
+        raise SceneError(f"could not read mesh file {path}: its content is not a mesh format trimesh can "
+                         "decode") from None
     except Exception as e:  # trimesh raises many types for broken files
         raise SceneError(f"could not read mesh file {path}: {type(e).__name__}: {e}") from None
     if isinstance(loaded, trimesh.Scene):

@@ -7,26 +7,25 @@
 from __future__ import annotations
 
 import dataclasses
-import warnings
 from typing import Iterable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _jit
 from ._cache import IdentityCache
 from ._fence import fenced
-from . import _jit
 from ._jit import program_jit
 from .color import check_encoding, encode
-from .errors import CapacityWarning, OptionError
+from .errors import OptionError
 from .lighting import parse_terms
 from .raster.binning import RasterPlan
-from .raster.soft import DEFAULT_SOFT, Soft, composite_soft, soft_fragments, soft_fragments_dense
-from .raster.cull import parse_cull
 from .raster.common import is_concrete, parse_check_capacity, report_dropped
+from .raster.cull import parse_cull
 from .raster.edges import antialias, plan_topology
 from .raster.hard import Fragments, _rasterize, check_cull, plan_raster
+from .raster.soft import DEFAULT_SOFT, Soft, composite_soft, soft_fragments, soft_fragments_dense
 from .shading import check_shader, shade
 from .types import Scene
 from .validate import validate_scene

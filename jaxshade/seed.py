@@ -88,11 +88,11 @@ from .errors import OptionError, SceneError
 from .interpolate import interpolate, interpolate_corners
 from .lighting import light_factors
 from .mesh import vertex_normals
+from .raster import rasterize
 from .raster.clip import no_clip
 from .raster.hard import perspective_barycentrics
 from .raster.setup import coverage, gather_edges, pixel_centers, screen_setup
 from .render import composite
-from .raster import rasterize
 from .scenes import load_classic_npy
 from .shading import face_corner_uvs, shade
 from .texture import sample_bilinear

@@ -19,7 +19,6 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from ._fence import fenced, fenced_derivatives
-
 from .errors import OptionError, SceneError
 from .interpolate import fragment_vertices, interpolate_corners, interpolate_vertices
 from .lighting import light_factors, parse_terms

@@ -170,7 +170,8 @@ class Mesh:
         faces = _int_array(self.faces, "Mesh.faces")
         if faces.ndim < 2 or faces.shape[-1] != 3:
             raise SceneError(
-                f"Mesh.faces must have shape [F, 3] (triangles only; triangulate polygons first), got {tuple(faces.shape)}"
+                "Mesh.faces must have shape [F, 3] (triangles only; triangulate polygons first), "
+                f"got {tuple(faces.shape)}"
             )
         _check_indices(faces, verts.shape[-2], "Mesh.faces", "vertices")
         set_(self, "verts", verts)
@@ -178,7 +179,8 @@ class Mesh:
         if self.colors is not None:
             colors = _float_array(self.colors, "Mesh.colors")
             if colors.shape != verts.shape:
-                raise SceneError(f"Mesh.colors must have shape [V, 3] = {tuple(verts.shape)}, got {tuple(colors.shape)}")
+                raise SceneError(f"Mesh.colors must have shape [V, 3] = {tuple(verts.shape)}, "
+                                 f"got {tuple(colors.shape)}")
             set_(self, "colors", colors)
         if self.uvs is not None:
             uvs = _float_array(self.uvs, "Mesh.uvs")
@@ -194,7 +196,8 @@ class Mesh:
             face_uvs = _int_array(self.face_uvs, "Mesh.face_uvs")
             _check_indices(face_uvs, self.uvs.shape[-2], "Mesh.face_uvs", "uvs")
             if face_uvs.shape != faces.shape:
-                raise SceneError(f"Mesh.face_uvs must have the shape of faces {tuple(faces.shape)}, got {tuple(face_uvs.shape)}")
+                raise SceneError(f"Mesh.face_uvs must have the shape of faces {tuple(faces.shape)}, "
+                                 f"got {tuple(face_uvs.shape)}")
             set_(self, "face_uvs", face_uvs)
         if self.texture is not None:
             tex = self.texture
@@ -349,7 +352,8 @@ class Camera:
         return cls._from_frame(R, t, fx, fy, res, near)
 
     def as_matrices(self) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
-        """(R [3, 3], t [3], K [3, 3]): ``X_cam = R X + t`` and pixel ``(u, v, 1) ~ K X_cam`` (see :meth:`from_matrices`)."""
+        """(R [3, 3], t [3], K [3, 3]): ``X_cam = R X + t`` and pixel ``(u, v, 1) ~ K X_cam``
+        (see :meth:`from_matrices`)."""
         R, t = C.look_at(self.eye, self.target, self.up)
         return R, t, C.intrinsic_matrix(*C.pixel_focals(self.focal, self.sensor, self.resolution), self.resolution)
 
@@ -599,7 +603,8 @@ class Scene:
                                  f"{type(getattr(self, name)).__name__}")
         for name, cls in (("mesh", Mesh), ("camera", Camera), ("lights", PointLights)):
             if not isinstance(getattr(self, name), cls):
-                raise SceneError(f"Scene.{name} must be a jaxshade.{cls.__name__}, got {type(getattr(self, name)).__name__}")
+                raise SceneError(f"Scene.{name} must be a jaxshade.{cls.__name__}, "
+                                 f"got {type(getattr(self, name)).__name__}")
         if self.material is None:
             object.__setattr__(self, "material", Material())
         elif not isinstance(self.material, Material):

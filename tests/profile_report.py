@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     tot = [sum(v[k] for v in files.values()) for k in range(5)]
     print(f"{'all ' + str(len(rows)) + ' tests':60s} {tot[0]:8.1f} {tot[1]:9.1f} {tot[2]:8d} {tot[3]:8.1f} {tot[4]:6d}")
     print(f"\nslowest {args.top} tests")
-    for test, w, c, n, t, lo in sorted(rows, key=lambda r: -r[1])[:args.top]:
+    for test, w, c, n, _trace, _loads in sorted(rows, key=lambda r: -r[1])[:args.top]:
         print(f"{test[:100]:100s} {w:6.1f} s, compile {c:5.1f} s in {n} programs")
     return 0
 

@@ -4,13 +4,12 @@ The scenes come from the small scene class in conftest (shared compiles).
 """
 from __future__ import annotations
 
+import conftest as C
 import numpy as np
 import pytest
+import reference as ref
 
 import jaxshade as js
-
-import conftest as C
-import reference as ref
 
 INV_SQRT2 = 1.0 / np.sqrt(2.0)
 

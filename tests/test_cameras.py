@@ -13,9 +13,9 @@ import math
 
 import numpy as np
 import pytest
+from conftest import NEAR, RES, random_mesh, render_small
 
 import jaxshade as js
-from conftest import NEAR, RES, random_mesh, render_small
 
 
 def _rotation(rng) -> np.ndarray:

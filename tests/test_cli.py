@@ -8,6 +8,7 @@ shaders, and a one-triangle 8 x 8 cross-check against ``jaxshade.render``.
 """
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -245,7 +246,7 @@ def test_option_parsers():
     assert cli.parse_terms_option("Specular,Diffusion") == ("diffuse", "specular")
     assert cli.parse_resolution("48x64") == (48, 64) and cli.parse_resolution("32") == (32, 32)
     for bad in ("1,2,3:-1", "1,2,3,4", "a,b,c", "1,2,nan"):
-        with pytest.raises(Exception):
+        with pytest.raises(argparse.ArgumentTypeError, match=r"is not X,Y,Z\[:R,G,B\]"):
             cli.parse_light(bad)
 
 

@@ -12,11 +12,19 @@ import dataclasses
 import jax
 import numpy as np
 import pytest
+from conftest import (
+    closed_inside,
+    closed_outside,
+    duplicate_tie,
+    intersecting,
+    near_plane,
+    random_mesh,
+    real_faces,
+    small_plan,
+)
 
 import jaxshade as js
 from jaxshade.raster.binning import round_capacity
-from conftest import (closed_inside, closed_outside, duplicate_tie, intersecting, near_plane, random_mesh, real_faces,
-                      small_plan)
 
 
 def host_front_faces(scene) -> np.ndarray:

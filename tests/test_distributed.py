@@ -10,10 +10,10 @@ from __future__ import annotations
 import json
 import os
 
+import batchutil as U
+
 from fitting.batch_cli import comparable
 from jaxshade.batch import launch_local
-
-import batchutil as U
 
 
 def test_two_processes_equal_one(tmp_path):

@@ -12,10 +12,10 @@ import jax
 import jax.extend  # noqa: F401  (jax.extend.core.Jaxpr)
 import jax.numpy as jnp
 import pytest
+from test_effects import PLAN, SCENE, _hard, _jaxpr, _leaf_used
 
 import jaxshade as js
 from jaxshade.render import _render_hard
-from test_effects import PLAN, SCENE, _hard, _jaxpr, _leaf_used
 
 COMBINED = ("ambient", "diffuse", "specular")
 

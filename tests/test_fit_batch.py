@@ -13,6 +13,7 @@ import signal
 import subprocess
 import time
 
+import batchutil as U
 import numpy as np
 import pytest
 
@@ -20,8 +21,6 @@ import fitting
 from fitting import batch as FB
 from fitting import batch_cli as BC
 from jaxshade import SceneError
-
-import batchutil as U
 
 
 @pytest.fixture(scope="module")
@@ -76,9 +75,9 @@ def test_problem_format_round_trip(tmp_path, kwargs):
                             options={"seed": 3})
     back = BC.read_problem(str(tmp_path / "p"))
     assert back["name"] == "p" and back["kwargs"]["seed"] == 3 and BC.discover(path) == [path]
-    for a, b in ((kw["scene"].mesh.verts, back["kwargs"]["scene"].mesh.verts), (kw["targets"][0],
-                                                                                back["kwargs"]["targets"][0]),
-                 (kw["cameras"][0].eye, back["kwargs"]["cameras"][0].eye), (kw["truth"].kd, back["kwargs"]["truth"].kd)):
+    got = back["kwargs"]
+    for a, b in ((kw["scene"].mesh.verts, got["scene"].mesh.verts), (kw["targets"][0], got["targets"][0]),
+                 (kw["cameras"][0].eye, got["cameras"][0].eye), (kw["truth"].kd, got["truth"].kd)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert back["kwargs"]["cameras"][0].resolution == kw["cameras"][0].resolution
 
@@ -131,7 +130,7 @@ def test_fit_batch_command_kill_and_resume(tmp_path):
     names = _done_lines(out)
     assert sorted(names) == sorted(f"p{i:03d}" for i in range(U.PROBLEMS)), names  # each computed exactly once
     ref = U.reference_results()
-    for f, (raw, _) in final.items():
+    for _f, (raw, _) in final.items():
         rec = BC.comparable(json.loads(raw))
         assert rec == ref[rec["name"]], rec["name"]  # equal to an uninterrupted run (same program shapes)
     with open(os.path.join(out, "summary.json")) as fh:

@@ -10,11 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import jaxshade as js
-from jaxshade import color
-
 import fitting
+import jaxshade as js
 from fitting import problems
+from jaxshade import color
 
 FAST = dict(steps=60, starts=8, keep=8, progress=False)
 

@@ -13,11 +13,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import jaxshade as js
-from jaxshade import OptionError, SceneError
-
 import fitting
-from fitting import objective, params as P, problems, report as R, solve
+import jaxshade as js
+from fitting import objective, problems, solve
+from fitting import params as P
+from fitting import report as R
+from jaxshade import OptionError, SceneError
 
 RES = (32, 32)
 FAST = dict(steps=60, starts=8, keep=8, progress=False)
@@ -66,8 +67,8 @@ def test_parameter_map_round_trips_and_ranges():
     for k in ("n", "light_intensities", "ambient"):
         assert np.all(np.asarray(out[k]) >= 0) and np.all(np.isfinite(np.asarray(out[k])))
     # positions are free, in bounding radii around the center
-    np.testing.assert_allclose(np.asarray(P.to_physical({"light_positions": jnp.ones((1, 3))}, frame)["light_positions"]),
-                               [[3.5, 2.0, 5.0]])
+    phys = P.to_physical({"light_positions": jnp.ones((1, 3))}, frame)
+    np.testing.assert_allclose(np.asarray(phys["light_positions"]), [[3.5, 2.0, 5.0]])
 
 
 def test_spec_flatten_labels_and_bounds(pb):

@@ -11,9 +11,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from jaxshade import cli
-
 from fitting import problems, solve
+from jaxshade import cli
 
 
 @pytest.fixture(scope="module")

@@ -14,8 +14,10 @@ import pytest
 
 import fitting
 import jaxshade as js
+from fitting import params as P
+from fitting import problems, solve
+from fitting import report as R
 from jaxshade import OptionError
-from fitting import params as P, problems, report as R, solve
 
 FAST = dict(steps=60, starts=8, keep=8, progress=False)
 
@@ -194,7 +196,8 @@ def test_a_few_pixels_another_renderer_drew_differently_do_not_bend_the_fit():
     targets = np.array(pb.targets)
     for v, cam in enumerate(pb.cameras):
         inside = np.asarray(js.rasterize(pb.truth_scene.mesh, cam).mask)
-        edge = inside & ~(np.roll(inside, 1, 0) & np.roll(inside, -1, 0) & np.roll(inside, 1, 1) & np.roll(inside, -1, 1))
+        interior = np.roll(inside, 1, 0) & np.roll(inside, -1, 0) & np.roll(inside, 1, 1) & np.roll(inside, -1, 1)
+        edge = inside & ~interior
         for i, j in np.argwhere(edge)[::7][:4]:
             targets[v, i, j] = 1.0
     rep = fitting.fit(pb.scene, targets, cameras=pb.cameras, truth=pb, **FAST).report

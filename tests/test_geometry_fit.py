@@ -12,12 +12,11 @@ import warnings
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import icosphere
 
 import fitting
 import jaxshade as js
 from fitting import geometry as G
-
-from conftest import icosphere
 
 RES = (64, 64)
 

@@ -23,10 +23,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import test_gradients as G
 
 import jaxshade as js
-
-import test_gradients as G
 
 DTYPES = (np.float32, np.float64)
 OLD_SCENE = os.path.join(os.path.dirname(__file__), "data", "old_h3_2023.npy")
@@ -456,7 +455,7 @@ def test_light_inside_closed_mesh():
 
 def test_eye_on_surface():
     """A vertex exactly at the eye (gouraud lights it with V = 0) and a face through the eye (clipped at near)."""
-    res = run(eye_on_surface)
+    run(eye_on_surface)  # every image and gradient of every path finite (run asserts it), NaN checks on
     assert (rasterize_f32(eye_on_surface(np.float32)) >= 0).sum() > 20
     # at the eye itself: V = 0, so no highlight (and finite gradients)
     for dt in DTYPES:
@@ -501,7 +500,7 @@ def test_huge_light_intensity():
         tex = G.texture().copy()
         tex[..., 0] = 0.0  # and a black red channel in the texture
         res = run(build, dtypes=(dt,), lint=np.full((2, 3), huge), ks=0.0, ka=0.0, tex=tex)
-        for (_, path), (sc, imgs, grads) in res.items():
+        for (_, path), (_sc, imgs, grads) in res.items():
             covered = rasterize_f32(lit(np.float32)) >= 0
             for s, img in imgs.items():
                 if path == "hard":

@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import json
 
-import jax
+import batchutil as U
 import numpy as np
 import pytest
+from conftest import closed_outside, grid, icosphere, near_plane, random_mesh, soup
 
-import batchutil as U
 import jaxshade as js
-from conftest import closed_outside, grid, icosphere, make_scene, near_plane, random_mesh, soup
 from jaxshade.raster import hostplan
 from jaxshade.raster.binning import ALL_SIZES
 from jaxshade.raster.common import concrete
@@ -145,7 +144,6 @@ def test_plan_options_and_union():
 def test_other_backends_count_on_the_device(monkeypatch):
     """Off the CPU backend (simulated) plan_raster does not use the host count."""
     from jaxshade import _jit
-
     from jaxshade.raster import hard
 
     calls = []

@@ -17,16 +17,15 @@ environment, and color encodings.
 """
 from __future__ import annotations
 
+import conftest as C
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import reference as ref
 
 import jaxshade as js
-from jaxshade import color, environment as ENV
-
-import conftest as C
-import reference as ref
+from jaxshade import color
 
 ALL = ("ambient", "diffuse", "specular")
 # an environment whose irradiance is positive everywhere: bright from +y, bluish from -z, some band-2 structure

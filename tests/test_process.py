@@ -10,13 +10,13 @@ import json
 import os
 import sys
 
+import batchutil as U
 import jax
 import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import batchutil as U
 import jaxshade as js
 from jaxshade import _fence, _jit
 from jaxshade._fence import fenced, fenced_derivatives
@@ -74,8 +74,9 @@ def _measured_jaxlib():
     return v is not None and _jit.TESTED_JAXLIB[0] <= v < _jit.TESTED_JAXLIB[1]
 
 
-@pytest.mark.skipif(not _measured_jaxlib(), reason="jaxshade adds its XLA:CPU option only on the jaxlib versions it was measured on (0.10.x): with this jaxlib "
-                           "no program gets it, so there is no option to find in the compiled program")
+@pytest.mark.skipif(not _measured_jaxlib(), reason="jaxshade adds its XLA:CPU option only on the jaxlib versions it "
+                           "was measured on (0.10.x): with this jaxlib no program gets it, so there is no option to "
+                           "find in the compiled program")
 def test_program_compiled_without_ynn_fusions_and_opt_out(defaults_restored, monkeypatch):
     """The option reaches XLA: the compiled program has no YNN fusion; switched off, it has one again."""
     monkeypatch.delenv("JAXSHADE_XLA_DEFAULTS", raising=False)

@@ -21,17 +21,16 @@ from __future__ import annotations
 
 import functools
 
+import conftest as C
 import jax
 import numpy as np
 import pytest
+import reference as ref
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import jaxshade as js
 from jaxshade.raster.hard import _rasterize_jit
-
-import conftest as C
-import reference as ref
 
 SHADERS = ("flat", "gouraud", "phong", "texture")
 TERM_OPTIONS = ("combined", "ambient", "diffuse", "specular", ("diffuse", "specular"))

@@ -8,11 +8,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import icosphere
 
 import jaxshade as js
 from jaxshade.replan import plan_views
-
-from conftest import icosphere
 
 
 def _scene(res=(40, 40)):

@@ -413,7 +413,8 @@ def test_render_object_phong_matches_reference(cat, cat_frags, option):
 
 
 @pytest.mark.parametrize("shader,option,point", [("gouraud", "Combined", "pixel"), ("flat", "Combined", "pixel"),
-                                                 ("gouraud", "Combined", "centroid"), ("phong", "Combined", "centroid")])
+                                                 ("gouraud", "Combined", "centroid"),
+                                                 ("phong", "Combined", "centroid")])
 def test_render_object_shaders_match_reference(cat, cat_frags, shader, option, point):
     _, frags = cat_frags
     img = np.asarray(render_cat(cat, shader, option, lighting_point=point))

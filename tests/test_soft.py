@@ -19,10 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import test_gradients as G
 
 import jaxshade as js
-
-import test_gradients as G
 
 
 def soft_image(scene, sigma, gamma, q=None):
@@ -209,7 +208,8 @@ def test_soft_gradient_in_sigma_eager(tent):
     """Regression: ``jax.grad`` through ``render(coverage=Soft(mode="blur", sigma=s))`` with a concrete scene raised
     ConcretizationTypeError: planning read ``float(sigma)`` of a JVP tracer (``Soft.support``, called by
     ``plan_raster``). The end-to-end render is the slow test below."""
-    assert jax.grad(lambda s: s * js.Soft(mode="blur", sigma=s).support())(0.5) == pytest.approx(js.Soft(mode="blur").support(0.5))
+    grad = jax.grad(lambda s: s * js.Soft(mode="blur", sigma=s).support())(0.5)
+    assert grad == pytest.approx(js.Soft(mode="blur").support(0.5))
 
     def margin_times(s):
         return s * js.plan_raster(tent.mesh, tent.camera, soft=js.Soft(mode="blur", sigma=s)).margin
@@ -223,7 +223,8 @@ def test_soft_gradient_in_sigma_eager(tent):
 def test_soft_gradient_in_sigma_and_vertices_eager_render(tent):
     def loss(verts, s):
         sc = tent.replace(mesh=tent.mesh.replace(verts=verts))
-        return jnp.sum(js.render(sc, shader="flat", terms="diffuse", coverage=js.Soft(mode="blur", sigma=s, gamma=1e-2)))
+        soft = js.Soft(mode="blur", sigma=s, gamma=1e-2)
+        return jnp.sum(js.render(sc, shader="flat", terms="diffuse", coverage=soft))
 
     gv, gs = jax.grad(loss, argnums=(0, 1))(tent.mesh.verts, jnp.float32(0.3))
     assert np.all(np.isfinite(np.asarray(gv))) and np.isfinite(float(gs))

@@ -14,8 +14,8 @@ from __future__ import annotations
 import importlib.util
 import os
 
-import numpy as np
 import deodr
+import numpy as np
 from deodr.differentiable_renderer import PerspectiveCamera, Scene2D, renderScene, renderSceneB
 from deodr.triangulated_mesh import ColoredTriMesh
 

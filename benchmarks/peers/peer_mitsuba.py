@@ -17,9 +17,9 @@ from __future__ import annotations
 import importlib.util
 import os
 
-import numpy as np
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 
 mi.set_variant("llvm_ad_rgb")
 

@@ -11,8 +11,8 @@ from __future__ import annotations
 import importlib.util
 import os
 
-import numpy as np
 import moderngl
+import numpy as np
 
 _spec = importlib.util.spec_from_file_location("peers_workload", os.path.join(os.path.dirname(__file__), "workload.py"))
 W = importlib.util.module_from_spec(_spec)

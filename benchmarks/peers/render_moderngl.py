@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import sys
 
-import numpy as np
 import moderngl
+import numpy as np
 
 VERTEX = """
 #version 330

@@ -215,7 +215,7 @@ def report(docs, status, images, args, stamp, total_s):
                      if p != "pytorch3d"] for k in keys]
     firsts = md_table(["workload"] + [PEERS[p][0] for p in cols if p != "pytorch3d"], f_rows)
     fit_rows = []
-    for k, kind, sub, res in W.WORKLOADS:
+    for k, kind, _sub, _res in W.WORKLOADS:
         fit = ms_of(docs, "jaxshade", k) if kind == "fit step" else None
         if fit is None:
             continue

@@ -83,7 +83,8 @@ class RasterPlan:
         if any(c for b, c in enumerate(self.capacities) if b not in sizes):
             raise ValueError(f"RasterPlan.capacities {self.capacities} has windows of a size outside sizes={sizes}")
         if len(self.capacities) != len(WINDOW_SIZES) or any(int(c) != c or c < 0 for c in self.capacities):
-            raise ValueError(f"RasterPlan.capacities must be {len(WINDOW_SIZES)} non-negative integers, got {self.capacities}")
+            raise ValueError(f"RasterPlan.capacities must be {len(WINDOW_SIZES)} non-negative integers, "
+                             f"got {self.capacities}")
         if int(self.triangles) != self.triangles or self.triangles < 0:
             raise ValueError(f"RasterPlan.triangles must be a non-negative integer, got {self.triangles}")
         if int(self.edges) != self.edges or self.edges < 0:

@@ -35,16 +35,33 @@ from .._jit import program_jit
 from .._pytree import pytree_dataclass
 from ..camera import world_to_camera
 from ..errors import OptionError
-from ..types import Camera, Mesh
-from .binning import (ALL_SIZES, WINDOW_SIZES, RasterPlan, plan_from_counts, round_capacity, window_counts,
-                      window_layout, window_pixels)
-from .hostplan import WINDOW_SIZE_MODES, host_counts
-from .clip import RasterTriangles
-from .common import (DENSE_CHUNK, compact, concrete, front_facing, gather_columns, is_concrete, parse_check_capacity,
-                     raster_triangles, report_dropped)
-from .cull import culling_is_exact, parse_cull
 from ..numerics import safe_div
+from ..types import Camera, Mesh
 from ..validate import validate_geometry
+from .binning import (
+    ALL_SIZES,
+    WINDOW_SIZES,
+    RasterPlan,
+    plan_from_counts,
+    round_capacity,
+    window_counts,
+    window_layout,
+    window_pixels,
+)
+from .clip import RasterTriangles
+from .common import (
+    DENSE_CHUNK,
+    compact,
+    concrete,
+    front_facing,
+    gather_columns,
+    is_concrete,
+    parse_check_capacity,
+    raster_triangles,
+    report_dropped,
+)
+from .cull import culling_is_exact, parse_cull
+from .hostplan import WINDOW_SIZE_MODES, host_counts
 from .setup import ScreenTriangles, coverage, gather_edges, pixel_centers, screen_setup
 from .soft import count_live
 

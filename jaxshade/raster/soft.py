@@ -307,8 +307,8 @@ def _candidates(verts, faces, camera: Camera, soft: Soft, plan: RasterPlan):
         dropped = dropped + over
     if not ts:  # a plan with no windows (nothing in view): one padding candidate keeps every shape non-empty
         # (regression: test_soft_mesh_entirely_behind -- plan_raster(soft=) raised on an empty concatenate)
-        ts, pix, pxs, pys = [jnp.zeros((1,), jnp.int32)], [jnp.full((1,), P, jnp.int32)], [jnp.zeros((1,), jnp.int32)], \
-            [jnp.zeros((1,), jnp.int32)]
+        zero = [jnp.zeros((1,), jnp.int32)]
+        ts, pix, pxs, pys = zero, [jnp.full((1,), P, jnp.int32)], zero, zero
     t = jnp.concatenate(ts)
     pixel = jnp.concatenate(pix)
     px = jnp.concatenate(pxs).astype(st.xy.dtype) + 0.5
