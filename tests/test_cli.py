@@ -124,15 +124,17 @@ def _render_args(path, out, *extra):
 
 
 def test_render_cull_backfaces_auto_culls_a_closed_mesh_only(tmp_path, capsys):
-    """"auto" culls the closed sphere seen from outside (exact: the image of "on"), and does not cull an open
-    bowl seen from its open side, whose visible faces are all back faces ("on" would erase it)."""
+    """"auto" culls the closed sphere seen from outside (exact: the image of "on" and of "off"), and does not
+    cull an open bowl seen from its open side, whose visible faces are all back faces ("on" would erase it)."""
     path = _write_obj(tmp_path, textured=False)
-    a, b = tmp_path / "auto.png", tmp_path / "culled.png"
+    a, b, c = tmp_path / "auto.png", tmp_path / "culled.png", tmp_path / "drawn.png"
     assert cli.main(_render_args(path, a)) == 0
     assert "back faces culled (auto: exact for this view)" in capsys.readouterr().out
     assert cli.main(_render_args(path, b, "--cull-backfaces")) == 0
+    assert cli.main(_render_args(path, c, "--cull-backfaces", "off")) == 0
     capsys.readouterr()
     np.testing.assert_array_equal(_read(a), _read(b))
+    np.testing.assert_array_equal(_read(a), _read(c))  # exact: culling the sphere changes no pixel
 
     import trimesh
 

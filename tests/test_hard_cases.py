@@ -687,12 +687,21 @@ def test_nan_uv_in_render():
 
 
 def test_nan_uv_vertex_and_camera_gradients():
+    """With NaN checking on: every face has a NaN-uv corner, so every fragment samples texel (0, 0), and the
+    vertex and camera gradients are those of the same scene with finite uvs and a texture filled with
+    texel (0, 0)."""
     with use_dtype(np.float64):
         sc, uvs = nan_uv_scene()
-        jax.config.update("jax_debug_nans", False)
+        jax.config.update("jax_debug_nans", False)  # the NaN input is flagged as soon as it is an array
         q = G.params(sc)
         q["uvs"] = jnp.asarray(uvs)
+        jax.config.update("jax_debug_nans", True)  # nothing inside the programs may produce a NaN
         _, _, jac = G.probe(sc, "hard", G.SHADERS, q=q)
+        tex00 = np.asarray(sc.mesh.texture)[0, 0]
+        flat = dict(G.params(sc), tex=jnp.asarray(np.broadcast_to(tex00, sc.mesh.texture.shape)))
+        _, _, ref = G.probe(sc, "hard", G.SHADERS, q=flat)
         k = G.SHADERS.index("texture")
         for g in ("verts", "eye", "target"):
             assert np.all(np.isfinite(jac[g][k])), g
+            np.testing.assert_allclose(jac[g][k], ref[g][k], rtol=1e-9, atol=1e-12, err_msg=g)
+            assert np.abs(ref[g][k]).max() > 0, g  # the gradient is not trivially zero
