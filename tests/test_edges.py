@@ -13,6 +13,7 @@
 """
 from __future__ import annotations
 
+import collections
 import os
 import warnings
 
@@ -312,15 +313,39 @@ def check_soft_finite_differences():
         assert ad == pytest.approx(fd, rel=2e-3, abs=1e-6)
 
 
-def test_silhouette_gradient_is_finite_and_nonzero_at_edges(cat):
-    """The vertex gradient of an ambient-only image is nonzero exactly on vertices of faces near silhouettes."""
+def _silhouette_vertices(mesh, eye) -> np.ndarray:
+    """bool [V]: vertices of the mesh's silhouette edges seen from ``eye`` (an edge between a face turned
+    towards the eye and one turned away, or an edge of one face only), in float64 NumPy."""
+    V, F = np.asarray(mesh.verts, np.float64), np.asarray(mesh.faces)
+    tri = V[F]
+    front = np.einsum("fk,fk->f", np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]),
+                      np.asarray(eye, np.float64) - tri.mean(1)) > 0
+    sides = collections.defaultdict(list)  # edge -> the facing of each face that has it
+    for f, (a, b, c) in enumerate(F):
+        for e in ((a, b), (b, c), (c, a)):
+            sides[tuple(sorted(e))].append(bool(front[f]))
+    out = np.zeros(len(V), bool)
+    for e, facing in sides.items():
+        if len(facing) == 1 or len(set(facing)) > 1:
+            out[list(e)] = True
+    return out
+
+
+def test_silhouette_gradient_is_finite_and_nonzero_only_at_silhouette_vertices(cat):
+    """The vertex gradient of an ambient-only image (its color changes only where the object meets the
+    background) is finite and nonzero only on vertices of silhouette edges, on many of them (189 of the
+    cat's 2248 vertices measured; 1227 lie on silhouette edges, interior contours among them, where the
+    image does not change); the hard path has none."""
     sc = _ambient_only(cat)
     plan = js.plan_raster(sc.mesh, sc.camera, soft=js.Soft())
     W = _weights(RES)
     g = jax.grad(lambda v: jnp.sum(W * js.render(with_verts(sc, v), shader="flat", terms="ambient",
                                                  coverage="soft", plan=plan)))(sc.mesh.verts)
     g = np.asarray(g)
-    assert np.isfinite(g).all() and (np.abs(g).sum(1) > 0).sum() > 10
+    nonzero = np.abs(g).sum(1) > 0
+    assert np.isfinite(g).all() and nonzero.sum() > 100
+    off = nonzero & ~_silhouette_vertices(sc.mesh, sc.camera.eye)
+    assert not off.any(), f"{int(off.sum())} vertices off the silhouette have a gradient"
     hard_g = jax.grad(lambda v: jnp.sum(W * js.render(with_verts(sc, v), shader="flat", terms="ambient")))(
         sc.mesh.verts)
     assert np.all(np.asarray(hard_g) == 0)  # the hard path has no silhouette gradient
