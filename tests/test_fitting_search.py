@@ -347,11 +347,25 @@ def test_suspect_fit_restarts_with_the_next_seed(monkeypatch):
         starts.append(k.get("starts"))
         return real(*a, **k)
 
+    # the rounds' own results, with losses set so that neither the first nor the last round is the lowest
+    # (from this start every round reaches the same point, so the real losses could not tell)
+    own, losses = [], [0.5, 0.3, 0.1, 0.4, 0.2]
+    real_result = solve._result
+
+    def result_spy(*a, **k):
+        r = real_result(*a, **k)
+        if len(own) < len(losses):
+            r.loss = losses[len(own)]
+            own.append(r)
+        return r
+
     monkeypatch.setattr(solve, "fit_steps", spy)
+    monkeypatch.setattr(solve, "_result", result_spy)
     # steps=2 from the default start: far from converged, so suspect, then one restart
     res = solve.run_steps(solve.fit_steps(pb.scene, pb.targets, cameras=pb.cameras, truth=pb, progress=False,
                                           steps=2, starts=2, keep=2, refine=0, seed=5))
     assert seeds == [5, 6, 7, 8, 9] and starts == [2] * 5 and res.search["restarts"] == 4
+    assert len(own) == 5 and res is own[2] and res.loss == 0.1  # the lowest loss is kept
     none = fitting.fit(pb.scene, pb.targets, cameras=pb.cameras, progress=False, steps=2, starts=2, keep=2, refine=0,
                        restarts=0)
     assert none.search["restarts"] == 0 and not none.report.verdict.converged
