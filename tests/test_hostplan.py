@@ -9,6 +9,7 @@ needs (checked too, so that the bound is shown to matter).
 from __future__ import annotations
 
 import json
+import re
 
 import batchutil as U
 import numpy as np
@@ -83,6 +84,21 @@ def test_host_count_bounds_the_compiled_count(view):
     assert host is not None and not clip
     assert np.all(host[0] >= counts), (host[0], counts)
     assert host[1] >= drawn and host[2] == ALL_SIZES
+
+
+GENERIC = [v for v in VIEWS if not re.fullmatch(r"grid\d+/.*", v[0])]  # all but the threshold grids
+
+
+@pytest.mark.parametrize("view", GENERIC, ids=[v[0] for v in GENERIC])
+def test_host_count_is_tight_on_generic_views(view):
+    """The rounding bound costs little where vertices do not sit on pixel-center thresholds: no size gets more
+    than 2% of the device's windows (all sizes together) plus 8 extra (measured: at most 16 extra of 4913, on a
+    sphere). On the threshold grids, built so that every box is ambiguous, it is up to 10x a small count."""
+    _, mesh, cam, margin, cull = view
+    counts, _, drawn = _exact(mesh, cam, margin, cull)
+    host = np.asarray(_host(mesh, cam, margin, cull)[0])
+    assert np.all(host - counts <= 0.02 * counts.sum() + 8), (host, counts)
+    assert _host(mesh, cam, margin, cull)[1] <= 1.02 * drawn + 8
 
 
 def test_the_error_bound_matters(monkeypatch):
