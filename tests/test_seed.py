@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import reference as ref
 
 import jaxshade
 from jaxshade import seed
@@ -236,9 +237,9 @@ def test_bilerp_corners_and_centers():
 
 
 def test_bilerp_nan_and_out_of_range():
-    got = np.asarray(seed.bilerp(np.array([[np.nan, 0.5], [0.2, np.inf], [np.nan, np.nan]]), TEX))
-    assert np.all(np.isfinite(got))
-    np.testing.assert_allclose(got[2], TEX[0, 0], atol=1e-6)
+    got = np.asarray(seed.bilerp(np.array([[np.nan, 0.5], [0.2, np.inf], [np.nan, np.nan], [-np.inf, 0.7]]), TEX))
+    # any non-finite component: the whole uv samples at (0, 0), texel [0, 0] (jaxshade.texture)
+    np.testing.assert_allclose(got, np.broadcast_to(TEX[0, 0], got.shape), atol=1e-6)
     # clamp by default (the assignment's [0, 1] range); repeat on request
     np.testing.assert_allclose(np.asarray(seed.bilerp([1.5, -0.5], TEX)), TEX[0, 2], atol=1e-6)
     np.testing.assert_allclose(np.asarray(seed.bilerp([1.5, 0.0], TEX, wrap="repeat")), TEX[0, 1], atol=1e-6)
@@ -397,7 +398,12 @@ def _cat_reference(d, frags, shader, option, lighting_point="pixel"):
         col = np.clip(np.sum(b * lit, 1), 0, 1)
     else:
         pts = cen if lighting_point == "centroid" else np.sum(b * V[f], 1)
-        col = np_light(pts, np.sum(b * vn[f], 1), np.sum(b * C[f], 1), *args)
+        if shader == "texture":  # texels sampled bilinearly (clamped) at the interpolated uv
+            uv = np.sum(b * np.asarray(d["uvs"], np.float64).T[np.asarray(d["face_uv_indices"]).T[fid[mask]]], 1)
+            surface = ref._bilinear(np.asarray(d["texture_map"], np.float64), uv, "clamp")
+        else:
+            surface = np.sum(b * C[f], 1)
+        col = np_light(pts, np.sum(b * vn[f], 1), surface, *args)
     img = np.broadcast_to(np.asarray(d["bg_color"], np.float64), (RES, RES, 3)).copy()
     img[mask] = col
     return img, mask
@@ -484,5 +490,7 @@ def test_render_object_texture(cat, cat_frags):
     assert img.shape == (RES, RES, 3) and np.all(np.isfinite(img)) and img.min() >= 0 and img.max() <= 1
     np.testing.assert_array_equal(img[~mask], 1.0)  # white background
     assert img[mask].std() > 0.05 and not np.allclose(img[mask], np.asarray(render_cat(cat, "phong"))[mask])
+    want, _ = _cat_reference(d, frags, "texture", "Combined")  # measured agreement: 7e-6
+    np.testing.assert_allclose(img, want, atol=2e-4)
     with pytest.raises(jaxshade.OptionError, match="texture"):
         seed.render_object_texture("phong", *([None] * 22))
