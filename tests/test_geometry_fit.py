@@ -74,6 +74,10 @@ def test_camera_fit_improves_pose_material_and_light(camera_fit):
     after = float(res.camera_errors(TRUTH.camera)[0])
     assert after < 0.5 * before, (before, after)
     assert abs(float(res.material.kd) - 0.7) < abs(0.6 - 0.7)
+    truth_light = np.asarray(TRUTH.lights.positions[0], np.float64)
+    light_err = [float(np.linalg.norm(np.asarray(r.lights.positions[0], np.float64) - truth_light))
+                 for r in (start, res)]
+    assert light_err[1] < 0.6 * light_err[0], light_err  # measured 0.583 -> 0.255 in this short schedule
     assert res.loss < res.history[0]
 
 
@@ -186,10 +190,12 @@ def test_restarts_rerun_the_last_stages_from_the_best_point_and_keep_the_lowest_
     assert c.restarts == 0 and c.loss == a.loss
 
 
-def test_light_search_fits_geometry_then_appearance_then_everything():
+def test_light_search_brings_back_a_light_started_on_the_wrong_side():
     """With free light positions the geometry fit first fits the camera from the scene's (wrong) light, then
-    searches the appearance globally on that view, then fits everything from there: a light started on the
-    wrong side of the object, which a local joint fit does not bring back, is recovered."""
+    searches the appearance globally on that view, then fits everything from there. A light started on the
+    wrong side of the object, which a local joint fit sends away (1.2e4 of its distance measured), comes back
+    to within 7% of its distance in this six-iteration schedule (4.5% measured; the camera to 0.73%, against
+    3.3% for the local fit)."""
     start = TRUTH.replace(camera=moved(TRUTH.camera, 0.02, 4),
                           material=js.Material(ka=0.2, kd=0.5, ks=0.3, n=20.0),
                           lights=js.PointLights(positions=[[-3.0, -2.0, 4.0]], intensities=[[1.0, 1.0, 1.0]]))
@@ -203,7 +209,7 @@ def test_light_search_fits_geometry_then_appearance_then_everything():
            for r in (a, b)]
     assert a.search is None and set(b.search) == {"geometry_loss", "appearance_loss", "seconds"}
     assert b.loss < b.search["geometry_loss"] and b.loss < a.loss, (a.loss, b.search, b.loss)
-    assert err[1] < 0.1 < 10 < err[0], err  # the local fit sends the light far away
+    assert err[1] < 0.07 and err[0] > 10, err
     assert b.camera_errors(TRUTH.camera)[0] < min(0.01, a.camera_errors(TRUTH.camera)[0])  # few steps here
     assert 0 < b.timings["light_search"] < b.seconds
     assert seen and {s["phase"] for s in seen} == {"refine"}  # the geometry fits' steps reach the callback
@@ -252,8 +258,10 @@ def test_residual_blur_is_a_separable_normalized_gaussian():
     np.testing.assert_array_equal(np.asarray(G.blur_image(jnp.asarray(img), jnp.ones(1))), img)
 
 
-def test_pose_fit_recovers_the_object_rotation():
-    """The object turned by 0.05 rad and moved by 2% of its radius: free=("pose",) brings it back."""
+def test_pose_fit_brings_the_object_ten_times_closer():
+    """The object turned by 0.05 rad and moved by 2% of its radius: free=("pose",) with a short schedule (25
+    Adam steps, 6 Gauss-Newton) brings every vertex about ten times closer (measured 0.0847 -> 0.0088 of the
+    farthest vertex; the default schedule recovers poses to ~1e-7, docs/cameras-pose-shape.md)."""
     truth = TRUTH
     turned = truth.replace(mesh=dataclasses.replace(truth.mesh, verts=G.pose_vertices(
         truth.mesh.verts, jnp.asarray([0.03, -0.04, 0.01, 0.02, 0.0, -0.01], jnp.float32),
@@ -261,15 +269,31 @@ def test_pose_fit_recovers_the_object_rotation():
     res = fitting.fit(turned, TARGET, free=("pose",), schedule=[G.Stage(steps=25)], refine=6)
     verts_err = np.max(np.linalg.norm(np.asarray(res.scene.mesh.verts) - np.asarray(truth.mesh.verts), axis=1))
     start_err = np.max(np.linalg.norm(np.asarray(turned.mesh.verts) - np.asarray(truth.mesh.verts), axis=1))
-    assert verts_err < 0.5 * start_err, (start_err, verts_err)
+    assert verts_err < 0.2 * start_err, (start_err, verts_err)
     labels = [e.label for e in res.report.estimates]
     assert labels == [f"pose.{k}.{a}" for k in ("rotation", "translation") for a in "xyz"]
 
 
+def _umbrella_deviation(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """float [V]: each vertex's distance from its neighbors' mean, in units of its mean edge length."""
+    neighbors = [set() for _ in range(len(verts))]
+    for a, b, c in faces:
+        neighbors[a] |= {b, c}
+        neighbors[b] |= {a, c}
+        neighbors[c] |= {a, b}
+    out = np.zeros(len(verts))
+    for i, n in enumerate(neighbors):
+        if n:
+            ring = verts[sorted(n)]
+            out[i] = np.linalg.norm(verts[i] - ring.mean(0)) / np.linalg.norm(ring - verts[i], axis=1).mean()
+    return out
+
+
 @pytest.mark.slow
 def test_vertices_from_silhouettes_of_four_views():
-    """A sphere deformed toward the blob from four silhouettes (no shading): the silhouette error drops and the
-    regularizer keeps the mesh smooth (no vertex moves far from its neighbors)."""
+    """A sphere deformed toward the blob from four silhouettes (no shading): the silhouette error and the Chamfer
+    distance drop, and the regularizer keeps the mesh smooth: the normal consistency rises and no vertex moves
+    far from its neighbors."""
     v, f = icosphere(2, 1.0)
     sphere = js.Mesh(verts=v.astype(np.float32), faces=f)
     cams = [camera(eye=e, res=(48, 48)) for e in ((0, 1, 5), (5, 1, 0), (0, 1, -5), (-5, 1, 0))]
@@ -281,10 +305,14 @@ def test_vertices_from_silhouettes_of_four_views():
     res = fitting.fit(start, None, masks=masks, cameras=cams, free=("vertices",), regularizer="laplacian",
                       regularizer_weight=0.1, schedule=[G.Stage(steps=25)])
     assert res.history[-1] < 0.6 * res.history[0]
-    before, _ = G.chamfer_and_normals(sphere.verts, f, TRUTH.mesh.verts, TRUTH.mesh.faces, samples=1500)
-    after, _ = G.chamfer_and_normals(res.scene.mesh.verts, f, TRUTH.mesh.verts, TRUTH.mesh.faces, samples=1500)
-    assert after < before
-    assert res.report is None or not res.report.estimates  # vertices are not in the report
+    before, nc_before = G.chamfer_and_normals(sphere.verts, f, TRUTH.mesh.verts, TRUTH.mesh.faces, samples=1500)
+    after, nc_after = G.chamfer_and_normals(res.scene.mesh.verts, f, TRUTH.mesh.verts, TRUTH.mesh.faces,
+                                            samples=1500)
+    assert after < before  # measured Chamfer 0.079 -> 0.040
+    assert nc_after > nc_before  # smoother against the truth's normals, not rougher: measured 0.771 -> 0.822
+    # no vertex far from its neighbors' mean: at most 1 mean edge length (measured 0.54; the sphere's 0.17)
+    assert _umbrella_deviation(np.asarray(res.scene.mesh.verts, np.float64), f).max() < 1.0
+    assert res.report is None  # vertices are not in a report
 
 
 def test_regularizers_grow_with_roughness():
