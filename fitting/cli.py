@@ -120,6 +120,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--shader", choices=("phong", "gouraud", "flat", "texture"), default=None,
                    help="default: texture if the scene has a texture, else phong")
     g.add_argument("--terms", default="combined", metavar="TERMS", help="light terms (as jaxshade render)")
+    g.add_argument("--encoding", choices=("linear", "srgb"), default="linear",
+                   help="the targets' color encoding: 'srgb' for photographs and 8-bit images from cameras or "
+                        "physically based renderers (the model is shaded in linear radiance and sRGB-encoded "
+                        "before it is compared); 'linear' for images whose values are linear radiance, such as "
+                        "jaxshade render's PNGs")
     g = p.add_argument_group("what to fit")
     g.add_argument("--free", type=_parse_names, default=None, metavar="NAMES",
                    help="comma list of ka,kd,ks,n,light_positions,light_intensities,ambient "
@@ -358,11 +363,12 @@ def run_fit(args) -> int:
         return _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0)
     res = fitting.fit(scene, imgs, cameras=cams, free=free, fixed=fixed, rgb=args.rgb, steps=args.steps,
                       starts=args.starts, keep=args.keep, refine=args.refine, lr=args.lr, seed=args.seed,
-                      shader=shader, terms=terms, truth=truth, progress=args.progress, noise=args.noise)
+                      shader=shader, terms=terms, truth=truth, progress=args.progress, noise=args.noise,
+                      encoding=args.encoding)
     rep = res.report
     out = {
         "scene": os.path.abspath(args.scene), "targets": [os.path.abspath(t) for t in args.targets],
-        "free": list(res.spec.free), "fixed": {k: _jsonable(v) for k, v in fixed.items()},
+        "free": list(res.spec.free), "fixed": {k: _jsonable(v) for k, v in fixed.items()}, "encoding": args.encoding,
         "material": {k: _jsonable(getattr(res.material, k)) for k in ("ka", "kd", "ks", "n")},
         "lights": {"positions": _jsonable(res.lights.positions), "intensities": _jsonable(res.lights.intensities)},
         "ambient": _jsonable(res.ambient), "loss": res.loss, "seconds": res.seconds, "timings": res.timings,
@@ -399,7 +405,8 @@ def _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0) -> in
 
     res = fitting.fit(scene, imgs, cameras=cams, free=free, fixed=fixed, rgb=args.rgb, steps=args.steps,
                       refine=args.refine, shader=shader, terms=terms, regularizer=args.regularizer,
-                      regularizer_weight=args.regularizer_weight, seed=args.seed, light_search=args.light_search)
+                      regularizer_weight=args.regularizer_weight, seed=args.seed, light_search=args.light_search,
+                      encoding=args.encoding)
     out = {
         "scene": os.path.abspath(args.scene), "targets": [os.path.abspath(t) for t in args.targets],
         "free": list(free), "fixed": {k: _jsonable(v) for k, v in fixed.items()},

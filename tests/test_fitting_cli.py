@@ -158,3 +158,28 @@ def test_help_states_each_default_once_and_never_for_flags(command, capsys):
     if command == "fit":
         assert "--no-compile-cache do not use the persistent compilation cache (default: compiled programs" in text
     assert "(default: estimated from the targets) (default: None)" not in text
+
+
+def test_fit_srgb_targets_with_the_srgb_encoding(classic, capsys):
+    """8-bit sRGB targets (a camera's PNGs): --encoding srgb converges and records the encoding; the same files
+    read as linear radiance (the default) are a model mismatch, called suspect (exit 3)."""
+    from jaxshade.color import linear_to_srgb_numpy
+
+    import dataclasses
+
+    d, npy, pngs, eyes, pb = classic
+    cam0 = pb.cameras[0]  # the views as the fixture wrote them (shared focal and up)
+    clean = problems.render_views(pb.truth_scene, [dataclasses.replace(c, focal=cam0.focal, up=cam0.up)
+                                                   for c in pb.cameras])
+    srgb = []
+    for v in range(2):  # encoded from the float render, then rounded once to 8 bits, as a camera does
+        path = d / f"srgb{v}.png"
+        Image.fromarray((linear_to_srgb_numpy(clean[v]) * 255 + 0.5).astype(np.uint8)).save(path)
+        srgb.append(str(path))
+    base = ["fit", npy, *srgb, f"--eye={eyes[0]}", f"--eye={eyes[1]}", "--steps", "60", "--starts", "8",
+            "--keep", "8", "--no-progress"]
+    assert cli.main(base + ["--out", str(d / "out_srgb"), "--encoding", "srgb"]) == 0
+    out = json.loads((d / "out_srgb" / "params.json").read_text())
+    assert out["encoding"] == "srgb" and out["report"]["verdict"]["status"] == "converged"
+    assert cli.main(base + ["--out", str(d / "out_as_linear")]) == 3
+    capsys.readouterr()
