@@ -163,9 +163,9 @@ def test_help_states_each_default_once_and_never_for_flags(command, capsys):
 def test_fit_srgb_targets_with_the_srgb_encoding(classic, capsys):
     """8-bit sRGB targets (a camera's PNGs): --encoding srgb converges and records the encoding; the same files
     read as linear radiance (the default) are a model mismatch, called suspect (exit 3)."""
-    from jaxshade.color import linear_to_srgb_numpy
-
     import dataclasses
+
+    from jaxshade.color import linear_to_srgb_numpy
 
     d, npy, pngs, eyes, pb = classic
     cam0 = pb.cameras[0]  # the views as the fixture wrote them (shared focal and up)
