@@ -307,15 +307,28 @@ def test_far_light_distance_is_flagged_direction_is_not():
     assert res.report.identifiable("kd")
 
 
-def test_intervals_cover_truth_under_small_noise():
-    covered, sigmas = [], []
+def test_intervals_are_calibrated_under_small_noise():
+    """Five material fits under Gaussian noise 0.01 (12 identifiable values): the standard errors have the
+    right size, and the 95% intervals contain the truth.
+
+    * Width: the normalized errors z = error / se of a calibrated report are standard normal, so mean(z^2) is
+      chi-square(12) / 12, inside [0.25, 2.4] with probability 0.99 (measured 0.82). Intervals twice too
+      wide or twice too narrow give about 0.25 or 4 on average.
+    * Coverage: at least 9 of the 12 intervals contain the truth (measured 12). At a true coverage of 95%,
+      fewer happen with probability 0.002. The 93-97% calibration over many fits is the recovery benchmark's.
+    * The residual noise estimate is 0.01 to 10%.
+    """
+    covered, sigmas, z = [], [], []
     for seed in range(10, 15):
         p0 = tiny(seed, noise=0.01)
         res = material_fit(p0)
         rep = res.report
         sigmas.append(rep.sigma)
-        covered += [e.covered for e in rep.estimates if e.identifiable]
+        ident = [e for e in rep.estimates if e.identifiable]
+        covered += [e.covered for e in ident]
+        z += [e.error / e.se for e in ident]
     assert len(covered) >= 12
+    assert 0.25 < np.mean(np.square(z)) < 2.4, z
     assert np.mean(covered) >= 0.75, covered
     np.testing.assert_allclose(sigmas, 0.01, rtol=0.1)
 
