@@ -21,6 +21,10 @@ Parts (``--parts``, default all):
 * **shape**: an icosphere deformed into the generated mesh from 4 views of silhouettes and shading
   (``free=("vertices",)``, Laplacian regularizer), with the Chamfer distance and the normal consistency
   against the true surface (PyTorch3D's mesh-fitting figures: 5000 points sampled on each surface).
+* **calibration**: noisy camera and pose fits (Gaussian noise of sigma 0.01, ``--calibration-fits`` per mesh
+  on the framed cat, the older assignment mesh and the blob): each fit's verdict, and how often the 95%
+  intervals of the converged fits contain the truth (:func:`fitting.geometry.camera_correction` of the start
+  camera, or the applied pose), with the fits wrong by more than 5 standard errors counted by verdict.
 * **schedule**: the camera error versus time of three softness schedules on one problem: the default
   edge coverage at full resolution only, the default pyramid (1/4, 1/2, full size), and a decreasing blur
   (``Soft(mode="blur")``, sigma 1 then 0.5 pixels) before the edge mode.
@@ -130,15 +134,19 @@ def run_pose(args, res) -> dict:
             start = sc.replace(camera=perturbed(sc.camera, frac, rng))
             t = time.perf_counter()
             r = fitting.fit(start, target, free=("camera",), shader=shader, steps=args.steps, refine=args.refine,
-                            report=False, **silhouettes_of(sc, args.silhouette_weight))
+                            **silhouettes_of(sc, args.silhouette_weight))
             sec = time.perf_counter() - t
             err = float(r.camera_errors(sc.camera)[0])
-            rows.append({"start": frac, "error": err, "seconds": sec, "loss": r.loss})
-            print(f"pose {name} {k}: start {frac:.3f} -> error {err:.2e} of the distance, {sec:.1f} s", flush=True)
+            rows.append({"start": frac, "error": err, "seconds": sec, "loss": r.loss,
+                         "verdict": r.report.verdict.status})
+            print(f"pose {name} {k}: start {frac:.3f} -> error {err:.2e} of the distance, {sec:.1f} s, "
+                  f"verdict {rows[-1]['verdict']}", flush=True)
         e = np.asarray([r_["error"] for r_ in rows])
         out[name] = {"faces": sc.mesh.num_faces, "rows": rows, "success": int(np.sum(e < 1e-3)), "n": len(rows),
                      "within_0.5%": int(np.sum(e < 5e-3)), "within_1%": int(np.sum(e < 1e-2)),
                      "median_error": float(np.median(e)), "worst_error": float(e.max()),
+                     "converged": sum(r_["verdict"] == "converged" for r_ in rows),
+                     "failed_converged": sum(r_["verdict"] == "converged" and r_["error"] >= 1e-3 for r_ in rows),
                      "median_seconds": float(np.median([r_["seconds"] for r_ in rows]))}
     return out
 
@@ -204,6 +212,47 @@ def run_shape(args, res) -> dict:
     print(f"shape: chamfer {before[0]:.4f} -> {after[0]:.4f}, normal consistency {before[1]:.3f} -> {after[1]:.3f}, "
           f"{sec:.1f} s", flush=True)
     np.save(os.path.join(RESULTS, "geometry_shape_verts.npy"), np.asarray(r.scene.mesh.verts))
+    return out
+
+
+CALIBRATION_MESHES = ("cat_framed", "old_h3_2023", "blob")
+
+
+def run_calibration(args, res) -> dict:
+    """Noisy camera and pose fits (``fitting.problems.geometry_problem``): the verdicts, and how often the 95%
+    intervals of the converged fits' rotation and translation parameters contain the truth."""
+    from fitting import problems
+
+    rows = []
+    every = scenes(res)
+    for name in CALIBRATION_MESHES:
+        rng = np.random.default_rng(7)
+        for k in range(args.calibration_fits):
+            kind = ("camera", "pose")[k % 2]
+            pb = problems.geometry_problem(every[name], kind, rng, noise=args.calibration_noise)
+            t = time.perf_counter()
+            r = fitting.fit(pb.start, pb.target, free=(kind,), shader=pb.shader, steps=args.steps, refine=args.refine)
+            z = problems.interval_z(r.report, pb.truth)
+            rows.append({"mesh": name, "kind": kind, "verdict": r.report.verdict.status, "z": z.tolist(),
+                         "seconds": time.perf_counter() - t, "reasons": r.report.verdict.reasons})
+            print(f"calibration {name} {kind} {k}: {rows[-1]['verdict']}, |z| max {np.abs(z).max():.2f}, "
+                  f"{rows[-1]['seconds']:.1f} s", flush=True)
+    return {"rows": rows, "summary": calibration_summary(rows), "noise": args.calibration_noise}
+
+
+def calibration_summary(rows) -> dict:
+    """Per kind and in all: fits, converged fits, interval coverage and mean z^2 over the converged fits'
+    parameters, and converged fits with a parameter more than 5 standard errors from the truth."""
+    out = {}
+    for kind in ("camera", "pose", "all"):
+        sel = [r for r in rows if kind in ("all", r["kind"])]
+        conv = [r for r in sel if r["verdict"] == "converged"]
+        z = np.asarray([r["z"] for r in conv], np.float64).reshape(-1)
+        out[kind] = {"fits": len(sel), "converged": len(conv),
+                     "coverage": float(np.mean(np.abs(z) <= 1.96)) if z.size else None,
+                     "intervals": int(z.size), "mean_z2": float(np.mean(z * z)) if z.size else None,
+                     "wrong_converged": sum(1 for r in conv if np.max(np.abs(r["z"])) > 5),
+                     "suspect_far": sum(1 for r in sel if r["verdict"] != "converged" and np.max(np.abs(r["z"])) > 5)}
     return out
 
 
@@ -282,12 +331,14 @@ def markdown(results, args, stamp) -> str:
               "new plan" + (" (QUICK smoke run: not the benchmark's numbers)" if args.quick else "") + ".", ""]
     if "pose" in results:
         lines += ["## Camera-pose recovery (success: eye within 0.1% of the camera distance)", "",
-                  "| mesh | faces | success (< 0.1%) | < 0.5% | < 1% | median error | worst error | median time |",
-                  "|---|---|---|---|---|---|---|---|"]
+                  "| mesh | faces | success (< 0.1%) | < 0.5% | < 1% | median error | worst error | median time | "
+                  "verdict converged (of them failed) |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for name, r in results["pose"].items():
             lines.append(f"| {name} | {r['faces']} | {r['success']}/{r['n']} ({100 * r['success'] / r['n']:.0f}%) | "
                          f"{r['within_0.5%']}/{r['n']} | {r['within_1%']}/{r['n']} | "
-                         f"{r['median_error']:.2e} | {r['worst_error']:.2e} | {r['median_seconds']:.1f} s |")
+                         f"{r['median_error']:.2e} | {r['worst_error']:.2e} | {r['median_seconds']:.1f} s | "
+                         f"{r.get('converged', '-')} ({r.get('failed_converged', '-')}) |")
         lines.append("")
     if "joint" in results:
         lines += ["## Joint camera + kd + ks + light position (cat)", "",
@@ -306,6 +357,23 @@ def markdown(results, args, stamp) -> str:
                   f"| start (sphere) | {s['chamfer_before']:.4f} | {s['normal_before']:.3f} |",
                   f"| fitted | {s['chamfer_after']:.4f} | {s['normal_after']:.3f} |", "",
                   f"Time: {s['seconds']:.1f} s.", ""]
+    if "calibration" in results:
+        c = results["calibration"]
+        lines += ["## Verdicts and calibrated intervals (noisy camera and pose fits)", "",
+                  f"Targets: hard renders plus Gaussian noise of sigma {c['noise']:g} (not given to the fit: the "
+                  f"verdict estimates it); {', '.join(CALIBRATION_MESHES)}; camera: the eye moved by 1-4% of its "
+                  "distance; pose: the object turned by 1-4 degrees and moved by 2% of its radius per axis "
+                  "(`fitting.problems.geometry_problem`). Coverage: the fraction of the converged fits' 95% "
+                  "intervals (6 per fit) that contain the truth; a fit is wrong when a parameter lies more than 5 "
+                  "standard errors from it.", "",
+                  "| fits | converged | 95% intervals contain the truth | mean z^2 | wrong with verdict converged | "
+                  "wrong, called suspect |", "|---|---|---|---|---|---|"]
+        for kind, r in c["summary"].items():
+            cov = "-" if r["coverage"] is None else f"{100 * r['coverage']:.1f}% of {r['intervals']}"
+            z2 = "-" if r["mean_z2"] is None else f"{r['mean_z2']:.2f}"
+            lines.append(f"| {kind}: {r['fits']} | {r['converged']} | {cov} | {z2} | {r['wrong_converged']} | "
+                         f"{r['suspect_far']} |")
+        lines.append("")
     if "schedule" in results:
         lines += ["## Softness schedules (blob, 10% start error)", "", "| schedule | final error | time |",
                   "|---|---|---|"]
@@ -327,15 +395,18 @@ def _earlier(path, args, parts) -> dict:
         {"resolution": args.resolution, "quick": args.quick}
     if not same:
         return {}
-    stamps = old.get("machines") or {p: old.get("machine") for p in ("pose", "joint", "shape", "schedule") if p in old}
-    kept = {p: old[p] for p in ("pose", "joint", "shape", "schedule") if p in old and p not in parts}
+    names = ("pose", "joint", "shape", "schedule", "calibration")
+    stamps = old.get("machines") or {p: old.get("machine") for p in names if p in old}
+    kept = {p: old[p] for p in names if p in old and p not in parts}
     return dict(kept, machines={p: stamps.get(p) for p in kept}) if kept else {}
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="smoke test: 64 x 64, 2 perturbations, few steps")
-    ap.add_argument("--parts", default="pose,joint,shape,schedule")
+    ap.add_argument("--parts", default="pose,joint,shape,schedule,calibration")
+    ap.add_argument("--calibration-fits", type=int, default=None, help="noisy fits per mesh (calibration)")
+    ap.add_argument("--calibration-noise", type=float, default=0.01)
     ap.add_argument("--perturbations", type=int, default=None)
     ap.add_argument("--resolution", type=int, default=None)
     ap.add_argument("--steps", type=int, default=None)
@@ -351,13 +422,15 @@ def main(argv=None):
     args.resolution = args.resolution or (64 if q else 128)
     args.steps = args.steps or (30 if q else 150)
     args.shape_steps = args.shape_steps or (30 if q else 300)
+    args.calibration_fits = args.calibration_fits or (2 if q else 14)
     if q:
         args.refine = min(args.refine, 4)
     res = (args.resolution, args.resolution)
     os.makedirs(args.out, exist_ok=True)
     stamp = machine_stamp()
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
-    runners = {"pose": run_pose, "joint": run_joint, "shape": run_shape, "schedule": run_schedule}
+    runners = {"pose": run_pose, "joint": run_joint, "shape": run_shape, "schedule": run_schedule,
+               "calibration": run_calibration}
     bad = [p for p in parts if p not in runners]
     if bad:
         ap.error(f"unknown part(s) {bad}: choose from {sorted(runners)}")

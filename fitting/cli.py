@@ -15,8 +15,9 @@ Outputs in ``--out DIR``:
   their distance to the final value, in tolerances).
 
 Ctrl-C stops the fit; the best parameters so far are written and the exit
-status is 130. The report's verdict (goodness of fit) is printed; a "suspect" verdict (the
-residuals are not noise: the fit looks stuck) exits with status 3 unless ``--accept-suspect``.
+status is 130. The report's verdict (goodness of fit, of appearance and geometry fits alike) is printed
+and written to ``params.json``; a "suspect" verdict (the residuals are not noise: the fit looks stuck,
+or the model does not match the targets) exits with status 3 unless ``--accept-suspect``.
 """
 from __future__ import annotations
 
@@ -383,7 +384,12 @@ def run_fit(args) -> int:
     print(res.summary())
     print(f"wrote {os.path.join(args.out, 'params.json')}, comparison.png, progress.png "
           f"({time.perf_counter() - t0:.1f} s in all)")
-    if res.interrupted:
+    return _exit_status(args, res.interrupted, rep)
+
+
+def _exit_status(args, interrupted: bool, rep) -> int:
+    """130 after an interrupt; :data:`SUSPECT_STATUS` for a suspect verdict without ``--accept-suspect``; else 0."""
+    if interrupted:
         print("jaxshade fit: interrupted: wrote the best parameters found so far", file=sys.stderr)
         return 130
     verdict = rep.verdict if rep is not None else None
@@ -391,9 +397,9 @@ def run_fit(args) -> int:
         if args.accept_suspect:
             print("jaxshade fit: the verdict is SUSPECT (accepted with --accept-suspect)", file=sys.stderr)
             return 0
-        print("jaxshade fit: the verdict is SUSPECT: the fit looks stuck (see the reasons above); no parameter is "
-              "reported identifiable. Try more --starts or --steps, or pass --accept-suspect to accept it",
-              file=sys.stderr)
+        print("jaxshade fit: the verdict is SUSPECT: the fit looks stuck or the model does not match the targets "
+              "(see the reasons above); no parameter is reported identifiable. Try what the reasons suggest, more "
+              "--starts or --steps, or pass --accept-suspect to accept it", file=sys.stderr)
         return SUSPECT_STATUS
     return 0
 
@@ -406,7 +412,7 @@ def _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0) -> in
     res = fitting.fit(scene, imgs, cameras=cams, free=free, fixed=fixed, rgb=args.rgb, steps=args.steps,
                       refine=args.refine, shader=shader, terms=terms, regularizer=args.regularizer,
                       regularizer_weight=args.regularizer_weight, seed=args.seed, light_search=args.light_search,
-                      encoding=args.encoding)
+                      encoding=args.encoding, noise=args.noise)
     out = {
         "scene": os.path.abspath(args.scene), "targets": [os.path.abspath(t) for t in args.targets],
         "free": list(free), "fixed": {k: _jsonable(v) for k, v in fixed.items()},
@@ -424,7 +430,7 @@ def _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0) -> in
                      args.diff_gain)
     print(res.summary())
     print(f"wrote {os.path.join(args.out, 'params.json')}, comparison.png ({time.perf_counter() - t0:.1f} s in all)")
-    return 130 if res.interrupted else 0
+    return _exit_status(args, res.interrupted, res.report)
 
 
 def handler(args) -> int:

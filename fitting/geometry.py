@@ -91,12 +91,12 @@ from jaxshade.render import parse_coverage
 from . import params as P
 from ._lm import damped_steps
 from .objective import as_camera_list, check_targets
-from .report import Report, build_report
+from .report import Report, _scales, build_report
 
 __all__ = ["GEOMETRY_NAMES", "REGULARIZERS", "STAGE_METHODS", "DEFAULT_LR", "TRACE_COUNTS", "Stage", "GeometryResult",
-           "FitDiverged", "wants_geometry", "fit_geometry", "rotation_matrix", "correct_camera", "pose_vertices",
-           "regularizer", "default_schedule", "blur_schedule", "GeometrySpec", "chamfer_and_normals", "gaussian_kernel",
-           "blur_image"]
+           "FitDiverged", "wants_geometry", "fit_geometry", "rotation_matrix", "correct_camera", "camera_correction",
+           "pose_vertices", "regularizer", "default_schedule", "blur_schedule", "GeometrySpec", "chamfer_and_normals",
+           "gaussian_kernel", "blur_image"]
 
 GEOMETRY_NAMES = ("camera", "pose", "vertices")
 REGULARIZERS = ("laplacian", "cotangent", "edge")
@@ -153,6 +153,28 @@ def correct_camera(camera: Camera, correction, distance) -> Camera:
     shift = distance * correction[3:]
     return dataclasses.replace(camera, eye=camera.target + R @ (camera.eye - camera.target) + shift,
                                target=camera.target + shift, up=R @ camera.up)
+
+
+def camera_correction(start: Camera, truth: Camera) -> np.ndarray:
+    """float64 [6]: the correction ``[omega, tau]`` that :func:`correct_camera` turns ``start`` into a camera
+    with ``truth``'s eye and image (its look-at target on ``truth``'s optical axis, at ``start``'s distance).
+
+    The rotation takes the start's look-at frame to the truth's (``R = F_truth F_start^T``, ``omega`` its
+    rotation vector, angle below pi); ``tau = (eye_truth - target - R (eye - target)) / d``. What a camera fit
+    of ``start`` should recover when ``truth`` rendered the targets (the benchmark's calibration).
+    """
+    from jaxshade.conventions import look_at
+
+    R0 = np.asarray(look_at(start.eye, start.target, start.up)[0], np.float64)  # rows: the camera's axes
+    R1 = np.asarray(look_at(truth.eye, truth.target, truth.up)[0], np.float64)
+    R = R1.T @ R0
+    angle = math.acos(float(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
+    axis_sin = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])  # axis * sin(angle)
+    omega = axis_sin * (angle / math.sin(angle) if angle > 1e-12 else 1.0)
+    e0, t0 = np.asarray(start.eye, np.float64), np.asarray(start.target, np.float64)
+    d = float(np.linalg.norm(e0 - t0))
+    tau = (np.asarray(truth.eye, np.float64) - t0 - R @ (e0 - t0)) / d
+    return np.concatenate([omega, tau])
 
 
 def pose_vertices(verts, pose, center, radius):
@@ -711,7 +733,8 @@ class GeometryResult:
       history: float [steps + iterations] objective per Adam step (at that stage's resolution) and per
         Gauss-Newton iteration; stage_ends: index in ``history`` after each stage; times: seconds since the
         start at each history entry.
-      report: :class:`fitting.report.Report` of every free parameter but the vertices (None if not requested).
+      report: :class:`fitting.report.Report` of every free parameter but the vertices, with the verdict (with
+        vertices alone: no estimates, the verdict); None if not requested.
       plans: the plan tuples used, per stage (and "refine"); traces: compiles of each stage's step.
       interrupted: a KeyboardInterrupt stopped the fit (best parameters so far).
       seconds: wall time; timings: {"prepare", "adam", "refine", "restarts", "report"}.
@@ -842,7 +865,8 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                  shader: str = "phong", terms="combined", rgb=None, headroom: float = 1.5, report: bool = True,
                  noise_floor: float = 1 / 255, tolerances: Mapping[str, float] | None = None,
                  callback: Callable[[dict], None] | None = None, progress: bool = False, restarts: int = 4,
-                 restart_scale: float = 5e-4, seed: int = 0, light_search: bool = True, **unsupported):
+                 restart_scale: float = 5e-4, seed: int = 0, light_search: bool = True, noise: float | None = None,
+                 **unsupported):
     """Fit cameras, pose and/or vertices (and appearance) to target images (see the module docstring).
 
     Args:
@@ -864,7 +888,11 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
       regularizer: "laplacian" (uniform), "cotangent" or "edge" (free vertices); regularizer_weight: its weight.
       shader, terms: the forward model (as :func:`jaxshade.render`).
       headroom: capacity factor of every plan.
-      report: compute the uncertainty report; noise_floor, tolerances: as :func:`fitting.report.build_report`.
+      report: compute the uncertainty report and its verdict (:func:`fitting.geometry_verdict.geometry_verdict`:
+        a suspect fit calls no parameter identifiable); noise_floor, tolerances: as
+        :func:`fitting.report.build_report`.
+      noise: the targets' noise standard deviation, if known (the verdict's; default: estimated from the
+        targets).
       restarts: cameras and pose: while the loss is above ``(0.1 * noise_floor) ** 2`` (a residual RMS
         of a tenth of the noise floor), run the schedule's last stages (:func:`_restart_stages`) and the
         refinement again, at most this many times, each from the best point so far moved by a random
@@ -886,8 +914,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
       OptionError / SceneError for bad input; :class:`FitDiverged` when a step produced an invalid geometry.
     """
     t_start = time.perf_counter()
-    for k in ("starts", "keep", "explore", "polish", "adam_pixels", "robust", "raster", "pad_to", "truth",
-              "noise"):
+    for k in ("starts", "keep", "explore", "polish", "adam_pixels", "robust", "raster", "pad_to", "truth"):
         unsupported.pop(k, None)  # options of the appearance fit that a geometry fit has no use for
     if unsupported:
         raise OptionError(f"option(s) {sorted(unsupported)} are not options of a geometry fit")
@@ -937,13 +964,15 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
         js.validate_scene(scene.replace(camera=cam))
     if not isinstance(light_search, bool):
         raise OptionError(f"light_search must be True or False, got {light_search!r}")
+    if noise is not None and not (isinstance(noise, (int, float, np.floating)) and 0 <= noise < math.inf):
+        raise OptionError(f"noise must be a standard deviation >= 0, got {noise!r}")
     if light_search and "light_positions" in app_free and "vertices" not in geo_free and imgs is not None:
         return _search_lights_first(
             scene, targets, t_start=t_start, stages=stages, free=free, fixed=fixed, init=init, cameras=cams,
             coverage=coverage, steps=steps, refine=refine, lr=lr, masks=masks, silhouette_weight=silhouette_weight,
             shader=shader, terms=terms, rgb=rgb, headroom=headroom, report=report, noise_floor=noise_floor,
             tolerances=tolerances, callback=callback, progress=progress, restarts=restarts,
-            restart_scale=restart_scale, seed=seed)
+            restart_scale=restart_scale, seed=seed, noise=noise)
 
     dt = scene.mesh.verts.dtype
     frame = P.object_frame(scene)
@@ -1005,7 +1034,8 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
 
     def gauss_newton(data, phys, iters, stage, level=(1, 0.0)):
         """Levenberg-Marquardt from ``phys`` on ``data``, made by ``stage_data(*level)`` (scale, blur):
-        (phi, residuals, Jacobian, iterations). A hard stage fits interior rows (:func:`_interior_rows`)."""
+        (phi, residuals, Jacobian, iterations, rows): a hard stage fits interior rows (:func:`_interior_rows`,
+        bool [R]; rows None: every residual)."""
         rest = {k: v for k, v in phys.items() if k == "vertices"}
         res = data.cameras[0].resolution
         jkey = ("jacobian", static, res, len(cams), type(data.soft), getattr(data.soft, "mode", None))
@@ -1022,18 +1052,18 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
         try:
             r, J = evaluate(phi)
             it = 0
+            keep = None
             if iters > 0 and data.soft is not None:
                 phi, r, J, it = _levenberg_marquardt(spec, phi, r, J, evaluate, iters, data, rest, global_step,
                                                      best_so_far, notify, history, times, t_start, stage=stage)
             elif iters > 0:  # a hard stage: rounds of interior rows (the rows change as the fit moves)
                 edge = last_soft.replace(straight_through=False)
                 scale = _residual_scale(static, data.cameras, weights)
-                keep = None
                 for _ in range(HARD_ROUNDS):
                     at = dict(spec.unflatten(jnp.asarray(phi, dt)), **rest)
                     # the soft residuals through the soft stages' compiled Jacobian program (its Jacobian is
                     # not needed; a residual-only program would cost a compile of its own)
-                    _, r_soft, _, _ = gauss_newton(stage_data(level[0], edge, level[1]), at, 0, f"{stage} (edges)",
+                    _, r_soft, *_ = gauss_newton(stage_data(level[0], edge, level[1]), at, 0, f"{stage} (edges)",
                                                    level)
                     new_keep = _interior_rows(r, r_soft, scale)
                     if keep is not None and np.array_equal(new_keep, keep):
@@ -1049,7 +1079,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
             _remember(jkey, jac.plan)
             plans_used[stage] = list(jac.plans)
             traces[stage] = jac.traces
-        return phi, r, J, it
+        return phi, r, J, it, keep
 
     def run_stages(indexed, phys):
         """Run the stages ``[(index, Stage)]`` from ``phys``; returns the parameters after the last."""
@@ -1061,8 +1091,8 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
             last_soft = last_soft if cover is None else cover
             if stage.method == "gauss-newton":
                 if spec.size:
-                    phi, *_, it = gauss_newton(data, phys, int(stage.steps), si,
-                                               (int(stage.scale), float(stage.blur)))
+                    phi, _, _, it, _ = gauss_newton(data, phys, int(stage.steps), si,
+                                                    (int(stage.scale), float(stage.blur)))
                     phys = dict(spec.unflatten(jnp.asarray(phi, dt)), **{k: v for k, v in phys.items()
                                                                         if k == "vertices"})
                     global_step += it
@@ -1109,10 +1139,12 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     rest = {k: v for k, v in phys.items() if k == "vertices"}
     phi = np.asarray(spec.flatten(phys), np.float64)
     iterations = 0
-    r = J = None
+    r = J = rows = None
+    candidates = []  # (phi, residuals) of the refinement and of every restart: the verdict's gap
     if spec.size and not interrupted and (refine > 0 or report):
         try:
-            phi, r, J, iterations = gauss_newton(data, phys, refine, "refine")
+            phi, r, J, iterations, rows = gauss_newton(data, phys, refine, "refine")
+            candidates.append((phi, r))
         except KeyboardInterrupt:
             interrupted = True
     t_refine = time.perf_counter() - t1
@@ -1126,7 +1158,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
         # fraction of a pixel from the truth (a part thinner than a pixel on the wrong side of a pixel
         # center, a bump of an aliased texture) is a local minimum, and a new start nearby often leaves it
         rng = np.random.default_rng(seed)
-        best_fit = (float(r @ r), phi, r, J)
+        best_fit = (float(r @ r), phi, r, J, rows)
         try:
             for _ in range(int(restarts)):
                 start = dict(spec.unflatten(jnp.asarray(best_fit[1], dt)))
@@ -1135,16 +1167,17 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                         jump = rng.normal(size=start[k].shape) * float(restart_scale)
                         start[k] = start[k] + jnp.asarray(jump, dt)
                 moved = run_stages(tail, start)
-                phi2, r2, J2, it2 = gauss_newton(data, moved, refine, "refine")
+                phi2, r2, J2, it2, rows2 = gauss_newton(data, moved, refine, "refine")
+                candidates.append((phi2, r2))
                 iterations += it2
                 restarts_run += 1
                 if float(r2 @ r2) < best_fit[0]:
-                    best_fit = (float(r2 @ r2), phi2, r2, J2)
+                    best_fit = (float(r2 @ r2), phi2, r2, J2, rows2)
                 if best_fit[0] <= restart_below:
                     break
         except KeyboardInterrupt:
             interrupted = True
-        _, phi, r, J = best_fit
+        _, phi, r, J, rows = best_fit
     t_restart = time.perf_counter() - t_restart
     if spec.size:
         phys = dict(spec.unflatten(jnp.asarray(phi, dt)), **rest)
@@ -1153,12 +1186,13 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     if report and r is not None and not interrupted and data.soft is None:
         # the hard image's Jacobian has no silhouette term: the report's comes from the last soft coverage
         # (with straight_through, the residuals are the same hard-image ones)
-        _, r, J, _ = gauss_newton(stage_data(1, last_soft), phys, 0, "report")
-    if report and r is not None and not interrupted:
-        scale = _residual_scale(static, cams, weights)  # weighted residuals -> pixel residuals
-        keep = scale > 0
-        rep = build_report(spec, phi, r[keep] / scale[keep], J[keep] / scale[keep, None], frame=frame, fixed=values,
-                           noise_floor=noise_floor, tolerances=tolerances)
+        _, r, J, *_ = gauss_newton(stage_data(1, last_soft), phys, 0, "report")
+    if report and not interrupted and (r is not None or not spec.size):  # vertices alone: the verdict only
+        rep = _report(spec, phi, r, J, rows, candidates, scale=_residual_scale(static, cams, weights),
+                      layout=_layout(static, cams), fitted=result_of(phys, np.nan), cameras=cams,
+                      distances=np.asarray(distances, np.float64), targets=imgs, masks=mks, noise=noise,
+                      shader=shader, terms=terms, frame=frame, fixed=values, noise_floor=noise_floor,
+                      tolerances=tolerances)
     reg_term = 0.0
     if "vertices" in phys:
         verts, _ = _geometry(spec, phys, data)
@@ -1169,6 +1203,54 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     timings = {"prepare": t_prep, "adam": t_adam, "refine": t_refine, "restarts": t_restart,
                "report": time.perf_counter() - t2}
     return result_of(phys, loss, rep, iterations, timings, restarts_run)
+
+
+def _layout(static: _Static, cams) -> list:
+    """Per view, the residual blocks of :func:`_objective` in order ("rgb", "silhouette")."""
+    return [["rgb"] * static.rgb + ["silhouette"] * static.silhouettes for _ in cams]
+
+
+def _restart_gap(spec: GeometrySpec, phi, candidates, pixel, frame: P.Frame):
+    """The chi-square numerator of the verdict's gap: the pixel residual sum of squares of the best candidate
+    (refinement or restart: (phi, weighted residuals)) that ended more than two tolerances from ``phi`` in
+    some parameter, minus that of the kept one; None when every candidate ended within them."""
+    tol = _scales(spec, np.asarray(phi, np.float64), np.asarray(frame.center, np.float64))
+    rss = [(float(np.sum((np.asarray(rc, np.float64) * pixel) ** 2)), np.asarray(pc, np.float64))
+           for pc, rc in candidates]
+    if not rss:
+        return None
+    kept = min(rss, key=lambda c: float(np.max(np.abs(c[1] - phi) / tol, initial=0.0)))[0]
+    others = [c for c, pc in rss if np.max(np.abs(pc - phi) / tol, initial=0.0) > 2.0]
+    return min(others) - kept if others else None
+
+
+def _report(spec: GeometrySpec, phi, r, J, rows, candidates, *, scale, layout, fitted: "GeometryResult", cameras,
+            distances, targets, masks, noise, shader, terms, frame: P.Frame, fixed, noise_floor,
+            tolerances) -> Report:
+    """The report of a geometry fit at ``phi``: the uncertainty of the residuals the last refinement fitted
+    (``rows``, bool [R], or None: every one; ``r``, ``J`` weighted, ``scale`` [R] their weights), the verdict
+    (:func:`fitting.geometry_verdict.geometry_verdict`, with the gap to the ``candidates`` that ended
+    elsewhere and, for 8-bit targets, their rounding patterns in the covariance) and the fit in scene units
+    (:func:`fitting.geometry_verdict.scene_units`, on ``report.geometry``)."""
+    from .geometry_verdict import geometry_verdict, scene_units, systematic_rows
+
+    pixel = np.where(scale > 0, 1.0 / np.where(scale > 0, scale, 1.0), 0.0)  # weighted residuals -> pixel units
+    verdict, renders = geometry_verdict(fitted.scene, fitted.cameras, targets, masks=masks, shader=shader,
+                                        terms=terms, noise=noise,
+                                        rss_gap=_restart_gap(spec, phi, candidates, pixel, frame))
+    if r is None:  # nothing but vertices free (not in the report): the hard residuals, no parameter
+        judged = targets if targets is not None else [np.asarray(m, np.float64)[..., None] for m in masks]
+        r = np.concatenate([(img if targets is not None else cov[..., None].astype(np.float64)).reshape(-1)
+                            - np.asarray(t, np.float64).reshape(-1) for (img, cov, _), t in zip(renders, judged)])
+        scale, rows, J, layout = np.ones_like(r), None, np.zeros((r.size, 0)), None
+        pixel = scale
+    used = scale > 0 if rows is None else (np.asarray(rows, bool) & (scale > 0))
+    S = systematic_rows(renders, targets, layout) if targets is not None and layout is not None else None
+    rep = build_report(spec, phi, r[used] * pixel[used], J[used] * pixel[used, None], frame=frame, fixed=fixed,
+                       noise_floor=noise_floor, tolerances=tolerances, verdict=verdict,
+                       systematic=None if S is None else S[used])
+    rep.geometry = scene_units(spec, phi, rep.covariance, cameras, distances, frame)
+    return rep
 
 
 def _search_lights_first(scene: Scene, targets, *, t_start: float, stages, free, fixed, init, cameras, seed,

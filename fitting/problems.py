@@ -38,7 +38,7 @@ from .objective import rasterize_once
 from .report import Truth
 
 __all__ = ["FAMILIES", "Problem", "make_problem", "make_mesh", "render_views", "problem_set", "make_scene_problem",
-           "scene_mesh", "SCENE_MESHES", "LIGHT_COLORS"]
+           "scene_mesh", "SCENE_MESHES", "LIGHT_COLORS", "GeometryProblem", "geometry_problem", "interval_z"]
 
 FAMILIES = ("icosphere", "ellipsoid", "torus", "bumpy", "box", "capsule")
 
@@ -337,3 +337,69 @@ def make_scene_problem(seed: int, *, mesh="blob", num_lights: int = 3, views: in
     scene = truth_scene.replace(material=Material(), lights=placeholder)
     return Problem(scene=scene, cameras=cams, targets=targets, clean=clean, truth=Truth.of(truth_scene),
                    truth_scene=truth_scene, family=name, seed=seed, noise=float(noise))
+
+
+@dataclasses.dataclass
+class GeometryProblem:
+    """A noisy camera or pose problem with its answer (:func:`geometry_problem`).
+
+    Attributes:
+      kind: "camera" or "pose" (the fit's free name); start: the scene the fit starts from; target: float32
+      [M, N, 3], the hard render of the truth plus noise; truth: float64 [6], the parameters the fit should
+      recover (:func:`fitting.geometry.camera_correction` of the start camera, or the applied pose);
+      noise: the noise's standard deviation; shader: the shader that rendered the target.
+    """
+
+    kind: str
+    start: Scene
+    target: np.ndarray
+    truth: np.ndarray
+    noise: float
+    shader: str
+
+
+def geometry_problem(scene: Scene, kind: str, rng: np.random.Generator, *, noise: float = 0.01,
+                     shader: str | None = None) -> GeometryProblem:
+    """A camera or pose problem on ``scene`` (its camera and mesh are the truth), drawn from ``rng``.
+
+    * "camera": the start's eye moved by 1-4% of its distance in a random direction (target and up kept);
+    * "pose": the truth is the object turned by 1-4 degrees about a random axis and moved by a
+      N(0, 0.02) bounding-radius shift per axis (:func:`fitting.geometry.pose_vertices`); the start is the scene.
+
+    The target is the hard render of the truth plus i.i.d. Gaussian noise of standard deviation ``noise``
+    (not clipped, so the report's noise model holds), with ``shader`` (default: "texture" for a textured
+    mesh, else "phong").
+    """
+    from .geometry import camera_correction, pose_vertices
+    from .params import object_frame
+
+    shader = shader or ("texture" if scene.mesh.textured else "phong")
+    if kind == "camera":
+        cam = scene.camera
+        d = rng.normal(size=3)
+        dist = float(np.linalg.norm(np.asarray(cam.eye, np.float64) - np.asarray(cam.target, np.float64)))
+        d *= float(rng.uniform(0.01, 0.04)) * dist / np.linalg.norm(d)
+        start_cam = dataclasses.replace(cam, eye=np.asarray(np.asarray(cam.eye, np.float64) + d,
+                                                            np.asarray(cam.eye).dtype))
+        truth_scene, start, truth = scene, scene.replace(camera=start_cam), camera_correction(start_cam, cam)
+    elif kind == "pose":
+        axis = _unit(rng.normal(size=3))
+        truth = np.concatenate([axis * np.radians(rng.uniform(1.0, 4.0)), rng.normal(size=3) * 0.02])
+        frame = object_frame(scene)
+        verts = pose_vertices(scene.mesh.verts, np.asarray(truth, np.asarray(scene.mesh.verts).dtype), frame.center,
+                              frame.radius)
+        truth_scene = scene.replace(mesh=dataclasses.replace(scene.mesh, verts=np.asarray(verts)))
+        start = scene
+    else:
+        raise js.OptionError(f"unknown geometry problem kind {kind!r}: choose 'camera' or 'pose'")
+    clean = np.asarray(js.render(truth_scene, shader=shader), np.float64)
+    target = (clean + rng.normal(size=clean.shape) * float(noise)).astype(np.float32)
+    return GeometryProblem(kind=kind, start=start, target=target, truth=truth, noise=float(noise), shader=shader)
+
+
+def interval_z(report, truth: np.ndarray) -> np.ndarray:
+    """float [p]: each estimate's error against ``truth`` (float [p], the report's order) in standard errors;
+    a 95% interval contains the truth where ``|z| <= 1.96``."""
+    est = np.asarray([e.value for e in report.estimates], np.float64)
+    se = np.asarray([e.se for e in report.estimates], np.float64)
+    return (est - np.asarray(truth, np.float64)) / np.maximum(se, 1e-300)

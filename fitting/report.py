@@ -261,6 +261,8 @@ class Verdict:
       gap: the image MSE of the best other start (refined, different parameters) minus the kept one's, in
         units of noise^2 per residual x residuals (a chi-square gap); None when no other start was refined.
       other_loss: that start's image MSE (None likewise).
+      flips, band: a geometry fit's flipped pixels and the size of its edge band
+        (:func:`fitting.geometry_verdict.flipped`); None for appearance fits.
     """
 
     status: str
@@ -273,6 +275,8 @@ class Verdict:
     correlation: float
     gap: float | None = None
     other_loss: float | None = None
+    flips: int | None = None
+    band: int | None = None
 
     @property
     def converged(self) -> bool:
@@ -282,7 +286,9 @@ class Verdict:
         head = (f"verdict: {self.status.upper()} (residual RMS {self.residual_rms:.3g}, noise {self.noise:.3g} "
                 f"{self.noise_source}; smooth residual {self.smooth_rms:.2g} (limit {self.smooth_limit:.2g}), "
                 f"neighbor correlation {self.correlation:.2f}")
-        head += (f"; gap to the best other start {self.gap:.3g} (chi-square)" if self.gap is not None else "") + ")"
+        head += f"; gap to the best other start {self.gap:.3g} (chi-square)" if self.gap is not None else ""
+        head += f"; {self.flips} of {self.band} edge pixels flipped" if self.band is not None else ""
+        head += ")"
         return head + "".join(f"\n  suspect: {r}" for r in self.reasons)
 
 
@@ -400,7 +406,7 @@ def residual_structure(residuals, keep, *, block: int = 4) -> tuple[float, float
 
 def goodness_of_fit(residuals, keep, targets, masks, *, noise: float | None = None,
                     rss_gap: float | None = None, other_loss: float | None = None, level: float = 1.5,
-                    smooth: float = 0.3, floor: float = 1e-5) -> Verdict:
+                    smooth: float = 0.3, floor: float = 1e-5, noise_source: str | None = None) -> Verdict:
     """The verdict of a fit: "converged", or "suspect" with the reasons.
 
     Suspect when (1) the residual RMS exceeds ``level`` times the noise (given, or :func:`estimate_noise` of
@@ -422,12 +428,15 @@ def goodness_of_fit(residuals, keep, targets, masks, *, noise: float | None = No
       noise: the targets' noise standard deviation if known.
       rss_gap: residual sum of squares of the best other refined start whose parameters differ beyond the
         tolerances, minus the kept one's (None: no such start); other_loss: its image MSE.
+      noise_source: with ``noise``, where an estimate of it came from (then it counts as estimated, as in
+        rule (4)); None: ``noise`` is given.
     """
     if noise is not None and not (np.isfinite(noise) and noise >= 0):
         from jaxshade import OptionError
 
         raise OptionError(f"noise must be a standard deviation >= 0, got {noise!r}")
-    source = "given" if noise is not None else "estimated from the target"
+    source = "estimated from the target" if noise is None else (noise_source or "given")
+    estimated = noise is None or noise_source is not None
     sigma0 = float(noise) if noise is not None else estimate_noise(targets, masks)
     res, ks = _grid_stack(residuals, keep)
     flat = np.concatenate([r[k].reshape(-1) for r, k in zip(res, ks)]) if res else np.zeros(0)
@@ -447,7 +456,7 @@ def goodness_of_fit(residuals, keep, targets, masks, *, noise: float | None = No
     if gap is not None and gap < 9.0:
         reasons.append(f"another start with different parameters fits about as well (chi-square gap {gap:.3g})")
     quant = 2 * QUANTIZATION_SIGMA if eight_bit else 0.0
-    if (noise is None and rms < 0.5 * sigma0 and rms > max(floor, quant) and np.isfinite(corr)
+    if (estimated and rms < 0.5 * sigma0 and rms > max(floor, quant) and np.isfinite(corr)
             and corr > max(0.2, 5 / math.sqrt(max(flat.size, 1)))):
         reasons.append(f"the residual RMS {rms:.3g} is far below the noise level estimated from the target "
                        f"({sigma0:.3g}: image structure, not noise) and the residuals are correlated between "
@@ -472,6 +481,8 @@ class Report:
       excluded: outlier pixels left out (see :func:`fitting.solve.outlier_mask`).
       has_truth: whether errors are filled in.
       verdict: :class:`Verdict` (goodness of fit; a suspect fit calls no parameter identifiable), or None.
+      geometry: a geometry fit's parameters in scene units (:func:`fitting.geometry_verdict.scene_units`:
+        each view's eye, target and up with standard errors, the object's pose), or None.
     """
 
     estimates: list
@@ -492,6 +503,7 @@ class Report:
     excluded: int = 0
     has_truth: bool = False
     verdict: Verdict | None = None
+    geometry: dict | None = None
 
     # ------------------------------------------------------------------ queries
     def __getitem__(self, label: str) -> Estimate:
@@ -616,6 +628,8 @@ class Report:
                 return [clean(v) for v in x.tolist()]
             if isinstance(x, (list, tuple)):
                 return [clean(v) for v in x]
+            if isinstance(x, dict):
+                return {k: clean(v) for k, v in x.items()}
             if isinstance(x, (np.floating, float)):
                 return None if not np.isfinite(x) else float(x)
             if isinstance(x, (np.integer,)):
@@ -635,6 +649,7 @@ class Report:
             "verdict": None if self.verdict is None else {k: clean(v) for k, v in
                                                           dataclasses.asdict(self.verdict).items()},
             "success": (self.success() if self.has_truth else None),
+            "geometry": clean(self.geometry),
         }
 
     def __str__(self) -> str:
@@ -666,6 +681,10 @@ class Report:
         for lam, d in self.near_null:
             comb = " ".join(f"{w:+.2f}*{lab}" for lab, w in d)
             lines.append(f"near-null direction (image change {math.sqrt(max(lam, 0)):.2g} per tolerance): {comb}")
+        if self.geometry is not None:
+            from .geometry_verdict import format_scene_units
+
+            lines += format_scene_units(self.geometry)
         if self.verdict is not None:
             lines.append(str(self.verdict))
         if self.has_truth:

@@ -272,6 +272,9 @@ def test_pose_fit_brings_the_object_ten_times_closer():
     assert verts_err < 0.2 * start_err, (start_err, verts_err)
     labels = [e.label for e in res.report.estimates]
     assert labels == [f"pose.{k}.{a}" for k in ("rotation", "translation") for a in "xyz"]
+    # stopped a hundredth of the radius away, far from the optimum the images call for: suspect, nothing
+    # identifiable (the verdict of every geometry fit: tests/test_geometry_verdict.py)
+    assert not res.report.verdict.converged and res.report.unidentifiable() == labels, res.report.verdict
 
 
 def _umbrella_deviation(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -312,7 +315,9 @@ def test_vertices_from_silhouettes_of_four_views():
     assert nc_after > nc_before  # smoother against the truth's normals, not rougher: measured 0.771 -> 0.822
     # no vertex far from its neighbors' mean: at most 1 mean edge length (measured 0.54; the sphere's 0.17)
     assert _umbrella_deviation(np.asarray(res.scene.mesh.verts, np.float64), f).max() < 1.0
-    assert res.report is None  # vertices are not in a report
+    # vertices are not in the report, but the verdict judges every geometry fit: this short one (silhouettes
+    # still pixels off) is suspect
+    assert res.report.estimates == [] and not res.report.verdict.converged, res.report.verdict
 
 
 def test_regularizers_grow_with_roughness():
