@@ -117,6 +117,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--intensity", type=parse_nonneg_rgb, metavar="I|R,G,B",
                    help="light intensity of every light (mesh files; default 1)")
     g.add_argument("--ambient", type=parse_nonneg_rgb, metavar="I|R,G,B", help="ambient intensity (mesh default 0.2)")
+    g.add_argument("--falloff", choices=("none", "inverse_square"), default="none",
+                   help="the point lights' falloff with distance: 'inverse_square' for physically based renderers' "
+                        "and real lights, 'none' for the classic model (held fixed by the fit; --intensity is then "
+                        "the intensity at unit distance)")
     g.add_argument("--background", type=parse_rgb, metavar="V|R,G,B", help="background color (mesh default 1,1,1)")
     g.add_argument("--shader", choices=("phong", "gouraud", "flat", "texture"), default=None,
                    help="default: texture if the scene has a texture, else phong")
@@ -232,6 +236,9 @@ def build_problem(args):
                          background=np.ones(3, dt))
     if args.ambient is not None:
         scene = scene.replace(ambient=np.asarray(args.ambient, dt))
+    if args.falloff != "none":
+        scene = scene.replace(lights=js.PointLights(positions=scene.lights.positions,
+                                                    intensities=scene.lights.intensities, attenuation=args.falloff))
     if args.background is not None:
         scene = scene.replace(background=np.broadcast_to(np.asarray(args.background, dt), (3,)).copy())
     changes = {k: np.asarray(v, dt) for k, v in (("target", args.target), ("up", args.up)) if v is not None}
@@ -370,6 +377,7 @@ def run_fit(args) -> int:
     out = {
         "scene": os.path.abspath(args.scene), "targets": [os.path.abspath(t) for t in args.targets],
         "free": list(res.spec.free), "fixed": {k: _jsonable(v) for k, v in fixed.items()}, "encoding": args.encoding,
+        "falloff": args.falloff,
         "material": {k: _jsonable(getattr(res.material, k)) for k in ("ka", "kd", "ks", "n")},
         "lights": {"positions": _jsonable(res.lights.positions), "intensities": _jsonable(res.lights.intensities)},
         "ambient": _jsonable(res.ambient), "loss": res.loss, "seconds": res.seconds, "timings": res.timings,
@@ -415,7 +423,7 @@ def _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0) -> in
                       encoding=args.encoding, noise=args.noise)
     out = {
         "scene": os.path.abspath(args.scene), "targets": [os.path.abspath(t) for t in args.targets],
-        "free": list(free), "fixed": {k: _jsonable(v) for k, v in fixed.items()},
+        "free": list(free), "fixed": {k: _jsonable(v) for k, v in fixed.items()}, "falloff": args.falloff,
         "cameras": [{k: _jsonable(getattr(c, k)) for k in ("eye", "target", "up")} for c in res.cameras],
         "pose": _jsonable(res.physical["pose"]) if "pose" in res.physical else None,
         "material": {k: _jsonable(getattr(res.material, k)) for k in ("ka", "kd", "ks", "n")},

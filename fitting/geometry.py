@@ -539,6 +539,8 @@ class _Data:
     weights: jnp.ndarray  # [3]: rgb, silhouette, regularizer
     pixels: dict  # geometry name -> pixels of image motion per physical unit (Adam's units, see _pixel_scales)
     kernel: jnp.ndarray  # [K]: the stage's normalized Gaussian residual blur ([1.0]: none)
+    directional: Any = None  # the scene's directional lights and environment, held fixed (None: absent)
+    environment: Any = None
 
 
 def gaussian_kernel(sigma: float) -> np.ndarray:
@@ -638,7 +640,8 @@ def _objective(static: _Static, plans, phys, data: _Data):
         d = jnp.zeros((), jnp.int32)
         parts = []
         if static.rgb:
-            sc = Scene(mesh=mesh, camera=cam, lights=lights, material=mat, ambient=amb, background=data.background)
+            sc = Scene(mesh=mesh, camera=cam, lights=lights, material=mat, ambient=amb, background=data.background,
+                       directional=data.directional, environment=data.environment)
             img, fr = js.render_with_fragments(sc, shader=static.shader, terms=static.terms,
                                                coverage=_coverage_arg(data.soft), plan=plan, check_capacity=False)
             d = d + fr.dropped
@@ -1001,7 +1004,8 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                      targets=tuple(jnp.asarray(_box_down(t, k), dt) for t in imgs) if imgs is not None else (),
                      masks=tuple(jnp.asarray(_box_down(m, k), dt) for m in mks) if mks is not None else (),
                      fixed=fixed_vals, frame=frame, soft=cover, background=jnp.asarray(scene.background, dt), reg=reg,
-                     weights=weights, pixels=pixels, kernel=jnp.asarray(gaussian_kernel(float(blur)), dt))
+                     weights=weights, pixels=pixels, kernel=jnp.asarray(gaussian_kernel(float(blur)), dt),
+                     directional=scene.directional, environment=scene.environment)
 
     t_prep = time.perf_counter() - t_start
     phys = {k: jnp.asarray(v, dt) for k, v in phys0.items()}  # the state between stages (physical)

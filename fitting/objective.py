@@ -271,6 +271,8 @@ class RenderData:
       face_id: int32 [V, K]; bary: float [V, K, 3]; weight: float [V, K]; slot: int32 [V, K]
         (padding fragments have weight 0).
       bg_weight: float [V, P]; real: bool [V, P] (False for padding samples); background: float [3].
+      directional, environment: the scene's :class:`jaxshade.DirectionalLights` and
+        :class:`jaxshade.Environment`, held fixed by the fit (None: absent, and absent from the program).
     """
 
     mesh: Mesh
@@ -283,6 +285,8 @@ class RenderData:
     bg_weight: jnp.ndarray
     real: jnp.ndarray
     background: jnp.ndarray
+    directional: js.DirectionalLights | None = None
+    environment: js.Environment | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -407,7 +411,7 @@ def predict(config: RenderConfig, data: RenderData, material: Material, lights: 
 
     def one_view(cam, fid, bary, w, slot, bgw):
         sc = Scene(mesh=data.mesh, camera=cam, lights=lights, material=material, ambient=ambient,
-                   background=data.background)
+                   background=data.background, directional=data.directional, environment=data.environment)
         kw = dict(terms=config.terms, tint_specular=config.tint_specular, gate_specular=config.gate_specular)
         if config.gbuffer:  # sample k of the G-buffer is vertex fid[k] of data.mesh: light it directly
             col = shade_points(sc, data.mesh.verts[fid], normals[fid], data.mesh.colors[fid], **kw)  # [K, 3]
@@ -538,7 +542,8 @@ def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader:
     data = RenderData(mesh=data_mesh, normals=jnp.asarray(normals, dt), cameras=stack_cameras(cams),
                       face_id=jnp.asarray(face_id), bary=jnp.asarray(bary, dt), weight=jnp.asarray(packed.weight, dt),
                       slot=jnp.asarray(packed.slot), bg_weight=jnp.asarray(packed.bg_weight, dt),
-                      real=jnp.asarray(packed.real), background=jnp.asarray(scene.background, dt))
+                      real=jnp.asarray(packed.real), background=jnp.asarray(scene.background, dt),
+                      directional=scene.directional, environment=scene.environment)
     jax.block_until_ready(data)
     config = RenderConfig(shader=run_shader, terms=terms, gbuffer=shader in GBUFFER_SHADERS,
                           tint_specular=tint_specular, gate_specular=gate_specular, one_per_sample=packed.one,

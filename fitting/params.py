@@ -246,6 +246,8 @@ def make_spec(scene: Scene, free: Sequence[str], *, fixed: Mapping[str, Any] | N
             v = np.mean(np.asarray(v, np.float64))
         shapes[n] = shp
         out[n] = _coerce(n, v, shp, dt)
+    if scene.lights.attenuation is not None:  # the scene's falloff, held fixed (absent: no falloff term compiled)
+        out["light_attenuation"] = jnp.asarray(scene.lights.attenuation, dt)
     return ParamSpec(free=free, shapes=tuple((n, shapes[n]) for n in NAMES)), out
 
 
@@ -296,10 +298,12 @@ def to_unconstrained(phys: Mapping[str, Any], frame: Frame) -> dict:
 
 def assemble(phys: Mapping[str, jnp.ndarray], fixed: Mapping[str, jnp.ndarray]) -> tuple[Material, PointLights,
                                                                                           jnp.ndarray]:
-    """(Material, PointLights, ambient) from free physical values, completed with the fixed ones."""
+    """(Material, PointLights, ambient) from free physical values, completed with the fixed ones (and the
+    scene's light falloff, ``fixed["light_attenuation"]`` [L, 3], where :func:`make_spec` found one)."""
     v = {**fixed, **phys}
     mat = Material(ka=v["ka"], kd=v["kd"], ks=v["ks"], n=v["n"])
-    lights = PointLights(positions=v["light_positions"], intensities=v["light_intensities"])
+    lights = PointLights(positions=v["light_positions"], intensities=v["light_intensities"],
+                         attenuation=v.get("light_attenuation"))
     return mat, lights, v["ambient"]
 
 

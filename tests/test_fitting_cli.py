@@ -183,3 +183,35 @@ def test_fit_srgb_targets_with_the_srgb_encoding(classic, capsys):
     assert out["encoding"] == "srgb" and out["report"]["verdict"]["status"] == "converged"
     assert cli.main(base + ["--out", str(d / "out_as_linear")]) == 3
     capsys.readouterr()
+
+
+def test_fit_with_inverse_square_falloff(classic):
+    """Targets lit by a light with inverse-square falloff (the intensity at unit distance scaled by the squared
+    distance, so that the object is lit about as before): ``--falloff inverse_square`` holds the scene's
+    falloff in the model and converges, and records it."""
+    import dataclasses
+
+    import fitting
+    import jaxshade as js
+
+    d, npy, pngs, eyes, pb = classic
+    t = pb.truth_scene
+    center = np.asarray(fitting.params.object_frame(t).center, np.float64)
+    dist2 = float(np.sum((np.asarray(t.lights.positions, np.float64)[0] - center) ** 2))
+    inten = float(np.asarray(t.lights.intensities)[0, 0]) * dist2
+    truth = t.replace(lights=js.PointLights(positions=t.lights.positions, intensities=[[inten] * 3],
+                                            attenuation="inverse_square"))
+    cam0 = pb.cameras[0]
+    clean = problems.render_views(truth, [dataclasses.replace(c, focal=cam0.focal, up=cam0.up) for c in pb.cameras])
+    lit = []
+    for v in range(2):
+        path = d / f"falloff{v}.png"
+        Image.fromarray((np.clip(clean[v], 0, 1) * 255 + 0.5).astype(np.uint8)).save(path)
+        lit.append(str(path))
+    argv = ["fit", npy, *lit, f"--eye={eyes[0]}", f"--eye={eyes[1]}", "--steps", "60", "--starts", "8", "--keep",
+            "8", "--no-progress", "--falloff", "inverse_square", f"--intensity={inten:.9g}", "--out",
+            str(d / "out_falloff")]
+    assert cli.main(argv) == 0
+    out = json.loads((d / "out_falloff" / "params.json").read_text())
+    assert out["falloff"] == "inverse_square" and out["report"]["verdict"]["status"] == "converged"
+    assert out["material"]["kd"] == pytest.approx(float(pb.truth.kd), rel=0.02)
