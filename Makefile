@@ -50,6 +50,7 @@ bench: $(STAMP)
 # program sizes and compile times per stage, and the first image in a fresh process (~3 min)
 bench-compile: $(STAMP)
 	$(BIN)/python benchmarks/compile_sizes.py
+	$(BIN)/python benchmarks/compile_fits.py $(COMPILE_ARGS)
 
 # on a GPU: hard, soft and fitting benchmarks and fences on/off (skips, exit 0, without one)
 bench-gpu: $(STAMP)

@@ -37,7 +37,8 @@ import numpy as np
 
 import jaxshade as js
 
-from .report import Verdict, goodness_of_fit, quantization_patterns, quantized
+from .poses import correct_camera
+from .report import Verdict, format_scene_units, goodness_of_fit, quantization_patterns, quantized
 
 __all__ = ["edge_band", "flipped", "fitted_images", "geometry_verdict", "shader_hint", "scene_units",
            "format_scene_units", "systematic_rows", "OCCLUSION_JUMP", "HINT_RATIO", "FLIP_FRACTION", "FLIP_MIN",
@@ -314,8 +315,6 @@ def scene_units(spec, phi: np.ndarray, covariance: np.ndarray, cameras, distance
       covariance: float [p, p] (the report's); cameras: the *starting* cameras; distances: float [V] their
       eye-target distances; frame: the object frame (bounding radius).
     """
-    from .geometry import correct_camera
-
     labels = spec.labels()
     phi = np.asarray(phi, np.float64)
     C = np.asarray(covariance, np.float64)
@@ -348,21 +347,3 @@ def scene_units(spec, phi: np.ndarray, covariance: np.ndarray, cameras, distance
                 "angle_se_deg": math.degrees(float(np.sqrt(max(axis @ Cp[:3, :3] @ axis, 0.0)))),
                 "shift": radius * t, "shift_se": radius * np.sqrt(np.maximum(np.diag(Cp[3:, 3:]), 0.0))}
     return {"cameras": views, "pose": pose}
-
-
-def format_scene_units(units: dict) -> list[str]:
-    """Report lines of :func:`scene_units`."""
-    def vec(x):
-        return "(" + ", ".join(f"{float(a):.6g}" for a in x) + ")"
-
-    lines = []
-    for v, e in enumerate(units.get("cameras") or []):
-        row = f"camera[{v}]: eye {vec(e['eye'])}"
-        row += f" +- {vec(e['eye_se'])}" if "eye_se" in e else ""
-        row += f", target {vec(e['target'])}" + (f" +- {vec(e['target_se'])}" if "target_se" in e else "")
-        lines.append(row + f", up {vec(e['up'])} (scene units)")
-    p = units.get("pose")
-    if p:
-        lines.append(f"pose: rotation {p['angle_deg']:.4g} +- {p['angle_se_deg']:.2g} deg about {vec(p['axis'])}, "
-                     f"shift {vec(p['shift'])} +- {vec(p['shift_se'])} (scene units)")
-    return lines

@@ -370,8 +370,8 @@ def geometry_problem(scene: Scene, kind: str, rng: np.random.Generator, *, noise
     (not clipped, so the report's noise model holds), with ``shader`` (default: "texture" for a textured
     mesh, else "phong").
     """
-    from .geometry import camera_correction, pose_vertices
     from .params import object_frame
+    from .poses import camera_correction, pose_vertices
 
     shader = shader or ("texture" if scene.mesh.textured else "phong")
     if kind == "camera":

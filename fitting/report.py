@@ -682,8 +682,6 @@ class Report:
             comb = " ".join(f"{w:+.2f}*{lab}" for lab, w in d)
             lines.append(f"near-null direction (image change {math.sqrt(max(lam, 0)):.2g} per tolerance): {comb}")
         if self.geometry is not None:
-            from .geometry_verdict import format_scene_units
-
             lines += format_scene_units(self.geometry)
         if self.verdict is not None:
             lines.append(str(self.verdict))
@@ -691,6 +689,24 @@ class Report:
             fails = self.failures()
             lines.append("all parameters within tolerance" if not fails else "FAILED: " + "; ".join(fails))
         return "\n".join(lines)
+
+
+def format_scene_units(units: dict) -> list[str]:
+    """Report lines of a geometry fit's :func:`fitting.geometry_verdict.scene_units`."""
+    def vec(x):
+        return "(" + ", ".join(f"{float(a):.6g}" for a in x) + ")"
+
+    lines = []
+    for v, e in enumerate(units.get("cameras") or []):
+        row = f"camera[{v}]: eye {vec(e['eye'])}"
+        row += f" +- {vec(e['eye_se'])}" if "eye_se" in e else ""
+        row += f", target {vec(e['target'])}" + (f" +- {vec(e['target_se'])}" if "target_se" in e else "")
+        lines.append(row + f", up {vec(e['up'])} (scene units)")
+    p = units.get("pose")
+    if p:
+        lines.append(f"pose: rotation {p['angle_deg']:.4g} +- {p['angle_se_deg']:.2g} deg about {vec(p['axis'])}, "
+                     f"shift {vec(p['shift'])} +- {vec(p['shift_se'])} (scene units)")
+    return lines
 
 
 def _scales(spec, phi, center) -> np.ndarray:

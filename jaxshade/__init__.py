@@ -3,7 +3,7 @@
 Everything a user needs is importable from here (``jaxshade.__all__``); the
 submodules hold the internals and the stage-level helpers.
 """
-from ._jit import compiler_options, enable_compilation_cache, set_xla_defaults
+from ._jit import CompileStats, compiler_options, count_compiles, enable_compilation_cache, set_xla_defaults
 from .batch import (
     DEFAULT_MEMORY_BUDGET,
     ChunkPlan,
@@ -60,5 +60,5 @@ __all__ = [
     # geometry in optimization loops
     "Replanner",
     # compilation
-    "compiler_options", "enable_compilation_cache", "set_xla_defaults",
+    "compiler_options", "enable_compilation_cache", "set_xla_defaults", "count_compiles", "CompileStats",
 ]

@@ -50,7 +50,7 @@ import jax
 import numpy as np
 
 __all__ = ["program_jit", "platform", "compiler_options", "set_xla_defaults", "CPU_OPTIONS",
-           "enable_compilation_cache", "default_cache_dir"]
+           "enable_compilation_cache", "default_cache_dir", "count_compiles", "CompileStats"]
 
 #: the XLA:CPU options (see the module docstring; an empty YNN type: no YNN fusions at all)
 CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_use_fusion_emitters": False}
@@ -207,3 +207,54 @@ def enable_compilation_cache(path: str | None = None, *, min_compile_time_s: flo
     cc.set_cache_dir(path)
     cc.reset_cache()  # JAX decides at its first compilation whether a cache is used: make it look again
     return path
+
+
+class CompileStats:
+    """Programs XLA compiled, and the seconds it spent, while a :func:`count_compiles` block ran.
+
+    Attributes:
+      programs: backend compiles (every program, jaxshade's or not, a persistent-cache hit excluded);
+      seconds: their backend compile seconds; traces: seconds spent tracing and lowering to MLIR.
+    """
+
+    def __init__(self):
+        self.programs, self.seconds, self.traces = 0, 0.0, 0.0
+
+    def __repr__(self) -> str:
+        return f"CompileStats(programs={self.programs}, seconds={self.seconds:.2f}, traces={self.traces:.2f})"
+
+
+_ACTIVE: list = []  # the open count_compiles blocks (nested blocks all count)
+_LISTENING = False
+
+
+def _on_duration(event: str, seconds: float, **_):
+    if event == "/jax/core/compile/backend_compile_duration":
+        for s in _ACTIVE:
+            s.programs += 1
+            s.seconds += seconds
+    elif event in ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration"):
+        for s in _ACTIVE:
+            s.traces += seconds
+
+
+class count_compiles:
+    """``with count_compiles() as stats: ...``: count the programs compiled in the block (:class:`CompileStats`).
+
+    Built on ``jax.monitoring``'s compile events (one listener, registered on first use). What a fit or a
+    render costs in compilation, as a number a test can hold: ``benchmarks/compile_fits.py`` reports it per fit
+    kind, ``tests/test_compile_budget.py`` bounds it.
+    """
+
+    def __enter__(self) -> CompileStats:
+        global _LISTENING
+        if not _LISTENING:
+            jax.monitoring.register_event_duration_secs_listener(_on_duration)
+            _LISTENING = True
+        self.stats = CompileStats()
+        _ACTIVE.append(self.stats)
+        return self.stats
+
+    def __exit__(self, *exc):
+        _ACTIVE.remove(self.stats)
+        return False
