@@ -16,8 +16,9 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-#: measured (2026-12-24, jax 0.10.2): see the docstring
-BUDGET = {"camera": None, "pose_after_camera": None, "second_pose": None}
+#: measured 2026-12-24 with jax 0.10.2 (a camera fit 94 programs, a pose fit after it 5, a second pose fit 0);
+#: another jax may compile its own helpers differently: measure again then
+BUDGET = {"camera": 94, "pose_after_camera": 5, "second_pose": 0}
 
 
 @pytest.mark.slow
