@@ -10,6 +10,7 @@ Outputs in ``--out DIR``:
   and the report (value, standard error, 95% interval and identifiability of
   every free parameter; errors against the truth with ``--truth``);
 * ``comparison.png``: one row per view: target | fit | difference (x ``--diff-gain``);
+* ``mesh.ply`` (geometry fits with free vertices or pose): the fitted mesh, vertices and colors;
 * ``progress.png``: the loss per step (Adam, then Gauss-Newton) and the
   parameters per step (their error against the truth with ``--truth``, else
   their distance to the final value, in tolerances).
@@ -413,8 +414,8 @@ def _exit_status(args, interrupted: bool, rep) -> int:
 
 
 def _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0) -> int:
-    """``jaxshade fit --free ...camera|pose|vertices``: params.json (cameras, pose, appearance, report) and
-    comparison.png."""
+    """``jaxshade fit --free ...camera|pose|vertices``: params.json (cameras, pose, appearance, report),
+    comparison.png and, with free vertices or pose, the fitted mesh (mesh.ply: vertices and colors)."""
     import fitting
 
     res = fitting.fit(scene, imgs, cameras=cams, free=free, fixed=fixed, rgb=args.rgb, steps=args.steps,
@@ -432,12 +433,19 @@ def _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0) -> in
         "history": _jsonable(res.history), "restarts": res.restarts, "interrupted": res.interrupted,
         "search": res.search, "report": res.report.to_dict() if res.report is not None else None,
     }
+    written = ["comparison.png"]
+    if "vertices" in free or "pose" in free:  # the fitted surface, in the scene's coordinates
+        import jaxshade as js
+
+        out["mesh"] = js.save_mesh(res.scene.mesh, os.path.join(args.out, "mesh.ply"))
+        written.append("mesh.ply")
     with open(os.path.join(args.out, "params.json"), "w") as f:
         json.dump(out, f, indent=2)
     _save_comparison(os.path.join(args.out, "comparison.png"), imgs, res.images(shader=shader, terms=terms),
                      args.diff_gain)
     print(res.summary())
-    print(f"wrote {os.path.join(args.out, 'params.json')}, comparison.png ({time.perf_counter() - t0:.1f} s in all)")
+    print(f"wrote {os.path.join(args.out, 'params.json')}, {', '.join(written)} "
+          f"({time.perf_counter() - t0:.1f} s in all)")
     return _exit_status(args, res.interrupted, res.report)
 
 

@@ -22,7 +22,7 @@ from .color import ENCODINGS, linear_to_srgb, srgb_to_linear
 from .errors import CapacityWarning, OptionError, SceneError
 from .interpolate import interpolate
 from .lighting import TERMS, light_factors
-from .mesh import face_normals, load_mesh, vertex_normals
+from .mesh import face_normals, load_mesh, save_mesh, vertex_normals
 from .raster import WINDOW_SIZES, Fragments, RasterPlan, plan_raster, rasterize
 from .raster.cull import culling_is_exact
 from .raster.soft import SOFT_MODES, Soft, SoftFragments, composite_soft, soft_fragments
@@ -51,7 +51,7 @@ __all__ = [
     "interpolate", "shade", "shade_points", "light_factors", "sample_bilinear", "composite",
     # cameras and meshes
     "look_at", "world_to_camera", "project", "to_pixels", "camera_to_pixels",
-    "load_mesh", "vertex_normals", "face_normals",
+    "load_mesh", "save_mesh", "vertex_normals", "face_normals",
     # bundled scenes
     "cat_scene", "default_scene", "load_classic_npy", "uv_sphere", "data_path",
     # batches

@@ -10,7 +10,7 @@ from .errors import SceneError
 from .numerics import safe_normalize
 from .types import Mesh
 
-__all__ = ["vertex_normals", "face_normals", "load_mesh"]
+__all__ = ["vertex_normals", "face_normals", "load_mesh", "save_mesh"]
 
 
 def face_normals(verts: jnp.ndarray, faces: jnp.ndarray) -> jnp.ndarray:
@@ -101,3 +101,25 @@ def load_mesh(path: str | os.PathLike, *, dtype=None) -> Mesh:
     elif getattr(visual, "kind", None) == "vertex":
         colors = np.asarray(visual.vertex_colors, dtype=np.float32)[:, :3] / 255.0
     return Mesh(verts=verts, faces=faces, colors=colors, uvs=uvs, texture=texture)
+
+
+def save_mesh(mesh: Mesh, path: str | os.PathLike) -> str:
+    """Write a mesh's vertices, faces and vertex colors with trimesh; the format from the file's extension
+    (``.ply``, ``.obj``, ``.off``, ``.stl``, ``.glb``). Uvs and texture are not written. Returns the path.
+
+    Raises:
+      SceneError: an extension trimesh cannot write.
+    """
+    import trimesh
+
+    path = os.fspath(path)
+    ext = os.path.splitext(path)[1].lower().lstrip(".")
+    if ext not in ("ply", "obj", "off", "stl", "glb"):
+        raise SceneError(f"cannot write a mesh as {path!r}: choose a .ply, .obj, .off, .stl or .glb file")
+    colors = None
+    if mesh.colors is not None:
+        colors = (np.clip(np.asarray(mesh.colors, np.float64), 0, 1) * 255 + 0.5).astype(np.uint8)
+    tm = trimesh.Trimesh(vertices=np.asarray(mesh.verts, np.float64), faces=np.asarray(mesh.faces),
+                         vertex_colors=colors, process=False)
+    tm.export(path)
+    return path

@@ -58,6 +58,7 @@ def test_the_classic_model_on_a_falloff_target_is_wrong_and_says_so(physical):
     assert not res.report.verdict.converged and not any(e.identifiable for e in res.report.estimates)
 
 
+@pytest.mark.slow
 def test_a_camera_fit_renders_with_the_scenes_light_model(physical):
     truth, target = physical
     cam = truth.camera

@@ -215,3 +215,23 @@ def test_fit_with_inverse_square_falloff(classic):
     out = json.loads((d / "out_falloff" / "params.json").read_text())
     assert out["falloff"] == "inverse_square" and out["report"]["verdict"]["status"] == "converged"
     assert out["material"]["kd"] == pytest.approx(float(pb.truth.kd), rel=0.02)
+
+
+@pytest.mark.slow
+def test_fit_free_vertices_writes_the_fitted_mesh(classic):
+    """``--free vertices`` writes mesh.ply beside params.json: the fitted vertices (a few Adam steps here, so
+    the verdict is suspect, accepted), which load back as the fitted surface."""
+    import jaxshade as js
+
+    d, npy, pngs, eyes, pb = classic
+    out = d / "out_vertices"
+    argv = ["fit", npy, *pngs, f"--eye={eyes[0]}", f"--eye={eyes[1]}", "--free", "vertices", "--steps", "4",
+            "--refine", "0", "--no-progress", "--accept-suspect", "--out", str(out)]
+    assert cli.main(argv) == 0
+    res = json.loads((out / "params.json").read_text())
+    assert res["mesh"].endswith("mesh.ply") and res["report"]["verdict"]["status"] == "suspect"
+    mesh = js.load_mesh(out / "mesh.ply")
+    start = pb.truth_scene.mesh
+    assert mesh.num_verts == start.num_verts and mesh.num_faces == start.num_faces
+    moved = np.abs(np.asarray(mesh.verts) - np.asarray(start.verts)).max()
+    assert 0 < moved < 0.5 * float(np.ptp(np.asarray(start.verts)))

@@ -68,3 +68,21 @@ def test_off_geometry_with_a_polygon(tmp_path):
     assert set(quad.ravel()) == {0, 1, 2, 3}  # two triangles covering the quad
     area = sum(0.5 * np.linalg.norm(np.cross(*(np.asarray(m.verts)[f[1:]] - np.asarray(m.verts)[f[0]]))) for f in quad)
     assert area == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("ext", ["ply", "obj", "off"])
+def test_save_mesh_round_trips_vertices_faces_and_colors(tmp_path, ext):
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float32)
+    f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], np.int32)
+    c = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], np.float32)
+    path = js.save_mesh(js.Mesh(verts=v, faces=f, colors=c), tmp_path / f"m.{ext}")
+    back = js.load_mesh(path)
+    np.testing.assert_allclose(np.asarray(back.verts), v, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(back.faces), f)
+    if ext == "ply":  # OFF carries geometry only; OBJ vertex colors are not a standard
+        np.testing.assert_allclose(np.asarray(back.colors), c, atol=1 / 255)
+
+
+def test_save_mesh_names_an_unknown_format(tmp_path):
+    with pytest.raises(js.SceneError, match=r"\.ply"):
+        js.save_mesh(js.Mesh(verts=np.eye(3, dtype=np.float32), faces=[[0, 1, 2]]), tmp_path / "m.xyz")
