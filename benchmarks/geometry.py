@@ -220,24 +220,43 @@ CALIBRATION_MESHES = ("cat_framed", "old_h3_2023", "blob")
 
 def run_calibration(args, res) -> dict:
     """Noisy camera and pose fits (``fitting.problems.geometry_problem``): the verdicts, and how often the 95%
-    intervals of the converged fits' rotation and translation parameters contain the truth."""
+    intervals of the converged fits' rotation and translation parameters contain the truth.
+
+    Each mesh runs in a process of its own (:func:`calibration_rows`): one process fitting 28 cameras and
+    poses of two meshes at 128^2 and starting on a third ran out of memory mappings inside XLA's compiler
+    ("LLVM compilation error: Cannot allocate memory", then a segmentation fault; issue 23)."""
+    import subprocess
+
+    rows = []
+    for name in CALIBRATION_MESHES:
+        cmd = [sys.executable, os.path.abspath(__file__), "--calibration-child", name, "--resolution", str(res[0]),
+               "--calibration-fits", str(args.calibration_fits), "--calibration-noise", str(args.calibration_noise),
+               "--steps", str(args.steps), "--refine", str(args.refine)]
+        p = subprocess.run(cmd, stdout=subprocess.PIPE, text=True)  # progress lines go to stderr as they come
+        if p.returncode != 0:
+            raise RuntimeError(f"calibration of {name}: exit status {p.returncode}")
+        rows += json.loads(p.stdout.strip().splitlines()[-1])
+    return {"rows": rows, "summary": calibration_summary(rows), "noise": args.calibration_noise}
+
+
+def calibration_rows(name: str, args, res) -> list:
+    """The calibration fits of one mesh (in this process): one row per fit."""
     from fitting import problems
 
     rows = []
-    every = scenes(res)
-    for name in CALIBRATION_MESHES:
-        rng = np.random.default_rng(7)
-        for k in range(args.calibration_fits):
-            kind = ("camera", "pose")[k % 2]
-            pb = problems.geometry_problem(every[name], kind, rng, noise=args.calibration_noise)
-            t = time.perf_counter()
-            r = fitting.fit(pb.start, pb.target, free=(kind,), shader=pb.shader, steps=args.steps, refine=args.refine)
-            z = problems.interval_z(r.report, pb.truth)
-            rows.append({"mesh": name, "kind": kind, "verdict": r.report.verdict.status, "z": z.tolist(),
-                         "seconds": time.perf_counter() - t, "reasons": r.report.verdict.reasons})
-            print(f"calibration {name} {kind} {k}: {rows[-1]['verdict']}, |z| max {np.abs(z).max():.2f}, "
-                  f"{rows[-1]['seconds']:.1f} s", flush=True)
-    return {"rows": rows, "summary": calibration_summary(rows), "noise": args.calibration_noise}
+    rng = np.random.default_rng(7)
+    sc = scenes(res)[name]
+    for k in range(args.calibration_fits):
+        kind = ("camera", "pose")[k % 2]
+        pb = problems.geometry_problem(sc, kind, rng, noise=args.calibration_noise)
+        t = time.perf_counter()
+        r = fitting.fit(pb.start, pb.target, free=(kind,), shader=pb.shader, steps=args.steps, refine=args.refine)
+        z = problems.interval_z(r.report, pb.truth)
+        rows.append({"mesh": name, "kind": kind, "verdict": r.report.verdict.status, "z": z.tolist(),
+                     "seconds": time.perf_counter() - t, "reasons": r.report.verdict.reasons})
+        print(f"calibration {name} {kind} {k}: {rows[-1]['verdict']}, |z| max {np.abs(z).max():.2f}, "
+              f"{rows[-1]['seconds']:.1f} s", file=sys.stderr, flush=True)
+    return rows
 
 
 def calibration_summary(rows) -> dict:
@@ -407,6 +426,7 @@ def main(argv=None):
     ap.add_argument("--parts", default="pose,joint,shape,schedule,calibration")
     ap.add_argument("--calibration-fits", type=int, default=None, help="noisy fits per mesh (calibration)")
     ap.add_argument("--calibration-noise", type=float, default=0.01)
+    ap.add_argument("--calibration-child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--perturbations", type=int, default=None)
     ap.add_argument("--resolution", type=int, default=None)
     ap.add_argument("--steps", type=int, default=None)
@@ -426,6 +446,9 @@ def main(argv=None):
     if q:
         args.refine = min(args.refine, 4)
     res = (args.resolution, args.resolution)
+    if args.calibration_child:
+        print(json.dumps(calibration_rows(args.calibration_child, args, res)))
+        return
     os.makedirs(args.out, exist_ok=True)
     stamp = machine_stamp()
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
