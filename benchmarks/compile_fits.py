@@ -78,21 +78,27 @@ def child(kind: str, res: int, quick: bool) -> dict:
     """Two fits of ``kind`` in this (fresh) process; for "pose", a camera fit first."""
     import fitting
     import jaxshade as js
+    from jaxshade._jit import memory_mappings
 
-    out = {"kind": kind}
+    def maps():
+        m = memory_mappings()
+        return None if m is None else m[0]
+
+    out = {"kind": kind, "mappings_at_start": maps()}
     if kind == "pose":
         start, targets, opts = problem("camera", res, quick, 0)
         t = time.perf_counter()
         with js.count_compiles() as c:
             fitting.fit(start, targets, **opts)
-        out["camera_before"] = {"programs": c.programs, "compile_s": c.seconds, "seconds": time.perf_counter() - t}
+        out["camera_before"] = {"programs": c.programs, "compile_s": c.seconds, "seconds": time.perf_counter() - t,
+                                "mappings_after": maps()}
     for run, seed in (("first", 1), ("warm", 2)):
         start, targets, opts = problem(kind, res, quick, seed)
         t = time.perf_counter()
         with js.count_compiles() as c:
             fitting.fit(start, targets, **opts)
         out[run] = {"programs": c.programs, "compile_s": c.seconds, "trace_s": c.traces,
-                    "seconds": time.perf_counter() - t}
+                    "seconds": time.perf_counter() - t, "mappings_after": maps()}
     return out
 
 
@@ -113,12 +119,14 @@ def markdown(rows, args, stamp) -> str:
              "(appearance: an icosphere problem, 2 views; shape: an icosphere deformed toward the blob from 4 "
              "silhouettes), the fitter's defaults; each kind in a fresh process, two fits from two starts; pose "
              "after a camera fit of the same mesh in its process." + (" QUICK run." if args.quick else ""), "",
-             "| kind | first fit: programs | compile s | fit s | second fit: programs | fit s | first / second |",
-             "|---|---|---|---|---|---|---|"]
+             "| kind | first fit: programs | compile s | fit s | second fit: programs | fit s | first / second | "
+             "memory mappings after (at start) |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         f, w = r["first"], r["warm"]
         lines.append(f"| {r['kind']} | {f['programs']} | {f['compile_s']:.1f} | {f['seconds']:.1f} | "
-                     f"{w['programs']} | {w['seconds']:.1f} | {f['seconds'] / max(w['seconds'], 1e-9):.1f}x |")
+                     f"{w['programs']} | {w['seconds']:.1f} | {f['seconds'] / max(w['seconds'], 1e-9):.1f}x | "
+                     f"{w.get('mappings_after', '-')} ({r.get('mappings_at_start', '-')}) |")
     pose = next((r for r in rows if "camera_before" in r), None)
     if pose:
         c = pose["camera_before"]

@@ -85,6 +85,7 @@ import optax
 
 import jaxshade as js
 from jaxshade import Camera, Material, Mesh, OptionError, PointLights, Scene, SceneError
+from jaxshade._jit import check_mappings
 from jaxshade.numerics import safe_div
 from jaxshade.render import parse_coverage
 
@@ -862,9 +863,12 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     Returns:
       :class:`GeometryResult`.
     Raises:
-      OptionError / SceneError for bad input; :class:`FitDiverged` when a step produced an invalid geometry.
+      OptionError / SceneError for bad input; :class:`FitDiverged` when a step produced an invalid geometry;
+      :class:`jaxshade.CompileLimitError` when the process is too near Linux's memory-mapping limit to
+      compile the fit's programs (a fresh process per mesh avoids it).
     """
     t_start = time.perf_counter()
+    check_mappings(what="this geometry fit")
     for k in ("starts", "keep", "explore", "polish", "adam_pixels", "robust", "raster", "pad_to", "truth"):
         unsupported.pop(k, None)  # options of the appearance fit that a geometry fit has no use for
     if unsupported:

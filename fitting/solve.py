@@ -41,7 +41,7 @@ import numpy as np
 import optax
 
 from jaxshade import Material, OptionError, PointLights, Scene
-from jaxshade._jit import program_jit
+from jaxshade._jit import check_mappings, program_jit
 from jaxshade.color import srgb_to_linear_numpy
 
 from . import params as P
@@ -878,10 +878,12 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
     Raises:
       jaxshade.OptionError: unknown parameter names, a name both free and
         fixed, bad option values. jaxshade.SceneError: targets that do not match
-        the cameras or hold NaN.
+        the cameras or hold NaN. jaxshade.CompileLimitError: the process is too near Linux's memory-mapping
+        limit to compile the fit's programs (start a fresh process).
     """
     options = dict(locals())  # (the arguments, for a restart)
     t_start = time.perf_counter()
+    check_mappings(what="this fit")
     steps, starts, refine, keep = _check_options(restarts=restarts, steps=steps, starts=starts, refine=refine,
                                                  keep=keep, lr=lr, explore=explore, free=free, fixed=fixed,
                                                  init=init)

@@ -19,7 +19,7 @@ from .batch import (
 )
 from .camera import camera_to_pixels, look_at, project, to_pixels, world_to_camera
 from .color import ENCODINGS, linear_to_srgb, srgb_to_linear
-from .errors import CapacityWarning, OptionError, SceneError
+from .errors import CapacityWarning, CompileLimitError, OptionError, SceneError
 from .interpolate import interpolate
 from .lighting import TERMS, light_factors
 from .mesh import face_normals, load_mesh, save_mesh, vertex_normals
@@ -40,7 +40,7 @@ __all__ = [
     # scene types and errors
     "Mesh", "Camera", "PointLights", "DirectionalLights", "Environment", "Material", "Scene", "TEXTURE_WRAPS",
     "FALLOFFS",
-    "SceneError", "OptionError", "CapacityWarning",
+    "SceneError", "OptionError", "CapacityWarning", "CompileLimitError",
     # rendering
     "render", "render_with_fragments", "validate_scene", "cast_scene", "SHADERS", "TERMS",
     # color encodings

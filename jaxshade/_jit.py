@@ -50,7 +50,8 @@ import jax
 import numpy as np
 
 __all__ = ["program_jit", "platform", "compiler_options", "set_xla_defaults", "CPU_OPTIONS",
-           "enable_compilation_cache", "default_cache_dir", "count_compiles", "CompileStats"]
+           "enable_compilation_cache", "default_cache_dir", "count_compiles", "CompileStats", "memory_mappings",
+           "check_mappings", "FIT_MAPPINGS"]
 
 #: the XLA:CPU options (see the module docstring; an empty YNN type: no YNN fusions at all)
 CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_use_fusion_emitters": False}
@@ -258,3 +259,40 @@ class count_compiles:
     def __exit__(self, *exc):
         _ACTIVE.remove(self.stats)
         return False
+
+
+#: memory mappings a fit may add: a first camera fit of a mesh compiles about 100 programs, which keep about
+#: 11,000 mappings (measured: 428 at a process's start, 11,008 after one camera fit; issue 23)
+FIT_MAPPINGS = 16384
+
+
+def memory_mappings() -> tuple[int, int] | None:
+    """(this process's memory mappings, the system's limit ``vm.max_map_count``), or None where unknown (not
+    Linux). Each compiled XLA:CPU program keeps its mappings for the life of the process."""
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            count = sum(1 for _ in f)
+        with open("/proc/sys/vm/max_map_count") as f:
+            limit = int(f.read().strip())
+    except (OSError, ValueError):
+        return None
+    return count, limit
+
+
+def check_mappings(needed: int = FIT_MAPPINGS, what: str = "this fit") -> None:
+    """Raise :class:`jaxshade.CompileLimitError` when fewer than ``needed`` memory mappings are left below
+    the system's limit: compiling ``what``'s programs would cross it, and XLA would fail inside its compiler
+    and crash the process (measured: a process that had fitted two meshes died on the third)."""
+    from .errors import CompileLimitError
+
+    m = memory_mappings()
+    if m is None:
+        return
+    count, limit = m
+    if count + needed > limit:
+        raise CompileLimitError(
+            f"this process holds {count} memory mappings of the {limit} Linux allows (vm.max_map_count), and "
+            f"{what} may compile programs needing about {needed} more: XLA would fail inside its compiler "
+            "(\"LLVM compilation error: Cannot allocate memory\") and the process would crash. Every compiled "
+            "program keeps its mappings for the life of the process: fit each mesh in a fresh process (a "
+            "subprocess per mesh), or raise the limit (as root: sysctl -w vm.max_map_count=262144)")

@@ -1,7 +1,7 @@
 """Exceptions raised by jaxshade. Every message names the offending input."""
 from __future__ import annotations
 
-__all__ = ["SceneError", "OptionError", "CapacityWarning"]
+__all__ = ["SceneError", "OptionError", "CapacityWarning", "CompileLimitError"]
 
 
 class SceneError(ValueError):
@@ -18,3 +18,10 @@ class CapacityWarning(RuntimeWarning):
     Fragments beyond the capacity were dropped from that image; the warning
     names the bucket and the counts. Re-plan with more headroom.
     """
+
+
+class CompileLimitError(RuntimeError):
+    """This process is near a limit that compiling more programs would cross (Linux's memory-mapping limit,
+    ``vm.max_map_count``): XLA would fail inside its compiler ("LLVM compilation error: Cannot allocate
+    memory") and the process would die. The message says what to do: start a fresh process (one per mesh),
+    or raise the limit."""

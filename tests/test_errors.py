@@ -348,3 +348,21 @@ def test_bad_camera_intrinsics_and_lights(no_work):
         js.render(scene(camera=camera_with(sensor=(1.0, -1.0))))
     with raises(SceneError, "PointLights.intensities", "non-negative"):
         js.render(scene(lights=js.PointLights(positions=[[0, 0, 1.0]], intensities=[[1.0, -1.0, 1.0]])))
+
+
+def test_a_fit_near_the_memory_mapping_limit_is_a_named_error(monkeypatch):
+    """Each compiled XLA:CPU program keeps its memory mappings; past Linux's vm.max_map_count XLA fails inside
+    its compiler and the process dies. A fit that would cross the limit says so before compiling, and what
+    to do."""
+    import fitting
+    from fitting import problems
+    from jaxshade import _jit
+
+    m = _jit.memory_mappings()
+    if m is not None:  # Linux: the real numbers are plausible
+        assert 0 < m[0] < m[1]
+    monkeypatch.setattr(_jit, "memory_mappings", lambda: (60000, 65530))
+    pb = problems.make_problem(0, family="icosphere", resolution=(16, 16), views=1, num_lights=1)
+    for free in (("kd",), ("camera",)):
+        with pytest.raises(js.CompileLimitError, match=r"vm\.max_map_count.*fresh process"):
+            fitting.fit(pb.scene, pb.targets, cameras=pb.cameras, free=free)
