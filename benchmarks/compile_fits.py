@@ -28,12 +28,11 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 RESULTS = os.path.join(HERE, "results")
 KINDS = ("appearance", "camera", "pose", "joint", "shape")
+sys.path[:0] = [HERE, ROOT]  # the benchmarks' helpers (geometry, _common) and the project; JAX loads in the child
 
 
 def problem(kind: str, res: int, quick: bool, seed: int):
     """(scene to start from, targets, fit options) of ``kind`` on the benchmark's mesh, start ``seed``."""
-    sys.path.insert(0, HERE)
-    sys.path.insert(0, ROOT)
     import geometry as B
 
     import fitting
@@ -147,7 +146,6 @@ def main(argv=None):
     if args.child:
         print(json.dumps(child(args.child, args.resolution, args.quick)))
         return
-    sys.path.insert(0, HERE)
     from _common import machine_stamp
 
     kinds = [k.strip() for k in args.kinds.split(",") if k.strip()]

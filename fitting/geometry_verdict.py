@@ -96,27 +96,28 @@ def _edges(covered: np.ndarray, depth: np.ndarray, jump: float):
     return out
 
 
-def edge_band(covered: np.ndarray, depth: np.ndarray, *, jump: float = OCCLUSION_JUMP) -> np.ndarray:
+def edge_band(covered: np.ndarray, depth: np.ndarray, *, jump: float = OCCLUSION_JUMP, edges=None) -> np.ndarray:
     """bool [M, N]: pixels next to the silhouette or to an occlusion edge (covered [M, N], depth [M, N]).
 
     A pixel is in the band when one of its 8 neighbors differs in coverage, or both are covered and their
-    depths differ by more than ``jump`` times the nearer one.
+    depths differ by more than ``jump`` times the nearer one. ``edges``: ``_edges`` of the view, if at hand.
     """
-    return np.logical_or.reduce(_edges(covered, depth, jump))
+    return np.logical_or.reduce(_edges(covered, depth, jump) if edges is None else edges)
 
 
 def flipped(img: np.ndarray, covered: np.ndarray, depth: np.ndarray, target: np.ndarray, *, contrast: float,
-            jump: float = OCCLUSION_JUMP) -> np.ndarray:
+            jump: float = OCCLUSION_JUMP, edges=None) -> np.ndarray:
     """bool [M, N]: band pixels whose target shows the surface across the edge.
 
     A pixel is flipped when, for a neighbor across a silhouette or occlusion edge whose fitted value differs
     from the pixel's by more than ``contrast`` (largest channel), the target lies within a quarter of that
     difference of the neighbor's value: a pixel center on the wrong side of the edge. An antialiased target
     (a photograph, a path tracer's image) mixes the two sides in proportion to coverage, which puts it
-    within a quarter of the other side only where that side covers most of the pixel.
+    within a quarter of the other side only where that side covers most of the pixel. ``edges``: as
+    :func:`edge_band`.
     """
     out = np.zeros(covered.shape, bool)
-    for (di, dj), across in zip(_NEIGHBORS, _edges(covered, depth, jump)):
+    for (di, dj), across in zip(_NEIGHBORS, _edges(covered, depth, jump) if edges is None else edges):
         other = _shifted(img, di, dj)
         step = np.abs(img - other).max(-1)
         out |= across & (step > contrast) & (np.abs(target - other).max(-1) < 0.25 * step)
@@ -172,13 +173,15 @@ def background_noise(res, keep, covered, targets) -> tuple[float, str]:
 
 
 def _judged(renders, targets):
-    """(residual images [M, N, 3], kept pixels [M, N], covered [M, N]) per view."""
-    res, keep, cov = [], [], []
+    """(residual images [M, N, 3], kept pixels [M, N], covered [M, N], the 8 neighbors' edges of
+    ``_edges``) per view; each view's edges are found once."""
+    res, keep, cov, edges = [], [], [], []
     for (img, covered, depth), t in zip(renders, targets):
         res.append(img - np.asarray(t, np.float64))
-        keep.append(~edge_band(covered, depth))
+        edges.append(_edges(covered, depth, OCCLUSION_JUMP))
+        keep.append(~edge_band(covered, depth, edges=edges[-1]))
         cov.append(covered)
-    return res, keep, cov
+    return res, keep, cov, edges
 
 
 def _rms(res, keep) -> float:
@@ -225,8 +228,7 @@ def geometry_verdict(scene: js.Scene, cameras, targets, *, masks=None, shader: s
         judged against ``masks`` (float [M, N] per view in [0, 1]), where every kept pixel that disagrees
         is a silhouette off by more than the edge band.
       shader, terms: the fit's forward model.
-      noise: the targets' noise standard deviation if known (else estimated from the targets inside the
-        fitted silhouettes: :func:`fitting.report.estimate_noise`).
+      noise: the targets' noise standard deviation if known (else :func:`background_noise`).
       rss_gap, other_loss: as :func:`fitting.report.goodness_of_fit` (the best restart that ended elsewhere).
     Returns:
       (:class:`fitting.report.Verdict`, the renders of :func:`fitted_images`).
@@ -236,7 +238,7 @@ def geometry_verdict(scene: js.Scene, cameras, targets, *, masks=None, shader: s
     if targets is None:  # silhouettes: coverage against the masks, as 3-channel images
         renders = [(np.repeat(cov[..., None].astype(np.float64), 3, -1), cov, depth) for _, cov, depth in renders]
         targets = [np.repeat(np.asarray(m, np.float64)[..., None], 3, -1) for m in masks]
-    res, keep, cov = _judged(renders, targets)
+    res, keep, cov, edges = _judged(renders, targets)
     source = None
     if noise is None:
         noise, source = background_noise(res, keep, cov, targets)
@@ -245,8 +247,8 @@ def geometry_verdict(scene: js.Scene, cameras, targets, *, masks=None, shader: s
     verdict = goodness_of_fit(res, judged, targets, cov, noise=noise, rss_gap=rss_gap, other_loss=other_loss,
                               noise_source=source)
     contrast = max(6 * verdict.noise, 0.05)
-    flips = sum(int(flipped(img, c, dep, np.asarray(t, np.float64), contrast=contrast).sum())
-                for (img, c, dep), t in zip(renders, targets))
+    flips = sum(int(flipped(img, c, dep, np.asarray(t, np.float64), contrast=contrast, edges=e).sum())
+                for (img, c, dep), t, e in zip(renders, targets, edges))
     band = sum(int((~k).sum()) for k in keep)
     verdict.flips, verdict.band = flips, band
     v_hi, v_lo, se = gradient_excess(renders, res, keep)
@@ -263,7 +265,8 @@ def geometry_verdict(scene: js.Scene, cameras, targets, *, masks=None, shader: s
                                f"the surface across the edge ({flips / band:.1%}, > {FLIP_FRACTION:.0%}): the edges "
                                "are off by a fraction of a pixel or more")
     if not verdict.converged and not silhouettes:
-        hint = shader_hint(scene, cameras, targets, keep, verdict.residual_rms, shader=shader, terms=terms)
+        # judged on the pixels the verdict's residual RMS is of
+        hint = shader_hint(scene, cameras, targets, judged, verdict.residual_rms, shader=shader, terms=terms)
         if hint:
             verdict.reasons.append(hint)
     return verdict, renders

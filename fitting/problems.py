@@ -35,6 +35,8 @@ import jaxshade as js
 from jaxshade import Camera, Material, Mesh, PointLights, Scene
 
 from .objective import rasterize_once
+from .params import object_frame
+from .poses import camera_correction, pose_vertices
 from .report import Truth
 
 __all__ = ["FAMILIES", "Problem", "make_problem", "make_mesh", "render_views", "problem_set", "make_scene_problem",
@@ -370,9 +372,6 @@ def geometry_problem(scene: Scene, kind: str, rng: np.random.Generator, *, noise
     (not clipped, so the report's noise model holds), with ``shader`` (default: "texture" for a textured
     mesh, else "phong").
     """
-    from .params import object_frame
-    from .poses import camera_correction, pose_vertices
-
     shader = shader or ("texture" if scene.mesh.textured else "phong")
     if kind == "camera":
         cam = scene.camera

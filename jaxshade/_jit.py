@@ -215,14 +215,16 @@ class CompileStats:
 
     Attributes:
       programs: backend compiles (every program, jaxshade's or not, a persistent-cache hit excluded);
-      seconds: their backend compile seconds; traces: seconds spent tracing and lowering to MLIR.
+      seconds: their backend compile seconds; traces: seconds spent tracing and lowering to MLIR;
+      loads: programs loaded from the persistent compilation cache instead.
     """
 
     def __init__(self):
-        self.programs, self.seconds, self.traces = 0, 0.0, 0.0
+        self.programs, self.seconds, self.traces, self.loads = 0, 0.0, 0.0, 0
 
     def __repr__(self) -> str:
-        return f"CompileStats(programs={self.programs}, seconds={self.seconds:.2f}, traces={self.traces:.2f})"
+        return (f"CompileStats(programs={self.programs}, seconds={self.seconds:.2f}, traces={self.traces:.2f}, "
+                f"loads={self.loads})")
 
 
 _ACTIVE: list = []  # the open count_compiles blocks (nested blocks all count)
@@ -237,6 +239,9 @@ def _on_duration(event: str, seconds: float, **_):
     elif event in ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration"):
         for s in _ACTIVE:
             s.traces += seconds
+    elif event == "/jax/compilation_cache/cache_retrieval_time_sec":
+        for s in _ACTIVE:
+            s.loads += 1
 
 
 class count_compiles:
@@ -244,7 +249,7 @@ class count_compiles:
 
     Built on ``jax.monitoring``'s compile events (one listener, registered on first use). What a fit or a
     render costs in compilation, as a number a test can hold: ``benchmarks/compile_fits.py`` reports it per fit
-    kind, ``tests/test_compile_budget.py`` bounds it.
+    kind, ``tests/test_compile_budget.py`` bounds it, and ``JAXSHADE_TEST_PROFILE`` records it per test.
     """
 
     def __enter__(self) -> CompileStats:
@@ -261,8 +266,9 @@ class count_compiles:
         return False
 
 
-#: memory mappings a fit may add: a first camera fit of a mesh compiles about 100 programs, which keep about
-#: 11,000 mappings (measured: 428 at a process's start, 11,008 after one camera fit; issue 23)
+#: memory mappings a fit may add: a first camera fit of a mesh compiles about 100 programs, which keep 9,000-
+#: 11,000 mappings (measured with benchmarks/compile_fits.py, the blob at 64^2: 431 at the process's start,
+#: 9,322 after its first camera fit of 98 programs, about 90 a program; issue 23's probe: 11,008 on the cat)
 FIT_MAPPINGS = 16384
 
 

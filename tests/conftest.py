@@ -32,30 +32,16 @@ NEAR = 0.1
 #: JAXSHADE_TEST_PROFILE=FILE appends, per test, "nodeid<TAB>wall s<TAB>backend compile s<TAB>programs compiled
 #: <TAB>trace + lowering s<TAB>cache loads" to FILE (tests/profile_report.py sums it up)
 _PROFILE = os.environ.get("JAXSHADE_TEST_PROFILE")
-_COST = {"compile": 0.0, "programs": 0, "trace": 0.0, "loads": 0}
-
-
-def _on_duration(event: str, seconds: float, **_):
-    if event == "/jax/core/compile/backend_compile_duration":
-        _COST["compile"] += seconds
-        _COST["programs"] += 1
-    elif event in ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration"):
-        _COST["trace"] += seconds
-    elif event == "/jax/compilation_cache/cache_retrieval_time_sec":
-        _COST["loads"] += 1
-
 
 if _PROFILE:
-    jax.monitoring.register_event_duration_secs_listener(_on_duration)
-
     @pytest.hookimpl(hookwrapper=True)
     def pytest_runtest_protocol(item, nextitem):
-        before, t = dict(_COST), time.perf_counter()
-        yield
-        d = {k: _COST[k] - before[k] for k in _COST}
+        t = time.perf_counter()
+        with js.count_compiles() as d:
+            yield
         with open(_PROFILE, "a") as f:
-            f.write(f"{item.nodeid}\t{time.perf_counter() - t:.3f}\t{d['compile']:.3f}\t{d['programs']}\t"
-                    f"{d['trace']:.3f}\t{d['loads']}\n")
+            f.write(f"{item.nodeid}\t{time.perf_counter() - t:.3f}\t{d.seconds:.3f}\t{d.programs}\t"
+                    f"{d.traces:.3f}\t{d.loads}\n")
 
 
 _INITIAL_CACHE_CONFIG = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
