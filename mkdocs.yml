@@ -16,6 +16,7 @@ nav:
   - Concepts: concepts.md
   - Guides:
       - Materials and lights: materials-and-lights.md
+      - Photographs and path tracers: photographs.md
       - Cameras, pose and shape: cameras-pose-shape.md
       - Batches and many devices: scaling-out.md
       - Command line and bad input: command-line.md

@@ -28,11 +28,6 @@ def fit(scene, targets, **kwargs):
     :func:`fitting.solve.fit` (returns a :class:`FitResult`). The appearance fit's documentation follows.
     """
     if wants_geometry(kwargs.get("free", ())):
-        if kwargs.pop("encoding", "linear") != "linear":
-            from jaxshade import OptionError
-
-            raise OptionError("encoding= other than 'linear' is not supported by geometry fits yet (camera, pose, "
-                              "vertices): decode the targets with jaxshade.srgb_to_linear first")
         return fit_geometry(scene, targets, **kwargs)
     return _solve.fit(scene, targets, **kwargs)
 

@@ -145,7 +145,7 @@ def _target(path: str):
         return np.load(path)
     from .cli import _read_image
 
-    return _read_image(path)
+    return _read_image(path)[0]  # (the encoding is the problem's option: problem.json states it)
 
 
 def read_problem(path: str) -> dict:

@@ -126,11 +126,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--shader", choices=("phong", "gouraud", "flat", "texture"), default=None,
                    help="default: texture if the scene has a texture, else phong")
     g.add_argument("--terms", default="combined", metavar="TERMS", help="light terms (as jaxshade render)")
-    g.add_argument("--encoding", choices=("linear", "srgb"), default="linear",
-                   help="the targets' color encoding: 'srgb' for photographs and 8-bit images from cameras or "
-                        "physically based renderers (the model is shaded in linear radiance and sRGB-encoded "
-                        "before it is compared); 'linear' for images whose values are linear radiance, such as "
-                        "jaxshade render's PNGs")
+    g.add_argument("--encoding", choices=("auto", "linear", "srgb"), default="auto",
+                   help="the targets' color encoding: 'srgb' for photographs and 8-bit images from cameras, "
+                        "physically based renderers and jaxshade render (the model is shaded in linear radiance "
+                        "and sRGB-encoded before it is compared); 'linear' for images whose values are linear "
+                        "radiance; 'auto' (default): 8/16-bit files (PNG, JPEG) are srgb, float files (.npy, "
+                        "EXR) linear. A target's alpha channel is its mask: only pixels with alpha > 0.5 are "
+                        "compared")
     g = p.add_argument_group("what to fit")
     g.add_argument("--free", type=_parse_names, default=None, metavar="NAMES",
                    help="comma list of ka,kd,ks,n,light_positions,light_intensities,ambient "
@@ -168,6 +170,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _read_image(path):
+    """(image float64 [M, N, 3] or [M, N, 4] with alpha, in [0, 1], the encoding its file implies): 8- and 16-bit
+    files (PNG, JPEG, ...) are "srgb", float files (.npy, EXR, HDR) "linear"."""
     import imageio.v3 as iio
     import numpy as np
 
@@ -176,17 +180,33 @@ def _read_image(path):
     if not os.path.isfile(path):
         raise SceneError(f"target image not found: {path}")
     try:
-        img = np.asarray(iio.imread(path))
+        img = np.load(path) if path.lower().endswith(".npy") else np.asarray(iio.imread(path))
     except Exception as e:
-        raise SceneError(f"could not read target image {path}: {type(e).__name__}: {e}") from None
+        hint = (" (EXR and HDR need an imageio plugin that reads them; a linear float image can be given as .npy)"
+                if path.lower().endswith((".exr", ".hdr")) else "")
+        raise SceneError(f"could not read target image {path}: {type(e).__name__}: {e}{hint}") from None
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, -1)
     if img.ndim != 3 or img.shape[-1] not in (3, 4):
         raise SceneError(f"target image {path} must be RGB or RGBA, got shape {img.shape}")
-    img = img[..., :3]
     if img.dtype.kind in "ui":
-        return img.astype(np.float64) / np.iinfo(img.dtype).max
-    return img.astype(np.float64)
+        return img.astype(np.float64) / np.iinfo(img.dtype).max, "srgb"
+    if img.dtype.kind != "f":
+        raise SceneError(f"target image {path} has dtype {img.dtype}: give 8/16-bit images or float arrays")
+    return img.astype(np.float64), "linear"
+
+
+def resolve_encoding(option: str, implied, paths) -> str:
+    """The targets' encoding: ``option`` unless it is "auto", else the one every file implies (8-bit PNG
+    and JPEG: srgb, float files: linear)."""
+    from jaxshade import OptionError
+
+    if option != "auto":
+        return option
+    kinds = set(implied)
+    if len(kinds) > 1:
+        raise OptionError("the targets mix 8/16-bit images (sRGB) and float images (linear): give --encoding")
+    return kinds.pop()
 
 
 def build_problem(args):
@@ -198,7 +218,9 @@ def build_problem(args):
     import jaxshade as js
     from jaxshade import SceneError
 
-    imgs = [_read_image(t) for t in args.targets]
+    read = [_read_image(t) for t in args.targets]
+    imgs = [img for img, _ in read]
+    args.encoding = resolve_encoding(args.encoding, [enc for _, enc in read], args.targets)
     eyes = args.eye or []
     if eyes and len(eyes) != len(imgs):
         raise SceneError(f"{len(imgs)} target(s) but {len(eyes)} --eye option(s): give one --eye per target")
@@ -268,7 +290,7 @@ def _save_comparison(path, targets, fitted, gain):
     V = len(targets)
     fig, axes = plt.subplots(V, 3, figsize=(9, 3 * V + 0.4), squeeze=False)
     for v in range(V):
-        t, f = np.clip(targets[v], 0, 1), np.clip(fitted[v], 0, 1)
+        t, f = np.clip(targets[v][..., :3], 0, 1), np.clip(fitted[v], 0, 1)
         d = np.clip(np.abs(f - t) * gain, 0, 1)
         for k, (img, title) in enumerate(((t, "target"), (f, "fit"), (d, f"|fit - target| x {gain:g}"))):
             ax = axes[v, k]
@@ -421,7 +443,7 @@ def _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0) -> in
     res = fitting.fit(scene, imgs, cameras=cams, free=free, fixed=fixed, rgb=args.rgb, steps=args.steps,
                       refine=args.refine, shader=shader, terms=terms, regularizer=args.regularizer,
                       regularizer_weight=args.regularizer_weight, seed=args.seed, light_search=args.light_search,
-                      encoding=args.encoding, noise=args.noise)
+                      noise=args.noise, encoding=args.encoding)
     out = {
         "scene": os.path.abspath(args.scene), "targets": [os.path.abspath(t) for t in args.targets],
         "free": list(free), "fixed": {k: _jsonable(v) for k, v in fixed.items()}, "falloff": args.falloff,
@@ -441,8 +463,8 @@ def _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0) -> in
         written.append("mesh.ply")
     with open(os.path.join(args.out, "params.json"), "w") as f:
         json.dump(out, f, indent=2)
-    _save_comparison(os.path.join(args.out, "comparison.png"), imgs, res.images(shader=shader, terms=terms),
-                     args.diff_gain)
+    fitted = res.images(shader=shader, terms=terms, encoding=args.encoding)
+    _save_comparison(os.path.join(args.out, "comparison.png"), imgs, fitted, args.diff_gain)
     print(res.summary())
     print(f"wrote {os.path.join(args.out, 'params.json')}, {', '.join(written)} "
           f"({time.perf_counter() - t0:.1f} s in all)")

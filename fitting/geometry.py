@@ -86,6 +86,7 @@ import optax
 import jaxshade as js
 from jaxshade import Camera, Material, Mesh, OptionError, PointLights, Scene, SceneError
 from jaxshade._jit import check_mappings
+from jaxshade.color import check_encoding
 from jaxshade.numerics import safe_div
 from jaxshade.render import parse_coverage
 
@@ -435,6 +436,11 @@ def _split_free(free, fixed):
                           "mesh and the cameras are then held as given)")
     app = tuple(n for n in P.NAMES if n in free)
     geo = tuple(n for n in GEOMETRY_NAMES if n in free)
+    later = [n for n in (*app, *(fixed or {})) if n not in P.CLASSIC_NAMES]
+    if geo and later:
+        raise OptionError(f"parameter(s) {later} cannot be fitted or fixed together with geometry yet: a geometry "
+                          "fit keeps the scene's directional lights, environment and falloff as they are; fit "
+                          "them with the geometry held (fitting.fit without a geometry name) before or after")
     if app:
         P.check_names(app, fixed)
     else:
@@ -468,6 +474,7 @@ class _Static:
     regularizer: str
     silhouettes: bool
     rgb: bool
+    encoding: str = "linear"
 
 
 @jax.tree_util.register_dataclass
@@ -591,7 +598,7 @@ def _objective(static: _Static, plans, phys, data: _Data):
         if static.rgb:
             sc = Scene(mesh=mesh, camera=cam, lights=lights, material=mat, ambient=amb, background=data.background,
                        directional=data.directional, environment=data.environment)
-            img, fr = js.render_with_fragments(sc, shader=static.shader, terms=static.terms,
+            img, fr = js.render_with_fragments(sc, shader=static.shader, terms=static.terms, encoding=static.encoding,
                                                coverage=_coverage_arg(data.soft), plan=plan, check_capacity=False)
             d = d + fr.dropped
             diff = blur_image(img - data.targets[v], data.kernel)
@@ -724,10 +731,10 @@ class GeometryResult:
             out.append(np.linalg.norm(np.asarray(c.eye, np.float64) - te) / np.linalg.norm(te - tt))
         return np.asarray(out)
 
-    def images(self, *, coverage="hard", shader="phong", terms="combined") -> list:
-        """The fitted scene rendered by every fitted camera (NumPy [M, N, 3] each)."""
-        return [np.asarray(js.render(self.scene.replace(camera=c), coverage=coverage, shader=shader, terms=terms))
-                for c in self.cameras]
+    def images(self, *, coverage="hard", shader="phong", terms="combined", encoding="linear") -> list:
+        """The fitted scene rendered by every fitted camera (NumPy [M, N, 3] each, in ``encoding``)."""
+        return [np.asarray(js.render(self.scene.replace(camera=c), coverage=coverage, shader=shader, terms=terms,
+                                     encoding=encoding)) for c in self.cameras]
 
     def summary(self) -> str:
         head = (f"geometry fit: loss {self.loss:.3e} after {self.stage_ends[-1] if self.stage_ends else 0} steps "
@@ -818,7 +825,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                  noise_floor: float = 1 / 255, tolerances: Mapping[str, float] | None = None,
                  callback: Callable[[dict], None] | None = None, progress: bool = False, restarts: int = 4,
                  restart_scale: float = 5e-4, seed: int = 0, light_search: bool = True, noise: float | None = None,
-                 **unsupported):
+                 encoding: str = "linear", **unsupported):
     """Fit cameras, pose and/or vertices (and appearance) to target images (see the module docstring).
 
     Args:
@@ -927,7 +934,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
             coverage=coverage, steps=steps, refine=refine, lr=lr, masks=masks, silhouette_weight=silhouette_weight,
             shader=shader, terms=terms, rgb=rgb, headroom=headroom, report=report, noise_floor=noise_floor,
             tolerances=tolerances, callback=callback, progress=progress, restarts=restarts,
-            restart_scale=restart_scale, seed=seed, noise=noise)
+            restart_scale=restart_scale, seed=seed, noise=noise, encoding=encoding)
 
     dt = scene.mesh.verts.dtype
     frame = P.object_frame(scene)
@@ -947,7 +954,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                              for c in cams], dt)
     weights = jnp.asarray([1.0, float(silhouette_weight), float(regularizer_weight)], dt)
     static = _Static(spec=spec, shader=shader, terms=terms, regularizer=regularizer, silhouettes=mks is not None,
-                     rgb=imgs is not None)
+                     rgb=imgs is not None, encoding=check_encoding(encoding))
 
     def stage_data(k: int, cover, blur: float = 0.0):
         scaled = tuple(_scaled(c, k) for c in cams)
@@ -1148,7 +1155,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                       layout=_layout(static, cams), fitted=result_of(phys, np.nan), cameras=cams,
                       distances=np.asarray(distances, np.float64), targets=imgs, masks=mks, noise=noise,
                       shader=shader, terms=terms, frame=frame, fixed=values, noise_floor=noise_floor,
-                      tolerances=tolerances)
+                      tolerances=tolerances, encoding=static.encoding)
     reg_term = 0.0
     if "vertices" in phys:
         verts, _ = _geometry(spec, phys, data)
@@ -1182,7 +1189,7 @@ def _restart_gap(spec: GeometrySpec, phi, candidates, pixel, frame: P.Frame):
 
 def _report(spec: GeometrySpec, phi, r, J, rows, candidates, *, scale, layout, fitted: "GeometryResult", cameras,
             distances, targets, masks, noise, shader, terms, frame: P.Frame, fixed, noise_floor,
-            tolerances) -> Report:
+            tolerances, encoding: str = "linear") -> Report:
     """The report of a geometry fit at ``phi``: the uncertainty of the residuals the last refinement fitted
     (``rows``, bool [R], or None: every one; ``r``, ``J`` weighted, ``scale`` [R] their weights), the verdict
     (:func:`fitting.geometry_verdict.geometry_verdict`, with the gap to the ``candidates`` that ended
@@ -1192,7 +1199,7 @@ def _report(spec: GeometrySpec, phi, r, J, rows, candidates, *, scale, layout, f
 
     pixel = np.where(scale > 0, 1.0 / np.where(scale > 0, scale, 1.0), 0.0)  # weighted residuals -> pixel units
     verdict, renders = geometry_verdict(fitted.scene, fitted.cameras, targets, masks=masks, shader=shader,
-                                        terms=terms, noise=noise,
+                                        terms=terms, noise=noise, encoding=encoding,
                                         rss_gap=_restart_gap(spec, phi, candidates, pixel, frame))
     if r is None:  # nothing but vertices free (not in the report): the hard residuals, no parameter
         judged = targets if targets is not None else [np.asarray(m, np.float64)[..., None] for m in masks]
@@ -1242,7 +1249,7 @@ def _search_lights_first(scene: Scene, targets, *, t_start: float, stages, free,
     app_free = tuple(n for n in free if n in P.NAMES)
     app = fit_appearance(geo.scene, targets, free=app_free, fixed=fixed, cameras=geo.cameras,
                          shader=options["shader"], terms=options["terms"], rgb=options["rgb"], seed=seed,
-                         report=False, progress=progress)
+                         report=False, progress=progress, encoding=options["encoding"])
     t_search = time.perf_counter() - t_start
     start = scene.replace(material=app.material, lights=app.lights, ambient=app.ambient)
     tail = [st for _, st in _restart_stages(stages)] or list(stages)

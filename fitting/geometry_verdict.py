@@ -65,12 +65,13 @@ MIN_INSIDE = 16
 MIN_BACKGROUND = 64
 
 
-def fitted_images(scene: js.Scene, cameras, *, shader: str, terms) -> list:
-    """Hard renders of the fitted scene by each camera: [(image float64 [M, N, 3], covered bool [M, N],
-    depth float64 [M, N])]."""
+def fitted_images(scene: js.Scene, cameras, *, shader: str, terms, encoding: str = "linear") -> list:
+    """Hard renders of the fitted scene by each camera: [(image float64 [M, N, 3] in ``encoding``, covered bool
+    [M, N], depth float64 [M, N])]."""
     out = []
     for cam in cameras:
-        img, frags = js.render_with_fragments(scene.replace(camera=cam), shader=shader, terms=terms)
+        img, frags = js.render_with_fragments(scene.replace(camera=cam), shader=shader, terms=terms,
+                                              encoding=encoding)
         out.append((np.asarray(img, np.float64), np.asarray(frags.mask), np.asarray(frags.depth, np.float64)))
     return out
 
@@ -189,7 +190,8 @@ def _rms(res, keep) -> float:
     return math.sqrt(float(np.mean(flat * flat))) if flat.size else 0.0
 
 
-def shader_hint(scene: js.Scene, cameras, targets, keep, rms: float, *, shader: str, terms) -> str | None:
+def shader_hint(scene: js.Scene, cameras, targets, keep, rms: float, *, shader: str, terms,
+                encoding: str = "linear") -> str | None:
     """The reason to add when other shaders explain the targets clearly better (RMS below :data:`HINT_RATIO`
     times ``rms`` on the ``keep`` pixels) at the fitted parameters, else None.
 
@@ -201,7 +203,7 @@ def shader_hint(scene: js.Scene, cameras, targets, keep, rms: float, *, shader: 
     scored = []
     for s in others:
         res = [img - np.asarray(t, np.float64) for (img, _, _), t in
-               zip(fitted_images(scene, cameras, shader=s, terms=terms), targets)]
+               zip(fitted_images(scene, cameras, shader=s, terms=terms, encoding=encoding), targets)]
         scored.append((_rms(res, keep), s))
     better = sorted(x for x in scored if x[0] < HINT_RATIO * rms)
     if not better:
@@ -219,7 +221,7 @@ def shader_hint(scene: js.Scene, cameras, targets, keep, rms: float, *, shader: 
 
 def geometry_verdict(scene: js.Scene, cameras, targets, *, masks=None, shader: str, terms,
                      noise: float | None = None, rss_gap: float | None = None,
-                     other_loss: float | None = None) -> tuple[Verdict, list]:
+                     other_loss: float | None = None, encoding: str = "linear") -> tuple[Verdict, list]:
     """The verdict of a geometry fit of ``targets`` (float [M, N, 3] per view), and the fitted renders.
 
     Args:
@@ -227,13 +229,13 @@ def geometry_verdict(scene: js.Scene, cameras, targets, *, masks=None, shader: s
       targets: the target images, or None for a fit of silhouettes alone: then the fitted coverage is
         judged against ``masks`` (float [M, N] per view in [0, 1]), where every kept pixel that disagrees
         is a silhouette off by more than the edge band.
-      shader, terms: the fit's forward model.
+      shader, terms: the fit's forward model; encoding: the targets' (the renders are in it).
       noise: the targets' noise standard deviation if known (else :func:`background_noise`).
       rss_gap, other_loss: as :func:`fitting.report.goodness_of_fit` (the best restart that ended elsewhere).
     Returns:
       (:class:`fitting.report.Verdict`, the renders of :func:`fitted_images`).
     """
-    renders = fitted_images(scene, cameras, shader=shader, terms=terms)
+    renders = fitted_images(scene, cameras, shader=shader, terms=terms, encoding=encoding)
     silhouettes = targets is None
     if targets is None:  # silhouettes: coverage against the masks, as 3-channel images
         renders = [(np.repeat(cov[..., None].astype(np.float64), 3, -1), cov, depth) for _, cov, depth in renders]
@@ -266,7 +268,8 @@ def geometry_verdict(scene: js.Scene, cameras, targets, *, masks=None, shader: s
                                "are off by a fraction of a pixel or more")
     if not verdict.converged and not silhouettes:
         # judged on the pixels the verdict's residual RMS is of
-        hint = shader_hint(scene, cameras, targets, judged, verdict.residual_rms, shader=shader, terms=terms)
+        hint = shader_hint(scene, cameras, targets, judged, verdict.residual_rms, shader=shader, terms=terms,
+                           encoding=encoding)
         if hint:
             verdict.reasons.append(hint)
     return verdict, renders

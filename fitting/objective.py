@@ -54,8 +54,8 @@ from jaxshade.raster.edges import edge_blends, plan_topology
 from jaxshade.shading import shade_points
 
 __all__ = ["ViewSamples", "Renderer", "RenderConfig", "RenderData", "COVERAGES", "make_renderer", "predict",
-           "hard_samples", "soft_samples", "edge_samples", "coverage_function", "check_targets", "bucket",
-           "stack_cameras", "as_camera_list"]
+           "target_masks", "hard_samples", "soft_samples", "edge_samples", "coverage_function", "check_targets",
+           "bucket", "stack_cameras", "as_camera_list"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -313,9 +313,9 @@ class Renderer:
     def num_views(self) -> int:
         return len(self.resolutions)
 
-    def predict(self, material: Material, lights: PointLights, ambient) -> jnp.ndarray:
+    def predict(self, material: Material, lights: PointLights, ambient, extra=None) -> jnp.ndarray:
         """Predicted sample colors float [V, P, 3] (see :func:`predict`)."""
-        return predict(self.config, self.data, material, lights, ambient)
+        return predict(self.config, self.data, material, lights, ambient, extra)
 
     def samples_of(self, images) -> np.ndarray:
         """Gather full images float [V, M, N, 3] at the samples -> [V, P, 3] (padding: 0)."""
@@ -352,21 +352,30 @@ class Renderer:
         only on ``max_per_view`` (and the fragments per sample) and the number of views.
         ``pad_to``: samples per view after padding (>= ``max_per_view``; default a bucket of the count).
         """
+        sel = [np.arange(0, k, max(1, -(-k // max_per_view))) for k in self.counts]
+        return self.select(sel, pad_to=pad_to, minimum=min(256, max_per_view))
+
+    def masked(self, masks, pad_to: int | None = None) -> "Renderer":
+        """The renderer of the samples whose pixel is inside ``masks`` (bool [M, N] per view)."""
+        sel = [np.nonzero(np.asarray(m).reshape(-1)[self.pixel[v, :k]])[0]
+               for v, (m, k) in enumerate(zip(masks, self.counts))]
+        return self.select(sel, pad_to=pad_to)
+
+    def select(self, sel, pad_to: int | None = None, minimum: int = 256) -> "Renderer":
+        """A renderer of the samples ``sel[v]`` (int [k_v] indices among view v's samples, increasing) of every
+        view, padded to ``pad_to`` (default: a bucket of the largest count, at least ``minimum``); the
+        G-buffer mesh is compacted to the kept fragments."""
         d = self.data
         V = len(self.counts)
         fid, bary, w, slot = (np.asarray(x) for x in (d.face_id, d.bary, d.weight, d.slot))
         bgw = np.asarray(d.bg_weight)
-        sel, frag = [], []
+        frag = []
         for v in range(V):
-            k = self.counts[v]
-            stride = max(1, -(-k // max_per_view))
-            s_v = np.arange(0, k, stride)
             new_slot = np.full(bgw.shape[1], -1)
-            new_slot[s_v] = np.arange(len(s_v))
+            new_slot[sel[v]] = np.arange(len(sel[v]))
             keep = np.nonzero((w[v] > 0) & (new_slot[slot[v]] >= 0))[0]
-            sel.append(s_v)
             frag.append((keep, new_slot[slot[v][keep]]))
-        Ps = pad_to or bucket(max(len(s_) for s_ in sel), minimum=min(256, max_per_view))
+        Ps = pad_to or bucket(max(max(len(s_) for s_ in sel), 1), minimum=minimum)
         Ks = Ps if self.config.one_per_sample else bucket(max(len(f[0]) for f in frag), minimum=Ps)
         dt = w.dtype
         o_fid, o_bary = np.zeros((V, Ks), np.int32), np.full((V, Ks, 3), 1.0 / 3.0, bary.dtype)
@@ -393,30 +402,41 @@ class Renderer:
                                    bg_weight=jnp.asarray(o_bgw), real=jnp.asarray(o_real))
         return dataclasses.replace(self, data=data, pixel=pixel, counts=tuple(len(s_) for s_ in sel))
 
-    def render(self, material: Material, lights: PointLights, ambient) -> np.ndarray:
+    def render(self, material: Material, lights: PointLights, ambient, extra=None) -> np.ndarray:
         """Full images [V, M, N, 3] of the given parameters (equal to :func:`jaxshade.render`)."""
-        return self.images(_predict_jit(self.config, self.data, material, lights, ambient))
+        return self.images(_predict_jit(self.config, self.data, material, lights, ambient, extra))
 
 
-def predict(config: RenderConfig, data: RenderData, material: Material, lights: PointLights, ambient):
+def predict(config: RenderConfig, data: RenderData, material: Material, lights: PointLights, ambient, extra=None):
     """Colors of the samples of every view, in ``config.encoding``: float [V, P, 3].
 
-    Per view: ``jaxshade.shade`` of the stored fragments, then
+    Per view: ``jaxshade.shade`` of the stored fragments, times the gain, then
     ``jaxshade.composite`` (clip to [0, 1]) per fragment, then the coverage
     blend ``sum_fragments weight * color + bg_weight * background`` per sample
     (hard coverage: the color of the one fragment, no sum). Differentiable in material, lights and
     ambient; no rasterization.
+
+    ``extra``: optional {"directional": DirectionalLights, "environment": Environment, "gain": float [] or
+    [3]} (:func:`fitting.params.assemble_extra`): the first two replace the data's; the gain multiplies the
+    surface radiance (exposure and white balance; not the background) and is absent from the program without
+    one.
     """
     normals = None if config.shader == "flat" else data.normals
+    extra = extra or {}
+    directional = extra.get("directional", data.directional)
+    environment = extra.get("environment", data.environment)
+    gain = extra.get("gain")
 
     def one_view(cam, fid, bary, w, slot, bgw):
         sc = Scene(mesh=data.mesh, camera=cam, lights=lights, material=material, ambient=ambient,
-                   background=data.background, directional=data.directional, environment=data.environment)
+                   background=data.background, directional=directional, environment=environment)
         kw = dict(terms=config.terms, tint_specular=config.tint_specular, gate_specular=config.gate_specular)
         if config.gbuffer:  # sample k of the G-buffer is vertex fid[k] of data.mesh: light it directly
             col = shade_points(sc, data.mesh.verts[fid], normals[fid], data.mesh.colors[fid], **kw)  # [K, 3]
         else:
             col = js.shade(sc, fid, bary, shader=config.shader, normals=normals, **kw)  # [K, 3]
+        if gain is not None:
+            col = col * gain
         col = w[:, None] * js.composite(col, w > 0, data.background)
         if not config.one_per_sample:  # soft coverage: sum the fragments of each sample
             col = jax.ops.segment_sum(col, slot, num_segments=bgw.shape[0])
@@ -509,6 +529,46 @@ def check_targets(targets, cameras: Sequence[Camera]) -> list[np.ndarray]:
             raise SceneError(f"target {v} has {int(bad.any(-1).sum())} pixel(s) with NaN or Inf (first at row {i}, "
                              f"column {j}); mask or repair them before fitting")
         out.append(img)
+    return out
+
+
+def target_masks(targets, cameras: Sequence[Camera], masks=None) -> list[np.ndarray] | None:
+    """The pixels a fit compares: bool [M, N] per view, or None for every pixel.
+
+    ``masks``: None, one bool [M, N] (one view), [V, M, N] or a list (True: compare the pixel). Without
+    ``masks``, a target with an alpha channel ([M, N, 4]) gives the mask ``alpha > 0.5`` (an alpha channel
+    that covers every pixel gives no mask). A photograph's background is not the model's: a mask leaves it
+    out of the loss, the refinement and the verdict.
+
+    Raises:
+      SceneError: a mask whose shape is not its view's (M, N), a number of masks that is not the number of
+        views, a mask that selects no pixel.
+    """
+    if masks is None:
+        imgs = list(targets) if isinstance(targets, (list, tuple)) or np.ndim(targets) == 4 else [targets]
+        alphas = [np.asarray(t)[..., 3] for t in imgs if np.ndim(t) == 3 and np.shape(t)[-1] == 4]
+        if len(alphas) != len(imgs):
+            return None
+        full = np.iinfo(alphas[0].dtype).max if alphas[0].dtype.kind in "ui" else 1.0
+        masks = [np.asarray(a, np.float64) / full > 0.5 for a in alphas]
+        if all(m.all() for m in masks):
+            return None
+    elif not isinstance(masks, (list, tuple)):
+        arr = np.asarray(masks)
+        masks = [arr] if arr.ndim == 2 else list(arr)
+    if len(masks) != len(cameras):
+        raise SceneError(f"got {len(masks)} mask(s) for {len(cameras)} view(s): give one mask [M, N] per view")
+    out = []
+    for v, (m, cam) in enumerate(zip(masks, cameras)):
+        m = np.asarray(m)
+        if m.shape != tuple(cam.resolution):
+            raise SceneError(f"mask {v} has shape {m.shape}, but view {v} is {cam.resolution[0]}x{cam.resolution[1]} "
+                             "pixels: a mask is bool [M, N], one per view")
+        if m.dtype != bool:
+            m = np.asarray(m, np.float64) > 0.5
+        if not m.any():
+            raise SceneError(f"mask {v} selects no pixel")
+        out.append(m)
     return out
 
 

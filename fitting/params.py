@@ -13,7 +13,22 @@ name                      shape          unconstrained -> physical (the only pla
                                          suits every scene size)
 ``"light_intensities"``   [L, 3]         ``exp(u)``: > 0, log scale
 ``"ambient"``             [] or [3]      ``exp(u)``: > 0, log scale
+``"light_directions"``    [D, 2]         identity: the stereographic chart (:func:`chart_to_direction`)
+                                         of each directional light's direction, in the view
+                                         basis of the fit (2 numbers per direction, no pole
+                                         but the direction straight behind the object)
+``"directional_``         [D, 3]         ``exp(u)``: > 0, log scale
+intensities"``
+``"environment"``         [9, 3]         identity: the SH radiance coefficients (the image
+                                         is linear in them)
+``"gain"``                [3] or []      ``exp(u)``: exposure / white balance, > 0: the
+                                         surface radiance is multiplied by it before
+                                         clipping and encoding
+``"light_attenuation"``   [L, 3]         ``exp(u)``: falloff coefficients (c, l, q) >= 0
 ========================  =============  ===============================================
+
+The last five exist when the scene has what they describe: directional lights, an environment, point lights
+with falloff (a gain always: 1 unless fitted). A name the scene has nothing for is an :class:`OptionError`.
 
 The optimizer (Adam) works on the unconstrained ``u``; the Gauss-Newton
 refinement and the uncertainty report work on the physical values
@@ -36,39 +51,53 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxshade import Camera, Material, OptionError, PointLights, Scene
+from jaxshade import Camera, DirectionalLights, Environment, Material, OptionError, PointLights, Scene
 from jaxshade.environment import fibonacci_directions
 
-__all__ = ["NAMES", "COEFFICIENTS", "DEFAULT_FREE", "BOUNDS", "ParamSpec", "Frame", "make_spec", "object_frame",
-           "to_physical", "to_unconstrained", "physical_from_scene", "default_init", "light_starts",
-           "assemble", "check_names", "check_init", "lighting_basis_guess",
+__all__ = ["NAMES", "CLASSIC_NAMES", "COEFFICIENTS", "DEFAULT_FREE", "BOUNDS", "ParamSpec", "Frame", "make_spec",
+           "object_frame", "to_physical", "to_unconstrained", "physical_from_scene", "default_init", "light_starts",
+           "assemble", "assemble_extra", "view_basis", "chart_to_direction", "direction_to_chart",
+           "direction_starts", "check_names", "check_init", "lighting_basis_guess",
            "fibonacci_sphere", "distinct_lights", "mirror_lights", "assignments", "dead_lights", "diffuse_misfit",
            "ranked_assignments", "revive_dead_lights"]
 
-NAMES = ("ka", "kd", "ks", "n", "light_positions", "light_intensities", "ambient")
+NAMES = ("ka", "kd", "ks", "n", "light_positions", "light_intensities", "ambient", "light_directions",
+         "directional_intensities", "environment", "gain", "light_attenuation")
+#: the names of the classic Phong model (a geometry fit frees only these)
+CLASSIC_NAMES = NAMES[:7]
+#: the names whose map is the identity (unbounded physical values)
+_LINEAR = ("light_directions", "environment")
 COEFFICIENTS = ("ka", "kd", "ks")
 DEFAULT_FREE = ("ka", "kd", "ks", "n", "light_positions")
 
 #: Physical bounds used by the projection in the Gauss-Newton refinement (and to clamp inputs to the inverse map).
 BOUNDS = {"ka": (0.0, 1.0), "kd": (0.0, 1.0), "ks": (0.0, 1.0), "n": (1e-3, 1e4),
-          "light_positions": (-np.inf, np.inf), "light_intensities": (0.0, np.inf), "ambient": (0.0, np.inf)}
+          "light_positions": (-np.inf, np.inf), "light_intensities": (0.0, np.inf), "ambient": (0.0, np.inf),
+          "light_directions": (-np.inf, np.inf), "directional_intensities": (0.0, np.inf),
+          "environment": (-np.inf, np.inf), "gain": (0.0, np.inf), "light_attenuation": (0.0, np.inf)}
 
 #: Default initial values (material mid-range, shininess 10).
-DEFAULT_INIT = {"ka": 0.3, "kd": 0.5, "ks": 0.5, "n": 10.0, "light_intensities": 1.0, "ambient": 0.3}
+DEFAULT_INIT = {"ka": 0.3, "kd": 0.5, "ks": 0.5, "n": 10.0, "light_intensities": 1.0, "ambient": 0.3,
+                "directional_intensities": 1.0, "gain": 1.0}
+#: parameters a default start takes from the scene (the falloff, the environment): no neutral value fits all
 #: Default radius of the shell the initial lights lie on, in bounding radii.
 DEFAULT_SHELL = 3.0
 
 _CHANNELS = "rgb"
 _AXES = "xyz"
+#: component names of the [L, k] parameters (default: channels)
+_COMPONENTS = {"light_positions": _AXES, "light_directions": "st", "light_attenuation": "clq"}
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Frame:
-    """The object's bounding sphere: ``center`` float [3], ``radius`` float []."""
+    """The object's bounding sphere: ``center`` float [3], ``radius`` float []; and the view basis ``basis``
+    float [3, 3] (rows e1, e2, a: a the unit axis toward the cameras), the chart of light directions."""
 
     center: jnp.ndarray
     radius: jnp.ndarray
+    basis: jnp.ndarray = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,7 +150,7 @@ class ParamSpec:
             elif len(shp) == 1:
                 out += [f"{n}[{_CHANNELS[c]}]" for c in range(shp[0])]
             else:
-                comp = _AXES if n == "light_positions" else _CHANNELS
+                comp = _COMPONENTS.get(n, _CHANNELS)
                 out += [f"{n}[{j}].{comp[c]}" for j in range(shp[0]) for c in range(shp[1])]
         return out
 
@@ -182,15 +211,92 @@ def check_names(free: Sequence[str], fixed: Mapping[str, Any] | None) -> tuple[t
     return tuple(n for n in NAMES if n in free), fixed
 
 
-def physical_from_scene(scene: Scene) -> dict:
-    """The physical values of every parameter in a scene (JAX arrays)."""
+def physical_from_scene(scene: Scene, basis=None) -> dict:
+    """The physical values of every parameter a scene has (JAX arrays; see the module table): the light
+    directions in the chart of ``basis`` (:func:`view_basis`; default: that of the scene's camera)."""
     m = scene.material
-    return {"ka": m.ka, "kd": m.kd, "ks": m.ks, "n": m.n, "light_positions": scene.lights.positions,
-            "light_intensities": scene.lights.intensities, "ambient": scene.ambient}
+    out = {"ka": m.ka, "kd": m.kd, "ks": m.ks, "n": m.n, "light_positions": scene.lights.positions,
+           "light_intensities": scene.lights.intensities, "ambient": scene.ambient,
+           "gain": jnp.ones((), scene.mesh.verts.dtype)}
+    if scene.directional is not None:
+        b = view_basis(scene) if basis is None else basis
+        out["light_directions"] = direction_to_chart(scene.directional.directions, b)
+        out["directional_intensities"] = scene.directional.intensities
+    if scene.environment is not None:
+        out["environment"] = scene.environment.sh
+    if scene.lights.attenuation is not None:
+        out["light_attenuation"] = scene.lights.attenuation
+    return out
 
 
-def _coerce(name: str, value, shape: tuple, dtype) -> jnp.ndarray:
+def _missing_kind(name: str) -> str:
+    """What a scene needs before ``name`` can be fitted or fixed."""
+    return {"light_directions": "directional lights (Scene(directional=jaxshade.DirectionalLights(...)))",
+            "directional_intensities": "directional lights (Scene(directional=jaxshade.DirectionalLights(...)))",
+            "environment": "an environment (Scene(environment=jaxshade.Environment.constant(0.1)), say)",
+            "light_attenuation": "point lights with falloff (PointLights(attenuation='inverse_square'), say)"}[name]
+
+
+# ----------------------------------------------------------------------------- the chart of light directions
+def view_basis(scene: Scene, cameras: Sequence[Camera] | None = None) -> np.ndarray:
+    """float64 [3, 3]: rows e1, e2, a with ``a`` the unit axis from the object's center toward the cameras
+    (their mean; default: the scene's camera) and e1, e2 completing a right-handed frame."""
+    c = np.asarray(_center_radius(scene)[0], np.float64)
+    cams = [scene.camera] if not cameras else list(cameras)
+    d = np.sum([_unit(np.asarray(cam.eye, np.float64) - c) for cam in cams], axis=0)
+    a = _unit(d if np.linalg.norm(d) > 1e-6 else np.asarray(cams[0].eye, np.float64) - c)
+    e1, e2 = _basis(a)
+    return np.stack([e1, e2, a])
+
+
+def _xp(*arrays):
+    """jax.numpy if any of ``arrays`` is a JAX array (or tracer), else NumPy (float64 on the host)."""
+    return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
+
+
+def chart_to_direction(s, basis):
+    """Unit directions float [..., 3] of stereographic chart coordinates ``s`` float [..., 2]:
+    ``d = (2 s1 e1 + 2 s2 e2 + (1 - |s|^2) a) / (1 + |s|^2)``. ``s = 0`` is the view axis ``a``; |s| = 1 is
+    90 degrees off it; the one point the chart misses is ``-a``, light from straight behind the object,
+    which lights nothing the cameras see. Smooth everywhere (no gradient singularity). NumPy in, NumPy out."""
+    xp = _xp(s, basis)
+    s, b = xp.asarray(s), xp.asarray(basis)
+    q = (s * s).sum(-1, keepdims=True)
+    return (2 * s[..., :1] * b[0] + 2 * s[..., 1:2] * b[1] + (1 - q) * b[2]) / (1 + q)
+
+
+def direction_to_chart(d, basis):
+    """Inverse of :func:`chart_to_direction` for directions float [..., 3] (need not be unit): float [..., 2].
+    A direction within 1e-6 of ``-a`` is moved off it first."""
+    xp = _xp(d, basis)
+    d, b = xp.asarray(d), xp.asarray(basis)
+    d = d / xp.linalg.norm(d, axis=-1, keepdims=True)
+    z = xp.maximum(d @ b[2], -1 + 1e-6)
+    return xp.stack([d @ b[0], d @ b[1]], axis=-1) / (1 + z)[..., None]
+
+
+def direction_starts(basis, num_lights: int, starts: int, *, seed: int = 0, guess=None) -> np.ndarray:
+    """Initial directions of D directional lights for each start: float64 [starts, D, 3].
+
+    The first start is ``guess`` [D, 3] when given; the others are directions of a Fibonacci lattice on the
+    side of the cameras (at most 80 degrees from the view axis), a different one for each light, in an order
+    drawn with ``seed``."""
+    b = np.asarray(basis, np.float64)
+    lattice = fibonacci_sphere(max(8 * starts * max(num_lights, 1), 64))
+    lattice = lattice[lattice @ b[2] > np.cos(np.deg2rad(80.0))]
+    rng = np.random.default_rng(seed)
+    out = np.stack([lattice[rng.choice(len(lattice), num_lights, replace=False)] for _ in range(starts)])
+    if guess is not None and starts:
+        out[0] = _unit(np.asarray(guess, np.float64).reshape(num_lights, 3))
+    return out
+
+
+def _coerce(name: str, value, shape: tuple, dtype, basis=None) -> jnp.ndarray:
     a = np.asarray(value, np.float64)
+    if name == "light_directions" and a.shape[-1:] == (3,):  # directions given as vectors: their chart
+        if not (np.all(np.isfinite(a)) and np.all(np.linalg.norm(a, axis=-1) > 0)):
+            raise OptionError(f"light_directions must be finite non-zero direction vectors, got {value!r}")
+        a = np.asarray(direction_to_chart(a, basis), np.float64)
     if not np.all(np.isfinite(a)):
         raise OptionError(f"value for {name} must be finite, got {value!r}")
     if a.shape == (1,) and shape == ():
@@ -207,60 +313,82 @@ def _coerce(name: str, value, shape: tuple, dtype) -> jnp.ndarray:
 
 
 def make_spec(scene: Scene, free: Sequence[str], *, fixed: Mapping[str, Any] | None = None,
-              rgb: Sequence[str] | None = None) -> tuple[ParamSpec, dict]:
+              rgb: Sequence[str] | None = None, basis=None) -> tuple[ParamSpec, dict]:
     """The parameter spec of a fit and the fixed physical values.
 
     Args:
       scene: supplies the number of lights and every value that is neither free nor in ``fixed``.
       free: names of the free parameters.
-      fixed: {name: value} overriding scene values of non-free parameters.
-      rgb: names among ka, kd, ks, ambient fitted per channel ([3]); default: the
-        shape the scene's value has.
+      fixed: {name: value} overriding scene values of non-free parameters (``light_directions`` as direction
+        vectors [D, 3] or chart coordinates [D, 2]).
+      rgb: names among ka, kd, ks, ambient, gain fitted per channel ([3]); default: the
+        shape the scene's value has (a free gain: per channel).
+      basis: the view basis of the direction chart (:func:`view_basis`; default: the scene camera's).
     Returns:
-      (:class:`ParamSpec`, {name: physical value} for every parameter; free ones
-      hold the scene's value, used only with ``init="scene"``).
+      (:class:`ParamSpec`, {name: physical value} for every parameter the scene has; free ones
+      hold the scene's value, used only with ``init="scene"``). The values also hold ``"direction_basis"``
+      [3, 3] (the chart's basis) when the scene has directional lights.
     """
     free, fixed = check_names(free, fixed)
     rgb = None if rgb is None else tuple(rgb)
     if rgb is not None:
-        bad = [n for n in rgb if n not in ("ka", "kd", "ks", "ambient")]
+        bad = [n for n in rgb if n not in ("ka", "kd", "ks", "ambient", "gain")]
         if bad:
-            raise OptionError(f"rgb= accepts ka, kd, ks, ambient; got {bad}")
+            raise OptionError(f"rgb= accepts ka, kd, ks, ambient, gain; got {bad}")
     dt = scene.mesh.verts.dtype
-    values = physical_from_scene(scene)
+    basis = np.asarray(view_basis(scene) if basis is None else basis, np.float64)
+    values = physical_from_scene(scene, basis)
+    absent = [n for n in (*free, *fixed) if n not in values]
+    if absent:
+        raise OptionError(f"parameter {absent[0]!r} needs a scene with {_missing_kind(absent[0])}")
     L = scene.lights.num_lights
     shapes, out = {}, {}
     for n in NAMES:
+        if n not in values or (n == "gain" and n not in free and n not in fixed):  # no gain: none traced
+            continue
         v = fixed[n] if n in fixed else values[n]
         vshape = tuple(np.shape(v))
         vshape = () if vshape in ((), (1,)) else vshape
-        if n in ("light_positions", "light_intensities"):
+        if n in ("light_positions", "light_intensities", "light_attenuation"):
             shp = (L, 3)
+        elif n in ("light_directions", "directional_intensities"):
+            shp = (scene.directional.num_lights, 2 if n == "light_directions" else 3)
+        elif n == "environment":
+            shp = (9, 3)
         elif n == "n":
             shp = ()
         elif n in free and rgb is not None:
             shp = (3,) if n in rgb else ()
+        elif n == "gain" and n in free:
+            shp = (3,)
         else:
             shp = vshape
         if shp == () and vshape == (3,):  # a free grey parameter started from an RGB scene value
             v = np.mean(np.asarray(v, np.float64))
         shapes[n] = shp
-        out[n] = _coerce(n, v, shp, dt)
-    if scene.lights.attenuation is not None:  # the scene's falloff, held fixed (absent: no falloff term compiled)
-        out["light_attenuation"] = jnp.asarray(scene.lights.attenuation, dt)
-    return ParamSpec(free=free, shapes=tuple((n, shapes[n]) for n in NAMES)), out
+        out[n] = _coerce(n, v, shp, dt, basis)
+    if "light_directions" in out:
+        out["direction_basis"] = jnp.asarray(basis, dt)
+    return ParamSpec(free=free, shapes=tuple((n, shapes[n]) for n in NAMES if n in shapes)), out
 
 
-def object_frame(scene: Scene) -> Frame:
-    """The bounding sphere of the mesh: center of the bounding box, radius to the farthest vertex."""
+def _center_radius(scene: Scene) -> tuple[np.ndarray, float]:
     v = np.asarray(scene.mesh.verts, np.float64)
     used = np.unique(np.asarray(scene.mesh.faces).reshape(-1))
     v = v[used] if used.size else v
     lo, hi = v.min(0), v.max(0)
     c = (lo + hi) / 2
     r = float(np.max(np.linalg.norm(v - c, axis=1))) if len(v) else 1.0
+    return c, (r if r > 0 else 1.0)
+
+
+def object_frame(scene: Scene, cameras: Sequence[Camera] | None = None) -> Frame:
+    """The bounding sphere of the mesh (center of the bounding box, radius to the farthest vertex) and the
+    view basis of ``cameras`` (default: the scene's camera; :func:`view_basis`)."""
+    c, r = _center_radius(scene)
     dt = scene.mesh.verts.dtype
-    return Frame(center=jnp.asarray(c, dt), radius=jnp.asarray(r if r > 0 else 1.0, dt))
+    return Frame(center=jnp.asarray(c, dt), radius=jnp.asarray(r, dt),
+                 basis=jnp.asarray(view_basis(scene, cameras), dt))
 
 
 # ----------------------------------------------------------------------------- the map (the one place)
@@ -272,7 +400,9 @@ def to_physical(u: Mapping[str, jnp.ndarray], frame: Frame) -> dict:
             out[n] = jax.nn.sigmoid(x)
         elif n == "light_positions":
             out[n] = frame.center + frame.radius * x
-        else:  # n, light_intensities, ambient
+        elif n in _LINEAR:
+            out[n] = x
+        else:  # n, intensities, ambient, gain, attenuation
             out[n] = jnp.exp(x)
     return out
 
@@ -291,6 +421,8 @@ def to_unconstrained(phys: Mapping[str, Any], frame: Frame) -> dict:
             out[n] = jnp.log(x) - jnp.log1p(-x)
         elif n == "light_positions":
             out[n] = (x - frame.center) / frame.radius
+        elif n in _LINEAR:
+            out[n] = x
         else:
             out[n] = jnp.log(jnp.maximum(x, 1e-6))
     return out
@@ -299,12 +431,29 @@ def to_unconstrained(phys: Mapping[str, Any], frame: Frame) -> dict:
 def assemble(phys: Mapping[str, jnp.ndarray], fixed: Mapping[str, jnp.ndarray]) -> tuple[Material, PointLights,
                                                                                           jnp.ndarray]:
     """(Material, PointLights, ambient) from free physical values, completed with the fixed ones (and the
-    scene's light falloff, ``fixed["light_attenuation"]`` [L, 3], where :func:`make_spec` found one)."""
+    scene's light falloff, ``light_attenuation`` [L, 3], where :func:`make_spec` found one)."""
     v = {**fixed, **phys}
     mat = Material(ka=v["ka"], kd=v["kd"], ks=v["ks"], n=v["n"])
     lights = PointLights(positions=v["light_positions"], intensities=v["light_intensities"],
                          attenuation=v.get("light_attenuation"))
     return mat, lights, v["ambient"]
+
+
+def assemble_extra(phys: Mapping[str, jnp.ndarray], fixed: Mapping[str, jnp.ndarray]) -> dict:
+    """The rest of the model (:func:`fitting.objective.predict`'s ``extra``): {"directional":
+    DirectionalLights, "environment": Environment, "gain": float [] or [3]}, each where the scene has it (a
+    gain where it is free or fixed, :func:`make_spec`)."""
+    v = {**fixed, **phys}
+    out = {}
+    if "light_directions" in v:
+        out["directional"] = DirectionalLights(directions=chart_to_direction(v["light_directions"],
+                                                                             v["direction_basis"]),
+                                               intensities=v["directional_intensities"])
+    if "environment" in v:
+        out["environment"] = Environment(sh=v["environment"])
+    if "gain" in v:
+        out["gain"] = v["gain"]
+    return out
 
 
 # ----------------------------------------------------------------------------- initialisation
@@ -641,23 +790,27 @@ def check_init(init: Any, free: Sequence[str]) -> None:
 
 def default_init(spec: ParamSpec, values: Mapping[str, jnp.ndarray], frame: Frame, cameras: Sequence[Camera], *,
                  starts: int, seed: int = 0, init: Any = None, guess: np.ndarray | None = None,
-                 candidates: Sequence[np.ndarray] | None = None, surface: tuple | None = None) -> dict:
+                 candidates: Sequence[np.ndarray] | None = None, surface: tuple | None = None,
+                 direction_guess: np.ndarray | None = None) -> dict:
     """Physical initial values of the free parameters for every start: {name: [starts, *shape]}.
 
     Args:
       values: the scene's (or ``fixed``'s) values (:func:`make_spec`).
       init: None (defaults: material mid-range, n = 10, lights on a shell
-        around the object, see :func:`light_starts`); ``"scene"`` (start from
+        around the object, see :func:`light_starts`, directional lights spread on the cameras' side,
+        :func:`direction_starts`; the falloff and the environment from the scene); ``"scene"`` (start from
         the scene's values, light starts beyond the first still multi-start);
         or a dict {name: value} overriding some defaults (a given
-        ``light_positions`` [L, 3] is used for the first start).
+        ``light_positions`` [L, 3] or ``light_directions`` [D, 3] is used for the first start).
       guess: optional data-driven light positions [L, 3] for the first start
         (see :func:`light_starts`); candidates, surface: see :func:`light_starts`.
+      direction_guess: optional data-driven light directions [D, 3] for the first start.
     """
     check_init(init, spec.free)
+    basis = values.get("direction_basis")
     given = {}
     if isinstance(init, Mapping):
-        given = {n: _coerce(n, v, spec.shape(n), values["ka"].dtype) for n, v in init.items()}
+        given = {n: _coerce(n, v, spec.shape(n), values["ka"].dtype, basis) for n, v in init.items()}
     elif init == "scene":
         given = {n: values[n] for n in spec.free}
     dt = values["ka"].dtype
@@ -670,7 +823,13 @@ def default_init(spec: ParamSpec, values: Mapping[str, jnp.ndarray], frame: Fram
             if n in given:
                 pos[0] = np.asarray(given[n], np.float64)
             out[n] = jnp.asarray(pos, dt)
+        elif n == "light_directions":
+            dirs = direction_starts(basis, shp[0], starts, seed=seed, guess=direction_guess)
+            chart = np.asarray(direction_to_chart(dirs, basis), np.float64)
+            if n in given:
+                chart[0] = np.asarray(given[n], np.float64)
+            out[n] = jnp.asarray(chart, dt)
         else:
-            v = given[n] if n in given else jnp.full(shp, DEFAULT_INIT[n], dt)
+            v = given[n] if n in given else (jnp.full(shp, DEFAULT_INIT[n], dt) if n in DEFAULT_INIT else values[n])
             out[n] = jnp.broadcast_to(jnp.asarray(v, dt), (starts,) + shp)
     return out

@@ -49,25 +49,40 @@ from typing import Any, Mapping
 
 import numpy as np
 
-__all__ = ["Truth", "Estimate", "LightEstimate", "Report", "build_report", "assign", "DEFAULT_TOLERANCES",
+from .params import chart_to_direction, direction_to_chart
+
+__all__ = ["Truth", "Estimate", "LightEstimate", "DirectionEstimate", "chart_jacobian", "Report", "build_report",
+           "assign", "DEFAULT_TOLERANCES",
            "Z95", "Verdict", "goodness_of_fit", "estimate_noise", "residual_structure", "QUANTIZATION_SIGMA",
            "quantized", "quantization_patterns"]
 
 Z95 = 1.959963984540054
+#: near-null directions printed by ``str(report)`` (all are in ``Report.near_null``), and components of each
+NEAR_NULL_SHOWN = 6
 #: Relative tolerance per parameter (the success criteria of the recovery benchmark).
 DEFAULT_TOLERANCES = {"ka": 0.01, "kd": 0.01, "ks": 0.01, "n": 0.03, "light_positions": 0.01,
                       "light_intensities": 0.01, "ambient": 0.01,
+                      # light_directions: radians of direction; the others relative
+                      "light_directions": 0.01, "directional_intensities": 0.01, "environment": 0.01, "gain": 0.01,
+                      "light_attenuation": 0.01,
                       # geometry (fitting.geometry): radians; camera distances; bounding radii
                       "camera_rotation": 1e-3, "camera_translation": 1e-3, "pose_rotation": 1e-3,
                       "pose_translation": 1e-3}
 #: Floors of the scale of a parameter whose value is near zero (absolute units).
 SCALE_FLOORS = {"ka": 0.02, "kd": 0.02, "ks": 0.02, "n": 1.0, "light_intensities": 0.02, "ambient": 0.02,
+                "directional_intensities": 0.02, "environment": 0.02, "gain": 0.02, "light_attenuation": 0.02,
                 "camera_rotation": 1.0, "camera_translation": 1.0, "pose_rotation": 1.0, "pose_translation": 1.0}
+
+
+#: Truth fields a scene has only when it has what they describe (None otherwise)
+OPTIONAL_TRUTH = ("light_directions", "directional_intensities", "environment", "gain", "light_attenuation")
 
 
 @dataclasses.dataclass
 class Truth:
-    """Ground-truth values: material, lights, ambient (NumPy)."""
+    """Ground-truth values: material, lights, ambient (NumPy); and where the scene has them, the directional
+    lights (unit ``light_directions`` [D, 3], ``directional_intensities``), the environment's SH coefficients,
+    the point lights' falloff and the gain (1 for a scene)."""
 
     ka: np.ndarray
     kd: np.ndarray
@@ -76,6 +91,11 @@ class Truth:
     light_positions: np.ndarray
     light_intensities: np.ndarray
     ambient: np.ndarray
+    light_directions: np.ndarray | None = None
+    directional_intensities: np.ndarray | None = None
+    environment: np.ndarray | None = None
+    gain: np.ndarray | None = None
+    light_attenuation: np.ndarray | None = None
 
     @classmethod
     def of(cls, obj) -> "Truth":
@@ -84,16 +104,25 @@ class Truth:
             return obj
         if hasattr(obj, "truth") and not hasattr(obj, "material"):
             return cls.of(obj.truth)
+        f64 = lambda x: None if x is None else np.asarray(x, np.float64)  # noqa: E731
         if isinstance(obj, Mapping):
             return cls(**{k: np.asarray(obj[k], np.float64) for k in
-                          ("ka", "kd", "ks", "n", "light_positions", "light_intensities", "ambient")})
+                          ("ka", "kd", "ks", "n", "light_positions", "light_intensities", "ambient")},
+                       **{k: f64(obj.get(k)) for k in OPTIONAL_TRUTH})
         if hasattr(obj, "material") and hasattr(obj, "lights"):
             m = obj.material
+            d = getattr(obj, "directional", None)
+            env = getattr(obj, "environment", None)
+            dirs = None if d is None else np.asarray(d.directions, np.float64)
             return cls(ka=np.asarray(m.ka, np.float64), kd=np.asarray(m.kd, np.float64),
                        ks=np.asarray(m.ks, np.float64), n=np.asarray(m.n, np.float64),
                        light_positions=np.asarray(obj.lights.positions, np.float64),
                        light_intensities=np.asarray(obj.lights.intensities, np.float64),
-                       ambient=np.asarray(obj.ambient, np.float64))
+                       ambient=np.asarray(obj.ambient, np.float64),
+                       light_directions=None if dirs is None else dirs / np.linalg.norm(dirs, axis=-1, keepdims=True),
+                       directional_intensities=None if d is None else f64(d.intensities),
+                       environment=None if env is None else f64(env.sh), gain=np.ones(()),
+                       light_attenuation=f64(obj.lights.attenuation))
         raise TypeError(f"cannot read ground truth from {type(obj).__name__}")
 
 
@@ -154,6 +183,43 @@ class LightEstimate:
     rel_error: float | None = None
     direction_error_deg: float | None = None
     covered: bool | None = None
+
+
+@dataclasses.dataclass
+class DirectionEstimate:
+    """A directional light's direction (when ``light_directions`` are free).
+
+    Attributes:
+      index: the light's index; direction: unit [3] (towards the light); se_deg: angular standard error
+      (worst direction); identifiable: the direction is determined to within its tolerance (radians).
+      truth_index (matched true light), truth [3], error_deg: the angle to it.
+    """
+
+    index: int
+    direction: np.ndarray
+    se_deg: float
+    identifiable: bool
+    truth_index: int | None = None
+    truth: np.ndarray | None = None
+    error_deg: float | None = None
+
+
+def chart_jacobian(s, basis) -> np.ndarray:
+    """d direction / d chart [3, 2] of :func:`fitting.params.chart_to_direction` at ``s`` [2] (float64)."""
+    s = np.asarray(s, np.float64)
+    e1, e2, a = np.asarray(basis, np.float64)
+    q = float(s @ s)
+    d = np.asarray(chart_to_direction(s, basis), np.float64)
+    cols = []
+    for k, e in enumerate((e1, e2)):
+        cols.append((2 * e - 2 * s[k] * a) / (1 + q) - d * 2 * s[k] / (1 + q))
+    return np.stack(cols, axis=1)
+
+
+def _angle_deg(a, b) -> float:
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    c = float(a @ b / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-300))
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
 
 
 def assign(cost: np.ndarray) -> np.ndarray:
@@ -483,6 +549,8 @@ class Report:
       verdict: :class:`Verdict` (goodness of fit; a suspect fit calls no parameter identifiable), or None.
       geometry: a geometry fit's parameters in scene units (:func:`fitting.geometry_verdict.scene_units`:
         each view's eye, target and up with standard errors, the object's pose), or None.
+      directions: one :class:`DirectionEstimate` per directional light (when their directions are free);
+        basis: float [3, 3], the view basis of the direction chart (:func:`fitting.params.view_basis`).
     """
 
     estimates: list
@@ -504,6 +572,8 @@ class Report:
     has_truth: bool = False
     verdict: Verdict | None = None
     geometry: dict | None = None
+    directions: list = dataclasses.field(default_factory=list)
+    basis: np.ndarray | None = None
 
     # ------------------------------------------------------------------ queries
     def __getitem__(self, label: str) -> Estimate:
@@ -516,6 +586,8 @@ class Report:
         """All scalars of parameter ``name`` identifiable (for light_positions: every light's position)."""
         if name == "light_positions" and self.lights:
             return all(light.identifiable for light in self.lights)
+        if name == "light_directions" and self.directions:
+            return all(d.identifiable for d in self.directions)
         es = [e for e in self.estimates if e.name == name]
         return bool(es) and all(e.identifiable for e in es)
 
@@ -531,10 +603,14 @@ class Report:
         exempt = set(exempt)
         out = []
         for e in self.estimates:
-            if e.name == "light_positions" or e.label in exempt:
+            if e.name in ("light_positions", "light_directions") or e.label in exempt or e.truth is None:
                 continue
             if not e.rel_error <= self.tolerances[e.name]:
                 out.append(f"{e.label}: error {e.rel_error:.2%} > {self.tolerances[e.name]:.0%}")
+        tol_deg = math.degrees(self.tolerances["light_directions"])
+        for d in self.directions:
+            if f"direction {d.truth_index}" not in exempt and d.error_deg is not None and not d.error_deg <= tol_deg:
+                out.append(f"directional light {d.index}: direction error {d.error_deg:.3g} deg > {tol_deg:.2g} deg")
         for light in self.lights:
             if f"light {light.truth_index}" in exempt:
                 continue
@@ -552,8 +628,13 @@ class Report:
         errors (a confident wrong answer; a light position: any coordinate)."""
         if not self.has_truth:
             raise ValueError("no truth: call compare(truth) first")
-        out = [e.label for e in self.estimates if e.name != "light_positions" and e.identifiable
-               and e.rel_error > self.tolerances[e.name] and abs(e.error) > k * e.se]
+        out = [e.label for e in self.estimates if e.name not in ("light_positions", "light_directions")
+               and e.identifiable and e.truth is not None and e.rel_error > self.tolerances[e.name]
+               and abs(e.error) > k * e.se]
+        for d in self.directions:
+            if d.identifiable and d.error_deg is not None and d.error_deg > math.degrees(
+                    self.tolerances["light_directions"]) and d.error_deg > k * d.se_deg:
+                out.append(f"direction {d.index}")
         for light in self.lights:
             es = [e for e in self.estimates if e.name == "light_positions" and e.light == light.index]
             if light.identifiable and light.rel_error > self.tolerances["light_positions"] and any(
@@ -563,7 +644,9 @@ class Report:
 
     def unidentifiable(self) -> list[str]:
         """Labels of the parameters flagged not identifiable (``"light j"`` for a whole light position)."""
-        out = [e.label for e in self.estimates if e.name != "light_positions" and not e.identifiable]
+        out = [e.label for e in self.estimates if e.name not in ("light_positions", "light_directions")
+               and not e.identifiable]
+        out += [f"direction {d.index}" for d in self.directions if not d.identifiable]
         return out + [f"light {light.index}" for light in self.lights if not light.identifiable]
 
     # ------------------------------------------------------------------ truth
@@ -571,7 +654,9 @@ class Report:
         """A copy with the errors against ``truth`` (see :class:`Truth`); lights matched by assignment."""
         t = Truth.of(truth)
         rep = dataclasses.replace(self, estimates=[dataclasses.replace(e) for e in self.estimates],
-                                  lights=[dataclasses.replace(light) for light in self.lights], has_truth=True)
+                                  lights=[dataclasses.replace(light) for light in self.lights],
+                                  directions=[dataclasses.replace(d) for d in self.directions], has_truth=True)
+        dperm = self._match_directions(rep.directions, t)
         L = t.light_positions.shape[0]
         c = np.asarray(self.center, np.float64)
         if rep.lights:
@@ -585,11 +670,17 @@ class Report:
             perm = np.arange(L)
         d_true = np.linalg.norm(t.light_positions - c, axis=1)
         for e in rep.estimates:
+            if getattr(t, e.name) is None:
+                continue
             tv = np.asarray(getattr(t, e.name), np.float64)
+            if e.name == "light_directions":
+                tv = np.asarray(direction_to_chart(tv, self.basis), np.float64)
             if e.light is not None:
-                tv = tv[perm[e.light]]
+                order = {"light_directions": dperm, "directional_intensities": dperm}.get(
+                    e.name, np.arange(len(tv)) if e.name == "environment" else perm)
+                tv = tv[order[e.light]]
             if e.component is not None:
-                tv = np.broadcast_to(tv, (3,))[e.component]
+                tv = (tv if tv.ndim == 1 and tv.shape[0] > e.component else np.broadcast_to(tv, (3,)))[e.component]
             tv = float(tv)
             e.truth = tv
             e.error = e.value - tv
@@ -609,7 +700,24 @@ class Report:
             light.direction_error_deg = math.degrees(math.acos(max(-1.0, min(1.0, cosang))))
             es = [e for e in rep.estimates if e.name == "light_positions" and e.light == light.index]
             light.covered = all(e.covered for e in es)
+        for d in rep.directions:
+            j = int(dperm[d.index])
+            d.truth_index, d.truth = j, t.light_directions[j]
+            d.error_deg = _angle_deg(d.direction, d.truth)
         return rep
+
+    @staticmethod
+    def _match_directions(directions: list, t: Truth) -> np.ndarray:
+        """Fitted directional light -> true one (by angle; identity without fitted directions)."""
+        if t.light_directions is None:
+            return np.arange(len(directions))
+        D = t.light_directions.shape[0]
+        if not directions:
+            return np.arange(D)
+        if len(directions) != D:
+            raise ValueError(f"the fit has {len(directions)} directional lights, the truth {D}")
+        cost = np.array([[_angle_deg(d.direction, tt) for tt in t.light_directions] for d in directions])
+        return assign(cost)
 
     def _fit_intensities(self):
         es = [e for e in self.estimates if e.name == "light_intensities"]
@@ -643,6 +751,7 @@ class Report:
             "n_data": self.n_data, "dof": self.dof, "excluded": self.excluded,
             "estimates": [{k: clean(v) for k, v in dataclasses.asdict(e).items()} for e in self.estimates],
             "lights": [{k: clean(v) for k, v in dataclasses.asdict(light).items()} for light in self.lights],
+            "directions": [{k: clean(v) for k, v in dataclasses.asdict(d).items()} for d in self.directions],
             "near_null": [{"eigenvalue": clean(lam), "direction": [[lab, clean(w)] for lab, w in d]}
                           for lam, d in self.near_null],
             "tolerances": dict(self.tolerances),
@@ -663,8 +772,14 @@ class Report:
         for e in self.estimates:
             row = (f"{e.label:24s} {e.value:11.5g} {e.se:10.3g} {'[' + fmt(e.lo) + ', ' + fmt(e.hi) + ']':>25s}  "
                    f"{'yes' if e.identifiable else 'NO':12s}")
-            if self.has_truth:
+            if self.has_truth and e.truth is not None:
                 row += f" {e.truth:10.5g} {e.rel_error:9.3%} {'yes' if e.covered else 'no':>5s}"
+            lines.append(row)
+        for d in self.directions:
+            row = (f"directional light {d.index}: direction ({', '.join(f'{x:.4f}' for x in d.direction)}) +- "
+                   f"{d.se_deg:.2g} deg ({'identifiable' if d.identifiable else 'NOT identifiable'})")
+            if self.has_truth and d.error_deg is not None:
+                row += f"; matched to true light {d.truth_index}: direction error {d.error_deg:.3g} deg"
             lines.append(row)
         for light in self.lights:
             row = (f"light {light.index}: distance {light.distance:.4g} +- {light.distance_se:.2g} "
@@ -678,9 +793,11 @@ class Report:
         lines.append(f"residual noise sigma = {self.sigma:.3g} (identifiability uses {self.sigma_used:.3g}); "
                      f"{self.n_data} residuals, {len(self.estimates)} parameters"
                      + (f", {self.excluded} outlier pixel(s) left out" if self.excluded else ""))
-        for lam, d in self.near_null:
-            comb = " ".join(f"{w:+.2f}*{lab}" for lab, w in d)
+        for lam, d in self.near_null[:NEAR_NULL_SHOWN]:
+            comb = " ".join(f"{w:+.2f}*{lab}" for lab, w in d[:8]) + (" ..." if len(d) > 8 else "")
             lines.append(f"near-null direction (image change {math.sqrt(max(lam, 0)):.2g} per tolerance): {comb}")
+        if len(self.near_null) > NEAR_NULL_SHOWN:
+            lines.append(f"and {len(self.near_null) - NEAR_NULL_SHOWN} more near-null directions (Report.near_null)")
         if self.geometry is not None:
             lines += format_scene_units(self.geometry)
         if self.verdict is not None:
@@ -718,9 +835,27 @@ def _scales(spec, phi, center) -> np.ndarray:
         if name == "light_positions":
             d = float(np.linalg.norm(np.asarray(vals[name])[j] - center))
             out.append(tol * max(d, 1e-6))
+        elif name == "light_directions":  # chart units per radian: (1 + |s|^2) / 2
+            q = float(np.sum(np.asarray(vals[name])[j] ** 2))
+            out.append(tol * (1 + q) / 2)
         else:
             out.append(tol * max(abs(float(v)), SCALE_FLOORS[name]))
     return np.asarray(out, np.float64)
+
+
+def _direction_estimates(spec, phi, cov, Cid, basis, tol: float, trusted: bool) -> list:
+    """One :class:`DirectionEstimate` per directional light (``cov``: the physical covariance [p, p], ``Cid``:
+    the identifiability covariance, both over the free scalars)."""
+    out = []
+    owners = spec.owners()
+    for j in range(spec.shape("light_directions")[0]):
+        idx = [i for i, (name, jj, _) in enumerate(owners) if name == "light_directions" and jj == j]
+        Jd = chart_jacobian(phi[idx], basis)
+        worst = lambda C: float(np.sqrt(max(np.linalg.eigvalsh(Jd @ C[np.ix_(idx, idx)] @ Jd.T).max(), 0.0)))  # noqa
+        d = np.asarray(chart_to_direction(np.asarray(phi[idx], np.float64), basis), np.float64)
+        out.append(DirectionEstimate(index=j, direction=d, se_deg=math.degrees(worst(cov)),
+                                     identifiable=trusted and worst(Cid) <= tol))
+    return out
 
 
 def build_report(spec, phi, r, J, *, frame, fixed: Mapping[str, Any] | None = None, n_data: int | None = None,
@@ -823,7 +958,12 @@ def build_report(spec, phi, r, J, *, frame, fixed: Mapping[str, Any] | None = No
     fixed_int = None
     if fixed is not None and "light_intensities" not in spec.free:
         fixed_int = np.asarray(fixed["light_intensities"], np.float64)
+    basis = None if getattr(frame, "basis", None) is None else np.asarray(frame.basis, np.float64)
+    directions = []
+    if "light_directions" in spec.free:
+        Cid = z ** 2 * (tol_scale[:, None] * (sigma_used ** 2 * Cs + Ss) * tol_scale[None, :])
+        directions = _direction_estimates(spec, phi, cov, Cid, basis, tols["light_directions"], trusted)
     return Report(estimates=estimates, lights=lights, sigma=sigma, sigma_used=sigma_used, rss=rss, n_data=n, dof=dof,
                   eigenvalues=lam, near_null=near, covariance=cov, correlation=corr, center=center, tolerances=tols,
                   intensities_free="light_intensities" in spec.free, fixed_intensities=fixed_int,
-                  excluded=int(excluded), verdict=verdict)
+                  excluded=int(excluded), verdict=verdict, directions=directions, basis=basis)

@@ -47,7 +47,16 @@ from jaxshade.color import srgb_to_linear_numpy
 from . import params as P
 from ._lm import damped_steps
 from ._progress import FitProgress
-from .objective import RenderConfig, RenderData, Renderer, as_camera_list, check_targets, make_renderer, predict
+from .objective import (
+    RenderConfig,
+    RenderData,
+    Renderer,
+    as_camera_list,
+    check_targets,
+    make_renderer,
+    predict,
+    target_masks,
+)
 from .report import Report, Truth, _scales, assign, build_report, goodness_of_fit, quantization_patterns
 
 __all__ = ["fit", "FitResult", "StepInfo", "TRACE_COUNTS", "FitData", "FitStatic", "prepare", "adam_step",
@@ -93,7 +102,8 @@ class FitData:
 
 def _residuals_phys(static: FitStatic, phys: Mapping[str, jnp.ndarray], data: FitData):
     mat, lights, amb = P.assemble(phys, data.fixed)
-    return predict(static.config, data.render, mat, lights, amb) - data.target  # [V, P, 3]
+    extra = P.assemble_extra(phys, data.fixed)
+    return predict(static.config, data.render, mat, lights, amb, extra) - data.target  # [V, P, 3]
 
 
 def loss_fn(static: FitStatic, u: Mapping[str, jnp.ndarray], data: FitData):
@@ -216,6 +226,8 @@ class FitResult:
       search: what the global search did: "assignments" (light sets from the lighting-basis guess under every
         assignment of distinct lights, mirrored included, leading the starts; 0 for interchangeable lights),
         "dead_lights_moved" (lights that lit no sample, moved between the phases).
+      extra: the rest of the fitted model, {"directional": DirectionalLights, "environment": Environment,
+        "gain": float [] or [3]}, each where the fit has it (:func:`fitting.params.assemble_extra`).
     """
 
     material: Material
@@ -240,10 +252,11 @@ class FitResult:
     iterations: int = 0
     start_params: np.ndarray | None = None
     search: dict | None = None
+    extra: dict = dataclasses.field(default_factory=dict)
 
     def images(self) -> np.ndarray:
         """The fitted images [V, M, N, 3] (deferred renderer, identical to :func:`jaxshade.render`)."""
-        return self.renderer.render(self.material, self.lights, self.ambient)
+        return self.renderer.render(self.material, self.lights, self.ambient, self.extra or None)
 
     def compare(self, truth) -> Report:
         """The report with the errors against ``truth`` (a Scene, :class:`fitting.report.Truth` or problem)."""
@@ -259,27 +272,30 @@ class FitResult:
 
 
 def prepare(scene: Scene, targets, *, free=P.DEFAULT_FREE, fixed=None, cameras=None, coverage="hard",
-            shader="phong", terms="combined", rgb=None, raster="auto", pad_to=None, encoding="linear"):
+            shader="phong", terms="combined", rgb=None, raster="auto", pad_to=None, encoding="linear", masks=None):
     """Validate and set up a fit: returns (static, data, renderer, spec values, target images, cameras).
 
     Exposed for tests and benchmarks; :func:`fit` calls it.
     """
-    spec, values = P.make_spec(scene, free, fixed=fixed, rgb=rgb)
     cams = as_camera_list(cameras, scene)
+    spec, values = P.make_spec(scene, free, fixed=fixed, rgb=rgb, basis=P.view_basis(scene, cams))
+    mks = target_masks(targets, cams, masks)
     imgs = check_targets(targets, cams)
     renderer = make_renderer(scene, cams, coverage=coverage, shader=shader, terms=terms, raster=raster,
-                             pad_to=pad_to, encoding=encoding)
+                             pad_to=None if mks else pad_to, encoding=encoding)
+    if mks is not None:
+        renderer = renderer.masked(mks, pad_to=pad_to)
     dt = scene.mesh.verts.dtype
     tgt = renderer.samples_of(imgs)
     bg = renderer.background()
     const, count = 0.0, 0
     for v, img in enumerate(imgs):
         flat = img.reshape(-1, 3)
-        outside = np.ones(len(flat), bool)
+        outside = np.ones(len(flat), bool) if mks is None else mks[v].reshape(-1).copy()
         outside[renderer.pixel[v, :renderer.counts[v]]] = False
         const += float(np.sum((flat[outside] - bg) ** 2))
-        count += flat.size
-    frame = P.object_frame(scene)
+        count += flat.size if mks is None else 3 * int(mks[v].sum())
+    frame = P.object_frame(scene, cams)
     data = FitData(render=renderer.data, target=jnp.asarray(tgt, dt), fixed={k: jnp.asarray(v, dt) for k, v in
                                                                               values.items()},
                    frame=frame, const=jnp.asarray(const, dt), count=jnp.asarray(count, dt),
@@ -313,15 +329,10 @@ def _light_guesses(spec: P.ParamSpec, data: FitData, values, cams, *, seed: int,
     lights are not interchangeable (:func:`fitting.params.distinct_lights`), the guess under every assignment
     of the lights and mirrored, best first (:func:`fitting.params.ranked_assignments`), else None.
     """
-    rd = data.render
-    points, normals = np.asarray(rd.mesh.verts, np.float64), np.asarray(rd.normals, np.float64)
+    points, normals, colors, tgt = _samples_for_guess(data, encoding)
     surface = (points, normals)
     if not use_data:
         return surface, None, None
-    tgt = np.take_along_axis(np.asarray(data.target), np.asarray(rd.slot)[..., None], axis=1).reshape(-1, 3)
-    if encoding == "srgb":  # the lighting basis is linear in radiance
-        tgt = srgb_to_linear_numpy(tgt)
-    colors = np.asarray(rd.mesh.colors, np.float64)
     distinct = P.distinct_lights(spec, values)
     guess = P.lighting_basis_guess(points, normals, colors, tgt, data.frame, spec.num_lights, seed=seed,
                                    intensities=values["light_intensities"] if distinct else None)
@@ -330,6 +341,25 @@ def _light_guesses(spec: P.ParamSpec, data: FitData, values, cams, *, seed: int,
         cands = P.ranked_assignments(guess, points, normals, colors, tgt, data.frame, cams,
                                      values["light_intensities"], values["ambient"], seed=seed)
     return surface, guess, cands
+
+
+def _samples_for_guess(data: FitData, encoding: str):
+    """(points, normals, colors, linear target) float64 [Q, 3] of the G-buffer samples."""
+    rd = data.render
+    tgt = np.take_along_axis(np.asarray(data.target), np.asarray(rd.slot)[..., None], axis=1).reshape(-1, 3)
+    if encoding == "srgb":  # the lighting basis is linear in radiance
+        tgt = srgb_to_linear_numpy(tgt)
+    return (np.asarray(rd.mesh.verts, np.float64), np.asarray(rd.normals, np.float64),
+            np.asarray(rd.mesh.colors, np.float64), tgt)
+
+
+def _direction_guess(spec: P.ParamSpec, data: FitData, *, seed: int, encoding: str) -> np.ndarray | None:
+    """The lighting-basis guess (:func:`fitting.params.lighting_basis_guess`) of the directional lights'
+    directions [D, 3]: candidate lights 10^4 bounding radii away are directional to 1e-4."""
+    points, normals, colors, tgt = _samples_for_guess(data, encoding)
+    far = P.lighting_basis_guess(points, normals, colors, tgt, data.frame, spec.shape("light_directions")[0],
+                                 radii=(1e4,), seed=seed)
+    return None if far is None else far - np.asarray(data.frame.center, np.float64)
 
 
 def _revive(u: dict, frame: P.Frame, surface: tuple, preferred, seed: int):
@@ -563,20 +593,23 @@ class _Setup:
 
 
 def _setup(scene: Scene, targets, *, free, fixed, cameras, coverage, shader, terms, rgb, raster, pad_to,
-           adam_pixels, init, starts: int, seed: int, encoding: str = "linear") -> _Setup:
+           adam_pixels, init, starts: int, seed: int, encoding: str = "linear", masks=None) -> _Setup:
     """Prepare a fit (:func:`prepare`) and draw its ``starts`` initial values (:func:`fitting.params.default_init`)."""
     static, data, renderer, values, imgs, cams = prepare(scene, targets, free=free, fixed=fixed, cameras=cameras,
                                                          coverage=coverage, shader=shader, terms=terms, rgb=rgb,
-                                                         raster=raster, pad_to=pad_to, encoding=encoding)
+                                                         raster=raster, pad_to=pad_to, encoding=encoding,
+                                                         masks=masks)
     spec = static.spec
     data_adam = subset_data(data, renderer, imgs, adam_pixels, pad_to=pad_to)
-    guess = cands = surface = None
+    guess = cands = surface = dguess = None
+    given = lambda name: init == "scene" or (isinstance(init, Mapping) and name in init)  # noqa: E731
     if "light_positions" in spec.free and renderer.config.gbuffer:
         surface, guess, cands = _light_guesses(spec, data_adam, values, cams, seed=seed, encoding=encoding,
-                                               use_data=not (init == "scene" or (isinstance(init, Mapping)
-                                                                                 and "light_positions" in init)))
+                                               use_data=not given("light_positions"))
+    if "light_directions" in spec.free and renderer.config.gbuffer and not given("light_directions"):
+        dguess = _direction_guess(spec, data_adam, seed=seed, encoding=encoding)
     init_phys = P.default_init(spec, values, data.frame, cams, starts=starts, seed=seed, init=init, guess=guess,
-                               candidates=cands, surface=surface)
+                               candidates=cands, surface=surface, direction_guess=dguess)
     dt = data.target.dtype
     u = P.to_unconstrained(init_phys, data.frame)
     u = {k: jnp.asarray(v, dt) for k, v in u.items()}
@@ -769,13 +802,15 @@ def _result(scene: Scene, setup: _Setup, found: _Search, start_losses: np.ndarra
         param_history += lm_best["phist"]
     phys_final = spec.unflatten(jnp.asarray(phi, data.target.dtype))
     mat, lights, amb = P.assemble(phys_final, data.fixed)
+    extra = P.assemble_extra(phys_final, data.fixed)
     # the loss of the returned parameters: the last Gauss-Newton residuals, else the best Adam loss (on the
     # Adam pixel subset when one was used)
     loss = float(np.nanmin(start_losses)) if np.isfinite(start_losses).any() else float(np.nan)
     if r is not None:
         loss = (float(np.asarray(r) @ np.asarray(r)) + float(data.const)) / float(data.count)
-    return FitResult(material=mat, lights=lights, ambient=amb,
-                     scene=scene.replace(material=mat, lights=lights, ambient=amb),
+    kinds = {k: v for k, v in extra.items() if k in ("directional", "environment")}
+    return FitResult(material=mat, lights=lights, ambient=amb, extra=extra,
+                     scene=scene.replace(material=mat, lights=lights, ambient=amb, **kinds),
                      loss=loss, history=np.asarray(history, np.float64),
                      history_starts=np.asarray(found.hist_starts, np.float64).reshape(-1, starts),
                      param_history=np.asarray(param_history, np.float64).reshape(-1, spec.size),
@@ -794,7 +829,7 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         callback: Callable[[StepInfo], None] | None = None, noise_floor: float = 1 / 255,
         tolerances: Mapping[str, float] | None = None, raster: str = "auto",
         adam_pixels: int | None = 1024, robust: bool = True, polish: int = 2, pad_to: int | None = None,
-        noise: float | None = None, restarts: int = 4, encoding: str = "linear"):
+        noise: float | None = None, restarts: int = 4, encoding: str = "linear", masks=None):
     """Recover material, light and ambient parameters from target images of known geometry.
 
     Model: the images :func:`jaxshade.render` makes of ``scene`` seen by
@@ -812,7 +847,10 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         images in [0, 1] (uint8 is scaled by 1/255), one per camera. Sizes must
         match the camera resolutions; NaN or Inf pixels are rejected.
       free: names of the parameters to recover, from "ka", "kd", "ks", "n",
-        "light_positions", "light_intensities", "ambient".
+        "light_positions", "light_intensities", "ambient", and where the scene has what they describe
+        "light_directions" and "directional_intensities" (its DirectionalLights), "environment" (its
+        Environment's SH coefficients), "light_attenuation" (its point lights' falloff), and "gain" (exposure
+        and white balance per channel); see :mod:`fitting.params`.
       fixed: {name: value} for parameters held at a given value instead of the scene's.
       init: None (defaults: ka 0.3, kd 0.5, ks 0.5, n 10, intensities 1,
         ambient 0.3, lights on a shell of 3 bounding radii), "scene", or {name: value}.
@@ -871,6 +909,8 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
       encoding: the targets' color encoding (:data:`jaxshade.color.ENCODINGS`): "linear" (float renders, EXR)
         or "srgb" (8-bit PNG/JPEG values divided by 255). The model shades in linear radiance and is
         encoded before it is compared, so residuals, noise and the verdict are in the targets' values.
+      masks: the pixels to compare (:func:`fitting.objective.target_masks`): bool [M, N] per view; default: a
+        target's alpha channel (> 0.5), else every pixel. Photographs have real backgrounds: mask the object.
     Returns:
       :class:`FitResult`. On KeyboardInterrupt (Ctrl-C) the best parameters
       found so far are returned with ``interrupted=True``.
@@ -889,7 +929,7 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
                                                  init=init)
     setup = _setup(scene, targets, free=free, fixed=fixed, cameras=cameras, coverage=coverage, shader=shader,
                    terms=terms, rgb=rgb, raster=raster, pad_to=pad_to, adam_pixels=adam_pixels, init=init,
-                   starts=starts, seed=seed, encoding=encoding)
+                   starts=starts, seed=seed, encoding=encoding, masks=masks)
     static, data = setup.static, setup.data
     t_prep = time.perf_counter() - t_start
     bar = FitProgress(steps, refine, progress)

@@ -231,6 +231,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "omit it for the built-in default scene")
     r.add_argument("--out", "-o", default="render.png", metavar="PATH.png",
                    help="output image (default: render.png; parent folders are created)")
+    r.add_argument("--encoding", choices=("srgb", "linear"), default="srgb",
+                   help="the PNG's color encoding: 'srgb' (default; as cameras write them, and as jaxshade fit "
+                        "reads 8-bit images) or 'linear' (the radiance values themselves, rounded to 8 bits: the "
+                        "classic assignment's convention)")
     g = r.add_argument_group("shading")
     g.add_argument("--shader", choices=SHADERS, default=None,
                    help="texture = Phong lighting with the color sampled from the texture; "
@@ -422,7 +426,7 @@ def _cmd_render(args) -> int:
     for _ in range(args.repeat):
         warm.append(demo.render_timed(scene, shader=shader, terms=args.terms, plan=first["plan"],
                                       cull_backfaces=cull)[1]["render_s"])
-    demo.save_png(image, out)
+    demo.save_png(image, out, encoding=args.encoding)
     M, N = scene.camera.resolution
     print(f"wrote {out} ({M}x{N}, {source}: {_plural(scene.mesh.num_faces, 'triangle')}, "
           f"{_plural(scene.lights.num_lights, 'light')}, "

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._jit import program_jit
+from .color import check_encoding, linear_to_srgb_numpy
 from .errors import SceneError
 from .lighting import parse_terms
 from .mesh import load_mesh
@@ -280,16 +281,22 @@ def render_timed(scene: Scene, *, shader="phong", terms="combined", plan=None, c
     return np.asarray(img), dict(plan_s=t_plan, render_s=t_render, plan=plan)
 
 
-def to_uint8(image) -> np.ndarray:
-    """float [M, N, 3] in [0, 1] -> uint8 [M, N, 3] (rounded)."""
-    return (np.clip(np.asarray(image, np.float64), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+def to_uint8(image, encoding: str = "linear") -> np.ndarray:
+    """float [M, N, 3] linear values in [0, 1] -> uint8 [M, N, 3] in ``encoding`` ("srgb": sRGB-encoded, then
+    rounded once; "linear": rounded as they are)."""
+    x = np.clip(np.asarray(image, np.float64), 0.0, 1.0)
+    if check_encoding(encoding) == "srgb":
+        x = linear_to_srgb_numpy(x)
+    return (x * 255.0 + 0.5).astype(np.uint8)
 
 
-def save_png(image, path) -> str:
-    """Save a float [M, N, 3] image in [0, 1] (or uint8) with Pillow; creates parent folders."""
+def save_png(image, path, *, encoding: str = "srgb") -> str:
+    """Save an image with Pillow (creates parent folders): a float [M, N, 3] image of linear values in [0, 1]
+    is written in ``encoding`` (default "srgb", the convention of every PNG the project writes and reads, as
+    of cameras); a uint8 image is written as it is."""
     from PIL import Image
 
-    arr = image if np.asarray(image).dtype == np.uint8 else to_uint8(image)
+    arr = image if np.asarray(image).dtype == np.uint8 else to_uint8(image, encoding)
     parent = os.path.dirname(os.path.abspath(path))
     os.makedirs(parent, exist_ok=True)
     Image.fromarray(np.asarray(arr)).save(path)
@@ -427,7 +434,7 @@ def _render_scene_grid(name, scene, out_dir, *, classic, progress, stream):
         else:
             per_combo.setdefault((shader, terms), []).append(t)
         rel = f"{name}/{shader}_{terms}_{key}.png"
-        u8 = to_uint8(img)
+        u8 = to_uint8(img, "srgb")
         save_png(u8, os.path.join(out_dir, rel))
         tiles[(shader, terms, key)] = u8
         images.append(dict(file=rel, shader=shader, terms=terms, lights=key, time_s=t, first_call=first))

@@ -25,6 +25,11 @@ from jaxshade.scenes import data_path
 RES = 24
 
 
+def _background_u8() -> np.ndarray:
+    """The mesh files' background as the PNGs hold it (sRGB, 8 bits)."""
+    return demo.to_uint8(np.asarray(demo.MESH_BACKGROUND, np.float64)[None, None], "srgb")[0, 0].astype(int)
+
+
 def _read(path) -> np.ndarray:
     return np.asarray(Image.open(path).convert("RGB"))
 
@@ -111,7 +116,7 @@ def test_render_plain_obj_default_camera_and_lights(tmp_path, capsys):
     assert "3 lights" in capsys.readouterr().out
     img = _read(out).astype(int)
     assert img.shape == (RES, RES + 8, 3)
-    bg = np.round(np.asarray(demo.MESH_BACKGROUND) * 255).astype(int)
+    bg = _background_u8()
     for corner in (img[0, 0], img[0, -1], img[-1, 0], img[-1, -1]):  # framed: the sphere is inside
         np.testing.assert_array_equal(corner, bg)
     assert np.abs(img[RES // 2, (RES + 8) // 2] - bg).max() > 10  # and it covers the middle
@@ -152,7 +157,7 @@ def test_render_cull_backfaces_auto_culls_a_closed_mesh_only(tmp_path, capsys):
         assert "back faces culled" not in capsys.readouterr().out or mode == "on"
         imgs[mode] = _read(out)
     np.testing.assert_array_equal(imgs["auto"], imgs["off"])
-    bg = np.round(np.asarray(demo.MESH_BACKGROUND) * 255).astype(int)
+    bg = _background_u8()
     inside = np.any(imgs["off"].astype(int) != bg, -1)
     assert inside.mean() > 0.1  # the bowl's inside is drawn
     assert not np.any(np.any(imgs["on"].astype(int) != bg, -1)[inside])  # and it is all back faces
@@ -165,7 +170,7 @@ def test_render_textured_obj_uses_texture(tmp_path, capsys):
     assert cli.main(["render", str(path), "--resolution", f"{RES}x{RES + 8}", "--ks", "0", "--out", str(out)]) == 0
     assert "shader texture" in capsys.readouterr().out  # the default shader of a textured mesh
     img = _read(out).astype(int)
-    covered = np.any(img != np.round(np.asarray(demo.MESH_BACKGROUND) * 255).astype(int), -1)
+    covered = np.any(img != _background_u8(), -1)
     red = covered & (img[..., 0] > img[..., 2] + 20)
     blue = covered & (img[..., 2] > img[..., 0] + 20)
     assert red.sum() > 10 and blue.sum() > 10
@@ -179,7 +184,7 @@ def test_render_textured_obj_uses_texture(tmp_path, capsys):
     want = reference.render_reference(scene, "texture")
     ok = want.raster.reliable(px_tol=1e-3)
     assert ok.mean() > 0.9
-    diff = np.abs(img - np.round(np.clip(want.image, 0, 1) * 255))[ok]
+    diff = np.abs(img - demo.to_uint8(want.image, "srgb"))[ok]  # the PNG is sRGB (jaxshade render's default)
     assert diff.max() <= 1, diff.max()
 
 

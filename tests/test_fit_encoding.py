@@ -54,5 +54,5 @@ def test_bad_encoding_is_named():
     pb = problems.make_problem(1, family="icosphere", resolution=(16, 16), views=1, num_lights=1)
     with pytest.raises(js.OptionError, match="unknown encoding 'sRGB'"):
         fitting.fit(pb.scene, pb.targets, cameras=pb.cameras, encoding="sRGB", **FAST)
-    with pytest.raises(js.OptionError, match="not supported by geometry fits"):
-        fitting.fit(pb.scene, pb.targets, cameras=pb.cameras, free=("camera",), encoding="srgb")
+    with pytest.raises(js.OptionError, match="unknown encoding 'sRGB'"):
+        fitting.fit(pb.scene, pb.targets, cameras=pb.cameras, free=("camera",), encoding="sRGB")

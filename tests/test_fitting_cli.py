@@ -15,6 +15,15 @@ from fitting import problems, solve
 from jaxshade import cli
 
 
+def _write_png(path, linear) -> str:
+    """An 8-bit sRGB PNG of a linear image, as a camera and ``jaxshade render`` write them (encoded from the
+    float image, then rounded once to 8 bits)."""
+    from jaxshade.color import linear_to_srgb_numpy
+
+    Image.fromarray((linear_to_srgb_numpy(np.clip(linear, 0, 1)) * 255 + 0.5).astype(np.uint8)).save(path)
+    return str(path)
+
+
 @pytest.fixture(scope="module")
 def classic(tmp_path_factory):
     """A classic .npy scene dict (3 x N layouts) of a tiny problem, and its two target PNGs."""
@@ -39,11 +48,7 @@ def classic(tmp_path_factory):
 
     cams = [dataclasses.replace(c, focal=cam.focal, up=cam.up) for c in pb.cameras]
     clean = problems.render_views(sc, cams)
-    pngs = []
-    for v in range(2):
-        path = d / f"view{v}.png"
-        Image.fromarray((np.clip(clean[v], 0, 1) * 255 + 0.5).astype(np.uint8)).save(path)
-        pngs.append(str(path))
+    pngs = [_write_png(d / f"view{v}.png", clean[v]) for v in range(2)]
     eyes = [",".join(f"{x:.9g}" for x in np.asarray(c.eye)) for c in pb.cameras]
     return d, str(npy), pngs, eyes, pb
 
@@ -160,28 +165,21 @@ def test_help_states_each_default_once_and_never_for_flags(command, capsys):
     assert "(default: estimated from the targets) (default: None)" not in text
 
 
-def test_fit_srgb_targets_with_the_srgb_encoding(classic, capsys):
-    """8-bit sRGB targets (a camera's PNGs): --encoding srgb converges and records the encoding; the same files
-    read as linear radiance (the default) are a model mismatch, called suspect (exit 3)."""
-    import dataclasses
-
-    from jaxshade.color import linear_to_srgb_numpy
-
+def test_fit_reads_8bit_targets_as_srgb_and_linear_on_request(classic, capsys):
+    """8-bit PNGs (a camera's, jaxshade render's) are sRGB: the default --encoding auto reads them so and records
+    it; the same files taken as linear radiance (--encoding linear) are a model mismatch, called suspect (exit 3).
+    A float .npy target is linear."""
     d, npy, pngs, eyes, pb = classic
-    cam0 = pb.cameras[0]  # the views as the fixture wrote them (shared focal and up)
-    clean = problems.render_views(pb.truth_scene, [dataclasses.replace(c, focal=cam0.focal, up=cam0.up)
-                                                   for c in pb.cameras])
-    srgb = []
-    for v in range(2):  # encoded from the float render, then rounded once to 8 bits, as a camera does
-        path = d / f"srgb{v}.png"
-        Image.fromarray((linear_to_srgb_numpy(clean[v]) * 255 + 0.5).astype(np.uint8)).save(path)
-        srgb.append(str(path))
-    base = ["fit", npy, *srgb, f"--eye={eyes[0]}", f"--eye={eyes[1]}", "--steps", "60", "--starts", "8",
+    base = ["fit", npy, *pngs, f"--eye={eyes[0]}", f"--eye={eyes[1]}", "--steps", "60", "--starts", "8",
             "--keep", "8", "--no-progress"]
-    assert cli.main(base + ["--out", str(d / "out_srgb"), "--encoding", "srgb"]) == 0
-    out = json.loads((d / "out_srgb" / "params.json").read_text())
+    assert cli.main(base + ["--out", str(d / "out_auto")]) == 0
+    out = json.loads((d / "out_auto" / "params.json").read_text())
     assert out["encoding"] == "srgb" and out["report"]["verdict"]["status"] == "converged"
-    assert cli.main(base + ["--out", str(d / "out_as_linear")]) == 3
+    assert cli.main(base + ["--out", str(d / "out_as_linear"), "--encoding", "linear"]) == 3
+    from fitting.cli import _read_image
+
+    np.save(d / "float.npy", np.zeros((4, 4, 3), np.float32))
+    assert _read_image(str(d / "float.npy"))[1] == "linear"
     capsys.readouterr()
 
 
@@ -203,11 +201,7 @@ def test_fit_with_inverse_square_falloff(classic):
                                             attenuation="inverse_square"))
     cam0 = pb.cameras[0]
     clean = problems.render_views(truth, [dataclasses.replace(c, focal=cam0.focal, up=cam0.up) for c in pb.cameras])
-    lit = []
-    for v in range(2):
-        path = d / f"falloff{v}.png"
-        Image.fromarray((np.clip(clean[v], 0, 1) * 255 + 0.5).astype(np.uint8)).save(path)
-        lit.append(str(path))
+    lit = [_write_png(d / f"falloff{v}.png", clean[v]) for v in range(2)]
     argv = ["fit", npy, *lit, f"--eye={eyes[0]}", f"--eye={eyes[1]}", "--steps", "60", "--starts", "8", "--keep",
             "8", "--no-progress", "--falloff", "inverse_square", f"--intensity={inten:.9g}", "--out",
             str(d / "out_falloff")]

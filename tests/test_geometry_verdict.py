@@ -39,7 +39,8 @@ def cat_target(tmp_path_factory):
     d = tmp_path_factory.mktemp("geoverdict")
     truth = js.cat_scene(resolution=RES)
     png = d / "cat_moved_target.png"
-    Image.fromarray((np.clip(np.asarray(js.render(truth)), 0, 1) * 255 + 0.5).astype(np.uint8)).save(png)
+    # an 8-bit sRGB PNG, as jaxshade render writes it (jaxshade fit reads it so)
+    Image.fromarray((np.asarray(js.render(truth, encoding="srgb")) * 255 + 0.5).astype(np.uint8)).save(png)
     return truth, png
 
 

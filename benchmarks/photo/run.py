@@ -1,0 +1,241 @@
+"""Inverse lighting on path-traced images (``make bench-photo``): Mitsuba 3 targets, jaxshade fits.
+
+    python benchmarks/photo/run.py [--quick] [--count 32] [--no-ablations] [--out benchmarks/results/photo]
+
+Each problem of ``benchmarks/photo/problems.py`` (real and generated meshes, Lambertian and rough-plastic
+surfaces, point lights with inverse-square falloff, a directional light, environments, shadows on the object
+and on a ground plane) is rendered by Mitsuba 3's path tracer (``targets.make_targets``, cached in
+``benchmarks/.photo/``) and fitted by :func:`fitting.fit` from two inputs: the linear radiance (as an EXR holds
+it) and the 8-bit sRGB PNG. The fit is told what a user knows of such an image: the mesh, the cameras, the
+light intensities and kinds, the environment; it recovers kd, ks, n and every point light's position and
+directional light's direction (``free``), from a default start and its global search.
+
+Model options (all on: "matching"): the falloff (``PointLights(attenuation="inverse_square")``), the
+directional light and the environment, cast shadows (``jaxshade.Shadows``, when this jaxshade has them), the
+target's encoding, and a mask (the alpha channel; mixed-coverage edge pixels left out). With ``--ablations``
+each option is switched off in turn on the same targets, to show what it buys:
+
+* ``no-falloff``: the classic unattenuated light, its intensity the true one at the object's center distance;
+* ``no-shadows``: the model casts none;
+* ``srgb-as-linear``: the PNG's values taken for linear radiance (PNG input only);
+* ``no-mask``: every pixel compared (the environment's own radiance behind the object, or black).
+
+Reported per problem and fit: the light direction error (degrees; for a point light, its direction from the
+object's center), the light distance error (relative), the kd error (relative to the truth's ``kd_effective``:
+the rough plastic's diffuse lobe is Mitsuba's ``kd`` times a Fresnel factor), the verdict, the fit's seconds.
+A fit is *within goal* when every light is within 2 degrees and kd within 3%; *wrong converged* when its
+verdict is "converged" but it is not within goal. The warm time of each matching fit is measured by
+running it again (compilation excluded: every program is then compiled).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import statistics
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(os.path.dirname(HERE))
+sys.path[:0] = [HERE, os.path.dirname(HERE), ROOT]
+import problems as P  # noqa: E402
+import targets as T  # noqa: E402
+from _common import machine_stamp  # noqa: E402
+
+import fitting  # noqa: E402
+import jaxshade as js  # noqa: E402
+
+#: model options switched off one at a time (see the module docstring)
+ABLATIONS = ("no-falloff", "no-shadows", "srgb-as-linear", "no-mask")
+#: the goals: light directions within 2 degrees and kd within 3%
+GOAL_DEG, GOAL_KD = 2.0, 0.03
+#: a pixel is compared when its coverage is at least this (mixed edge pixels are left out)
+MASK_ALPHA = 0.99
+FIT_OPTIONS = dict(steps=120, starts=16, keep=4, refine=20)
+
+
+def has_shadows() -> bool:
+    return hasattr(js, "Shadows")
+
+
+def start_scene(pb: P.PhotoProblem, option: str) -> js.Scene:
+    """The scene a fit starts from: the truth's mesh, cameras, light kinds and intensities, environment; a
+    default material and light placement (the fit's search finds them), with ``option`` switched off."""
+    sc = pb.scene
+    lights = sc.lights
+    if option == "no-falloff" and lights.num_lights:
+        c = np.asarray(fitting.params.object_frame(sc).center, np.float64)
+        d2 = np.sum((np.asarray(lights.positions, np.float64) - c) ** 2, axis=1, keepdims=True)
+        lights = js.PointLights(positions=lights.positions,
+                                intensities=(np.asarray(lights.intensities, np.float64) / d2).astype(np.float32))
+    directional = sc.directional
+    if directional is not None:  # the fit's own start, not the truth's direction
+        directional = js.DirectionalLights(directions=np.tile(np.float32([0, 0, 1]), (directional.num_lights, 1)),
+                                           intensities=directional.intensities)
+    out = sc.replace(lights=lights, directional=directional, material=js.Material(ka=0.0, kd=0.5, ks=0.3, n=10.0))
+    if has_shadows() and pb.shadows and option != "no-shadows":
+        out = out.replace(shadows=js.Shadows())
+    return out
+
+
+def free_names(pb: P.PhotoProblem) -> tuple:
+    out = ["kd", "ks", "n"]
+    if pb.scene.lights.num_lights:
+        out.append("light_positions")
+    if pb.scene.directional is not None:
+        out.append("light_directions")
+    return tuple(out)
+
+
+def _angle(a, b) -> float:
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    c = float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def light_errors(pb: P.PhotoProblem, res) -> list[dict]:
+    """Per true light: kind, direction error (degrees), distance error (relative; point lights). Point lights
+    are matched to the fitted ones by angle (the report's assignment where the fit has one)."""
+    c = np.asarray(fitting.params.object_frame(pb.scene).center, np.float64)
+    out = []
+    true_pos = np.asarray(pb.scene.lights.positions, np.float64)
+    if len(true_pos):
+        fit_pos = np.asarray(res.lights.positions, np.float64)
+        cost = np.array([[_angle(f - c, t - c) for t in true_pos] for f in fit_pos])
+        perm = fitting.assign(cost)
+        for k, j in enumerate(perm):
+            t, f = true_pos[j], fit_pos[k]
+            out.append({"kind": "point", "direction_deg": _angle(f - c, t - c),
+                        "distance_rel": abs(np.linalg.norm(f - c) / np.linalg.norm(t - c) - 1)})
+    if pb.scene.directional is not None:
+        fit_dirs = np.asarray(res.extra["directional"].directions, np.float64)
+        for t, f in zip(np.asarray(pb.scene.directional.directions, np.float64), fit_dirs):
+            out.append({"kind": "directional", "direction_deg": _angle(f, t), "distance_rel": None})
+    return out
+
+
+def fit_one(pb: P.PhotoProblem, tgt: T.Target, *, source: str, option: str = "matching", warm: bool = False) -> dict:
+    """One fit of problem ``pb`` from its ``source`` ("exr": linear, "png": 8-bit sRGB) with ``option``."""
+    scene = start_scene(pb, option)
+    if source == "exr":
+        targets, encoding = list(tgt.linear), "linear"
+    else:
+        targets = list(tgt.srgb[..., :3])
+        encoding = "linear" if option == "srgb-as-linear" else "srgb"
+    masks = None if option == "no-mask" else [a >= MASK_ALPHA for a in tgt.alpha]
+    kw = dict(cameras=pb.cameras, free=free_names(pb), masks=masks, encoding=encoding, progress=False,
+              **FIT_OPTIONS)
+    res = fitting.fit(scene, targets, **kw)
+    row = {"problem": pb.name, "source": source, "option": option, "seconds": res.seconds,
+           "verdict": res.report.verdict.status if res.report is not None else None}
+    if warm:
+        row["warm_seconds"] = fitting.fit(scene, targets, **kw).seconds
+    kd_true = float(pb.truth["kd_effective"])
+    row["kd"] = float(np.mean(np.asarray(res.material.kd)))
+    row["kd_rel"] = abs(row["kd"] / kd_true - 1)
+    row["lights"] = light_errors(pb, res)
+    row["max_direction_deg"] = max(x["direction_deg"] for x in row["lights"]) if row["lights"] else 0.0
+    dist = [x["distance_rel"] for x in row["lights"] if x["distance_rel"] is not None]
+    row["max_distance_rel"] = max(dist) if dist else None
+    row["within_goal"] = bool(row["max_direction_deg"] <= GOAL_DEG and row["kd_rel"] <= GOAL_KD)
+    row["wrong_converged"] = bool(row["verdict"] == "converged" and not row["within_goal"])
+    return row
+
+
+def summarize(rows: list[dict]) -> list[dict]:
+    """One line per (source, option): counts and medians."""
+    out = []
+    keys = sorted({(r["source"], r["option"]) for r in rows}, key=lambda k: (k[0], (("matching",) + ABLATIONS)
+                                                                              .index(k[1])))
+    for source, option in keys:
+        rs = [r for r in rows if r["source"] == source and r["option"] == option]
+        warm = [r["warm_seconds"] for r in rs if "warm_seconds" in r]
+        out.append({"source": source, "option": option, "fits": len(rs),
+                    "within_goal": sum(r["within_goal"] for r in rs),
+                    "converged": sum(r["verdict"] == "converged" for r in rs),
+                    "wrong_converged": sum(r["wrong_converged"] for r in rs),
+                    "median_direction_deg": statistics.median(r["max_direction_deg"] for r in rs),
+                    "median_kd_rel": statistics.median(r["kd_rel"] for r in rs),
+                    "median_seconds": statistics.median(r["seconds"] for r in rs),
+                    "warm_median_seconds": statistics.median(warm) if warm else None})
+    return out
+
+
+def markdown(rows: list[dict], summary: list[dict], meta: dict) -> str:
+    lines = [f"# Inverse lighting on path-traced images (`make bench-photo`{' --quick' if meta['quick'] else ''})",
+             "", f"{meta['machine']}; {meta['date']}; {meta['problems']} problems, Mitsuba 3 path tracer "
+             f"({meta['spp']} spp, max depth 8), {meta['resolution'][0]} x {meta['resolution'][1]}; "
+             f"shadows in the model: {'yes' if meta['shadows'] else 'NO (this jaxshade has none)'}; "
+             f"fit options {meta['fit_options']}; one run, {meta['wall_minutes']:.1f} min.", "",
+             f"Goal: every light within {GOAL_DEG:g} degrees and kd within {GOAL_KD:.0%} "
+             "(of the truth's effective diffuse reflectance).", "",
+             "| input | model | fits | within goal | converged | wrong converged | median worst light (deg) | "
+             "median kd error | median time (s) | warm median (s) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for s in summary:
+        warm = "-" if s["warm_median_seconds"] is None else f"{s['warm_median_seconds']:.2f}"
+        lines.append(f"| {s['source']} | {s['option']} | {s['fits']} | **{s['within_goal']}/{s['fits']}** "
+                     f"({s['within_goal'] / s['fits']:.0%}) | {s['converged']} | {s['wrong_converged']} | "
+                     f"{s['median_direction_deg']:.3g} | {s['median_kd_rel']:.2%} | {s['median_seconds']:.2f} | "
+                     f"{warm} |")
+    lines += ["", "## Every fit", "", "| problem | input | model | verdict | worst light (deg) | worst distance | "
+              "kd error | within goal | s |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        dist = "-" if r["max_distance_rel"] is None else f"{r['max_distance_rel']:.2%}"
+        lines.append(f"| {r['problem']} | {r['source']} | {r['option']} | {r['verdict']} | "
+                     f"{r['max_direction_deg']:.3g} | {dist} | {r['kd_rel']:.2%} | "
+                     f"{'yes' if r['within_goal'] else 'NO'} | {r['seconds']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="the quick set (7 problems covering every feature)")
+    ap.add_argument("--count", type=int, default=32, help="problems of the full set")
+    ap.add_argument("--spp", type=int, default=256)
+    ap.add_argument("--no-ablations", dest="ablations", action="store_false")
+    ap.add_argument("--sources", default="exr,png", help="comma list of exr, png")
+    ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "photo"),
+                    help="output stem (.md and .json are written)")
+    args = ap.parse_args(argv)
+    if T.mitsuba_python() is None:
+        print("Mitsuba 3 is not installed: run `bash benchmarks/peers/setup.sh mitsuba` (make bench-photo does)")
+        return 2
+    t0 = time.perf_counter()
+    pbs = P.photo_problems(quick=args.quick, count=args.count, spp=args.spp)
+    print(f"{len(pbs)} problems; rendering the targets (cached) ...", flush=True)
+    tgts = T.make_targets(pbs, spp=args.spp)
+    rows = []
+    sources = [s for s in args.sources.split(",") if s]
+    for k, (pb, tgt) in enumerate(zip(pbs, tgts)):
+        for source in sources:
+            options = ["matching"] + ([o for o in ABLATIONS if o != "srgb-as-linear" or source == "png"]
+                                      if args.ablations else [])
+            for option in options:
+                if option == "no-falloff" and not pb.scene.lights.num_lights:
+                    continue
+                if option == "no-shadows" and not (pb.shadows and has_shadows()):
+                    continue
+                row = fit_one(pb, tgt, source=source, option=option, warm=option == "matching")
+                rows.append(row)
+                print(f"[{k + 1}/{len(pbs)}] {pb.name} {source} {option}: {row['verdict']}, worst light "
+                      f"{row['max_direction_deg']:.3g} deg, kd {row['kd_rel']:.2%}, {row['seconds']:.1f} s"
+                      + (f" (warm {row['warm_seconds']:.1f} s)" if "warm_seconds" in row else ""), flush=True)
+    summary = summarize(rows)
+    meta = {"machine": machine_stamp(), "date": time.strftime("%Y-%m-%d"), "problems": len(pbs), "spp": args.spp,
+            "resolution": list(pbs[0].resolution), "quick": args.quick, "shadows": has_shadows(),
+            "fit_options": FIT_OPTIONS, "wall_minutes": (time.perf_counter() - t0) / 60}
+    with open(args.out + ".json", "w") as f:
+        json.dump({"meta": meta, "summary": summary, "rows": rows}, f, indent=1)
+    text = markdown(rows, summary, meta)
+    with open(args.out + ".md", "w") as f:
+        f.write(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
