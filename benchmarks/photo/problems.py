@@ -28,12 +28,12 @@ of the order-2 SH radiance). Mitsuba's ``diffuse`` BSDF of reflectance ``rho`` r
   (light from everywhere is the environment's job) and :func:`mitsuba_spec` refuses any other.
 
 Rough plastic (``surface="roughplastic"``): Mitsuba's ``roughplastic`` (GGX, roughness ``alpha``, interior
-IOR 1.5, ``nonlinear=False``) with ``diffuse_reflectance = kd c``. The truth ``kd`` is that nominal value:
+IOR 1.5, ``nonlinear=False``) with ``diffuse_reflectance = kd c``. The truth ``kd`` is that nominal value.
 Mitsuba scales the diffuse lobe by ``t(cos_i) t(cos_o) / (eta^2 (1 - R_int))`` (the rough interface's
-transmittances and internal reflectance), close to 1 at normal incidence and falling at grazing angles, so a
-Lambertian fit recovers slightly less. The truth's Phong ``ks = 0.01 / alpha^2`` and ``n = 0.5 / alpha^2 -
-0.5`` only approximate the GGX lobe (matched peak height and width at normal viewing, Fresnel 0.04): they are
-reported, not exact.
+transmittances and internal reflectance): measured 0.85 (alpha 0.15) to 0.65 (alpha 0.35) lit and seen along
+the normal (:data:`PLASTIC_DIFFUSE_SCALE`), less at grazing angles; ``truth["kd_effective"]`` is kd times the
+normal-incidence scale, what a Lambertian fit of the diffuse part should come near. The truth's Phong
+``(ks, n)`` (:func:`phong_approximation`) only approximates the GGX lobe: reported, not exact.
 
 Cameras come from :mod:`fitting.problems` (3.2-4 radii away, the object filling ~80% of the view); with a
 ground plane they look down from 20-45 degrees elevation. Lights (1-3 points, white or
@@ -56,7 +56,8 @@ from jaxshade import Camera, DirectionalLights, Environment, Material, Mesh, Poi
 from jaxshade.errors import OptionError, SceneError
 
 __all__ = ["PhotoProblem", "photo_problems", "make_photo_problem", "mitsuba_spec", "envmap_grid", "SURFACES",
-           "LIGHTINGS", "MESHES", "ENVMAP_SHAPE", "RESOLUTION"]
+           "LIGHTINGS", "MESHES", "ENVMAP_SHAPE", "RESOLUTION", "phong_approximation", "fov_y_degrees", "ground_plane",
+           "object_mesh", "PLASTIC_DIFFUSE_SCALE"]
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 SURFACES = ("lambertian", "roughplastic")
@@ -67,6 +68,10 @@ LIGHTINGS = ("point1", "point2", "point3", "directional", "env", "env+point1", "
 #: real meshes, then the make_mesh families
 MESHES = ("cat", "old_h3", "blob", "torus", "icosphere", "ellipsoid", "bumpy", "box", "capsule")
 SELF_SHADOWING = ("cat", "old_h3", "torus")
+#: (alpha, scale): Mitsuba 3.9.1's ``roughplastic`` (GGX, IOR 1.5, nonlinear=False) diffuse lobe over a Lambertian
+#: lobe of the same reflectance, lit and seen along the normal (measured by ``targets.plastic_diffuse_scale``;
+#: a test checks the table against Mitsuba); interpolated linearly in alpha for ``kd_effective``
+PLASTIC_DIFFUSE_SCALE = ((0.15, 0.8526), (0.2, 0.7929), (0.25, 0.7384), (0.3, 0.6902), (0.35, 0.6484))
 ENVMAP_SHAPE = (64, 128)
 RESOLUTION = (128, 128)
 PLASTIC_IOR = 1.5
@@ -86,8 +91,9 @@ class PhotoProblem:
       ground: a ground plane is present (its triangles are the mesh's last ``ground_faces``).
       ground_faces: number of plane triangles at the end of ``scene.mesh.faces`` (0 without a plane).
       shadows: cast shadows are present (on the plane, or the object's own).
-      truth: the parameters to report (JSON-able dict): kd (float), albedo_mean (mean kd c over the object's
-        vertices, RGB), surface, alpha (rough plastic), ks_phong / n_phong (the Phong approximation), lights
+      truth: the parameters to report (JSON-able dict): kd (float), kd_effective (kd times the rough plastic's
+        diffuse scale; kd for Lambertian), albedo_mean (mean kd c over the object's vertices, RGB), surface,
+        alpha (rough plastic), ks_phong / n_phong (the Phong approximation), lights
         (list of dicts: kind, position / direction, distance from the center, intensity), environment SH.
       spec: the Mitsuba spec (:func:`mitsuba_spec`).
     """
@@ -287,6 +293,17 @@ def _sky(up_color, down_color):
     return lambda w: ((up + down) / 2 + (up - down) / 2 * w[:, 1:2] + 0.1 * (up + down) / 2 * (w[:, 0:1] * w[:, 2:3]))
 
 
+def phong_approximation(alpha: float | None) -> tuple[float, float]:
+    """(ks, n) of the Phong lobe that approximates a GGX rough plastic of roughness ``alpha`` (IOR 1.5): the
+    peak height ``F0 / (4 pi alpha^2) * pi = 0.01 / alpha^2`` (Mitsuba's intensities are pi times jaxshade's)
+    and width (Blinn-Phong ``2 / alpha^2 - 2``, a quarter of it for the reflection vector's doubled angle).
+    ``(0, 1)`` for a Lambertian surface (``alpha`` None). An approximation: no Fresnel or shadowing-masking
+    changes with the angles, and a different lobe shape."""
+    if alpha is None:
+        return 0.0, 1.0
+    return 0.01 / alpha ** 2, 0.5 / alpha ** 2 - 0.5
+
+
 def make_photo_problem(index: int, *, mesh: str, lighting: str, surface: str, ground: bool, views: int = 1,
                        seed: int | None = None, resolution: tuple[int, int] = RESOLUTION,
                        spp: int = 256) -> PhotoProblem:
@@ -344,11 +361,13 @@ def make_photo_problem(index: int, *, mesh: str, lighting: str, surface: str, gr
     if environment is not None:
         environment = Environment(sh=f32(environment.sh))
         truth_lights.append({"kind": "environment", "sh": np.asarray(environment.sh, np.float64).tolist()})
-    ks, n = (0.0, 1.0) if alpha is None else (0.01 / alpha ** 2, 0.5 / alpha ** 2 - 0.5)
+    ks, n = phong_approximation(alpha)
     scene = Scene(mesh=Mesh(verts=f32(verts), faces=faces, colors=f32(colors)), camera=cams[0], lights=lights,
                   material=Material(ka=f32(0.0), kd=f32(kd), ks=f32(ks), n=f32(n)), ambient=f32(0.0),
                   background=f32((0.0, 0.0, 0.0)), directional=directional, environment=environment)
-    truth = {"kd": kd, "albedo_mean": (kd * colors[:n_obj].mean(0)).tolist(), "surface": surface, "alpha": alpha,
+    scale = 1.0 if alpha is None else float(np.interp(alpha, *np.transpose(PLASTIC_DIFFUSE_SCALE)))
+    truth = {"kd": kd, "kd_effective": kd * scale, "albedo_mean": (kd * colors[:n_obj].mean(0)).tolist(),
+             "surface": surface, "alpha": alpha,
              "ks_phong": ks if alpha else None, "n_phong": n if alpha else None, "lights": truth_lights}
     name = f"{index:02d}-{mesh}-{lighting}-{surface}" + ("-ground" if ground else "")
     return PhotoProblem(name=name, seed=seed, scene=scene, cameras=cams, mesh_name=mesh, lighting=lighting,

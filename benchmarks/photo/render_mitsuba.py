@@ -160,14 +160,37 @@ def render_spec(mi, path: str) -> dict:
     return done
 
 
+def plastic_diffuse_scale(mi, alphas, angles_deg) -> dict:
+    """{alpha: [scale per angle]}: ``roughplastic``'s diffuse lobe (specular off, reflectance 1) over a
+    Lambertian one (cos / pi), lit along the normal and seen at each angle from it."""
+    out = {}
+    for a in alphas:
+        b = mi.load_dict({"type": "roughplastic", "distribution": "ggx", "alpha": float(a), "int_ior": 1.5,
+                          "nonlinear": False, "diffuse_reflectance": 1.0, "specular_reflectance": 0.0})
+        si = mi.SurfaceInteraction3f()
+        si.wi, si.sh_frame = mi.Vector3f(0, 0, 1), mi.Frame3f(mi.Vector3f(0, 0, 1))
+        row = []
+        for th in np.radians(angles_deg):
+            value = b.eval(mi.BSDFContext(), si, mi.Vector3f(np.sin(th), 0, np.cos(th)))
+            row.append(float(np.asarray(value).ravel()[0]) / (np.cos(th) / np.pi))
+        out[str(a)] = row
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("specs", nargs="+", help="spec .npz files")
+    ap.add_argument("specs", nargs="*", help="spec .npz files")
     ap.add_argument("--variant", default="llvm_ad_rgb", help="llvm_ad_rgb (default) or scalar_rgb")
+    ap.add_argument("--plastic-scale", metavar="ALPHAS", help="print plastic_diffuse_scale of these comma-separated "
+                    "alphas at 0, 30, 60 and 75 degrees (JSON) and exit")
     args = ap.parse_args(argv)
     import mitsuba as mi
 
-    mi.set_variant(args.variant)
+    mi.set_variant("scalar_rgb" if args.plastic_scale else args.variant)
+    if args.plastic_scale:
+        print(json.dumps(plastic_diffuse_scale(mi, [float(a) for a in args.plastic_scale.split(",")],
+                                               [0, 30, 60, 75])))
+        return 0
     _register_vertex_texture(mi)
     total = time.perf_counter()
     for i, path in enumerate(args.specs):

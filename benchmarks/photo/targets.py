@@ -89,21 +89,41 @@ def write_spec(spec: dict, name: str, out_dir: str) -> str:
     return path
 
 
+def mitsuba_python() -> str | None:
+    """The Mitsuba venv's python (``MITSUBA_PYTHON`` overrides), or None when it is not installed."""
+    python = os.environ.get("MITSUBA_PYTHON", MITSUBA_PYTHON)
+    return python if os.path.exists(python) else None
+
+
+def _renderer(args: list[str], **kw) -> subprocess.Popen:
+    python = mitsuba_python()
+    if python is None:
+        raise FileNotFoundError("Mitsuba's python not found: run `bash benchmarks/peers/setup.sh mitsuba` (or set "
+                                "MITSUBA_PYTHON)")
+    env = dict(os.environ)
+    env.setdefault("DRJIT_LIBLLVM_PATH", LLVM)
+    return subprocess.Popen([python, RENDERER, *args], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, **kw)
+
+
+def plastic_diffuse_scale(alphas=tuple(a for a, _ in P.PLASTIC_DIFFUSE_SCALE)) -> dict:
+    """{alpha: [scale at 0, 30, 60, 75 degrees]} of Mitsuba's rough plastic diffuse lobe over a Lambertian
+    one of the same reflectance (``render_mitsuba.plastic_diffuse_scale``)."""
+    proc = _renderer(["--plastic-scale", ",".join(str(a) for a in alphas)])
+    text = proc.communicate()[0]
+    if proc.returncode != 0:
+        raise RuntimeError("render_mitsuba.py --plastic-scale failed:\n" + text[-3000:])
+    return json.loads(text.strip().splitlines()[-1])
+
+
 def run_renderer(paths: list[str], *, variant: str = "llvm_ad_rgb", quiet: bool = False) -> float:
     """Render the spec files not rendered yet in one Mitsuba subprocess (progress lines to stdout);
     returns its wall seconds (0 when all were cached)."""
     todo = [p for p in paths if not os.path.exists(os.path.join(os.path.splitext(p)[0], "done.json"))]
     if not todo:
         return 0.0
-    python = os.environ.get("MITSUBA_PYTHON", MITSUBA_PYTHON)
-    if not os.path.exists(python):
-        raise FileNotFoundError(f"Mitsuba's python {python} not found: run `bash benchmarks/peers/setup.sh "
-                                "mitsuba` (or set MITSUBA_PYTHON)")
-    env = dict(os.environ)
-    env.setdefault("DRJIT_LIBLLVM_PATH", LLVM)
     t = time.perf_counter()
-    proc = subprocess.Popen([python, RENDERER, "--variant", variant, *todo], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    proc = _renderer(["--variant", variant, *todo])
     lines = []
     for line in proc.stdout:
         lines.append(line)
@@ -140,8 +160,15 @@ def make_targets(problems, *, out_dir: str = os.path.join(ROOT, "benchmarks", ".
 
 
 # ----------------------------------------------------------------------------- cross-checks
-def _sphere_scene(kind: str, resolution) -> js.Scene:
-    """A Lambertian icosphere (radius 1, off the image center) with smooth colors under one light kind."""
+#: the cross-check's spheres: label -> (light kind, GGX alpha of a rough plastic or None for Lambertian)
+SPHERES = {"point": ("point", None), "directional": ("directional", None),
+           "constant environment": ("constant environment", None), "sky environment": ("sky environment", None),
+           "point, rough plastic alpha 0.25 (Phong approximation)": ("point", 0.25)}
+
+
+def _sphere_scene(kind: str, resolution, alpha: float | None = None) -> js.Scene:
+    """An icosphere (radius 1, off the image center) with smooth colors under one light kind: Lambertian
+    (``alpha`` None) or with the Phong approximation of a rough plastic (``problems.phong_approximation``)."""
     rng = np.random.default_rng(7)
     verts, faces = P.make_mesh("icosphere", rng)
     verts = verts + np.array([0.25, -0.15, 0.0])  # off center: a flipped or shifted image would show
@@ -150,7 +177,8 @@ def _sphere_scene(kind: str, resolution) -> js.Scene:
                              up=np.array([0.0, 1.0, 0.0], np.float32), fov_y_degrees=40.0, resolution=resolution)
     f32 = lambda x: np.asarray(x, np.float32)  # noqa: E731
     kw = dict(mesh=js.Mesh(verts=f32(verts), faces=faces, colors=f32(colors)), camera=cam,
-              material=js.Material(ka=f32(0), kd=f32(0.8), ks=f32(0), n=f32(1)), ambient=f32(0),
+              material=js.Material(ka=f32(0), kd=f32(0.8), **{k: f32(v) for k, v in zip(
+                  ("ks", "n"), P.phong_approximation(alpha))}), ambient=f32(0),
               background=f32((0, 0, 0)))
     if kind == "point":
         kw["lights"] = js.PointLights(positions=f32([[2.5, 2.0, 2.5]]), intensities=f32([[9.0, 8.0, 7.0]]),
@@ -193,16 +221,17 @@ def crosscheck(*, spp: int = 1024, resolution=(128, 128), out_dir: str = os.path
     pixels: 3 pixels inside the silhouette, brighter than 10% of the maximum), the coverage centroid offset
     (rows, columns) of Mitsuba's alpha from jaxshade's mask, and the problem's comparison.
     """
-    kinds = ("point", "directional", "constant environment", "sky environment")
-    scenes = {k: _sphere_scene(k, resolution) for k in kinds}
-    specs = {k: P.mitsuba_spec(s, [s.camera], spp=spp, integrator=DIRECT) for k, s in scenes.items()}
+    kinds = tuple(SPHERES)
+    scenes = {k: _sphere_scene(light, resolution, alpha) for k, (light, alpha) in SPHERES.items()}
+    specs = {k: P.mitsuba_spec(s, [s.camera], surface="roughplastic" if SPHERES[k][1] else "lambertian",
+                               alpha=SPHERES[k][1], spp=spp, integrator=DIRECT) for k, s in scenes.items()}
     problem = problem or P.photo_problems(quick=True)[0]
-    paths = [write_spec(specs[k], "check-" + k.replace(" ", "-"), out_dir) for k in kinds]
+    paths = [write_spec(specs[k], f"check-{i}", out_dir) for i, k in enumerate(kinds)]
     paths += [write_spec(_with(problem.spec, spp=256), problem.name, out_dir),
               write_spec(_with(problem.spec, spp=256, integrator={"type": "path", "max_depth": 2}),
                          problem.name + "-direct", out_dir)]
     run_renderer(paths, quiet=True)
-    out = {"spp": spp, "resolution": list(resolution), "spheres": {}}
+    out = {"spp": spp, "resolution": list(resolution), "spheres": {}, "plastic_diffuse_scale": plastic_diffuse_scale()}
     for k, path in zip(kinds, paths):
         t = load_target(k, path)
         frags = js.render_with_fragments(scenes[k], shader="phong")
@@ -247,6 +276,16 @@ def crosscheck_markdown(c: dict) -> str:
              "| --- | --- | --- | --- | --- | --- |"]
     for k, s in c["spheres"].items():
         lines.append(f"| {k} | {f(s)} | ({s['offset'][0]:+.3f}, {s['offset'][1]:+.3f}) |")
+    lines += ["", "The first four rows check the units (`problems.py`'s docstring): within Monte Carlo noise of 1, no "
+              "offset (the centroid differences are the hard mask's pixel-center sampling against the box filter's "
+              "area coverage). The last row is no units check: Mitsuba's rough plastic against jaxshade's Lambertian "
+              "kd plus the Phong approximation of its lobe; its diffuse part is scaled as the next table shows.",
+              "", "## Rough plastic: the diffuse lobe's scale", "",
+              "Mitsuba's `roughplastic` (GGX, IOR 1.5, nonlinear=False) diffuse lobe over a Lambertian lobe of the "
+              "same `diffuse_reflectance`, lit along the normal, seen at 0, 30, 60 and 75 degrees (BSDF "
+              "evaluations, `scalar_rgb`); `problems.PLASTIC_DIFFUSE_SCALE` holds the 0-degree column "
+              "(`kd_effective` of the truth).", "", "| alpha | 0 | 30 | 60 | 75 |", "| --- | --- | --- | --- | --- |"]
+    lines += [f"| {a} | " + " | ".join(f"{x:.4f}" for x in row) + " |" for a, row in c["plastic_diffuse_scale"].items()]
     p = c["problem"]
     lines += ["", f"## Shadows and interreflections: `{p['name']}`", "",
               "Mitsuba (256 spp) with the benchmark's integrator (`path`, max_depth 8) and with direct lighting only "
