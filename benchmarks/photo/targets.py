@@ -109,8 +109,8 @@ def _renderer(args: list[str], **kw) -> subprocess.Popen:
 def plastic_diffuse_scale(alphas=tuple(a for a, _ in P.PLASTIC_DIFFUSE_SCALE)) -> dict:
     """{alpha: [scale at 0, 30, 60, 75 degrees]} of Mitsuba's rough plastic diffuse lobe over a Lambertian
     one of the same reflectance (``render_mitsuba.plastic_diffuse_scale``)."""
-    proc = _renderer(["--plastic-scale", ",".join(str(a) for a in alphas)])
-    text = proc.communicate()[0]
+    with _renderer(["--plastic-scale", ",".join(str(a) for a in alphas)]) as proc:
+        text = proc.communicate()[0]
     if proc.returncode != 0:
         raise RuntimeError("render_mitsuba.py --plastic-scale failed:\n" + text[-3000:])
     return json.loads(text.strip().splitlines()[-1])
@@ -123,13 +123,13 @@ def run_renderer(paths: list[str], *, variant: str = "llvm_ad_rgb", quiet: bool 
     if not todo:
         return 0.0
     t = time.perf_counter()
-    proc = _renderer(["--variant", variant, *todo])
     lines = []
-    for line in proc.stdout:
-        lines.append(line)
-        if not quiet:
-            print("  mitsuba " + line, end="", flush=True)
-    if proc.wait() != 0:
+    with _renderer(["--variant", variant, *todo]) as proc:
+        for line in proc.stdout:
+            lines.append(line)
+            if not quiet:
+                print("  mitsuba " + line, end="", flush=True)
+    if proc.returncode != 0:
         raise RuntimeError("render_mitsuba.py failed:\n" + "".join(lines[-30:]))
     return time.perf_counter() - t
 
@@ -301,11 +301,33 @@ def crosscheck_markdown(c: dict) -> str:
 
 
 # ----------------------------------------------------------------------------- the tutorial sample
+def sample_problem() -> P.PhotoProblem:
+    """The tutorial sample's problem: the quick set's first (a torus over a ground plane, one point light with
+    inverse-square falloff, shadows, one view), at 96 x 96."""
+    mesh, lighting, surface, ground, views = P._QUICK[0]
+    return P.make_photo_problem(0, mesh=mesh, lighting=lighting, surface=surface, ground=ground, views=views,
+                                resolution=(96, 96))
+
+
+def sample_scene(truth: dict) -> js.Scene:
+    """The truth :class:`jaxshade.Scene` of a sample's ``truth.json`` (float32)."""
+    f32 = lambda x: np.asarray(x, np.float32)  # noqa: E731
+    m, c, li = truth["mesh"], truth["camera"], truth["lights"]
+    cam = js.Camera(eye=f32(c["eye"]), target=f32(c["target"]), up=f32(c["up"]), focal=f32(c["focal"]),
+                    sensor=f32(c["sensor"]), resolution=tuple(c["resolution"]))
+    return js.Scene(mesh=js.Mesh(verts=f32(m["verts"]), faces=np.asarray(m["faces"], np.int32),
+                                 colors=f32(m["colors"])), camera=cam,
+                    lights=js.PointLights(positions=f32(li["positions"]), intensities=f32(li["intensities"]),
+                                          attenuation=li["attenuation"]),
+                    material=js.Material(**{k: f32(v) for k, v in truth["material"].items()}),
+                    ambient=f32(truth["ambient"]), background=f32(truth["background"]))
+
+
 def write_sample(out: str, *, spp: int = 256) -> dict:
-    """The committed sample: the quick set's torus over a ground plane (one point light, inverse square,
-    shadows, 128 x 128, one view): ``target_linear.npy`` float32 [128, 128, 3], ``target.png`` (8-bit sRGB
-    with alpha), ``alpha.npy``, ``truth.json`` (mesh arrays, camera, lights, material)."""
-    prob = P.photo_problems(quick=True)[0]
+    """Write the committed sample (:func:`sample_problem`) to ``out``: ``target_linear.npy`` float32 [96, 96, 3]
+    (premultiplied linear radiance), ``target.png`` (8-bit sRGB with alpha) and ``truth.json`` (mesh arrays,
+    camera, lights, material: :func:`sample_scene` rebuilds the scene). Returns the truth dict."""
+    prob = sample_problem()
     t = make_targets([prob], spp=spp)[0]
     os.makedirs(out, exist_ok=True)
     np.save(os.path.join(out, "target_linear.npy"), t.linear[0])
@@ -322,7 +344,7 @@ def write_sample(out: str, *, spp: int = 256) -> dict:
                         "attenuation": "inverse_square"},
              "material": {k: arr(getattr(s.material, k)) for k in ("ka", "kd", "ks", "n")},
              "ambient": 0.0, "background": [0.0, 0.0, 0.0], "truth": prob.truth,
-             "mitsuba": {k: v for k, v in prob.spec["meta"].items() if k != "cameras"}, "render_seconds": t.seconds}
+             "mitsuba": {k: v for k, v in prob.spec["meta"].items() if k != "cameras"}}
     with open(os.path.join(out, "truth.json"), "w") as f:
         json.dump(truth, f, separators=(",", ":"))
     return truth
