@@ -190,6 +190,12 @@ def test_mitsuba_direct_lighting_matches_jaxshade_and_the_cache_holds(tmp_path):
         for half in (upper, ~upper):  # each half on its own: a flipped environment brightens one, darkens the other
             assert abs(np.median(ratio[sel & half]) - 1) < 0.015, k
         assert np.abs(T._centroid(t.alpha[0]) - T._centroid(mask.astype(float))).max() < 0.1, k
+    # make_targets: the arrays a fit takes, the PNG's alpha the coverage
+    (t,) = T.make_targets([P.photo_problems(quick=True)[3]], out_dir=str(tmp_path), spp=8, quiet=True)
+    assert t.linear.dtype == np.float32 and t.linear.shape == (1, 128, 128, 3)
+    assert t.srgb.dtype == np.uint8 and t.srgb.shape == (1, 128, 128, 4) and t.alpha.shape == (1, 128, 128)
+    assert 0.1 < t.alpha.mean() < 0.9 and np.array_equal(t.srgb[..., 3], np.round(t.alpha * 255).astype(np.uint8))
+    assert np.all(t.linear[t.alpha == 0] == 0)
     table = T.plastic_diffuse_scale()
     np.testing.assert_allclose([table[str(a)][0] for a, _ in P.PLASTIC_DIFFUSE_SCALE],
                                [v for _, v in P.PLASTIC_DIFFUSE_SCALE], atol=1e-3)

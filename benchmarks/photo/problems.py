@@ -1,6 +1,6 @@
 """The photograph benchmark's problems: jaxshade truth scenes and their Mitsuba 3 path-tracer specs.
 
-:func:`photo_problems` returns deterministic problems (``quick=True``: six that cover every feature), each a
+:func:`photo_problems` returns deterministic problems (``quick=True``: seven that cover every feature), each a
 :class:`PhotoProblem`: a truth :class:`jaxshade.Scene` (ambient 0, background black), one or two cameras at
 128 x 128, and the spec :func:`mitsuba_spec` makes of them for ``render_mitsuba.py``. Meshes (normalized to
 bounding radius 1 at the origin, y up): the bundled cat, the older assignment mesh (``tests/data/
