@@ -1,6 +1,6 @@
 """Mitsuba 3 targets of the photograph benchmark: render (cached), cross-check the units, write the sample.
 
-    python benchmarks/photo/targets.py render [--quick] [--spp 256]    all targets, with timing
+    python benchmarks/photo/targets.py render [--quick] [--spp 256] [--out benchmarks/results/photo_targets.md]
     python benchmarks/photo/targets.py crosscheck [--out benchmarks/results/photo_crosscheck.md]
     python benchmarks/photo/targets.py sample [--out notebooks/data/photo]
 
@@ -350,6 +350,30 @@ def write_sample(out: str, *, spp: int = 256) -> dict:
     return truth
 
 
+def targets_markdown(problems, targets, *, wall: float, build: float, spp: int, variant: str) -> str:
+    """The problem table with each target's render seconds (``targets.py render``'s report)."""
+    from _common import machine_stamp
+
+    views = sum(len(t.seconds) for t in targets)
+    lines = ["# Photograph benchmark: the Mitsuba 3 targets", "",
+             f"`python benchmarks/photo/targets.py render` on {machine_stamp()}.", "",
+             f"{len(problems)} problems, {views} views at {problems[0].resolution[0]} x {problems[0].resolution[1]}, "
+             f"Mitsuba 3.9.1 `{variant}`, `path` max_depth 8, {spp} spp: rendered in {wall:.1f} s (one subprocess; "
+             f"{sum(sum(t.seconds) for t in targets):.1f} s of it in the renders), problems built in {build:.1f} s. "
+             "kd: the truth's (rough plastic: nominal, then `kd_effective`); max: the largest linear value; "
+             "coverage: mean alpha of the first view.", "",
+             "| problem | triangles | views | shadows | kd | lights | max | coverage | seconds |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for p, t in zip(problems, targets):
+        kd = f"{p.truth['kd']:.3f}" + (f" ({p.truth['kd_effective']:.3f})" if p.surface == "roughplastic" else "")
+        lights = ", ".join(li["kind"] + (f" at {li['distance']:.2f}" if "distance" in li else "")
+                           for li in p.truth["lights"])
+        lines.append(f"| {p.name} | {p.scene.mesh.num_faces} | {len(p.cameras)} | {'yes' if p.shadows else 'no'} | "
+                     f"{kd} | {lights} | {t.linear.max():.2f} | {t.alpha[0].mean():.2f} | "
+                     f"{' + '.join(f'{x:.1f}' for x in t.seconds)} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("what", choices=("render", "crosscheck", "sample"))
@@ -362,11 +386,16 @@ def main(argv=None) -> int:
         t = time.perf_counter()
         probs = P.photo_problems(quick=args.quick)
         print(f"{len(probs)} problems built in {time.perf_counter() - t:.1f} s", flush=True)
-        t = time.perf_counter()
+        build, t = time.perf_counter() - t, time.perf_counter()
         targets = make_targets(probs, spp=args.spp or 256, variant=args.variant)
+        wall = time.perf_counter() - t
         views = sum(len(x.seconds) for x in targets)
-        print(f"{len(targets)} targets ({views} views) ready in {time.perf_counter() - t:.1f} s; render seconds "
-              f"summed over views {sum(sum(x.seconds) for x in targets):.1f}", flush=True)
+        print(f"{len(targets)} targets ({views} views) ready in {wall:.1f} s; render seconds summed over views "
+              f"{sum(sum(x.seconds) for x in targets):.1f}", flush=True)
+        if args.out:
+            with open(args.out, "w") as f:
+                f.write(targets_markdown(probs, targets, wall=wall, build=build, spp=args.spp or 256,
+                                         variant=args.variant))
     elif args.what == "crosscheck":
         c = crosscheck(spp=args.spp or 1024)
         md = crosscheck_markdown(c)
