@@ -25,25 +25,36 @@ def world_to_camera(points: jnp.ndarray, camera: Camera) -> jnp.ndarray:
     return points @ R.T + t
 
 
-def project(points_cam: jnp.ndarray, focal: jnp.ndarray) -> jnp.ndarray:
-    """Pinhole projection onto the image plane: ``focal * (X/Z, Y/Z)``.
+def project(points_cam: jnp.ndarray, focal: jnp.ndarray, distortion: jnp.ndarray | None = None) -> jnp.ndarray:
+    """Pinhole projection onto the image plane: ``focal * (X/Z, Y/Z)``, radially distorted if asked.
+
+    With ``distortion = (k1, k2)`` (OpenCV's radial model) the normalized coordinates
+    ``(x, y) = (X/Z, Y/Z)`` become ``(x, y) (1 + k1 r^2 + k2 r^4)``, ``r^2 = x^2 + y^2``, before the
+    focal scaling. None (the default) traces none of it.
 
     The caller guarantees Z > 0 (the rasterizers clip at ``camera.near``
     before projecting), so no guard is needed here.
 
     Args:
       points_cam: float [..., 3] with Z > 0.
+      focal: float []; distortion: optional float [2] (k1, k2).
     Returns:
       float [..., 2] image-plane coordinates (sensor units, origin on the axis).
     """
-    return focal * points_cam[..., :2] / points_cam[..., 2:3]
+    if distortion is None:
+        return focal * points_cam[..., :2] / points_cam[..., 2:3]
+    xy = points_cam[..., :2] / points_cam[..., 2:3]
+    k = distortion.astype(xy.dtype)
+    r2 = jnp.sum(xy * xy, axis=-1, keepdims=True)
+    return focal * xy * (1 + r2 * (k[0] + k[1] * r2))
 
 
 def to_pixels(points_img: jnp.ndarray, camera: Camera) -> jnp.ndarray:
     """Image-plane coordinates to continuous pixel coordinates (column x, row y).
 
-    The H x W plane centered on the axis maps onto [0, N] x [0, M]; pixel
-    (i, j) has its center at (x, y) = (j + 0.5, i + 0.5).
+    The H x W plane, whose center is ``camera.principal`` away from the axis, maps
+    onto [0, N] x [0, M]; pixel (i, j) has its center at (x, y) = (j + 0.5, i + 0.5).
+    So the axis lands on ``(camera.cx, camera.cy)``.
 
     Args:
       points_img: float [..., 2].
@@ -53,10 +64,10 @@ def to_pixels(points_img: jnp.ndarray, camera: Camera) -> jnp.ndarray:
     M, N = camera.resolution
     H, W = camera.sensor[0], camera.sensor[1]
     scale = jnp.stack([N / W, M / H]).astype(points_img.dtype)
-    offset = jnp.stack([W / 2, H / 2]).astype(points_img.dtype)
+    offset = (jnp.stack([W / 2, H / 2]) + camera.principal).astype(points_img.dtype)
     return (points_img + offset) * scale
 
 
 def camera_to_pixels(points_cam: jnp.ndarray, camera: Camera) -> jnp.ndarray:
-    """``to_pixels(project(points_cam))``. float [..., 3] (Z > 0) -> float [..., 2]."""
-    return to_pixels(project(points_cam, camera.focal.astype(points_cam.dtype)), camera)
+    """``to_pixels(project(points_cam))`` with the camera's distortion. float [..., 3] (Z > 0) -> float [..., 2]."""
+    return to_pixels(project(points_cam, camera.focal.astype(points_cam.dtype), camera.distortion), camera)

@@ -5,9 +5,12 @@ Conventions (fixed for the whole project):
 * World space is right-handed. The camera frame has x to the right, y down and
   z forward (the viewing direction); its rotation is proper (det +1).
 * A point at camera coordinates (X, Y, Z) lands on the image plane at
-  ``(focal X / Z, focal Y / Z)``; the H x W plane is centered on the optical
-  axis; pixel (row i, column j) covers ``[j, j+1] x [i, i+1]`` in pixel units
-  with its center at ``(j + 0.5, i + 0.5)``; ``image[i, j]``, row 0 at the top.
+  ``(focal x, focal y)``, ``(x, y) = (X / Z, Y / Z)`` (times ``1 + k1 r^2 + k2 r^4``,
+  ``r^2 = x^2 + y^2``, for a camera with radial ``distortion``); the H x W
+  plane's center is offset from the optical axis by the camera's ``principal``
+  point offset (default (0, 0): centered); pixel (row i, column j) covers
+  ``[j, j+1] x [i, i+1]`` in pixel units with its center at ``(j + 0.5, i + 0.5)``;
+  ``image[i, j]``, row 0 at the top.
 * Images are float arrays [M, N, 3] in [0, 1].
 * Arrays are leaves (traced, differentiable, batchable with ``vmap``); options
   that decide shapes or code paths (resolution, texture wrap mode, near plane)
@@ -230,10 +233,11 @@ class Camera:
     """A look-at pinhole camera (see the module docstring for the conventions).
 
     Other forms convert exactly (:mod:`jaxshade.conventions`):
-    :meth:`from_matrices` / :meth:`as_matrices` (R, t, K), :meth:`from_fov`,
-    :meth:`from_opengl` / :meth:`as_opengl` and :meth:`from_pytorch3d` /
-    :meth:`as_pytorch3d`. A camera whose principal point is not the image
-    center cannot be represented: those constructors raise :class:`SceneError`.
+    :meth:`from_matrices` / :meth:`as_matrices` (R, t, K), :meth:`from_opencv` /
+    :meth:`as_opencv`, :meth:`from_fov`, :meth:`from_opengl` / :meth:`as_opengl`
+    and :meth:`from_pytorch3d` / :meth:`as_pytorch3d`. The principal point may be
+    anywhere inside the image (outside: :class:`SceneError`); skew cannot be
+    represented (:class:`SceneError`).
 
     Attributes:
       eye: float [3] camera center in world space.
@@ -244,6 +248,19 @@ class Camera:
       resolution: static (M, N): image height and width in pixels.
       near: static float > 0: triangles are clipped against the plane
         Z = near (camera depth). Geometry behind it is never drawn.
+      principal: float [2] (px, py) offset of the principal point (where the
+        optical axis meets the image plane) from the sensor's center, in sensor
+        units, x right and y down; default (0, 0), the image center. In pixels
+        :attr:`cx` ``= N / 2 + px N / W``, :attr:`cy` ``= M / 2 + py M / H``
+        (sensor units, so a change of resolution keeps the point where it is on
+        the sensor). A leaf: differentiable, batchable, and it costs one add.
+        It must lie inside the image (:func:`jaxshade.validate_scene`).
+      distortion: optional float [2] (k1, k2), OpenCV's radial distortion
+        ``x_d = x (1 + k1 r^2 + k2 r^4)`` of the normalized coordinates
+        ``x = X / Z``, ``y = Y / Z``. It moves the projected vertices; triangles
+        stay straight between them (exact for the vertices, an approximation
+        inside long triangles: see docs/concepts.md). None (default): no
+        distortion, and none is traced.
     """
 
     eye: jnp.ndarray
@@ -253,6 +270,8 @@ class Camera:
     sensor: jnp.ndarray
     resolution: tuple = (512, 512)
     near: float = 1e-2
+    principal: jnp.ndarray = None
+    distortion: Optional[jnp.ndarray] = None
 
     def __post_init__(self):
         set_ = object.__setattr__
@@ -269,6 +288,18 @@ class Camera:
         if sensor.shape != (2,):
             raise SceneError(f"Camera.sensor must be (H, W), got shape {tuple(sensor.shape)}")
         set_(self, "sensor", sensor)
+        if self.principal is None:
+            principal = jnp.zeros((2,), focal.dtype)
+        else:
+            principal = _float_array(self.principal, "Camera.principal")
+            if principal.shape != (2,):
+                raise SceneError(f"Camera.principal must be (px, py), got shape {tuple(principal.shape)}")
+        set_(self, "principal", principal)
+        if self.distortion is not None:
+            distortion = _float_array(self.distortion, "Camera.distortion")
+            if distortion.shape != (2,):
+                raise SceneError(f"Camera.distortion must be (k1, k2), got shape {tuple(distortion.shape)}")
+            set_(self, "distortion", distortion)
         set_(self, "resolution", _resolution(self.resolution))
         near = float(self.near)
         if not (near > 0 and np.isfinite(near)):
@@ -277,23 +308,28 @@ class Camera:
 
     # ------------------------------------------------------------------ other conventions
     @classmethod
-    def _from_frame(cls, R, t, fx, fy, resolution, near) -> "Camera":
-        """The look-at camera of world-to-camera R, t (jaxshade's frame) and pixel focals fx, fy."""
+    def _from_frame(cls, R, t, fx, fy, cx, cy, resolution, near, distortion=None) -> "Camera":
+        """The look-at camera of world-to-camera R, t (jaxshade's frame), pixel focals fx, fy and principal
+        point cx, cy (pixels)."""
         res = _resolution(resolution)
         eye, target, up = C.frame_from_rt(R, t)
         sensor = jnp.stack([jnp.asarray(res[0], fy.dtype), res[1] * fy / fx])
-        return cls(eye=eye, target=target, up=up, focal=fy, sensor=sensor, resolution=res, near=near)
+        return cls(eye=eye, target=target, up=up, focal=fy, sensor=sensor, resolution=res, near=near,
+                   principal=C.sensor_principal(cx, cy, fx, fy, res).astype(fy.dtype), distortion=distortion)
 
     @classmethod
-    def from_matrices(cls, R, t, K, resolution, *, near: float = 1e-2) -> "Camera":
+    def from_matrices(cls, R, t, K, resolution, *, near: float = 1e-2, distortion=None) -> "Camera":
         """The camera ``x ~ K (R X + t)`` in jaxshade's frame (x right, y down, z forward).
 
         Args:
           R: float [3, 3] world-to-camera rotation (proper); t: float [3].
           K: float [3, 3] ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` in pixels, continuous pixel
-            coordinates (pixel (i, j) centered at (j + 0.5, i + 0.5)). cx, cy must be the image
-            center (N/2, M/2), else :class:`SceneError`; fx != fy (non-square pixels) is fine.
+            coordinates (pixel (i, j) centered at (j + 0.5, i + 0.5); for OpenCV's K, whose pixel
+            centers are at integers, use :meth:`from_opencv`). cx, cy anywhere inside the image
+            ([0, N] x [0, M]), else :class:`SceneError`; fx != fy (non-square pixels) is fine; skew
+            raises :class:`SceneError`.
           resolution: (M, N).
+          distortion: optional (k1, k2), radial (see :attr:`distortion`).
         """
         R = C.matrix_arg(R, (3, 3), "R")
         t = C.matrix_arg(t, (3,), "t").astype(R.dtype)
@@ -301,7 +337,26 @@ class Camera:
         C.check_rotation(R)
         res = _resolution(resolution)
         C.check_intrinsics(K, res)
-        return cls._from_frame(R, t, K[0, 0], K[1, 1], res, near)
+        return cls._from_frame(R, t, K[0, 0], K[1, 1], K[0, 2], K[1, 2], res, near, distortion)
+
+    @classmethod
+    def from_opencv(cls, R, t, K, resolution, dist=None, *, near: float = 1e-2) -> "Camera":
+        """The camera of OpenCV's ``R``, ``t`` (``X_cam = R X + t``, x right, y down, z forward: jaxshade's
+        frame), camera matrix ``K`` and ``distCoeffs`` ``dist``.
+
+        OpenCV's K puts pixel centers at integer coordinates: ``cx = cx_opencv + 0.5``, ``cy = cy_opencv + 0.5``
+        (:data:`jaxshade.conventions.OPENCV_SHIFT`). ``dist`` (k1, k2[, p1, p2[, k3, ...]]) may be None or
+        radial only: nonzero tangential or higher-order terms raise :class:`SceneError`. (For ``rvec``, use
+        ``cv2.Rodrigues(rvec)[0]`` as R.)
+
+        Args:
+          R: float [3, 3]; t: float [3] (``tvec``); K: float [3, 3]; resolution: (M, N) = (rows, columns);
+          dist: optional float [>= 2].
+        """
+        K = C.matrix_arg(K, (3, 3), "K")
+        dt = C.matrix_arg(R, (3, 3), "R").dtype
+        return cls.from_matrices(R, t, C.from_opencv_intrinsics(K.astype(dt)), resolution, near=near,
+                                 distortion=C.opencv_distortion(dist, dt))
 
     @classmethod
     def from_fov(cls, eye, target, up, fov_y_degrees, resolution, *, near: float = 1e-2) -> "Camera":
@@ -320,17 +375,19 @@ class Camera:
 
     @classmethod
     def from_opengl(cls, view, proj, resolution, *, near: float | None = None) -> "Camera":
-        """The camera of an OpenGL view matrix and symmetric perspective projection (both [4, 4],
-        column-vector convention: ``clip = proj @ view @ [X, 1]``; the camera looks down -z, y up).
+        """The camera of an OpenGL view matrix and perspective projection (both [4, 4], column-vector
+        convention: ``clip = proj @ view @ [X, 1]``; the camera looks down -z, y up).
 
-        ``near`` defaults to the projection's near plane. An off-center frustum raises :class:`SceneError`.
+        ``near`` defaults to the projection's near plane. An off-center frustum (``glFrustum`` with
+        ``l != -r`` or ``b != -t``: proj[0, 2], proj[1, 2] nonzero) gives the principal point
+        ``cx = (1 - proj[0, 2]) N / 2``, ``cy = (1 + proj[1, 2]) M / 2``.
         """
         res = _resolution(resolution)
-        R, t, fx, fy, gl_near = C.from_opengl(view, proj, res)
+        R, t, fx, fy, cx, cy, gl_near = C.from_opengl(view, proj, res)
         near = gl_near if near is None else near
         if near is None:
             raise SceneError("the projection is traced: give near= (the static near plane) explicitly")
-        return cls._from_frame(R, t, fx, fy, res, near)
+        return cls._from_frame(R, t, fx, fy, cx, cy, res, near)
 
     @classmethod
     def from_pytorch3d(cls, R, T, resolution, *, fov=None, focal_length=None, principal_point=None,
@@ -343,38 +400,69 @@ class Camera:
             the shorter image side) with its ``aspect_ratio``; or
           focal_length: ``PerspectiveCameras``'s, a scalar or (fx, fy), in NDC units (``in_ndc=True``,
             the shorter side spans [-1, 1]) or pixels (``in_ndc=False``), with ``principal_point``
-            (default: centered; anything else raises :class:`SceneError`).
+            (default: centered) in the same units: NDC (x left, y up, (0, 0) the center) or pixels (cx, cy).
         """
         res = _resolution(resolution)
-        R, t, fx, fy = C.from_pytorch3d(R, T, res, fov=fov, focal_length=focal_length,
-                                        principal_point=principal_point, in_ndc=in_ndc, aspect_ratio=aspect_ratio,
-                                        degrees=degrees)
-        return cls._from_frame(R, t, fx, fy, res, near)
+        R, t, fx, fy, cx, cy = C.from_pytorch3d(R, T, res, fov=fov, focal_length=focal_length,
+                                                principal_point=principal_point, in_ndc=in_ndc,
+                                                aspect_ratio=aspect_ratio, degrees=degrees)
+        return cls._from_frame(R, t, fx, fy, cx, cy, res, near)
+
+    # ------------------------------------------------------------------ intrinsics in pixels
+    @property
+    def cx(self) -> jnp.ndarray:
+        """float []: the principal point's column coordinate in pixels, ``N / 2 + principal[0] N / W``."""
+        return C.pixel_principal(self.principal, self.sensor, self.resolution)[0]
+
+    @property
+    def cy(self) -> jnp.ndarray:
+        """float []: the principal point's row coordinate in pixels, ``M / 2 + principal[1] M / H``."""
+        return C.pixel_principal(self.principal, self.sensor, self.resolution)[1]
+
+    def _pixel_intrinsics(self):
+        """(R, t, fx, fy, cx, cy): the look-at frame, the focals and the principal point in pixels."""
+        R, t = C.look_at(self.eye, self.target, self.up)
+        fx, fy = C.pixel_focals(self.focal, self.sensor, self.resolution)
+        cx, cy = C.pixel_principal(self.principal, self.sensor, self.resolution)
+        return R, t, fx, fy, cx, cy
 
     def as_matrices(self) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
         """(R [3, 3], t [3], K [3, 3]): ``X_cam = R X + t`` and pixel ``(u, v, 1) ~ K X_cam``
-        (see :meth:`from_matrices`)."""
-        R, t = C.look_at(self.eye, self.target, self.up)
-        return R, t, C.intrinsic_matrix(*C.pixel_focals(self.focal, self.sensor, self.resolution), self.resolution)
+        (see :meth:`from_matrices`; the distortion, if any, is :attr:`distortion`)."""
+        R, t, fx, fy, cx, cy = self._pixel_intrinsics()
+        return R, t, C.intrinsic_matrix(fx, fy, cx, cy)
+
+    def as_opencv(self) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+        """(R [3, 3], t [3], K [3, 3], dist [5]) in OpenCV's convention (see :meth:`from_opencv`): K's
+        principal point is ``(cx - 0.5, cy - 0.5)``; ``dist = (k1, k2, 0, 0, 0)`` (zeros without distortion),
+        ready for ``cv2.projectPoints(X, cv2.Rodrigues(R)[0], t, K, dist)``."""
+        R, t, K = self.as_matrices()
+        k = jnp.zeros((2,), K.dtype) if self.distortion is None else self.distortion.astype(K.dtype)
+        return R, t, C.to_opencv_intrinsics(K), jnp.concatenate([k, jnp.zeros((3,), K.dtype)])
 
     def as_opengl(self, *, far: float, near: float | None = None) -> tuple[jnp.ndarray, jnp.ndarray]:
-        """(view [4, 4], proj [4, 4]) in OpenGL's convention (see :meth:`from_opengl`); ``near``
-        defaults to ``self.near``."""
-        R, t = C.look_at(self.eye, self.target, self.up)
-        fx, fy = C.pixel_focals(self.focal, self.sensor, self.resolution)
-        return C.to_opengl(R, t, fx, fy, self.resolution, near=self.near if near is None else float(near),
+        """(view [4, 4], proj [4, 4]) in OpenGL's convention (see :meth:`from_opengl`; an off-center principal
+        point gives an off-center frustum); ``near`` defaults to ``self.near``. OpenGL has no lens distortion:
+        a camera with :attr:`distortion` raises :class:`SceneError`."""
+        self._no_distortion("OpenGL")
+        return C.to_opengl(*self._pixel_intrinsics(), self.resolution, near=self.near if near is None else float(near),
                            far=float(far))
+
+    def _no_distortion(self, what: str) -> None:
+        if self.distortion is not None:
+            raise SceneError(f"{what} cameras have no lens distortion: this camera's distortion (k1, k2) cannot be "
+                             "converted (set distortion=None first to convert the pinhole part)")
 
     def as_pytorch3d(self, *, in_ndc: bool = True) -> dict:
         """PyTorch3D ``PerspectiveCameras`` arguments: {"R" [3, 3], "T" [3], "focal_length" [2],
-        "principal_point" [2], "image_size" (M, N), "in_ndc"} (add a leading batch axis for PyTorch3D).
+        "principal_point" [2], "image_size" (M, N), "in_ndc"} (add a leading batch axis for PyTorch3D);
+        ``principal_point`` in NDC (``(N/2 - cx) / s, (M/2 - cy) / s``, ``s = min(M, N) / 2``) or pixels (cx, cy).
 
         For ``FoVPerspectiveCameras``: ``fov = 2 atan(1 / focal_length[1])`` (NDC) and
         ``aspect_ratio = focal_length[1] / focal_length[0]``.
         """
-        R, t = C.look_at(self.eye, self.target, self.up)
-        fx, fy = C.pixel_focals(self.focal, self.sensor, self.resolution)
-        return C.to_pytorch3d(R, t, fx, fy, self.resolution, in_ndc=in_ndc)
+        self._no_distortion("PyTorch3D")
+        return C.to_pytorch3d(*self._pixel_intrinsics(), self.resolution, in_ndc=in_ndc)
 
 
 #: named point-light falloffs (``PointLights(attenuation=...)``): (constant, linear, quadratic) coefficients

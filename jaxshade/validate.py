@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import conventions as C
 from .errors import SceneError
 from .raster.common import concrete
 from .types import Scene
@@ -55,18 +56,39 @@ def _check_mesh(m):
 
 
 def _check_camera(c):
-    for name in ("eye", "target", "up", "focal", "sensor"):
+    for name in ("eye", "target", "up", "focal", "sensor", "principal"):
         _finite(f"Camera.{name}", getattr(c, name))
     if float(np.asarray(c.focal)) <= 0:
         raise SceneError(f"Camera.focal must be positive, got {float(c.focal)}")
     if np.any(np.asarray(c.sensor) <= 0):
         raise SceneError(f"Camera.sensor (H, W) must be positive, got {tuple(np.asarray(c.sensor))}")
+    C.check_principal_point(c.cx, c.cy, c.resolution, "Camera.principal")
+    if c.distortion is not None:
+        _finite("Camera.distortion", c.distortion)
+        _check_distortion(c)
     fwd = np.asarray(c.target, np.float64) - np.asarray(c.eye, np.float64)
     if np.linalg.norm(fwd) == 0:
         raise SceneError("Camera.eye and Camera.target coincide: the viewing direction is undefined")
     if np.linalg.norm(np.cross(fwd, np.asarray(c.up, np.float64))) <= 1e-12 * np.linalg.norm(fwd) * max(
             np.linalg.norm(c.up), 1e-300):
         raise SceneError("Camera.up is parallel to the viewing direction (or zero): the camera roll is undefined")
+
+
+def _check_distortion(c):
+    """The radial map ``r -> r (1 + k1 r^2 + k2 r^4)`` must increase until it reaches the image's farthest corner
+    (normalized distorted radius): else the image folds over itself (a strong negative k1)."""
+    k1, k2 = (float(k) for k in np.asarray(c.distortion, np.float64))
+    M, N = c.resolution
+    fx, fy = (float(f) for f in C.pixel_focals(np.float64(c.focal), np.asarray(c.sensor, np.float64), c.resolution))
+    cx, cy = float(c.cx), float(c.cy)
+    corner = max(np.hypot((u - cx) / fx, (v - cy) / fy) for u in (0, N) for v in (0, M))
+    r = np.linspace(0.0, 4.0 * corner, 4097)
+    slope = 1 + 3 * k1 * r ** 2 + 5 * k2 * r ** 4
+    reached = np.nonzero(r * (1 + k1 * r ** 2 + k2 * r ** 4) >= corner)[0]
+    if len(reached) == 0 or np.any(slope[: reached[0] + 1] <= 0):
+        raise SceneError(f"Camera.distortion (k1, k2) = ({k1:g}, {k2:g}) folds the image: the radial map "
+                         "r (1 + k1 r^2 + k2 r^4) stops increasing before it reaches the image's corner "
+                         f"(normalized radius {corner:.3g}); such a lens cannot be drawn by moving vertices")
 
 
 def validate_scene(scene: Scene) -> bool:

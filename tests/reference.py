@@ -44,7 +44,7 @@ from fractions import Fraction
 
 import numpy as np
 
-__all__ = ["RefRaster", "RefResult", "camera_frame", "to_camera", "project_pixels", "clip_polygon",
+__all__ = ["RefRaster", "RefResult", "camera_frame", "to_camera", "intrinsics", "project_pixels", "clip_polygon",
            "rasterize_reference", "vertex_normals_reference", "shade_reference", "render_reference",
            "scene_arrays", "fill_rule_covers"]
 
@@ -76,23 +76,26 @@ def to_camera(points, eye, target, up):
     return (_f64(points) - _f64(eye)) @ R.T
 
 
-def project_pixels(cam_pts, focal, sensor, resolution):
-    """Camera points (Z > 0) -> pixel coordinates (x = column, y = row)."""
+def intrinsics(focal, sensor, resolution, principal=(0.0, 0.0)):
+    """(fx, fy, cx, cy) in pixels: K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] of a jaxshade camera whose
+    principal point is offset by ``principal`` (sensor units, x right, y down) from the sensor's center."""
     H, W = float(sensor[0]), float(sensor[1])
     M, N = resolution
+    return focal * N / W, focal * M / H, (W / 2 + float(principal[0])) * N / W, (H / 2 + float(principal[1])) * M / H
+
+
+def project_pixels(cam_pts, focal, sensor, resolution, principal=(0.0, 0.0)):
+    """Camera points (Z > 0) -> pixel coordinates (x = column, y = row): ``K (X / Z, Y / Z, 1)``."""
+    fx, fy, cx, cy = intrinsics(focal, sensor, resolution, principal)
     cam_pts = _f64(cam_pts)
-    xi = focal * cam_pts[..., 0] / cam_pts[..., 2]
-    yi = focal * cam_pts[..., 1] / cam_pts[..., 2]
-    return np.stack([(xi + W / 2) * N / W, (yi + H / 2) * M / H], axis=-1)
+    return np.stack([fx * cam_pts[..., 0] / cam_pts[..., 2] + cx, fy * cam_pts[..., 1] / cam_pts[..., 2] + cy],
+                    axis=-1)
 
 
-def pixel_rays(px, py, focal, sensor, resolution):
-    """Camera-space ray directions (Z component 1) through pixel positions."""
-    H, W = float(sensor[0]), float(sensor[1])
-    M, N = resolution
-    xi = px * W / N - W / 2
-    yi = py * H / M - H / 2
-    return np.stack([xi / focal, yi / focal, np.ones_like(xi)], axis=-1)
+def pixel_rays(px, py, focal, sensor, resolution, principal=(0.0, 0.0)):
+    """Camera-space ray directions (Z component 1) through pixel positions: ``K^-1 (px, py, 1)``."""
+    fx, fy, cx, cy = intrinsics(focal, sensor, resolution, principal)
+    return np.stack([(px - cx) / fx, (py - cy) / fy, np.ones_like(px)], axis=-1)
 
 
 def clip_polygon(tri_cam, near):
@@ -197,7 +200,7 @@ class RefRaster:
         return (self.clearance > px_tol) & ((self.depth_gap > depth_tol) | (self.depth_gap == 0))
 
 
-def rasterize_reference(verts, faces, eye, target, up, focal, sensor, resolution, near):
+def rasterize_reference(verts, faces, eye, target, up, focal, sensor, resolution, near, principal=(0.0, 0.0)):
     verts, faces = _f64(verts), np.asarray(faces, np.int64)
     focal = float(focal)
     M, N = resolution
@@ -213,7 +216,7 @@ def rasterize_reference(verts, faces, eye, target, up, focal, sensor, resolution
 
     def plane_depth(f, px, py):
         n, c = planes[f]
-        d = pixel_rays(px, py, focal, sensor, resolution)
+        d = pixel_rays(px, py, focal, sensor, resolution, principal)
         den = d @ n
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.where(den != 0, c / np.where(den != 0, den, 1.0), np.nan)
@@ -236,7 +239,7 @@ def rasterize_reference(verts, faces, eye, target, up, focal, sensor, resolution
         if len(poly) < 3 or not np.any(n):
             continue
         planes[f] = (n, float(n @ tri[0]))
-        poly_px = project_pixels(np.array(poly), focal, sensor, resolution)
+        poly_px = project_pixels(np.array(poly), focal, sensor, resolution, principal)
         polys[f] = poly_px
         b = box(poly_px, 0.0)
         if b is None:
@@ -289,7 +292,7 @@ def rasterize_reference(verts, faces, eye, target, up, focal, sensor, resolution
     if len(ii):
         f = face_id[ii, jj]
         A, B, C = cam[faces[f, 0]], cam[faces[f, 1]], cam[faces[f, 2]]
-        p = pixel_rays(jj + 0.5, ii + 0.5, focal, sensor, resolution) * depth[ii, jj, None]
+        p = pixel_rays(jj + 0.5, ii + 0.5, focal, sensor, resolution, principal) * depth[ii, jj, None]
         n = np.cross(B - A, C - A)
         nn = np.sum(n * n, axis=-1)
         w0 = np.sum(np.cross(C - B, p - B) * n, axis=-1) / nn
@@ -461,6 +464,7 @@ def scene_arrays(scene):
         face_uvs=None if m.face_uvs is None else np.asarray(m.face_uvs, np.int64), texture=opt(m.texture),
         texture_wrap=m.texture_wrap, eye=_f64(c.eye), target=_f64(c.target), up=_f64(c.up),
         focal=float(np.asarray(c.focal)), sensor=tuple(float(s) for s in np.asarray(c.sensor)),
+        principal=tuple(float(p) for p in np.asarray(c.principal)),
         resolution=tuple(c.resolution), near=float(c.near), light_pos=_f64(l.positions),
         light_int=_f64(l.intensities), ka=_f64(mat.ka), kd=_f64(mat.kd), ks=_f64(mat.ks), n=float(np.asarray(mat.n)),
         ambient=_f64(scene.ambient), background=_f64(scene.background),
@@ -486,7 +490,7 @@ class RefResult:
 def rasterize_scene(scene_or_arrays) -> RefRaster:
     a = scene_or_arrays if isinstance(scene_or_arrays, dict) else scene_arrays(scene_or_arrays)
     return rasterize_reference(a["verts"], a["faces"], a["eye"], a["target"], a["up"], a["focal"], a["sensor"],
-                               a["resolution"], a["near"])
+                               a["resolution"], a["near"], a.get("principal", (0.0, 0.0)))
 
 
 def render_reference(scene, shader="phong", terms="combined", *, tint_specular=False, gate_specular=True,

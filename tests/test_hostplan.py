@@ -122,6 +122,40 @@ def test_plans_from_host_counts_render_exactly(view):
         np.testing.assert_array_equal(np.asarray(frags.face_id), np.asarray(dense.face_id))
 
 
+def _shifted_views():
+    """Views whose principal point is off-center: threshold grids moved by whole pixels (their box sides stay on
+    the thresholds) and by half a pixel, a random mesh and a sphere moved by fractions of a pixel."""
+    grids = [v for v in VIEWS if v[0] in ("grid1/0.0", "grid5/1e-07", "grid8/3e-07")]
+    for (name, mesh, cam, margin, cull), shift in zip(grids, ((3, -5), (0.5, 0.5), (-7, 2))):
+        W = float(cam.sensor[1]) / cam.resolution[1]  # sensor units per pixel (square pixels)
+        yield f"{name}+{shift}", mesh, cam.replace(principal=np.float32(shift) * np.float32(W)), margin, cull
+    for name in ("random_mesh/0.0/True", "sphere1", "sphere2"):
+        _, mesh, cam, margin, cull = next(v for v in VIEWS if v[0] == name)
+        yield f"{name}+shift", mesh, cam.replace(principal=np.float32([0.137, -0.071])), margin, cull
+
+
+SHIFTED = list(_shifted_views())
+
+
+@pytest.mark.parametrize("view", SHIFTED, ids=[v[0] for v in SHIFTED])
+def test_shifted_principal_point_plans(view):
+    """An off-center principal point moves every box: the host count still bounds the compiled count, and its
+    plans drop nothing and give the dense path's image."""
+    _, mesh, cam, margin, cull = view
+    counts, clip, drawn = _exact(mesh, cam, margin, cull)
+    host = _host(mesh, cam, margin, cull)
+    assert host is not None and not clip
+    assert np.all(host[0] >= counts), (host[0], counts)
+    assert host[1] >= drawn
+    dense = _rasterize_jit(mesh.verts, mesh.faces, cam, None, cull)
+    plan = js.plan_raster(mesh, cam, cull_backfaces=cull, window_sizes="fewest")
+    frags = js.rasterize(mesh, cam, plan=plan, cull_backfaces=cull)
+    assert int(frags.dropped) == 0
+    np.testing.assert_array_equal(np.asarray(frags.face_id), np.asarray(dense.face_id))
+    unshifted = _rasterize_jit(mesh.verts, mesh.faces, cam.replace(principal=np.zeros(2, np.float32)), None, cull)
+    assert not np.array_equal(np.asarray(dense.face_id), np.asarray(unshifted.face_id))
+
+
 def test_near_plane_views_count_on_the_device():
     """A face across the near plane: the host declines and the plan clips, counted exactly, every size."""
     sc = near_plane()

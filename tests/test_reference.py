@@ -141,6 +141,21 @@ def test_hard_path_matches_reference(name, fdtype):
     assert (R.face_id >= 0).sum() > 0
 
 
+@pytest.mark.parametrize("name", ["soup0", "mesh1", "near_plane", "intersecting"])
+def test_off_center_camera_matches_reference(name, x64):
+    """A principal point off the image center (sensor units (0.21, -0.13): ~(+4.5, -2.6) pixels), against the
+    reference's own K projection and K^-1 rays: face ids, barycentrics, depth and colors (the same program as
+    the centered scenes: the principal point is data)."""
+    scene = scene_of(name, np.float64)
+    scene = scene.replace(camera=scene.camera.replace(principal=np.array([0.21, -0.13])))
+    img, fid, bary, depth = C.render_small(scene)
+    R = ref.rasterize_scene(scene)
+    assert_raster_matches(R, fid, bary, depth, np.float64, name)
+    assert_image_matches(R, fid, img, ref.render_reference(scene, "phong", "combined", raster=R).image, np.float64,
+                         name)
+    assert not np.array_equal(fid, ref_raster(name, np.float64).face_id)  # the shift shows
+
+
 def test_reference_scenes_exercise_what_they_claim(x64):
     """Guard the test scenes: overlaps, intersections, clipping, inside views really happen."""
     counts = {n: ref_raster(n, np.float64).count.max() for n in SCENES}

@@ -19,8 +19,9 @@ bound, and the compiled pass remains for what it cannot bound:
 
 :func:`host_counts` returns None, and the compiled pass counts exactly, when a face may cross the near
 plane (clipping; the clipped vertices' rounding is not bounded here), when a box's width or height may
-take more than :data:`MAX_CASES` values, for dtypes other than float32 and float64, and off the CPU backend (a
-GPU may run float32 products in TF32).
+take more than :data:`MAX_CASES` values, for a camera with lens distortion (its rounding is not bounded here),
+for dtypes other than float32 and float64, and off the CPU backend (a GPU may run float32 products in TF32).
+The principal point is the projection's offset ``(W / 2 + px, H / 2 + py)``, as on the device.
 
 ``window_sizes="fewest"`` (:func:`choose_sizes`): the fewest window sizes whose candidate cost is within
 :data:`SIZE_SLACK` of the best. Each size a plan uses is one bucket of the compiled rasterizer, whose
@@ -83,13 +84,15 @@ def _pixel_error(cam, err_cam, eps, focal, scale, half, pix, margin):
     """Per-vertex bound on the device's error in its pixel coordinates ``scale (focal X / Z + half)``.
 
     Args: cam float64 [V, 3] camera coordinates (Z > 0); err_cam [V] the bound on their error; scale, half
-    [2] (N / W, M / H) and (W / 2, H / 2); pix [V, 2] the pixel coordinates. X / Z scales the camera point's
+    [2] (N / W, M / H) and the offset (W / 2 + px, H / 2 + py) (principal point); pix [V, 2] the pixel
+    coordinates. X / Z scales the camera point's
     error by (1 + |X / Z|) / Z; the products and sums after it round at the magnitudes they carry.
     Returns: float64 [V, 2] in pixels.
     """
     ratio = np.abs(cam[:, :2]) / cam[:, 2:3]  # |X / Z|, |Y / Z|
     err_ratio = err_cam[:, None] * (1.0 + ratio) / np.maximum(cam[:, 2:3] - err_cam[:, None], 1e-300)
-    return scale * focal * err_ratio + ULPS * eps * (np.abs(pix) + scale * (focal * ratio + half) + margin + 1.0)
+    return scale * focal * err_ratio + ULPS * eps * (np.abs(pix) + scale * (focal * ratio + np.abs(half)) + margin
+                                                     + 1.0)
 
 
 def _box_side_range(lo_vals, hi_vals, margin, lim):
@@ -154,7 +157,7 @@ def host_counts(verts, faces, camera, margin: float, cull: bool, dtype, window_s
       sizes: the sizes used), or None.
     """
     dtype = np.dtype(dtype)
-    if dtype not in (np.float32, np.float64):
+    if dtype not in (np.float32, np.float64) or camera.distortion is not None:
         return None
     eps = float(np.finfo(dtype).eps)
     v = np.asarray(verts, np.float64)
@@ -190,7 +193,7 @@ def host_counts(verts, faces, camera, margin: float, cull: bool, dtype, window_s
     M, N = camera.resolution
     H, W = (float(x) for x in np.asarray(camera.sensor, np.float64))
     focal = float(camera.focal)
-    scale, half = np.array([N / W, M / H]), np.array([W / 2, H / 2])
+    scale, half = np.array([N / W, M / H]), np.array([W / 2, H / 2]) + np.asarray(camera.principal, np.float64)
     cam = np.where(front[:, None], cam, 1.0)  # vertices behind the plane belong to no drawn face
     pix = scale * (focal * cam[:, :2] / cam[:, 2:3] + half)  # [V, 2]
     tau = _pixel_error(cam, err_cam, eps, focal, scale, half, pix, margin)
