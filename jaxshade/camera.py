@@ -25,7 +25,7 @@ def world_to_camera(points: jnp.ndarray, camera: Camera) -> jnp.ndarray:
     return points @ R.T + t
 
 
-def project(points_cam: jnp.ndarray, focal: jnp.ndarray, distortion: jnp.ndarray | None = None) -> jnp.ndarray:
+def project(points_cam: jnp.ndarray, focal: jnp.ndarray, *, distortion: jnp.ndarray | None = None) -> jnp.ndarray:
     """Pinhole projection onto the image plane: ``focal * (X/Z, Y/Z)``, radially distorted if asked.
 
     With ``distortion = (k1, k2)`` (OpenCV's radial model) the normalized coordinates
@@ -70,4 +70,4 @@ def to_pixels(points_img: jnp.ndarray, camera: Camera) -> jnp.ndarray:
 
 def camera_to_pixels(points_cam: jnp.ndarray, camera: Camera) -> jnp.ndarray:
     """``to_pixels(project(points_cam))`` with the camera's distortion. float [..., 3] (Z > 0) -> float [..., 2]."""
-    return to_pixels(project(points_cam, camera.focal.astype(points_cam.dtype), camera.distortion), camera)
+    return to_pixels(project(points_cam, camera.focal.astype(points_cam.dtype), distortion=camera.distortion), camera)

@@ -140,9 +140,9 @@ def check_rotation(R, name: str = "R", tol: float = 1e-4) -> None:
 
 def check_principal_point(cx, cy, resolution, what: str) -> None:
     """Raise :class:`SceneError` unless concrete (cx, cy) (pixels) lies inside the image, [0, N] x [0, M]."""
-    c = _concrete(jnp.stack([jnp.asarray(cx), jnp.asarray(cy)]))
-    if c is None:
+    if isinstance(cx, jax.core.Tracer) or isinstance(cy, jax.core.Tracer):
         return
+    c = np.array([np.asarray(cx, np.float64), np.asarray(cy, np.float64)])  # on the host: no device program
     M, N = resolution
     if not np.all(np.isfinite(c)):
         raise SceneError(f"{what}: the principal point ({c[0]:g}, {c[1]:g}) is not finite")

@@ -288,8 +288,8 @@ class Camera:
         if sensor.shape != (2,):
             raise SceneError(f"Camera.sensor must be (H, W), got shape {tuple(sensor.shape)}")
         set_(self, "sensor", sensor)
-        if self.principal is None:
-            principal = jnp.zeros((2,), focal.dtype)
+        if self.principal is None:  # host zeros: no device program for the default
+            principal = _host_to_device(np.zeros(2, focal.dtype))
         else:
             principal = _float_array(self.principal, "Camera.principal")
             if principal.shape != (2,):

@@ -62,7 +62,8 @@ def _check_camera(c):
         raise SceneError(f"Camera.focal must be positive, got {float(c.focal)}")
     if np.any(np.asarray(c.sensor) <= 0):
         raise SceneError(f"Camera.sensor (H, W) must be positive, got {tuple(np.asarray(c.sensor))}")
-    C.check_principal_point(c.cx, c.cy, c.resolution, "Camera.principal")
+    cx, cy = C.pixel_principal(np.asarray(c.principal, np.float64), np.asarray(c.sensor, np.float64), c.resolution)
+    C.check_principal_point(cx, cy, c.resolution, "Camera.principal")
     if c.distortion is not None:
         _finite("Camera.distortion", c.distortion)
         _check_distortion(c)
@@ -79,8 +80,9 @@ def _check_distortion(c):
     (normalized distorted radius): else the image folds over itself (a strong negative k1)."""
     k1, k2 = (float(k) for k in np.asarray(c.distortion, np.float64))
     M, N = c.resolution
-    fx, fy = (float(f) for f in C.pixel_focals(np.float64(c.focal), np.asarray(c.sensor, np.float64), c.resolution))
-    cx, cy = float(c.cx), float(c.cy)
+    sensor = np.asarray(c.sensor, np.float64)
+    fx, fy = C.pixel_focals(float(np.asarray(c.focal)), sensor, c.resolution)
+    cx, cy = C.pixel_principal(np.asarray(c.principal, np.float64), sensor, c.resolution)
     corner = max(np.hypot((u - cx) / fx, (v - cy) / fy) for u in (0, N) for v in (0, M))
     r = np.linspace(0.0, 4.0 * corner, 4097)
     slope = 1 + 3 * k1 * r ** 2 + 5 * k2 * r ** 4
