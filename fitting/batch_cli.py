@@ -16,7 +16,8 @@ On-disk problem format (``jaxshade-fit-problem/1``), one folder per problem::
 
     {"format": "jaxshade-fit-problem/1", "name": "p000", "scene": "scene.npz",
      "cameras": [{"eye": [x,y,z], "target": [x,y,z], "up": [x,y,z], "focal": f, "sensor": [H,W],
-                  "resolution": [M,N], "near": 0.01}],
+                  "resolution": [M,N], "near": 0.01,
+                  "principal": [px,py], "distortion": [k1,k2]}],   # optional: a calibrated camera
      "targets": ["target_0.npy"],
      "options": {"free": [...], "fixed": {...}, "seed": 0},     # optional: fit options of this problem
      "truth": {"ka": .., "kd": .., "ks": .., "n": .., "light_positions": [[..]],
@@ -64,6 +65,8 @@ FORMAT = "jaxshade-fit-problem/1"
 MANIFEST_FORMAT = "jaxshade-fit-manifest/1"
 RESULT_FORMAT = "jaxshade-fit-result/1"
 _CAMERA_FIELDS = ("eye", "target", "up", "focal", "sensor")
+#: written only where they differ from their defaults (a centered principal point, no distortion)
+_CALIBRATION_FIELDS = ("principal", "distortion")
 _TRUTH_FIELDS = ("ka", "kd", "ks", "n", "light_positions", "light_intensities", "ambient")
 _VOLATILE = ("seconds", "timings", "finished_at", "process", "batch")  # fields that differ between equal runs
 
@@ -122,7 +125,9 @@ def write_problem(folder: str, scene, cameras, targets, *, name: str | None = No
     for v, img in enumerate(targets):
         tnames.append(f"target_{v}.npy")
         np.save(os.path.join(folder, tnames[-1]), np.asarray(img))
-    cams = [dict({k: _listify(getattr(c, k)) for k in _CAMERA_FIELDS}, resolution=list(c.resolution), near=c.near)
+    cams = [dict({k: _listify(getattr(c, k)) for k in _CAMERA_FIELDS}, resolution=list(c.resolution), near=c.near,
+                 **{k: _listify(getattr(c, k)) for k in _CALIBRATION_FIELDS
+                    if getattr(c, k) is not None and np.any(np.asarray(getattr(c, k)) != 0)})
             for c in cameras]
     doc = {"format": FORMAT, "name": name or os.path.basename(os.path.abspath(folder)), "scene": "scene.npz",
            "cameras": cams, "targets": tnames}
@@ -171,8 +176,9 @@ def read_problem(path: str) -> dict:
     opt = {k: z[k] for k in ("colors", "uvs", "face_uvs", "texture") if k in z.files}
     mesh = Mesh(verts=z["verts"], faces=z["faces"], texture_wrap=str(z["texture_wrap"]) if "texture_wrap" in z.files
                 else "repeat", **opt)
-    cams = [Camera(**{k: np.asarray(c[k], dt) for k in _CAMERA_FIELDS}, resolution=tuple(c["resolution"]),
-                   near=float(c.get("near", 1e-2))) for c in doc["cameras"]]
+    cams = [Camera(**{k: np.asarray(c[k], dt) for k in _CAMERA_FIELDS},
+                   **{k: np.asarray(c[k], dt) for k in _CALIBRATION_FIELDS if k in c},
+                   resolution=tuple(c["resolution"]), near=float(c.get("near", 1e-2))) for c in doc["cameras"]]
     scene = Scene(mesh=mesh, camera=cams[0],
                   lights=PointLights(positions=z["light_positions"], intensities=z["light_intensities"]),
                   material=Material(**{k: z[k] for k in ("ka", "kd", "ks", "n") if k in z.files}),

@@ -52,9 +52,9 @@ def project(points_cam: jnp.ndarray, focal: jnp.ndarray, *, distortion: jnp.ndar
 def to_pixels(points_img: jnp.ndarray, camera: Camera) -> jnp.ndarray:
     """Image-plane coordinates to continuous pixel coordinates (column x, row y).
 
-    The H x W plane, whose center is ``camera.principal`` away from the axis, maps
-    onto [0, N] x [0, M]; pixel (i, j) has its center at (x, y) = (j + 0.5, i + 0.5).
-    So the axis lands on ``(camera.cx, camera.cy)``.
+    The H x W plane maps onto [0, N] x [0, M], the optical axis ``camera.principal``
+    (sensor units, x right, y down) from the plane's center, so the axis lands on
+    ``(camera.cx, camera.cy)``; pixel (i, j) has its center at (x, y) = (j + 0.5, i + 0.5).
 
     Args:
       points_img: float [..., 2].

@@ -30,10 +30,9 @@ RES = (96, 96)
 
 
 def with_camera(scene, eye=None, resolution=None):
-    c = scene.camera
-    cam = js.Camera(eye=c.eye if eye is None else eye, target=c.target, up=c.up, focal=c.focal, sensor=c.sensor,
-                    resolution=c.resolution if resolution is None else resolution, near=c.near)
-    return scene.replace(camera=cam)
+    c = scene.camera  # replace keeps every other field (principal point, distortion)
+    return scene.replace(camera=c.replace(eye=c.eye if eye is None else eye,
+                                          resolution=c.resolution if resolution is None else resolution))
 
 
 def with_verts(scene, verts):

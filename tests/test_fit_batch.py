@@ -80,6 +80,15 @@ def test_problem_format_round_trip(tmp_path, kwargs):
                  (kw["cameras"][0].eye, got["cameras"][0].eye), (kw["truth"].kd, got["truth"].kd)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert back["kwargs"]["cameras"][0].resolution == kw["cameras"][0].resolution
+    assert got["cameras"][0].distortion is None and not np.any(np.asarray(got["cameras"][0].principal))
+    # a calibrated camera keeps its principal point and distortion
+    dt = kw["cameras"][0].focal.dtype
+    cal = [c.replace(principal=np.asarray([0.01, -0.02], dt), distortion=np.asarray([-0.1, 0.01], dt))
+           for c in kw["cameras"]]
+    BC.write_problem(str(tmp_path / "q"), kw["scene"], cal, kw["targets"])
+    for c, d in zip(cal, BC.read_problem(str(tmp_path / "q"))["kwargs"]["cameras"]):
+        np.testing.assert_array_equal(np.asarray(d.principal), np.asarray(c.principal))
+        np.testing.assert_array_equal(np.asarray(d.distortion), np.asarray(c.distortion))
 
 
 def _snapshot(out):
