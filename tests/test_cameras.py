@@ -299,10 +299,10 @@ def test_shifted_principal_point_shifts_the_image(x64):
     assert not np.array_equal(ids2, ids)
 
 
-@pytest.mark.parametrize("mode", ["edge", pytest.param("blur", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("mode", ["edge", "blur"])
 def test_soft_gradient_in_principal_point(x64, mode):
     """d(weighted soft image)/d principal against central finite differences (float64, eps = 1e-6), for the
-    default (silhouette-edge) soft coverage and the blur (~11 s each, one compile)."""
+    default (silhouette-edge) soft coverage (~17 s) and the blur (~7 s), one compile each."""
     scene = random_mesh(1)
     cam = scene.camera.replace(principal=np.array([0.13, -0.07]))
     scene = scene.replace(camera=cam)
