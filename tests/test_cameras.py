@@ -299,27 +299,30 @@ def test_shifted_principal_point_shifts_the_image(x64):
     assert not np.array_equal(ids2, ids)
 
 
-@pytest.mark.parametrize("mode", ["edge", "blur"])
-def test_soft_gradient_in_principal_point(x64, mode):
-    """d(weighted soft image)/d principal against central finite differences (float64, eps = 1e-6), for the
-    default (silhouette-edge) soft coverage (~17 s) and the blur (~7 s), one compile each."""
+@pytest.mark.parametrize("mode, field", [("edge", "principal"), ("blur", "principal"),
+                                         pytest.param("edge", "distortion", marks=pytest.mark.slow)])
+def test_soft_gradient_in_calibration(x64, mode, field):
+    """d(weighted soft image)/d principal (and d/d distortion) against central finite differences (float64,
+    eps = 1e-6), for the default (silhouette-edge) soft coverage (14-20 s) and the blur (7-10 s), one compile each
+    (the distortion: slow, 22 s)."""
     scene = random_mesh(1)
-    cam = scene.camera.replace(principal=np.array([0.13, -0.07]))
+    cam = scene.camera.replace(principal=np.array([0.13, -0.07]),
+                               distortion=np.array([-0.2, 0.05]) if field == "distortion" else None)
     scene = scene.replace(camera=cam)
     W = np.random.default_rng(3).uniform(-1, 1, RES + (3,))
     soft = js.Soft(mode="blur", sigma=0.6) if mode == "blur" else js.Soft()
     plan = js.plan_raster(scene.mesh, cam, soft=soft, headroom=1.5, margin=2.0)
 
     def loss(p):
-        sc = scene.replace(camera=cam.replace(principal=p))
+        sc = scene.replace(camera=cam.replace(**{field: p}))
         return jnp.sum(js.render(sc, coverage=soft, plan=plan) * W)
 
     run = jax.jit(jax.value_and_grad(loss))  # one program for the gradient and the differences
-    p0 = jnp.asarray(cam.principal)
+    p0 = jnp.asarray(getattr(cam, field))
     g = np.asarray(run(p0)[1])
     eps = 1e-6
     fd = [(float(run(p0.at[i].add(eps))[0]) - float(run(p0.at[i].add(-eps))[0])) / (2 * eps) for i in range(2)]
-    assert np.all(np.abs(g) > 1e-2), g  # the image moves with the principal point
+    assert np.all(np.abs(g) > 1e-2), g  # the image moves with the parameter
     np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6)
 
 
