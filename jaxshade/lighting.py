@@ -38,6 +38,7 @@ import jax.numpy as jnp
 from .environment import sh_irradiance
 from .errors import OptionError
 from .numerics import safe_pow, safe_rsqrt, tiny
+from .shadows import visibility
 from .types import Material, PointLights
 
 __all__ = ["TERMS", "parse_terms", "light_factors"]
@@ -114,7 +115,8 @@ def _light_groups(P, batch, lights: PointLights, directional, dt):
 
 
 def light_factors(points, normals, eye, lights: PointLights, material: Material, ambient, *,
-                  terms: tuple[str, ...] = TERMS, gate_specular: bool = True, directional=None, environment=None):
+                  terms: tuple[str, ...] = TERMS, gate_specular: bool = True, directional=None, environment=None,
+                  shadow_maps=None):
     """Ambient, diffuse and specular light factors at surface points.
 
     Args:
@@ -129,6 +131,8 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
       directional: optional :class:`jaxshade.DirectionalLights` (lit like point lights, with a fixed direction).
       environment: optional :class:`jaxshade.Environment`: ``kd E(N) / pi`` joins the diffuse factor
         (:mod:`jaxshade.environment`; no highlight).
+      shadow_maps: optional :class:`jaxshade.ShadowMaps` of these lights: each point and directional light's
+        diffuse and specular parts are multiplied by its visibility (:mod:`jaxshade.shadows`).
     Returns:
       dict term -> float [..., 3] for each requested term (RGB factors, not clipped).
 
@@ -163,6 +167,9 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
         return parts[0] if len(parts) == 1 else _cap(sum(parts[1:], parts[0]))
 
     ndotls = [_dot(Nrm, L) for L, _, _ in groups]
+    if shadow_maps is not None:  # the visibility joins each light's weight
+        vis = visibility(shadow_maps, points, ndotls, lights, directional)
+        groups = [(L, I, v if w is None else w * v) for (L, I, w), v in zip(groups, vis)]
     if want_d:
         parts = [mix(weighted(jnp.maximum(ndl, 0), w), I) for ndl, (_, I, w) in zip(ndotls, groups)]
         if environment is not None:

@@ -27,6 +27,7 @@ from .raster.edges import antialias, plan_topology
 from .raster.hard import Fragments, _rasterize, check_cull, plan_raster
 from .raster.soft import DEFAULT_SOFT, Soft, composite_soft, soft_fragments, soft_fragments_dense
 from .shading import check_shader, shade
+from .shadows import draw_for, with_plan
 from .types import Scene
 from .validate import validate_scene
 
@@ -55,8 +56,11 @@ def _render_hard(scene: Scene, shader, terms, plan, tint_specular, gate_specular
     """(image float [M, N, 3], :class:`Fragments`) of the hard path (un-jitted)."""
     mesh, cam = scene.mesh, scene.camera
     frags = fenced(lambda v, f, c: _rasterize(v, f, c, plan, cull))(mesh.verts, mesh.faces, cam)  # see jaxshade._fence
+    maps = draw_for(scene)  # None without shadows; their dropped work joins the image's count
     colors = shade(scene, frags.face_id, frags.bary, shader=shader, terms=terms, tint_specular=tint_specular,
-                   gate_specular=gate_specular)
+                   gate_specular=gate_specular, shadow_maps=maps)
+    if maps is not None:
+        frags = dataclasses.replace(frags, dropped=frags.dropped + maps.dropped)
     return encode(composite(colors, frags.mask, scene.background), encoding), frags
 
 
@@ -74,12 +78,17 @@ def _render_soft(scene: Scene, soft: Soft, topology, shader, terms, plan, tint_s
                               width=soft.width, capacity=None if plan is None else plan.edges,
                               straight_through=soft.straight_through)
         return encode(img, encoding), dataclasses.replace(frags, dropped=frags.dropped + over)
-    if plan is None:  # traced geometry without a plan: the dense, chunked fallback
+    if plan is None:  # traced geometry without a plan: the dense, chunked fallback (no fragments to count in)
+        maps = draw_for(scene, report=True)
         img = soft_fragments_dense(mesh.verts, mesh.faces, cam, soft,
-                                   lambda fid, bary: shade(scene, fid, bary, **kw), scene.background, cull)
+                                   lambda fid, bary: shade(scene, fid, bary, shadow_maps=maps, **kw),
+                                   scene.background, cull)
         return encode(img, encoding), None
     frags = fenced(lambda v, f, c, s: soft_fragments(v, f, c, s, plan))(mesh.verts, mesh.faces, cam, soft)
-    colors = shade(scene, frags.face_id, frags.bary, **kw)
+    maps = draw_for(scene)
+    colors = shade(scene, frags.face_id, frags.bary, shadow_maps=maps, **kw)
+    if maps is not None:
+        frags = dataclasses.replace(frags, dropped=frags.dropped + maps.dropped)
     return encode(composite_soft(colors, frags, scene.background, soft, cam.resolution), encoding), frags
 
 
@@ -120,12 +129,14 @@ def _prepare(scene: Scene, shader, terms, coverage, plan, cull="auto"):
                           "jaxshade.plan_raster(mesh, camera, soft=jaxshade.Soft())")
     if soft is not None and soft.mode == "blur" and not is_concrete(soft.sigma):
         # traced softness: only a user plan (with margin) serves
-        return scene, terms, soft, plan, is_concrete(scene.mesh.verts)
+        return with_plan(scene), terms, soft, plan, is_concrete(scene.mesh.verts)
     if not is_concrete((scene.mesh.verts, scene.camera)):  # traced: nothing can be checked or planned here
-        return scene, terms, soft, plan, False
+        return with_plan(scene), terms, soft, plan, False  # (raises for shadows without a plan)
 
     # the concreteness tests copy nothing; values are read (device to host) only on a cache miss
     _validated.get(given, (), lambda: validate_scene(scene))  # raises (and caches nothing) if invalid
+    if scene.shadows is not None:  # the shadow maps' plan, cached by the given leaves as the view's below
+        scene = scene.replace(shadows=with_plan(given).shadows)
     if plan is None and scene.mesh.num_faces > 0:
         geometry, softness = (given.mesh.verts, given.mesh.faces, given.camera), _softness_key(soft)
         plan = _plans.get((geometry, softness[0]), (softness[1], cull),
@@ -180,7 +191,7 @@ def render_with_fragments(scene: Scene, *, shader: str = "phong", terms: str | I
         img, frags = _render_soft_jit(scene, soft, topology, shader, terms, plan, tint_specular, gate_specular,
                                       cull, encoding)
     # an automatic plan fits by construction: its count is not read back (a host synchronization) on accelerators
-    if plan is not None and (user_plan or _jit.platform() == "cpu"):
+    if plan is not None and (user_plan or _jit.platform() == "cpu" or scene.shadows is not None):
         report_dropped(frags.dropped, check_capacity)
     return img, frags
 

@@ -23,6 +23,7 @@ from .errors import OptionError, SceneError
 from .interpolate import fragment_vertices, interpolate_corners, interpolate_vertices
 from .lighting import light_factors, parse_terms
 from .mesh import face_normals, vertex_normals
+from .shadows import draw_for
 from .texture import sample_bilinear
 from .types import Scene
 
@@ -52,18 +53,23 @@ def _combine(factors: dict, color, tint_specular: bool):
 
 
 def shade_points(scene: Scene, points, normals, colors, *, terms=("ambient", "diffuse", "specular"),
-                 tint_specular: bool = False, gate_specular: bool = True):
+                 tint_specular: bool = False, gate_specular: bool = True, shadow_maps=None):
     """RGB of surface points lit with the scene's lights and material (deferred shading of a G-buffer).
 
     Args:
       points, normals, colors: float [..., 3] (normals need not be unit length).
       terms, tint_specular, gate_specular: as :func:`shade`.
+      shadow_maps: optional :class:`jaxshade.ShadowMaps` of the scene's lights; by default, with
+        ``scene.shadows``, they are drawn here from ``scene.mesh`` (and their capacity checked).
     Returns:
       float [..., 3], unclipped.
     """
+    terms = parse_terms(terms)
+    if shadow_maps is None and ("diffuse" in terms or "specular" in terms):
+        shadow_maps = draw_for(scene, report=True)
     f = light_factors(points, normals, scene.camera.eye, scene.lights, scene.material, scene.ambient,
-                      terms=parse_terms(terms), gate_specular=gate_specular, directional=scene.directional,
-                      environment=scene.environment)
+                      terms=terms, gate_specular=gate_specular, directional=scene.directional,
+                      environment=scene.environment, shadow_maps=shadow_maps)
     return _combine(f, colors, tint_specular)
 
 
@@ -88,7 +94,7 @@ def _vertex_colors(scene: Scene):
 
 
 def shade(scene: Scene, face_id, bary, *, shader: str = "phong", terms=("ambient", "diffuse", "specular"),
-          tint_specular: bool = False, gate_specular: bool = True, normals=None):
+          tint_specular: bool = False, gate_specular: bool = True, normals=None, shadow_maps=None):
     """RGB of fragments before clipping and compositing.
 
     Args:
@@ -101,17 +107,20 @@ def shade(scene: Scene, face_id, bary, *, shader: str = "phong", terms=("ambient
       gate_specular: static; no highlight from lights behind the surface (the
         classic model sets it False).
       normals: optional float [V, 3] precomputed vertex normals.
+      shadow_maps: optional :class:`jaxshade.ShadowMaps` (see :func:`shade_points`).
     Returns:
       float [..., 3].
     """
     check_shader(shader, scene)
     terms = parse_terms(terms)
+    if shadow_maps is None and ("diffuse" in terms or "specular" in terms):  # drawn once, outside the fences
+        shadow_maps = draw_for(scene, report=True)
     mesh = scene.mesh
     verts, faces = mesh.verts, mesh.faces
 
     def lit(points, nrm, color):
         return shade_points(scene, points, nrm, color, terms=terms, tint_specular=tint_specular,
-                            gate_specular=gate_specular)
+                            gate_specular=gate_specular, shadow_maps=shadow_maps)
 
     if shader == "flat":
         tri = verts[faces]  # [F, 3, 3]

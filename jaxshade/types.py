@@ -20,6 +20,7 @@ concrete data (NaN, index ranges) live in :mod:`jaxshade.validate`, which
 """
 from __future__ import annotations
 
+import sys
 from typing import Any, Callable, Optional
 
 import jax
@@ -566,7 +567,7 @@ class Environment:
         return ENV.sh_irradiance(self.sh, n[..., 0], n[..., 1], n[..., 2])
 
 
-@pytree_dataclass
+@pytree_dataclass(static=("shadows",))
 class Scene:
     """Everything ``render`` needs.
 
@@ -580,6 +581,8 @@ class Scene:
       directional: optional :class:`DirectionalLights`.
       environment: optional :class:`Environment` (distant light from every direction, as
         spherical harmonics; its diffuse irradiance joins the diffuse term).
+      shadows: static, optional :class:`jaxshade.Shadows`: point and directional lights cast shadows
+        (shadow maps, :mod:`jaxshade.shadows`); None (default): no shadows, and no shadow pass is traced.
 
     ``lights=None`` is a scene without point lights (:meth:`PointLights.empty`). A light kind a scene does not
     have (no point lights, no directional lights, no environment) is absent from its compiled programs.
@@ -593,8 +596,14 @@ class Scene:
     background: jnp.ndarray = (1.0, 1.0, 1.0)
     directional: Optional[DirectionalLights] = None
     environment: Optional[Environment] = None
+    shadows: Any = None
 
     def __post_init__(self):
+        # jaxshade.Shadows lives with the shadow pass, which imports the rasterizer, which imports this module:
+        # looked up, not imported (no Shadows instance can exist before its module is loaded)
+        shadows = sys.modules.get(f"{__package__}.shadows")
+        if self.shadows is not None and (shadows is None or not isinstance(self.shadows, shadows.Shadows)):
+            raise SceneError(f"Scene.shadows must be a jaxshade.Shadows or None, got {type(self.shadows).__name__}")
         if self.lights is None:
             object.__setattr__(self, "lights", PointLights.empty())
         for name, cls in (("directional", DirectionalLights), ("environment", Environment)):

@@ -496,3 +496,36 @@ def render_reference(scene, shader="phong", terms="combined", *, tint_specular=F
     raster = rasterize_scene(a) if raster is None else raster
     img = shade_reference(a, raster, shader, terms, tint_specular=tint_specular, gate_specular=gate_specular)
     return RefResult(image=img, raster=raster)
+
+
+def visibility_reference(points, verts, faces, *, light=None, direction=None, t_min=1e-6):
+    """Ray-cast visibility (1 lit, 0 shadowed) of points [Q, 3] from a point light [3] or a directional light
+    (``direction`` [3], towards the light): the segment from each point to the light (to infinity for a
+    directional light) against every triangle, Moller-Trumbore in float64. Hits with ``t <= t_min`` (the
+    receiver's own surface; ``t`` is the segment fraction, or the distance for a directional light) and, for a
+    point light, ``t >= 1 - t_min`` do not count. Degenerate triangles never occlude."""
+    P = _f64(points).reshape(-1, 3)
+    if light is not None:
+        D = _f64(light)[None] - P  # t in (0, 1) along the segment
+        t_max = 1 - t_min
+    else:
+        d = _f64(direction)
+        D = np.broadcast_to(d / np.linalg.norm(d), P.shape)
+        t_max = np.inf
+    lit = np.ones(len(P), bool)
+    V = _f64(verts)
+    for f in np.asarray(faces):
+        a, b, c = V[f[0]], V[f[1]], V[f[2]]
+        e1, e2 = b - a, c - a
+        h = np.cross(D, e2)
+        det = h @ e1
+        ok = np.abs(det) > 1e-14
+        inv = np.where(ok, 1 / np.where(ok, det, 1), 0)
+        s = P - a
+        u = np.sum(s * h, -1) * inv
+        q = np.cross(s, e1)
+        v = np.sum(D * q, -1) * inv
+        t = (q @ e2) * inv
+        hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > t_min) & (t < t_max)
+        lit &= ~hit
+    return lit.astype(np.float64)
