@@ -8,7 +8,7 @@ Maps. Everything happens in the scene's *normalized frame*: the mesh's bounding 
 middle of its bounding box, radius ``r``, both from the vertices without gradient) mapped to the unit sphere,
 ``x' = (x - c) / r``; distances and biases are then scale-free. Each map is drawn by the hard rasterizer
 (:func:`jaxshade.raster.hard._rasterize`, one :class:`RasterPlan` for all maps) and keeps, per texel, the
-visible surface point ``q'`` (interpolated from the barycentrics) and a *metric* of it:
+*metric* of the visible surface point ``q'`` (interpolated from the barycentrics):
 
 * a point light at ``l'`` gets a cube map: six square cameras at ``l'`` looking along +-x, +-y, +-z. Each face
   has ``resolution`` texels across its 90 degrees plus ``pad = ceil(filter / 2) + 2`` texels of margin on
@@ -41,9 +41,14 @@ The visibility is therefore continuous in the shaded point's position and in the
 Gradients. The maps carry no gradient (they are drawn from stopped values, and a comparison's step has
 none); the visibility's gradient comes from the filter weights, through the lookup coordinate. Moving a
 light moves both the receiver's and the occluder's projections in the map, and the shadow moves with their
-*difference*: the lookup coordinate is ``u(p') - u(q*) + stop_gradient(u(q*))``, with ``q*`` the mean of the
-footprint's shadowing texels' points (fixed points of the occluder), ``u`` the map projection (differentiable
-in the light). Its value is ``u(p')``; its derivative is the receiver's motion relative to the occluder's.
+*difference*: the lookup coordinate is ``u(p') - u(q*) + stop_gradient(u(q*))``, with ``u`` the map projection
+(differentiable in the light) and ``q*`` a fixed point (no gradient) on the light's ray through ``p'`` at the
+largest metric among the footprint's shadowing texels (the occluder's side of its outline, where the edge
+is, along that ray). Its value is ``u(p')``; its derivative is the receiver's motion relative to the
+occluder's edge. (Measured against ray casting, tests/test_shadows.py: within 6-14%. The mean point of the
+shadowing texels instead sits a texel or two inside the outline, and its motion differs from the edge's by
+that offset: it halved the gradient of a light above an occluder; the mean metric, closer to the light than
+an outline on a side face, overestimated lateral gradients by 20%.)
 """
 from __future__ import annotations
 
@@ -61,7 +66,7 @@ from ._pytree import pytree_dataclass
 from .conventions import look_at
 from .errors import OptionError
 from .numerics import safe_div, safe_norm, safe_normalize
-from .raster.binning import RasterPlan
+from .raster.binning import RasterPlan, round_capacity
 from .raster.common import is_concrete, report_dropped
 from .raster.hard import _rasterize, plan_raster
 from .types import Camera, Mesh, Scene
@@ -147,9 +152,9 @@ class ShadowMaps:
     """The drawn maps of a scene's lights (:func:`shadow_maps`), in its normalized frame.
 
     Attributes:
-      point: float [Lp, 6, S, S, 4] per cube face texel the visible point ``q'`` (x, y, z) and its metric
-        (``_LIT`` where nothing is drawn); None without point lights.
-      directional: float [Ld, S, S, 4], the same for directional lights; None without them.
+      point: float [Lp, 6, S, S] per cube face texel the metric of the visible point (``_LIT``, 1e30, where
+        nothing is drawn); None without point lights.
+      directional: float [Ld, S, S], the same for directional lights; None without them.
       center: float [3], radius: float []: the normalized frame (``x' = (x - center) / radius``).
       dropped: int32 [] raster work dropped because the plan's capacities were exceeded.
       settings: static :class:`Shadows`.
@@ -236,7 +241,8 @@ def plan_shadows(scene: Scene, *, headroom: float = 1.0) -> Scene:
     Args:
       scene: a concrete :class:`Scene` (not traced) with ``shadows``.
       headroom: factor on the counted capacities, for lights that move under ``jit`` (e.g. 2 for a fit of
-        light positions; see docs/materials-and-lights.md for how far a light may then move).
+        light positions; see docs/materials-and-lights.md for how far a light may then move). Above 1, every
+        window size also gets at least 8 windows (a moving light moves triangles between sizes).
     Returns:
       :class:`Scene` whose ``shadows.plan`` serves every map (one plan, the union of the maps' plans).
     """
@@ -265,6 +271,9 @@ def _count(scene: Scene, settings: Shadows, headroom: float) -> Optional[RasterP
             p = plan_raster(mesh, _camera(settings, eyes[k], targets[k], ups[k], focal, near), headroom=headroom,
                             cull_backfaces=False)
             plan = p if plan is None else plan.union(p)
+    if plan is not None and headroom > 1:  # a moving light shifts triangles between window sizes: none is empty
+        plan = dataclasses.replace(plan, capacities=tuple(
+            max(c, round_capacity(1, headroom)) if b in plan.sizes else c for b, c in enumerate(plan.capacities)))
     return plan
 
 
@@ -281,13 +290,13 @@ _plans = IdentityCache()
 def with_plan(scene: Scene) -> Scene:
     """The scene with a shadow plan: its own, or one counted for a concrete scene (cached); a traced scene
     without one raises :class:`OptionError` (it would need the dense, pixels x triangles path per map)."""
-    s = scene.shadows
-    if s is None or s.plan is not None or scene.mesh.num_faces == 0:
+    s, d = scene.shadows, scene.directional
+    if s is None or s.plan is not None or scene.mesh.num_faces == 0 or not (
+            scene.lights.num_lights or (d is not None and d.num_lights)):  # no map to draw
         return scene
     if not _concrete_inputs(scene):
         raise OptionError("the scene's Shadows has no raster plan and its mesh or lights are traced (jit/vmap): "
                           "call scene = jaxshade.plan_shadows(scene, headroom=2.0) on the concrete scene first")
-    d = scene.directional
     key = (scene.mesh.verts, scene.mesh.faces, scene.lights.positions, None if d is None else d.directions)
     plan = _plans.get(key, s, lambda: _count(scene, s, 1.0))
     return scene.replace(shadows=dataclasses.replace(s, plan=plan))
@@ -295,12 +304,9 @@ def with_plan(scene: Scene) -> Scene:
 
 # ----------------------------------------------------------------------------------------------- drawing
 def _texels(frags, verts, faces, metric):
-    """float [..., S, S, 4]: the visible point (x, y, z) and its metric per texel (_LIT where none)."""
-    covered = frags.face_id >= 0
+    """float [..., S, S]: the metric of the visible point per texel (_LIT where none)."""
     corners = verts[faces[jnp.maximum(frags.face_id, 0)]]  # [..., S, S, 3, 3]
-    q = jnp.sum(frags.bary[..., None] * corners, axis=-2)
-    return jnp.concatenate([jnp.where(covered[..., None], q, 0.0),
-                            jnp.where(covered, metric(q), _LIT)[..., None]], axis=-1)
+    return jnp.where(frags.face_id >= 0, metric(jnp.sum(frags.bary[..., None] * corners, axis=-2)), _LIT)
 
 
 def shadow_maps(scene: Scene) -> ShadowMaps:
@@ -336,7 +342,7 @@ def _draw(scene: Scene) -> ShadowMaps:
         per = eyes.shape[0] // lights.shape[0]  # cameras per light: 6 or 1
         tex, drop = jax.vmap(draw)(eyes, targets, ups, jnp.repeat(lights, per, axis=0))
         S = settings.size
-        maps.append(tex.reshape((lights.shape[0],) + ((per,) if per > 1 else ()) + (S, S, 4)))
+        maps.append(tex.reshape((lights.shape[0],) + ((per,) if per > 1 else ()) + (S, S)))
         dropped = dropped + jnp.sum(drop).astype(jnp.int32)
     return ShadowMaps(point=maps[0], directional=maps[1], center=c, radius=r, dropped=dropped, settings=settings)
 
@@ -368,13 +374,14 @@ def _filter_weight(x, width: float):
     return (_tent_cdf(x + width / 2) - _tent_cdf(x - width / 2)) / width
 
 
-def _lookup(flat, base, project, p, recv, cos, texel, settings: Shadows):
+def _lookup(flat, base, project, along, p, recv, cos, texel, settings: Shadows):
     """Visibility [Q] of points p' [Q, 3] in one light's maps.
 
     Args:
-      flat: float [K S S, 4] the light's map texels; base: int32 [Q] first texel of each point's map;
+      flat: float [K S S] the light's map texels; base: int32 [Q] first texel of each point's map;
       project: normalized world points [Q, 3] -> continuous map pixel coordinates [Q, 2] (column, row),
-        differentiable in the light; recv: float [Q] the points' metric; cos: float [Q] N . L;
+        differentiable in the light; along: metric [Q] -> the points [Q, 3] at that metric on the light's
+        rays through p' (no gradient); recv: float [Q] the points' metric; cos: float [Q] N . L;
       texel: float [Q] texel footprint at the points.
     """
     S, width = settings.size, settings.filter
@@ -386,15 +393,16 @@ def _lookup(flat, base, project, p, recv, cos, texel, settings: Shadows):
     i0 = (jnp.floor(a0 - h) + 1).astype(jnp.int32)  # [Q, 2]: the footprint's first texel
     idx = i0[:, None, :] + jnp.arange(F, dtype=jnp.int32)[None, :, None]  # [Q, F, 2]
     ix, iy = (jnp.clip(idx[..., k], 0, S - 1) for k in range(2))
-    tex = jax.lax.stop_gradient(flat[base[:, None, None] + iy[:, :, None] * S + ix[:, None, :]])  # [Q, F, F, 4]
+    tex = jax.lax.stop_gradient(flat[base[:, None, None] + iy[:, :, None] * S + ix[:, None, :]])  # [Q, F, F]
     c = jnp.clip(jax.lax.stop_gradient(cos), 1.0 / MAX_SLOPE, 1.0)
     tan = jnp.sqrt(1 - c * c) / c
     bias = jax.lax.stop_gradient(texel) * (settings.bias + settings.slope_bias * tan)
-    s = (tex[..., 3] < (jax.lax.stop_gradient(recv) - bias)[:, None, None]).astype(p.dtype)  # shadowing texels
+    recv = jax.lax.stop_gradient(recv)
+    s = (tex < (recv - bias)[:, None, None]).astype(p.dtype)  # shadowing texels
     ns = jnp.sum(s, axis=(1, 2))
-    q = jnp.sum(s[..., None] * tex[..., :3], axis=(1, 2)) / jnp.maximum(ns, 1)[:, None]
-    q = jnp.where((ns > 0)[:, None], q, jax.lax.stop_gradient(p))  # no shadowing texel: no correction
-    uq = project(q)
+    # the farthest shadowing texel's metric (the outline's side of the occluder); none: q* = p', no correction
+    occluder = jnp.where(ns > 0, jnp.max(jnp.where(s > 0, tex, -_LIT), axis=(1, 2)), recv)
+    uq = project(jax.lax.stop_gradient(along(occluder)))
     a = project(p) - uq + jax.lax.stop_gradient(uq) - 0.5  # value a0; derivative: receiver minus occluder
     a = jnp.where(jnp.isfinite(a0 + a), a, 0.0)  # NaN shim: as for a0 (double where: a0 is finite there)
     w = [_filter_weight(idx[..., k].astype(p.dtype) - a[:, None, k], width) for k in range(2)]  # [Q, F] each
@@ -402,7 +410,7 @@ def _lookup(flat, base, project, p, recv, cos, texel, settings: Shadows):
 
 
 def _point_visibility(maps, light, p, cos, settings: Shadows):
-    """Visibility [Q] of normalized points [Q, 3] for one point light (maps [6, S, S, 4], light [3])."""
+    """Visibility [Q] of normalized points [Q, 3] for one point light (maps [6, S, S], light [3])."""
     S = settings.size
     D = jax.lax.stop_gradient(p - light)
     axis = jnp.argmax(jnp.abs(D), axis=-1)
@@ -416,12 +424,13 @@ def _point_visibility(maps, light, p, cos, settings: Shadows):
                                                     safe_div(cam[:, 1], cam[:, 2])], -1) + S / 2
 
     dist = safe_norm(p - light, axis=-1)
-    return _lookup(maps.reshape(-1, 4), face * S * S, project, p, dist, cos, 2 * dist / settings.resolution,
+    along = lambda m: light + D * safe_div(m, dist)[:, None]  # noqa: E731  (a point at the light: the light)
+    return _lookup(maps.reshape(-1), face * S * S, project, along, p, dist, cos, 2 * dist / settings.resolution,
                    settings)
 
 
 def _directional_visibility(maps, direction, p, cos, settings: Shadows):
-    """Visibility [Q] of normalized points [Q, 3] for one directional light (maps [S, S, 4], direction [3])."""
+    """Visibility [Q] of normalized points [Q, 3] for one directional light (maps [S, S], direction [3])."""
     S = settings.size
     d, eye, up = _directional_camera(direction)
     R, t = look_at(eye, jnp.zeros_like(eye), up)
@@ -430,7 +439,9 @@ def _directional_visibility(maps, direction, p, cos, settings: Shadows):
         cam = x @ R.T + t  # depth FAR - 1 and more: no guard needed
         return settings.resolution / 2 * FAR * cam[:, :2] / cam[:, 2:3] + S / 2
 
-    return _lookup(maps.reshape(-1, 4), jnp.zeros(p.shape[:1], jnp.int32), project, p, -p @ d, cos,
+    recv = -p @ d
+    along = lambda m: p + (recv - m)[:, None] * d  # noqa: E731
+    return _lookup(maps.reshape(-1), jnp.zeros(p.shape[:1], jnp.int32), project, along, p, recv, cos,
                    jnp.full(p.shape[:1], 2 / settings.resolution, p.dtype), settings)
 
 
