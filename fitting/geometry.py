@@ -91,7 +91,7 @@ from jaxshade.render import parse_coverage
 
 from . import params as P
 from ._lm import damped_steps
-from .objective import as_camera_list, check_targets
+from .objective import as_camera_list, check_no_shadows, check_targets
 from .poses import camera_correction, correct_camera, pose_vertices, rotation_matrix
 from .report import Report, _scales, build_report
 
@@ -914,6 +914,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
     from jaxshade.shading import check_shader
 
     check_shader(shader, scene)
+    check_no_shadows(scene)
     terms = parse_terms(terms)
     for cam in cams:
         js.validate_scene(scene.replace(camera=cam))

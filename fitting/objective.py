@@ -556,6 +556,13 @@ def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader:
 GBUFFER_SHADERS = ("phong", "texture")
 
 
+def check_no_shadows(scene: Scene) -> None:
+    """Fits shade per step without rasterizing, from a G-buffer that is not the occluding mesh: they do not
+    model ``Scene.shadows`` yet, and refuse it rather than fit a scene they would render unshadowed."""
+    if scene.shadows is not None:
+        raise OptionError("fits do not model cast shadows (Scene.shadows) yet: fit scene.replace(shadows=None)")
+
+
 def _checked_inputs(scene: Scene, cameras, coverage, shader: str, terms):
     """Step 1 of :func:`make_renderer`: validate the scene, views and options; (coverage function, terms, cameras)."""
     from jaxshade.lighting import parse_terms
@@ -563,6 +570,7 @@ def _checked_inputs(scene: Scene, cameras, coverage, shader: str, terms):
 
     if not isinstance(scene, Scene):
         raise OptionError(f"fit expects a jaxshade.Scene, got {type(scene).__name__}")
+    check_no_shadows(scene)
     cover = coverage_function(coverage)
     check_shader(shader, scene)
     terms = parse_terms(terms)

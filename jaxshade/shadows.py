@@ -340,7 +340,7 @@ def _draw(scene: Scene) -> ShadowMaps:
             return _texels(frags, verts, faces, metric(light)), frags.dropped
 
         per = eyes.shape[0] // lights.shape[0]  # cameras per light: 6 or 1
-        tex, drop = jax.vmap(draw)(eyes, targets, ups, jnp.repeat(lights, per, axis=0))
+        tex, drop = jax.lax.map(lambda a: draw(*a), (eyes, targets, ups, jnp.repeat(lights, per, axis=0)))
         S = settings.size
         maps.append(tex.reshape((lights.shape[0],) + ((per,) if per > 1 else ()) + (S, S)))
         dropped = dropped + jnp.sum(drop).astype(jnp.int32)

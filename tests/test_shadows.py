@@ -405,3 +405,17 @@ def test_render_under_jit_and_vmap_over_light_positions():
     np.testing.assert_allclose(jitted, eager[1], atol=1e-5)
     np.testing.assert_allclose(batched, np.stack(eager), atol=1e-5)
     assert np.abs(eager[0] - eager[1]).max() > 0.1  # the shadows differ
+
+
+def test_fits_refuse_shadows_rather_than_drop_them():
+    """The fitting package shades a G-buffer per step (not the occluding mesh): until it models shadows,
+    a scene with them is refused by name instead of being fitted unshadowed."""
+    import fitting
+
+    verts, faces = SLAB
+    sc = _scene(verts, faces, light=(0.7, 3.0, 0.4), shadows=SMALL)
+    target = np.zeros(sc.camera.resolution + (3,), np.float32)
+    with pytest.raises(js.OptionError, match="cast shadows"):
+        fitting.fit(sc, target, free=("kd",))
+    with pytest.raises(js.OptionError, match="cast shadows"):
+        fitting.fit_geometry(sc, target, free=("pose",))
