@@ -520,8 +520,10 @@ def render_cameras(scene: Scene, cameras, *, shader: str = "phong", terms="combi
 
 
 def _cameras_batch(scene, cameras, *, numpy=False, **options):
-    cams = _as_cameras(cameras)
-    return _render_batch(scene, cams, cams, cameras=True, numpy=numpy, **options)
+    from .shadows import with_plan
+
+    cams = _as_cameras(cameras)  # the shadow maps do not depend on the camera: one plan serves every view
+    return _render_batch(with_plan(scene), cams, cams, cameras=True, numpy=numpy, **options)
 
 
 def render_scenes(scenes: Sequence[Scene], *, pad: bool = True, shader: str = "phong", terms="combined",

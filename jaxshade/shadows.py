@@ -241,7 +241,7 @@ def plan_shadows(scene: Scene, *, headroom: float = 1.0) -> Scene:
     Args:
       scene: a concrete :class:`Scene` (not traced) with ``shadows``.
       headroom: factor on the counted capacities, for lights that move under ``jit`` (e.g. 2 for a fit of
-        light positions; see docs/materials-and-lights.md for how far a light may then move). Above 1, every
+        light positions; docs/concepts.md, "Cast shadows", says how far a light may then move). Above 1, every
         window size also gets at least 8 windows (a moving light moves triangles between sizes).
     Returns:
       :class:`Scene` whose ``shadows.plan`` serves every map (one plan, the union of the maps' plans).

@@ -149,6 +149,7 @@ def _sphere_scene(shadows, dtype=np.float32):
                                                      intensities=dtype(0.5)), shadows=shadows)
 
 
+@pytest.mark.slow
 def test_no_acne_on_a_lit_convex_sphere():
     """A convex sphere cannot shadow itself: with the default bias (1 texel + 2 per unit slope) its image
     with shadows equals the image without, to 2e-3 on every pixel (both light kinds, 128 texels)."""
@@ -419,3 +420,15 @@ def test_fits_refuse_shadows_rather_than_drop_them():
         fitting.fit(sc, target, free=("kd",))
     with pytest.raises(js.OptionError, match="cast shadows"):
         fitting.fit_geometry(sc, target, free=("pose",))
+
+
+@pytest.mark.slow
+def test_render_cameras_plans_the_shadows_of_a_concrete_scene():
+    """render_cameras of a concrete scene with unplanned shadows: one plan for every view, images equal to
+    the views' own renders."""
+    verts, faces = SLAB
+    sc = _scene(verts, faces, light=(0.7, 3.0, 0.4), shadows=SMALL)
+    cams = [sc.camera, sc.camera.replace(eye=np.array([3.0, 4.0, -4.0], np.float32))]
+    images = np.asarray(js.render_cameras(sc, cams))
+    for img, cam in zip(images, cams):
+        np.testing.assert_allclose(img, np.asarray(js.render(sc.replace(camera=cam))), atol=1e-5)
