@@ -432,3 +432,16 @@ def test_render_cameras_plans_the_shadows_of_a_concrete_scene():
     images = np.asarray(js.render_cameras(sc, cams))
     for img, cam in zip(images, cams):
         np.testing.assert_allclose(img, np.asarray(js.render(sc.replace(camera=cam))), atol=1e-5)
+
+
+def test_soft_coverage_is_shadowed_too():
+    """Edge-mode soft coverage antialiases the hard image: with shadows it is the shadowed hard image but at
+    silhouette pixels, and its dropped count includes the maps'."""
+    verts, faces = SLAB
+    sc = _scene(verts, faces, light=(0.7, 3.0, 0.4), shadows=SMALL)
+    hard = np.asarray(js.render(sc))
+    soft, frags = js.render_with_fragments(sc, coverage="soft")
+    plain = np.asarray(js.render(sc.replace(shadows=None)))
+    assert (np.abs(hard - plain).max(-1) > 0.1).sum() > 8  # the shadow
+    assert (np.abs(np.asarray(soft) - hard).max(-1) > 1e-4).mean() < 0.1
+    assert int(frags.dropped) == 0
