@@ -241,8 +241,9 @@ def plan_shadows(scene: Scene, *, headroom: float = 1.0) -> Scene:
     Args:
       scene: a concrete :class:`Scene` (not traced) with ``shadows``.
       headroom: factor on the counted capacities, for lights that move under ``jit`` (e.g. 2 for a fit of
-        light positions; docs/concepts.md, "Cast shadows", says how far a light may then move). Above 1, every
-        window size also gets at least 8 windows (a moving light moves triangles between sizes).
+        light positions; docs/concepts.md, "Cast shadows", says how far a light may then move). Above 1, each
+        window size also holds the windows of the size below it (at least 8): a light coming closer moves
+        triangles to larger windows.
     Returns:
       :class:`Scene` whose ``shadows.plan`` serves every map (one plan, the union of the maps' plans).
     """
@@ -271,9 +272,13 @@ def _count(scene: Scene, settings: Shadows, headroom: float) -> Optional[RasterP
             p = plan_raster(mesh, _camera(settings, eyes[k], targets[k], ups[k], focal, near), headroom=headroom,
                             cull_backfaces=False)
             plan = p if plan is None else plan.union(p)
-    if plan is not None and headroom > 1:  # a moving light shifts triangles between window sizes: none is empty
+    if plan is not None and headroom > 1:
+        # a light that comes closer (or turns a triangle towards a cube face's corner, where the projection
+        # magnifies up to 5x) moves triangles to the next window size: each size also holds, with the
+        # headroom, the windows of the size below it (at least 8)
+        c = plan.capacities  # counted with the headroom already
         plan = dataclasses.replace(plan, capacities=tuple(
-            max(c, round_capacity(1, headroom)) if b in plan.sizes else c for b, c in enumerate(plan.capacities)))
+            max(round_capacity(c[b] + (c[b - 1] if b else 0)), 8) if b in plan.sizes else 0 for b in range(len(c))))
     return plan
 
 

@@ -389,9 +389,9 @@ def test_no_shadows_no_shadow_pass():
 @pytest.mark.slow
 def test_render_under_jit_and_vmap_over_light_positions():
     """With planned shadows, render under jax.jit and jax.vmap over light positions equals the eager renders
-    (the second light is 0.5 lower and 1.3 aside: the plan needs a headroom of 3)."""
+    (the second light is 0.5 lower and 1.3 aside; the plan has a headroom of 2)."""
     verts, faces = SLAB
-    sc = js.plan_shadows(_scene(verts, faces, light=(0.7, 3.0, 0.4), shadows=SMALL), headroom=3.0)
+    sc = js.plan_shadows(_scene(verts, faces, light=(0.7, 3.0, 0.4), shadows=SMALL), headroom=2.0)
     positions = jnp.asarray([[[0.7, 3.0, 0.4]], [[-0.5, 2.5, 0.8]]], sc.lights.positions.dtype)
     view = js.plan_raster(sc.mesh, sc.camera)
 
