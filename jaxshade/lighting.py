@@ -168,7 +168,7 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
 
     ndotls = [_dot(Nrm, L) for L, _, _ in groups]
     if shadow_maps is not None:  # the visibility joins each light's weight
-        vis = visibility(shadow_maps, points, ndotls, lights, directional)
+        vis = visibility(shadow_maps, points, ndotls, lights=lights, directional=directional)
         groups = [(L, I, v if w is None else w * v) for (L, I, w), v in zip(groups, vis)]
     if want_d:
         parts = [mix(weighted(jnp.maximum(ndl, 0), w), I) for ndl, (_, I, w) in zip(ndotls, groups)]

@@ -450,7 +450,7 @@ def _directional_visibility(maps, direction, p, cos, settings: Shadows):
                    jnp.full(p.shape[:1], 2 / settings.resolution, p.dtype), settings)
 
 
-def visibility(maps: ShadowMaps, points, cosines, lights=None, directional=None) -> list:
+def visibility(maps: ShadowMaps, points, cosines, *, lights=None, directional=None) -> list:
     """Visibility of surface points from each light kind (the hook of :func:`jaxshade.lighting.light_factors`;
     :func:`shadow_visibility` is its compiled form).
 
