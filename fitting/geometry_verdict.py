@@ -48,7 +48,7 @@ __all__ = ["edge_band", "flipped", "fitted_images", "geometry_verdict", "shader_
 #: neighbors whose depths differ by more than this fraction of the nearer depth lie on two surfaces
 #: (an occlusion edge); within one surface neighboring pixels differ by the slope times a pixel footprint
 OCCLUSION_JUMP = 0.1
-#: an other shader is named when its residual RMS is below this fraction of the fitted shader's
+#: an other shader is named when its median absolute residual is below this fraction of the fitted shader's
 HINT_RATIO = 0.6
 #: a fit is suspect when more than this fraction of its edge band is flipped (:func:`flipped`), and more than
 #: :data:`FLIP_MIN` pixels: a silhouette off by ``x`` pixels flips about ``x / 2`` of the band (which spans both
@@ -185,15 +185,20 @@ def _judged(renders, targets):
     return res, keep, cov, edges
 
 
-def _rms(res, keep) -> float:
-    flat = np.concatenate([r[k].reshape(-1) for r, k in zip(res, keep)])
-    return math.sqrt(float(np.mean(flat * flat))) if flat.size else 0.0
+def _median_abs(res, keep) -> float:
+    flat = np.concatenate([np.abs(r[k]).reshape(-1) for r, k in zip(res, keep)])
+    return float(np.median(flat)) if flat.size else 0.0
 
 
-def shader_hint(scene: js.Scene, cameras, targets, keep, rms: float, *, shader: str, terms,
+def shader_hint(scene: js.Scene, cameras, targets, keep, level: float, *, shader: str, terms,
                 encoding: str = "linear") -> str | None:
-    """The reason to add when other shaders explain the targets clearly better (RMS below :data:`HINT_RATIO`
-    times ``rms`` on the ``keep`` pixels) at the fitted parameters, else None.
+    """The reason to add when other shaders explain the targets clearly better (a median absolute residual
+    below :data:`HINT_RATIO` times the fitted shader's, ``level``, on the ``keep`` pixels) at the fitted
+    parameters, else None.
+
+    The median, not the RMS: a stuck fit is misaligned too, and at its camera every shader's residual RMS is
+    dominated by the edges and gradients it misplaces (measured: the textured cat's stuck camera fit of a
+    Phong target, 2.3% off, RMS 0.124 textured against 0.093 Phong; medians 0.059 against 0.014).
 
     The reason lists them and suggests the default shader "phong" when it is among them (at parameters fitted
     with the wrong model, Gouraud and Phong shading differ little, and the fit has to run again anyway),
@@ -204,8 +209,8 @@ def shader_hint(scene: js.Scene, cameras, targets, keep, rms: float, *, shader: 
     for s in others:
         res = [img - np.asarray(t, np.float64) for (img, _, _), t in
                zip(fitted_images(scene, cameras, shader=s, terms=terms, encoding=encoding), targets)]
-        scored.append((_rms(res, keep), s))
-    better = sorted(x for x in scored if x[0] < HINT_RATIO * rms)
+        scored.append((_median_abs(res, keep), s))
+    better = sorted(x for x in scored if x[0] < HINT_RATIO * level)
     if not better:
         return None
     s = "phong" if any(name == "phong" for _, name in better) else better[0][1]
@@ -215,8 +220,8 @@ def shader_hint(scene: js.Scene, cameras, targets, keep, rms: float, *, shader: 
     elif s == "texture":
         what = "the targets look textured: "
     listed = ", ".join(f"{name!r} {val:.3g}" for val, name in better)
-    return (f"{what}other shaders explain the targets better than {shader!r} ({rms:.3g}) at the fitted parameters "
-            f"(residual RMS {listed}): try shader={s!r} (jaxshade fit --shader {s})")
+    return (f"{what}other shaders explain the targets better than {shader!r} ({level:.3g}) at the fitted "
+            f"parameters (median absolute residual {listed}): try shader={s!r} (jaxshade fit --shader {s})")
 
 
 def geometry_verdict(scene: js.Scene, cameras, targets, *, masks=None, shader: str, terms,
@@ -268,7 +273,7 @@ def geometry_verdict(scene: js.Scene, cameras, targets, *, masks=None, shader: s
                                "are off by a fraction of a pixel or more")
     if not verdict.converged and not silhouettes:
         # judged on the pixels the verdict's residual RMS is of
-        hint = shader_hint(scene, cameras, targets, judged, verdict.residual_rms, shader=shader, terms=terms,
+        hint = shader_hint(scene, cameras, targets, judged, _median_abs(res, judged), shader=shader, terms=terms,
                            encoding=encoding)
         if hint:
             verdict.reasons.append(hint)

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -52,6 +52,7 @@ from jaxshade._jit import program_jit
 from jaxshade.color import check_encoding, encode, linear_to_srgb_numpy
 from jaxshade.raster.edges import edge_blends, plan_topology
 from jaxshade.shading import shade_points
+from jaxshade.shadows import draw_for
 
 __all__ = ["ViewSamples", "Renderer", "RenderConfig", "RenderData", "COVERAGES", "make_renderer", "predict",
            "target_masks", "hard_samples", "soft_samples", "edge_samples", "coverage_function", "check_targets",
@@ -248,6 +249,9 @@ class RenderConfig:
       encoding: the targets' encoding (:data:`jaxshade.color.ENCODINGS`): predictions are shaded in linear
         radiance, then encoded, so that residuals are in the targets' own values (8-bit rounding stays
         uniform noise).
+      shadows: the scene's :class:`jaxshade.Shadows` (with the plan of its maps for a compiled step,
+        :func:`jaxshade.plan_shadows`), or None: no shadow pass. The maps are drawn once per step from
+        ``RenderData.occluders`` and the step's lights, for every view.
     """
 
     shader: str
@@ -257,6 +261,7 @@ class RenderConfig:
     gate_specular: bool = True
     one_per_sample: bool = True
     encoding: str = "linear"
+    shadows: Any = None
 
 
 @jax.tree_util.register_dataclass
@@ -273,6 +278,7 @@ class RenderData:
       bg_weight: float [V, P]; real: bool [V, P] (False for padding samples); background: float [3].
       directional, environment: the scene's :class:`jaxshade.DirectionalLights` and
         :class:`jaxshade.Environment`, held fixed by the fit (None: absent, and absent from the program).
+      occluders: the scene's mesh (vertices and faces) that casts the shadows, when the scene has shadows.
     """
 
     mesh: Mesh
@@ -287,6 +293,7 @@ class RenderData:
     background: jnp.ndarray
     directional: js.DirectionalLights | None = None
     environment: js.Environment | None = None
+    occluders: Mesh | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -426,11 +433,17 @@ def predict(config: RenderConfig, data: RenderData, material: Material, lights: 
     directional = extra.get("directional", data.directional)
     environment = extra.get("environment", data.environment)
     gain = extra.get("gain")
+    maps = None
+    if config.shadows is not None:  # drawn once for all views: they depend on the lights, not the camera
+        first = jax.tree_util.tree_map(lambda x: x[0], data.cameras)
+        maps = draw_for(Scene(mesh=data.occluders, camera=first, lights=lights, directional=directional,
+                              shadows=config.shadows), report=True)
 
     def one_view(cam, fid, bary, w, slot, bgw):
         sc = Scene(mesh=data.mesh, camera=cam, lights=lights, material=material, ambient=ambient,
                    background=data.background, directional=directional, environment=environment)
-        kw = dict(terms=config.terms, tint_specular=config.tint_specular, gate_specular=config.gate_specular)
+        kw = dict(terms=config.terms, tint_specular=config.tint_specular, gate_specular=config.gate_specular,
+                  shadow_maps=maps)
         if config.gbuffer:  # sample k of the G-buffer is vertex fid[k] of data.mesh: light it directly
             col = shade_points(sc, data.mesh.verts[fid], normals[fid], data.mesh.colors[fid], **kw)  # [K, 3]
         else:
@@ -603,11 +616,13 @@ def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader:
                       face_id=jnp.asarray(face_id), bary=jnp.asarray(bary, dt), weight=jnp.asarray(packed.weight, dt),
                       slot=jnp.asarray(packed.slot), bg_weight=jnp.asarray(packed.bg_weight, dt),
                       real=jnp.asarray(packed.real), background=jnp.asarray(scene.background, dt),
-                      directional=scene.directional, environment=scene.environment)
+                      directional=scene.directional, environment=scene.environment,
+                      occluders=None if scene.shadows is None else Mesh(verts=scene.mesh.verts,
+                                                                        faces=scene.mesh.faces))
     jax.block_until_ready(data)
     config = RenderConfig(shader=run_shader, terms=terms, gbuffer=shader in GBUFFER_SHADERS,
                           tint_specular=tint_specular, gate_specular=gate_specular, one_per_sample=packed.one,
-                          encoding=encoding)
+                          encoding=encoding, shadows=scene.shadows)
     return Renderer(config=config, data=data, pixel=packed.pixel, counts=tuple(len(v.pixel) for v in views),
                     resolutions=tuple(tuple(c.resolution) for c in cams), seconds=time.perf_counter() - t0)
 
@@ -617,10 +632,11 @@ GBUFFER_SHADERS = ("phong", "texture")
 
 
 def check_no_shadows(scene: Scene) -> None:
-    """Fits shade per step without rasterizing, from a G-buffer that is not the occluding mesh: they do not
-    model ``Scene.shadows`` yet, and refuse it rather than fit a scene they would render unshadowed."""
+    """Geometry fits render every stage with a scene they rebuild, and do not draw ``Scene.shadows`` yet: they
+    refuse it rather than fit a scene they would render unshadowed (appearance fits draw them)."""
     if scene.shadows is not None:
-        raise OptionError("fits do not model cast shadows (Scene.shadows) yet: fit scene.replace(shadows=None)")
+        raise OptionError("geometry fits (camera, pose, vertices) do not model cast shadows (Scene.shadows) yet: "
+                          "fit the geometry with scene.replace(shadows=None), then the appearance with shadows")
 
 
 def _checked_inputs(scene: Scene, cameras, coverage, shader: str, terms):
@@ -630,7 +646,6 @@ def _checked_inputs(scene: Scene, cameras, coverage, shader: str, terms):
 
     if not isinstance(scene, Scene):
         raise OptionError(f"fit expects a jaxshade.Scene, got {type(scene).__name__}")
-    check_no_shadows(scene)
     cover = coverage_function(coverage)
     check_shader(shader, scene)
     terms = parse_terms(terms)

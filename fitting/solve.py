@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxshade import Material, OptionError, PointLights, Scene
+from jaxshade import Material, OptionError, PointLights, Scene, plan_shadows
 from jaxshade._jit import check_mappings, program_jit
 from jaxshade.color import srgb_to_linear_numpy
 
@@ -285,6 +285,9 @@ def prepare(scene: Scene, targets, *, free=P.DEFAULT_FREE, fixed=None, cameras=N
                              pad_to=None if mks else pad_to, encoding=encoding)
     if mks is not None:
         renderer = renderer.masked(mks, pad_to=pad_to)
+    if renderer.config.shadows is not None and renderer.config.shadows.plan is None:  # planned at the scene's lights
+        config = dataclasses.replace(renderer.config, shadows=plan_shadows(scene).shadows)
+        renderer = dataclasses.replace(renderer, config=config)
     dt = scene.mesh.verts.dtype
     tgt = renderer.samples_of(imgs)
     bg = renderer.background()
@@ -600,6 +603,8 @@ def _setup(scene: Scene, targets, *, free, fixed, cameras, coverage, shader, ter
                                                          raster=raster, pad_to=pad_to, encoding=encoding,
                                                          masks=masks)
     spec = static.spec
+    if static.config.shadows is not None:  # the search's model casts no shadows (_refining: the refinement's does)
+        static = dataclasses.replace(static, config=dataclasses.replace(static.config, shadows=None))
     data_adam = subset_data(data, renderer, imgs, adam_pixels, pad_to=pad_to)
     guess = cands = surface = dguess = None
     given = lambda name: init == "scene" or (isinstance(init, Mapping) and name in init)  # noqa: E731
@@ -615,6 +620,36 @@ def _setup(scene: Scene, targets, *, free, fixed, cameras, coverage, shader, ter
     u = {k: jnp.asarray(v, dt) for k, v in u.items()}
     return _Setup(static=static, data=data, data_adam=data_adam, renderer=renderer, values=values, imgs=imgs,
                   cams=cams, surface=surface, guess=guess, cands=cands, u=u)
+
+
+#: headroom of the shadow maps' plan counted for the refinement (the lights move a little in it)
+SHADOW_HEADROOM = 1.5
+
+
+def _shadow_plan(scene: Scene, shadows, spec: P.ParamSpec, fixed: dict, phis) -> Any:
+    """``shadows`` with the plan of its maps for the lights of every free-parameter vector in ``phis`` (each
+    [p]), united (:meth:`jaxshade.RasterPlan.union`), with :data:`SHADOW_HEADROOM`."""
+    plan = None
+    for phi in phis:
+        phys = spec.unflatten(jnp.asarray(np.asarray(phi, np.float64), scene.mesh.verts.dtype))
+        _, lights, _ = P.assemble(phys, fixed)
+        directional = P.assemble_extra(phys, fixed).get("directional", scene.directional)
+        sc = scene.replace(lights=lights, directional=directional, shadows=dataclasses.replace(shadows, plan=None))
+        p = plan_shadows(sc, headroom=SHADOW_HEADROOM).shadows.plan
+        plan = p if plan is None or p is None else plan.union(p)
+    return dataclasses.replace(shadows, plan=plan)
+
+
+def _refining(setup: _Setup, scene: Scene, phis) -> _Setup:
+    """The setup of the refinement and the report: the scene's shadows, planned at the lights of the
+    candidates ``phis`` (the search ran without them), or ``setup`` itself for a scene without shadows."""
+    shadows = setup.renderer.config.shadows
+    if shadows is None:
+        return setup
+    shadows = _shadow_plan(scene, shadows, setup.static.spec, setup.data.fixed, phis)
+    config = dataclasses.replace(setup.renderer.config, shadows=shadows)
+    return dataclasses.replace(setup, static=dataclasses.replace(setup.static, config=config),
+                               renderer=dataclasses.replace(setup.renderer, config=config))
 
 
 def _start_values(spec: P.ParamSpec, frame: P.Frame, u: dict) -> np.ndarray:
@@ -950,9 +985,12 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         r = J = mask = None
         t1 = time.perf_counter()
         lm_best, refined = None, []
+        candidates = (_polish_candidates(s_best, start_losses, found.start_phys, polish)
+                      if steps > 0 and refine > 0 else [s_best])
+        if not interrupted:
+            setup = _refining(setup, scene, [phi if c == s_best else found.start_phys[c] for c in candidates])
+            static = setup.static
         if refine > 0 and not interrupted:
-            candidates = (_polish_candidates(s_best, start_losses, found.start_phys, polish) if steps > 0
-                          else [s_best])
             lm_best, refined, interrupted = yield from _polish(
                 static, data, candidates, s_best, phi, found.start_phys, refine=refine, robust=robust,
                 noise_floor=noise_floor,

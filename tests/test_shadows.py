@@ -408,16 +408,28 @@ def test_render_under_jit_and_vmap_over_light_positions():
     assert np.abs(eager[0] - eager[1]).max() > 0.1  # the shadows differ
 
 
-def test_fits_refuse_shadows_rather_than_drop_them():
-    """The fitting package shades a G-buffer per step (not the occluding mesh): until it models shadows,
-    a scene with them is refused by name instead of being fitted unshadowed."""
+def test_fits_draw_the_scenes_shadows():
+    """An appearance fit of a scene with shadows draws them in its refinement (from the scene's mesh, at the
+    step's lights; the search runs without them): the light over the slab comes back from a default start, and
+    the same fit without shadows is suspect. Geometry fits refuse shadows by name."""
     import fitting
 
     verts, faces = SLAB
-    sc = _scene(verts, faces, light=(0.7, 3.0, 0.4), shadows=SMALL)
-    target = np.zeros(sc.camera.resolution + (3,), np.float32)
-    with pytest.raises(js.OptionError, match="cast shadows"):
-        fitting.fit(sc, target, free=("kd",))
+    sc = _scene(verts, faces, light=(0.7, 3.0, 0.4), shadows=js.Shadows(), resolution=(48, 48))
+    sc = sc.replace(lights=js.PointLights(positions=sc.lights.positions, intensities=9.0, attenuation="inverse_square"),
+                    material=js.Material(ka=0.0, kd=0.8, ks=0.0))
+    target = np.asarray(js.render(sc))
+    start = sc.replace(material=js.Material(ka=0.0, kd=0.5, ks=0.0))
+    kw = dict(free=("kd", "light_positions"), steps=60, starts=8, restarts=0)
+    res = fitting.fit(start, target, truth=sc, **kw)
+    assert res.report.verdict.converged, res.report.verdict
+    (light,) = res.report.lights
+    # the occluder's silhouette in a map moves by whole texels: the light comes back to a fraction of a texel
+    # (measured at 256 texels: 0.12% of its distance, kd 0.16%; at 64 texels 0.66%, and the verdict suspect)
+    assert light.rel_error < 3e-3 and abs(float(res.material.kd) - 0.8) < 3e-3, (light, res.material.kd)
+    assert res.renderer.config.shadows.plan is not None  # planned at the refined lights
+    flat = fitting.fit(start.replace(shadows=None), target, truth=sc, **kw)
+    assert not flat.report.verdict.converged
     with pytest.raises(js.OptionError, match="cast shadows"):
         fitting.fit_geometry(sc, target, free=("pose",))
 
