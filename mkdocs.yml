@@ -29,6 +29,7 @@ nav:
       - Light estimation: notebooks/03_light_estimation.ipynb
       - Gradients: notebooks/04_gradients.ipynb
       - Pose and shape: notebooks/05_pose_and_shape.ipynb
+      - A path-traced photograph: notebooks/06_photograph.ipynb
   - API reference:
       - jaxshade: api/jaxshade.md
       - fitting: api/fitting.md

@@ -436,8 +436,9 @@ def predict(config: RenderConfig, data: RenderData, material: Material, lights: 
     maps = None
     if config.shadows is not None:  # drawn once for all views: they depend on the lights, not the camera
         first = jax.tree_util.tree_map(lambda x: x[0], data.cameras)
+        # (a light beyond the plan drops work: the fit checks its kept point on the host, fitting.solve)
         maps = draw_for(Scene(mesh=data.occluders, camera=first, lights=lights, directional=directional,
-                              shadows=config.shadows), report=True)
+                              shadows=config.shadows))
 
     def one_view(cam, fid, bary, w, slot, bgw):
         sc = Scene(mesh=data.mesh, camera=cam, lights=lights, material=material, ambient=ambient,

@@ -622,22 +622,39 @@ def _setup(scene: Scene, targets, *, free, fixed, cameras, coverage, shader, ter
                   cams=cams, surface=surface, guess=guess, cands=cands, u=u)
 
 
-#: headroom of the shadow maps' plan counted for the refinement (the lights move a little in it)
-SHADOW_HEADROOM = 1.5
+#: headroom of the shadow maps' plan counted for the refinement (the lights move a little in it), and the
+#: refinements run again at most after a re-plan (:func:`_shadows_fit`)
+SHADOW_HEADROOM, SHADOW_REPLANS = 2.0, 2
 
 
-def _shadow_plan(scene: Scene, shadows, spec: P.ParamSpec, fixed: dict, phis) -> Any:
+def _shadow_plan(scene: Scene, shadows, spec: P.ParamSpec, fixed: dict, phis, headroom: float = SHADOW_HEADROOM):
     """``shadows`` with the plan of its maps for the lights of every free-parameter vector in ``phis`` (each
-    [p]), united (:meth:`jaxshade.RasterPlan.union`), with :data:`SHADOW_HEADROOM`."""
+    [p]), united (:meth:`jaxshade.RasterPlan.union`) with its own plan if it has one, with ``headroom``."""
     plan = None
     for phi in phis:
         phys = spec.unflatten(jnp.asarray(np.asarray(phi, np.float64), scene.mesh.verts.dtype))
         _, lights, _ = P.assemble(phys, fixed)
         directional = P.assemble_extra(phys, fixed).get("directional", scene.directional)
         sc = scene.replace(lights=lights, directional=directional, shadows=dataclasses.replace(shadows, plan=None))
-        p = plan_shadows(sc, headroom=SHADOW_HEADROOM).shadows.plan
+        p = plan_shadows(sc, headroom=headroom).shadows.plan
         plan = p if plan is None or p is None else plan.union(p)
+    if shadows.plan is not None and plan is not None:
+        plan = shadows.plan.union(plan)
     return dataclasses.replace(shadows, plan=plan)
+
+
+def _shadows_fit(setup: _Setup, scene: Scene, phi) -> bool:
+    """Whether the maps of the lights of ``phi`` [p] fit the plan of the setup's shadows (True without shadows).
+
+    The refinement's maps are drawn with a plan counted at its start (:func:`_refining`): a light that moved
+    beyond it drops work in its maps (not reported from inside the step); the kept point is checked here, on
+    the host, and refined again with a new plan when it does not fit."""
+    shadows = setup.static.config.shadows
+    if shadows is None or shadows.plan is None:
+        return True
+    need = _shadow_plan(scene, dataclasses.replace(shadows, plan=None), setup.static.spec, setup.data.fixed, [phi],
+                        headroom=1.0).plan
+    return need is None or shadows.plan.union(need) == shadows.plan
 
 
 def _refining(setup: _Setup, scene: Scene, phis) -> _Setup:
@@ -940,7 +957,10 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         a search lands in the true basin or not by the luck of its random starts, about one search in three
         or four for the hardest; more starts per search did not help, since successive halving then keeps
         the wrong basins' early leaders; a converged fit pays for no restart); the result with
-        the lowest loss is returned (``FitResult.search["restarts"]`` counts the rounds run).
+        the lowest loss is returned (``FitResult.search["restarts"]`` counts the rounds run). When
+        :data:`SAME_ANSWERS` restarts in a row end within two tolerances of the search before each, the
+        search is not what is wrong (the model does not explain the targets, as on a photograph with light
+        the model lacks) and no further restart runs.
       encoding: the targets' color encoding (:data:`jaxshade.color.ENCODINGS`): "linear" (float renders, EXR)
         or "srgb" (8-bit PNG/JPEG values divided by 255). The model shades in linear radiance and is
         encoded before it is compared, so residuals, noise and the verdict are in the targets' values.
@@ -995,6 +1015,17 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
                 static, data, candidates, s_best, phi, found.start_phys, refine=refine, robust=robust,
                 noise_floor=noise_floor,
                 on_step=lambda it, loss: notify(StepInfo("refine", it, min(found.best_seen, loss))))
+            for _ in range(SHADOW_REPLANS):  # the kept point's maps must fit their plan: else re-plan, refine again
+                if lm_best is None or interrupted or _shadows_fit(setup, scene, lm_best["phi"]):
+                    break
+                setup = _refining(setup, scene, [lm_best["phi"]])
+                static = setup.static
+                again, more, interrupted = yield from _polish(
+                    static, data, [lm_best["start"]], lm_best["start"], lm_best["phi"], found.start_phys,
+                    refine=refine, robust=robust, noise_floor=noise_floor,
+                    on_step=lambda it, loss: notify(StepInfo("refine", it, min(found.best_seen, loss))))
+                refined += more
+                lm_best = again if again is not None else lm_best
         if lm_best is not None:
             s_best, phi, r, J, mask = (lm_best["start"], lm_best["phi"], lm_best["r"], lm_best["J"],
                                        lm_best.get("mask"))
@@ -1012,14 +1043,37 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
     result = _result(scene, setup, found, start_losses, s_best, phi, r, lm_best, starts=starts, report=rep,
                      interrupted=interrupted, seconds=time.perf_counter() - t_start,
                      timings={"prepare": t_prep, "adam": t_adam, "refine": t_refine, "report": t_report})
-    if (int(restarts) > 0 and not interrupted and steps > 0 and rep is not None and rep.verdict is not None
-            and not rep.verdict.converged):  # a deterministic restart: the next seed
-        again = yield from fit_steps(**{**options, "seed": int(seed) + 1, "restarts": int(restarts) - 1})
+    result.search["restarts"] = 0
+    if not (steps > 0 and rep is not None and rep.verdict is not None):
+        return result
+    kept, k, repeats = result, 0, 0
+    while k < int(restarts) and not kept.interrupted and not kept.report.verdict.converged:
+        # a deterministic restart: the next seed; when two restarts in a row end where the search before them
+        # did, the search is not stuck (the model does not match the targets): no further restart
+        k += 1
+        again = yield from fit_steps(**{**options, "seed": int(seed) + k, "restarts": 0})
+        repeats = repeats + 1 if _same_answer(static.spec, data.frame, again, kept) else 0
         if not again.interrupted and again.loss < result.loss:
             result = again
-        result.search["restarts"] = again.search["restarts"] + 1
-        result.seconds = time.perf_counter() - t_start
+        kept = again
+        if repeats >= SAME_ANSWERS:
+            break
+    result.search["restarts"] = k
+    result.seconds = time.perf_counter() - t_start
     return result
+
+
+#: restarts stop after this many in a row end within two tolerances of the search before them
+SAME_ANSWERS = 2
+
+
+def _same_answer(spec: P.ParamSpec, frame: P.Frame, a: FitResult, b: FitResult) -> bool:
+    """Whether two fits ended within two tolerances of each other in every free parameter (lights matched)."""
+    pa, pb = (spec.flatten({k: jnp.asarray(v) for k, v in r.physical.items()}) for r in (a, b))
+    pa, pb = np.asarray(pa, np.float64), np.asarray(pb, np.float64)
+    pa = _match_lights_to(spec, pa, pb, True)
+    scale = _scales(spec, pb, np.asarray(frame.center, np.float64))
+    return bool(np.max(np.abs(pa - pb) / scale) <= 2.0) if pa.size else True
 
 
 def truth_report(scene: Scene, targets, truth, *, free: Sequence[str] = P.DEFAULT_FREE,

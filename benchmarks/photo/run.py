@@ -67,11 +67,14 @@ def start_scene(pb: P.PhotoProblem, option: str) -> js.Scene:
     default material and light placement (the fit's search finds them), with ``option`` switched off."""
     sc = pb.scene
     lights = sc.lights
-    if option == "no-falloff" and lights.num_lights:
-        c = np.asarray(fitting.params.object_frame(sc).center, np.float64)
-        d2 = np.sum((np.asarray(lights.positions, np.float64) - c) ** 2, axis=1, keepdims=True)
-        lights = js.PointLights(positions=lights.positions,
-                                intensities=(np.asarray(lights.intensities, np.float64) / d2).astype(np.float32))
+    if lights.num_lights:  # placeholders at the camera (the search does not start from them)
+        at_eye = np.tile(np.asarray(pb.cameras[0].eye, np.float32), (lights.num_lights, 1))
+        inten = np.asarray(lights.intensities, np.float64)
+        if option == "no-falloff":
+            c = np.asarray(fitting.params.object_frame(sc).center, np.float64)
+            inten = inten / np.sum((np.asarray(lights.positions, np.float64) - c) ** 2, axis=1, keepdims=True)
+        lights = js.PointLights(positions=at_eye, intensities=inten.astype(np.float32),
+                                attenuation=None if option == "no-falloff" else lights.attenuation)
     directional = sc.directional
     if directional is not None:  # the fit's own start, not the truth's direction
         directional = js.DirectionalLights(directions=np.tile(np.float32([0, 0, 1]), (directional.num_lights, 1)),
