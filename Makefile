@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed-stamp
 DOCS_STAMP := $(VENV)/.docs-stamp
 OUT ?= out
 
-.PHONY: venv demo test test-slow docs lint bench bench-recovery bench-fitting bench-geometry bench-peers bench-scaling bench-compile bench-gpu clean
+.PHONY: venv demo test test-slow docs lint bench bench-recovery bench-fitting bench-geometry bench-peers bench-photo bench-scaling bench-compile bench-gpu clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -73,6 +73,12 @@ bench-geometry: $(STAMP)
 # opt-in: installs the peer renderers into benchmarks/.peers/ (apt-get + pip), then compares (~5 min)
 bench-peers: $(STAMP)
 	$(BIN)/python benchmarks/peers/run_all.py $(PEERS_ARGS)
+
+# inverse lighting on path-traced images: Mitsuba 3 (installed into benchmarks/.peers/ as bench-peers does) renders
+# the targets (cached in benchmarks/.photo/), fitting.fit recovers the lights and kd (PHOTO_ARGS=--quick: 7 problems)
+bench-photo: $(STAMP)
+	bash benchmarks/peers/setup.sh mitsuba
+	$(BIN)/python benchmarks/photo/run.py $(PHOTO_ARGS)
 
 clean:
 	rm -rf $(OUT) .pytest_cache

@@ -55,8 +55,8 @@ from jaxshade.shading import shade_points
 from jaxshade.shadows import draw_for
 
 __all__ = ["ViewSamples", "Renderer", "RenderConfig", "RenderData", "COVERAGES", "make_renderer", "predict",
-           "target_masks", "hard_samples", "soft_samples", "edge_samples", "coverage_function", "check_targets",
-           "bucket", "stack_cameras", "as_camera_list"]
+           "draw_maps", "target_masks", "hard_samples", "soft_samples", "edge_samples", "coverage_function",
+           "check_targets", "bucket", "stack_cameras", "as_camera_list"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -414,6 +414,17 @@ class Renderer:
         return self.images(_predict_jit(self.config, self.data, material, lights, ambient, extra))
 
 
+def draw_maps(config: RenderConfig, data: RenderData, lights: PointLights, directional=None):
+    """The shadow maps (:class:`jaxshade.ShadowMaps`) of ``lights`` and ``directional`` cast by the data's
+    occluders, with the config's planned :class:`jaxshade.Shadows`: drawn once for all views (they depend on
+    the lights, not on the camera). They carry no gradient (:mod:`jaxshade.shadows`: the visibility's comes
+    from the lookup), so a Jacobian draws them once, outside its derivative. A light beyond the plan drops
+    work in them, not reported here: the fit checks its kept point on the host (:mod:`fitting.solve`)."""
+    first = jax.tree_util.tree_map(lambda x: x[0], data.cameras)
+    return draw_for(Scene(mesh=data.occluders, camera=first, lights=lights, directional=directional,
+                          shadows=config.shadows))
+
+
 def predict(config: RenderConfig, data: RenderData, material: Material, lights: PointLights, ambient, extra=None):
     """Colors of the samples of every view, in ``config.encoding``: float [V, P, 3].
 
@@ -424,21 +435,18 @@ def predict(config: RenderConfig, data: RenderData, material: Material, lights: 
     ambient; no rasterization.
 
     ``extra``: optional {"directional": DirectionalLights, "environment": Environment, "gain": float [] or
-    [3]} (:func:`fitting.params.assemble_extra`): the first two replace the data's; the gain multiplies the
-    surface radiance (exposure and white balance; not the background) and is absent from the program without
-    one.
+    [3], "shadow_maps": ShadowMaps} (:func:`fitting.params.assemble_extra`): the first two replace the data's;
+    the gain multiplies the surface radiance (exposure and white balance; not the background) and is absent
+    from the program without one; given shadow maps are used instead of drawing them (:func:`draw_maps`).
     """
     normals = None if config.shader == "flat" else data.normals
     extra = extra or {}
     directional = extra.get("directional", data.directional)
     environment = extra.get("environment", data.environment)
     gain = extra.get("gain")
-    maps = None
-    if config.shadows is not None:  # drawn once for all views: they depend on the lights, not the camera
-        first = jax.tree_util.tree_map(lambda x: x[0], data.cameras)
-        # (a light beyond the plan drops work: the fit checks its kept point on the host, fitting.solve)
-        maps = draw_for(Scene(mesh=data.occluders, camera=first, lights=lights, directional=directional,
-                              shadows=config.shadows))
+    maps = extra.get("shadow_maps")
+    if maps is None and config.shadows is not None:
+        maps = draw_maps(config, data, lights, directional)
 
     def one_view(cam, fid, bary, w, slot, bgw):
         sc = Scene(mesh=data.mesh, camera=cam, lights=lights, material=material, ambient=ambient,

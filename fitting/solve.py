@@ -43,6 +43,7 @@ import optax
 from jaxshade import Material, OptionError, PointLights, Scene, plan_shadows
 from jaxshade._jit import check_mappings, program_jit
 from jaxshade.color import srgb_to_linear_numpy
+from jaxshade.raster.binning import round_capacity
 
 from . import params as P
 from ._lm import damped_steps
@@ -53,6 +54,7 @@ from .objective import (
     Renderer,
     as_camera_list,
     check_targets,
+    draw_maps,
     make_renderer,
     predict,
     target_masks,
@@ -100,10 +102,22 @@ class FitData:
     scale: jnp.ndarray
 
 
-def _residuals_phys(static: FitStatic, phys: Mapping[str, jnp.ndarray], data: FitData):
+def _residuals_phys(static: FitStatic, phys: Mapping[str, jnp.ndarray], data: FitData, maps=None):
     mat, lights, amb = P.assemble(phys, data.fixed)
     extra = P.assemble_extra(phys, data.fixed)
+    if maps is not None:
+        extra["shadow_maps"] = maps
     return predict(static.config, data.render, mat, lights, amb, extra) - data.target  # [V, P, 3]
+
+
+def _maps_at(static: FitStatic, phys: Mapping[str, jnp.ndarray], data: FitData):
+    """The shadow maps of the lights of ``phys`` (None without shadows), drawn from stopped values."""
+    if static.config.shadows is None:
+        return None
+    phys = jax.lax.stop_gradient(phys)
+    _, lights, _ = P.assemble(phys, data.fixed)
+    directional = P.assemble_extra(phys, data.fixed).get("directional", data.render.directional)
+    return draw_maps(static.config, data.render, lights, directional)
 
 
 def loss_fn(static: FitStatic, u: Mapping[str, jnp.ndarray], data: FitData):
@@ -138,8 +152,10 @@ adam_step = program_jit(_adam_step, static_argnames="static")
 def _residuals_and_jacobian(static: FitStatic, phi, data: FitData):
     TRACE_COUNTS["residuals_and_jacobian"] += 1
 
+    maps = _maps_at(static, static.spec.unflatten(phi), data)  # drawn once, outside the derivative
+
     def resid(phi):
-        return _residuals_phys(static, static.spec.unflatten(phi), data).reshape(-1)
+        return _residuals_phys(static, static.spec.unflatten(phi), data, maps).reshape(-1)
 
     return resid(phi), jax.jacfwd(resid)(phi)
 
@@ -622,24 +638,39 @@ def _setup(scene: Scene, targets, *, free, fixed, cameras, coverage, shader, ter
                   cams=cams, surface=surface, guess=guess, cands=cands, u=u)
 
 
-#: headroom of the shadow maps' plan counted for the refinement (the lights move a little in it), and the
-#: refinements run again at most after a re-plan (:func:`_shadows_fit`)
-SHADOW_HEADROOM, SHADOW_REPLANS = 2.0, 2
+#: headroom of the shadow maps' plan counted for the refinement (the lights move a little in it: each capacity
+#: scaled, without :func:`jaxshade.plan_shadows`' room for triangles changing window size, which made the
+#: refinement's Jacobian 7x slower on the benchmark's torus over a plane), and the refinements run again at most
+#: after a re-plan (:func:`_shadows_fit`)
+SHADOW_HEADROOM, SHADOW_REPLANS = 1.25, 2
+#: the plan holds the maps of each candidate's point lights at these multiples of their distance from the center
+SHADOW_DISTANCES = (0.7, 1.0, 1.4)
 
 
-def _shadow_plan(scene: Scene, shadows, spec: P.ParamSpec, fixed: dict, phis, headroom: float = SHADOW_HEADROOM):
+def _shadow_plan(scene: Scene, shadows, spec: P.ParamSpec, fixed: dict, phis, headroom: float = SHADOW_HEADROOM,
+                 base=None):
     """``shadows`` with the plan of its maps for the lights of every free-parameter vector in ``phis`` (each
-    [p]), united (:meth:`jaxshade.RasterPlan.union`) with its own plan if it has one, with ``headroom``."""
+    [p]), united (:meth:`jaxshade.RasterPlan.union`), and with the plan ``base`` if given, with ``headroom``."""
     plan = None
+    center = np.asarray(P.object_frame(scene).center, np.float64)
     for phi in phis:
         phys = spec.unflatten(jnp.asarray(np.asarray(phi, np.float64), scene.mesh.verts.dtype))
         _, lights, _ = P.assemble(phys, fixed)
         directional = P.assemble_extra(phys, fixed).get("directional", scene.directional)
-        sc = scene.replace(lights=lights, directional=directional, shadows=dataclasses.replace(shadows, plan=None))
-        p = plan_shadows(sc, headroom=headroom).shadows.plan
-        plan = p if plan is None or p is None else plan.union(p)
-    if shadows.plan is not None and plan is not None:
-        plan = shadows.plan.union(plan)
+        for scale in SHADOW_DISTANCES:  # the point lights nearer and farther: the refinement's steps move them
+            pos = center + scale * (np.asarray(lights.positions, np.float64) - center)
+            moved = PointLights(positions=pos.astype(lights.positions.dtype), intensities=lights.intensities,
+                                attenuation=lights.attenuation)
+            sc = scene.replace(lights=moved, directional=directional, shadows=dataclasses.replace(shadows, plan=None))
+            p = plan_shadows(sc).shadows.plan
+            plan = p if plan is None or p is None else plan.union(p)
+            if not lights.num_lights:
+                break
+    if plan is not None and headroom != 1:
+        plan = dataclasses.replace(plan, capacities=tuple(round_capacity(c, headroom) if c else 0
+                                                          for c in plan.capacities))
+    if base is not None and plan is not None:
+        plan = base.union(plan)
     return dataclasses.replace(shadows, plan=plan)
 
 
@@ -657,13 +688,15 @@ def _shadows_fit(setup: _Setup, scene: Scene, phi) -> bool:
     return need is None or shadows.plan.union(need) == shadows.plan
 
 
-def _refining(setup: _Setup, scene: Scene, phis) -> _Setup:
+def _refining(setup: _Setup, scene: Scene, phis, grow: bool = False) -> _Setup:
     """The setup of the refinement and the report: the scene's shadows, planned at the lights of the
-    candidates ``phis`` (the search ran without them), or ``setup`` itself for a scene without shadows."""
+    candidates ``phis`` (the search ran without them; ``grow``: united with the refinement's plan so far), or
+    ``setup`` itself for a scene without shadows."""
     shadows = setup.renderer.config.shadows
     if shadows is None:
         return setup
-    shadows = _shadow_plan(scene, shadows, setup.static.spec, setup.data.fixed, phis)
+    shadows = _shadow_plan(scene, shadows, setup.static.spec, setup.data.fixed, phis,
+                           base=setup.static.config.shadows.plan if grow else None)
     config = dataclasses.replace(setup.renderer.config, shadows=shadows)
     return dataclasses.replace(setup, static=dataclasses.replace(setup.static, config=config),
                                renderer=dataclasses.replace(setup.renderer, config=config))
@@ -1018,7 +1051,7 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
             for _ in range(SHADOW_REPLANS):  # the kept point's maps must fit their plan: else re-plan, refine again
                 if lm_best is None or interrupted or _shadows_fit(setup, scene, lm_best["phi"]):
                     break
-                setup = _refining(setup, scene, [lm_best["phi"]])
+                setup = _refining(setup, scene, [lm_best["phi"]], grow=True)
                 static = setup.static
                 again, more, interrupted = yield from _polish(
                     static, data, [lm_best["start"]], lm_best["start"], lm_best["phi"], found.start_phys,

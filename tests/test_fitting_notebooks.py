@@ -57,6 +57,7 @@ def _text(nb) -> str:
 @pytest.mark.parametrize("name, needles", [
     ("02_material_estimation.ipynb", ["fast mode", "identifiable", "95% intervals contain the truth"]),
     ("03_light_estimation.ipynb", ["fast mode", "matched to true light", "NOT identifiable"]),
+    ("06_photograph.ipynb", ["fast mode", "physical :", "classic  :", "sRGB read as linear"]),
 ])
 def test_fitting_notebook_runs(name, needles, tmp_path):
     path = NOTEBOOKS / name

@@ -1,6 +1,6 @@
 """Inverse lighting on path-traced images (``make bench-photo``): Mitsuba 3 targets, jaxshade fits.
 
-    python benchmarks/photo/run.py [--quick] [--count 32] [--no-ablations] [--out benchmarks/results/photo]
+    python benchmarks/photo/run.py [--quick] [--count 32] [--ablation-problems 7] [--out benchmarks/results/photo]
 
 Each problem of ``benchmarks/photo/problems.py`` (real and generated meshes, Lambertian and rough-plastic
 surfaces, point lights with inverse-square falloff, a directional light, environments, shadows on the object
@@ -12,8 +12,9 @@ directional light's direction (``free``), from a default start and its global se
 
 Model options (all on: "matching"): the falloff (``PointLights(attenuation="inverse_square")``), the
 directional light and the environment, cast shadows (``jaxshade.Shadows``, when this jaxshade has them), the
-target's encoding, and a mask (the alpha channel; mixed-coverage edge pixels left out). With ``--ablations``
-each option is switched off in turn on the same targets, to show what it buys:
+target's encoding, and a mask (the alpha channel; mixed-coverage edge pixels left out). On the first
+``--ablation-problems`` (the quick set) each option is switched off in turn on the same targets, to show what
+it buys:
 
 * ``no-falloff``: the classic unattenuated light, its intensity the true one at the object's center distance;
 * ``no-shadows``: the model casts none;
@@ -199,7 +200,9 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="the quick set (7 problems covering every feature)")
     ap.add_argument("--count", type=int, default=32, help="problems of the full set")
     ap.add_argument("--spp", type=int, default=256)
-    ap.add_argument("--no-ablations", dest="ablations", action="store_false")
+    ap.add_argument("--ablation-problems", type=int, default=7,
+                    help="the model options are switched off one at a time on the first N problems (the quick "
+                         "set's seven lead the full set); 0: none")
     ap.add_argument("--sources", default="exr,png", help="comma list of exr, png")
     ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "photo"),
                     help="output stem (.md and .json are written)")
@@ -216,7 +219,7 @@ def main(argv=None) -> int:
     for k, (pb, tgt) in enumerate(zip(pbs, tgts)):
         for source in sources:
             options = ["matching"] + ([o for o in ABLATIONS if o != "srgb-as-linear" or source == "png"]
-                                      if args.ablations else [])
+                                      if k < args.ablation_problems else [])
             for option in options:
                 if option == "no-falloff" and not pb.scene.lights.num_lights:
                     continue
