@@ -25,8 +25,8 @@ Reported per problem and fit: the light direction error (degrees; for a point li
 object's center), the light distance error (relative), the kd error (relative to the truth's ``kd_effective``:
 the rough plastic's diffuse lobe is Mitsuba's ``kd`` times a Fresnel factor), the verdict, the fit's seconds.
 A fit is *within goal* when every light is within 2 degrees and kd within 3%; *wrong converged* when its
-verdict is "converged" but it is not within goal. The warm time of each matching fit is measured by
-running it again (compilation excluded: every program is then compiled).
+verdict is "converged" but it is not within goal. The warm time of each matching fit of the first input is
+measured by running it again (compilation excluded: every program is then compiled).
 """
 from __future__ import annotations
 
@@ -56,7 +56,9 @@ ABLATIONS = ("no-falloff", "no-shadows", "srgb-as-linear", "no-mask")
 GOAL_DEG, GOAL_KD = 2.0, 0.03
 #: a pixel is compared when its coverage is at least this (mixed edge pixels are left out)
 MASK_ALPHA = 0.99
-FIT_OPTIONS = dict(steps=120, starts=16, keep=4, refine=20)
+#: one restart: the model never explains a path-traced image exactly (its indirect light), so the verdict stays
+#: suspect and more restarts repeat the answer (fitting.fit stops them after two that agree)
+FIT_OPTIONS = dict(steps=120, starts=16, keep=4, refine=20, restarts=1)
 
 
 def has_shadows() -> bool:
@@ -225,7 +227,8 @@ def main(argv=None) -> int:
                     continue
                 if option == "no-shadows" and not (pb.shadows and has_shadows()):
                     continue
-                row = fit_one(pb, tgt, source=source, option=option, warm=option == "matching")
+                warm = option == "matching" and source == sources[0]
+                row = fit_one(pb, tgt, source=source, option=option, warm=warm)
                 rows.append(row)
                 print(f"[{k + 1}/{len(pbs)}] {pb.name} {source} {option}: {row['verdict']}, worst light "
                       f"{row['max_direction_deg']:.3g} deg, kd {row['kd_rel']:.2%}, {row['seconds']:.1f} s"
