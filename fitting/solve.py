@@ -644,7 +644,8 @@ def _setup(scene: Scene, targets, *, free, fixed, cameras, coverage, shader, ter
 #: after a re-plan (:func:`_shadows_fit`)
 SHADOW_HEADROOM, SHADOW_REPLANS = 1.25, 2
 #: the plan holds the maps of each candidate's point lights at these multiples of their distance from the center
-SHADOW_DISTANCES = (0.7, 1.0, 1.4)
+#: (a light beyond SHADOW_FAR bounding radii is planned there: its object is a few texels wide)
+SHADOW_DISTANCES, SHADOW_FAR = (0.7, 1.0, 1.4), 1e3
 
 
 def _shadow_plan(scene: Scene, shadows, spec: P.ParamSpec, fixed: dict, phis, headroom: float = SHADOW_HEADROOM,
@@ -657,8 +658,11 @@ def _shadow_plan(scene: Scene, shadows, spec: P.ParamSpec, fixed: dict, phis, he
         phys = spec.unflatten(jnp.asarray(np.asarray(phi, np.float64), scene.mesh.verts.dtype))
         _, lights, _ = P.assemble(phys, fixed)
         directional = P.assemble_extra(phys, fixed).get("directional", scene.directional)
+        off = np.asarray(lights.positions, np.float64) - center
+        far = np.linalg.norm(off, axis=-1, keepdims=True) / float(P.object_frame(scene).radius)
+        off = off * np.minimum(1.0, SHADOW_FAR / np.maximum(far, 1e-300))  # planned no farther than SHADOW_FAR
         for scale in SHADOW_DISTANCES:  # the point lights nearer and farther: the refinement's steps move them
-            pos = center + scale * (np.asarray(lights.positions, np.float64) - center)
+            pos = center + scale * off
             moved = PointLights(positions=pos.astype(lights.positions.dtype), intensities=lights.intensities,
                                 attenuation=lights.attenuation)
             sc = scene.replace(lights=moved, directional=directional, shadows=dataclasses.replace(shadows, plan=None))

@@ -335,9 +335,11 @@ def test_swapped_interchangeable_lights_are_the_same_solution():
     np.testing.assert_allclose(solve._match_lights_to(spec, swapped, phi, False), swapped)
 
 
-def test_suspect_fit_restarts_with_the_next_seed(monkeypatch):
+@pytest.mark.parametrize("answers", ["differ", "agree"])
+def test_suspect_fit_restarts_with_the_next_seed(monkeypatch, answers):
     """restarts=4 (the default): a suspect verdict runs the search again with seed + 1, up to four times; the
-    lowest loss is kept."""
+    lowest loss is kept. When two restarts in a row end where the search before them did, the search is not
+    what is wrong, and the restarts stop (here every round reaches the same point: "agree")."""
     pb = tiny(1)
     seeds, starts = [], []
     real = solve.fit_steps
@@ -361,11 +363,14 @@ def test_suspect_fit_restarts_with_the_next_seed(monkeypatch):
 
     monkeypatch.setattr(solve, "fit_steps", spy)
     monkeypatch.setattr(solve, "_result", result_spy)
-    # steps=2 from the default start: far from converged, so suspect, then one restart
+    if answers == "differ":
+        monkeypatch.setattr(solve, "_same_answer", lambda *a: False)
+    # steps=2 from the default start: far from converged, so suspect, then restarts
     res = solve.run_steps(solve.fit_steps(pb.scene, pb.targets, cameras=pb.cameras, truth=pb, progress=False,
                                           steps=2, starts=2, keep=2, refine=0, seed=5))
-    assert seeds == [5, 6, 7, 8, 9] and starts == [2] * 5 and res.search["restarts"] == 4
-    assert len(own) == 5 and res is own[2] and res.loss == 0.1  # the lowest loss is kept
+    rounds = 5 if answers == "differ" else 1 + solve.SAME_ANSWERS
+    assert seeds == list(range(5, 5 + rounds)) and starts == [2] * rounds and res.search["restarts"] == rounds - 1
+    assert len(own) == rounds and res is own[2] and res.loss == 0.1  # the lowest loss is kept
     none = fitting.fit(pb.scene, pb.targets, cameras=pb.cameras, progress=False, steps=2, starts=2, keep=2, refine=0,
                        restarts=0)
     assert none.search["restarts"] == 0 and not none.report.verdict.converged
