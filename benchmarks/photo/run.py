@@ -176,7 +176,8 @@ def markdown(rows: list[dict], summary: list[dict], meta: dict) -> str:
              "", f"{meta['machine']}; {meta['date']}; {meta['problems']} problems, Mitsuba 3 path tracer "
              f"({meta['spp']} spp, max depth 8), {meta['resolution'][0]} x {meta['resolution'][1]}; "
              f"shadows in the model: {'yes' if meta['shadows'] else 'NO (this jaxshade has none)'}; "
-             f"fit options {meta['fit_options']}; one run, {meta['wall_minutes']:.1f} min.", "",
+             f"fit options {meta['fit_options']}; one run, {meta['fit_seconds'] / 60:.1f} min of fits."
+             + (f" {meta['note']}." if meta.get("note") else ""), "",
              f"Goal: every light within {GOAL_DEG:g} degrees and kd within {GOAL_KD:.0%} "
              "(of the truth's effective diffuse reflectance).", "",
              "| input | model | fits | within goal | converged | wrong converged | median worst light (deg) | "
@@ -187,6 +188,18 @@ def markdown(rows: list[dict], summary: list[dict], meta: dict) -> str:
                      f"({s['within_goal'] / s['fits']:.0%}) | {s['converged']} | {s['wrong_converged']} | "
                      f"{s['median_direction_deg']:.3g} | {s['median_kd_rel']:.2%} | {s['median_seconds']:.2f} | "
                      f"{warm} |")
+    lines += ["", "The matching model by surface (rough plastic's diffuse lobe is not Lambertian: Mitsuba scales it "
+              "by a Fresnel factor that changes with the angles, kd_effective is its value at normal incidence):", "",
+              "| input | surface | fits | within goal | light within 2 deg | kd within 3% | median kd error |",
+              "|---|---|---|---|---|---|---|"]
+    for source in sorted({r["source"] for r in rows}):
+        for surface in ("lambertian", "roughplastic"):
+            rs = [r for r in rows if r["source"] == source and r["option"] == "matching" and surface in r["problem"]]
+            if rs:
+                lines.append(f"| {source} | {surface} | {len(rs)} | {sum(r['within_goal'] for r in rs)} | "
+                             f"{sum(r['max_direction_deg'] <= GOAL_DEG for r in rs)} | "
+                             f"{sum(r['kd_rel'] <= GOAL_KD for r in rs)} | "
+                             f"{statistics.median(r['kd_rel'] for r in rs):.2%} |")
     lines += ["", "## Every fit", "", "| problem | input | model | verdict | worst light (deg) | worst distance | "
               "kd error | within goal | s |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -207,16 +220,24 @@ def main(argv=None) -> int:
                          "set's seven lead the full set); 0: none")
     ap.add_argument("--sources", default="exr,png", help="comma list of exr, png")
     ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "photo"),
-                    help="output stem (.md and .json are written)")
+                    help="output stem (.md and .json are written; every fit is appended to .jsonl as it ends)")
+    ap.add_argument("--from-log", action="store_true",
+                    help="write .md and .json from the fits already in .jsonl (an interrupted run), fitting nothing")
     args = ap.parse_args(argv)
     if T.mitsuba_python() is None:
         print("Mitsuba 3 is not installed: run `bash benchmarks/peers/setup.sh mitsuba` (make bench-photo does)")
         return 2
     t0 = time.perf_counter()
     pbs = P.photo_problems(quick=args.quick, count=args.count, spp=args.spp)
+    if args.from_log:
+        with open(args.out + ".jsonl") as f:
+            rows = [json.loads(line) for line in f if line.strip()]
+        done = len({r["problem"] for r in rows})
+        return _write(args, rows, pbs, t0, note=f"{done} of the {len(pbs)} problems (an interrupted run)")
     print(f"{len(pbs)} problems; rendering the targets (cached) ...", flush=True)
     tgts = T.make_targets(pbs, spp=args.spp)
     rows = []
+    open(args.out + ".jsonl", "w").close()
     sources = [s for s in args.sources.split(",") if s]
     for k, (pb, tgt) in enumerate(zip(pbs, tgts)):
         for source in sources:
@@ -230,13 +251,20 @@ def main(argv=None) -> int:
                 warm = option == "matching" and source == sources[0]
                 row = fit_one(pb, tgt, source=source, option=option, warm=warm)
                 rows.append(row)
+                with open(args.out + ".jsonl", "a") as f:
+                    f.write(json.dumps(row) + "\n")
                 print(f"[{k + 1}/{len(pbs)}] {pb.name} {source} {option}: {row['verdict']}, worst light "
                       f"{row['max_direction_deg']:.3g} deg, kd {row['kd_rel']:.2%}, {row['seconds']:.1f} s"
                       + (f" (warm {row['warm_seconds']:.1f} s)" if "warm_seconds" in row else ""), flush=True)
+    return _write(args, rows, pbs, t0)
+
+
+def _write(args, rows: list, pbs: list, t0: float, note: str = "") -> int:
     summary = summarize(rows)
     meta = {"machine": machine_stamp(), "date": time.strftime("%Y-%m-%d"), "problems": len(pbs), "spp": args.spp,
             "resolution": list(pbs[0].resolution), "quick": args.quick, "shadows": has_shadows(),
-            "fit_options": FIT_OPTIONS, "wall_minutes": (time.perf_counter() - t0) / 60}
+            "fit_options": FIT_OPTIONS, "wall_minutes": (time.perf_counter() - t0) / 60, "note": note,
+            "fit_seconds": sum(r["seconds"] + r.get("warm_seconds", 0.0) for r in rows)}
     with open(args.out + ".json", "w") as f:
         json.dump({"meta": meta, "summary": summary, "rows": rows}, f, indent=1)
     text = markdown(rows, summary, meta)
