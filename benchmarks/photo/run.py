@@ -1,6 +1,6 @@
 """Inverse lighting on path-traced images (``make bench-photo``): Mitsuba 3 targets, jaxshade fits.
 
-    python benchmarks/photo/run.py [--quick] [--count 32] [--ablation-problems 7] [--out benchmarks/results/photo]
+    python benchmarks/photo/run.py [--quick] [--count 32] [--ablation-problems 4] [--out benchmarks/results/photo]
 
 Each problem of ``benchmarks/photo/problems.py`` (real and generated meshes, Lambertian and rough-plastic
 surfaces, point lights with inverse-square falloff, a directional light, environments, shadows on the object
@@ -11,7 +11,7 @@ light intensities and kinds, the environment; it recovers kd, ks, n and every po
 directional light's direction (``free``), from a default start and its global search.
 
 Model options (all on: "matching"): the falloff (``PointLights(attenuation="inverse_square")``), the
-directional light and the environment, cast shadows (``jaxshade.Shadows``, when this jaxshade has them), the
+directional light and the environment, cast shadows (``jaxshade.Shadows``, 128 texels a cube face), the
 target's encoding, and a mask (the alpha channel; mixed-coverage edge pixels left out). On the first
 ``--ablation-problems`` (the quick set) each option is switched off in turn on the same targets, to show what
 it buys:
@@ -58,11 +58,10 @@ GOAL_DEG, GOAL_KD = 2.0, 0.03
 MASK_ALPHA = 0.99
 #: one restart: the model never explains a path-traced image exactly (its indirect light), so the verdict stays
 #: suspect and more restarts repeat the answer (fitting.fit stops them after two that agree)
-FIT_OPTIONS = dict(steps=120, starts=16, keep=4, refine=20, restarts=1)
-
-
-def has_shadows() -> bool:
-    return hasattr(js, "Shadows")
+FIT_OPTIONS = dict(steps=120, starts=16, keep=4, refine=20, restarts=1, polish=1)
+#: the model's shadow maps: 128 texels a cube face (a shadow edge then moves by 1/128 of the face's 90 degrees;
+#: 256 texels cost 2-4x the refinement's time for problems with three lights)
+SHADOWS = js.Shadows(resolution=128)
 
 
 def start_scene(pb: P.PhotoProblem, option: str) -> js.Scene:
@@ -83,8 +82,8 @@ def start_scene(pb: P.PhotoProblem, option: str) -> js.Scene:
         directional = js.DirectionalLights(directions=np.tile(np.float32([0, 0, 1]), (directional.num_lights, 1)),
                                            intensities=directional.intensities)
     out = sc.replace(lights=lights, directional=directional, material=js.Material(ka=0.0, kd=0.5, ks=0.3, n=10.0))
-    if has_shadows() and pb.shadows and option != "no-shadows":
-        out = out.replace(shadows=js.Shadows())
+    if pb.shadows and option != "no-shadows":
+        out = out.replace(shadows=SHADOWS)
     return out
 
 
@@ -175,7 +174,7 @@ def markdown(rows: list[dict], summary: list[dict], meta: dict) -> str:
     lines = [f"# Inverse lighting on path-traced images (`make bench-photo`{' --quick' if meta['quick'] else ''})",
              "", f"{meta['machine']}; {meta['date']}; {meta['problems']} problems, Mitsuba 3 path tracer "
              f"({meta['spp']} spp, max depth 8), {meta['resolution'][0]} x {meta['resolution'][1]}; "
-             f"shadows in the model: {'yes' if meta['shadows'] else 'NO (this jaxshade has none)'}; "
+             f"shadow maps in the model: {meta['shadows']} texels a face; "
              f"fit options {meta['fit_options']}; one run, {meta['fit_seconds'] / 60:.1f} min of fits."
              + (f" {meta['note']}." if meta.get("note") else ""), "",
              f"Goal: every light within {GOAL_DEG:g} degrees and kd within {GOAL_KD:.0%} "
@@ -215,9 +214,10 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="the quick set (7 problems covering every feature)")
     ap.add_argument("--count", type=int, default=32, help="problems of the full set")
     ap.add_argument("--spp", type=int, default=256)
-    ap.add_argument("--ablation-problems", type=int, default=7,
+    ap.add_argument("--ablation-problems", type=int, default=4,
                     help="the model options are switched off one at a time on the first N problems (the quick "
-                         "set's seven lead the full set); 0: none")
+                         "set's seven lead the full set; its first four have a point light, a directional light, "
+                         "an environment, both surfaces, a plane and self-shadowing); 0: none")
     ap.add_argument("--sources", default="exr,png", help="comma list of exr, png")
     ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "photo"),
                     help="output stem (.md and .json are written; every fit is appended to .jsonl as it ends)")
@@ -246,7 +246,7 @@ def main(argv=None) -> int:
             for option in options:
                 if option == "no-falloff" and not pb.scene.lights.num_lights:
                     continue
-                if option == "no-shadows" and not (pb.shadows and has_shadows()):
+                if option == "no-shadows" and not pb.shadows:
                     continue
                 warm = option == "matching" and source == sources[0]
                 row = fit_one(pb, tgt, source=source, option=option, warm=warm)
@@ -262,7 +262,7 @@ def main(argv=None) -> int:
 def _write(args, rows: list, pbs: list, t0: float, note: str = "") -> int:
     summary = summarize(rows)
     meta = {"machine": machine_stamp(), "date": time.strftime("%Y-%m-%d"), "problems": len(pbs), "spp": args.spp,
-            "resolution": list(pbs[0].resolution), "quick": args.quick, "shadows": has_shadows(),
+            "resolution": list(pbs[0].resolution), "quick": args.quick, "shadows": SHADOWS.resolution,
             "fit_options": FIT_OPTIONS, "wall_minutes": (time.perf_counter() - t0) / 60, "note": note,
             "fit_seconds": sum(r["seconds"] + r.get("warm_seconds", 0.0) for r in rows)}
     with open(args.out + ".json", "w") as f:
