@@ -927,6 +927,9 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
         js.validate_scene(scene.replace(camera=cam))
     if not isinstance(light_search, bool):
         raise OptionError(f"light_search must be True or False, got {light_search!r}")
+    if check_encoding(encoding) != "linear":  # measured: a 5% camera fit of the cat's sRGB target diverges (12%)
+        raise OptionError("geometry fits (camera, pose, vertices) take linear targets for now: decode sRGB targets "
+                          "with jaxshade.srgb_to_linear first (jaxshade fit: --encoding linear for linear PNGs)")
     if noise is not None and not (isinstance(noise, (int, float, np.floating)) and 0 <= noise < math.inf):
         raise OptionError(f"noise must be a standard deviation >= 0, got {noise!r}")
     if light_search and "light_positions" in app_free and "vertices" not in geo_free and imgs is not None:
@@ -955,7 +958,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                              for c in cams], dt)
     weights = jnp.asarray([1.0, float(silhouette_weight), float(regularizer_weight)], dt)
     static = _Static(spec=spec, shader=shader, terms=terms, regularizer=regularizer, silhouettes=mks is not None,
-                     rgb=imgs is not None, encoding=check_encoding(encoding))
+                     rgb=imgs is not None, encoding=encoding)
 
     def stage_data(k: int, cover, blur: float = 0.0):
         scaled = tuple(_scaled(c, k) for c in cams)

@@ -56,3 +56,5 @@ def test_bad_encoding_is_named():
         fitting.fit(pb.scene, pb.targets, cameras=pb.cameras, encoding="sRGB", **FAST)
     with pytest.raises(js.OptionError, match="unknown encoding 'sRGB'"):
         fitting.fit(pb.scene, pb.targets, cameras=pb.cameras, free=("camera",), encoding="sRGB")
+    with pytest.raises(js.OptionError, match="geometry fits .* take linear targets"):
+        fitting.fit(pb.scene, pb.targets, cameras=pb.cameras, free=("camera",), encoding="srgb")

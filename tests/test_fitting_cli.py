@@ -220,7 +220,7 @@ def test_fit_free_vertices_writes_the_fitted_mesh(classic):
     d, npy, pngs, eyes, pb = classic
     out = d / "out_vertices"
     argv = ["fit", npy, *pngs, f"--eye={eyes[0]}", f"--eye={eyes[1]}", "--free", "vertices", "--steps", "4",
-            "--refine", "0", "--no-progress", "--accept-suspect", "--out", str(out)]
+            "--refine", "0", "--no-progress", "--accept-suspect", "--encoding", "linear", "--out", str(out)]
     assert cli.main(argv) == 0
     res = json.loads((out / "params.json").read_text())
     assert res["mesh"].endswith("mesh.ply") and res["report"]["verdict"]["status"] == "suspect"

@@ -39,8 +39,8 @@ def cat_target(tmp_path_factory):
     d = tmp_path_factory.mktemp("geoverdict")
     truth = js.cat_scene(resolution=RES)
     png = d / "cat_moved_target.png"
-    # an 8-bit sRGB PNG, as jaxshade render writes it (jaxshade fit reads it so)
-    Image.fromarray((np.asarray(js.render(truth, encoding="srgb")) * 255 + 0.5).astype(np.uint8)).save(png)
+    # an 8-bit PNG of the linear values (geometry fits take linear targets: the fits below say --encoding linear)
+    Image.fromarray((np.clip(np.asarray(js.render(truth)), 0, 1) * 255 + 0.5).astype(np.uint8)).save(png)
     return truth, png
 
 
@@ -56,7 +56,7 @@ def _fit_cat(cat_target, *extra):
     text = io.StringIO()
     with contextlib.redirect_stdout(text), contextlib.redirect_stderr(text):
         status = cli.main(["fit", data_path("cat_h3.npy"), str(png), f"--eye={eye}", "--free", "camera", "--out",
-                           str(out), "--no-progress", *extra])
+                           str(out), "--no-progress", "--encoding", "linear", *extra])
     return status, json.loads((out / "params.json").read_text()), text.getvalue()
 
 
