@@ -221,6 +221,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sources", default="exr,png", help="comma list of exr, png")
     ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "photo"),
                     help="output stem (.md and .json are written; every fit is appended to .jsonl as it ends)")
+    ap.add_argument("--start", type=int, default=0,
+                    help="begin at problem K (appending to the .jsonl: a run continued in a fresh process)")
     ap.add_argument("--from-log", action="store_true",
                     help="write .md and .json from the fits already in .jsonl (an interrupted run), fitting nothing")
     args = ap.parse_args(argv)
@@ -237,9 +239,12 @@ def main(argv=None) -> int:
     print(f"{len(pbs)} problems; rendering the targets (cached) ...", flush=True)
     tgts = T.make_targets(pbs, spp=args.spp)
     rows = []
-    open(args.out + ".jsonl", "w").close()
+    if not args.start:
+        open(args.out + ".jsonl", "w").close()
     sources = [s for s in args.sources.split(",") if s]
     for k, (pb, tgt) in enumerate(zip(pbs, tgts)):
+        if k < args.start:
+            continue
         for source in sources:
             options = ["matching"] + ([o for o in ABLATIONS if o != "srgb-as-linear" or source == "png"]
                                       if k < args.ablation_problems else [])
