@@ -235,7 +235,7 @@ def main(argv=None) -> int:
         with open(args.out + ".jsonl") as f:
             rows = [json.loads(line) for line in f if line.strip()]
         done = len({r["problem"] for r in rows})
-        return _write(args, rows, pbs, t0, note=f"{done} of the {len(pbs)} problems (an interrupted run)")
+        return _write(args, rows, pbs, t0, note=f"written from the fits of {done} of the {len(pbs)} problems (.jsonl)")
     print(f"{len(pbs)} problems; rendering the targets (cached) ...", flush=True)
     tgts = T.make_targets(pbs, spp=args.spp)
     rows = []
