@@ -649,19 +649,21 @@ SHADOW_DISTANCES, SHADOW_FAR = (0.7, 1.0, 1.4), 1e3
 
 
 def _shadow_plan(scene: Scene, shadows, spec: P.ParamSpec, fixed: dict, phis, headroom: float = SHADOW_HEADROOM,
-                 base=None):
+                 base=None, distances=SHADOW_DISTANCES):
     """``shadows`` with the plan of its maps for the lights of every free-parameter vector in ``phis`` (each
-    [p]), united (:meth:`jaxshade.RasterPlan.union`), and with the plan ``base`` if given, with ``headroom``."""
+    [p]), the point lights also at ``distances`` times their distance from the center, united
+    (:meth:`jaxshade.RasterPlan.union`), and with the plan ``base`` if given, with ``headroom``."""
     plan = None
-    center = np.asarray(P.object_frame(scene).center, np.float64)
+    frame = P.object_frame(scene)
+    center, radius = np.asarray(frame.center, np.float64), float(frame.radius)
     for phi in phis:
         phys = spec.unflatten(jnp.asarray(np.asarray(phi, np.float64), scene.mesh.verts.dtype))
         _, lights, _ = P.assemble(phys, fixed)
         directional = P.assemble_extra(phys, fixed).get("directional", scene.directional)
         off = np.asarray(lights.positions, np.float64) - center
-        far = np.linalg.norm(off, axis=-1, keepdims=True) / float(P.object_frame(scene).radius)
+        far = np.linalg.norm(off, axis=-1, keepdims=True) / radius
         off = off * np.minimum(1.0, SHADOW_FAR / np.maximum(far, 1e-300))  # planned no farther than SHADOW_FAR
-        for scale in SHADOW_DISTANCES:  # the point lights nearer and farther: the refinement's steps move them
+        for scale in distances:  # the point lights nearer and farther: the refinement's steps move them
             pos = center + scale * off
             moved = PointLights(positions=pos.astype(lights.positions.dtype), intensities=lights.intensities,
                                 attenuation=lights.attenuation)
@@ -688,7 +690,7 @@ def _shadows_fit(setup: _Setup, scene: Scene, phi) -> bool:
     if shadows is None or shadows.plan is None:
         return True
     need = _shadow_plan(scene, dataclasses.replace(shadows, plan=None), setup.static.spec, setup.data.fixed, [phi],
-                        headroom=1.0).plan
+                        headroom=1.0, distances=(1.0,)).plan
     return need is None or shadows.plan.union(need) == shadows.plan
 
 
