@@ -93,10 +93,11 @@ from jaxshade.render import parse_coverage
 from . import params as P
 from ._lm import damped_steps
 from .objective import as_camera_list, check_no_shadows, check_targets
-from .poses import camera_correction, correct_camera, pose_vertices, rotation_matrix
+from .poses import camera_correction, correct_camera, corrected_view, pose_vertices, rotation_matrix
 from .report import Report, _scales, build_report
 
 __all__ = ["GEOMETRY_NAMES", "REGULARIZERS", "STAGE_METHODS", "DEFAULT_LR", "TRACE_COUNTS", "Stage", "GeometryResult",
+           "GeometryOptions",
            "FitDiverged", "wants_geometry", "fit_geometry", "rotation_matrix", "correct_camera", "camera_correction",
            "pose_vertices", "regularizer", "default_schedule", "blur_schedule", "GeometrySpec", "chamfer_and_normals",
            "gaussian_kernel", "blur_image"]
@@ -388,7 +389,7 @@ class GeometrySpec:
                 continue
             shp = self._geo_shape(g)
             n = int(np.prod(shp))
-            out[g] = jnp.reshape(vec[k:k + n], shp)
+            out[g] = vec[k:k + n].reshape(shp)  # a NumPy vector stays NumPy
             k += n
         return out
 
@@ -415,6 +416,25 @@ class GeometrySpec:
         lo, hi = self.appearance.bounds() if self.appearance.free else (np.zeros(0), np.zeros(0))
         extra = self.size - self.appearance.size
         return np.concatenate([lo, np.full(extra, -np.inf)]), np.concatenate([hi, np.full(extra, np.inf)])
+
+
+def _model_spec(spec: GeometrySpec) -> tuple[GeometrySpec, np.ndarray | None]:
+    """(the spec the Gauss-Newton programs render, float64 [n, p] the embedding of the free vector in its vector).
+
+    A fit of cameras or pose or both (no vertices) renders every view with a camera correction and the object
+    with a pose, the free ones from ``phi`` and the others 0 (which changes nothing, bit for bit:
+    :func:`fitting.poses.rotation_minus_identity`): the model is the same for a camera fit and a pose fit of
+    one mesh, and with as many free parameters (6 for one view) their Jacobian programs are one program,
+    its columns the directions of the free parameters (``jacfwd`` through ``embed @ phi``). With vertices
+    free: the spec itself, no embedding."""
+    if "vertices" in spec.geometry:
+        return spec, None
+    model = dataclasses.replace(spec, geometry=("camera", "pose"))
+    labels, full = spec.labels(), model.labels()
+    embed = np.zeros((model.size, spec.size))
+    for j, name in enumerate(labels):
+        embed[full.index(name), j] = 1.0
+    return model, embed
 
 
 def _split_free(free, fixed):
@@ -494,18 +514,29 @@ class _Data:
     reg: dict
     weights: jnp.ndarray  # [3]: rgb, silhouette, regularizer
     pixels: dict  # geometry name -> pixels of image motion per physical unit (Adam's units, see _pixel_scales)
-    kernel: jnp.ndarray  # [K]: the stage's normalized Gaussian residual blur ([1.0]: none)
+    kernel: jnp.ndarray  # [K]: the stage's normalized Gaussian residual blur (a single 1 in the middle: none)
     directional: Any = None  # the scene's directional lights and environment, held fixed (None: absent)
     environment: Any = None
+    embed: Any = None  # [n, k]: the Gauss-Newton programs' model vector is ``embed @ phi`` (see _model_spec)
 
 
-def gaussian_kernel(sigma: float) -> np.ndarray:
-    """Normalized 1-D Gaussian taps float64 [2 ceil(3 sigma) + 1] (``[1.0]`` for sigma 0)."""
+def gaussian_kernel(sigma: float, *, taps: int | None = None) -> np.ndarray:
+    """Normalized 1-D Gaussian taps float64 [2 ceil(3 sigma) + 1] (``[1.0]`` for sigma 0), or [taps] (odd, at
+    least that many) with zeros at both ends: every stage of a fit blurs with kernels of one length, so
+    that a blurred and an unblurred stage run one compiled program (the kernel is data)."""
+    h = math.ceil(3 * sigma) if sigma > 0 else 0
     if sigma <= 0:
-        return np.ones(1)
-    x = np.arange(-math.ceil(3 * sigma), math.ceil(3 * sigma) + 1, dtype=np.float64)
-    w = np.exp(-0.5 * (x / sigma) ** 2)
-    return w / w.sum()
+        w = np.ones(1)
+    else:
+        x = np.arange(-h, h + 1, dtype=np.float64)
+        w = np.exp(-0.5 * (x / sigma) ** 2)
+        w = w / w.sum()
+    if taps is None:
+        return w
+    if taps % 2 != 1 or taps < w.size:
+        raise OptionError(f"a Gaussian of sigma {sigma} needs an odd number of taps >= {w.size}, got {taps}")
+    pad = (taps - w.size) // 2
+    return np.pad(w, pad)
 
 
 def blur_image(img, kernel):
@@ -651,11 +682,14 @@ def _adam_step(plans, static: _Static, u, opt_state, lrs, data: _Data):
 
 
 def _residuals_and_jacobian(plans, static: _Static, phi, rest, data: _Data):
-    """Residuals [R] and their Jacobian [R, p] w.r.t. the flat physical vector ``phi`` (vertices in ``rest``)."""
+    """Residuals [R] and their Jacobian [R, p] w.r.t. the flat physical vector ``phi`` [p] of the free parameters
+    (vertices in ``rest``): the program renders ``static.spec``'s model vector ``data.embed @ phi`` (see
+    :func:`_model_spec`), so camera and pose fits of one mesh run one program."""
     TRACE_COUNTS["geometry_jacobian"] += 1
 
     def resid(phi):
-        phys = dict(static.spec.unflatten(phi), **rest)
+        x = phi if data.embed is None else data.embed @ phi
+        phys = dict(static.spec.unflatten(x), **rest)
         _, (dropped, res) = _objective(static, plans, phys, data)
         return jnp.concatenate(res), dropped
 
@@ -745,10 +779,33 @@ class GeometryResult:
 
 
 # ----------------------------------------------------------------------------- checks between steps
-def _check_step(spec: GeometrySpec, phys, data: _Data, step: int, phase: str, best_fn):
-    """Raise :class:`FitDiverged` if the physical parameters after ``step`` are not finite or a camera degenerated."""
-    for name, val in phys.items():
-        a = np.asarray(val)
+@dataclasses.dataclass(frozen=True)
+class _Host:
+    """NumPy float64 copies of what the checks between steps read (no device dispatch in a step's check).
+
+    verts [Vn, 3]; eyes, targets, ups [V, 3] of the starting cameras; distances [V]; center [3]; radius."""
+
+    verts: np.ndarray
+    eyes: np.ndarray
+    targets: np.ndarray
+    ups: np.ndarray
+    distances: np.ndarray
+    center: np.ndarray
+    radius: float
+
+    @classmethod
+    def of(cls, mesh: Mesh, cams, distances, frame: P.Frame) -> "_Host":
+        f = lambda a: np.asarray(a, np.float64)  # noqa: E731
+        return cls(verts=f(mesh.verts), eyes=np.stack([f(c.eye) for c in cams]),
+                   targets=np.stack([f(c.target) for c in cams]), ups=np.stack([f(c.up) for c in cams]),
+                   distances=f(distances), center=f(frame.center), radius=float(frame.radius))
+
+
+def _check_step(phys, host: _Host, step: int, phase: str, best_fn):
+    """Raise :class:`FitDiverged` if the physical parameters after ``step`` are not finite or a camera degenerated
+    (computed on the host in float64, :class:`_Host`)."""
+    phys = {k: np.asarray(v, np.float64) for k, v in phys.items()}
+    for name, a in phys.items():
         if not np.all(np.isfinite(a)):
             where = ""
             if name == "camera":
@@ -757,18 +814,29 @@ def _check_step(spec: GeometrySpec, phys, data: _Data, step: int, phase: str, be
             raise FitDiverged(f"{phase} step {step} made {label} non-finite (NaN or Inf): the learning rate may be "
                               f"too large for this problem; the best parameters so far are on .best",
                               parameter=label, step=step, phase=phase, best=best_fn())
-    if "camera" in phys or "pose" in phys or "vertices" in phys:
-        verts, cams = _geometry(spec, phys, data)
-        if not np.all(np.isfinite(np.asarray(verts))):
-            raise FitDiverged(f"{phase} step {step} made the vertices non-finite", parameter="vertices", step=step,
-                              phase=phase, best=best_fn())
-        for v, c in enumerate(cams):
-            eye, tgt = np.asarray(c.eye, np.float64), np.asarray(c.target, np.float64)
-            d = float(np.asarray(data.distances[v]))
-            if not (np.all(np.isfinite(eye)) and np.all(np.isfinite(tgt))) or np.linalg.norm(eye - tgt) <= 1e-9 * d:
-                raise FitDiverged(f"{phase} step {step} made camera[{v}] degenerate (eye {eye} equal to its target "
-                                  f"{tgt}, or not finite); the best parameters so far are on .best",
-                                  parameter=f"camera[{v}]", step=step, phase=phase, best=best_fn())
+    verts, views = _host_geometry(phys, host)
+    if not np.all(np.isfinite(verts)):
+        raise FitDiverged(f"{phase} step {step} made the vertices non-finite", parameter="vertices", step=step,
+                          phase=phase, best=best_fn())
+    for v, (eye, tgt, _) in enumerate(views):
+        if not (np.all(np.isfinite(eye)) and np.all(np.isfinite(tgt))) or \
+                np.linalg.norm(eye - tgt) <= 1e-9 * float(host.distances[v]):
+            raise FitDiverged(f"{phase} step {step} made camera[{v}] degenerate (eye {eye} equal to its target "
+                              f"{tgt}, or not finite); the best parameters so far are on .best",
+                              parameter=f"camera[{v}]", step=step, phase=phase, best=best_fn())
+
+
+def _host_geometry(phys, host: _Host):
+    """:func:`_geometry` on the host in float64: (vertices [Vn, 3], [(eye, target, up) [3] each per view])."""
+    phys = {k: np.asarray(v, np.float64) for k, v in phys.items() if k in GEOMETRY_NAMES}
+    verts = host.verts + host.radius * phys["vertices"] if "vertices" in phys else host.verts
+    if "pose" in phys:
+        verts = pose_vertices(verts, phys["pose"], host.center, host.radius, xp=np)
+    views = list(zip(host.eyes, host.targets, host.ups))
+    if "camera" in phys:
+        views = [corrected_view(e, t, u, phys["camera"][v], float(host.distances[v]), xp=np)
+                 for v, (e, t, u) in enumerate(views)]
+    return verts, views
 
 
 # ----------------------------------------------------------------------------- the fit
@@ -817,36 +885,20 @@ def _check_masks(masks, cams):
     return out
 
 
-def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[str, Any] | None = None,
-                 init: Mapping[str, Any] | None = None, cameras=None, coverage="soft", schedule=None,
-                 steps: int = 150, refine: int = 15, lr: Mapping[str, float] | None = None, masks=None,
-                 silhouette_weight: float = 1.0, regularizer: str = "laplacian", regularizer_weight: float = 1.0,
-                 shader: str = "phong", terms="combined", rgb=None, headroom: float = 1.5, report: bool = True,
-                 noise_floor: float = 1 / 255, tolerances: Mapping[str, float] | None = None,
-                 callback: Callable[[dict], None] | None = None, progress: bool = False, restarts: int = 4,
-                 restart_scale: float = 5e-4, seed: int = 0, light_search: bool = True, noise: float | None = None,
-                 encoding: str = "linear", **unsupported):
-    """Fit cameras, pose and/or vertices (and appearance) to target images (see the module docstring).
+@dataclasses.dataclass(frozen=True)
+class GeometryOptions:
+    """The options of :func:`fit_geometry`, checked when made (a bad value is an :class:`OptionError` naming it).
 
-    Args:
-      scene: mesh, background, and the start of every free parameter (the camera if ``cameras`` is None).
-      targets: [M, N, 3], [V, M, N, 3] or a list, one per camera (hard renders or photographs), or None
-        with ``masks`` (silhouettes only).
-      free: names from :data:`GEOMETRY_NAMES` and :data:`fitting.params.NAMES`.
-      fixed, rgb: as :func:`fitting.fit` (appearance names only).
-      init: {name: start value} of free parameters (default: the scene's values; for "camera" [V, 6],
-        "pose" [6] and "vertices" [Vn, 3], zeros: the corrections of ``physical``).
-      cameras: the starting cameras (None: ``scene.camera``).
+    Attributes:
       coverage: "soft" (default) or a :class:`jaxshade.Soft`: the model's coverage (stages may override).
-      schedule: sequence of :class:`Stage` (default :func:`default_schedule` of ``steps``: Gauss-Newton
-        stages for cameras and pose, Adam stages when vertices are free).
-      steps: total Adam steps of the default schedule.
-      refine: Gauss-Newton iterations after Adam on every free parameter but the vertices (0: none).
+      steps: total Adam steps of the default schedule (Gauss-Newton stages: ``max(10, steps // 4)``
+        iterations each).
+      refine: Gauss-Newton iterations after the schedule on every free parameter but the vertices (0: none).
       lr: {group: Adam learning rate} overriding :data:`DEFAULT_LR`.
-      masks: optional target silhouettes [M, N] per view in [0, 1]; silhouette_weight: their weight.
+      silhouette_weight: the weight of the masks' term.
       regularizer: "laplacian" (uniform), "cotangent" or "edge" (free vertices); regularizer_weight: its weight.
-      shader, terms: the forward model (as :func:`jaxshade.render`).
-      headroom: capacity factor of every plan.
+      shader, terms: the forward model (as :func:`jaxshade.render`); rgb: as :func:`fitting.fit`.
+      headroom: capacity factor of every plan (>= 1).
       report: compute the uncertainty report and its verdict (:func:`fitting.geometry_verdict.geometry_verdict`:
         a suspect fit calls no parameter identifiable); noise_floor, tolerances: as
         :func:`fitting.report.build_report`.
@@ -864,312 +916,504 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
         :func:`fitting.fit`'s global light search on the views so found, then fit everything from there
         (the schedule's last stages, :func:`_restart_stages`): see :func:`_search_lights_first`.
         False: one local fit of everything from the scene's values.
+      encoding: the targets' encoding: "linear" only for now (a named error otherwise).
+      progress: show a progress bar (appearance fits of the light search).
+    """
+
+    coverage: Any = "soft"
+    steps: int = 150
+    refine: int = 15
+    lr: Mapping[str, float] | None = None
+    silhouette_weight: float = 1.0
+    regularizer: str = "laplacian"
+    regularizer_weight: float = 1.0
+    shader: str = "phong"
+    terms: Any = "combined"
+    rgb: Any = None
+    headroom: float = 1.5
+    report: bool = True
+    noise_floor: float = 1 / 255
+    tolerances: Mapping[str, float] | None = None
+    restarts: int = 4
+    restart_scale: float = 5e-4
+    seed: int = 0
+    light_search: bool = True
+    noise: float | None = None
+    encoding: str = "linear"
+    progress: bool = False
+
+    def __post_init__(self):
+        from jaxshade.lighting import parse_terms
+
+        _soft_coverage(self.coverage)
+        for name in ("steps", "refine", "restarts"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+                raise OptionError(f"{name} must be an integer >= 0, got {v!r}")
+        if self.regularizer not in REGULARIZERS:
+            raise OptionError(f"unknown regularizer {self.regularizer!r}: choose from {REGULARIZERS}")
+        for name in ("regularizer_weight", "silhouette_weight", "headroom"):
+            w = getattr(self, name)
+            if not (isinstance(w, (int, float, np.floating)) and w >= 0 and math.isfinite(w)):
+                raise OptionError(f"{name} must be a non-negative number, got {w!r}")
+        if self.headroom < 1:
+            raise OptionError(f"headroom must be >= 1, got {self.headroom!r}")
+        _check_lr(self.lr)
+        if not (isinstance(self.restart_scale, (int, float, np.floating)) and 0 < self.restart_scale < math.inf):
+            raise OptionError(f"restart_scale must be a positive number, got {self.restart_scale!r}")
+        if not isinstance(self.light_search, bool):
+            raise OptionError(f"light_search must be True or False, got {self.light_search!r}")
+        if check_encoding(self.encoding) != "linear":  # measured: a 5% camera fit of the cat's sRGB target diverges
+            raise OptionError("geometry fits (camera, pose, vertices) take linear targets for now: decode sRGB "
+                              "targets with jaxshade.srgb_to_linear first (jaxshade fit: --encoding linear for "
+                              "linear PNGs)")
+        if self.noise is not None and not (isinstance(self.noise, (int, float, np.floating))
+                                           and 0 <= self.noise < math.inf):
+            raise OptionError(f"noise must be a standard deviation >= 0, got {self.noise!r}")
+        object.__setattr__(self, "terms", parse_terms(self.terms))
+
+    @classmethod
+    def of(cls, options: Mapping[str, Any]) -> "GeometryOptions":
+        """The options of ``options`` ({name: value}); the appearance fit's options a geometry fit has no use for
+        (:data:`APPEARANCE_ONLY`) are dropped, any other unknown name is an :class:`OptionError`."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(k for k in options if k not in known and k not in APPEARANCE_ONLY)
+        if unknown:
+            raise OptionError(f"option(s) {unknown} are not options of a geometry fit")
+        return cls(**{k: v for k, v in options.items() if k in known})
+
+
+#: options of :func:`fitting.fit`'s appearance fit that a geometry fit accepts and ignores
+APPEARANCE_ONLY = ("starts", "keep", "explore", "polish", "adam_pixels", "robust", "raster", "pad_to", "truth")
+
+
+@dataclasses.dataclass(frozen=True)
+class _Problem:
+    """What a geometry fit fits: its inputs, checked, and the model's fixed parts (see :func:`_prepare`)."""
+
+    scene: Scene
+    cameras: tuple
+    targets: list | None  # float64 [M, N, 3] per view
+    masks: list | None  # float64 [M, N] per view
+    free: tuple
+    spec: GeometrySpec
+    static: _Static
+    start: dict  # {name: physical start value}
+    values: dict  # the appearance values of the scene and fixed= (float64)
+    fixed: dict  # the same as arrays of the scene's dtype
+    reg: dict
+    distances: jnp.ndarray  # [V]
+    weights: jnp.ndarray  # [3]
+    frame: P.Frame
+    stages: tuple
+    soft: Any  # the fit's coverage (a jaxshade.Soft)
+    taps: int  # the length of every stage's residual blur kernel (one program for blurred and unblurred stages)
+    embed: np.ndarray | None  # [n, p]: the free vector in the model's (_model_spec)
+
+
+def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[str, Any] | None = None,
+                 init: Mapping[str, Any] | None = None, cameras=None, masks=None, schedule=None,
+                 callback: Callable[[dict], None] | None = None, **options) -> "GeometryResult":
+    """Fit cameras, pose and/or vertices (and appearance) to target images (see the module docstring).
+
+    Args:
+      scene: mesh, background, and the start of every free parameter (the camera if ``cameras`` is None).
+      targets: [M, N, 3], [V, M, N, 3] or a list, one per camera (hard renders or photographs), or None
+        with ``masks`` (silhouettes only).
+      free: names from :data:`GEOMETRY_NAMES` and :data:`fitting.params.NAMES`.
+      fixed: as :func:`fitting.fit` (appearance names only).
+      init: {name: start value} of free parameters (default: the scene's values; for "camera" [V, 6],
+        "pose" [6] and "vertices" [Vn, 3], zeros: the corrections of ``physical``).
+      cameras: the starting cameras (None: ``scene.camera``).
+      masks: optional target silhouettes [M, N] per view in [0, 1].
+      schedule: sequence of :class:`Stage` (default :func:`default_schedule` of ``steps``: Gauss-Newton
+        stages for cameras and pose, Adam stages when vertices are free).
       callback: called after every step with {"phase", "stage", "step", "loss" (before the step),
-        "physical" (the parameters after it)}; raising
-        KeyboardInterrupt stops the fit (best so far, ``interrupted=True``).
+        "physical" (the parameters after it)}; raising KeyboardInterrupt stops the fit (best so far,
+        ``interrupted=True``).
+      options: the fields of :class:`GeometryOptions` (coverage, steps, refine, lr, silhouette_weight,
+        regularizer, regularizer_weight, shader, terms, rgb, headroom, report, noise_floor, tolerances,
+        restarts, restart_scale, seed, light_search, noise, encoding, progress).
     Returns:
       :class:`GeometryResult`.
     Raises:
       OptionError / SceneError for bad input; :class:`FitDiverged` when a step produced an invalid geometry;
       :class:`jaxshade.CompileLimitError` when the process is too near Linux's memory-mapping limit to
-      compile the fit's programs (a fresh process per mesh avoids it).
+      compile the fit's programs even after releasing jaxshade's programs (:func:`jaxshade.release_programs`).
     """
     t_start = time.perf_counter()
     check_mappings(what="this geometry fit")
-    for k in ("starts", "keep", "explore", "polish", "adam_pixels", "robust", "raster", "pad_to", "truth"):
-        unsupported.pop(k, None)  # options of the appearance fit that a geometry fit has no use for
-    if unsupported:
-        raise OptionError(f"option(s) {sorted(unsupported)} are not options of a geometry fit")
+    opts = GeometryOptions.of(options)
     if not isinstance(scene, Scene):
         raise OptionError(f"fit expects a jaxshade.Scene, got {type(scene).__name__}")
     app_free, geo_free = _split_free(free, fixed)
     if not geo_free:
         raise OptionError("fit_geometry needs a geometry name in free: one of " + str(GEOMETRY_NAMES))
-    soft = _soft_coverage(coverage)
     cams = as_camera_list(cameras, scene)
+    imgs = None if targets is None else check_targets(targets, cams)
+    if opts.light_search and "light_positions" in app_free and "vertices" not in geo_free and imgs is not None:
+        stages = _check_schedule(_schedule_of(schedule, opts, geo_free, cams), cams)
+        return _search_lights_first(scene, targets, t_start=t_start, stages=stages, free=free, fixed=fixed,
+                                    init=init, cameras=cams, masks=masks, callback=callback, options=opts)
+    problem = _prepare(scene, imgs, masks, cams, app_free, geo_free, fixed=fixed, init=init, schedule=schedule,
+                       opts=opts)
+    return _GeometryFit(problem, opts, callback, t_start).run()
+
+
+def _schedule_of(schedule, opts: GeometryOptions, geo_free, cams):
+    if schedule is not None:
+        return schedule
+    method = "adam" if "vertices" in geo_free else "gauss-newton"
+    return default_schedule(opts.steps, cams, method=method, coverage=_soft_coverage(opts.coverage))
+
+
+def _prepare(scene: Scene, imgs, masks, cams, app_free, geo_free, *, fixed, init, schedule,
+             opts: GeometryOptions) -> _Problem:
+    """The checked inputs of a fit and the fixed parts of its model (:class:`_Problem`)."""
+    from jaxshade.shading import check_shader
+
     if len({c.near for c in cams}) > 1:
         raise OptionError("all cameras of a fit must share one near plane")
-    if int(steps) != steps or steps < 0 or int(refine) != refine or refine < 0:
-        raise OptionError(f"need integer steps >= 0 and refine >= 0, got steps={steps!r}, refine={refine!r}")
-    if regularizer not in REGULARIZERS:
-        raise OptionError(f"unknown regularizer {regularizer!r}: choose from {REGULARIZERS}")
-    for name, w in (("regularizer_weight", regularizer_weight), ("silhouette_weight", silhouette_weight),
-                    ("headroom", headroom)):
-        if not (isinstance(w, (int, float, np.floating)) and w >= 0 and math.isfinite(w)):
-            raise OptionError(f"{name} must be a non-negative number, got {w!r}")
-    if headroom < 1:
-        raise OptionError(f"headroom must be >= 1, got {headroom!r}")
-    lrs = _check_lr(lr)
-    if int(restarts) != restarts or restarts < 0:
-        raise OptionError(f"restarts must be an integer >= 0, got {restarts!r}")
-    if not (isinstance(restart_scale, (int, float, np.floating)) and 0 < restart_scale < math.inf):
-        raise OptionError(f"restart_scale must be a positive number, got {restart_scale!r}")
     if init is not None and not isinstance(init, Mapping):
         raise OptionError(f"init must be a dict {{name: value}} for a geometry fit, got {init!r}")
-    if init:
-        bad = [n for n in init if n not in app_free and n not in geo_free]
-        if bad:
-            raise OptionError(f"init given for {bad}, which are not free parameters")
-    imgs = None if targets is None else check_targets(targets, cams)
+    bad = [n for n in (init or {}) if n not in app_free and n not in geo_free]
+    if bad:
+        raise OptionError(f"init given for {bad}, which are not free parameters")
     mks = _check_masks(masks, cams)
     if imgs is None and mks is None:
         raise OptionError("give targets, masks, or both")
-    method = "adam" if "vertices" in geo_free else "gauss-newton"
-    stages = _check_schedule(default_schedule(steps, cams, method=method, coverage=soft) if schedule is None
-                             else schedule, cams)
-    from jaxshade.lighting import parse_terms
-    from jaxshade.shading import check_shader
-
-    check_shader(shader, scene)
+    stages = _check_schedule(_schedule_of(schedule, opts, geo_free, cams), cams)
+    check_shader(opts.shader, scene)
     check_no_shadows(scene)
-    terms = parse_terms(terms)
     for cam in cams:
         js.validate_scene(scene.replace(camera=cam))
-    if not isinstance(light_search, bool):
-        raise OptionError(f"light_search must be True or False, got {light_search!r}")
-    if check_encoding(encoding) != "linear":  # measured: a 5% camera fit of the cat's sRGB target diverges (12%)
-        raise OptionError("geometry fits (camera, pose, vertices) take linear targets for now: decode sRGB targets "
-                          "with jaxshade.srgb_to_linear first (jaxshade fit: --encoding linear for linear PNGs)")
-    if noise is not None and not (isinstance(noise, (int, float, np.floating)) and 0 <= noise < math.inf):
-        raise OptionError(f"noise must be a standard deviation >= 0, got {noise!r}")
-    if light_search and "light_positions" in app_free and "vertices" not in geo_free and imgs is not None:
-        return _search_lights_first(
-            scene, targets, t_start=t_start, stages=stages, free=free, fixed=fixed, init=init, cameras=cams,
-            coverage=coverage, steps=steps, refine=refine, lr=lr, masks=masks, silhouette_weight=silhouette_weight,
-            shader=shader, terms=terms, rgb=rgb, headroom=headroom, report=report, noise_floor=noise_floor,
-            tolerances=tolerances, callback=callback, progress=progress, restarts=restarts,
-            restart_scale=restart_scale, seed=seed, noise=noise, encoding=encoding)
-
     dt = scene.mesh.verts.dtype
-    frame = P.object_frame(scene)
-    aspec, values = P.make_spec(scene, app_free or ("ka",), fixed=fixed, rgb=rgb)
+    aspec, values = P.make_spec(scene, app_free or ("ka",), fixed=fixed, rgb=opts.rgb)
     if not app_free:
         aspec = dataclasses.replace(aspec, free=())
     spec = GeometrySpec(appearance=aspec, geometry=geo_free, views=len(cams), num_verts=scene.mesh.num_verts)
-    phys0 = {n: jnp.asarray(values[n] if not (init and n in init) else
+    start = {n: jnp.asarray(values[n] if not (init and n in init) else
                             P._coerce(n, init[n], aspec.shape(n), dt), dt) for n in app_free}
     for n in geo_free:
-        phys0[n] = _geometry_init(n, (init or {}).get(n), spec._geo_shape(n), dt)
-    fixed_vals = {k: jnp.asarray(v, dt) for k, v in values.items()}
-    reg_np = regularizer_data(regularizer, np.asarray(scene.mesh.verts, np.float64), np.asarray(scene.mesh.faces),
-                              scene.mesh.num_verts)
-    reg = {k: jnp.asarray(v, dt) if v.dtype.kind == "f" else jnp.asarray(v) for k, v in reg_np.items()}
-    distances = jnp.asarray([np.linalg.norm(np.asarray(c.eye, np.float64) - np.asarray(c.target, np.float64))
-                             for c in cams], dt)
-    weights = jnp.asarray([1.0, float(silhouette_weight), float(regularizer_weight)], dt)
-    static = _Static(spec=spec, shader=shader, terms=terms, regularizer=regularizer, silhouettes=mks is not None,
-                     rgb=imgs is not None, encoding=encoding)
+        start[n] = _geometry_init(n, (init or {}).get(n), spec._geo_shape(n), dt)
+    reg_np = regularizer_data(opts.regularizer, np.asarray(scene.mesh.verts, np.float64),
+                              np.asarray(scene.mesh.faces), scene.mesh.num_verts)
+    distances = np.asarray([np.linalg.norm(np.asarray(c.eye, np.float64) - np.asarray(c.target, np.float64))
+                            for c in cams])
+    model, embed = _model_spec(spec)
+    static = _Static(spec=model, shader=opts.shader, terms=opts.terms, regularizer=opts.regularizer,
+                     silhouettes=mks is not None, rgb=imgs is not None, encoding=opts.encoding)
+    return _Problem(scene=scene, cameras=tuple(cams), targets=imgs, masks=mks, free=app_free + geo_free, spec=spec,
+                    static=static, start=start, values=values, fixed={k: jnp.asarray(v, dt) for k, v in values.items()},
+                    reg={k: jnp.asarray(v, dt) if v.dtype.kind == "f" else jnp.asarray(v) for k, v in reg_np.items()},
+                    distances=jnp.asarray(distances, dt),
+                    weights=jnp.asarray([1.0, float(opts.silhouette_weight), float(opts.regularizer_weight)], dt),
+                    frame=P.object_frame(scene), stages=stages, soft=_soft_coverage(opts.coverage), embed=embed,
+                    taps=max(len(gaussian_kernel(float(s.blur))) for s in stages))
 
-    def stage_data(k: int, cover, blur: float = 0.0):
-        scaled = tuple(_scaled(c, k) for c in cams)
-        pixels = {n: jnp.asarray(v, dt) for n, v in _pixel_scales(spec, scaled, frame, distances).items()}
-        return _Data(mesh=scene.mesh, cameras=scaled, distances=distances,
-                     targets=tuple(jnp.asarray(_box_down(t, k), dt) for t in imgs) if imgs is not None else (),
-                     masks=tuple(jnp.asarray(_box_down(m, k), dt) for m in mks) if mks is not None else (),
-                     fixed=fixed_vals, frame=frame, soft=cover, background=jnp.asarray(scene.background, dt), reg=reg,
-                     weights=weights, pixels=pixels, kernel=jnp.asarray(gaussian_kernel(float(blur)), dt),
-                     directional=scene.directional, environment=scene.environment)
 
-    t_prep = time.perf_counter() - t_start
-    phys = {k: jnp.asarray(v, dt) for k, v in phys0.items()}  # the state between stages (physical)
-    group = {k: ("appearance" if k in P.NAMES else k) for k in phys}
-    history, times, stage_ends, plans_used, traces = [], [], [], {}, {}
-    best = {"loss": np.inf, "phys": phys, "stage": None}
-    interrupted = False
-    final_data = None
-    last_soft = soft  # the coverage of the last soft stage (the report's Jacobian after a hard one)
-    global_step = 0
+class _GeometryFit:
+    """One run of a geometry fit: its state between phases and one method per phase (schedule stages, a
+    Gauss-Newton stage, an Adam stage, refinement, restarts, report). Made and run by :func:`fit_geometry`."""
 
-    def result_of(phys, loss, rep=None, iterations=0, timings=None, restarts_run=0):
-        verts, fitted = _geometry(spec, phys, stage_data(1, soft))
-        mat, lights, amb = P.assemble({k: v for k, v in phys.items() if k in P.NAMES}, fixed_vals)
-        sc = scene.replace(mesh=dataclasses.replace(scene.mesh, verts=verts), material=mat, lights=lights,
-                           ambient=amb, camera=fitted[0])
+    def __init__(self, problem: _Problem, opts: GeometryOptions, callback, t_start: float):
+        self.pb, self.opts, self.callback, self.t_start = problem, opts, callback, t_start
+        self.spec, self.static = problem.spec, problem.static
+        self.dt = problem.scene.mesh.verts.dtype
+        self.lrs = _check_lr(opts.lr)
+        self.history, self.times, self.stage_ends, self.plans_used, self.traces = [], [], [], {}, {}
+        self.best = {"loss": np.inf, "phys": dict(problem.start), "stage": None}
+        self.interrupted = False
+        self.last = (problem.soft, False)  # the last stage's (program coverage, hard): the refinement's
+        self.last_soft = problem.soft  # the coverage of the last soft stage (a hard stage's edges)
+        self.global_step = 0
+        self.timings = {}
+        self.host = _Host.of(problem.scene.mesh, problem.cameras, problem.distances, problem.frame)
+
+    # ------------------------------------------------------------------ data, results
+    def level(self, k: int, cover, blur: float = 0.0) -> _Data:
+        """The arrays of a stage at 1/``k`` of the resolution with coverage ``cover`` and residual blur ``blur``."""
+        pb, dt = self.pb, self.dt
+        scaled = tuple(_scaled(c, k) for c in pb.cameras)
+        # the model's names (camera and pose both in a camera or a pose fit: one data structure, one program)
+        pixels = {n: jnp.asarray(v, dt) for n, v in _pixel_scales(self.static.spec, scaled, pb.frame,
+                                                                  pb.distances).items()}
+        return _Data(mesh=pb.scene.mesh, cameras=scaled, distances=pb.distances,
+                     targets=tuple(jnp.asarray(_box_down(t, k), dt) for t in pb.targets) if pb.targets else (),
+                     masks=tuple(jnp.asarray(_box_down(m, k), dt) for m in pb.masks) if pb.masks else (),
+                     fixed=pb.fixed, frame=pb.frame, soft=cover, background=jnp.asarray(pb.scene.background, dt),
+                     reg=pb.reg, weights=pb.weights, pixels=pixels,
+                     kernel=jnp.asarray(gaussian_kernel(float(blur), taps=pb.taps), dt),
+                     directional=pb.scene.directional, environment=pb.scene.environment,
+                     embed=None if pb.embed is None else jnp.asarray(pb.embed, dt))
+
+    def program_coverage(self, cover):
+        """(the coverage a stage's program renders with, whether it is a hard stage) of a stage's ``cover``
+        (None: hard). A hard stage after edge-mode stages renders straight-through edge coverage, whose value
+        is the hard image and whose Jacobian rows of the pixels it fits (no edge blends them) are the hard
+        image's: it runs the soft stages' program (straight-through is data) instead of compiling its own."""
+        if cover is not None:
+            return cover, False
+        if self.last_soft is not None and self.last_soft.mode == "edge":
+            return self.last_soft.replace(straight_through=True), True
+        return None, True
+
+    def result(self, phys, loss, rep=None, iterations=0, restarts_run=0) -> "GeometryResult":
+        pb, dt = self.pb, self.dt
+        verts, views = _host_geometry(phys, self.host)
+        verts = verts.astype(dt) if {"pose", "vertices"} & set(phys) else pb.scene.mesh.verts
+        fitted = [dataclasses.replace(c, eye=e.astype(dt), target=t.astype(dt), up=u.astype(dt))
+                  for c, (e, t, u) in zip(pb.cameras, views)] if "camera" in phys else list(pb.cameras)
+        mat, lights, amb = P.assemble({k: v for k, v in phys.items() if k in P.NAMES}, pb.fixed)
+        sc = pb.scene.replace(mesh=dataclasses.replace(pb.scene.mesh, verts=verts), material=mat, lights=lights,
+                              ambient=amb, camera=fitted[0])
         return GeometryResult(scene=sc, cameras=list(fitted), material=mat, lights=lights, ambient=amb,
                               physical={k: np.asarray(v) for k, v in phys.items()}, loss=float(loss),
-                              history=np.asarray(history, np.float64), stage_ends=list(stage_ends),
-                              times=np.asarray(times, np.float64), report=rep, plans=dict(plans_used),
-                              traces=dict(traces), interrupted=interrupted, seconds=time.perf_counter() - t_start,
-                              timings=timings or {}, spec=spec, iterations=iterations, restarts=restarts_run)
+                              history=np.asarray(self.history, np.float64), stage_ends=list(self.stage_ends),
+                              times=np.asarray(self.times, np.float64), report=rep, plans=dict(self.plans_used),
+                              traces=dict(self.traces), interrupted=self.interrupted,
+                              seconds=time.perf_counter() - self.t_start, timings=dict(self.timings),
+                              spec=self.spec, iterations=iterations, restarts=restarts_run)
 
-    def best_so_far():
-        return result_of(best["phys"], best["loss"])
+    def views_at(self, phys, data: _Data) -> list:
+        """[(mesh, camera)] of ``phys`` at ``data``'s resolution, computed on the host (what a plan counts)."""
+        verts, views = _host_geometry(phys, self.host)
+        mesh = dataclasses.replace(data.mesh, verts=verts.astype(self.dt))
+        return [(mesh, dataclasses.replace(c, eye=e.astype(self.dt), target=t.astype(self.dt), up=u.astype(self.dt)))
+                for c, (e, t, u) in zip(data.cameras, views)]
 
-    def notify(info):
-        if callback is not None:
-            callback(info)
+    def best_so_far(self) -> "GeometryResult":
+        return self.result(self.best["phys"], self.best["loss"])
 
-    def gauss_newton(data, phys, iters, stage, level=(1, 0.0)):
-        """Levenberg-Marquardt from ``phys`` on ``data``, made by ``stage_data(*level)`` (scale, blur):
-        (phi, residuals, Jacobian, iterations, rows): a hard stage fits interior rows (:func:`_interior_rows`,
-        bool [R]; rows None: every residual)."""
+    def notify(self, info):
+        if self.callback is not None:
+            self.callback(info)
+
+    # ------------------------------------------------------------------ Gauss-Newton
+    def gauss_newton(self, data: _Data, phys, iters: int, stage, level=(1, 0.0), hard: bool = False):
+        """Levenberg-Marquardt from ``phys`` on ``data``, made by ``self.level(*level, ...)`` (scale, blur):
+        (phi, residuals, Jacobian, iterations, rows); a ``hard`` stage fits interior rows (:meth:`hard_rounds`;
+        rows None: every residual)."""
+        spec, dt = self.spec, self.dt
         rest = {k: v for k, v in phys.items() if k == "vertices"}
-        res = data.cameras[0].resolution
-        jkey = ("jacobian", static, res, len(cams), type(data.soft), getattr(data.soft, "mode", None))
+        key = ("jacobian", self.static, data.cameras[0].resolution, len(data.cameras), type(data.soft),
+               getattr(data.soft, "mode", None))
         jac = js.Replanner(_residuals_and_jacobian,
-                           lambda st, phi, rest, d: _views(spec, dict(spec.unflatten(phi), **rest), d),
-                           coverage=_coverage_arg(data.soft), headroom=headroom, static_argnums=(0,),
-                           plan=_LAST_PLANS.get(jkey))
+                           lambda st, phi, rest, d: self.views_at(dict(spec.unflatten(np.asarray(phi)), **rest), d),
+                           coverage=_coverage_arg(data.soft), headroom=self.opts.headroom, static_argnums=(0,),
+                           plan=_LAST_PLANS.get(key))
 
         def evaluate(phi):
-            r, J = jac(static, jnp.asarray(phi, dt), rest, data)
+            r, J = jac(self.static, jnp.asarray(phi, dt), rest, data)
             return np.asarray(r, np.float64), np.asarray(J, np.float64)
 
         phi = np.asarray(spec.flatten(phys), np.float64)
         try:
             r, J = evaluate(phi)
-            it = 0
-            keep = None
-            if iters > 0 and data.soft is not None:
-                phi, r, J, it = _levenberg_marquardt(spec, phi, r, J, evaluate, iters, data, rest, global_step,
-                                                     best_so_far, notify, history, times, t_start, stage=stage)
-            elif iters > 0:  # a hard stage: rounds of interior rows (the rows change as the fit moves)
-                edge = last_soft.replace(straight_through=False)
-                scale = _residual_scale(static, data.cameras, weights)
-                for _ in range(HARD_ROUNDS):
-                    at = dict(spec.unflatten(jnp.asarray(phi, dt)), **rest)
-                    # the soft residuals through the soft stages' compiled Jacobian program (its Jacobian is
-                    # not needed; a residual-only program would cost a compile of its own)
-                    _, r_soft, *_ = gauss_newton(stage_data(level[0], edge, level[1]), at, 0, f"{stage} (edges)",
-                                                   level)
-                    new_keep = _interior_rows(r, r_soft, scale)
-                    if keep is not None and np.array_equal(new_keep, keep):
-                        break
-                    keep = new_keep
-                    phi, r, J, n = _levenberg_marquardt(spec, phi, r, J, evaluate, iters - it, data, rest,
-                                                        global_step + it, best_so_far, notify, history, times,
-                                                        t_start, stage=stage, keep=keep)
-                    it += n
-                    if it >= iters:
-                        break
+            it, keep = 0, None
+            if iters > 0 and not hard:
+                phi, r, J, it = self.lm(phi, r, J, evaluate, iters, stage, rest, self.global_step)
+            elif iters > 0:
+                phi, r, J, it, keep = self.hard_rounds(data, phi, r, J, evaluate, iters, stage, level, rest)
         finally:
-            _remember(jkey, jac.plan)
-            plans_used[stage] = list(jac.plans)
-            traces[stage] = jac.traces
+            _remember(key, jac.plan)
+            self.plans_used[stage] = list(jac.plans)
+            self.traces[stage] = jac.traces
         return phi, r, J, it, keep
 
-    def run_stages(indexed, phys):
+    def lm(self, phi, r, J, evaluate, iters: int, stage, rest, step0: int, keep=None):
+        """:func:`_levenberg_marquardt` with this fit's checks, history and callback."""
+        spec = self.spec
+
+        def check(new, it):
+            _check_step(dict(spec.unflatten(new), **rest), self.host, step0 + it, "Gauss-Newton", self.best_so_far)
+
+        def record(phi, cost, it):
+            self.history.append(cost)
+            self.times.append(time.perf_counter() - self.t_start)
+            self.notify({"phase": "refine", "stage": None if stage == "refine" else stage, "step": it, "loss": cost,
+                         "physical": dict(spec.unflatten(np.asarray(phi, self.dt)), **rest)})
+
+        return _levenberg_marquardt(phi, r, J, evaluate, iters, bounds=spec.bounds(), check=check, record=record,
+                                    keep=keep)
+
+    def hard_rounds(self, data: _Data, phi, r, J, evaluate, iters: int, stage, level, rest):
+        """A hard stage: rounds (:data:`HARD_ROUNDS`) of Levenberg-Marquardt on the rows no silhouette edge
+        blends (:func:`_interior_rows`, chosen again as the fit moves); (phi, r, J, iterations, rows)."""
+        spec, dt = self.spec, self.dt
+        edge = self.last_soft.replace(straight_through=False)
+        scale = _residual_scale(self.static, data.cameras, self.pb.weights)
+        it, keep = 0, None
+        for _ in range(HARD_ROUNDS):
+            at = dict(spec.unflatten(jnp.asarray(phi, dt)), **rest)
+            # the soft residuals through the soft stages' compiled program (its Jacobian is not needed; a
+            # residual-only program would cost a compile of its own)
+            _, r_soft, *_ = self.gauss_newton(self.level(level[0], edge, level[1]), at, 0, f"{stage} (edges)",
+                                              level)
+            new_keep = _interior_rows(r, r_soft, scale)
+            if keep is not None and np.array_equal(new_keep, keep):
+                break
+            keep = new_keep
+            phi, r, J, n = self.lm(phi, r, J, evaluate, iters - it, stage, rest, self.global_step + it, keep)
+            it += n
+            if it >= iters:
+                break
+        return phi, r, J, it, keep
+
+    # ------------------------------------------------------------------ the schedule
+    def run_stages(self, indexed, phys):
         """Run the stages ``[(index, Stage)]`` from ``phys``; returns the parameters after the last."""
-        nonlocal final_data, last_soft, global_step
         for si, stage in indexed:
-            cover = soft if stage.coverage is None else _soft_coverage(stage.coverage, hard=True)
-            data = stage_data(int(stage.scale), cover, float(stage.blur))
-            final_data = data
-            last_soft = last_soft if cover is None else cover
+            cover = self.pb.soft if stage.coverage is None else _soft_coverage(stage.coverage, hard=True)
+            program, hard = self.program_coverage(cover)
+            data = self.level(int(stage.scale), program, float(stage.blur))
+            self.last = (program, hard)
+            self.last_soft = self.last_soft if cover is None else cover
             if stage.method == "gauss-newton":
-                if spec.size:
-                    phi, _, _, it, _ = gauss_newton(data, phys, int(stage.steps), si,
-                                                    (int(stage.scale), float(stage.blur)))
-                    phys = dict(spec.unflatten(jnp.asarray(phi, dt)), **{k: v for k, v in phys.items()
-                                                                        if k == "vertices"})
-                    global_step += it
-                stage_ends.append(len(history))
-                continue
-            key = (static, data.cameras[0].resolution, len(cams), type(cover), getattr(cover, "mode", None))
-            step = js.Replanner(_adam_step, lambda st, u, o, l, d: _views(spec, _physical(spec, u, d), d),
-                                coverage=cover, headroom=headroom, static_argnums=(0,), plan=_LAST_PLANS.get(key))
-            u = {k: jnp.asarray(v, dt) for k, v in _unconstrained(phys, data).items()}
-            opt_state = optax.scale_by_adam().init(u)
-            n = int(stage.steps)
-            sched = optax.cosine_decay_schedule(1.0, max(n, 1), alpha=0.05)
-            for t in range(n):
-                f = float(stage.lr) * float(sched(t))
-                lr_t = {k: jnp.asarray(lrs[group[k]] * f, dt) for k in u}
-                u_new, opt_new, val = step(static, u, opt_state, lr_t, data)
-                val = float(val)
-                history.append(val)
-                times.append(time.perf_counter() - t_start)
-                if val < best["loss"] or best["stage"] != si:  # a coarser stage's loss is not comparable
-                    best.update(loss=val, phys=phys, stage=si)
-                phys_new = _physical(spec, u_new, data)
-                _check_step(spec, phys_new, data, global_step, f"Adam (stage {si})", best_so_far)
-                u, opt_state, phys = u_new, opt_new, phys_new
-                global_step += 1
-                notify({"phase": "adam", "stage": si, "step": t, "loss": val, "physical": phys})
-            _remember(key, step.plan)
-            plans_used[si] = list(step.plans)
-            traces[si] = step.traces
-            stage_ends.append(len(history))
+                if self.spec.size:
+                    phi, _, _, it, _ = self.gauss_newton(data, phys, int(stage.steps), si,
+                                                         (int(stage.scale), float(stage.blur)), hard=hard)
+                    phys = dict(self.spec.unflatten(jnp.asarray(phi, self.dt)),
+                                **{k: v for k, v in phys.items() if k == "vertices"})
+                    self.global_step += it
+            else:
+                phys = self.adam(si, stage, data, phys)
+            self.stage_ends.append(len(self.history))
         return phys
 
-    t0 = time.perf_counter()
-    try:
-        phys = run_stages(list(enumerate(stages)), phys)
-    except KeyboardInterrupt:
-        interrupted = True
-    t_adam = time.perf_counter() - t0
+    def adam(self, si: int, stage: Stage, data: _Data, phys):
+        """An Adam stage (cosine-decayed per-group learning rates, :func:`_adam_step`); the parameters after it."""
+        spec, dt = self.spec, self.dt
+        key = (self.static, data.cameras[0].resolution, len(data.cameras), type(data.soft),
+               getattr(data.soft, "mode", None))
+        step = js.Replanner(_adam_step, lambda st, u, o, l, d: self.views_at(_physical(spec, u, d), d),
+                            coverage=data.soft, headroom=self.opts.headroom, static_argnums=(0,),
+                            plan=_LAST_PLANS.get(key))
+        group = {k: ("appearance" if k in P.NAMES else k) for k in phys}
+        u = {k: jnp.asarray(v, dt) for k, v in _unconstrained(phys, data).items()}
+        opt_state = optax.scale_by_adam().init(u)
+        n = int(stage.steps)
+        sched = optax.cosine_decay_schedule(1.0, max(n, 1), alpha=0.05)
+        for t in range(n):
+            f = float(stage.lr) * float(sched(t))
+            lr_t = {k: jnp.asarray(self.lrs[group[k]] * f, dt) for k in u}
+            u_new, opt_new, val = step(self.static, u, opt_state, lr_t, data)
+            val = float(val)
+            self.history.append(val)
+            self.times.append(time.perf_counter() - self.t_start)
+            if val < self.best["loss"] or self.best["stage"] != si:  # a coarser stage's loss is not comparable
+                self.best.update(loss=val, phys=phys, stage=si)
+            phys_new = _physical(spec, u_new, data)
+            _check_step(phys_new, self.host, self.global_step, f"Adam (stage {si})", self.best_so_far)
+            u, opt_state, phys = u_new, opt_new, phys_new
+            self.global_step += 1
+            self.notify({"phase": "adam", "stage": si, "step": t, "loss": val, "physical": phys})
+        _remember(key, step.plan)
+        self.plans_used[si] = list(step.plans)
+        self.traces[si] = step.traces
+        return phys
 
-    # final point of the Adam phase: the last iterate (its loss was not evaluated) or the best seen
-    phys = phys if not interrupted else best["phys"]
-    t1 = time.perf_counter()
-    data = stage_data(1, final_data.soft if final_data is not None else soft)
-    rest = {k: v for k, v in phys.items() if k == "vertices"}
-    phi = np.asarray(spec.flatten(phys), np.float64)
-    iterations = 0
-    r = J = rows = None
-    candidates = []  # (phi, residuals) of the refinement and of every restart: the verdict's gap
-    if spec.size and not interrupted and (refine > 0 or report):
+    # ------------------------------------------------------------------ refinement, restarts, report
+    def refine(self, phys):
+        """The final Gauss-Newton refinement at full size with the last stage's coverage; (phi, r, J, iterations,
+        rows), r None when there is nothing to refine."""
+        if not (self.spec.size and (self.opts.refine > 0 or self.opts.report)):
+            return np.asarray(self.spec.flatten(phys), np.float64), None, None, 0, None
+        program, hard = self.last
+        return self.gauss_newton(self.level(1, program), phys, self.opts.refine, "refine", hard=hard)
+
+    def restart(self, candidates) -> int:
+        """Restarts of the last stages from the best point (``self.best_fit``: cost, phi, r, J, rows, iterations)
+        moved by about ``restart_scale`` (physical units): a stop a fraction of a pixel from the truth (a part
+        thinner than a pixel on the wrong side of a pixel center, a bump of an aliased texture) is a local
+        minimum, and a new start nearby often leaves it. Keeps the best in ``self.best_fit``; returns the
+        restarts run."""
+        opts, spec = self.opts, self.spec
+        tail = _restart_stages(self.pb.stages)
+        below = (0.1 * float(opts.noise_floor)) ** 2
+        if not (opts.restarts and tail and "vertices" not in spec.geometry and self.best_fit[0] > below):
+            return 0
+        rng = np.random.default_rng(opts.seed)
+        run = 0
+        for _ in range(int(opts.restarts)):
+            start = dict(spec.unflatten(jnp.asarray(self.best_fit[1], self.dt)))
+            for k in ("camera", "pose"):
+                if k in start:
+                    start[k] = start[k] + jnp.asarray(rng.normal(size=start[k].shape) * float(opts.restart_scale),
+                                                      self.dt)
+            phi2, r2, J2, it2, rows2 = self.refine(self.run_stages(tail, start))
+            candidates.append((phi2, r2))
+            run += 1
+            cost, its = float(r2 @ r2), self.best_fit[5] + it2
+            self.best_fit = (cost, phi2, r2, J2, rows2, its) if cost < self.best_fit[0] else \
+                self.best_fit[:5] + (its,)
+            if self.best_fit[0] <= below:
+                break
+        return run
+
+    def report(self, phi, r, J, rows, candidates, phys) -> Report:
+        pb, hard_program = self.pb, self.last[0] is None
+        if hard_program and r is not None:
+            # a hard program's Jacobian has no silhouette term: the report's comes from the last soft coverage
+            # (with straight_through, the residuals are the same hard-image ones)
+            _, r, J, *_ = self.gauss_newton(self.level(1, self.last_soft), phys, 0, "report")
+        return _report(self.spec, phi, r, J, rows, candidates,
+                       scale=_residual_scale(self.static, pb.cameras, pb.weights), layout=_layout(self.static,
+                                                                                                  pb.cameras),
+                       fitted=self.result(phys, np.nan), cameras=list(pb.cameras),
+                       distances=np.asarray(pb.distances, np.float64), targets=pb.targets, masks=pb.masks,
+                       noise=self.opts.noise, shader=self.opts.shader, terms=self.opts.terms, frame=pb.frame,
+                       fixed=pb.values, noise_floor=self.opts.noise_floor, tolerances=self.opts.tolerances,
+                       encoding=self.static.encoding)
+
+    def clock(self, phase: str, since: float) -> float:
+        """Record the seconds of ``phase`` since ``since``; returns now."""
+        now = time.perf_counter()
+        self.timings[phase] = now - since
+        return now
+
+    def run(self) -> "GeometryResult":
+        """The whole fit: schedule, refinement, restarts, report."""
+        spec, opts = self.spec, self.opts
+        t = self.clock("prepare", self.t_start)
+        phys = dict(self.pb.start)
         try:
-            phi, r, J, iterations, rows = gauss_newton(data, phys, refine, "refine")
-            candidates.append((phi, r))
+            phys = self.run_stages(list(enumerate(self.pb.stages)), phys)
         except KeyboardInterrupt:
-            interrupted = True
-    t_refine = time.perf_counter() - t1
-    t_restart = time.perf_counter()
-    restarts_run = 0
-    tail = _restart_stages(stages)
-    restart_below = (0.1 * float(noise_floor)) ** 2
-    if (restarts and tail and r is not None and not interrupted and "vertices" not in geo_free
-            and float(r @ r) > restart_below):
-        # the last stages again from the best point moved by about restart_scale (physical units): a stop a
-        # fraction of a pixel from the truth (a part thinner than a pixel on the wrong side of a pixel
-        # center, a bump of an aliased texture) is a local minimum, and a new start nearby often leaves it
-        rng = np.random.default_rng(seed)
-        best_fit = (float(r @ r), phi, r, J, rows)
+            self.interrupted = True
+            phys = self.best["phys"]  # the last iterate (its loss was not evaluated) or, interrupted, the best
+        t = self.clock("adam", t)
+        rest = {k: v for k, v in phys.items() if k == "vertices"}
+        self.best_fit = (np.inf, np.asarray(spec.flatten(phys), np.float64), None, None, None, 0)
+        candidates, restarts_run = [], 0  # (phi, residuals) of the refinement and of every restart: the verdict's
         try:
-            for _ in range(int(restarts)):
-                start = dict(spec.unflatten(jnp.asarray(best_fit[1], dt)))
-                for k in ("camera", "pose"):
-                    if k in start:
-                        jump = rng.normal(size=start[k].shape) * float(restart_scale)
-                        start[k] = start[k] + jnp.asarray(jump, dt)
-                moved = run_stages(tail, start)
-                phi2, r2, J2, it2, rows2 = gauss_newton(data, moved, refine, "refine")
-                candidates.append((phi2, r2))
-                iterations += it2
-                restarts_run += 1
-                if float(r2 @ r2) < best_fit[0]:
-                    best_fit = (float(r2 @ r2), phi2, r2, J2, rows2)
-                if best_fit[0] <= restart_below:
-                    break
+            if not self.interrupted:
+                phi, r, J, it, rows = self.refine(phys)
+                if r is not None:
+                    candidates.append((phi, r))
+                    self.best_fit = (float(r @ r), phi, r, J, rows, it)
+            t = self.clock("refine", t)
+            if self.best_fit[2] is not None:
+                restarts_run = self.restart(candidates)
         except KeyboardInterrupt:
-            interrupted = True
-        _, phi, r, J, rows = best_fit
-    t_restart = time.perf_counter() - t_restart
-    if spec.size:
-        phys = dict(spec.unflatten(jnp.asarray(phi, dt)), **rest)
-    t2 = time.perf_counter()
-    rep = None
-    if report and r is not None and not interrupted and data.soft is None:
-        # the hard image's Jacobian has no silhouette term: the report's comes from the last soft coverage
-        # (with straight_through, the residuals are the same hard-image ones)
-        _, r, J, *_ = gauss_newton(stage_data(1, last_soft), phys, 0, "report")
-    if report and not interrupted and (r is not None or not spec.size):  # vertices alone: the verdict only
-        rep = _report(spec, phi, r, J, rows, candidates, scale=_residual_scale(static, cams, weights),
-                      layout=_layout(static, cams), fitted=result_of(phys, np.nan), cameras=cams,
-                      distances=np.asarray(distances, np.float64), targets=imgs, masks=mks, noise=noise,
-                      shader=shader, terms=terms, frame=frame, fixed=values, noise_floor=noise_floor,
-                      tolerances=tolerances, encoding=static.encoding)
-    reg_term = 0.0
-    if "vertices" in phys:
-        verts, _ = _geometry(spec, phys, data)
-        # the module's regularizer function (the argument of the same name is its kind)
-        reg_term = float(regularizer_weight) * float(globals()["regularizer"](static.regularizer, verts, data.reg,
-                                                                              frame.radius))
-    loss = float(r @ r) + reg_term if r is not None else (history[-1] if history else float("nan"))
-    timings = {"prepare": t_prep, "adam": t_adam, "refine": t_refine, "restarts": t_restart,
-               "report": time.perf_counter() - t2}
-    return result_of(phys, loss, rep, iterations, timings, restarts_run)
+            self.interrupted = True
+        self.timings.setdefault("refine", 0.0)
+        t = self.clock("restarts", t)
+        _, phi, r, J, rows, iterations = self.best_fit
+        if spec.size:
+            phys = dict(spec.unflatten(jnp.asarray(phi, self.dt)), **rest)
+        rep = None
+        if opts.report and not self.interrupted and (r is not None or not spec.size):  # vertices alone: verdict
+            rep = self.report(phi, r, J, rows, candidates, phys)
+        loss = self.history[-1] if self.history else float("nan")  # the Adam loss: with the regularizer
+        if r is not None:
+            loss = float(r @ r)
+            if "vertices" in phys:  # the module's regularizer function (the option of the same name is its kind)
+                verts, _ = _geometry(spec, phys, self.level(1, self.pb.soft))
+                loss += float(opts.regularizer_weight) * float(globals()["regularizer"](
+                    self.static.regularizer, verts, self.pb.reg, self.pb.frame.radius))
+        self.clock("report", t)
+        return self.result(phys, loss, rep, iterations, restarts_run)
 
 
 def _layout(static: _Static, cams) -> list:
@@ -1220,8 +1464,8 @@ def _report(spec: GeometrySpec, phi, r, J, rows, candidates, *, scale, layout, f
     return rep
 
 
-def _search_lights_first(scene: Scene, targets, *, t_start: float, stages, free, fixed, init, cameras, seed,
-                         report, progress, callback, restarts, **options) -> "GeometryResult":
+def _search_lights_first(scene: Scene, targets, *, t_start: float, stages, free, fixed, init, cameras, masks,
+                         callback, options: GeometryOptions) -> "GeometryResult":
     """A geometry fit with free light positions in three fits (``light_search=True`` of :func:`fit_geometry`).
 
     A local fit of lights and geometry together stalls where a light's start is wrong: the camera or pose
@@ -1244,22 +1488,22 @@ def _search_lights_first(scene: Scene, targets, *, t_start: float, stages, free,
 
     first = tuple(n for n in free if n != "light_positions")
     init = dict(init or {})
-    common = dict(options, fixed=fixed, cameras=cameras, light_search=False, seed=seed, progress=progress,
-                  callback=callback)
+    common = dict({f.name: getattr(options, f.name) for f in dataclasses.fields(options)}, light_search=False)
+    inputs = dict(fixed=fixed, cameras=cameras, masks=masks, callback=callback)
     geo = fit_geometry(scene, targets, free=first, init={k: v for k, v in init.items() if k in first} or None,
-                       schedule=stages, report=False, restarts=0, **common)
+                       schedule=stages, **inputs, **dict(common, report=False, restarts=0))
     if geo.interrupted:  # a KeyboardInterrupt (the callback's): the best so far, lights as given
         return dataclasses.replace(geo, seconds=time.perf_counter() - t_start)
     app_free = tuple(n for n in free if n in P.NAMES)
-    app = fit_appearance(geo.scene, targets, free=app_free, fixed=fixed, cameras=geo.cameras,
-                         shader=options["shader"], terms=options["terms"], rgb=options["rgb"], seed=seed,
-                         report=False, progress=progress, encoding=options["encoding"])
+    app = fit_appearance(geo.scene, targets, free=app_free, fixed=fixed, cameras=geo.cameras, shader=options.shader,
+                         terms=options.terms, rgb=options.rgb, seed=options.seed, report=False,
+                         progress=options.progress, encoding=options.encoding)
     t_search = time.perf_counter() - t_start
     start = scene.replace(material=app.material, lights=app.lights, ambient=app.ambient)
     tail = [st for _, st in _restart_stages(stages)] or list(stages)
     out = fit_geometry(start, targets, free=free, init={k: geo.physical[k] for k in geo.physical
                                                         if k in GEOMETRY_NAMES},
-                       schedule=tail, report=report, restarts=restarts, **common)
+                       schedule=tail, **inputs, **common)
     return dataclasses.replace(out, seconds=time.perf_counter() - t_start,
                                timings=dict(out.timings, light_search=t_search),
                                search={"geometry_loss": geo.loss, "appearance_loss": app.loss, "seconds": t_search})
@@ -1310,14 +1554,16 @@ def _interior_rows(r_hard, r_soft, scale, tol: float = 1e-6):
     return interior & (px <= max(HARD_OUTLIER_K * sigma, HARD_OUTLIER_FLOOR))
 
 
-def _levenberg_marquardt(spec, phi, r, J, evaluate, iters, data, rest, step0, best_fn, notify, history, times,
-                         t_start, tol: float = 1e-12, stage=None, keep=None):
+def _levenberg_marquardt(phi, r, J, evaluate, iters: int, *, bounds, check, record, tol: float = 1e-12,
+                         keep=None):
     """Projected Levenberg-Marquardt (Marquardt scaling) from ``phi``; returns (phi, r, J, iterations).
 
-    ``keep``: None (every residual), or bool [n]: the residuals the cost and the steps use (a hard stage's
-    interior pixels, see :func:`_interior_rows`); ``history`` records the full cost either way.
+    ``evaluate(phi) -> (r, J)``; ``bounds``: (lo, hi) of ``phi``; ``check(phi, it)`` raises for a diverged
+    trial point; ``record(phi, cost, it)`` after each accepted step (the full cost). ``keep``: None (every
+    residual), or bool [n]: the residuals the cost and the steps use (a hard stage's interior pixels, see
+    :func:`_interior_rows`).
     """
-    lo, hi = spec.bounds()
+    lo, hi = bounds
     w = np.ones_like(r) if keep is None else keep.astype(np.float64)
     cost = float((r * w) @ (r * w))
     mu = 1e-3
@@ -1325,8 +1571,7 @@ def _levenberg_marquardt(spec, phi, r, J, evaluate, iters, data, rest, step0, be
     while it < iters:
         for delta, mu in damped_steps(J * w[:, None], r * w, mu, tries=10):  # noqa: B007, B020 (the damping carries over)
             new = np.clip(phi + delta, lo, hi)
-            _check_step(spec, dict(spec.unflatten(jnp.asarray(new)), **rest), data, step0 + it, "Gauss-Newton",
-                        best_fn)
+            check(new, it)
             r2, J2 = evaluate(new)
             cost2 = float((r2 * w) @ (r2 * w))
             if np.isfinite(cost2) and cost2 < cost:
@@ -1337,10 +1582,7 @@ def _levenberg_marquardt(spec, phi, r, J, evaluate, iters, data, rest, step0, be
         phi, r, J, cost = new, r2, J2, cost2
         mu = max(mu / 4, 1e-12)
         it += 1
-        history.append(float(r @ r))
-        times.append(time.perf_counter() - t_start)
-        notify({"phase": "refine", "stage": None if stage == "refine" else stage, "step": it - 1,
-                "loss": history[-1], "physical": dict(spec.unflatten(jnp.asarray(phi)), **rest)})
+        record(phi, float(r @ r), it - 1)
         if decrease <= tol * max(cost, 1e-300) or cost <= 1e-20:
             break
     return phi, r, J, it

@@ -31,13 +31,11 @@ from __future__ import annotations
 
 import math
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 import jaxshade as js
 
-from .poses import correct_camera
+from .poses import corrected_view
 from .report import Verdict, format_scene_units, goodness_of_fit, quantization_patterns, quantized
 
 __all__ = ["edge_band", "flipped", "fitted_images", "geometry_verdict", "shader_hint", "scene_units",
@@ -336,14 +334,18 @@ def scene_units(spec, phi: np.ndarray, covariance: np.ndarray, cameras, distance
             if "camera" in spec.geometry else []
         corr = phi[idx] if idx else np.zeros(6)
         d = float(distances[v])
-        fitted = correct_camera(cam, jnp.asarray(corr, cam.eye.dtype), d)
-        entry.update(eye=np.asarray(fitted.eye, np.float64), target=np.asarray(fitted.target, np.float64),
-                     up=np.asarray(fitted.up, np.float64))
+        view = [np.asarray(a, np.float64) for a in (cam.eye, cam.target, cam.up)]
+        eye, target, up = corrected_view(*view, corr, d, xp=np)  # float64 on the host: no device programs
+        entry.update(eye=eye, target=target, up=up)
         if idx:
             Cv = C[np.ix_(idx, idx)]
-            x = jnp.asarray(corr, cam.eye.dtype)
-            Je = np.asarray(jax.jacfwd(lambda c: correct_camera(cam, c, d).eye)(x), np.float64)
-            Jt = np.asarray(jax.jacfwd(lambda c: correct_camera(cam, c, d).target)(x), np.float64)
+            # the correction's Jacobian by central differences in float64 (the map is smooth; h = 1e-6 leaves
+            # an error near 1e-10 of the entries, far below what a standard error needs)
+            h = 1e-6
+            cols = [[(a - b) / (2 * h) for a, b in zip(corrected_view(*view, corr + h * e, d, xp=np)[:2],
+                                                          corrected_view(*view, corr - h * e, d, xp=np)[:2])]
+                    for e in np.eye(6)]
+            Je, Jt = (np.stack([c[k] for c in cols], axis=1) for k in (0, 1))
             entry.update(eye_se=_se(Je, Cv), target_se=_se(Jt, Cv))
         views.append(entry)
     pose = None

@@ -136,7 +136,7 @@ class ParamSpec:
         for n in self.free:
             shp = self.shape(n)
             size = int(np.prod(shp))
-            out[n] = jnp.reshape(vec[k:k + size], shp)
+            out[n] = vec[k:k + size].reshape(shp)  # a NumPy vector stays NumPy (no device dispatch)
             k += size
         return out
 

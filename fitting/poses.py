@@ -14,32 +14,46 @@ import numpy as np
 
 from jaxshade import Camera
 
-__all__ = ["rotation_matrix", "correct_camera", "camera_correction", "pose_vertices"]
+__all__ = ["rotation_matrix", "rotation_minus_identity", "corrected_view", "correct_camera", "camera_correction",
+           "pose_vertices"]
 
 
-def rotation_matrix(omega):
+def rotation_matrix(omega, *, xp=jnp):
     """Rodrigues: the rotation by ``|omega|`` radians about ``omega``; float [3] -> [3, 3].
 
-    Finite value and gradient at ``omega = 0`` (series there, double ``where``).
+    Finite value and gradient at ``omega = 0`` (series there, double ``where``). ``xp``: the array module
+    (``numpy`` for the host's checks between steps: no device dispatch).
     """
-    th2 = jnp.sum(omega * omega)
+    return xp.eye(3, dtype=omega.dtype) + rotation_minus_identity(omega, xp=xp)
+
+
+def rotation_minus_identity(omega, *, xp=jnp):
+    """``rotation_matrix(omega) - I`` ([3, 3]), exactly 0 at ``omega = 0``: a point moved by ``x + (R - I) x``
+    is exactly ``x`` there (``R x`` rounds), so a correction of zero changes nothing, bit for bit."""
+    th2 = xp.sum(omega * omega)
     small = th2 < 1e-8
-    safe = jnp.where(small, 1.0, th2)  # NaN shim: sqrt'(0) and 1/0 where the series is used
-    th = jnp.sqrt(safe)
-    a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
-    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / safe)
+    safe = xp.where(small, 1.0, th2)  # NaN shim: sqrt'(0) and 1/0 where the series is used
+    th = xp.sqrt(safe)
+    a = xp.where(small, 1.0 - th2 / 6.0, xp.sin(th) / th)
+    b = xp.where(small, 0.5 - th2 / 24.0, (1.0 - xp.cos(th)) / safe)
     x, y, z = omega[0], omega[1], omega[2]
-    zero = jnp.zeros_like(x)
-    K = jnp.stack([jnp.stack([zero, -z, y]), jnp.stack([z, zero, -x]), jnp.stack([-y, x, zero])])
-    return jnp.eye(3, dtype=omega.dtype) + a * K + b * (K @ K)
+    zero = xp.zeros_like(x)
+    K = xp.stack([xp.stack([zero, -z, y]), xp.stack([z, zero, -x]), xp.stack([-y, x, zero])])
+    return a * K + b * (K @ K)
+
+
+def corrected_view(eye, target, up, correction, distance, *, xp=jnp):
+    """(eye, target, up) [3] each after a rigid correction ``[omega (rad), tau (distances)]`` (float [6]); a zero
+    correction returns them unchanged, bit for bit."""
+    Rm = rotation_minus_identity(correction[:3], xp=xp)
+    shift = distance * correction[3:]
+    return eye + Rm @ (eye - target) + shift, target + shift, up + Rm @ up
 
 
 def correct_camera(camera: Camera, correction, distance) -> Camera:
     """The camera after a rigid correction ``[omega (rad), tau (distances)]`` (float [6]); see the module table."""
-    R = rotation_matrix(correction[:3])
-    shift = distance * correction[3:]
-    return dataclasses.replace(camera, eye=camera.target + R @ (camera.eye - camera.target) + shift,
-                               target=camera.target + shift, up=R @ camera.up)
+    eye, target, up = corrected_view(camera.eye, camera.target, camera.up, correction, distance)
+    return dataclasses.replace(camera, eye=eye, target=target, up=up)
 
 
 def camera_correction(start: Camera, truth: Camera) -> np.ndarray:
@@ -64,7 +78,7 @@ def camera_correction(start: Camera, truth: Camera) -> np.ndarray:
     return np.concatenate([omega, tau])
 
 
-def pose_vertices(verts, pose, center, radius):
+def pose_vertices(verts, pose, center, radius, *, xp=jnp):
     """Vertices after the object pose ``[omega (rad), t (radii)]`` (float [6]) about ``center``. [Vn, 3]."""
-    R = rotation_matrix(pose[:3])
-    return (verts - center) @ R.T + center + radius * pose[3:]
+    Rm = rotation_minus_identity(pose[:3], xp=xp)  # (a zero pose leaves the vertices exactly as they are)
+    return verts + (verts - center) @ Rm.T + radius * pose[3:]

@@ -3,7 +3,14 @@
 Everything a user needs is importable from here (``jaxshade.__all__``); the
 submodules hold the internals and the stage-level helpers.
 """
-from ._jit import CompileStats, compiler_options, count_compiles, enable_compilation_cache, set_xla_defaults
+from ._jit import (
+    CompileStats,
+    compiler_options,
+    count_compiles,
+    enable_compilation_cache,
+    release_programs,
+    set_xla_defaults,
+)
 from .batch import (
     DEFAULT_MEMORY_BUDGET,
     ChunkPlan,
@@ -64,4 +71,5 @@ __all__ = [
     "Replanner",
     # compilation
     "compiler_options", "enable_compilation_cache", "set_xla_defaults", "count_compiles", "CompileStats",
+    "release_programs",
 ]

@@ -45,13 +45,14 @@ from __future__ import annotations
 
 import functools
 import os
+import weakref
 
 import jax
 import numpy as np
 
 __all__ = ["program_jit", "platform", "compiler_options", "set_xla_defaults", "CPU_OPTIONS",
            "enable_compilation_cache", "default_cache_dir", "count_compiles", "CompileStats", "memory_mappings",
-           "check_mappings", "FIT_MAPPINGS"]
+           "check_mappings", "FIT_MAPPINGS", "release_programs", "RELEASE_MAPPINGS"]
 
 #: the XLA:CPU options (see the module docstring; an empty YNN type: no YNN fusions at all)
 CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_use_fusion_emitters": False}
@@ -123,6 +124,11 @@ def _staged(x) -> bool:
     return False
 
 
+#: every program_jit function (release_programs clears them) and the other holders of jaxshade's jitted functions
+#: (callables that clear theirs: jaxshade.replan's Replanner programs)
+_PROGRAMS: "weakref.WeakSet" = weakref.WeakSet()
+_RELEASE_HOOKS: list = []
+
 #: settings read while tracing (the fences: jaxshade._fence registers ``fences_on``): one program per value
 #: (and per :func:`platform`, which the CPU-only code paths read while tracing)
 TRACE_SETTINGS: list = []
@@ -138,6 +144,12 @@ class _Program:
     def __init__(self, fn, jit_kwargs):
         self._fn, self._kw, self._jitted = fn, jit_kwargs, {}
         functools.update_wrapper(self, fn)
+        _PROGRAMS.add(self)
+
+    def clear_cache(self) -> None:
+        """Drop this function's compiled programs (every setting's)."""
+        for jitted in self._jitted.values():
+            jitted.clear_cache()
 
     def _current(self, nested: bool = False):
         opts = None if nested else compiler_options()
@@ -285,20 +297,65 @@ def memory_mappings() -> tuple[int, int] | None:
     return count, limit
 
 
+#: a fit releases the process's compiled programs (:func:`release_programs`) before it starts when the process
+#: holds more memory mappings than this (or than half the system's limit, whichever is lower): a long-lived
+#: process that fits one mesh after another keeps at most about this many plus one fit's
+RELEASE_MAPPINGS = 24576
+
+
+def release_programs(*, everything: bool = True) -> tuple[int, int] | None:
+    """Drop compiled programs, so that their memory and memory mappings go back to the system.
+
+    Every compiled XLA:CPU program keeps memory mappings while it is cached (about 90 each, measured:
+    ``benchmarks/compile_fits.py``), and Linux limits a process to ``vm.max_map_count`` of them (65,530 by
+    default): a process that fits mesh after mesh would otherwise crash inside XLA's compiler. Fits call this
+    themselves when the process holds more than :data:`RELEASE_MAPPINGS` (see :func:`check_mappings`); the
+    next call of a released program compiles it again.
+
+    Args:
+      everything: also JAX's own caches (``jax.clear_caches()``: every jitted function's programs, the
+        user's too, and those of eager operations, which a new mesh's shapes add); False: jaxshade's and
+        fitting's programs only.
+    Returns:
+      (mappings before, after) where known (Linux), else None.
+    """
+    import gc
+
+    before = memory_mappings()
+    for program in list(_PROGRAMS):
+        program.clear_cache()
+    for hook in _RELEASE_HOOKS:
+        hook()
+    if everything:
+        jax.clear_caches()
+    gc.collect()
+    after = memory_mappings()
+    return None if before is None or after is None else (before[0], after[0])
+
+
 def check_mappings(needed: int = FIT_MAPPINGS, what: str = "this fit") -> None:
-    """Raise :class:`jaxshade.CompileLimitError` when fewer than ``needed`` memory mappings are left below
-    the system's limit: compiling ``what``'s programs would cross it, and XLA would fail inside its compiler
-    and crash the process (measured: a process that had fitted two meshes died on the third)."""
+    """Before a fit compiles: release the process's programs (:func:`release_programs`) when it holds more
+    than :data:`RELEASE_MAPPINGS` memory mappings (or half the system's limit), and raise
+    :class:`jaxshade.CompileLimitError` when fewer than ``needed`` are left below the limit even then:
+    compiling ``what``'s programs would cross it, and XLA would fail inside its compiler and crash the
+    process (measured: a process that had fitted two meshes died on the third, before programs were
+    released)."""
     from .errors import CompileLimitError
 
     m = memory_mappings()
     if m is None:
         return
     count, limit = m
+    if count > min(RELEASE_MAPPINGS, limit // 2) or count + needed > limit:
+        release_programs()
+        m = memory_mappings()
+        count, limit = m if m is not None else (0, limit)
     if count + needed > limit:
         raise CompileLimitError(
             f"this process holds {count} memory mappings of the {limit} Linux allows (vm.max_map_count), and "
             f"{what} may compile programs needing about {needed} more: XLA would fail inside its compiler "
             "(\"LLVM compilation error: Cannot allocate memory\") and the process would crash. Every compiled "
-            "program keeps its mappings for the life of the process: fit each mesh in a fresh process (a "
-            "subprocess per mesh), or raise the limit (as root: sysctl -w vm.max_map_count=262144)")
+            "program keeps its mappings while it is cached, and releasing jaxshade's and JAX's programs "
+            "(jaxshade.release_programs) did not free enough: fit each mesh in a fresh process (a subprocess "
+            "per mesh), release the programs your own code holds, or raise the limit (as root: sysctl -w "
+            "vm.max_map_count=262144)")

@@ -39,6 +39,7 @@ from typing import Any, Callable, Sequence
 import jax
 import numpy as np
 
+from ._jit import _RELEASE_HOOKS
 from .errors import OptionError
 from .raster.binning import RasterPlan
 from .raster.hard import plan_raster
@@ -87,6 +88,14 @@ def plan_views(views: Sequence[tuple[Mesh, Camera]], *, soft=None, headroom: flo
 
 #: fn, static argument positions -> (jitted fn, [trace count]): Replanners of one function share compiled code
 _JITS: dict = {}
+
+
+def _release():
+    for jitted, _ in _JITS.values():
+        jitted.clear_cache()
+
+
+_RELEASE_HOOKS.append(_release)  # jaxshade.release_programs clears these too
 
 
 def _jitted(fn, static_argnums: tuple):

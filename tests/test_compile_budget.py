@@ -33,3 +33,29 @@ def test_camera_then_pose_fits_compile_within_budget():
               "second_pose": out["warm"]["programs"]}
     over = {k: (counts[k], BUDGET[k]) for k in counts if counts[k] > BUDGET[k]}
     assert not over, f"programs compiled (count, budget): {over}; all counts {counts}"
+
+
+#: what 20 fits in one process may hold at most: the release threshold the test sets plus what one fit of these
+#: small meshes adds (measured: 1,700-3,200 mappings a mesh at 32^2 before any release)
+MANY_RELEASE, MANY_FIT = 6000, 6000
+
+
+@pytest.mark.slow
+def test_twenty_meshes_fit_in_one_process_with_bounded_mappings_and_memory():
+    """Issue 23, item 6: a long-lived process fits mesh after mesh. Every mesh compiles its own programs (its
+    own vertex and face counts), which would keep their memory mappings for the life of the process; fits
+    release the process's programs (jaxshade.release_programs) past a threshold, so the count stays bounded and
+    every fit succeeds (``benchmarks/many_meshes.py``)."""
+    env = dict(os.environ, JAX_ENABLE_COMPILATION_CACHE="false")
+    p = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "many_meshes.py"), "--meshes", "20",
+                        "--release-mappings", str(MANY_RELEASE)], env=env, capture_output=True, text=True, cwd=ROOT,
+                       timeout=2400)
+    assert p.returncode == 0, p.stderr[-3000:]
+    lines = [json.loads(x) for x in p.stdout.strip().splitlines()]
+    rows, summary = lines[:-1], lines[-1]
+    assert summary["fits"] == 20 and summary["failed"] == 0, [r for r in rows if not r["ok"]]
+    if summary["mappings_max"] is not None:  # Linux
+        assert summary["releases"] >= 2, summary  # the threshold was crossed and programs released
+        assert summary["mappings_max"] <= MANY_RELEASE + MANY_FIT, summary
+        # resident memory: released programs give most of it back; without releases it grows with every mesh
+        assert summary["rss_mb_max"] < 4096, summary

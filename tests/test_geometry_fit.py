@@ -378,15 +378,11 @@ def test_a_nan_step_stops_with_the_parameter_the_step_and_the_best_so_far(monkey
 
 
 def test_a_camera_whose_eye_reaches_its_target_is_named():
-    spec = G.GeometrySpec(appearance=fitting.params.ParamSpec(free=(), shapes=()), geometry=("camera",), views=2,
-                          num_verts=3)
     frame = fitting.params.object_frame(TRUTH)
     bad = dataclasses.replace(TRUTH.camera, eye=TRUTH.camera.target)  # (not validated: as a step could make it)
-    data = G._Data(mesh=TRUTH.mesh, cameras=(TRUTH.camera, bad), distances=jnp.asarray([5.0, 5.0]), targets=(),
-                   masks=(), fixed={}, frame=frame, soft=js.Soft(), background=jnp.ones(3), reg={},
-                   weights=jnp.ones(3), pixels={}, kernel=jnp.ones(1))
+    host = G._Host.of(TRUTH.mesh, (TRUTH.camera, bad), np.asarray([5.0, 5.0]), frame)
     with pytest.raises(G.FitDiverged, match=r"Adam step 7 made camera\[1\] degenerate") as info:
-        G._check_step(spec, {"camera": jnp.zeros((2, 6))}, data, 7, "Adam", lambda: "best")
+        G._check_step({"camera": np.zeros((2, 6))}, host, 7, "Adam", lambda: "best")
     assert info.value.parameter == "camera[1]" and info.value.best == "best"
 
 

@@ -418,7 +418,8 @@ def antialias(image, face_id, depth, verts, faces, camera: Camera, topology, *, 
       topology: int32 [2, F, 3] from :func:`edge_topology`;
       width: float [] box-filter width in pixels, in (0, 1];
       capacity: static number of candidate pairs processed (None: all 2 M N pairs, no compaction).
-      straight_through: static: return ``image`` itself as the value, with the antialiased image's derivative.
+      straight_through: bool [] (data): True returns ``image`` itself as the value, with the antialiased
+        image's derivative (``aa - stop_gradient(aa - image)``: exactly ``image`` where it is 1, ``aa`` where 0).
     Returns:
       (image float [M, N, 3] in [0, 1], int32 [] candidate pairs dropped for lack of capacity).
     """
@@ -432,6 +433,6 @@ def antialias(image, face_id, depth, verts, faces, camera: Camera, topology, *, 
     delta = f.astype(image.dtype)[:, None] * (flat[src] - flat[jnp.minimum(dst, P - 1)])
     out = flat.at[dst].add(delta, mode="drop")
     aa = jnp.clip(out, 0.0, 1.0).reshape(M, N, 3)
-    if straight_through:  # value: image + 0 exactly; derivative: the antialiased image's
-        aa = jax.lax.stop_gradient(image) + (aa - jax.lax.stop_gradient(aa))
+    # straight_through: value image + (aa - aa) = image exactly, derivative the antialiased image's (as without)
+    aa = jnp.where(straight_through, jax.lax.stop_gradient(image) + (aa - jax.lax.stop_gradient(aa)), aa)
     return aa, dropped

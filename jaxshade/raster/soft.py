@@ -95,7 +95,7 @@ SOFT_MODES = ("edge", "blur")
 _MODE_SETTINGS = {"edge": {"width": 1.0}, "blur": {"sigma": 0.3, "gamma": 1e-2}}
 
 
-@pytree_dataclass(static=("mode", "eps", "straight_through"))
+@pytree_dataclass(static=("mode", "eps"))
 class Soft:
     """Soft (differentiable) coverage settings (``render(..., coverage=Soft(...))``).
 
@@ -119,11 +119,13 @@ class Soft:
       sigma: blur mode: edge softness in pixels (sigmoid scale of the signed distance). Default 0.3.
       gamma: blur mode: depth softness (fraction of the scene's depth range). Default 0.01.
       eps: static float, blur mode: mask threshold defining the support radius. Default 1e-3.
-      straight_through: static bool, edge mode: the image's *value* is the exact hard image and only its
-        derivative is the antialiased one's (a straight-through estimator). Against a hard target the loss
-        is then exactly 0 at the true parameters, so its minimum is there however coarse the image, while
-        the antialiased model's minimum lies a fraction of a pixel away (the target's point sampling is not
-        a box filter); the loss is piecewise constant between pixel flips. Default False.
+      straight_through: bool, edge mode: the image's *value* is the exact hard image and only its
+        derivative is the antialiased one's (a straight-through estimator). Data, not static (one
+        select on the image): a fit that switches it between stages reuses one compiled program. Against a
+        hard target the loss is then exactly 0 at the true parameters, so its minimum is there however
+        coarse the image, while the antialiased model's minimum lies a fraction of a pixel away (the
+        target's point sampling is not a box filter); the loss is piecewise constant between pixel flips.
+        Default False.
     Settings of the other mode may not be given (an OptionError names them).
     """
 
@@ -137,9 +139,10 @@ class Soft:
     def __post_init__(self):
         if self.mode not in SOFT_MODES:
             raise OptionError(f"unknown Soft mode {self.mode!r}: choose one of {SOFT_MODES}")
-        if not isinstance(self.straight_through, (bool, np.bool_)):
+        if not isinstance(self.straight_through, (bool, np.bool_, jax.core.Tracer)):
             raise OptionError(f"Soft.straight_through must be True or False, got {self.straight_through!r}")
-        if self.straight_through and self.mode != "edge":
+        if (self.mode != "edge" and not isinstance(self.straight_through, jax.core.Tracer)
+                and bool(self.straight_through)):
             raise OptionError("Soft.straight_through is a setting of mode='edge', not of mode='blur'")
         for mode, settings in _MODE_SETTINGS.items():
             for name, default in settings.items():
