@@ -56,7 +56,7 @@ from jaxshade.shadows import draw_for
 
 __all__ = ["ViewSamples", "Renderer", "RenderConfig", "RenderData", "COVERAGES", "make_renderer", "predict",
            "draw_maps", "target_masks", "hard_samples", "soft_samples", "edge_samples", "coverage_function",
-           "check_targets", "bucket", "stack_cameras", "as_camera_list"]
+           "check_targets", "target_encoding", "bucket", "stack_cameras", "as_camera_list"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -510,15 +510,38 @@ def stack_cameras(cameras: Sequence[Camera]) -> Camera:
     return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x, dt) for x in xs]), *cameras)
 
 
+#: what ``encoding="auto"`` makes of a target's dtype kind: integer images (8-bit PNG and JPEG, 16-bit PNG) are
+#: sRGB-encoded unless told otherwise, float arrays (renders, EXR, HDR) linear radiance
+AUTO_ENCODINGS = {"u": "srgb", "f": "linear"}
+
+
+def target_encoding(targets, encoding: str = "auto") -> str:
+    """The targets' color encoding: ``encoding`` ("linear" or "srgb", checked), or for "auto" the one the
+    targets' dtype implies (:data:`AUTO_ENCODINGS`: uint8/uint16 arrays "srgb", float arrays "linear"), the rule
+    of ``jaxshade fit --encoding auto`` for files.
+
+    Raises:
+      OptionError: an unknown encoding, or "auto" with targets that mix integer and float images.
+    """
+    if encoding != "auto":
+        return check_encoding(encoding)
+    views = targets if isinstance(targets, (list, tuple)) else [targets]
+    implied = {AUTO_ENCODINGS.get(np.asarray(t).dtype.kind, "linear") for t in views}
+    if len(implied) > 1:
+        raise OptionError("encoding='auto' got targets that mix integer images (sRGB) and float images (linear): "
+                          "give encoding='srgb' or 'linear'")
+    return implied.pop() if implied else "linear"
+
+
 def check_targets(targets, cameras: Sequence[Camera]) -> list[np.ndarray]:
     """Validate target images against the cameras; returns float64 [M, N, 3] per view.
 
     Accepts [M, N, 3] for one view, [V, M, N, 3], or a list of [M_v, N_v, 3];
-    uint8 images are scaled by 1/255 and RGBA drops alpha.
+    uint8 images are scaled by 1/255, uint16 by 1/65535, and RGBA drops alpha.
 
     Raises:
       SceneError: wrong number of images, a size that does not match the
-        camera resolution, a non-RGB image, or NaN / Inf pixels.
+        camera resolution, a non-RGB image, a signed integer image, or NaN / Inf pixels.
     """
     if isinstance(targets, (list, tuple)):
         imgs = [np.asarray(t) for t in targets]
@@ -536,10 +559,10 @@ def check_targets(targets, cameras: Sequence[Camera]) -> list[np.ndarray]:
     for v, (img, cam) in enumerate(zip(imgs, cameras)):
         if img.ndim != 3 or img.shape[-1] not in (3, 4):
             raise SceneError(f"target {v} must be an RGB image [M, N, 3], got shape {img.shape}")
-        if img.dtype == np.uint8:
-            img = img.astype(np.float64) / 255.0
+        if img.dtype in (np.uint8, np.uint16):
+            img = img.astype(np.float64) / np.iinfo(img.dtype).max
         elif img.dtype.kind in "ui":
-            raise SceneError(f"target {v} has integer dtype {img.dtype}; give floats in [0, 1] or uint8")
+            raise SceneError(f"target {v} has integer dtype {img.dtype}; give floats in [0, 1], uint8 or uint16")
         img = np.asarray(img[..., :3], np.float64)
         if img.shape[:2] != tuple(cam.resolution):
             raise SceneError(f"target {v} is {img.shape[0]}x{img.shape[1]} pixels but camera {v} renders "

@@ -57,6 +57,7 @@ from .objective import (
     draw_maps,
     make_renderer,
     predict,
+    target_encoding,
     target_masks,
 )
 from .report import Report, Truth, _scales, assign, build_report, goodness_of_fit, quantization_patterns
@@ -288,11 +289,12 @@ class FitResult:
 
 
 def prepare(scene: Scene, targets, *, free=P.DEFAULT_FREE, fixed=None, cameras=None, coverage="hard",
-            shader="phong", terms="combined", rgb=None, raster="auto", pad_to=None, encoding="linear", masks=None):
+            shader="phong", terms="combined", rgb=None, raster="auto", pad_to=None, encoding="auto", masks=None):
     """Validate and set up a fit: returns (static, data, renderer, spec values, target images, cameras).
 
     Exposed for tests and benchmarks; :func:`fit` calls it.
     """
+    encoding = target_encoding(targets, encoding)
     cams = as_camera_list(cameras, scene)
     spec, values = P.make_spec(scene, free, fixed=fixed, rgb=rgb, basis=P.view_basis(scene, cams))
     mks = target_masks(targets, cams, masks)
@@ -496,6 +498,13 @@ def robust_cost(r: np.ndarray, real: np.ndarray, *, k: float = 6.0, floor: float
     return float(np.sum(np.minimum(rr * rr, tau * tau)))
 
 
+#: the refinement stops when its next Gauss-Newton step moves every parameter by less than this fraction of its
+#: tolerance (:data:`fitting.report.DEFAULT_TOLERANCES`): a step that no report resolves is not worth the
+#: Jacobian it costs (on path-traced targets, where shadow-map texels make the cost rough at that scale, the
+#: last iterations and their rejected trials were most of the refinement's time)
+STEP_TOLERANCE = 1e-3
+
+
 def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, *, robust: bool = True,
             rounds: int = 3, tol: float = 1e-10):
     """Projected Levenberg-Marquardt on the physical parameters, with outlier rounds (a generator of
@@ -523,6 +532,7 @@ def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, 
         return np.asarray(r, np.float64), np.asarray(J, np.float64)
 
     const, count = float(data.const), float(data.count)
+    center = np.asarray(data.frame.center, np.float64)
     phi = np.clip(np.asarray(state["phi"], np.float64), lo, hi)
     r, J = yield from evaluate(phi)
     mask = np.repeat(real.reshape(-1), 3)
@@ -535,13 +545,18 @@ def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, 
         cost = float((r * m) @ (r * m))
         mu = 1e-3
         while it_total < iters:
+            tiny = STEP_TOLERANCE * _scales(static.spec, phi, center)
             for delta, mu in damped_steps(J * m[:, None], r * m, mu, tries=12):  # noqa: B007, B020 (the damping carries over)
                 new = np.clip(phi + delta, lo, hi)
+                if np.all(np.abs(new - phi) <= tiny):  # converged: a step no report resolves, not worth a Jacobian
+                    break
                 r2, J2 = yield from evaluate(new)
                 cost2 = float((r2 * m) @ (r2 * m))
                 if np.isfinite(cost2) and cost2 < cost:
                     break  # accepted
             else:  # no damping decreases the cost
+                break
+            if np.all(np.abs(new - phi) <= tiny):
                 break
             decrease = cost - cost2
             step = np.abs(new - phi) / np.maximum(np.abs(new), 1e-3)
@@ -574,9 +589,35 @@ def _kept_rms(lm: dict) -> float:
     return math.sqrt(float(np.sum(np.where(m, lm["r"], 0.0) ** 2)) / max(int(m.sum()), 1))
 
 
-def _check_options(*, restarts, steps, starts, refine, keep, lr, explore, free, fixed, init):
-    """Check :func:`fit_steps`' options (OptionError naming the bad one); returns (steps, starts, refine, keep)
-    as ints (keep at least 1)."""
+@dataclasses.dataclass(frozen=True)
+class FitOptions:
+    """The search, refinement and report options of :func:`fit_steps`, checked (:func:`_check_options`; each
+    documented there). ``tolerances``: sorted ({name: relative tolerance}) items, or None (the defaults)."""
+
+    steps: int
+    starts: int
+    keep: int
+    explore: float
+    lr: float
+    refine: int
+    seed: int
+    polish: int
+    robust: bool
+    restarts: int
+    noise_floor: float
+    noise: float | None
+    tolerances: tuple | None
+    report: bool
+
+    @property
+    def tolerance_map(self) -> dict | None:
+        return None if self.tolerances is None else dict(self.tolerances)
+
+
+def _check_options(*, restarts, steps, starts, refine, keep, lr, explore, free, fixed, init, seed=0, polish=2,
+                   robust=True, noise_floor=1 / 255, noise=None, tolerances=None, report=True) -> FitOptions:
+    """Check :func:`fit_steps`' options (OptionError naming the bad one) and the free, fixed and init names;
+    returns the :class:`FitOptions` (counts as ints, keep at least 1)."""
     if int(restarts) < 0:
         raise OptionError(f"restarts must be >= 0, got {restarts!r}")
     if int(steps) < 0 or int(starts) < 1 or int(refine) < 0:
@@ -586,10 +627,12 @@ def _check_options(*, restarts, steps, starts, refine, keep, lr, explore, free, 
         raise OptionError(f"lr must be a positive number, got {lr!r}")
     free_c, _ = P.check_names(free, fixed)
     P.check_init(init, free_c)
-    steps, starts, refine, keep = int(steps), int(starts), int(refine), max(1, int(keep))
     if not 0.0 <= explore <= 1.0:
         raise OptionError(f"explore must be a fraction in [0, 1], got {explore!r}")
-    return steps, starts, refine, keep
+    return FitOptions(steps=int(steps), starts=int(starts), keep=max(1, int(keep)), explore=float(explore),
+                      lr=float(lr), refine=int(refine), seed=int(seed), polish=int(polish), robust=bool(robust),
+                      restarts=int(restarts), noise_floor=float(noise_floor), noise=noise, report=bool(report),
+                      tolerances=None if tolerances is None else tuple(sorted(dict(tolerances).items())))
 
 
 @dataclasses.dataclass
@@ -612,8 +655,9 @@ class _Setup:
 
 
 def _setup(scene: Scene, targets, *, free, fixed, cameras, coverage, shader, terms, rgb, raster, pad_to,
-           adam_pixels, init, starts: int, seed: int, encoding: str = "linear", masks=None) -> _Setup:
+           adam_pixels, init, starts: int, seed: int, encoding: str = "auto", masks=None) -> _Setup:
     """Prepare a fit (:func:`prepare`) and draw its ``starts`` initial values (:func:`fitting.params.default_init`)."""
+    encoding = target_encoding(targets, encoding)
     static, data, renderer, values, imgs, cams = prepare(scene, targets, free=free, fixed=fixed, cameras=cameras,
                                                          coverage=coverage, shader=shader, terms=terms, rgb=rgb,
                                                          raster=raster, pad_to=pad_to, encoding=encoding,
@@ -740,18 +784,18 @@ class _Search:
     interrupted: bool
 
 
-def _adam_search(setup: _Setup, *, steps: int, starts: int, keep: int, explore: float, lr: float, seed: int,
-                 notify):
-    """The multi-start Adam phase (a generator of :class:`Step` requests; returns a :class:`_Search`).
+def _adam_search(setup: _Setup, opts: FitOptions, notify):
+    """The search phase: multi-start Adam (a generator of :class:`Step` requests; returns a :class:`_Search`).
 
-    All ``starts`` run together for the first ``explore`` fraction of the ``steps``, then only the ``keep``
-    best continue (successive halving); between the phases every dead light is moved to a lit place
-    (:func:`_revive`). ``notify`` receives a :class:`StepInfo` after every step. A KeyboardInterrupt (at a
-    step or from ``notify``) ends the phase with the best values so far.
+    All ``opts.starts`` run together for the first ``opts.explore`` fraction of the ``opts.steps``, then only
+    the ``opts.keep`` best continue (successive halving); between the phases every dead light is moved to a lit
+    place (:func:`_revive`). ``notify`` receives a :class:`StepInfo` after every step. A KeyboardInterrupt (at
+    a step or from ``notify``) ends the phase with the best values so far.
     """
     static, data, data_adam, surface = setup.static, setup.data, setup.data_adam, setup.surface
     spec, dt = static.spec, data.target.dtype
-    sched = _schedule(lr, steps)
+    steps, starts, keep, explore, seed = opts.steps, opts.starts, opts.keep, opts.explore, opts.seed
+    sched = _schedule(opts.lr, steps)
     u = setup.u
     opt_state = optax.scale_by_adam().init(u)
     best_u = u
@@ -819,6 +863,66 @@ def _kept_start(spec: P.ParamSpec, frame: P.Frame, found: _Search, steps: int):
     return s_best, phi, start_losses
 
 
+@dataclasses.dataclass
+class _Refined:
+    """What the refinement phase (:func:`_refinement`) leaves.
+
+    Attributes:
+      start: the kept start's index; phi: float64 [p] its physical values (refined, or the search's);
+      start_losses: float [S] the best Adam loss of every start (NaN: none);
+      best: the refinement state of ``phi`` (:func:`_polish`; None without a refinement); refined: every
+      refinement's state; interrupted: a KeyboardInterrupt stopped the search or the refinement.
+    """
+
+    start: int
+    phi: np.ndarray
+    start_losses: np.ndarray
+    best: dict | None
+    refined: list
+    interrupted: bool
+
+    def _get(self, key: str):
+        return None if self.best is None else self.best.get(key)
+
+    r = property(lambda self: self._get("r"), doc="float64 [V*P*3] residuals at phi (None without a refinement)")
+    J = property(lambda self: self._get("J"), doc="float64 [V*P*3, p] their Jacobian (None likewise)")
+    mask = property(lambda self: self._get("mask"), doc="bool [V*P*3] the residual entries kept (None likewise)")
+
+
+def _refinement(setup: _Setup, scene: Scene, found: _Search, opts: FitOptions, notify):
+    """The refinement phase: Gauss-Newton from the kept start and up to ``opts.polish - 1`` others
+    (:func:`_polish`), with the scene's shadows planned at their lights (:func:`_refining`); a kept point
+    whose shadow maps do not fit that plan is refined again with a larger one, at most :data:`SHADOW_REPLANS`
+    times (a generator of :class:`Step` requests; returns the refinement's setup and a :class:`_Refined`)."""
+    static, data = setup.static, setup.data
+    s_best, phi, start_losses = _kept_start(static.spec, data.frame, found, opts.steps)
+    interrupted = found.interrupted
+    lm_best, refined = None, []
+    candidates = (_polish_candidates(s_best, start_losses, found.start_phys, opts.polish)
+                  if opts.steps > 0 and opts.refine > 0 else [s_best])
+    if not interrupted:
+        setup = _refining(setup, scene, [phi if c == s_best else found.start_phys[c] for c in candidates])
+
+    def polish(candidates, s_best, phi):
+        return _polish(setup.static, data, candidates, s_best, phi, found.start_phys, refine=opts.refine,
+                       robust=opts.robust, noise_floor=opts.noise_floor,
+                       on_step=lambda it, loss: notify(StepInfo("refine", it, min(found.best_seen, loss))))
+
+    if opts.refine > 0 and not interrupted:
+        lm_best, refined, interrupted = yield from polish(candidates, s_best, phi)
+        for _ in range(SHADOW_REPLANS):  # the kept point's maps must fit their plan: else re-plan, refine again
+            if lm_best is None or interrupted or _shadows_fit(setup, scene, lm_best["phi"]):
+                break
+            setup = _refining(setup, scene, [lm_best["phi"]], grow=True)
+            again, more, interrupted = yield from polish([lm_best["start"]], lm_best["start"], lm_best["phi"])
+            refined += more
+            lm_best = again if again is not None else lm_best
+    if lm_best is not None:
+        s_best, phi = lm_best["start"], lm_best["phi"]
+    return setup, _Refined(start=s_best, phi=phi, start_losses=start_losses, best=lm_best, refined=refined,
+                           interrupted=interrupted)
+
+
 def _polish(static: FitStatic, data: FitData, candidates: list[int], s_best: int, phi: np.ndarray,
             start_phys: np.ndarray, *, refine: int, robust: bool, noise_floor: float, on_step):
     """Gauss-Newton refinement (:func:`_refine`) of the ``candidates`` (start indices, the kept one ``s_best``
@@ -850,27 +954,28 @@ def _polish(static: FitStatic, data: FitData, candidates: list[int], s_best: int
     return lm_best, refined, interrupted
 
 
-def _report_steps(setup: _Setup, phi: np.ndarray, r, J, mask, refined: list, *, robust: bool, noise,
-                  noise_floor: float, tolerances, truth):
-    """The uncertainty report at ``phi`` [p] (a generator of :class:`Step` requests: the Jacobian when ``J``
-    is None). ``r``, ``J``, ``mask``: the refinement's residuals [V*P*3], Jacobian and kept entries (or None).
+def _report_steps(setup: _Setup, kept: _Refined, opts: FitOptions, *, truth):
+    """The report phase: the uncertainty report at the kept point ``kept.phi`` [p] (a generator of :class:`Step`
+    requests: the Jacobian when the refinement left none), compared with ``truth`` if given.
 
     Returns (report, r, interrupted): the :class:`fitting.report.Report` (None if interrupted), the
-    residuals at ``phi`` (those computed here when there were none) and whether a KeyboardInterrupt stopped it.
+    residuals at the kept point [V*P*3] (those computed here when there were none) and whether a
+    KeyboardInterrupt stopped it.
     """
-    static, data, spec = setup.static, setup.data, setup.static.spec
+    static, data, spec, phi = setup.static, setup.data, setup.static.spec, kept.phi
+    r, J, mask = kept.r, kept.J, kept.mask
     try:
         if J is None:
             rr, JJ = yield Step("jacobian", static, (jnp.asarray(phi, data.target.dtype), data))
             r, J = np.asarray(rr, np.float64), np.asarray(JJ, np.float64)
         real = _real_pixels(data)
         if mask is None:
-            mask = outlier_mask(r, real) if robust else np.repeat(real.reshape(-1), 3)
+            mask = outlier_mask(r, real) if opts.robust else np.repeat(real.reshape(-1), 3)
         m = mask.astype(np.float64)
-        verdict = _verdict(setup.renderer, setup.imgs, r, mask, spec, phi, data.frame, refined, noise=noise,
+        verdict = _verdict(setup.renderer, setup.imgs, r, mask, spec, phi, data.frame, kept.refined, noise=opts.noise,
                            interchangeable=not P.distinct_lights(spec, setup.values))
         rep = build_report(spec, phi, r * m, J * m[:, None], frame=data.frame, fixed=setup.values,
-                           n_data=int(mask.sum()), noise_floor=noise_floor, tolerances=tolerances,
+                           n_data=int(mask.sum()), noise_floor=opts.noise_floor, tolerances=opts.tolerance_map,
                            excluded=int(real.sum() - mask.reshape(real.shape + (3,))[..., 0].sum()),
                            verdict=verdict, systematic=_systematic(data, r, real, m))
         if truth is not None:
@@ -880,12 +985,11 @@ def _report_steps(setup: _Setup, phi: np.ndarray, r, J, mask, refined: list, *, 
     return rep, r, False
 
 
-def _result(scene: Scene, setup: _Setup, found: _Search, start_losses: np.ndarray, s_best: int, phi: np.ndarray,
-            r, lm_best: dict | None, *, starts: int, report: Report | None, interrupted: bool, timings: dict,
-            seconds: float) -> FitResult:
-    """The :class:`FitResult` of the kept point ``phi`` [p] (start ``s_best``; ``r``: its residuals or None,
-    ``lm_best``: its refinement state or None)."""
+def _result(scene: Scene, setup: _Setup, found: _Search, kept: _Refined, r, *, starts: int, report: Report | None,
+            interrupted: bool, timings: dict, seconds: float) -> FitResult:
+    """The :class:`FitResult` of the kept point ``kept.phi`` [p] (``r``: its residuals [V*P*3] or None)."""
     spec, data = setup.static.spec, setup.data
+    s_best, phi, start_losses, lm_best = kept.start, kept.phi, kept.start_losses, kept.best
     history = [h[s_best] for h in found.hist_starts]
     param_history = [p[s_best] for p in found.phys_hist]
     if lm_best is not None:
@@ -920,7 +1024,7 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         callback: Callable[[StepInfo], None] | None = None, noise_floor: float = 1 / 255,
         tolerances: Mapping[str, float] | None = None, raster: str = "auto",
         adam_pixels: int | None = 1024, robust: bool = True, polish: int = 2, pad_to: int | None = None,
-        noise: float | None = None, restarts: int = 4, encoding: str = "linear", masks=None):
+        noise: float | None = None, restarts: int = 4, encoding: str = "auto", masks=None):
     """Recover material, light and ambient parameters from target images of known geometry.
 
     Model: the images :func:`jaxshade.render` makes of ``scene`` seen by
@@ -935,7 +1039,7 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         that is neither free nor in ``fixed`` (free values in the scene are
         ignored unless ``init="scene"``).
       targets: float [M, N, 3] (one view), [V, M, N, 3], or a list of [M_v, N_v, 3]
-        images in [0, 1] (uint8 is scaled by 1/255), one per camera. Sizes must
+        images in [0, 1] (uint8 is scaled by 1/255, uint16 by 1/65535), one per camera. Sizes must
         match the camera resolutions; NaN or Inf pixels are rejected.
       free: names of the parameters to recover, from "ka", "kd", "ks", "n",
         "light_positions", "light_intensities", "ambient", and where the scene has what they describe
@@ -1000,9 +1104,12 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         :data:`SAME_ANSWERS` restarts in a row end within two tolerances of the search before each, the
         search is not what is wrong (the model does not explain the targets, as on a photograph with light
         the model lacks) and no further restart runs.
-      encoding: the targets' color encoding (:data:`jaxshade.color.ENCODINGS`): "linear" (float renders, EXR)
-        or "srgb" (8-bit PNG/JPEG values divided by 255). The model shades in linear radiance and is
-        encoded before it is compared, so residuals, noise and the verdict are in the targets' values.
+      encoding: the targets' color encoding: "auto" (default: uint8 and uint16 arrays, as 8-bit PNG and JPEG
+        files and 16-bit PNGs load, are "srgb", float arrays "linear"; :func:`fitting.objective.target_encoding`,
+        the rule of ``jaxshade fit --encoding auto``), "linear" (float renders, EXR) or "srgb" (values in [0, 1]
+        of an sRGB file). The model shades in linear radiance and is encoded before it is compared, so
+        residuals, noise and the verdict are in the targets' values. Float arrays of an sRGB file (a PNG
+        divided by 255) need ``encoding="srgb"``.
       masks: the pixels to compare (:func:`fitting.objective.target_masks`): bool [M, N] per view; default: a
         target's alpha channel (> 0.5), else every pixel. Photographs have real backgrounds: mask the object.
     Returns:
@@ -1018,15 +1125,14 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
     options = dict(locals())  # (the arguments, for a restart)
     t_start = time.perf_counter()
     check_mappings(what="this fit")
-    steps, starts, refine, keep = _check_options(restarts=restarts, steps=steps, starts=starts, refine=refine,
-                                                 keep=keep, lr=lr, explore=explore, free=free, fixed=fixed,
-                                                 init=init)
+    opts = _check_options(restarts=restarts, steps=steps, starts=starts, refine=refine, keep=keep, lr=lr,
+                          explore=explore, free=free, fixed=fixed, init=init, seed=seed, polish=polish, robust=robust,
+                          noise_floor=noise_floor, noise=noise, tolerances=tolerances, report=report)
     setup = _setup(scene, targets, free=free, fixed=fixed, cameras=cameras, coverage=coverage, shader=shader,
                    terms=terms, rgb=rgb, raster=raster, pad_to=pad_to, adam_pixels=adam_pixels, init=init,
-                   starts=starts, seed=seed, encoding=encoding, masks=masks)
-    static, data = setup.static, setup.data
-    t_prep = time.perf_counter() - t_start
-    bar = FitProgress(steps, refine, progress)
+                   starts=opts.starts, seed=opts.seed, encoding=encoding, masks=masks)
+    timings = {"prepare": time.perf_counter() - t_start}
+    bar = FitProgress(opts.steps, opts.refine, progress)
 
     def notify(info: StepInfo):
         if bar is not None:
@@ -1036,62 +1142,45 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
 
     t0 = time.perf_counter()
     try:
-        found = yield from _adam_search(setup, steps=steps, starts=starts, keep=keep, explore=explore, lr=lr,
-                                        seed=seed, notify=notify)
-        interrupted = found.interrupted
-        t_adam = time.perf_counter() - t0
-        s_best, phi, start_losses = _kept_start(static.spec, data.frame, found, steps)
-        r = J = mask = None
+        found = yield from _adam_search(setup, opts, notify)
+        timings["adam"] = time.perf_counter() - t0
         t1 = time.perf_counter()
-        lm_best, refined = None, []
-        candidates = (_polish_candidates(s_best, start_losses, found.start_phys, polish)
-                      if steps > 0 and refine > 0 else [s_best])
-        if not interrupted:
-            setup = _refining(setup, scene, [phi if c == s_best else found.start_phys[c] for c in candidates])
-            static = setup.static
-        if refine > 0 and not interrupted:
-            lm_best, refined, interrupted = yield from _polish(
-                static, data, candidates, s_best, phi, found.start_phys, refine=refine, robust=robust,
-                noise_floor=noise_floor,
-                on_step=lambda it, loss: notify(StepInfo("refine", it, min(found.best_seen, loss))))
-            for _ in range(SHADOW_REPLANS):  # the kept point's maps must fit their plan: else re-plan, refine again
-                if lm_best is None or interrupted or _shadows_fit(setup, scene, lm_best["phi"]):
-                    break
-                setup = _refining(setup, scene, [lm_best["phi"]], grow=True)
-                static = setup.static
-                again, more, interrupted = yield from _polish(
-                    static, data, [lm_best["start"]], lm_best["start"], lm_best["phi"], found.start_phys,
-                    refine=refine, robust=robust, noise_floor=noise_floor,
-                    on_step=lambda it, loss: notify(StepInfo("refine", it, min(found.best_seen, loss))))
-                refined += more
-                lm_best = again if again is not None else lm_best
-        if lm_best is not None:
-            s_best, phi, r, J, mask = (lm_best["start"], lm_best["phi"], lm_best["r"], lm_best["J"],
-                                       lm_best.get("mask"))
-        t_refine = time.perf_counter() - t1
+        setup, kept = yield from _refinement(setup, scene, found, opts, notify)
+        timings["refine"] = time.perf_counter() - t1
     finally:
         if bar is not None:
             bar.close()
-
     t2 = time.perf_counter()
-    rep = None
-    if report and not interrupted:
-        rep, r, interrupted = yield from _report_steps(setup, phi, r, J, mask, refined, robust=robust, noise=noise,
-                                                       noise_floor=noise_floor, tolerances=tolerances, truth=truth)
-    t_report = time.perf_counter() - t2
-    result = _result(scene, setup, found, start_losses, s_best, phi, r, lm_best, starts=starts, report=rep,
-                     interrupted=interrupted, seconds=time.perf_counter() - t_start,
-                     timings={"prepare": t_prep, "adam": t_adam, "refine": t_refine, "report": t_report})
+    rep, r, interrupted = None, kept.r, kept.interrupted
+    if opts.report and not interrupted:
+        rep, r, interrupted = yield from _report_steps(setup, kept, opts, truth=truth)
+    timings["report"] = time.perf_counter() - t2
+    result = _result(scene, setup, found, kept, r, starts=opts.starts, report=rep, interrupted=interrupted,
+                     seconds=time.perf_counter() - t_start, timings=timings)
+    return (yield from _restarts(result, setup, opts, options, t_start))
+
+
+#: restarts stop after this many in a row end within two tolerances of the search before them
+SAME_ANSWERS = 2
+
+
+def _restarts(result: FitResult, setup: _Setup, opts: FitOptions, options: dict, t_start: float):
+    """The restarts phase: while the verdict is suspect, the whole fit again with the next seed (``options``:
+    :func:`fit_steps`' arguments), up to ``opts.restarts`` times; the lowest loss is kept (a generator of
+    :class:`Step` requests; returns the :class:`FitResult`, ``search["restarts"]`` the rounds run).
+
+    A deterministic restart: when :data:`SAME_ANSWERS` restarts in a row end where the search before them did,
+    the search is not stuck (the model does not match the targets) and no further restart runs.
+    """
     result.search["restarts"] = 0
-    if not (steps > 0 and rep is not None and rep.verdict is not None):
+    if not (opts.steps > 0 and result.report is not None and result.report.verdict is not None):
         return result
+    spec, frame = setup.static.spec, setup.data.frame
     kept, k, repeats = result, 0, 0
-    while k < int(restarts) and not kept.interrupted and not kept.report.verdict.converged:
-        # a deterministic restart: the next seed; when two restarts in a row end where the search before them
-        # did, the search is not stuck (the model does not match the targets): no further restart
+    while k < opts.restarts and not kept.interrupted and not kept.report.verdict.converged:
         k += 1
-        again = yield from fit_steps(**{**options, "seed": int(seed) + k, "restarts": 0})
-        repeats = repeats + 1 if _same_answer(static.spec, data.frame, again, kept) else 0
+        again = yield from fit_steps(**{**options, "seed": opts.seed + k, "restarts": 0})
+        repeats = repeats + 1 if _same_answer(spec, frame, again, kept) else 0
         if not again.interrupted and again.loss < result.loss:
             result = again
         kept = again
@@ -1100,10 +1189,6 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
     result.search["restarts"] = k
     result.seconds = time.perf_counter() - t_start
     return result
-
-
-#: restarts stop after this many in a row end within two tolerances of the search before them
-SAME_ANSWERS = 2
 
 
 def _same_answer(spec: P.ParamSpec, frame: P.Frame, a: FitResult, b: FitResult) -> bool:

@@ -2,8 +2,8 @@
 
 The model shades in linear radiance and is sRGB-encoded before it meets the target (``encoding="srgb"``),
 so the 8-bit rounding stays uniform noise of the targets' own values and the verdict's noise model holds.
-Taking sRGB values as linear radiance (the default, ``encoding="linear"``) is a model mismatch, and the fit
-says so.
+Taking sRGB values as linear radiance (``encoding="linear"``; the default for float arrays) is a model mismatch,
+and the fit says so. uint8 and uint16 arrays are sRGB by default (``encoding="auto"``).
 """
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 
 import fitting
 import jaxshade as js
-from fitting import problems
+from fitting import objective, problems, solve
 from jaxshade import color
 
 FAST = dict(steps=60, starts=8, keep=8, progress=False)
@@ -58,3 +58,36 @@ def test_bad_encoding_is_named():
         fitting.fit(pb.scene, pb.targets, cameras=pb.cameras, free=("camera",), encoding="sRGB")
     with pytest.raises(js.OptionError, match="geometry fits .* take linear targets"):
         fitting.fit(pb.scene, pb.targets, cameras=pb.cameras, free=("camera",), encoding="srgb")
+
+
+def test_integer_targets_default_to_srgb(srgb_problem):
+    """encoding="auto" (the default): uint8 and uint16 arrays are sRGB, as 8-bit PNG/JPEG and 16-bit PNG files
+    load; the default fit of a uint8 target is the sRGB fit, float arrays stay linear."""
+    pb, targets = srgb_problem
+    u8 = [np.round(t * 255).astype(np.uint8) for t in targets]
+    u16 = [np.round(color.linear_to_srgb_numpy(t) * 65535).astype(np.uint16) for t in pb.targets]
+    assert objective.target_encoding(u8) == "srgb" and objective.target_encoding(u16[0]) == "srgb"
+    assert objective.target_encoding(targets) == "linear" and objective.target_encoding(np.stack(targets)) == "linear"
+    assert objective.target_encoding(u8, "linear") == "linear"  # told otherwise
+    for tg, enc in ((u8, "srgb"), (u16, "srgb"), (targets, "linear")):
+        static = solve.prepare(pb.scene, tg, cameras=pb.cameras)[0]
+        assert static.config.encoding == enc
+    # uint16 values come in at 1/65535 steps, not as the 8-bit rounding
+    imgs = objective.check_targets(u16, pb.cameras)
+    np.testing.assert_allclose(imgs[0], color.linear_to_srgb_numpy(pb.targets[0]), atol=0.6 / 65535)
+    res = fitting.fit(pb.scene, u8, cameras=pb.cameras, truth=pb, restarts=0, **FAST)
+    good = fitting.fit(pb.scene, targets, cameras=pb.cameras, truth=pb, encoding="srgb", restarts=0, **FAST)
+    assert res.renderer.config.encoding == "srgb" and res.report.verdict.converged
+    assert res.loss == pytest.approx(good.loss, rel=1e-6)
+    assert max(e.rel_error for e in res.report.estimates) < 5e-3
+
+
+def test_auto_encoding_refuses_mixed_targets():
+    pb = problems.make_problem(1, family="icosphere", resolution=(16, 16), views=2, num_lights=1)
+    mixed = [np.round(pb.targets[0] * 255).astype(np.uint8), pb.targets[1]]
+    with pytest.raises(js.OptionError, match="mix integer images .* and float images"):
+        fitting.fit(pb.scene, mixed, cameras=pb.cameras, **FAST)
+    with pytest.raises(js.OptionError, match="unknown encoding 'sRGB'"):
+        objective.target_encoding(pb.targets, "sRGB")
+    with pytest.raises(js.SceneError, match="integer dtype int16"):
+        objective.check_targets([t.astype(np.int16) for t in pb.targets], pb.cameras)
