@@ -19,7 +19,8 @@ Algorithm (every step documented in :func:`fit`):
 4. The best starts are refined by projected, damped Gauss-Newton
    (Levenberg-Marquardt with Marquardt scaling) on the physical parameters,
    using the Jacobian of the residuals (``jax.jacfwd``): near the optimum it
-   converges quadratically, which is what recovery to 1% needs.
+   converges quadratically, which is what recovery to 1% needs. It stops when its next step moves every
+   parameter by less than :data:`STEP_TOLERANCE` of its tolerance.
 5. The report (:mod:`fitting.report`) uses the same Jacobian at the optimum, and its verdict
    (:func:`fitting.report.goodness_of_fit`: converged or suspect) the residual images, a noise level
    given or estimated from the targets, and the gap to the best other refined start.

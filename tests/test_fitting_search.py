@@ -376,3 +376,32 @@ def test_suspect_fit_restarts_with_the_next_seed(monkeypatch, answers):
     assert none.search["restarts"] == 0 and not none.report.verdict.converged
     with pytest.raises(OptionError, match="restarts"):
         fitting.fit(pb.scene, pb.targets, cameras=pb.cameras, restarts=-1)
+
+
+def test_refinement_stops_at_a_step_no_report_resolves(monkeypatch):
+    """The refinement stops once its next Gauss-Newton step moves every parameter by less than
+    solve.STEP_TOLERANCE of its tolerance: on noisy targets the iterations before it stalled on steps far
+    below the tolerances (and their rejected trials), each a Jacobian; the answer is the same to a small
+    fraction of the tolerances."""
+    pb = tiny(3)
+    rng = np.random.default_rng(0)
+    noisy = [t + rng.normal(0.0, 0.01, t.shape) for t in pb.targets]
+    counts = []
+    real = solve._run_step
+
+    def spy(step):
+        counts[-1] += step.kind == "jacobian"
+        return real(step)
+
+    monkeypatch.setattr(solve, "_run_step", spy)
+    results = []
+    for tol in (solve.STEP_TOLERANCE, 0.0):  # 0: the rule off (the old stopping tests only)
+        monkeypatch.setattr(solve, "STEP_TOLERANCE", tol)
+        counts.append(0)
+        results.append(fitting.fit(pb.scene, noisy, cameras=pb.cameras, truth=pb, refine=40, restarts=0, **FAST))
+    new, old = results
+    assert counts[0] < counts[1], counts  # measured: 19 Jacobians against 42 (4 and 5 iterations)
+    pa, pb_ = (r.spec.flatten({k: np.asarray(v) for k, v in r.physical.items()}) for r in results)
+    scale = R._scales(new.spec, np.asarray(pb_, np.float64), np.asarray(P.object_frame(pb.scene).center))
+    assert np.max(np.abs(np.asarray(pa) - np.asarray(pb_)) / scale) < 0.05
+    assert abs(new.loss - old.loss) <= 1e-6 * old.loss  # measured: 1e-8 of it
