@@ -57,9 +57,9 @@ GOAL_DEG, GOAL_KD = 2.0, 0.03
 #: a pixel is compared when its coverage is at least this (mixed edge pixels are left out)
 MASK_ALPHA = 0.99
 #: no restart: the model never explains a path-traced image exactly (its indirect light), so the verdict stays
-#: suspect and a restart repeats the search's answer at twice the time (measured on eight problems, 2026-12-24:
-#: the same lights within 0.3 degrees and the same within-goal outcome on all eight with one restart or none; kd
-#: moved by 0.2-0.7 points on seven, by 2.7 on one that misses the goal either way)
+#: suspect and a restart mostly repeats the search's answer at twice the time (2026-12-24, all 32 problems: the
+#: same within-goal outcome in 63 of the 64 fits; the one restart that paid, 04 from its linear values, kept
+#: kd at 2.87% where no restart gives 3.26%; docs/photographs.md has the measurements)
 FIT_OPTIONS = dict(steps=120, starts=16, keep=4, refine=20, restarts=0, polish=1)
 #: the model's shadow maps: 128 texels a cube face (a shadow edge then moves by 1/128 of the face's 90 degrees;
 #: 256 texels cost 2-4x the refinement's time for problems with three lights)
