@@ -5,13 +5,12 @@
     result = fitting.fit(scene, targets, free=("camera", "kd", "light_positions"), cameras=cams)
     result.cameras, result.report                   # refined camera poses (fitting.geometry)
 
-Modules: :mod:`fitting.params` (names, the one map to physical ranges,
-initialisation), :mod:`fitting.objective` (rasterize once, deferred shading,
-the loss), :mod:`fitting.solve` (multi-start Adam, Gauss-Newton refinement),
-:mod:`fitting.geometry` (cameras, object pose, vertices: soft coverage with
-managed capacities), :mod:`fitting.report` (uncertainty, identifiability,
-errors against the truth), :mod:`fitting.problems` (synthetic problems),
-:mod:`fitting.cli` (``jaxshade fit``).
+Modules: :mod:`fitting.params` (names, the one map to physical ranges, initialisation),
+:mod:`fitting.objective` (rasterize once, deferred shading, the loss), :mod:`fitting.solve` (multi-start Adam,
+Gauss-Newton refinement), :mod:`fitting.geometry` (cameras, object pose, vertices: soft coverage with managed
+capacities), :mod:`fitting.shape` (differentiable Chamfer and normal-consistency losses),
+:mod:`fitting.report` (uncertainty, identifiability, errors against the truth), :mod:`fitting.problems`
+(synthetic problems), :mod:`fitting.cli` (``jaxshade fit``).
 """
 import inspect as _inspect
 

@@ -35,7 +35,8 @@ the mean squared error of every pixel and channel, averaged over the views;
 with ``masks=`` (target silhouettes in [0, 1]) plus ``silhouette_weight`` times
 the mean squared error of the rendered coverage (the same render with a
 white, unlit material on a black background); with free vertices plus
-``regularizer_weight`` times the regularizer.
+``regularizer_weight`` times the regularizer, and the shape terms of :mod:`fitting.shape` that
+``normal_weight`` and ``points`` ask for (normal consistency, Chamfer distance to target points).
 
 Optimization. A schedule of :class:`Stage` s runs damped Gauss-Newton or Adam (optax
 ``scale_by_adam``, per-group learning rates :data:`DEFAULT_LR`, cosine decay
@@ -89,12 +90,14 @@ from jaxshade._jit import check_mappings
 from jaxshade.color import check_encoding
 from jaxshade.numerics import safe_div
 from jaxshade.render import parse_coverage
+from jaxshade.replan import plan_views
 
 from . import params as P
 from ._lm import damped_steps
 from .objective import as_camera_list, check_no_shadows, check_targets
 from .poses import camera_correction, correct_camera, pose_vertices, rotation_matrix
 from .report import Report, _scales, build_report
+from .shape import check_shape_options, roomy_plans, shape_loss, shape_loss_data
 
 __all__ = ["GEOMETRY_NAMES", "REGULARIZERS", "STAGE_METHODS", "DEFAULT_LR", "TRACE_COUNTS", "Stage", "GeometryResult",
            "FitDiverged", "wants_geometry", "fit_geometry", "rotation_matrix", "correct_camera", "camera_correction",
@@ -106,7 +109,9 @@ REGULARIZERS = ("laplacian", "cotangent", "edge")
 STAGE_METHODS = ("adam", "gauss-newton")
 #: Adam learning rates per parameter group: geometry in pixels of image motion per step at the stage's
 #: resolution (see _pixel_scales); appearance in the unconstrained units of fitting.params. ``lr=`` overrides them.
-DEFAULT_LR = {"camera": 0.3, "pose": 0.3, "vertices": 0.1, "appearance": 0.05}
+#: Vertices: 0.5 (measured on the geometry benchmark's shape fit, 300 full-size steps: Chamfer 0.0102 at 0.1,
+#: 0.0074 at 0.5, 0.0075 at 1.0).
+DEFAULT_LR = {"camera": 0.3, "pose": 0.3, "vertices": 0.5, "appearance": 0.05}
 #: Traces of the jitted functions (a Python side effect at trace time; tests check one per plan).
 TRACE_COUNTS = {"geometry_step": 0, "geometry_jacobian": 0}
 
@@ -238,8 +243,10 @@ def default_schedule(steps: int, cameras: Sequence[Camera], *, method: str = "ad
     Levels whose factor does not divide every resolution (or leaves fewer than
     32 pixels a side) are skipped.
 
-    * ``method="adam"`` (the fitter's choice when vertices are free): 40% of the ``steps`` at 1/4 size,
-      30% at 1/2, 30% at full size.
+    * ``method="adam"`` (the fitter's choice when vertices are free): every step at full size, one stage:
+      each stage is a program of its own to compile (four views of a 1280-face mesh: about a minute on
+      2 shared cores), and the pyramid did not fit better (measured on the geometry benchmark's shape
+      fit: 1/4, 1/2 and full size, 300 steps, 941 s, Chamfer 0.0094; full size only: 139 s, 0.0075).
     * ``method="gauss-newton"`` (cameras and pose, a few parameters each): Levenberg-Marquardt at every
       level, each coarse level first against residuals blurred by a Gaussian of 2 pixels at 1/4 size and
       1 pixel at 1/2 (:attr:`Stage.blur`), then unblurred; at most ``max(10, steps // 4)`` iterations a
@@ -273,14 +280,7 @@ def default_schedule(steps: int, cameras: Sequence[Camera], *, method: str = "ad
         return tuple(out)
     if method != "adam":
         raise OptionError(f"unknown method {method!r}: choose from {STAGE_METHODS}")
-    if len(levels) == 2:
-        n = [int(round(0.4 * steps)), int(round(0.3 * steps))]
-    elif len(levels) == 1:
-        n = [int(round(0.5 * steps))]
-    else:
-        n = []
-    out = [Stage(steps=s, scale=k) for s, k in zip(n, levels)]
-    return tuple(out) + (Stage(steps=steps - sum(n), scale=1),)
+    return (Stage(steps=steps, scale=1),)
 
 
 def blur_schedule(steps: int, sigmas: Sequence[float] = (1.0, 0.5), *, gamma: float = 1e-2,
@@ -475,6 +475,8 @@ class _Static:
     silhouettes: bool
     rgb: bool
     encoding: str = "linear"
+    normals: bool = False  # the normal-consistency term (normal_weight > 0) is traced
+    chamfer: bool = False  # the Chamfer term (points given) is traced
 
 
 @jax.tree_util.register_dataclass
@@ -497,6 +499,7 @@ class _Data:
     kernel: jnp.ndarray  # [K]: the stage's normalized Gaussian residual blur ([1.0]: none)
     directional: Any = None  # the scene's directional lights and environment, held fixed (None: absent)
     environment: Any = None
+    shape: Any = None  # the shape loss terms' arrays and weights (fitting.shape.loss_data; None: none)
 
 
 def gaussian_kernel(sigma: float) -> np.ndarray:
@@ -620,6 +623,8 @@ def _objective(static: _Static, plans, phys, data: _Data):
     if "vertices" in phys:
         verts, _ = _geometry(spec, phys, data)
         loss = loss + data.weights[2] * regularizer(static.regularizer, verts, data.reg, data.frame.radius)
+        loss = loss + shape_loss(verts, data.mesh.faces, data.shape, data.frame.radius, normals=static.normals,
+                                 chamfer=static.chamfer)
     return loss, (jnp.stack(dropped), res)
 
 
@@ -825,7 +830,8 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                  noise_floor: float = 1 / 255, tolerances: Mapping[str, float] | None = None,
                  callback: Callable[[dict], None] | None = None, progress: bool = False, restarts: int = 4,
                  restart_scale: float = 5e-4, seed: int = 0, light_search: bool = True, noise: float | None = None,
-                 encoding: str = "linear", **unsupported):
+                 encoding: str = "linear", normal_weight: float = 0.0, points=None, chamfer_weight: float = 1.0,
+                 **unsupported):
     """Fit cameras, pose and/or vertices (and appearance) to target images (see the module docstring).
 
     Args:
@@ -845,6 +851,13 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
       lr: {group: Adam learning rate} overriding :data:`DEFAULT_LR`.
       masks: optional target silhouettes [M, N] per view in [0, 1]; silhouette_weight: their weight.
       regularizer: "laplacian" (uniform), "cotangent" or "edge" (free vertices); regularizer_weight: its weight.
+      normal_weight: free vertices: the weight of the fitted mesh's normal consistency
+        (:func:`fitting.shape.normal_consistency`, PyTorch3D's: 1 - cos between neighboring faces' normals,
+        averaged over interior edges); 0: the term is not computed.
+      points: free vertices: target points float [P, 3] (scene units; a scan, a point cloud, another mesh's
+        vertices): adds ``chamfer_weight`` times the Chamfer distance (:func:`fitting.shape.chamfer_distance`,
+        in squared bounding radii) between the fitted surface (4 points a face, area-weighted:
+        :func:`fitting.shape.surface_points`) and them, beside the images; None: no such term.
       shader, terms: the forward model (as :func:`jaxshade.render`).
       headroom: capacity factor of every plan.
       report: compute the uncertainty report and its verdict (:func:`fitting.geometry_verdict.geometry_verdict`:
@@ -912,6 +925,8 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
             raise OptionError(f"init given for {bad}, which are not free parameters")
     imgs = None if targets is None else check_targets(targets, cams)
     mks = _check_masks(masks, cams)
+    target_points = check_shape_options(normal_weight=normal_weight, points=points, chamfer_weight=chamfer_weight,
+                                        vertices="vertices" in geo_free)
     if imgs is None and mks is None:
         raise OptionError("give targets, masks, or both")
     method = "adam" if "vertices" in geo_free else "gauss-newton"
@@ -958,7 +973,10 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                              for c in cams], dt)
     weights = jnp.asarray([1.0, float(silhouette_weight), float(regularizer_weight)], dt)
     static = _Static(spec=spec, shader=shader, terms=terms, regularizer=regularizer, silhouettes=mks is not None,
-                     rgb=imgs is not None, encoding=encoding)
+                     rgb=imgs is not None, encoding=encoding, normals=float(normal_weight) > 0,
+                     chamfer=target_points is not None)
+    shape_data = shape_loss_data(scene.mesh.faces, points=target_points, normal_weight=normal_weight,
+                                 chamfer_weight=chamfer_weight, normals=static.normals, dtype=dt)
 
     def stage_data(k: int, cover, blur: float = 0.0):
         scaled = tuple(_scaled(c, k) for c in cams)
@@ -968,7 +986,7 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                      masks=tuple(jnp.asarray(_box_down(m, k), dt) for m in mks) if mks is not None else (),
                      fixed=fixed_vals, frame=frame, soft=cover, background=jnp.asarray(scene.background, dt), reg=reg,
                      weights=weights, pixels=pixels, kernel=jnp.asarray(gaussian_kernel(float(blur)), dt),
-                     directional=scene.directional, environment=scene.environment)
+                     directional=scene.directional, environment=scene.environment, shape=shape_data)
 
     t_prep = time.perf_counter() - t_start
     phys = {k: jnp.asarray(v, dt) for k, v in phys0.items()}  # the state between stages (physical)
@@ -1066,8 +1084,11 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
                 stage_ends.append(len(history))
                 continue
             key = (static, data.cameras[0].resolution, len(cams), type(cover), getattr(cover, "mode", None))
+            first = _LAST_PLANS.get(key)
+            if first is None and "vertices" in spec.geometry:  # room for the deforming mesh (fitting.shape)
+                first = roomy_plans(plan_views(_views(spec, phys, data), soft=cover, headroom=headroom), data.cameras)
             step = js.Replanner(_adam_step, lambda st, u, o, l, d: _views(spec, _physical(spec, u, d), d),
-                                coverage=cover, headroom=headroom, static_argnums=(0,), plan=_LAST_PLANS.get(key))
+                                coverage=cover, headroom=headroom, static_argnums=(0,), plan=first)
             u = {k: jnp.asarray(v, dt) for k, v in _unconstrained(phys, data).items()}
             opt_state = optax.scale_by_adam().init(u)
             n = int(stage.steps)
@@ -1166,6 +1187,8 @@ def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[s
         # the module's regularizer function (the argument of the same name is its kind)
         reg_term = float(regularizer_weight) * float(globals()["regularizer"](static.regularizer, verts, data.reg,
                                                                               frame.radius))
+        reg_term += float(shape_loss(verts, data.mesh.faces, data.shape, frame.radius, normals=static.normals,
+                                     chamfer=static.chamfer))
     loss = float(r @ r) + reg_term if r is not None else (history[-1] if history else float("nan"))
     timings = {"prepare": t_prep, "adam": t_adam, "refine": t_refine, "restarts": t_restart,
                "report": time.perf_counter() - t2}

@@ -23,8 +23,10 @@ nearest-neighbor normals), not a loss.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -32,7 +34,8 @@ from jaxshade import OptionError
 from jaxshade.numerics import safe_norm, safe_normalize
 
 __all__ = ["chamfer_distance", "normal_consistency", "face_pairs", "surface_samples", "surface_points",
-           "face_normals", "shape_loss", "shape_loss_data", "check_shape_options", "SAMPLES_PER_FACE"]
+           "face_normals", "shape_loss", "shape_loss_data", "check_shape_options", "SAMPLES_PER_FACE",
+           "roomy_plans"]
 
 #: surface points a face of the fitted mesh contributes to the Chamfer term of a fit (:func:`surface_samples`)
 SAMPLES_PER_FACE = 4
@@ -126,13 +129,18 @@ def surface_points(verts, faces, bary):
 def _nearest_sq(p, q):
     """float [len(p)]: the squared distance of each point of ``p`` [A, 3] to its nearest point of ``q`` [B, 3].
 
-    ``|p - q|^2`` is computed as a difference (not ``|p|^2 - 2 p.q + |q|^2``, which cancels in float32);
-    rows in chunks of :data:`CHUNK`. The gradient flows through the nearest point only (a min)."""
-    out = []
+    The nearest point is chosen from ``|p|^2 - 2 p.q + |q|^2`` (a matrix product, rows in chunks of
+    :data:`CHUNK`; no gradient: an index), and the distance to it is then computed as a difference,
+    ``|p - q[nearest]|^2``, which does not cancel in float32 and carries the gradient to both points: the
+    gradient of a min, at a fraction of the cost of differentiating the [A, B] distance matrix."""
+    ps, qs = jax.lax.stop_gradient(p), jax.lax.stop_gradient(q)
+    q2 = jnp.sum(qs * qs, axis=1)
+    idx = []
     for i in range(0, p.shape[0], CHUNK):
-        d = p[i:i + CHUNK, None, :] - q[None, :, :]
-        out.append(jnp.min(jnp.sum(d * d, axis=-1), axis=1))
-    return jnp.concatenate(out)
+        c = ps[i:i + CHUNK]
+        idx.append(jnp.argmin(jnp.sum(c * c, axis=1)[:, None] - 2.0 * c @ qs.T + q2[None, :], axis=1))
+    d = p - q[jnp.concatenate(idx)]
+    return jnp.sum(d * d, axis=1)
 
 
 def chamfer_distance(a, b, *, weights_a=None, weights_b=None):
@@ -141,7 +149,7 @@ def chamfer_distance(a, b, *, weights_a=None, weights_b=None):
     ``mean_i min_j |a_i - b_j|^2 + mean_j min_i |a_i - b_j|^2`` (PyTorch3D's ``chamfer_distance`` with its
     defaults), in squared units of the points; ``weights_a`` float [A] / ``weights_b`` float [B] (summing to
     1) replace a uniform mean (the area weights of :func:`surface_points`). Differentiable in both sets;
-    the gradient of each term flows to the pair that attains the minimum (ties: split, finite).
+    the gradient of each term flows to the pair that attains the minimum (ties: one of them).
     """
     da = _nearest_sq(a, b)
     db = _nearest_sq(b, a)
@@ -211,3 +219,44 @@ def shape_loss(verts, faces, data: dict, radius, *, normals: bool, chamfer: bool
         pts, w = surface_points(verts, faces, data["bary"])
         loss = loss + data["chamfer_weight"] * chamfer_distance(pts / radius, data["points"] / radius, weights_a=w)
     return loss
+
+
+# ----------------------------------------------------------------------------- plans of a free-vertex fit
+#: the pixels a floor capacity of each window size may cost, as a fraction of the view's pixels (:func:`roomy_plans`)
+FLOOR_PIXELS = 0.5
+#: the floor of an edge-mode plan's silhouette pixel pairs, as a fraction of the view's pixels (:func:`roomy_plans`)
+FLOOR_EDGES = 0.5
+#: a free-vertex fit's extra capacity factor over the counted (and headroom) capacities (:func:`roomy_plans`)
+ROOM = 2.0
+
+
+def roomy_plans(plans, cameras) -> tuple:
+    """The first plans of a free-vertex fit's steps: ``plans`` (tuple of :class:`jaxshade.RasterPlan`, one
+    per view of ``cameras``, counted on the start mesh) with :data:`ROOM` times their window and silhouette
+    edge capacities, every window size ``S`` up to half the image's side given at least
+    ``FLOOR_PIXELS * pixels / S^2`` windows (at least 2, at most the largest capacity counted) and the
+    silhouette pixel pairs at least ``FLOOR_EDGES * pixels``.
+
+    A plan counts the windows of the geometry it was made from; its empty sizes (a sphere's similar
+    triangles all pick one or two sizes) have capacity 0, and the first triangle that a deforming mesh
+    stretches or shrinks into one of them is a re-plan and a compile of the step; so is a crumpled
+    intermediate surface, whose folds are silhouette edges too (measured: 10 re-plans in 300 steps of the
+    benchmark's shape fit at 128^2, about a minute of compilation each on 2 shared cores; 4 with window
+    floors alone, where the silhouette pairs grew from 850 to 5000). The room costs candidate pixels of
+    every step, cheap beside the compiles it saves.
+    """
+    from jaxshade.raster.binning import WINDOW_SIZES, round_capacity
+
+    out = []
+    for p, cam in zip(plans, cameras):
+        M, N = cam.resolution
+        caps = list(p.capacities)
+        top = max(caps)
+        for i in p.sizes:
+            S = WINDOW_SIZES[i]
+            caps[i] = round_capacity(caps[i], ROOM)
+            if 2 * S <= max(M, N):  # a larger box takes a few windows of the next size down as cheaply
+                caps[i] = max(caps[i], round_capacity(max(2, min(top, int(FLOOR_PIXELS * M * N / (S * S))))))
+        edges = max(round_capacity(p.edges, ROOM), round_capacity(int(FLOOR_EDGES * M * N))) if p.edges else 0
+        out.append(dataclasses.replace(p, capacities=tuple(caps), edges=edges))
+    return tuple(out)

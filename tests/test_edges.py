@@ -475,4 +475,4 @@ def test_straight_through_is_refused_for_fixed_geometry_and_ends_the_default_cam
     assert [getattr(s.coverage, "straight_through", s.coverage) for s in sched[4:]] == [None, True, True, "hard"]
     blur = G.default_schedule(40, cams, method="gauss-newton", coverage=js.Soft(mode="blur"))
     assert [s.coverage for s in blur[-2:]] == [None, "hard"]  # no straight-through for the blur mode
-    assert [s.scale for s in G.default_schedule(40, cams)] == [4, 2, 1]
+    assert [s.scale for s in G.default_schedule(40, cams)] == [1]  # free vertices: one full-size Adam stage

@@ -201,3 +201,121 @@ def test_shape_terms_need_free_vertices():
         S.check_shape_options(normal_weight=0.1, points=None, chamfer_weight=1.0, vertices=False)
     with pytest.raises(OptionError, match="points is a shape term"):
         S.check_shape_options(normal_weight=0.0, points=np.zeros((3, 3)), chamfer_weight=1.0, vertices=False)
+
+
+# ----------------------------------------------------------------------------- fits
+def blob_points(count=3000, seed=0):
+    """Points on the benchmark's generated mesh (benchmarks/geometry.py blob_mesh: a squashed icosphere with
+    low-frequency bumps), sampled by area, and its NumPy mesh (verts, faces)."""
+    import trimesh
+
+    v, f = icosphere(3, 1.0)
+    v = v * (1 + 0.25 * np.sin(3 * v[:, 0]) * np.cos(2 * v[:, 1]))[:, None] * np.array([1.3, 1.0, 0.8])
+    pts, _ = trimesh.sample.sample_surface(trimesh.Trimesh(v, f, process=False), count, seed=seed)
+    return np.asarray(pts), v, f
+
+
+def test_a_sphere_fitted_to_points_by_chamfer_and_normal_consistency(x64):
+    """The losses as an objective: an icosphere of 162 vertices deformed by Adam (optax, 150 steps) on the
+    Chamfer distance to 1500 points of the generated blob plus 0.01 x its normal consistency. The benchmark's
+    metrics (fitting.geometry.chamfer_and_normals, 5000 samples) must pass the issue's shape target
+    (Chamfer <= 0.003, normal consistency >= 0.97) from the sphere's 0.055 and 0.917: measured 0.0019 and
+    0.987 (the metric's floor, the true mesh against itself: 0.0017 and 0.997). About 10 s."""
+    import optax
+
+    from fitting import geometry as G
+
+    pts, tv, tf = blob_points(1500)
+    v0, f = icosphere(2, 1.0)
+    pairs, bary = jnp.asarray(S.face_pairs(f)), jnp.asarray(S.surface_samples(len(f), 4))
+    target, faces = jnp.asarray(pts), jnp.asarray(f)
+
+    def loss(x):
+        p, w = S.surface_points(x, faces, bary)
+        return S.chamfer_distance(p, target, weights_a=w) + 0.01 * S.normal_consistency(x, faces, pairs)
+
+    opt = optax.adam(0.02)
+
+    @jax.jit
+    def step(x, state):
+        g = jax.grad(loss)(x)
+        up, state = opt.update(g, state)
+        return x + up, state
+
+    x, state = jnp.asarray(v0), opt.init(jnp.asarray(v0))
+    for _ in range(150):
+        x, state = step(x, state)
+    before = G.chamfer_and_normals(v0, f, tv, tf)
+    after = G.chamfer_and_normals(np.asarray(x), f, tv, tf)
+    assert before[0] > 0.05 and before[1] < 0.93
+    assert after[0] < 0.003 and after[1] > 0.97, (before, after)
+
+
+def test_unused_shape_terms_are_not_traced(x64):
+    """Effects on demand: with neither term the shape loss is a constant (no operation on the vertices); each
+    term adds its own operations only."""
+    v, f = icosphere(1)
+    data = S.shape_loss_data(f, points=np.zeros((5, 3)), normal_weight=0.1, chamfer_weight=1.0, normals=True,
+                             dtype=jnp.float64)
+
+    def eqns(**kw):
+        jaxpr = jax.make_jaxpr(lambda x: S.shape_loss(x, jnp.asarray(f), data, 1.0, **kw))(jnp.asarray(v))
+        return [e.primitive.name for e in jaxpr.eqns]
+
+    assert not any(p in ("gather", "mul", "sub", "argmin") for p in eqns(normals=False, chamfer=False))
+    normals, chamfer = eqns(normals=True, chamfer=False), eqns(normals=False, chamfer=True)
+    assert "gather" in normals and "argmin" not in normals
+    assert "argmin" in chamfer
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(free=("vertices",), normal_weight=-0.1), "normal_weight"),
+    (dict(free=("camera",), normal_weight=0.1), "needs 'vertices' in free"),
+    (dict(free=("vertices",), points=np.zeros((3, 4))), r"\[P, 3\]"),
+    (dict(free=("vertices",), points=np.zeros((3, 3)), chamfer_weight=-1.0), "chamfer_weight"),
+])
+def test_fit_names_bad_shape_options(kw, match):
+    import fitting
+    import jaxshade as js
+
+    v, f = icosphere(1)
+    sc = js.Scene(mesh=js.Mesh(verts=v.astype(np.float32), faces=f),
+                  camera=js.Camera(eye=(0.0, 0.0, 4.0), target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), focal=2.0,
+                                   sensor=(1.5, 1.5), resolution=(32, 32)),
+                  lights=js.PointLights(positions=[[2.0, 3.0, 4.0]], intensities=[[1.0, 1.0, 1.0]]),
+                  material=js.Material(ka=0.2, kd=0.7, ks=0.3, n=20.0))
+    with pytest.raises(OptionError, match=match):
+        fitting.fit(sc, np.zeros((32, 32, 3)), **kw)
+
+
+@pytest.mark.slow
+def test_points_and_normal_consistency_as_terms_of_a_silhouette_fit():
+    """fitting.fit(free=("vertices",), masks=..., points=..., normal_weight=...): the Chamfer term beside four
+    48^2 silhouettes pulls an icosphere of 162 vertices onto the blob's points much closer than the
+    silhouettes alone, and the normal term keeps it smooth. Measured (40 Adam steps): Chamfer 0.055 ->
+    silhouettes alone 0.0093, with the terms 0.0021; normal consistency 0.917 -> 0.962 and 0.986. About 45 s."""
+    import dataclasses
+
+    import fitting
+    import jaxshade as js
+    from fitting import geometry as G
+
+    pts, tv, tf = blob_points()
+    cam = js.Camera(eye=(0.0, 1.0, 5.0), target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), focal=2.0, sensor=(1.5, 1.5),
+                    resolution=(48, 48))
+    cams = [dataclasses.replace(cam, eye=np.asarray(e, np.float32))
+            for e in ((0, 1, 5), (5, 1, 0), (0, 1, -5), (-5, 1, 0))]
+    white = js.Scene(mesh=js.Mesh(verts=tv.astype(np.float32), faces=tf), camera=cam, background=(0.0, 0.0, 0.0),
+                     ambient=1.0, material=js.Material(ka=1.0, kd=0.0, ks=0.0, n=1.0),
+                     lights=js.PointLights(positions=[[2.0, 3.0, 4.0]], intensities=[[1.0, 1.0, 1.0]]))
+    masks = [np.asarray(js.render(white.replace(camera=c), shader="flat", terms="ambient"))[..., 0] for c in cams]
+    v0, f = icosphere(2, 1.0)
+    start = white.replace(mesh=js.Mesh(verts=v0.astype(np.float32), faces=f))
+    common = dict(masks=masks, cameras=cams, free=("vertices",), schedule=[G.Stage(steps=40)], report=False)
+    alone = fitting.fit(start, None, **common)
+    both = fitting.fit(start, None, points=pts, chamfer_weight=1.0, normal_weight=0.01, **common)
+    before = G.chamfer_and_normals(v0, f, tv, tf)
+    a = G.chamfer_and_normals(alone.scene.mesh.verts, f, tv, tf)
+    b = G.chamfer_and_normals(both.scene.mesh.verts, f, tv, tf)
+    assert b[0] < 0.5 * a[0] and b[0] < 0.2 * before[0], (before, a, b)
+    assert b[1] > a[1] + 0.01 and b[1] > before[1], (before, a, b)
