@@ -10,7 +10,8 @@ Outputs in ``--out DIR``:
   and the report (value, standard error, 95% interval and identifiability of
   every free parameter; errors against the truth with ``--truth``);
 * ``comparison.png``: one row per view: target | fit | difference (x ``--diff-gain``);
-* ``mesh.ply`` (geometry fits with free vertices or pose): the fitted mesh, vertices and colors;
+* ``mesh.obj`` and ``mesh.ply`` (geometry fits with free vertices or pose): the fitted mesh (vertices, faces
+  and vertex colors, written by trimesh), in the scene's coordinates;
 * ``progress.png``: the loss per step (Adam, then Gauss-Newton) and the
   parameters per step (their error against the truth with ``--truth``, else
   their distance to the final value, in tolerances).
@@ -142,6 +143,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--regularizer", choices=("laplacian", "cotangent", "edge"), default="laplacian",
                    help="shape regularizer of free vertices")
     g.add_argument("--regularizer-weight", type=float, default=1.0, help="weight of the shape regularizer")
+    g.add_argument("--normal-weight", type=float, default=0.0,
+                   help="free vertices: weight of the fitted mesh's normal consistency (PyTorch3D's, "
+                        "fitting.shape.normal_consistency)")
+    g.add_argument("--points", metavar="FILE", default=None,
+                   help="free vertices: target points, a .npy array [P, 3] or a mesh file (its vertices), in scene "
+                        "units: adds their Chamfer distance to the fitted surface (fitting.shape)")
+    g.add_argument("--chamfer-weight", type=float, default=1.0, help="weight of the Chamfer term of --points")
     g.add_argument("--no-light-search", dest="light_search", action="store_false",
                    help="geometry fits with free light positions: one local fit of everything from the given "
                         "lights, instead of fitting the geometry, then searching the lights, then both")
@@ -392,6 +400,10 @@ def run_fit(args) -> int:
     os.makedirs(args.out, exist_ok=True)
     if fitting.geometry.wants_geometry(free):
         return _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0)
+    if args.points is not None or args.normal_weight:
+        from jaxshade import OptionError
+
+        raise OptionError("--points and --normal-weight are shape terms: they need --free vertices")
     res = fitting.fit(scene, imgs, cameras=cams, free=free, fixed=fixed, rgb=args.rgb, steps=args.steps,
                       starts=args.starts, keep=args.keep, refine=args.refine, lr=args.lr, seed=args.seed,
                       shader=shader, terms=terms, truth=truth, progress=args.progress, noise=args.noise,
@@ -437,13 +449,15 @@ def _exit_status(args, interrupted: bool, rep) -> int:
 
 def _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0) -> int:
     """``jaxshade fit --free ...camera|pose|vertices``: params.json (cameras, pose, appearance, report),
-    comparison.png and, with free vertices or pose, the fitted mesh (mesh.ply: vertices and colors)."""
+    comparison.png and, with free vertices or pose, the fitted mesh (mesh.obj and mesh.ply: vertices, faces,
+    colors)."""
     import fitting
 
     res = fitting.fit(scene, imgs, cameras=cams, free=free, fixed=fixed, rgb=args.rgb, steps=args.steps,
                       refine=args.refine, shader=shader, terms=terms, regularizer=args.regularizer,
                       regularizer_weight=args.regularizer_weight, seed=args.seed, light_search=args.light_search,
-                      noise=args.noise, encoding=args.encoding)
+                      noise=args.noise, encoding=args.encoding, normal_weight=args.normal_weight,
+                      points=_read_points(args.points), chamfer_weight=args.chamfer_weight)
     out = {
         "scene": os.path.abspath(args.scene), "targets": [os.path.abspath(t) for t in args.targets],
         "free": list(free), "fixed": {k: _jsonable(v) for k, v in fixed.items()}, "falloff": args.falloff,
@@ -460,7 +474,8 @@ def _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0) -> in
         import jaxshade as js
 
         out["mesh"] = js.save_mesh(res.scene.mesh, os.path.join(args.out, "mesh.ply"))
-        written.append("mesh.ply")
+        out["mesh_obj"] = js.save_mesh(res.scene.mesh, os.path.join(args.out, "mesh.obj"))
+        written += ["mesh.ply", "mesh.obj"]
     with open(os.path.join(args.out, "params.json"), "w") as f:
         json.dump(out, f, indent=2)
     fitted = res.images(shader=shader, terms=terms, encoding=args.encoding)
@@ -469,6 +484,23 @@ def _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0) -> in
     print(f"wrote {os.path.join(args.out, 'params.json')}, {', '.join(written)} "
           f"({time.perf_counter() - t0:.1f} s in all)")
     return _exit_status(args, res.interrupted, res.report)
+
+
+def _read_points(path):
+    """``--points FILE``: float [P, 3] from a .npy array or a mesh file's vertices (None without the option);
+    SceneError for a file that is neither."""
+    if path is None:
+        return None
+    import numpy as np
+
+    from jaxshade import SceneError, load_mesh
+
+    if path.lower().endswith(".npy"):
+        try:
+            return np.load(path)
+        except (OSError, ValueError) as e:
+            raise SceneError(f"cannot read --points {path!r}: {e}") from None
+    return np.asarray(load_mesh(path).verts)
 
 
 def handler(args) -> int:

@@ -213,19 +213,26 @@ def test_fit_with_inverse_square_falloff(classic):
 
 @pytest.mark.slow
 def test_fit_free_vertices_writes_the_fitted_mesh(classic):
-    """``--free vertices`` writes mesh.ply beside params.json: the fitted vertices (a few Adam steps here, so
-    the verdict is suspect, accepted), which load back as the fitted surface."""
+    """``--free vertices`` writes mesh.obj and mesh.ply beside params.json: the fitted vertices (a few Adam
+    steps here, with the normal-consistency term and a Chamfer term to points; the verdict is suspect,
+    accepted), which load back as the fitted surface, the same from either file."""
     import jaxshade as js
 
     d, npy, pngs, eyes, pb = classic
     out = d / "out_vertices"
+    start = pb.truth_scene.mesh
+    np.save(d / "points.npy", np.asarray(start.verts, np.float64))
     argv = ["fit", npy, *pngs, f"--eye={eyes[0]}", f"--eye={eyes[1]}", "--free", "vertices", "--steps", "4",
-            "--refine", "0", "--no-progress", "--accept-suspect", "--encoding", "linear", "--out", str(out)]
+            "--refine", "0", "--no-progress", "--accept-suspect", "--encoding", "linear", "--out", str(out),
+            "--normal-weight", "0.01", "--points", str(d / "points.npy")]
     assert cli.main(argv) == 0
     res = json.loads((out / "params.json").read_text())
-    assert res["mesh"].endswith("mesh.ply") and res["report"]["verdict"]["status"] == "suspect"
+    assert res["mesh"].endswith("mesh.ply") and res["mesh_obj"].endswith("mesh.obj")
+    assert res["report"]["verdict"]["status"] == "suspect"
     mesh = js.load_mesh(out / "mesh.ply")
-    start = pb.truth_scene.mesh
+    obj = js.load_mesh(out / "mesh.obj")
     assert mesh.num_verts == start.num_verts and mesh.num_faces == start.num_faces
+    assert obj.num_verts == start.num_verts and np.array_equal(np.asarray(obj.faces), np.asarray(mesh.faces))
+    np.testing.assert_allclose(np.asarray(obj.verts), np.asarray(mesh.verts), atol=1e-6)
     moved = np.abs(np.asarray(mesh.verts) - np.asarray(start.verts)).max()
     assert 0 < moved < 0.5 * float(np.ptp(np.asarray(start.verts)))
