@@ -19,8 +19,11 @@ Parts (``--parts``, default all):
 * **joint**: camera + kd + ks + light position of the cat from a 5% camera error, kd and ks off by 20%
   and the light moved by 10% of its distance.
 * **shape**: an icosphere deformed into the generated mesh from 4 views of silhouettes and shading
-  (``free=("vertices",)``, Laplacian regularizer), with the Chamfer distance and the normal consistency
-  against the true surface (PyTorch3D's mesh-fitting figures: 5000 points sampled on each surface).
+  (``free=("vertices",)``, Laplacian regularizer and normal consistency), with the Chamfer distance and
+  the normal consistency against the true surface (PyTorch3D's mesh-fitting figures: 5000 points sampled
+  on each surface), the time and the programs compiled; once with the blob's light, once with a second
+  light behind the object (:data:`BACK_LIT`). Writes the fitted mesh (``geometry_shape.obj``) and a
+  render of it beside the truth from two unfitted views (``geometry_shape.png``).
 * **calibration**: noisy camera and pose fits (Gaussian noise of sigma 0.01, ``--calibration-fits`` per mesh
   on the framed cat, the older assignment mesh and the blob): each fit's verdict, and how often the 95%
   intervals of the converged fits contain the truth (:func:`fitting.geometry.camera_correction` of the start
@@ -185,33 +188,100 @@ def run_joint(args, res) -> dict:
     return {"rows": rows}
 
 
-def run_shape(args, res) -> dict:
+#: the shape part's second lighting: the blob's light and one behind and below the object (0.8 each), so that
+#: no fitted surface is lit by the ambient term alone
+BACK_LIT = js.PointLights(positions=[[2.0, 3.0, 4.0], [-2.0, -1.0, -4.0]], intensities=[[0.8] * 3, [0.8] * 3])
+
+
+def shape_problem(res, subdivisions: int = 3, lights=None):
+    """The shape part's problem: (truth scene, start scene (an icosphere of ``subdivisions``), cameras [4],
+    target images [4], target silhouettes [4]).
+
+    Four views around the generated mesh, 1.5 units above its center; the targets are hard renders of the
+    true mesh with a grey material (the true surface colors are unknown to the fit: it sees the targets'
+    shading with the grey material it fits with) and its hard silhouettes; ``lights``: the scene's (None: the
+    blob's one light, in front, above) or e.g. :data:`BACK_LIT`."""
     import trimesh
 
     truth = scenes(res)["blob"]
-    sph = trimesh.creation.icosphere(subdivisions=3 if not args.quick else 2)
+    sph = trimesh.creation.icosphere(subdivisions=subdivisions)
     sphere = js.Mesh(verts=np.asarray(sph.vertices, np.float32), faces=np.asarray(sph.faces),
                      colors=np.full((len(sph.vertices), 3), 0.6, np.float32))
     eyes = [(0.0, 1.5, 5.0), (5.0, 1.5, 0.0), (0.0, 1.5, -5.0), (-5.0, 1.5, 0.0)]
     cams = [dataclasses.replace(truth.camera, eye=np.asarray(e, np.float32)) for e in eyes]
     masks = [silhouette(truth.replace(camera=c)) for c in cams]
-    # shading: the true surface colors are unknown to the fit; it sees the targets' shading with a grey material
     grey = truth.replace(mesh=dataclasses.replace(truth.mesh, colors=np.full_like(np.asarray(truth.mesh.colors), 0.6)))
+    if lights is not None:
+        grey = grey.replace(lights=lights)
     targets = [np.asarray(js.render(grey.replace(camera=c))) for c in cams]
-    start = grey.replace(mesh=sphere, camera=cams[0])
-    before = G.chamfer_and_normals(sphere.verts, sphere.faces, truth.mesh.verts, truth.mesh.faces)
+    return grey, grey.replace(mesh=sphere, camera=cams[0]), cams, targets, masks
+
+
+#: views of the shape figure, none of them a fitted view: from above (45 degrees) and from below (30)
+SHAPE_FIGURE_EYES = ((3.0, 4.2, 3.0), (-3.5, -2.5, 3.5))
+
+
+def shape_figure(truth, fitted, start, path):
+    """PNG: the true and the fitted mesh (and the start) rendered, grey, by the hard path from the unfitted
+    views of :data:`SHAPE_FIGURE_EYES` (rows), 256^2."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = [("truth", truth), ("fitted", fitted), ("start (icosphere)", start)]
+    fig, axes = plt.subplots(len(SHAPE_FIGURE_EYES), len(cols), figsize=(3 * len(cols), 3 * len(SHAPE_FIGURE_EYES)))
+    for i, eye in enumerate(SHAPE_FIGURE_EYES):
+        cam = dataclasses.replace(truth.camera, eye=np.asarray(eye, np.float32), resolution=(256, 256))
+        for j, (name, sc) in enumerate(cols):
+            img = np.asarray(js.render(sc.replace(camera=cam, lights=js.PointLights(
+                positions=[np.asarray(eye, np.float32) * 1.5], intensities=[[1.0, 1.0, 1.0]]))))
+            axes[i, j].imshow(np.clip(img, 0, 1))
+            axes[i, j].set_axis_off()
+            if i == 0:
+                axes[i, j].set_title(name)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def fit_shape(args, res, lights=None) -> tuple:
+    """One shape fit (:func:`shape_problem` with ``lights``): (its row of figures, the truth, the result)."""
+    grey, start, cams, targets, masks = shape_problem(res, 3 if not args.quick else 2, lights)
+    sphere = start.mesh
+    before = G.chamfer_and_normals(sphere.verts, sphere.faces, grey.mesh.verts, grey.mesh.faces)
     t = time.perf_counter()
-    r = fitting.fit(start, targets, masks=masks, cameras=cams, free=("vertices",), regularizer="laplacian",
-                    regularizer_weight=args.regularizer_weight, steps=args.shape_steps)
+    with js.count_compiles() as compiles:
+        r = fitting.fit(start, targets, masks=masks, cameras=cams, free=("vertices",), regularizer="laplacian",
+                        regularizer_weight=args.regularizer_weight, normal_weight=args.normal_weight,
+                        silhouette_weight=args.shape_silhouette_weight, steps=args.shape_steps)
     sec = time.perf_counter() - t
-    after = G.chamfer_and_normals(r.scene.mesh.verts, sphere.faces, truth.mesh.verts, truth.mesh.faces)
-    radius = float(fitting.params.object_frame(truth).radius)
-    out = {"views": len(cams), "sphere_vertices": int(sphere.num_verts), "target_faces": int(truth.mesh.num_faces),
-           "chamfer_before": before[0], "chamfer_after": after[0], "normal_before": before[1],
-           "normal_after": after[1], "radius": radius, "seconds": sec, "history": r.history.tolist()}
-    print(f"shape: chamfer {before[0]:.4f} -> {after[0]:.4f}, normal consistency {before[1]:.3f} -> {after[1]:.3f}, "
-          f"{sec:.1f} s", flush=True)
-    np.save(os.path.join(RESULTS, "geometry_shape_verts.npy"), np.asarray(r.scene.mesh.verts))
+    after = G.chamfer_and_normals(r.scene.mesh.verts, sphere.faces, grey.mesh.verts, grey.mesh.faces)
+    ends = [0] + list(r.stage_ends)
+    times = np.concatenate([[r.timings["prepare"]], r.times])  # seconds since the start after each step
+    stages = [{"steps": ends[i + 1] - ends[i], "scale": int(st.scale), "seconds": float(times[ends[i + 1]] -
+                                                                                        times[ends[i]]),
+               "traces": int(r.traces.get(i, 0))} for i, st in enumerate(G.default_schedule(args.shape_steps, cams))]
+    row = {"lights": len(grey.lights.positions), "chamfer_before": before[0], "chamfer_after": after[0],
+           "normal_before": before[1], "normal_after": after[1], "seconds": sec, "compiles": compiles.programs,
+           "compile_seconds": compiles.seconds, "trace_seconds": compiles.traces, "timings": r.timings,
+           "stages": stages, "history": r.history.tolist()}
+    print(f"shape ({row['lights']} light(s)): chamfer {before[0]:.4f} -> {after[0]:.4f}, normal consistency "
+          f"{before[1]:.3f} -> {after[1]:.3f}, {sec:.1f} s ({compiles.programs} programs compiled in "
+          f"{compiles.seconds:.1f} s)", flush=True)
+    return row, grey, start, r
+
+
+def run_shape(args, res) -> dict:
+    out, grey, start, r = fit_shape(args, res)
+    floor = G.chamfer_and_normals(grey.mesh.verts, grey.mesh.faces, grey.mesh.verts, grey.mesh.faces, seed=1)
+    out.update(views=4, sphere_vertices=int(start.mesh.num_verts), target_faces=int(grey.mesh.num_faces),
+               chamfer_floor=floor[0], normal_floor=floor[1], radius=float(fitting.params.object_frame(grey).radius),
+               steps=args.shape_steps, normal_weight=args.normal_weight, regularizer_weight=args.regularizer_weight,
+               silhouette_weight=args.shape_silhouette_weight)
+    js.save_mesh(r.scene.mesh, os.path.join(args.out, "geometry_shape.obj"))
+    shape_figure(grey, r.scene, start, os.path.join(args.out, "geometry_shape.png"))
+    out["back_lit"], *_ = fit_shape(args, res, BACK_LIT)
     return out
 
 
@@ -368,14 +438,7 @@ def markdown(results, args, stamp) -> str:
                          f"{r['light_error']:.2e} | {r['seconds']:.1f} s |")
         lines.append("")
     if "shape" in results:
-        s = results["shape"]
-        lines += ["## Shape from silhouettes and shading", "",
-                  f"An icosphere of {s['sphere_vertices']} vertices deformed toward the generated mesh "
-                  f"({s['target_faces']} faces, bounding radius {s['radius']:.2f}) from {s['views']} views.", "",
-                  "| | Chamfer distance | normal consistency |", "|---|---|---|",
-                  f"| start (sphere) | {s['chamfer_before']:.4f} | {s['normal_before']:.3f} |",
-                  f"| fitted | {s['chamfer_after']:.4f} | {s['normal_after']:.3f} |", "",
-                  f"Time: {s['seconds']:.1f} s.", ""]
+        lines += shape_markdown(results["shape"])
     if "calibration" in results:
         c = results["calibration"]
         lines += ["## Verdicts and calibrated intervals (noisy camera and pose fits)", "",
@@ -400,6 +463,38 @@ def markdown(results, args, stamp) -> str:
             lines.append(f"| {name} | {r['final_error']:.2e} | {r['seconds']:.1f} s |")
         lines += ["", "![error versus time](geometry.png)", ""]
     return "\n".join(lines)
+
+
+def shape_markdown(s) -> list:
+    """The shape part's section of geometry.md (lines)."""
+    lines = ["## Shape from silhouettes and shading", "",
+             f"An icosphere of {s['sphere_vertices']} vertices deformed toward the generated mesh "
+             f"({s['target_faces']} faces, bounding radius {s['radius']:.2f}) from {s['views']} views "
+             "(`fitting.fit(..., free=(\"vertices\",))`, silhouettes and shading"
+             + (f", {s['steps']} Adam steps, silhouette weight {s['silhouette_weight']:g}, Laplacian weight "
+                f"{s['regularizer_weight']:g}, normal-consistency weight {s['normal_weight']:g}" if "steps" in s
+                else "") + "). Metrics: "
+             "`fitting.geometry.chamfer_and_normals`, 5000 points sampled on each surface (PyTorch3D's figures); "
+             "the floor is the true mesh against itself (other samples): what a perfect fit measures.", ""]
+    if "back_lit" not in s:
+        return lines + ["| | Chamfer distance | normal consistency |", "|---|---|---|",
+                        f"| start (sphere) | {s['chamfer_before']:.4f} | {s['normal_before']:.3f} |",
+                        f"| fitted | {s['chamfer_after']:.4f} | {s['normal_after']:.3f} |", "",
+                        f"Time: {s['seconds']:.1f} s.", ""]
+    b = s["back_lit"]
+    lines += ["| targets | Chamfer distance: start -> fitted | normal consistency: start -> fitted | time "
+              "(compilation included) | programs compiled (seconds) |", "|---|---|---|---|---|"]
+    for name, r in (("the blob's light (in front, above)", s), ("two lights (a second one behind, below)", b)):
+        lines.append(f"| {name} | {r['chamfer_before']:.4f} -> {r['chamfer_after']:.4f} | "
+                     f"{r['normal_before']:.3f} -> {r['normal_after']:.3f} | {r['seconds']:.1f} s | "
+                     f"{r['compiles']} ({r['compile_seconds']:.1f} s) |")
+    lines += [f"| floor (truth vs truth) | {s['chamfer_floor']:.4f} | {s['normal_floor']:.3f} | | |", "",
+              "Time by phase (first row): " + ", ".join(f"{k} {v:.1f} s" for k, v in s["timings"].items()) + "; "
+              + "; ".join(f"stage {i}: {st['steps']} steps at 1/{st['scale']} size, {st['seconds']:.1f} s, "
+                          f"{st['traces']} compile(s) of the step" for i, st in enumerate(s["stages"])) + ".", "",
+              "![the fitted mesh next to the truth, from two views the fit did not see](geometry_shape.png)", "",
+              "The fitted mesh of the first row: `geometry_shape.obj`.", ""]
+    return lines
 
 
 def _earlier(path, args, parts) -> dict:
@@ -432,7 +527,10 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--refine", type=int, default=15)
     ap.add_argument("--shape-steps", type=int, default=None)
-    ap.add_argument("--regularizer-weight", type=float, default=0.1)
+    ap.add_argument("--regularizer-weight", type=float, default=0.01, help="shape: weight of the Laplacian")
+    ap.add_argument("--shape-silhouette-weight", type=float, default=0.2, help="shape: weight of the silhouettes")
+    ap.add_argument("--normal-weight", type=float, default=0.01,
+                    help="shape: weight of the normal-consistency term (fitting.shape.normal_consistency)")
     ap.add_argument("--silhouette-weight", type=float, default=10.0,
                     help="weight of the target silhouette in camera fits (0: shading alone)")
     ap.add_argument("--out", default=RESULTS)
@@ -458,7 +556,7 @@ def main(argv=None):
     if bad:
         ap.error(f"unknown part(s) {bad}: choose from {sorted(runners)}")
     results = _earlier(os.path.join(args.out, "geometry.json"), args, parts)
-    results.update(settings=vars(args), machine=stamp)
+    results.update(settings=dict(vars(args), out=os.path.relpath(args.out, ROOT)), machine=stamp)  # no machine path
     for p in parts:
         results[p] = runners[p](args, res)
         results.setdefault("machines", {})[p] = stamp
