@@ -114,6 +114,7 @@ def test_fit_interrupt_saves_best_so_far(classic, monkeypatch, capsys):
     (["--fix", "ks"], "is not NAME=VALUE"),
     (["--free", "ka,n", "--fix", "n=3"], "both free and fixed"),
     (["--lights", "3"], "--lights applies to mesh files"),
+    (["--normal-weight", "0.1"], "need --free vertices"),
 ])
 def test_fit_usage_errors_exit_2(classic, tmp_path, capsys, extra, needle):
     assert cli.main(_args(classic, tmp_path / "o", *extra)) == 2
