@@ -246,7 +246,8 @@ def default_schedule(steps: int, cameras: Sequence[Camera], *, method: str = "ad
     * ``method="adam"`` (the fitter's choice when vertices are free): every step at full size, one stage:
       each stage is a program of its own to compile (four views of a 1280-face mesh: about a minute on
       2 shared cores), and the pyramid did not fit better (measured on the geometry benchmark's shape
-      fit: 1/4, 1/2 and full size, 300 steps, 941 s, Chamfer 0.0094; full size only: 139 s, 0.0075).
+      fit, 300 steps, the same weights and learning rate: 1/4, 1/2 and full size, 941 s, Chamfer 0.0094;
+      full size only, 0.0095).
     * ``method="gauss-newton"`` (cameras and pose, a few parameters each): Levenberg-Marquardt at every
       level, each coarse level first against residuals blurred by a Gaussian of 2 pixels at 1/4 size and
       1 pixel at 1/2 (:attr:`Stage.blur`), then unblurred; at most ``max(10, steps // 4)`` iterations a
