@@ -35,7 +35,8 @@ the mean squared error of every pixel and channel, averaged over the views;
 with ``masks=`` (target silhouettes in [0, 1]) plus ``silhouette_weight`` times
 the mean squared error of the rendered coverage (the same render with a
 white, unlit material on a black background); with free vertices plus
-``regularizer_weight`` times the regularizer.
+``regularizer_weight`` times the regularizer, and the shape terms of :mod:`fitting.shape` that
+``normal_weight`` and ``points`` ask for (normal consistency, Chamfer distance to target points).
 
 Optimization. A schedule of :class:`Stage` s runs damped Gauss-Newton or Adam (optax
 ``scale_by_adam``, per-group learning rates :data:`DEFAULT_LR`, cosine decay
@@ -89,12 +90,14 @@ from jaxshade._jit import check_mappings
 from jaxshade.color import check_encoding
 from jaxshade.numerics import safe_div
 from jaxshade.render import parse_coverage
+from jaxshade.replan import plan_views
 
 from . import params as P
 from ._lm import damped_steps
 from .objective import as_camera_list, check_no_shadows, check_targets
 from .poses import camera_correction, correct_camera, corrected_view, pose_vertices, rotation_matrix
 from .report import Report, _scales, build_report
+from .shape import check_shape_options, roomy_plans, shape_loss, shape_loss_data
 
 __all__ = ["GEOMETRY_NAMES", "REGULARIZERS", "STAGE_METHODS", "DEFAULT_LR", "TRACE_COUNTS", "Stage", "GeometryResult",
            "GeometryOptions",
@@ -107,7 +110,9 @@ REGULARIZERS = ("laplacian", "cotangent", "edge")
 STAGE_METHODS = ("adam", "gauss-newton")
 #: Adam learning rates per parameter group: geometry in pixels of image motion per step at the stage's
 #: resolution (see _pixel_scales); appearance in the unconstrained units of fitting.params. ``lr=`` overrides them.
-DEFAULT_LR = {"camera": 0.3, "pose": 0.3, "vertices": 0.1, "appearance": 0.05}
+#: Vertices: 0.5 (measured on the geometry benchmark's shape fit, 300 full-size steps: Chamfer 0.0102 at 0.1,
+#: 0.0074 at 0.5, 0.0075 at 1.0).
+DEFAULT_LR = {"camera": 0.3, "pose": 0.3, "vertices": 0.5, "appearance": 0.05}
 #: Traces of the jitted functions (a Python side effect at trace time; tests check one per plan).
 TRACE_COUNTS = {"geometry_step": 0, "geometry_jacobian": 0}
 
@@ -239,8 +244,11 @@ def default_schedule(steps: int, cameras: Sequence[Camera], *, method: str = "ad
     Levels whose factor does not divide every resolution (or leaves fewer than
     32 pixels a side) are skipped.
 
-    * ``method="adam"`` (the fitter's choice when vertices are free): 40% of the ``steps`` at 1/4 size,
-      30% at 1/2, 30% at full size.
+    * ``method="adam"`` (the fitter's choice when vertices are free): every step at full size, one stage:
+      each stage is a program of its own to compile (four views of a 1280-face mesh: about a minute on
+      2 shared cores), and the pyramid did not fit better (measured on the geometry benchmark's shape
+      fit, 300 steps, the same weights and learning rate: 1/4, 1/2 and full size, 941 s, Chamfer 0.0094;
+      full size only, 0.0095).
     * ``method="gauss-newton"`` (cameras and pose, a few parameters each): Levenberg-Marquardt at every
       level, each coarse level first against residuals blurred by a Gaussian of 2 pixels at 1/4 size and
       1 pixel at 1/2 (:attr:`Stage.blur`), then unblurred; at most ``max(10, steps // 4)`` iterations a
@@ -274,14 +282,7 @@ def default_schedule(steps: int, cameras: Sequence[Camera], *, method: str = "ad
         return tuple(out)
     if method != "adam":
         raise OptionError(f"unknown method {method!r}: choose from {STAGE_METHODS}")
-    if len(levels) == 2:
-        n = [int(round(0.4 * steps)), int(round(0.3 * steps))]
-    elif len(levels) == 1:
-        n = [int(round(0.5 * steps))]
-    else:
-        n = []
-    out = [Stage(steps=s, scale=k) for s, k in zip(n, levels)]
-    return tuple(out) + (Stage(steps=steps - sum(n), scale=1),)
+    return (Stage(steps=steps, scale=1),)
 
 
 def blur_schedule(steps: int, sigmas: Sequence[float] = (1.0, 0.5), *, gamma: float = 1e-2,
@@ -495,6 +496,8 @@ class _Static:
     silhouettes: bool
     rgb: bool
     encoding: str = "linear"
+    normals: bool = False  # the normal-consistency term (normal_weight > 0) is traced
+    chamfer: bool = False  # the Chamfer term (points given) is traced
 
 
 @jax.tree_util.register_dataclass
@@ -518,6 +521,7 @@ class _Data:
     directional: Any = None  # the scene's directional lights and environment, held fixed (None: absent)
     environment: Any = None
     embed: Any = None  # [n, k]: the Gauss-Newton programs' model vector is ``embed @ phi`` (see _model_spec)
+    shape: Any = None  # the shape loss terms' arrays and weights (fitting.shape.loss_data; None: none)
 
 
 def gaussian_kernel(sigma: float, *, taps: int | None = None) -> np.ndarray:
@@ -651,6 +655,8 @@ def _objective(static: _Static, plans, phys, data: _Data):
     if "vertices" in phys:
         verts, _ = _geometry(spec, phys, data)
         loss = loss + data.weights[2] * regularizer(static.regularizer, verts, data.reg, data.frame.radius)
+        loss = loss + shape_loss(verts, data.mesh.faces, data.shape, data.frame.radius, normals=static.normals,
+                                 chamfer=static.chamfer)
     return loss, (jnp.stack(dropped), res)
 
 
@@ -897,6 +903,13 @@ class GeometryOptions:
       lr: {group: Adam learning rate} overriding :data:`DEFAULT_LR`.
       silhouette_weight: the weight of the masks' term.
       regularizer: "laplacian" (uniform), "cotangent" or "edge" (free vertices); regularizer_weight: its weight.
+      normal_weight: free vertices: the weight of the fitted mesh's normal consistency
+        (:func:`fitting.shape.normal_consistency`, PyTorch3D's: 1 - cos between neighboring faces' normals,
+        averaged over interior edges); 0: the term is not computed.
+      points: free vertices: target points float [P, 3] (scene units; a scan, a point cloud, another mesh's
+        vertices): adds ``chamfer_weight`` times the Chamfer distance (:func:`fitting.shape.chamfer_distance`,
+        in squared bounding radii) between the fitted surface (4 points a face, area-weighted:
+        :func:`fitting.shape.surface_points`) and them, beside the images; None: no such term.
       shader, terms: the forward model (as :func:`jaxshade.render`); rgb: as :func:`fitting.fit`.
       headroom: capacity factor of every plan (>= 1).
       report: compute the uncertainty report and its verdict (:func:`fitting.geometry_verdict.geometry_verdict`:
@@ -941,6 +954,9 @@ class GeometryOptions:
     noise: float | None = None
     encoding: str = "linear"
     progress: bool = False
+    normal_weight: float = 0.0
+    points: Any = None
+    chamfer_weight: float = 1.0
 
     def __post_init__(self):
         from jaxshade.lighting import parse_terms
@@ -1009,6 +1025,7 @@ class _Problem:
     soft: Any  # the fit's coverage (a jaxshade.Soft)
     taps: int  # the length of every stage's residual blur kernel (one program for blurred and unblurred stages)
     embed: np.ndarray | None  # [n, p]: the free vector in the model's (_model_spec)
+    shape: Any  # the shape loss terms' arrays and weights (fitting.shape.shape_loss_data)
 
 
 def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[str, Any] | None = None,
@@ -1080,6 +1097,8 @@ def _prepare(scene: Scene, imgs, masks, cams, app_free, geo_free, *, fixed, init
     if bad:
         raise OptionError(f"init given for {bad}, which are not free parameters")
     mks = _check_masks(masks, cams)
+    target_points = check_shape_options(normal_weight=opts.normal_weight, points=opts.points,
+                                        chamfer_weight=opts.chamfer_weight, vertices="vertices" in geo_free)
     if imgs is None and mks is None:
         raise OptionError("give targets, masks, or both")
     stages = _check_schedule(_schedule_of(schedule, opts, geo_free, cams), cams)
@@ -1102,14 +1121,17 @@ def _prepare(scene: Scene, imgs, masks, cams, app_free, geo_free, *, fixed, init
                             for c in cams])
     model, embed = _model_spec(spec)
     static = _Static(spec=model, shader=opts.shader, terms=opts.terms, regularizer=opts.regularizer,
-                     silhouettes=mks is not None, rgb=imgs is not None, encoding=opts.encoding)
+                     silhouettes=mks is not None, rgb=imgs is not None, encoding=opts.encoding,
+                     normals=float(opts.normal_weight) > 0, chamfer=target_points is not None)
     return _Problem(scene=scene, cameras=tuple(cams), targets=imgs, masks=mks, free=app_free + geo_free, spec=spec,
                     static=static, start=start, values=values, fixed={k: jnp.asarray(v, dt) for k, v in values.items()},
                     reg={k: jnp.asarray(v, dt) if v.dtype.kind == "f" else jnp.asarray(v) for k, v in reg_np.items()},
                     distances=jnp.asarray(distances, dt),
                     weights=jnp.asarray([1.0, float(opts.silhouette_weight), float(opts.regularizer_weight)], dt),
                     frame=P.object_frame(scene), stages=stages, soft=_soft_coverage(opts.coverage), embed=embed,
-                    taps=max(len(gaussian_kernel(float(s.blur))) for s in stages))
+                    taps=max(len(gaussian_kernel(float(s.blur))) for s in stages),
+                    shape=shape_loss_data(scene.mesh.faces, points=target_points, normal_weight=opts.normal_weight,
+                                          chamfer_weight=opts.chamfer_weight, normals=static.normals, dtype=dt))
 
 
 class _GeometryFit:
@@ -1145,7 +1167,7 @@ class _GeometryFit:
                      reg=pb.reg, weights=pb.weights, pixels=pixels,
                      kernel=jnp.asarray(gaussian_kernel(float(blur), taps=pb.taps), dt),
                      directional=pb.scene.directional, environment=pb.scene.environment,
-                     embed=None if pb.embed is None else jnp.asarray(pb.embed, dt))
+                     embed=None if pb.embed is None else jnp.asarray(pb.embed, dt), shape=pb.shape)
 
     def program_coverage(self, cover):
         """(the coverage a stage's program renders with, whether it is a hard stage) of a stage's ``cover``
@@ -1286,9 +1308,13 @@ class _GeometryFit:
         spec, dt = self.spec, self.dt
         key = (self.static, data.cameras[0].resolution, len(data.cameras), type(data.soft),
                getattr(data.soft, "mode", None))
-        step = js.Replanner(_adam_step, lambda st, u, o, l, d: self.views_at(_physical(spec, u, d), d),
-                            coverage=data.soft, headroom=self.opts.headroom, static_argnums=(0,),
-                            plan=_LAST_PLANS.get(key))
+        views = lambda st, u, o, l, d: self.views_at(_physical(spec, u, d), d)  # noqa: E731
+        first = _LAST_PLANS.get(key)
+        if first is None and "vertices" in spec.geometry:  # room for the deforming mesh (fitting.shape)
+            first = roomy_plans(plan_views(self.views_at(phys, data), soft=data.soft, headroom=self.opts.headroom),
+                                data.cameras)
+        step = js.Replanner(_adam_step, views, coverage=data.soft, headroom=self.opts.headroom, static_argnums=(0,),
+                            plan=first)
         group = {k: ("appearance" if k in P.NAMES else k) for k in phys}
         u = {k: jnp.asarray(v, dt) for k, v in _unconstrained(phys, data).items()}
         opt_state = optax.scale_by_adam().init(u)
@@ -1412,6 +1438,8 @@ class _GeometryFit:
                 verts, _ = _geometry(spec, phys, self.level(1, self.pb.soft))
                 loss += float(opts.regularizer_weight) * float(globals()["regularizer"](
                     self.static.regularizer, verts, self.pb.reg, self.pb.frame.radius))
+                loss += float(shape_loss(verts, self.pb.scene.mesh.faces, self.pb.shape, self.pb.frame.radius,
+                                         normals=self.static.normals, chamfer=self.static.chamfer))
         self.clock("report", t)
         return self.result(phys, loss, rep, iterations, restarts_run)
 
