@@ -1171,14 +1171,15 @@ class _GeometryFit:
 
     def program_coverage(self, cover):
         """(the coverage a stage's program renders with, whether it is a hard stage) of a stage's ``cover``
-        (None: hard). A hard stage after edge-mode stages renders straight-through edge coverage, whose value
-        is the hard image and whose Jacobian rows of the pixels it fits (no edge blends them) are the hard
-        image's: it runs the soft stages' program (straight-through is data) instead of compiling its own."""
-        if cover is not None:
-            return cover, False
-        if self.last_soft is not None and self.last_soft.mode == "edge":
-            return self.last_soft.replace(straight_through=True), True
-        return None, True
+        (None: hard).
+
+        A hard stage runs a hard program of its own. Rendering straight-through edge coverage instead (its value
+        is the hard image, one program fewer) was tried and not kept: a camera fit of the cat at 64^2 from a 5%
+        start (tests/test_geometry_verdict.py) then stopped, after every restart, with the eye right and the
+        view turned by about 1e-3 rad, where the hard program converges. A likely cause, not checked: a pixel
+        pair whose blend fraction is tiny but not zero passes for interior while its straight-through Jacobian
+        row carries the edge's motion."""
+        return (cover, False) if cover is not None else (None, True)
 
     def result(self, phys, loss, rep=None, iterations=0, restarts_run=0) -> "GeometryResult":
         pb, dt = self.pb, self.dt
