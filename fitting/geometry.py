@@ -1436,7 +1436,7 @@ class _GeometryFit:
         if r is not None:
             loss = float(r @ r)
             if "vertices" in phys:  # the module's regularizer function (the option of the same name is its kind)
-                verts, _ = _geometry(spec, phys, self.level(1, self.pb.soft))
+                verts = jnp.asarray(_host_geometry(phys, self.host)[0], self.dt)  # (no stage data needed)
                 loss += float(opts.regularizer_weight) * float(globals()["regularizer"](
                     self.static.regularizer, verts, self.pb.reg, self.pb.frame.radius))
                 loss += float(shape_loss(verts, self.pb.scene.mesh.faces, self.pb.shape, self.pb.frame.radius,
