@@ -178,8 +178,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _read_image(path):
-    """(image float64 [M, N, 3] or [M, N, 4] with alpha, in [0, 1], the encoding its file implies): 8- and 16-bit
-    files (PNG, JPEG, ...) are "srgb", float files (.npy, EXR, HDR) "linear"."""
+    """(image float64 [M, N, 3] or [M, N, 4] with alpha, in [0, 1], the dtype its file holds: integer for 8- and
+    16-bit files (PNG, JPEG, ...), float for .npy, EXR, HDR; :func:`fitting.objective.target_encoding` makes an
+    encoding of it)."""
     import imageio.v3 as iio
     import numpy as np
 
@@ -198,23 +199,10 @@ def _read_image(path):
     if img.ndim != 3 or img.shape[-1] not in (3, 4):
         raise SceneError(f"target image {path} must be RGB or RGBA, got shape {img.shape}")
     if img.dtype.kind in "ui":
-        return img.astype(np.float64) / np.iinfo(img.dtype).max, "srgb"
+        return img.astype(np.float64) / np.iinfo(img.dtype).max, img.dtype
     if img.dtype.kind != "f":
         raise SceneError(f"target image {path} has dtype {img.dtype}: give 8/16-bit images or float arrays")
-    return img.astype(np.float64), "linear"
-
-
-def resolve_encoding(option: str, implied, paths) -> str:
-    """The targets' encoding: ``option`` unless it is "auto", else the one every file implies (8-bit PNG
-    and JPEG: srgb, float files: linear)."""
-    from jaxshade import OptionError
-
-    if option != "auto":
-        return option
-    kinds = set(implied)
-    if len(kinds) > 1:
-        raise OptionError("the targets mix 8/16-bit images (sRGB) and float images (linear): give --encoding")
-    return kinds.pop()
+    return img.astype(np.float64), img.dtype
 
 
 def build_problem(args):
@@ -224,11 +212,12 @@ def build_problem(args):
     import numpy as np
 
     import jaxshade as js
+    from fitting.objective import target_encoding
     from jaxshade import SceneError
 
     read = [_read_image(t) for t in args.targets]
     imgs = [img for img, _ in read]
-    args.encoding = resolve_encoding(args.encoding, [enc for _, enc in read], args.targets)
+    args.encoding = target_encoding(imgs, args.encoding, dtypes=[dtype for _, dtype in read])
     eyes = args.eye or []
     if eyes and len(eyes) != len(imgs):
         raise SceneError(f"{len(imgs)} target(s) but {len(eyes)} --eye option(s): give one --eye per target")

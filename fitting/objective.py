@@ -515,21 +515,24 @@ def stack_cameras(cameras: Sequence[Camera]) -> Camera:
 AUTO_ENCODINGS = {"u": "srgb", "f": "linear"}
 
 
-def target_encoding(targets, encoding: str = "auto") -> str:
+def target_encoding(targets, encoding: str = "auto", *, dtypes=None) -> str:
     """The targets' color encoding: ``encoding`` ("linear" or "srgb", checked), or for "auto" the one the
-    targets' dtype implies (:data:`AUTO_ENCODINGS`: uint8/uint16 arrays "srgb", float arrays "linear"), the rule
-    of ``jaxshade fit --encoding auto`` for files.
+    targets' dtype implies (:data:`AUTO_ENCODINGS`: uint8/uint16 arrays "srgb", float arrays "linear"). The one
+    rule of the Python API and of ``jaxshade fit --encoding auto``, which passes its files' ``dtypes`` (a
+    sequence of numpy dtypes, one per target, used instead of the targets' own).
 
     Raises:
       OptionError: an unknown encoding, or "auto" with targets that mix integer and float images.
     """
     if encoding != "auto":
         return check_encoding(encoding)
-    views = targets if isinstance(targets, (list, tuple)) else [targets]
-    implied = {AUTO_ENCODINGS.get(np.asarray(t).dtype.kind, "linear") for t in views}
+    if dtypes is None:
+        views = targets if isinstance(targets, (list, tuple)) else [targets]
+        dtypes = [np.asarray(t).dtype for t in views]
+    implied = {AUTO_ENCODINGS.get(np.dtype(d).kind, "linear") for d in dtypes}
     if len(implied) > 1:
         raise OptionError("encoding='auto' got targets that mix integer images (sRGB) and float images (linear): "
-                          "give encoding='srgb' or 'linear'")
+                          "give encoding='srgb' or 'linear' (--encoding on the command line)")
     return implied.pop() if implied else "linear"
 
 

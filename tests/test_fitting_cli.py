@@ -178,9 +178,15 @@ def test_fit_reads_8bit_targets_as_srgb_and_linear_on_request(classic, capsys):
     assert out["encoding"] == "srgb" and out["report"]["verdict"]["status"] == "converged"
     assert cli.main(base + ["--out", str(d / "out_as_linear"), "--encoding", "linear"]) == 3
     from fitting.cli import _read_image
+    from fitting.objective import target_encoding
 
     np.save(d / "float.npy", np.zeros((4, 4, 3), np.float32))
-    assert _read_image(str(d / "float.npy"))[1] == "linear"
+    (img, dtype), (_, png_dtype) = _read_image(str(d / "float.npy")), _read_image(pngs[0])
+    assert target_encoding([img], dtypes=[dtype]) == "linear" and target_encoding([img], dtypes=[png_dtype]) == "srgb"
+    capsys.readouterr()  # the API's rule on the command line too: a float file beside a PNG is refused, named
+    np.save(d / "view.npy", np.asarray(Image.open(pngs[1]), np.float64)[..., :3] / 255)
+    assert cli.main(base[:3] + [str(d / "view.npy")] + base[4:] + ["--out", str(d / "out_mixed")]) == 2
+    assert "mix integer images (sRGB) and float images (linear)" in capsys.readouterr().err
     capsys.readouterr()
 
 
