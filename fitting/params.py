@@ -30,6 +30,10 @@ intensities"``
 The last five exist when the scene has what they describe: directional lights, an environment, point lights
 with falloff (a gain always: 1 unless fitted). A name the scene has nothing for is an :class:`OptionError`.
 
+A material's :class:`jaxshade.Coating` (a plastic's diffuse lobe) is not a name: a fit holds it at the scene's
+``ior`` and ``roughness`` (the fixed values ``"coating_ior"`` and ``"coating_roughness"``, data of the model:
+two coatings share its compiled programs).
+
 The optimizer (Adam) works on the unconstrained ``u``; the Gauss-Newton
 refinement and the uncertainty report work on the physical values
 themselves, flattened into one vector in the order of :data:`NAMES`
@@ -51,7 +55,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxshade import Camera, DirectionalLights, Environment, Material, OptionError, PointLights, Scene
+from jaxshade import Camera, Coating, DirectionalLights, Environment, Material, OptionError, PointLights, Scene
 from jaxshade.environment import fibonacci_directions
 
 __all__ = ["NAMES", "CLASSIC_NAMES", "COEFFICIENTS", "DEFAULT_FREE", "BOUNDS", "ParamSpec", "Frame", "make_spec",
@@ -369,6 +373,9 @@ def make_spec(scene: Scene, free: Sequence[str], *, fixed: Mapping[str, Any] | N
         out[n] = _coerce(n, v, shp, dt, basis)
     if "light_directions" in out:
         out["direction_basis"] = jnp.asarray(basis, dt)
+    if scene.material.coating is not None:  # held fixed (see the module docstring)
+        out["coating_ior"] = jnp.asarray(scene.material.coating.ior, dt)
+        out["coating_roughness"] = jnp.asarray(scene.material.coating.roughness, dt)
     return ParamSpec(free=free, shapes=tuple((n, shapes[n]) for n in NAMES if n in shapes)), out
 
 
@@ -431,9 +438,10 @@ def to_unconstrained(phys: Mapping[str, Any], frame: Frame) -> dict:
 def assemble(phys: Mapping[str, jnp.ndarray], fixed: Mapping[str, jnp.ndarray]) -> tuple[Material, PointLights,
                                                                                           jnp.ndarray]:
     """(Material, PointLights, ambient) from free physical values, completed with the fixed ones (and the
-    scene's light falloff, ``light_attenuation`` [L, 3], where :func:`make_spec` found one)."""
+    scene's light falloff, ``light_attenuation`` [L, 3], and coating, where :func:`make_spec` found them)."""
     v = {**fixed, **phys}
-    mat = Material(ka=v["ka"], kd=v["kd"], ks=v["ks"], n=v["n"])
+    coating = Coating(ior=v["coating_ior"], roughness=v["coating_roughness"]) if "coating_ior" in v else None
+    mat = Material(ka=v["ka"], kd=v["kd"], ks=v["ks"], n=v["n"], coating=coating)
     lights = PointLights(positions=v["light_positions"], intensities=v["light_intensities"],
                          attenuation=v.get("light_attenuation"))
     return mat, lights, v["ambient"]

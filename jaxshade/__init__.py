@@ -28,7 +28,7 @@ from .camera import camera_to_pixels, look_at, project, to_pixels, world_to_came
 from .color import ENCODINGS, linear_to_srgb, srgb_to_linear
 from .errors import CapacityWarning, CompileLimitError, OptionError, SceneError
 from .interpolate import interpolate
-from .lighting import TERMS, light_factors
+from .lighting import COATING_FIT, TERMS, coating_factor, light_factors
 from .mesh import face_normals, load_mesh, save_mesh, vertex_normals
 from .raster import WINDOW_SIZES, Fragments, RasterPlan, plan_raster, rasterize
 from .raster.cull import culling_is_exact
@@ -39,15 +39,26 @@ from .scenes import cat_scene, data_path, default_scene, load_classic_npy, uv_sp
 from .shading import SHADERS, shade, shade_points
 from .shadows import ShadowMaps, Shadows, plan_shadows, shadow_maps, shadow_visibility
 from .texture import sample_bilinear
-from .types import FALLOFFS, TEXTURE_WRAPS, Camera, DirectionalLights, Environment, Material, Mesh, PointLights, Scene
+from .types import (
+    FALLOFFS,
+    TEXTURE_WRAPS,
+    Camera,
+    Coating,
+    DirectionalLights,
+    Environment,
+    Material,
+    Mesh,
+    PointLights,
+    Scene,
+)
 from .validate import validate_scene
 
 __version__ = "0.1.0"
 
 __all__ = [
     # scene types and errors
-    "Mesh", "Camera", "PointLights", "DirectionalLights", "Environment", "Material", "Scene", "TEXTURE_WRAPS",
-    "FALLOFFS",
+    "Mesh", "Camera", "PointLights", "DirectionalLights", "Environment", "Coating", "Material", "Scene",
+    "TEXTURE_WRAPS", "FALLOFFS",
     "SceneError", "OptionError", "CapacityWarning", "CompileLimitError",
     # rendering
     "render", "render_with_fragments", "validate_scene", "cast_scene", "SHADERS", "TERMS",
@@ -56,7 +67,8 @@ __all__ = [
     # the stages
     "rasterize", "plan_raster", "RasterPlan", "Fragments", "WINDOW_SIZES", "culling_is_exact",
     "Soft", "SOFT_MODES", "SoftFragments", "soft_fragments", "composite_soft",
-    "interpolate", "shade", "shade_points", "light_factors", "sample_bilinear", "composite",
+    "interpolate", "shade", "shade_points", "light_factors", "coating_factor", "COATING_FIT", "sample_bilinear",
+    "composite",
     # shadows
     "Shadows", "plan_shadows", "ShadowMaps", "shadow_maps", "shadow_visibility",
     # cameras and meshes

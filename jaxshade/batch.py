@@ -76,7 +76,7 @@ from ._jit import program_jit
 from .errors import OptionError, SceneError
 from .raster.binning import RasterPlan
 from .raster.hard import plan_raster, resolve_cull
-from .types import Camera, Material, Mesh, PointLights, Scene
+from .types import Camera, Mesh, PointLights, Scene
 
 __all__ = ["DEFAULT_MEMORY_BUDGET", "parse_budget", "pad_meshes", "pad_scenes", "stack", "unstack", "batch_mesh",
            "shard", "ChunkPlan", "map_batched", "batch_plan", "render_cameras", "render_scenes", "render_cameras_numpy",
@@ -194,7 +194,7 @@ def pad_scenes(scenes: Sequence[Scene], *, dummy: str = "vertex0") -> list[Scene
     for i, (s, m) in enumerate(zip(scenes, meshes)):
         lp, li = s.lights.positions, s.lights.intensities
         lights = PointLights(positions=_padded_rows(lp, L, lp[0]), intensities=_padded_rows(li, L, 0.0))
-        mat = Material(ka=coeffs["ka"][i], kd=coeffs["kd"][i], ks=coeffs["ks"][i], n=s.material.n)
+        mat = s.material.replace(ka=coeffs["ka"][i], kd=coeffs["kd"][i], ks=coeffs["ks"][i])  # keeps a coating
         out.append(s.replace(mesh=m, lights=lights, material=mat, ambient=ambient[i]))
     return out
 

@@ -51,9 +51,18 @@ def sh_radiance(sh, x, y, z):
     return jnp.einsum("k...,kc->...c", jnp.stack(sh_basis(x, y, z)), sh)
 
 
-def sh_irradiance(sh, x, y, z):
-    """Irradiance ``E(n)`` [..., 3] at unit normals (x, y, z) [...] of the environment ``sh`` [9, 3]."""
-    weights = jnp.asarray([SH_BAND_WEIGHTS[b] for b in _BAND], sh.dtype)
+def sh_irradiance(sh, x, y, z, band_weights=None):
+    """Irradiance ``E(n)`` [..., 3] at unit normals (x, y, z) [...] of the environment ``sh`` [9, 3].
+
+    ``band_weights``: optional float [3], the band weights ``A_l = 2 pi int_0^1 k(c) P_l(c) dc`` of another zonal
+    lobe ``k(n . w)`` than the clamped cosine (:data:`SH_BAND_WEIGHTS`; a coated diffuse lobe,
+    :func:`jaxshade.lighting.coated_band_weights`): by the Funk-Hecke theorem ``int L(w) k(n . w) dw`` is then
+    exact for an environment of bands 0-2, as the clamped cosine's is.
+    """
+    if band_weights is None:
+        weights = jnp.asarray([SH_BAND_WEIGHTS[b] for b in _BAND], sh.dtype)
+    else:
+        weights = jnp.asarray(band_weights, sh.dtype)[np.asarray(_BAND)]
     return sh_radiance(weights[:, None] * sh, x, y, z)
 
 

@@ -14,6 +14,12 @@ lights have ``attenuation`` rows ``(c, l, q)`` (``"inverse_square"``: ``1 / d^2`
 model). Directional lights add the same two sums with a fixed ``L_j`` and ``a_j = 1``; an environment
 (:mod:`jaxshade.environment`) adds ``kd E(N) / pi`` to the diffuse factor.
 
+A material with a :class:`jaxshade.Coating` (a plastic) sees its diffuse term through the coating: each light's
+``max(N . L_j, 0)`` is multiplied by ``f(N . L_j)`` and the whole diffuse factor by ``f(N . V)``
+(:func:`coating_factor`, 1 at normal incidence); the environment's irradiance is then that of the lobe
+``f(c) max(c, 0)`` (:func:`coated_band_weights`). The highlight is unchanged (the Phong lobe stands for the
+coating's reflection).
+
 The functions return the three light *factors* separately; how they combine
 with the surface color is the shader's business (:mod:`jaxshade.shading`):
 the main API tints ambient and diffuse by the surface color and leaves the
@@ -34,14 +40,16 @@ from __future__ import annotations
 from typing import Iterable
 
 import jax.numpy as jnp
+import numpy as np
 
 from .environment import sh_irradiance
 from .errors import OptionError
 from .numerics import safe_pow, safe_rsqrt, tiny
 from .shadows import visibility
-from .types import Material, PointLights
+from .types import Coating, Material, PointLights
 
-__all__ = ["TERMS", "parse_terms", "light_factors"]
+__all__ = ["TERMS", "parse_terms", "light_factors", "fresnel_transmittance", "coating_factor", "coated_band_weights",
+           "COATING_FIT"]
 
 TERMS = ("ambient", "diffuse", "specular")
 
@@ -94,6 +102,62 @@ def _falloff(att, sq, inv, batch):
     c, lin, q = (att[:, k].reshape((-1,) + batch) for k in range(3))
     denom = c + lin * (sq * inv) + q * sq
     return 1.0 / jnp.maximum(denom, tiny(sq.dtype))
+
+
+# ----------------------------------------------------------------------------- the coating's transmittance
+#: (GGX alpha, spread s, loss b) of :func:`coating_factor`: s and b fitted (least squares weighted by the cosine,
+#: 13 angles 0-89 degrees) to Mitsuba 3.9.1's ``roughplastic`` diffuse lobe (IOR 1.5, ``nonlinear=False``) at
+#: each alpha; linear in between, the last row's beyond 0.5 (docs/materials-and-lights.md: the table, the errors)
+COATING_FIT = ((0.0, 0.0, 0.0), (0.02, 0.0017, 0.0014), (0.05, 0.0075, 0.0054), (0.1, 0.0210, 0.0128),
+               (0.15, 0.0359, 0.0199), (0.2, 0.0483, 0.0264), (0.25, 0.0558, 0.0328), (0.3, 0.0575, 0.0396),
+               (0.35, 0.0547, 0.0476), (0.4, 0.0492, 0.0573), (0.5, 0.0364, 0.0831))
+_FIT_ALPHA, _FIT_SPREAD, _FIT_LOSS = (np.asarray(v) for v in zip(*COATING_FIT))
+# the 32-point Gauss-Legendre rule moved to [0, 1] (nodes, weights) for the coated lobe's band weights
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(32)
+_GL_C, _GL_W = (_GL_X + 1) / 2, _GL_W / 2
+
+
+def fresnel_transmittance(cos, eta):
+    """``1 - F``: the unpolarized transmittance float [...] of a smooth dielectric interface of relative index
+    ``eta`` > 1 for light arriving from outside at ``cos`` float [...] in [0, 1] (Fresnel's equations, as
+    ``2 eta c c_t (1 / (c + eta c_t)^2 + 1 / (eta c + c_t)^2)`` with ``c_t`` the refracted cosine: no
+    cancellation near normal incidence). 0 at ``cos = 0``, ``4 eta / (1 + eta)^2`` at 1."""
+    st2 = (1 - cos * cos) / (eta * eta)
+    # NaN shim: c_t^2 >= 1 - 1 / eta^2 > 0 for eta > 1; floored for a traced eta <= 1 (sqrt'(0), 0 / 0)
+    ct = jnp.sqrt(jnp.maximum(1 - st2, tiny(cos.dtype)))
+    return 2 * eta * cos * ct * (1 / (cos + eta * ct) ** 2 + 1 / (eta * cos + ct) ** 2)
+
+
+def coating_factor(cos, coating: Coating):
+    """The coating's angular factor ``f(cos)`` float [...] of cosines float [...] (``N . L`` or ``N . V``).
+
+    ``f(c) = T(c_e) / T(1) (1 - b (1 - c^2))`` with ``T`` the smooth interface's :func:`fresnel_transmittance`
+    at the coating's ``ior``, ``c`` clipped to [0, 1] and the *spread* cosine ``c_e^2 = c^2 + s (1 - c^2)``.
+    ``s`` and the loss ``b`` grow with the roughness (:data:`COATING_FIT`): a rough coating's transmittance falls
+    less at grazing angles than a smooth one's (its microfacets face the light at other angles) and a little
+    more at middle ones (their shadowing), as that of Mitsuba's ``roughplastic`` does. A smooth coating
+    (roughness 0) is exactly the Fresnel factor. ``f(1) = 1``; for a smooth coating ``f(0) = 0``.
+    Differentiable in ``cos``, ``ior`` and ``roughness``.
+    """
+    dt = cos.dtype
+    eta, alpha = coating.ior.astype(dt), coating.roughness.astype(dt)
+    s = jnp.interp(alpha, jnp.asarray(_FIT_ALPHA, dt), jnp.asarray(_FIT_SPREAD, dt))
+    b = jnp.interp(alpha, jnp.asarray(_FIT_ALPHA, dt), jnp.asarray(_FIT_LOSS, dt))
+    c = jnp.clip(cos, 0.0, 1.0)
+    sin2 = 1 - c * c
+    # NaN shim: sqrt'(0) = inf at a grazing angle of a smooth coating (c = s = 0); floored there (f ~ 0)
+    ce = jnp.sqrt(jnp.maximum(c * c + s * sin2, tiny(dt)))
+    return fresnel_transmittance(ce, eta) * ((1 + eta) ** 2 / (4 * eta)) * (1 - b * sin2)
+
+
+def coated_band_weights(coating: Coating, dtype):
+    """float [3]: the band weights ``A_l = 2 pi int_0^1 f(c) c P_l(c) dc`` (l = 0, 1, 2) of the coated diffuse
+    lobe ``f(c) max(c, 0)`` (:func:`coating_factor`), for :func:`jaxshade.environment.sh_irradiance`; by a
+    32-point Gauss-Legendre rule (the lobe is smooth). Without a coating they are the clamped cosine's
+    ``pi, 2 pi / 3, pi / 4``."""
+    c = jnp.asarray(_GL_C, dtype)
+    k = 2 * jnp.pi * jnp.asarray(_GL_W, dtype) * coating_factor(c, coating) * c
+    return jnp.stack([jnp.sum(k), jnp.sum(k * c), jnp.sum(k * (3 * c * c - 1) / 2)])
 
 
 def _light_groups(P, batch, lights: PointLights, directional, dt):
@@ -170,15 +234,23 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
     if shadow_maps is not None:  # the visibility joins each light's weight
         vis = visibility(shadow_maps, points, ndotls, lights=lights, directional=directional)
         groups = [(L, I, v if w is None else w * v) for (L, I, w), v in zip(groups, vis)]
+    coat = material.coating if want_d else None
+    V = _normalize([eye[k].astype(dt) - P[k] for k in range(3)]) if want_s or coat is not None else None
     if want_d:
-        parts = [mix(weighted(jnp.maximum(ndl, 0), w), I) for ndl, (_, I, w) in zip(ndotls, groups)]
+        lobes = [jnp.maximum(ndl, 0) for ndl in ndotls]
+        if coat is not None:  # the coating's transmittance on the way in
+            lobes = [x * coating_factor(ndl, coat) for x, ndl in zip(lobes, ndotls)]
+        parts = [mix(weighted(x, w), I) for x, (_, I, w) in zip(lobes, groups)]
         if environment is not None:
             n0 = [c[0] for c in Nrm]
-            irr = sh_irradiance(environment.sh.astype(dt), *n0)  # a zero normal (n0 = 0) gets no light:
+            bands = None if coat is None else coated_band_weights(coat, dt)
+            irr = sh_irradiance(environment.sh.astype(dt), *n0, bands)  # a zero normal (n0 = 0) gets no light:
             parts.append(_cap(jnp.where((_dot(n0, n0) > 0)[..., None], jnp.maximum(irr, 0) / jnp.pi, 0.0)))
-        out["diffuse"] = _cap(jnp.asarray(material.kd, dt) * total(parts))
+        diffuse = total(parts)
+        if coat is not None:  # and on the way out
+            diffuse = diffuse * coating_factor(_dot(Nrm, V)[0], coat)[..., None]
+        out["diffuse"] = _cap(jnp.asarray(material.kd, dt) * diffuse)
     if want_s:
-        V = _normalize([eye[k].astype(dt) - P[k] for k in range(3)])
         parts = []
         for ndotl, (L, I, w) in zip(ndotls, groups):
             R = [2 * ndotl * Nrm[k] - L[k] for k in range(3)]

@@ -35,8 +35,8 @@ from . import environment as ENV
 from ._pytree import pytree_dataclass
 from .errors import SceneError
 
-__all__ = ["Mesh", "Camera", "PointLights", "DirectionalLights", "Environment", "Material", "Scene", "TEXTURE_WRAPS",
-           "FALLOFFS"]
+__all__ = ["Mesh", "Camera", "PointLights", "DirectionalLights", "Environment", "Coating", "Material", "Scene",
+           "TEXTURE_WRAPS", "FALLOFFS"]
 
 TEXTURE_WRAPS = ("repeat", "clamp")
 
@@ -587,6 +587,43 @@ class DirectionalLights:
         return self.directions.shape[-2]
 
 
+def _scalar(x: Any, name: str) -> jnp.ndarray:
+    a = _float_array(x, name)
+    if a.ndim != 0:
+        raise SceneError(f"{name} must be a scalar, got shape {tuple(a.shape)}")
+    return a
+
+
+@pytree_dataclass
+class Coating:
+    """A dielectric coating over the diffuse base (a plastic): the diffuse term is multiplied by the coating's
+    transmittance factors ``f(N . L) f(N . V)`` at the incident and outgoing angles, normalized to 1 at normal
+    incidence (so ``Material.kd`` stays the reflectance lit and seen along the normal). The form and its
+    measured match to Mitsuba's ``roughplastic`` are in :func:`jaxshade.lighting.coating_factor`.
+
+    Both fields are leaves (differentiable, batchable; two coatings share one compiled program).
+
+    Attributes:
+      ior: float []: the coating's index of refraction relative to the outside, finite and > 1 (plastic: 1.5).
+      roughness: float []: the interface's GGX roughness alpha in [0, 1] (0: smooth); it widens the angles
+        the transmittance falls at (fitted to Mitsuba for alpha <= 0.5; constant beyond).
+    """
+
+    ior: jnp.ndarray = 1.5
+    roughness: jnp.ndarray = 0.0
+
+    def __post_init__(self):
+        ior, rough = _scalar(self.ior, "Coating.ior"), _scalar(self.roughness, "Coating.roughness")
+        v = _concrete_value(ior)
+        if v is not None and not (np.isfinite(v) and v > 1):
+            raise SceneError(f"Coating.ior must be finite and > 1 (relative to the outside; plastic 1.5), got {v}")
+        v = _concrete_value(rough)
+        if v is not None and not (np.isfinite(v) and 0 <= v <= 1):
+            raise SceneError(f"Coating.roughness must be a GGX alpha in [0, 1], got {v}")
+        object.__setattr__(self, "ior", ior)
+        object.__setattr__(self, "roughness", rough)
+
+
 @pytree_dataclass
 class Material:
     """A Phong material.
@@ -594,20 +631,23 @@ class Material:
     Attributes:
       ka, kd, ks: float [] or [3]: ambient, diffuse, specular reflection coefficients.
       n: float []: shininess (Phong exponent), > 0.
+      coating: optional :class:`Coating`: the diffuse term is seen through a dielectric coating (its
+        transmittance at both angles, :func:`jaxshade.lighting.coating_factor`). None (default): Lambertian
+        diffuse, and no coating is traced.
     """
 
     ka: jnp.ndarray = 0.1
     kd: jnp.ndarray = 0.8
     ks: jnp.ndarray = 0.5
     n: jnp.ndarray = 10.0
+    coating: Optional[Coating] = None
 
     def __post_init__(self):
         for name in ("ka", "kd", "ks"):
             object.__setattr__(self, name, _rgb(getattr(self, name), f"Material.{name}"))
-        n = _float_array(self.n, "Material.n")
-        if n.ndim != 0:
-            raise SceneError(f"Material.n must be a scalar, got shape {tuple(n.shape)}")
-        object.__setattr__(self, "n", n)
+        object.__setattr__(self, "n", _scalar(self.n, "Material.n"))
+        if self.coating is not None and not isinstance(self.coating, Coating):
+            raise SceneError(f"Material.coating must be a jaxshade.Coating or None, got {type(self.coating).__name__}")
 
 
 @pytree_dataclass

@@ -23,6 +23,10 @@ Conventions (the documented ones, reimplemented from the text):
 * lights: point lights with optional falloff 1 / (c + l d + q d^2), directional lights (direction towards
   the light), and an environment of spherical-harmonic radiance whose irradiance is integrated numerically
   over the sphere (not by the clamped cosine's closed form) and added to the diffuse term as E / pi.
+* a coating (``Material.coating``): each light's diffuse cosine times f(N.L) and the diffuse sum times f(N.V),
+  f(c) = T(c_e) / T(1) (1 - b sin^2), T = 1 - (Rs + Rp) / 2 by Fresnel's equations at the refracted cosine
+  from Snell's law, c_e^2 = c^2 + s sin^2, (s, b) interpolated in the documented table of the roughness; the
+  environment's irradiance the quadrature of L(w) f(n.w) max(n.w, 0).
 * shaders flat / gouraud / phong / texture, any subset of the light terms, the
   main color model (specular not tinted, gated by N.L > 0) or the classic one
   (``tint_specular=True, gate_specular=False``), clip to [0, 1], background.
@@ -46,7 +50,7 @@ import numpy as np
 
 __all__ = ["RefRaster", "RefResult", "camera_frame", "to_camera", "intrinsics", "project_pixels", "clip_polygon",
            "rasterize_reference", "vertex_normals_reference", "shade_reference", "render_reference",
-           "scene_arrays", "fill_rule_covers"]
+           "scene_arrays", "fill_rule_covers", "coating_reference", "fresnel_reference"]
 
 ALL_TERMS = ("ambient", "diffuse", "specular")
 
@@ -343,16 +347,43 @@ def sphere_directions(count):
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], -1)
 
 
-def irradiance_by_integration(sh, normals, samples=40000):
-    """E(n) [K, 3] = integral of the band-limited radiance sum_k sh_k Y_k(w) times max(n . w, 0), by quadrature
-    (no use of the clamped cosine's closed form)."""
+def irradiance_by_integration(sh, normals, samples=40000, lobe=None):
+    """E(n) [K, 3] = integral of the band-limited radiance sum_k sh_k Y_k(w) times max(n . w, 0) (times
+    ``lobe(n . w)`` if given), by quadrature (no use of the clamped cosine's closed form)."""
     w = sphere_directions(samples)
     radiance = sh_basis_reference(w) @ sh  # [S, 3]
     out = np.zeros((len(normals), 3))
     for i in range(0, len(normals), 256):
         cos = np.maximum(normals[i:i + 256] @ w.T, 0.0)  # [k, S]
+        if lobe is not None:
+            cos = cos * lobe(cos)
         out[i:i + 256] = cos @ radiance * (4 * np.pi / samples)
     return out
+
+
+#: the coating's (roughness alpha, spread s, loss b) table as docs/materials-and-lights.md gives it
+COATING_TABLE = np.array([[0.0, 0.0, 0.0], [0.02, 0.0017, 0.0014], [0.05, 0.0075, 0.0054], [0.1, 0.0210, 0.0128],
+                          [0.15, 0.0359, 0.0199], [0.2, 0.0483, 0.0264], [0.25, 0.0558, 0.0328],
+                          [0.3, 0.0575, 0.0396], [0.35, 0.0547, 0.0476], [0.4, 0.0492, 0.0573],
+                          [0.5, 0.0364, 0.0831]])
+
+
+def fresnel_reference(cos, eta):
+    """1 - (Rs + Rp) / 2 of a smooth interface, light from outside at cos in [0, 1] (Snell: sin_t = sin / eta)."""
+    cos = np.clip(cos, 0.0, 1.0)
+    cos_t = np.cos(np.arcsin(np.sqrt(1 - cos * cos) / eta))
+    rs = (cos - eta * cos_t) / (cos + eta * cos_t)
+    rp = (cos_t - eta * cos) / (cos_t + eta * cos)
+    return 1 - (rs * rs + rp * rp) / 2
+
+
+def coating_reference(cos, ior, roughness):
+    """The coating's factor f(cos) (see the module docstring), 1 at cos = 1."""
+    s = np.interp(roughness, COATING_TABLE[:, 0], COATING_TABLE[:, 1])
+    b = np.interp(roughness, COATING_TABLE[:, 0], COATING_TABLE[:, 2])
+    c = np.clip(cos, 0.0, 1.0)
+    sin2 = 1 - c * c
+    return fresnel_reference(np.sqrt(c * c + s * sin2), ior) / fresnel_reference(1.0, ior) * (1 - b * sin2)
 
 
 def _light(P, Nrm, color, a, terms, tint_specular, gate_specular):
@@ -371,9 +402,12 @@ def _light(P, Nrm, color, a, terms, tint_specular, gate_specular):
     if a.get("dir_dirs") is not None:
         for ddir, dint in zip(a["dir_dirs"], a["dir_int"]):
             lights.append((np.broadcast_to(ddir / np.linalg.norm(ddir), P.shape), dint, 1.0))
+    coat = None
+    if a.get("coat_ior") is not None:
+        coat = lambda c: coating_reference(c, a["coat_ior"], a["coat_rough"])  # noqa: E731
     for L, lint, fall in lights:
         ndl = np.sum(Nrm * L, axis=-1)
-        dif = dif + lint * (fall * np.maximum(ndl, 0.0))[:, None]
+        dif = dif + lint * (fall * np.maximum(ndl, 0.0) * (1.0 if coat is None else coat(ndl)))[:, None]
         R = 2 * ndl[:, None] * Nrm - L
         rv = np.maximum(np.sum(R * V, axis=-1), 0.0)
         s = rv ** a["n"]
@@ -381,8 +415,10 @@ def _light(P, Nrm, color, a, terms, tint_specular, gate_specular):
             s = np.where(ndl > 0, s, 0.0)
         spe = spe + lint * (fall * s)[:, None]
     if a.get("env_sh") is not None and "diffuse" in terms:
-        E = irradiance_by_integration(a["env_sh"], Nrm)
+        E = irradiance_by_integration(a["env_sh"], Nrm, lobe=coat)
         dif = dif + np.where(zero_normal[:, None], 0.0, np.maximum(E, 0.0)) / np.pi
+    if coat is not None:
+        dif = dif * coat(np.sum(Nrm * V, axis=-1))[:, None]
     dif = a["kd"] * dif
     spe = a["ks"] * spe
     tinted = np.zeros_like(P)
@@ -470,7 +506,9 @@ def scene_arrays(scene):
         ambient=_f64(scene.ambient), background=_f64(scene.background),
         light_att=opt(l.attenuation), env_sh=None if scene.environment is None else _f64(scene.environment.sh),
         dir_dirs=None if scene.directional is None else _f64(scene.directional.directions),
-        dir_int=None if scene.directional is None else _f64(scene.directional.intensities))
+        dir_int=None if scene.directional is None else _f64(scene.directional.intensities),
+        coat_ior=None if mat.coating is None else float(np.asarray(mat.coating.ior)),
+        coat_rough=None if mat.coating is None else float(np.asarray(mat.coating.roughness)))
 
 
 @dataclasses.dataclass

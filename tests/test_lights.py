@@ -168,20 +168,17 @@ def _shade_loss(params, P, N, W):
     return sum(jnp.sum(f[t] * W) for t in ALL)
 
 
-@pytest.mark.parametrize("group", ["att", "lpos", "lint", "ddir", "dint", "sh"])
-def test_new_parameters_match_finite_differences(group, x64):
-    """Directional derivative against the central difference (float64, eps 1e-6; tolerance as in
-    test_gradients: truncation ~1e-12, rounding ~1e-10 |f|)."""
-    rng = np.random.default_rng(3)
+def assert_gradient_matches(loss, params, group, seed):
+    """``loss(params, P, N, W)`` at 40 points near the plane z = 0 with normals about +z (every point sees the
+    test's lights from the front: N.L > 0 and R.V > 0 kept away from 0, no kinks): its directional derivative
+    in ``params[group]`` against the central difference (float64, eps 1e-6; tolerance as in test_gradients:
+    truncation ~1e-12, rounding ~1e-10 |f|), and the parameter matters."""
+    rng = np.random.default_rng(seed)
     P = jnp.asarray(rng.uniform(-1, 1, (40, 3)) * [1, 1, 0.2])
     N = jnp.asarray(np.tile([0.0, 0.0, 1.0], (40, 1)) + rng.normal(scale=0.3, size=(40, 3)))
     W = jnp.asarray(rng.uniform(0, 1, (40, 3)))
-    params = {"lpos": jnp.asarray([[1.0, 2.0, 3.0], [-2.0, 0.5, 2.5]]), "lint": jnp.asarray([[2.0, 2, 2], [1, 1.5, 2]]),
-              "att": jnp.asarray([[0.2, 0.3, 0.4], [0.0, 0.1, 1.0]]), "ddir": jnp.asarray([[0.3, 0.5, 0.8]]),
-              "dint": jnp.asarray([[0.6, 0.5, 0.4]]), "sh": jnp.asarray(SH * 0.3)}
-    # no kinks: every point sees every light from the front (N.L > 0 and R.V > 0 are kept away from 0)
-    f = jax.jit(_shade_loss)
-    g = jax.grad(_shade_loss)(params, P, N, W)[group]
+    f = jax.jit(loss)
+    g = jax.grad(loss)(params, P, N, W)[group]
     v = jnp.asarray(rng.normal(size=params[group].shape))
     eps = 1e-6
     up = dict(params, **{group: params[group] + eps * v})
@@ -190,6 +187,14 @@ def test_new_parameters_match_finite_differences(group, x64):
     an = float(jnp.sum(g * v))
     assert abs(an - fd) <= 1e-6 + 1e-6 * abs(an), (an, fd)
     assert abs(an) > 1e-3  # the parameter matters
+
+
+@pytest.mark.parametrize("group", ["att", "lpos", "lint", "ddir", "dint", "sh"])
+def test_new_parameters_match_finite_differences(group, x64):
+    params = {"lpos": jnp.asarray([[1.0, 2.0, 3.0], [-2.0, 0.5, 2.5]]), "lint": jnp.asarray([[2.0, 2, 2], [1, 1.5, 2]]),
+              "att": jnp.asarray([[0.2, 0.3, 0.4], [0.0, 0.1, 1.0]]), "ddir": jnp.asarray([[0.3, 0.5, 0.8]]),
+              "dint": jnp.asarray([[0.6, 0.5, 0.4]]), "sh": jnp.asarray(SH * 0.3)}
+    assert_gradient_matches(_shade_loss, params, group, seed=3)
 
 
 # ----------------------------------------------------------------------------- encodings
