@@ -139,24 +139,33 @@ def coating_factor(cos, coating: Coating):
     (roughness 0) is exactly the Fresnel factor. ``f(1) = 1``; for a smooth coating ``f(0) = 0``.
     Differentiable in ``cos``, ``ior`` and ``roughness``.
     """
-    dt = cos.dtype
-    eta, alpha = coating.ior.astype(dt), coating.roughness.astype(dt)
-    s = jnp.interp(alpha, jnp.asarray(_FIT_ALPHA, dt), jnp.asarray(_FIT_SPREAD, dt))
-    b = jnp.interp(alpha, jnp.asarray(_FIT_ALPHA, dt), jnp.asarray(_FIT_LOSS, dt))
+    return _coating_factor(cos, _coating_terms(coating, cos.dtype))
+
+
+def _coating_terms(coating: Coating, dt):
+    """(eta, s, b) of :func:`coating_factor`: the table is looked up once per shading call."""
+    alpha = coating.roughness.astype(dt)
+    knots = jnp.asarray(_FIT_ALPHA, dt)
+    return (coating.ior.astype(dt), jnp.interp(alpha, knots, jnp.asarray(_FIT_SPREAD, dt)),
+            jnp.interp(alpha, knots, jnp.asarray(_FIT_LOSS, dt)))
+
+
+def _coating_factor(cos, terms):
+    eta, s, b = terms
     c = jnp.clip(cos, 0.0, 1.0)
     sin2 = 1 - c * c
     # NaN shim: sqrt'(0) = inf at a grazing angle of a smooth coating (c = s = 0); floored there (f ~ 0)
-    ce = jnp.sqrt(jnp.maximum(c * c + s * sin2, tiny(dt)))
+    ce = jnp.sqrt(jnp.maximum(c * c + s * sin2, tiny(cos.dtype)))
     return fresnel_transmittance(ce, eta) * ((1 + eta) ** 2 / (4 * eta)) * (1 - b * sin2)
 
 
-def coated_band_weights(coating: Coating, dtype):
+def coated_band_weights(coating: Coating, dtype, terms=None):
     """float [3]: the band weights ``A_l = 2 pi int_0^1 f(c) c P_l(c) dc`` (l = 0, 1, 2) of the coated diffuse
     lobe ``f(c) max(c, 0)`` (:func:`coating_factor`), for :func:`jaxshade.environment.sh_irradiance`; by a
     32-point Gauss-Legendre rule (the lobe is smooth). Without a coating they are the clamped cosine's
-    ``pi, 2 pi / 3, pi / 4``."""
+    ``pi, 2 pi / 3, pi / 4``. ``terms``: the coating's looked-up terms, if at hand."""
     c = jnp.asarray(_GL_C, dtype)
-    k = 2 * jnp.pi * jnp.asarray(_GL_W, dtype) * coating_factor(c, coating) * c
+    k = 2 * jnp.pi * jnp.asarray(_GL_W, dtype) * _coating_factor(c, terms or _coating_terms(coating, dtype)) * c
     return jnp.stack([jnp.sum(k), jnp.sum(k * c), jnp.sum(k * (3 * c * c - 1) / 2)])
 
 
@@ -235,20 +244,21 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
         vis = visibility(shadow_maps, points, ndotls, lights=lights, directional=directional)
         groups = [(L, I, v if w is None else w * v) for (L, I, w), v in zip(groups, vis)]
     coat = material.coating if want_d else None
+    coat_terms = None if coat is None else _coating_terms(coat, dt)
     V = _normalize([eye[k].astype(dt) - P[k] for k in range(3)]) if want_s or coat is not None else None
     if want_d:
         lobes = [jnp.maximum(ndl, 0) for ndl in ndotls]
         if coat is not None:  # the coating's transmittance on the way in
-            lobes = [x * coating_factor(ndl, coat) for x, ndl in zip(lobes, ndotls)]
+            lobes = [x * _coating_factor(ndl, coat_terms) for x, ndl in zip(lobes, ndotls)]
         parts = [mix(weighted(x, w), I) for x, (_, I, w) in zip(lobes, groups)]
         if environment is not None:
             n0 = [c[0] for c in Nrm]
-            bands = None if coat is None else coated_band_weights(coat, dt)
+            bands = None if coat is None else coated_band_weights(coat, dt, coat_terms)
             irr = sh_irradiance(environment.sh.astype(dt), *n0, bands)  # a zero normal (n0 = 0) gets no light:
             parts.append(_cap(jnp.where((_dot(n0, n0) > 0)[..., None], jnp.maximum(irr, 0) / jnp.pi, 0.0)))
         diffuse = total(parts)
         if coat is not None:  # and on the way out
-            diffuse = diffuse * coating_factor(_dot(Nrm, V)[0], coat)[..., None]
+            diffuse = diffuse * _coating_factor(_dot(Nrm, V)[0], coat_terms)[..., None]
         out["diffuse"] = _cap(jnp.asarray(material.kd, dt) * diffuse)
     if want_s:
         parts = []
