@@ -12,14 +12,17 @@ directional light's direction (``free``), from a default start and its global se
 
 Model options (all on: "matching"): the falloff (``PointLights(attenuation="inverse_square")``), the
 directional light and the environment, cast shadows (``jaxshade.Shadows``, 128 texels a cube face), the
-target's encoding, and a mask (the alpha channel; mixed-coverage edge pixels left out). On the first
+target's encoding, a mask (the alpha channel; mixed-coverage edge pixels left out), and on rough plastic the
+coating's diffuse lobe (``jaxshade.Coating`` at the plastic's IOR 1.5 and GGX roughness, which the user is
+taken to know: held fixed, not fitted). On the first
 ``--ablation-problems`` (the quick set) each option is switched off in turn on the same targets, to show what
 it buys:
 
 * ``no-falloff``: the classic unattenuated light, its intensity the true one at the object's center distance;
 * ``no-shadows``: the model casts none;
 * ``srgb-as-linear``: the PNG's values taken for linear radiance (PNG input only);
-* ``no-mask``: every pixel compared (the environment's own radiance behind the object, or black).
+* ``no-mask``: every pixel compared (the environment's own radiance behind the object, or black);
+* ``no-coating``: rough plastic fitted with a Lambertian diffuse lobe (rough-plastic problems only).
 
 Reported per problem and fit: the light direction error (degrees; for a point light, its direction from the
 object's center), the light distance error (relative), the kd error (relative to the truth's ``kd_effective``:
@@ -51,7 +54,7 @@ import fitting  # noqa: E402
 import jaxshade as js  # noqa: E402
 
 #: model options switched off one at a time (see the module docstring)
-ABLATIONS = ("no-falloff", "no-shadows", "srgb-as-linear", "no-mask")
+ABLATIONS = ("no-falloff", "no-shadows", "srgb-as-linear", "no-mask", "no-coating")
 #: the goals: light directions within 2 degrees and kd within 3%
 GOAL_DEG, GOAL_KD = 2.0, 0.03
 #: a pixel is compared when its coverage is at least this (mixed edge pixels are left out)
@@ -83,7 +86,11 @@ def start_scene(pb: P.PhotoProblem, option: str) -> js.Scene:
     if directional is not None:  # the fit's own start, not the truth's direction
         directional = js.DirectionalLights(directions=np.tile(np.float32([0, 0, 1]), (directional.num_lights, 1)),
                                            intensities=directional.intensities)
-    out = sc.replace(lights=lights, directional=directional, material=js.Material(ka=0.0, kd=0.5, ks=0.3, n=10.0))
+    coating = None
+    if pb.surface == "roughplastic" and option != "no-coating":  # the plastic's lobe, at its known IOR and alpha
+        coating = js.Coating(ior=np.float32(P.PLASTIC_IOR), roughness=np.float32(pb.truth["alpha"]))
+    out = sc.replace(lights=lights, directional=directional,
+                     material=js.Material(ka=0.0, kd=0.5, ks=0.3, n=10.0, coating=coating))
     if pb.shadows and option != "no-shadows":
         out = out.replace(shadows=SHADOWS)
     return out
@@ -190,7 +197,8 @@ def markdown(rows: list[dict], summary: list[dict], meta: dict) -> str:
                      f"{s['median_direction_deg']:.3g} | {s['median_kd_rel']:.2%} | {s['median_seconds']:.2f} | "
                      f"{warm} |")
     lines += ["", "The matching model by surface (rough plastic's diffuse lobe is not Lambertian: Mitsuba scales it "
-              "by a Fresnel factor that changes with the angles, kd_effective is its value at normal incidence):", "",
+              "by a Fresnel factor that changes with the angles, kd_effective is its value at normal incidence; the "
+              "matching model's jaxshade.Coating has that angular factor):", "",
               "| input | surface | fits | within goal | light within 2 deg | kd within 3% | median kd error |",
               "|---|---|---|---|---|---|---|"]
     for source in sorted({r["source"] for r in rows}):
@@ -254,6 +262,8 @@ def main(argv=None) -> int:
                 if option == "no-falloff" and not pb.scene.lights.num_lights:
                     continue
                 if option == "no-shadows" and not pb.shadows:
+                    continue
+                if option == "no-coating" and pb.surface != "roughplastic":
                     continue
                 warm = option == "matching" and source == sources[0]
                 row = fit_one(pb, tgt, source=source, option=option, warm=warm)
