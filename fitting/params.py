@@ -30,9 +30,9 @@ intensities"``
 The last five exist when the scene has what they describe: directional lights, an environment, point lights
 with falloff (a gain always: 1 unless fitted). A name the scene has nothing for is an :class:`OptionError`.
 
-A material's :class:`jaxshade.Coating` (a plastic's diffuse lobe) is not a name: a fit holds it at the scene's
-``ior`` and ``roughness`` (the fixed values ``"coating_ior"`` and ``"coating_roughness"``, data of the model:
-two coatings share its compiled programs).
+A material's :class:`jaxshade.Coating` (a plastic's diffuse lobe) and spot lights' cones are not names: a fit
+holds them at the scene's values (the fixed values ``"coating_ior"``, ``"coating_roughness"``,
+``"spot_directions"`` and ``"spot_angles"``, data of the model: other values share its compiled programs).
 
 The optimizer (Adam) works on the unconstrained ``u``; the Gauss-Newton
 refinement and the uncertainty report work on the physical values
@@ -373,10 +373,20 @@ def make_spec(scene: Scene, free: Sequence[str], *, fixed: Mapping[str, Any] | N
         out[n] = _coerce(n, v, shp, dt, basis)
     if "light_directions" in out:
         out["direction_basis"] = jnp.asarray(basis, dt)
-    if scene.material.coating is not None:  # held fixed (see the module docstring)
-        out["coating_ior"] = jnp.asarray(scene.material.coating.ior, dt)
-        out["coating_roughness"] = jnp.asarray(scene.material.coating.roughness, dt)
+    for name, x in _held(scene).items():  # held fixed (see the module docstring)
+        out[name] = jnp.asarray(x, dt)
     return ParamSpec(free=free, shapes=tuple((n, shapes[n]) for n in NAMES if n in shapes)), out
+
+
+def _held(scene: Scene) -> dict:
+    """The model's parts a fit holds at the scene's values, where the scene has them: its coating, its spot
+    lights' cones."""
+    out = {}
+    if scene.material.coating is not None:
+        out["coating_ior"], out["coating_roughness"] = scene.material.coating.ior, scene.material.coating.roughness
+    if scene.lights.spot_directions is not None:
+        out["spot_directions"], out["spot_angles"] = scene.lights.spot_directions, scene.lights.spot_angles
+    return out
 
 
 def _center_radius(scene: Scene) -> tuple[np.ndarray, float]:
@@ -438,12 +448,14 @@ def to_unconstrained(phys: Mapping[str, Any], frame: Frame) -> dict:
 def assemble(phys: Mapping[str, jnp.ndarray], fixed: Mapping[str, jnp.ndarray]) -> tuple[Material, PointLights,
                                                                                           jnp.ndarray]:
     """(Material, PointLights, ambient) from free physical values, completed with the fixed ones (and the
-    scene's light falloff, ``light_attenuation`` [L, 3], and coating, where :func:`make_spec` found them)."""
+    scene's light falloff, ``light_attenuation`` [L, 3], spot cones and coating, where :func:`make_spec` found
+    them)."""
     v = {**fixed, **phys}
     coating = Coating(ior=v["coating_ior"], roughness=v["coating_roughness"]) if "coating_ior" in v else None
     mat = Material(ka=v["ka"], kd=v["kd"], ks=v["ks"], n=v["n"], coating=coating)
     lights = PointLights(positions=v["light_positions"], intensities=v["light_intensities"],
-                         attenuation=v.get("light_attenuation"))
+                         attenuation=v.get("light_attenuation"), spot_directions=v.get("spot_directions"),
+                         spot_angles=v.get("spot_angles"))
     return mat, lights, v["ambient"]
 
 

@@ -11,8 +11,9 @@ For a surface point p with unit normal N, eye position e and point lights
 
 ``a_j`` is the light's falloff ``1 / (c + l d_j + q d_j^2)`` at distance ``d_j = |l_j - p|`` when the
 lights have ``attenuation`` rows ``(c, l, q)`` (``"inverse_square"``: ``1 / d^2``), else 1 (the classic
-model). Directional lights add the same two sums with a fixed ``L_j`` and ``a_j = 1``; an environment
-(:mod:`jaxshade.environment`) adds ``kd E(N) / pi`` to the diffuse factor.
+model), times a spot light's cone factor (:func:`spot_factor`). Directional lights add the same two sums with
+a fixed ``L_j`` and ``a_j = 1``; an environment (:mod:`jaxshade.environment`) adds ``kd E(N) / pi`` to the
+diffuse factor.
 
 A material with a :class:`jaxshade.Coating` (a plastic) sees its diffuse term through the coating: each light's
 ``max(N . L_j, 0)`` is multiplied by ``f(N . L_j)`` and the whole diffuse factor by ``f(N . V)``
@@ -49,7 +50,7 @@ from .shadows import visibility
 from .types import Coating, Material, PointLights
 
 __all__ = ["TERMS", "parse_terms", "light_factors", "fresnel_transmittance", "coating_factor", "coated_band_weights",
-           "COATING_FIT"]
+           "COATING_FIT", "spot_factor"]
 
 TERMS = ("ambient", "diffuse", "specular")
 
@@ -169,6 +170,25 @@ def coated_band_weights(coating: Coating, dtype, terms=None):
     return jnp.stack([jnp.sum(k), jnp.sum(k * c), jnp.sum(k * (3 * c * c - 1) / 2)])
 
 
+def spot_factor(cos_theta, inner, outer):
+    """A spot light's cone factor ``smoothstep(cos outer, cos inner, cos theta)`` float [...] (three.js's
+    ``SpotLight``, with penumbra ``1 - inner / outer``): 1 within ``inner`` of the axis, 0 beyond ``outer``,
+    ``t^2 (3 - 2 t)`` of ``t = (cos theta - cos outer) / (cos inner - cos outer)`` between (continuous with its
+    first derivative at both edges). ``inner = outer`` is a hard edge (1 where ``cos theta >= cos outer``).
+
+    Args:
+      cos_theta: float [...]: cosine of the angle between the light's axis and the direction to the point.
+      inner, outer: float, broadcastable: the cone's half-angles in radians, ``inner <= outer``.
+    """
+    ci, co = jnp.cos(inner), jnp.cos(outer)
+    width = ci - co
+    soft = width > tiny(cos_theta.dtype)
+    # NaN shim: a hard edge (inner = outer) divides by 0; the step there, on a substituted width of 1
+    t = jnp.clip((cos_theta - co) / jnp.where(soft, width, 1.0), 0.0, 1.0)
+    t = jnp.where(soft, t, (cos_theta >= co).astype(cos_theta.dtype))
+    return t * t * (3 - 2 * t)
+
+
 def _light_groups(P, batch, lights: PointLights, directional, dt):
     """(unit directions to the lights [x, y, z] of [L, ...] arrays, intensities [L, 3], weights [L, ...] or
     None) of each light kind the scene has (point lights, directional lights)."""
@@ -179,7 +199,13 @@ def _light_groups(P, batch, lights: PointLights, directional, dt):
         sq = _dot(D, D)
         inv = safe_rsqrt(sq)
         w = None if lights.attenuation is None else _falloff(lights.attenuation.astype(dt), sq, inv, batch)
-        groups.append(([c * inv for c in D], lights.intensities.astype(dt), w))
+        L = [c * inv for c in D]
+        if lights.spot_directions is not None:  # the cone: theta between the axis and the light-to-point ray
+            axis = _normalize([lights.spot_directions[:, k].astype(dt).reshape((-1,) + batch) for k in range(3)])
+            ang = lights.spot_angles.astype(dt)
+            cone = spot_factor(-_dot(axis, L), ang[:, 0].reshape((-1,) + batch), ang[:, 1].reshape((-1,) + batch))
+            w = cone if w is None else w * cone
+        groups.append((L, lights.intensities.astype(dt), w))
     if directional is not None and directional.num_lights:
         d = directional.directions.astype(dt)
         L = _normalize([d[:, k].reshape((-1,) + batch) for k in range(3)])  # [L, 1...]: the same at every point

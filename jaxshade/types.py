@@ -510,13 +510,61 @@ def _attenuation(x: Any, shape: tuple, dtype) -> Optional[jnp.ndarray]:
     return a
 
 
+def _check_directions(d: jnp.ndarray, name: str, what: str) -> None:
+    """Concrete directions [L, 3] must be finite and non-zero."""
+    v = None if isinstance(d, jax.core.Tracer) else np.asarray(d)
+    if v is not None and v.size:
+        if not np.all(np.isfinite(v)):
+            raise SceneError(f"{name} contains NaN or Inf")
+        zero = np.linalg.norm(v.astype(np.float64), axis=-1) == 0
+        if zero.any():
+            raise SceneError(f"{name}[{int(np.argmax(zero))}] is the zero vector: {what} is needed")
+
+
+def _spot(directions: Any, angles: Any, shape: tuple) -> tuple:
+    """(spot_directions [L, 3], spot_angles [L, 2]) checked, or (None, None)."""
+    if directions is None and angles is None:
+        return None, None
+    if directions is None or angles is None:
+        given, missing = ("spot_angles", "spot_directions") if directions is None else ("spot_directions",
+                                                                                         "spot_angles")
+        raise SceneError(f"PointLights.{given} given without PointLights.{missing}: a spot light needs both its "
+                         "direction and its (inner, outer) cone angles")
+    d = _float_array(directions, "PointLights.spot_directions")
+    if d.ndim == 1 and shape[-2] == 1:
+        d = d[None]
+    if d.shape != tuple(shape):
+        raise SceneError(f"PointLights.spot_directions must have shape [L, 3] = {tuple(shape)}, got {tuple(d.shape)}")
+    _check_directions(d, "PointLights.spot_directions", "the direction the spot light points in")
+    a = _float_array(angles, "PointLights.spot_angles")
+    if a.shape == (2,):
+        a = jnp.broadcast_to(a, (shape[-2], 2))
+    if a.shape != (shape[-2], 2):
+        raise SceneError(f"PointLights.spot_angles must be (inner, outer) [2] or one row per light [L, 2] = "
+                         f"{(shape[-2], 2)}, got shape {tuple(a.shape)}")
+    v = None if isinstance(a, jax.core.Tracer) else np.asarray(a, np.float64)
+    if v is not None and v.size:
+        if not np.all(np.isfinite(v)) or np.any(v[:, 0] < 0) or np.any(v[:, 1] <= 0) or np.any(v > np.pi):
+            raise SceneError("PointLights.spot_angles must be cone half-angles in radians, 0 <= inner, 0 < outer "
+                             f"<= pi, got {[[float(f'{x:.6g}') for x in row] for row in v]}")
+        bad = v[:, 0] > v[:, 1]
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise SceneError(f"PointLights.spot_angles[{k}]: the inner angle {v[k, 0]:.6g} is larger than the outer "
+                             f"angle {v[k, 1]:.6g} (inner <= outer)")
+    return d, a
+
+
 @pytree_dataclass
 class PointLights:
-    """Point lights, optionally with distance falloff.
+    """Point lights, optionally with distance falloff, optionally spot lights.
 
     A light at distance d from a surface point delivers ``intensity * a(d)``, with
     ``a(d) = 1 / (c + l d + q d^2)`` for ``attenuation`` rows ``(c, l, q)`` and ``a = 1`` without
-    attenuation (the classic model, the default).
+    attenuation (the classic model, the default). A spot light (``spot_directions`` and ``spot_angles``)
+    also multiplies it by its cone's ``smoothstep(cos outer, cos inner, cos theta)``, theta the angle between
+    its direction and the direction from the light to the point (three.js's convention:
+    :func:`jaxshade.lighting.spot_factor`). Shadows of a spot light are those of its point light.
 
     Attributes:
       positions: float [L, 3] world-space positions.
@@ -525,11 +573,18 @@ class PointLights:
         all zero; ``"inverse_square"`` is ``(0, 0, 1)`` (physical falloff: ``intensity`` is then a radiant
         intensity, the irradiance at distance 1 facing the light). None (default): no falloff, and no
         distance is computed.
+      spot_directions: optional float [L, 3]: the direction each light points in (its cone's axis, from the
+        light; need not be unit length; zero is an error). None (default): point lights, and no cone is traced.
+      spot_angles: float [L, 2] (a [2] input is every light's): the cone's ``(inner, outer)`` half-angles in
+        radians, ``0 <= inner <= outer <= pi``: full intensity within ``inner`` of the axis, none beyond
+        ``outer`` (``inner = outer``: a hard edge; ``outer = pi``: no cone). Required with ``spot_directions``.
     """
 
     positions: jnp.ndarray
     intensities: jnp.ndarray
     attenuation: Optional[jnp.ndarray] = None
+    spot_directions: Optional[jnp.ndarray] = None
+    spot_angles: Optional[jnp.ndarray] = None
 
     def __post_init__(self):
         pos = _float_array(self.positions, "PointLights.positions")
@@ -539,6 +594,9 @@ class PointLights:
         object.__setattr__(self, "positions", pos)
         object.__setattr__(self, "intensities", _light_rgb(self.intensities, "PointLights.intensities", pos.shape))
         object.__setattr__(self, "attenuation", _attenuation(self.attenuation, pos.shape, pos.dtype))
+        d, a = _spot(self.spot_directions, self.spot_angles, pos.shape)
+        object.__setattr__(self, "spot_directions", d)
+        object.__setattr__(self, "spot_angles", a)
 
     @property
     def num_lights(self) -> int:
@@ -570,14 +628,7 @@ class DirectionalLights:
         if d.ndim == 1:
             d = d[None]
         _check_last(d, "DirectionalLights.directions", 3, 2, "[L, 3]")
-        v = None if isinstance(d, jax.core.Tracer) else np.asarray(d)
-        if v is not None and v.size:
-            if not np.all(np.isfinite(v)):
-                raise SceneError("DirectionalLights.directions contains NaN or Inf")
-            zero = np.linalg.norm(v.astype(np.float64), axis=-1) == 0
-            if zero.any():
-                raise SceneError(f"DirectionalLights.directions[{int(np.argmax(zero))}] is the zero vector: "
-                                 "a direction towards the light is needed")
+        _check_directions(d, "DirectionalLights.directions", "a direction towards the light")
         object.__setattr__(self, "directions", d)
         object.__setattr__(self, "intensities",
                            _light_rgb(self.intensities, "DirectionalLights.intensities", d.shape))

@@ -20,7 +20,9 @@ Conventions (the documented ones, reimplemented from the text):
 * barycentrics: the 3D point where the pixel's viewing ray meets the face's
   plane, expressed in barycentrics of the (unclipped) face -- the perspective
   correct barycentrics, computed a different way than screen weights / Z.
-* lights: point lights with optional falloff 1 / (c + l d + q d^2), directional lights (direction towards
+* lights: point lights with optional falloff 1 / (c + l d + q d^2) and optional spot cones (the angle theta
+  between the axis and the light-to-point ray by arccos, the smoothstep from the outer to the inner angle
+  written out as 3 t^2 - 2 t^3), directional lights (direction towards
   the light), and an environment of spherical-harmonic radiance whose irradiance is integrated numerically
   over the sphere (not by the clamped cosine's closed form) and added to the diffuse term as E / pi.
 * a coating (``Material.coating``): each light's diffuse cosine times f(N.L) and the diffuse sum times f(N.V),
@@ -50,7 +52,8 @@ import numpy as np
 
 __all__ = ["RefRaster", "RefResult", "camera_frame", "to_camera", "intrinsics", "project_pixels", "clip_polygon",
            "rasterize_reference", "vertex_normals_reference", "shade_reference", "render_reference",
-           "scene_arrays", "fill_rule_covers", "coating_reference", "fresnel_reference"]
+           "scene_arrays", "fill_rule_covers", "coating_reference", "fresnel_reference",
+           "spot_reference"]
 
 ALL_TERMS = ("ambient", "diffuse", "specular")
 
@@ -398,6 +401,8 @@ def _light(P, Nrm, color, a, terms, tint_specular, gate_specular):
     for j, (lpos, lint) in enumerate(zip(a["light_pos"], a["light_int"])):
         d = np.linalg.norm(lpos - P, axis=-1)
         fall = 1.0 if a.get("light_att") is None else 1.0 / (a["light_att"][j] @ np.stack([d ** 0, d, d * d]))
+        if a.get("spot_dirs") is not None:
+            fall = fall * spot_reference(P, lpos, a["spot_dirs"][j], *a["spot_angles"][j])
         lights.append((_normalize(lpos - P), lint, fall))
     if a.get("dir_dirs") is not None:
         for ddir, dint in zip(a["dir_dirs"], a["dir_int"]):
@@ -430,6 +435,16 @@ def _light(P, Nrm, color, a, terms, tint_specular, gate_specular):
     if "specular" in terms:
         out = out + (color * spe if tint_specular else spe)
     return out
+
+
+def spot_reference(P, lpos, axis, inner, outer):
+    """A spot light's cone factor [K] at points P [K, 3] (see the module docstring)."""
+    ray = _normalize(P - lpos)
+    theta = np.arccos(np.clip(ray @ (axis / np.linalg.norm(axis)), -1.0, 1.0))
+    if outer == inner:
+        return (theta <= outer).astype(np.float64)
+    t = np.clip((np.cos(theta) - np.cos(outer)) / (np.cos(inner) - np.cos(outer)), 0.0, 1.0)
+    return 3 * t ** 2 - 2 * t ** 3
 
 
 def _bilinear(texture, uv, wrap):
@@ -507,6 +522,7 @@ def scene_arrays(scene):
         light_att=opt(l.attenuation), env_sh=None if scene.environment is None else _f64(scene.environment.sh),
         dir_dirs=None if scene.directional is None else _f64(scene.directional.directions),
         dir_int=None if scene.directional is None else _f64(scene.directional.intensities),
+        spot_dirs=opt(l.spot_directions), spot_angles=opt(l.spot_angles),
         coat_ior=None if mat.coating is None else float(np.asarray(mat.coating.ior)),
         coat_rough=None if mat.coating is None else float(np.asarray(mat.coating.roughness)))
 

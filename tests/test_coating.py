@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import reference as ref
-from test_lights import SH, assert_gradient_matches, lit
+from test_lights import SH, assert_gradient_matches, assert_matches_reference, lit
 
 import jaxshade as js
 from jaxshade.lighting import coated_band_weights, fresnel_transmittance
@@ -82,12 +82,7 @@ def test_factor_matches_mitsuba(alpha):
 @pytest.mark.parametrize("name", ["closed_outside", "sphere"])
 def test_coated_images_match_the_reference(name, x64):
     sc = coated(lit(C.SMALL_SCENES[name](np.float64)), ior=1.6, roughness=0.27)
-    img, fid, _, _ = C.render_small(sc)
-    R = ref.rasterize_scene(sc)
-    ref_img = ref.render_reference(sc, "phong", "combined", raster=R).image
-    same = (fid == R.face_id) & (fid >= 0)
-    assert same.sum() > 20
-    assert np.abs(img - ref_img).max(axis=-1)[same].max() < 1e-4  # the reference's quadrature sets it
+    img, same = assert_matches_reference(sc, 1e-4)  # the reference's quadrature sets it
     plain = C.render_small(sc.replace(material=sc.material.replace(coating=None)))[0]
     assert np.abs(plain - img)[same].max() > 0.02
 

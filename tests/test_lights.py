@@ -45,17 +45,23 @@ def lit(scene, *, falloff=((0.3, 0.1, 0.05), (0.0, 0.0, 1.0)), directional=True,
 
 
 # ----------------------------------------------------------------------------- images against the reference
-@pytest.mark.parametrize("name", ["closed_outside", "sphere", "mesh0", "near_plane"])
-def test_every_light_kind_matches_the_reference(name, x64):
-    sc = lit(C.SMALL_SCENES[name](np.float64))
-    img, fid, bary, _ = C.render_small(sc)
+def assert_matches_reference(sc, tol: float):
+    """Render ``sc`` (the small class's plan) and the NumPy reference: within ``tol`` on the pixels both draw
+    from the same face (more than 20). Returns (image, those pixels)."""
+    img, fid, _, _ = C.render_small(sc)
     R = ref.rasterize_scene(sc)
     ref_img = ref.render_reference(sc, "phong", "combined", raster=R).image
     same = (fid == R.face_id) & (fid >= 0)
     assert same.sum() > 20
-    # the reference's irradiance is a 40k-sample quadrature: its error (~1e-5 of E) sets the tolerance
     err = np.abs(img - ref_img).max(axis=-1)[same]
-    assert err.max() < 1e-4, err.max()
+    assert err.max() < tol, err.max()
+    return img, same
+
+
+@pytest.mark.parametrize("name", ["closed_outside", "sphere", "mesh0", "near_plane"])
+def test_every_light_kind_matches_the_reference(name, x64):
+    # the reference's irradiance is a 40k-sample quadrature: its error (~1e-5 of E) sets the tolerance
+    img, same = assert_matches_reference(lit(C.SMALL_SCENES[name](np.float64)), 1e-4)
     plain = C.render_small(C.SMALL_SCENES[name](np.float64))[0]
     assert np.abs(plain - img)[same].max() > 0.02  # the new light kinds change the image
 
