@@ -183,6 +183,12 @@ def pad_scenes(scenes: Sequence[Scene], *, dummy: str = "vertex0") -> list[Scene
         vals = {getattr(s.camera, name) for s in scenes}
         if len(vals) > 1:
             raise SceneError(f"scenes of one batch must share Camera.{name}, got {sorted(vals)}")
+    spot = [k for k, s in enumerate(scenes) if s.lights.spot_directions is not None]
+    if spot:
+        raise SceneError(f"scenes[{spot[0]}] has spot lights: a batch pads point lights only (render spot-lit "
+                         "scenes one at a time)")
+    if len({s.material.coating is None for s in scenes}) > 1:
+        raise SceneError("scenes of one batch must all have a Material.coating or none (one program for all)")
     behind = None
     if dummy == "behind":
         behind = [2 * np.asarray(s.camera.eye, np.float64) - np.asarray(s.camera.target, np.float64) for s in scenes]

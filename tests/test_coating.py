@@ -198,3 +198,13 @@ def test_fit_model_keeps_the_coating():
     again = np.asarray(js.render(sc.replace(material=mat, lights=lights, ambient=amb)))
     np.testing.assert_array_equal(again, np.asarray(js.render(sc)))
     assert "coating_ior" not in FP.make_spec(js.default_scene((16, 16)), ["kd"])[1]
+
+
+def test_a_batch_is_all_coated_or_none():
+    sc = js.default_scene((8, 8))
+    both = js.pad_scenes([coated(sc, 1.5, 0.1), coated(sc, 1.6, 0.3)])
+    assert float(both[1].material.coating.ior) == pytest.approx(1.6)  # kept through the padding
+    imgs = np.asarray(js.render_scenes([coated(sc, 1.5, 0.1), coated(sc, 1.6, 0.3)]))
+    np.testing.assert_allclose(imgs[1], np.asarray(js.render(coated(sc, 1.6, 0.3))), atol=1e-6)
+    with pytest.raises(js.SceneError, match="must all have a Material.coating or none"):
+        js.pad_scenes([sc, coated(sc)])

@@ -151,3 +151,9 @@ def test_fit_model_keeps_the_spots():
     _, lights, _ = FP.assemble({}, values)
     np.testing.assert_allclose(np.asarray(lights.spot_angles), np.asarray(sc.lights.spot_angles), rtol=1e-6)
     np.testing.assert_allclose(np.asarray(lights.spot_directions), np.asarray(sc.lights.spot_directions), rtol=1e-6)
+
+
+def test_a_batch_refuses_spot_lights():
+    sc = js.default_scene((8, 8))
+    with pytest.raises(js.SceneError, match=r"scenes\[1\] has spot lights: a batch pads point lights only"):
+        js.pad_scenes([sc, spots(sc)])
