@@ -45,17 +45,23 @@ def lit(scene, *, falloff=((0.3, 0.1, 0.05), (0.0, 0.0, 1.0)), directional=True,
 
 
 # ----------------------------------------------------------------------------- images against the reference
-@pytest.mark.parametrize("name", ["closed_outside", "sphere", "mesh0", "near_plane"])
-def test_every_light_kind_matches_the_reference(name, x64):
-    sc = lit(C.SMALL_SCENES[name](np.float64))
-    img, fid, bary, _ = C.render_small(sc)
+def assert_matches_reference(sc, tol: float):
+    """Render ``sc`` (the small class's plan) and the NumPy reference: within ``tol`` on the pixels both draw
+    from the same face (more than 20). Returns (image, those pixels)."""
+    img, fid, _, _ = C.render_small(sc)
     R = ref.rasterize_scene(sc)
     ref_img = ref.render_reference(sc, "phong", "combined", raster=R).image
     same = (fid == R.face_id) & (fid >= 0)
     assert same.sum() > 20
-    # the reference's irradiance is a 40k-sample quadrature: its error (~1e-5 of E) sets the tolerance
     err = np.abs(img - ref_img).max(axis=-1)[same]
-    assert err.max() < 1e-4, err.max()
+    assert err.max() < tol, err.max()
+    return img, same
+
+
+@pytest.mark.parametrize("name", ["closed_outside", "sphere", "mesh0", "near_plane"])
+def test_every_light_kind_matches_the_reference(name, x64):
+    # the reference's irradiance is a 40k-sample quadrature: its error (~1e-5 of E) sets the tolerance
+    img, same = assert_matches_reference(lit(C.SMALL_SCENES[name](np.float64)), 1e-4)
     plain = C.render_small(C.SMALL_SCENES[name](np.float64))[0]
     assert np.abs(plain - img)[same].max() > 0.02  # the new light kinds change the image
 
@@ -168,20 +174,17 @@ def _shade_loss(params, P, N, W):
     return sum(jnp.sum(f[t] * W) for t in ALL)
 
 
-@pytest.mark.parametrize("group", ["att", "lpos", "lint", "ddir", "dint", "sh"])
-def test_new_parameters_match_finite_differences(group, x64):
-    """Directional derivative against the central difference (float64, eps 1e-6; tolerance as in
-    test_gradients: truncation ~1e-12, rounding ~1e-10 |f|)."""
-    rng = np.random.default_rng(3)
+def assert_gradient_matches(loss, params, group, seed):
+    """``loss(params, P, N, W)`` at 40 points near the plane z = 0 with normals about +z (every point sees the
+    test's lights from the front: N.L > 0 and R.V > 0 kept away from 0, no kinks): its directional derivative
+    in ``params[group]`` against the central difference (float64, eps 1e-6; tolerance as in test_gradients:
+    truncation ~1e-12, rounding ~1e-10 |f|), and the parameter matters."""
+    rng = np.random.default_rng(seed)
     P = jnp.asarray(rng.uniform(-1, 1, (40, 3)) * [1, 1, 0.2])
     N = jnp.asarray(np.tile([0.0, 0.0, 1.0], (40, 1)) + rng.normal(scale=0.3, size=(40, 3)))
     W = jnp.asarray(rng.uniform(0, 1, (40, 3)))
-    params = {"lpos": jnp.asarray([[1.0, 2.0, 3.0], [-2.0, 0.5, 2.5]]), "lint": jnp.asarray([[2.0, 2, 2], [1, 1.5, 2]]),
-              "att": jnp.asarray([[0.2, 0.3, 0.4], [0.0, 0.1, 1.0]]), "ddir": jnp.asarray([[0.3, 0.5, 0.8]]),
-              "dint": jnp.asarray([[0.6, 0.5, 0.4]]), "sh": jnp.asarray(SH * 0.3)}
-    # no kinks: every point sees every light from the front (N.L > 0 and R.V > 0 are kept away from 0)
-    f = jax.jit(_shade_loss)
-    g = jax.grad(_shade_loss)(params, P, N, W)[group]
+    f = jax.jit(loss)
+    g = jax.grad(loss)(params, P, N, W)[group]
     v = jnp.asarray(rng.normal(size=params[group].shape))
     eps = 1e-6
     up = dict(params, **{group: params[group] + eps * v})
@@ -190,6 +193,14 @@ def test_new_parameters_match_finite_differences(group, x64):
     an = float(jnp.sum(g * v))
     assert abs(an - fd) <= 1e-6 + 1e-6 * abs(an), (an, fd)
     assert abs(an) > 1e-3  # the parameter matters
+
+
+@pytest.mark.parametrize("group", ["att", "lpos", "lint", "ddir", "dint", "sh"])
+def test_new_parameters_match_finite_differences(group, x64):
+    params = {"lpos": jnp.asarray([[1.0, 2.0, 3.0], [-2.0, 0.5, 2.5]]), "lint": jnp.asarray([[2.0, 2, 2], [1, 1.5, 2]]),
+              "att": jnp.asarray([[0.2, 0.3, 0.4], [0.0, 0.1, 1.0]]), "ddir": jnp.asarray([[0.3, 0.5, 0.8]]),
+              "dint": jnp.asarray([[0.6, 0.5, 0.4]]), "sh": jnp.asarray(SH * 0.3)}
+    assert_gradient_matches(_shade_loss, params, group, seed=3)
 
 
 # ----------------------------------------------------------------------------- encodings
