@@ -125,17 +125,20 @@ def light_errors(pb: P.PhotoProblem, res) -> list[dict]:
     return out
 
 
-def fit_one(pb: P.PhotoProblem, tgt: T.Target, *, source: str, option: str = "matching", warm: bool = False) -> dict:
-    """One fit of problem ``pb`` from its ``source`` ("exr": linear, "png": 8-bit sRGB) with ``option``."""
-    scene = start_scene(pb, option)
+def fit_one(pb: P.PhotoProblem, tgt: T.Target, *, source: str, option: str = "matching", warm: bool = False,
+            scene: js.Scene | None = None, **fit_kw) -> dict:
+    """One fit of problem ``pb`` from its ``source`` ("exr": linear, "png": 8-bit sRGB) with ``option``.
+    A diagnosis (``direct_only.py``) may give its own start ``scene`` (default :func:`start_scene`) and
+    :func:`fitting.fit` keywords ``fit_kw`` over the benchmark's (``masks``, ``init``, ``starts``, ...)."""
+    scene = start_scene(pb, option) if scene is None else scene
     if source == "exr":
         targets, encoding = list(tgt.linear), "linear"
     else:
         targets = list(tgt.srgb[..., :3])
         encoding = "linear" if option == "srgb-as-linear" else "srgb"
     masks = None if option == "no-mask" else [a >= MASK_ALPHA for a in tgt.alpha]
-    kw = dict(cameras=pb.cameras, free=free_names(pb), masks=masks, encoding=encoding, progress=False,
-              **FIT_OPTIONS)
+    kw = dict(dict(cameras=pb.cameras, free=free_names(pb), masks=masks, encoding=encoding, progress=False,
+                   **FIT_OPTIONS), **fit_kw)
     res = fitting.fit(scene, targets, **kw)
     row = {"problem": pb.name, "source": source, "option": option, "seconds": res.seconds,
            "verdict": res.report.verdict.status if res.report is not None else None}
