@@ -143,11 +143,11 @@ def markdown(rows: list[dict], shares: dict, check: dict | None, meta: dict) -> 
     lines += ["Indirect light's share of the full target's radiance (sum over the covered pixels of every view):", "",
               "| problem | on the object | on the plane | covered pixels black when direct |", "|---|---|---|---|"]
     pct = lambda x: "-" if x is None else f"{x:.1%}"  # noqa: E731
-    for name, s in shares.items():
+    for name, s in sorted(shares.items()):
         lines.append(f"| {name} | {pct(s['object'])} | {pct(s['plane'])} | {pct(s['direct_zero'])} |")
     head = "| problem | input " + "".join(f"| {v}: deg | dist | kd " for v in variants) + "|"
     lines += ["", head, "|" + "---|" * (2 + 3 * len(variants))]
-    for name in dict.fromkeys(r["problem"] for r in rows):
+    for name in sorted({r["problem"] for r in rows}):
         for source in dict.fromkeys(r["source"] for r in rows):
             got = {r["variant"]: r for r in rows if r["problem"] == name and r["source"] == source}
             if got:
@@ -174,6 +174,9 @@ def main(argv=None) -> int:
                     help="output stem (.md, .json; every fit is appended to .jsonl as it ends)")
     ap.add_argument("--append", action="store_true", help="keep the fits already in .jsonl (skipping them)")
     ap.add_argument("--from-log", action="store_true", help="write .md and .json from .jsonl, fitting nothing")
+    ap.add_argument("--baseline", default=None,
+                    help="run.py's .json (benchmarks/results/photo.json): its matching fits are the full variant's "
+                         "where this run has none (the fits are deterministic: refitted, they give the same numbers)")
     args = ap.parse_args(argv)
     if T.mitsuba_python() is None:
         print("Mitsuba 3 is not installed: run `bash benchmarks/peers/setup.sh mitsuba`")
@@ -194,6 +197,11 @@ def main(argv=None) -> int:
             rows = [json.loads(line) for line in f if line.strip()]
     elif not args.from_log:
         open(log, "w").close()
+    if args.baseline:
+        with open(args.baseline) as f:
+            have = {(r["problem"], r["source"], r["variant"]) for r in rows}
+            rows += [dict(r, variant="full", baseline=True) for r in json.load(f)["rows"] if r["option"] == "matching"
+                     and (r["problem"], r["source"], "full") not in have]
     done = {(r["problem"], r["source"], r["variant"]) for r in rows}
     if not args.from_log:
         for pb in pbs:

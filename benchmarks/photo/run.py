@@ -126,10 +126,17 @@ def light_errors(pb: P.PhotoProblem, res) -> list[dict]:
 
 
 def fit_one(pb: P.PhotoProblem, tgt: T.Target, *, source: str, option: str = "matching", warm: bool = False,
-            scene: js.Scene | None = None, **fit_kw) -> dict:
-    """One fit of problem ``pb`` from its ``source`` ("exr": linear, "png": 8-bit sRGB) with ``option``.
-    A diagnosis (``direct_only.py``) may give its own start ``scene`` (default :func:`start_scene`) and
-    :func:`fitting.fit` keywords ``fit_kw`` over the benchmark's (``masks``, ``init``, ``starts``, ...)."""
+            **kw) -> dict:
+    """One fit of problem ``pb`` from its ``source`` ("exr": linear, "png": 8-bit sRGB) with ``option``: the
+    report's row (:func:`fit_result`'s first)."""
+    return fit_result(pb, tgt, source=source, option=option, warm=warm, **kw)[0]
+
+
+def fit_result(pb: P.PhotoProblem, tgt: T.Target, *, source: str, option: str = "matching", warm: bool = False,
+               scene: js.Scene | None = None, **fit_kw) -> tuple[dict, fitting.FitResult]:
+    """:func:`fit_one`'s row and the :class:`fitting.FitResult`. A diagnosis (``direct_only.py``) may give its
+    own start ``scene`` (default :func:`start_scene`) and :func:`fitting.fit` keywords ``fit_kw`` over the
+    benchmark's (``masks``, ``init``, ``starts``, ...)."""
     scene = start_scene(pb, option) if scene is None else scene
     if source == "exr":
         targets, encoding = list(tgt.linear), "linear"
@@ -153,7 +160,7 @@ def fit_one(pb: P.PhotoProblem, tgt: T.Target, *, source: str, option: str = "ma
     row["max_distance_rel"] = max(dist) if dist else None
     row["within_goal"] = bool(row["max_direction_deg"] <= GOAL_DEG and row["kd_rel"] <= GOAL_KD)
     row["wrong_converged"] = bool(row["verdict"] == "converged" and not row["within_goal"])
-    return row
+    return row, res
 
 
 def summarize(rows: list[dict]) -> list[dict]:
