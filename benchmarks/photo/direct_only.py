@@ -131,6 +131,10 @@ def markdown(rows: list[dict], shares: dict, check: dict | None, meta: dict) -> 
              "face) unless a modifier says otherwise (`direct_only.py`'s docstring). Cells: worst light direction "
              "error (degrees) | worst point-light distance error | kd error (of `kd_effective`); bold: within the "
              "goal (2 degrees, 3%).", ""]
+    base = sorted({r["problem"] for r in rows if r.get("baseline")})
+    if base:
+        lines += [f"The full transport's fits of {len(base)} of the problems are `--baseline`'s (run.py's own run, "
+                  "not refitted here: the fits are deterministic, and the refitted ones gave its numbers).", ""]
     if check:
         lines += [f"Convention check on {check['problem']}: max depth 2 over the `direct` integrator, median "
                   f"{check['depth2_over_direct_median']:.4f} (5th-95th percentile "
