@@ -61,7 +61,7 @@ def form_factors(x, nx, q, nq, area, *, chunk: int = 1024) -> np.ndarray:
                                for s in range(0, len(x), chunk)])
     d = q[None] - x[:, None]
     r2 = np.sum(d * d, -1)
-    w = d / np.sqrt(np.maximum(r2, 1e-24))[..., None]
+    w = d / np.sqrt(np.maximum(r2, 1e-24))[..., None]  # (a patch and itself: r = 0, w = 0, no contribution)
     cx = np.maximum(np.einsum("xqk,xk->xq", w, nx), 0.0)
     cq = np.maximum(-np.einsum("xqk,qk->xq", w, nq), 0.0)
     return cx * cq * area[None] / (np.pi * r2 + area[None])
