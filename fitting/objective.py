@@ -52,7 +52,7 @@ from jaxshade._jit import program_jit
 from jaxshade.color import check_encoding, encode, linear_to_srgb_numpy
 from jaxshade.raster.edges import edge_blends, plan_topology
 from jaxshade.shading import shade_points
-from jaxshade.shadows import draw_for
+from jaxshade.shadows import draw_for, draws_environment, environment_transfer
 
 __all__ = ["ViewSamples", "Renderer", "RenderConfig", "RenderData", "COVERAGES", "make_renderer", "predict",
            "draw_maps", "target_masks", "hard_samples", "soft_samples", "edge_samples", "coverage_function",
@@ -251,7 +251,8 @@ class RenderConfig:
         uniform noise).
       shadows: the scene's :class:`jaxshade.Shadows` (with the plan of its maps for a compiled step,
         :func:`jaxshade.plan_shadows`), or None: no shadow pass. The maps are drawn once per step from
-        ``RenderData.occluders`` and the step's lights, for every view.
+        ``RenderData.occluders`` and the step's lights, for every view. Its ``environment`` is 0: the
+        environment's visibility is data (``RenderData.transfer``), drawn once by :func:`make_renderer`.
     """
 
     shader: str
@@ -279,6 +280,10 @@ class RenderData:
       directional, environment: the scene's :class:`jaxshade.DirectionalLights` and
         :class:`jaxshade.Environment`, held fixed by the fit (None: absent, and absent from the program).
       occluders: the scene's mesh (vertices and faces) that casts the shadows, when the scene has shadows.
+      transfer: float [V_m, 9], the environment's visibility transfer at each G-buffer sample
+        (:func:`jaxshade.shadows.environment_transfer`), when the scene's shadows have ``environment``
+        directions and it has an environment: computed once, used in every phase of the fit (the search's
+        model too, which casts no shadow of its lights), whatever the environment's coefficients.
     """
 
     mesh: Mesh
@@ -294,6 +299,7 @@ class RenderData:
     directional: js.DirectionalLights | None = None
     environment: js.Environment | None = None
     occluders: Mesh | None = None
+    transfer: jnp.ndarray | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -397,14 +403,15 @@ class Renderer:
             o_bgw[v, :len(s_v)] = bgw[v, s_v]
             o_real[v, :len(s_v)] = True
             pixel[v, :len(s_v)] = self.pixel[v, s_v]
-        mesh, normals = d.mesh, d.normals
+        mesh, normals, transfer = d.mesh, d.normals, d.transfer
         if self.config.gbuffer:
             q = o_fid.reshape(-1)
             new = np.arange(q.shape[0], dtype=np.int32)
             mesh = Mesh(verts=d.mesh.verts[q], faces=np.stack([new, new, new], -1), colors=d.mesh.colors[q])
             normals = d.normals[q]
+            transfer = None if transfer is None else transfer[q]
             o_fid = new.reshape(V, Ks)
-        data = dataclasses.replace(d, mesh=mesh, normals=normals, face_id=jnp.asarray(o_fid),
+        data = dataclasses.replace(d, mesh=mesh, normals=normals, transfer=transfer, face_id=jnp.asarray(o_fid),
                                    bary=jnp.asarray(o_bary), weight=jnp.asarray(o_w), slot=jnp.asarray(o_slot),
                                    bg_weight=jnp.asarray(o_bgw), real=jnp.asarray(o_real))
         return dataclasses.replace(self, data=data, pixel=pixel, counts=tuple(len(s_) for s_ in sel))
@@ -454,7 +461,9 @@ def predict(config: RenderConfig, data: RenderData, material: Material, lights: 
         kw = dict(terms=config.terms, tint_specular=config.tint_specular, gate_specular=config.gate_specular,
                   shadow_maps=maps)
         if config.gbuffer:  # sample k of the G-buffer is vertex fid[k] of data.mesh: light it directly
-            col = shade_points(sc, data.mesh.verts[fid], normals[fid], data.mesh.colors[fid], **kw)  # [K, 3]
+            transfer = None if data.transfer is None else data.transfer[fid]
+            col = shade_points(sc, data.mesh.verts[fid], normals[fid], data.mesh.colors[fid], transfer=transfer,
+                               **kw)  # [K, 3]
         else:
             col = js.shade(sc, fid, bary, shader=config.shader, normals=normals, **kw)  # [K, 3]
         if gain is not None:
@@ -644,23 +653,43 @@ def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader:
     packed = _pack_views(views, pad_to)
     data_mesh, normals, face_id, bary, run_shader = _shading_inputs(scene.mesh, shader, packed)
     dt = scene.mesh.verts.dtype
+    shadows, transfer = scene.shadows, None
+    if draws_environment(scene):  # the environment's visibility: data, drawn once (no fitted parameter moves it)
+        if shader not in GBUFFER_SHADERS:
+            raise OptionError(f"the environment's visibility (Shadows(environment={scene.shadows.environment})) is "
+                              f"fitted with the G-buffer shaders {GBUFFER_SHADERS} only, not shader={shader!r}: "
+                              "use shader='phong', or Shadows(environment=0)")
+        transfer = environment_transfer_once(scene, data_mesh.verts, normals)
+        shadows = dataclasses.replace(shadows, environment=0)  # the steps draw the lights' maps only
     data = RenderData(mesh=data_mesh, normals=jnp.asarray(normals, dt), cameras=stack_cameras(cams),
                       face_id=jnp.asarray(face_id), bary=jnp.asarray(bary, dt), weight=jnp.asarray(packed.weight, dt),
                       slot=jnp.asarray(packed.slot), bg_weight=jnp.asarray(packed.bg_weight, dt),
                       real=jnp.asarray(packed.real), background=jnp.asarray(scene.background, dt),
                       directional=scene.directional, environment=scene.environment,
                       occluders=None if scene.shadows is None else Mesh(verts=scene.mesh.verts,
-                                                                        faces=scene.mesh.faces))
+                                                                        faces=scene.mesh.faces),
+                      transfer=transfer)
     jax.block_until_ready(data)
     config = RenderConfig(shader=run_shader, terms=terms, gbuffer=shader in GBUFFER_SHADERS,
                           tint_specular=tint_specular, gate_specular=gate_specular, one_per_sample=packed.one,
-                          encoding=encoding, shadows=scene.shadows)
+                          encoding=encoding, shadows=shadows)
     return Renderer(config=config, data=data, pixel=packed.pixel, counts=tuple(len(v.pixel) for v in views),
                     resolutions=tuple(tuple(c.resolution) for c in cams), seconds=time.perf_counter() - t0)
 
 
 #: shaders whose per-sample inputs (point, normal, color) are precomputed: the step runs "phong" on a G-buffer
 GBUFFER_SHADERS = ("phong", "texture")
+
+_transfer_jit = program_jit(environment_transfer)
+
+
+def environment_transfer_once(scene: Scene, points, normals) -> jnp.ndarray:
+    """float [Q, 9]: the environment's visibility transfer at fixed samples (points, normals float [Q, 3]),
+    its maps drawn from the scene's mesh with its ``Shadows`` (a plan counted for them)."""
+    s = dataclasses.replace(scene.shadows, plan=None)
+    maps = draw_for(Scene(mesh=scene.mesh, camera=scene.camera, environment=scene.environment, shadows=s),
+                    report=True)
+    return _transfer_jit(maps, jnp.asarray(points), jnp.asarray(normals))
 
 
 def check_no_shadows(scene: Scene) -> None:

@@ -305,7 +305,8 @@ def prepare(scene: Scene, targets, *, free=P.DEFAULT_FREE, fixed=None, cameras=N
     if mks is not None:
         renderer = renderer.masked(mks, pad_to=pad_to)
     if renderer.config.shadows is not None and renderer.config.shadows.plan is None:  # planned at the scene's lights
-        config = dataclasses.replace(renderer.config, shadows=plan_shadows(scene).shadows)
+        config = dataclasses.replace(renderer.config, shadows=plan_shadows(scene.replace(
+            shadows=renderer.config.shadows)).shadows)
         renderer = dataclasses.replace(renderer, config=config)
     dt = scene.mesh.verts.dtype
     tgt = renderer.samples_of(imgs)

@@ -37,7 +37,7 @@ from .render import cast_scene, composite, render, render_with_fragments
 from .replan import Replanner
 from .scenes import cat_scene, data_path, default_scene, load_classic_npy, uv_sphere
 from .shading import SHADERS, shade, shade_points
-from .shadows import ShadowMaps, Shadows, plan_shadows, shadow_maps, shadow_visibility
+from .shadows import ShadowMaps, Shadows, environment_transfer, plan_shadows, shadow_maps, shadow_visibility
 from .texture import sample_bilinear
 from .types import FALLOFFS, TEXTURE_WRAPS, Camera, DirectionalLights, Environment, Material, Mesh, PointLights, Scene
 from .validate import validate_scene
@@ -58,7 +58,7 @@ __all__ = [
     "Soft", "SOFT_MODES", "SoftFragments", "soft_fragments", "composite_soft",
     "interpolate", "shade", "shade_points", "light_factors", "sample_bilinear", "composite",
     # shadows
-    "Shadows", "plan_shadows", "ShadowMaps", "shadow_maps", "shadow_visibility",
+    "Shadows", "plan_shadows", "ShadowMaps", "shadow_maps", "shadow_visibility", "environment_transfer",
     # cameras and meshes
     "look_at", "world_to_camera", "project", "to_pixels", "camera_to_pixels",
     "load_mesh", "save_mesh", "vertex_normals", "face_normals",

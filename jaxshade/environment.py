@@ -26,7 +26,7 @@ import numpy as np
 
 from .errors import SceneError
 
-__all__ = ["sh_basis", "sh_radiance", "sh_irradiance", "project_function", "constant_coefficients",
+__all__ = ["sh_basis", "sh_radiance", "sh_irradiance", "sh_weights", "project_function", "constant_coefficients",
            "fibonacci_directions", "SH_BAND_WEIGHTS"]
 
 #: the clamped cosine's band weights A_0, A_1, A_2 (Ramamoorthi and Hanrahan 2001, eq. 8)
@@ -51,10 +51,14 @@ def sh_radiance(sh, x, y, z):
     return jnp.einsum("k...,kc->...c", jnp.stack(sh_basis(x, y, z)), sh)
 
 
+def sh_weights(dtype):
+    """The clamped cosine's weight of each coefficient, ``A_l`` of its band: float [9] of ``dtype``."""
+    return jnp.asarray([SH_BAND_WEIGHTS[b] for b in _BAND], dtype)
+
+
 def sh_irradiance(sh, x, y, z):
     """Irradiance ``E(n)`` [..., 3] at unit normals (x, y, z) [...] of the environment ``sh`` [9, 3]."""
-    weights = jnp.asarray([SH_BAND_WEIGHTS[b] for b in _BAND], sh.dtype)
-    return sh_radiance(weights[:, None] * sh, x, y, z)
+    return sh_radiance(sh_weights(sh.dtype)[:, None] * sh, x, y, z)
 
 
 def project_function(radiance: Callable[[np.ndarray], np.ndarray], samples: int) -> np.ndarray:

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 from .environment import sh_irradiance
 from .errors import OptionError
 from .numerics import safe_pow, safe_rsqrt, tiny
-from .shadows import visibility
+from .shadows import environment_transfer, visibility
 from .types import Material, PointLights
 
 __all__ = ["TERMS", "parse_terms", "light_factors"]
@@ -116,7 +116,7 @@ def _light_groups(P, batch, lights: PointLights, directional, dt):
 
 def light_factors(points, normals, eye, lights: PointLights, material: Material, ambient, *,
                   terms: tuple[str, ...] = TERMS, gate_specular: bool = True, directional=None, environment=None,
-                  shadow_maps=None):
+                  shadow_maps=None, transfer=None):
     """Ambient, diffuse and specular light factors at surface points.
 
     Args:
@@ -132,7 +132,11 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
       environment: optional :class:`jaxshade.Environment`: ``kd E(N) / pi`` joins the diffuse factor
         (:mod:`jaxshade.environment`; no highlight).
       shadow_maps: optional :class:`jaxshade.ShadowMaps` of these lights: each point and directional light's
-        diffuse and specular parts are multiplied by its visibility (:mod:`jaxshade.shadows`).
+        diffuse and specular parts are multiplied by its visibility (:mod:`jaxshade.shadows`); with environment
+        maps (``Shadows(environment=K)``) the environment's irradiance is ``sum_lm L_lm T_lm`` of the transfer
+        ``T`` (:func:`jaxshade.shadows.environment_transfer`).
+      transfer: optional float [..., 9], that transfer precomputed (a fit of fixed geometry): used instead of
+        the maps' (or the unshadowed irradiance), with an environment.
     Returns:
       dict term -> float [..., 3] for each requested term (RGB factors, not clipped).
 
@@ -174,7 +178,11 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
         parts = [mix(weighted(jnp.maximum(ndl, 0), w), I) for ndl, (_, I, w) in zip(ndotls, groups)]
         if environment is not None:
             n0 = [c[0] for c in Nrm]
-            irr = sh_irradiance(environment.sh.astype(dt), *n0)  # a zero normal (n0 = 0) gets no light:
+            sh = environment.sh.astype(dt)
+            if transfer is None and shadow_maps is not None and shadow_maps.environment is not None:
+                transfer = environment_transfer(shadow_maps, points, normals)
+            irr = sh_irradiance(sh, *n0) if transfer is None else jnp.einsum("...k,kc->...c", transfer.astype(dt), sh)
+            # a zero normal (n0 = 0) gets no light:
             parts.append(_cap(jnp.where((_dot(n0, n0) > 0)[..., None], jnp.maximum(irr, 0) / jnp.pi, 0.0)))
         out["diffuse"] = _cap(jnp.asarray(material.kd, dt) * total(parts))
     if want_s:

@@ -53,7 +53,7 @@ def _combine(factors: dict, color, tint_specular: bool):
 
 
 def shade_points(scene: Scene, points, normals, colors, *, terms=("ambient", "diffuse", "specular"),
-                 tint_specular: bool = False, gate_specular: bool = True, shadow_maps=None):
+                 tint_specular: bool = False, gate_specular: bool = True, shadow_maps=None, transfer=None):
     """RGB of surface points lit with the scene's lights and material (deferred shading of a G-buffer).
 
     Args:
@@ -61,6 +61,8 @@ def shade_points(scene: Scene, points, normals, colors, *, terms=("ambient", "di
       terms, tint_specular, gate_specular: as :func:`shade`.
       shadow_maps: optional :class:`jaxshade.ShadowMaps` of the scene's lights; by default, with
         ``scene.shadows``, they are drawn here from ``scene.mesh`` (and their capacity checked).
+      transfer: optional float [..., 9], the environment's precomputed visibility transfer at the points
+        (:func:`jaxshade.shadows.environment_transfer`; see :func:`jaxshade.light_factors`).
     Returns:
       float [..., 3], unclipped.
     """
@@ -69,7 +71,7 @@ def shade_points(scene: Scene, points, normals, colors, *, terms=("ambient", "di
         shadow_maps = draw_for(scene, report=True)
     f = light_factors(points, normals, scene.camera.eye, scene.lights, scene.material, scene.ambient,
                       terms=terms, gate_specular=gate_specular, directional=scene.directional,
-                      environment=scene.environment, shadow_maps=shadow_maps)
+                      environment=scene.environment, shadow_maps=shadow_maps, transfer=transfer)
     return _combine(f, colors, tint_specular)
 
 

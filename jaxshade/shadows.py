@@ -1,8 +1,9 @@
 """Cast shadows of point and directional lights: shadow maps drawn by the hard rasterizer.
 
 A scene with ``Scene(..., shadows=Shadows(...))`` multiplies each point and directional light's diffuse and
-specular contribution at a shaded point by a visibility in [0, 1]; ambient light and the environment stay
-unshadowed. Without ``shadows`` (the default) nothing of this module is traced.
+specular contribution at a shaded point by a visibility in [0, 1]; ambient light stays unshadowed, and so does
+the environment unless ``Shadows(environment=K)`` (below, "Environment visibility"). Without ``shadows`` (the
+default) nothing of this module is traced.
 
 Maps. Everything happens in the scene's *normalized frame*: the mesh's bounding sphere (center ``c``: the
 middle of its bounding box, radius ``r``, both from the vertices without gradient) mapped to the unit sphere,
@@ -49,6 +50,26 @@ occluder's edge. (Measured against ray casting, tests/test_shadows.py: within 6-
 shadowing texels instead sits a texel or two inside the outline, and its motion differs from the edge's by
 that offset: it halved the gradient of a light above an occluder; the mean metric, closer to the light than
 an outline on a side face, overestimated lateral gradients by 20%.)
+
+Environment visibility. With ``Shadows(environment=K)`` and a scene environment, ``K`` more directional maps
+are drawn, one towards each of ``K`` Fibonacci-sphere directions ``w_k`` (:func:`environment_directions`,
+equal areas ``4 pi / K``), with the settings of the lights' maps. The environment's diffuse irradiance at a
+sample ``x`` of unit normal ``n`` becomes ``E(x) = sum_lm L_lm T_lm(x)``, linear in the SH coefficients, with
+the transfer vector (:func:`environment_transfer`)
+
+    T_lm(x) = A_l Y_lm(n) - (4 pi / K) sum_k (1 - V_k(x)) max(n . w_k, 0) Y_lm(w_k),
+
+``V_k`` the filtered visibility of ``x`` in map ``k`` (as for a directional light towards ``w_k``, with
+``N . L = n . w_k``), ``A_l Y_lm(n)`` the unshadowed transfer (:func:`jaxshade.environment.sh_irradiance`,
+exact). Where nothing is hidden (``V = 1``) it is the unshadowed irradiance exactly; the quadrature's error is
+in the hidden part only (``int (1 - V) max(n . w, 0) Y(w) dw`` on ``K`` points: the term of the plain
+quadrature ``(4 pi / K) sum_k V_k max(n . w_k, 0) Y(w_k)``, which is also off by the clamped cosine's own
+quadrature error where nothing is hidden: up to 1.3% of ``E`` at K = 64, 0.2% at 256, on a constant
+environment). The maps do not depend on the environment's coefficients, nor on anything but the geometry: a
+fit of fixed geometry computes ``T`` once (:mod:`fitting.objective`). Like every map, they carry no gradient;
+``T``'s gradient in the sample's position comes from the filter weights, in its normal from the cosines.
+A hidden direction is hidden whatever the environment's radiance there: the light that the occluder itself
+reflects (the ground's bounce) is not modelled.
 """
 from __future__ import annotations
 
@@ -64,6 +85,7 @@ from ._cache import IdentityCache
 from ._jit import program_jit
 from ._pytree import pytree_dataclass
 from .conventions import look_at
+from .environment import fibonacci_directions, sh_basis, sh_weights
 from .errors import OptionError
 from .numerics import safe_div, safe_norm, safe_normalize
 from .raster.binning import RasterPlan, round_capacity
@@ -71,7 +93,8 @@ from .raster.common import is_concrete, report_dropped
 from .raster.hard import _rasterize, plan_raster
 from .types import Camera, Mesh, Scene
 
-__all__ = ["Shadows", "ShadowMaps", "plan_shadows", "shadow_maps", "shadow_visibility", "FAR"]
+__all__ = ["Shadows", "ShadowMaps", "plan_shadows", "shadow_maps", "shadow_visibility", "environment_transfer",
+           "environment_directions", "FAR"]
 
 #: distance of a directional light's map camera from the scene's center, in scene radii
 FAR = 4096.0
@@ -96,6 +119,8 @@ class Shadows:
         ``slope_bias >= filter / 2 + 1`` against shadow acne.
       filter: float >= 0, the percentage-closer filter's box width in texels (0: bilinear comparisons only).
       near: float > 0, near plane of the cube cameras, in scene radii.
+      environment: int >= 0, directions of the environment's visibility maps (0 or None: the environment is
+        unshadowed, and none of it is traced). A scene without an environment draws none either.
       plan: optional :class:`RasterPlan` for every map (:func:`plan_shadows`); None: planned by ``render``
         for a concrete scene, an error for a traced one.
 
@@ -107,13 +132,14 @@ class Shadows:
     slope_bias: float
     filter: float
     near: float
+    environment: int
     plan: Optional[RasterPlan]
 
     def __init__(self, *, resolution: int = 256, bias: float = 1.0, slope_bias: float = 2.0, filter: float = 2.0,
-                 near: float = 1e-3, plan: Optional[RasterPlan] = None, **unknown):
+                 near: float = 1e-3, environment: Optional[int] = 0, plan: Optional[RasterPlan] = None, **unknown):
         if unknown:
             raise OptionError(f"unknown Shadows options {sorted(unknown)}: choose among resolution, bias, "
-                              "slope_bias, filter, near, plan")
+                              "slope_bias, filter, near, environment, plan")
         if isinstance(resolution, (bool, np.bool_)) or not isinstance(resolution, (int, np.integer)) \
                 or resolution < 1:
             raise OptionError(f"Shadows.resolution must be a positive integer (texels), got {resolution!r}")
@@ -122,6 +148,12 @@ class Shadows:
         for name, value in (("bias", bias), ("slope_bias", slope_bias), ("filter", filter)):
             set_(self, name, _option_float(name, value, lambda v: v >= 0, "finite and >= 0"))
         set_(self, "near", _option_float("near", near, lambda v: 0 < v < 1, "in (0, 1) scene radii"))
+        environment = 0 if environment is None else environment
+        if isinstance(environment, (bool, np.bool_)) or not isinstance(environment, (int, np.integer)) \
+                or environment < 0:
+            raise OptionError("Shadows.environment must be a number of directions, an integer >= 0 (0 or None: "
+                              f"off), got {environment!r}")
+        set_(self, "environment", int(environment))
         if plan is not None and not isinstance(plan, RasterPlan):
             raise OptionError(f"Shadows.plan must be a jaxshade.RasterPlan or None, got {type(plan).__name__}")
         set_(self, "plan", plan)
@@ -155,6 +187,8 @@ class ShadowMaps:
       point: float [Lp, 6, S, S] per cube face texel the metric of the visible point (``_LIT``, 1e30, where
         nothing is drawn); None without point lights.
       directional: float [Ld, S, S], the same for directional lights; None without them.
+      environment: float [K, S, S], the same for the environment's directions (:func:`environment_directions`);
+        None without ``settings.environment`` or without an environment.
       center: float [3], radius: float []: the normalized frame (``x' = (x - center) / radius``).
       dropped: int32 [] raster work dropped because the plan's capacities were exceeded.
       settings: static :class:`Shadows`.
@@ -166,6 +200,7 @@ class ShadowMaps:
     radius: jnp.ndarray
     dropped: jnp.ndarray
     settings: Shadows
+    environment: Optional[jnp.ndarray] = None
 
 
 # ----------------------------------------------------------------------------------------------- the cameras
@@ -198,9 +233,16 @@ def _directional_camera(d):
     return d, FAR * d, up
 
 
-def _map_cameras(settings: Shadows, lpos, ldir, dt):
-    """The map cameras of normalized light positions [Lp, 3] and directions [Ld, 3] (either may be None):
-    ((eyes [6 Lp, 3], targets, ups, focal, near) or None, the same for the directional maps or None)."""
+def environment_directions(settings: Shadows) -> np.ndarray:
+    """float64 [K, 3]: the unit directions of the environment's visibility maps (``K = settings.environment``
+    Fibonacci-sphere directions, :func:`jaxshade.environment.fibonacci_directions`; equal areas ``4 pi / K``)."""
+    return fibonacci_directions(settings.environment)
+
+
+def _map_cameras(settings: Shadows, lpos, ldir, lenv, dt):
+    """The map cameras of normalized light positions [Lp, 3], directions [Ld, 3] and environment directions
+    [K, 3] (any may be None): ((eyes [6 Lp, 3], targets, ups, focal, near) or None, the same for the
+    directional maps or None, the same for the environment's maps or None)."""
     out = []
     if lpos is not None:
         fwd, up = (jnp.asarray(a, dt) for a in _face_frames())
@@ -209,11 +251,12 @@ def _map_cameras(settings: Shadows, lpos, ldir, dt):
                     settings.resolution / 2, settings.near))
     else:
         out.append(None)
-    if ldir is not None:
-        _, eyes, ups = jax.vmap(_directional_camera)(ldir)
-        out.append((eyes, jnp.zeros_like(eyes), ups, settings.resolution / 2 * FAR, FAR - 1.5))
-    else:
-        out.append(None)
+    for d in (ldir, lenv):
+        if d is not None:
+            _, eyes, ups = jax.vmap(_directional_camera)(d)
+            out.append((eyes, jnp.zeros_like(eyes), ups, settings.resolution / 2 * FAR, FAR - 1.5))
+        else:
+            out.append(None)
     return out
 
 
@@ -223,15 +266,23 @@ def _camera(settings: Shadows, eye, target, up, focal, near) -> Camera:
                   sensor=jnp.full((2,), S, eye.dtype), resolution=(S, S), near=near)
 
 
+def draws_environment(scene: Scene) -> bool:
+    """Whether the scene's shadows draw the environment's visibility maps (an environment, and
+    ``Shadows.environment`` directions)."""
+    return scene.shadows is not None and bool(scene.shadows.environment) and scene.environment is not None
+
+
 def _normalized(scene: Scene):
-    """(center, radius, normalized verts, light positions [Lp, 3] or None, directions [Ld, 3] or None)."""
+    """(center, radius, normalized verts, light positions [Lp, 3] or None, directions [Ld, 3] or None,
+    environment directions [K, 3] or None)."""
     verts = scene.mesh.verts
     c, r = _frame(verts)
     lp = scene.lights.positions if scene.lights.num_lights else None
     d = scene.directional
     ld = d.directions.astype(verts.dtype) if d is not None and d.num_lights else None
     lp = None if lp is None else (jax.lax.stop_gradient(lp.astype(verts.dtype)) - c) / r
-    return c, r, (verts - c) / r, lp, None if ld is None else jax.lax.stop_gradient(ld)
+    le = jnp.asarray(environment_directions(scene.shadows), verts.dtype) if draws_environment(scene) else None
+    return c, r, (verts - c) / r, lp, None if ld is None else jax.lax.stop_gradient(ld), le
 
 
 # ----------------------------------------------------------------------------------------------- planning
@@ -261,10 +312,10 @@ def plan_shadows(scene: Scene, *, headroom: float = 1.0) -> Scene:
 def _count(scene: Scene, settings: Shadows, headroom: float) -> Optional[RasterPlan]:
     if scene.mesh.num_faces == 0:
         return None
-    _, _, verts, lp, ld = _normalized(scene)
+    _, _, verts, lp, ld, le = _normalized(scene)
     mesh = Mesh(verts=verts, faces=scene.mesh.faces)
     plan = None
-    for cams in _map_cameras(settings, lp, ld, verts.dtype):
+    for cams in _map_cameras(settings, lp, ld, le, verts.dtype):
         if cams is None:
             continue
         eyes, targets, ups, focal, near = cams
@@ -296,14 +347,15 @@ def with_plan(scene: Scene) -> Scene:
     """The scene with a shadow plan: its own, or one counted for a concrete scene (cached); a traced scene
     without one raises :class:`OptionError` (it would need the dense, pixels x triangles path per map)."""
     s, d = scene.shadows, scene.directional
+    env = draws_environment(scene)
     if s is None or s.plan is not None or scene.mesh.num_faces == 0 or not (
-            scene.lights.num_lights or (d is not None and d.num_lights)):  # no map to draw
+            scene.lights.num_lights or (d is not None and d.num_lights) or env):  # no map to draw
         return scene
     if not _concrete_inputs(scene):
         raise OptionError("the scene's Shadows has no raster plan and its mesh or lights are traced (jit/vmap): "
                           "call scene = jaxshade.plan_shadows(scene, headroom=2.0) on the concrete scene first")
     key = (scene.mesh.verts, scene.mesh.faces, scene.lights.positions, None if d is None else d.directions)
-    plan = _plans.get(key, s, lambda: _count(scene, s, 1.0))
+    plan = _plans.get(key, (s, env), lambda: _count(scene, s, 1.0))
     return scene.replace(shadows=dataclasses.replace(s, plan=plan))
 
 
@@ -315,7 +367,8 @@ def _texels(frags, verts, faces, metric):
 
 
 def shadow_maps(scene: Scene) -> ShadowMaps:
-    """Draw the shadow maps of a scene's point and directional lights (``scene.shadows`` must be set).
+    """Draw the shadow maps of a scene's point and directional lights, and of its environment with
+    ``Shadows(environment=K)`` (``scene.shadows`` must be set).
 
     The plan is ``scene.shadows.plan`` (or counted now for a concrete scene, see :func:`with_plan`).
     Returns: :class:`ShadowMaps` (no gradient flows into them).
@@ -327,14 +380,14 @@ def shadow_maps(scene: Scene) -> ShadowMaps:
 
 def _draw(scene: Scene) -> ShadowMaps:
     settings = scene.shadows
-    c, r, verts, lp, ld = _normalized(scene)
+    c, r, verts, lp, ld, le = _normalized(scene)
     verts = jax.lax.stop_gradient(verts)
     faces, plan = scene.mesh.faces, settings.plan
     dropped = jnp.zeros((), jnp.int32)
     maps = []
-    light_kinds = ((lp, lambda L: (lambda q: safe_norm(q - L, axis=-1))),
-                   (ld, lambda d: (lambda q: -jnp.sum(q * safe_normalize(d), axis=-1))))
-    for cams, (lights, metric) in zip(_map_cameras(settings, lp, ld, verts.dtype), light_kinds):
+    towards = lambda d: (lambda q: -jnp.sum(q * safe_normalize(d), axis=-1))  # noqa: E731
+    light_kinds = ((lp, lambda L: (lambda q: safe_norm(q - L, axis=-1))), (ld, towards), (le, towards))
+    for cams, (lights, metric) in zip(_map_cameras(settings, lp, ld, le, verts.dtype), light_kinds):
         if cams is None or faces.shape[0] == 0:
             maps.append(None)
             continue
@@ -349,7 +402,8 @@ def _draw(scene: Scene) -> ShadowMaps:
         S = settings.size
         maps.append(tex.reshape((lights.shape[0],) + ((per,) if per > 1 else ()) + (S, S)))
         dropped = dropped + jnp.sum(drop).astype(jnp.int32)
-    return ShadowMaps(point=maps[0], directional=maps[1], center=c, radius=r, dropped=dropped, settings=settings)
+    return ShadowMaps(point=maps[0], directional=maps[1], center=c, radius=r, dropped=dropped, settings=settings,
+                      environment=maps[2])
 
 
 _draw_jit = program_jit(_draw)
@@ -481,3 +535,36 @@ def visibility(maps: ShadowMaps, points, cosines, *, lights=None, directional=No
 
 
 shadow_visibility = program_jit(visibility)
+
+
+def environment_transfer(maps: ShadowMaps, points, normals):
+    """The environment's visibility-weighted SH transfer at surface points (module docstring, "Environment
+    visibility"): the diffuse irradiance is ``E = sum_lm L_lm T_lm`` for any coefficients ``L_lm``.
+
+    Args:
+      maps: :class:`ShadowMaps` with ``environment`` maps (``Shadows(environment=K)``, a scene environment).
+      points: float [..., 3] world positions; normals: float [..., 3] (normalized here; a zero normal gets the
+        unshadowed transfer of the zero vector, which :func:`jaxshade.lighting.light_factors` then zeroes).
+    Returns:
+      float [..., 9] in the coefficient order of :mod:`jaxshade.environment`, the dtype of ``points``.
+    """
+    if maps.environment is None:
+        raise OptionError("environment_transfer needs the maps of an environment: a scene with an environment and "
+                          "Shadows(environment=K), K > 0 directions")
+    dt = points.dtype
+    batch = points.shape[:-1]
+    settings = maps.settings
+    p = (points.reshape(-1, 3) - maps.center.astype(dt)) / maps.radius.astype(dt)
+    n = safe_normalize(normals.reshape(-1, 3).astype(dt))
+    W = jnp.asarray(environment_directions(settings), dt)  # [K, 3]
+    cos = W @ n.T  # [K, Q]
+
+    def hidden(args):  # one direction at a time: [Q] of (1 - V) max(n . w, 0)
+        m, w, c = args
+        return (1 - _directional_visibility(m.astype(dt), w, p, c, settings)) * jnp.maximum(c, 0)
+
+    occluded = jax.lax.map(hidden, (maps.environment, W, cos))  # [K, Q]
+    Y = jnp.stack(sh_basis(W[:, 0], W[:, 1], W[:, 2]))  # [9, K]
+    free = sh_weights(dt)[:, None] * jnp.stack(sh_basis(n[:, 0], n[:, 1], n[:, 2]))  # [9, Q]: A_l Y_lm(n), unshadowed
+    T = free - (4 * math.pi / W.shape[0]) * (Y @ occluded)
+    return T.T.reshape(batch + (9,))

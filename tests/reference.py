@@ -533,3 +533,23 @@ def visibility_reference(points, verts, faces, *, light=None, direction=None, t_
         hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > t_min) & (t < t_max)
         lit &= ~hit
     return lit.astype(np.float64)
+
+
+def environment_transfer_reference(points, normals, verts, faces, *, samples=8192):
+    """The environment's visibility-weighted SH transfer float64 [Q, 9] of points [Q, 3] with unit normals
+    [Q, 3] (``T_lm = int V(w) max(n . w, 0) Y_lm(w) dw``, so that the irradiance is ``sum_lm L_lm T_lm``): the
+    integral by quadrature on ``samples`` Fibonacci-sphere directions, each ray cast against every triangle
+    (:func:`visibility_reference`)."""
+    from jaxshade.environment import fibonacci_directions, sh_basis
+
+    P, N = _f64(points).reshape(-1, 3), _f64(normals).reshape(-1, 3)
+    W = fibonacci_directions(samples)
+    Y = np.stack(sh_basis(W[:, 0], W[:, 1], W[:, 2], xp=np))  # [9, K]
+    T = np.zeros((len(P), 9))
+    for k, w in enumerate(W):
+        c = np.maximum(N @ w, 0.0)
+        up = c > 0
+        if up.any():
+            V = visibility_reference(P[up], verts, faces, direction=w)
+            T[up] += (4 * np.pi / samples) * (V * c[up])[:, None] * Y[:, k][None]
+    return T
