@@ -11,13 +11,16 @@ light intensities and kinds, the environment; it recovers kd, ks, n and every po
 directional light's direction (``free``), from a default start and its global search.
 
 Model options (all on: "matching"): the falloff (``PointLights(attenuation="inverse_square")``), the
-directional light and the environment, cast shadows (``jaxshade.Shadows``, 128 texels a cube face), the
+directional light and the environment, cast shadows (``jaxshade.Shadows``, 128 texels a cube face) and the
+environment's visibility (``Shadows(environment=ENV_DIRECTIONS)``, where there is an environment), the
 target's encoding, and a mask (the alpha channel; mixed-coverage edge pixels left out). On the first
 ``--ablation-problems`` (the quick set) each option is switched off in turn on the same targets, to show what
 it buys:
 
 * ``no-falloff``: the classic unattenuated light, its intensity the true one at the object's center distance;
 * ``no-shadows``: the model casts none;
+* ``no-env-visibility``: the environment lights every sample from its whole hemisphere (no
+  ``Shadows(environment=)``; problems with an environment and shadows only);
 * ``srgb-as-linear``: the PNG's values taken for linear radiance (PNG input only);
 * ``no-mask``: every pixel compared (the environment's own radiance behind the object, or black).
 
@@ -31,6 +34,7 @@ measured by running it again (compilation excluded: every program is then compil
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -51,7 +55,7 @@ import fitting  # noqa: E402
 import jaxshade as js  # noqa: E402
 
 #: model options switched off one at a time (see the module docstring)
-ABLATIONS = ("no-falloff", "no-shadows", "srgb-as-linear", "no-mask")
+ABLATIONS = ("no-falloff", "no-shadows", "no-env-visibility", "srgb-as-linear", "no-mask")
 #: the goals: light directions within 2 degrees and kd within 3%
 GOAL_DEG, GOAL_KD = 2.0, 0.03
 #: a pixel is compared when its coverage is at least this (mixed edge pixels are left out)
@@ -64,6 +68,14 @@ FIT_OPTIONS = dict(steps=120, starts=16, keep=4, refine=20, restarts=0, polish=1
 #: the model's shadow maps: 128 texels a cube face (a shadow edge then moves by 1/128 of the face's 90 degrees;
 #: 256 texels cost 2-4x the refinement's time for problems with three lights)
 SHADOWS = js.Shadows(resolution=128)
+#: the environment's visibility maps of a problem with an environment and shadows (the same 128 texels):
+#: ENV_DIRECTIONS directions over the sphere, drawn once per fit
+ENV_DIRECTIONS = 128
+
+
+def uses_env_visibility(pb: P.PhotoProblem) -> bool:
+    """Whether the matching model has the environment's visibility (an environment, and shadows)."""
+    return pb.shadows and pb.scene.environment is not None
 
 
 def start_scene(pb: P.PhotoProblem, option: str) -> js.Scene:
@@ -85,7 +97,8 @@ def start_scene(pb: P.PhotoProblem, option: str) -> js.Scene:
                                            intensities=directional.intensities)
     out = sc.replace(lights=lights, directional=directional, material=js.Material(ka=0.0, kd=0.5, ks=0.3, n=10.0))
     if pb.shadows and option != "no-shadows":
-        out = out.replace(shadows=SHADOWS)
+        env = uses_env_visibility(pb) and option != "no-env-visibility"
+        out = out.replace(shadows=dataclasses.replace(SHADOWS, environment=ENV_DIRECTIONS) if env else SHADOWS)
     return out
 
 
@@ -177,6 +190,7 @@ def markdown(rows: list[dict], summary: list[dict], meta: dict) -> str:
              "", f"{meta['machine']}; {meta['date']}; {meta['problems']} problems, Mitsuba 3 path tracer "
              f"({meta['spp']} spp, max depth 8), {meta['resolution'][0]} x {meta['resolution'][1]}; "
              f"shadow maps in the model: {meta['shadows']} texels a face; "
+             f"the environment's visibility: {meta.get('env_directions', 0)} directions; "
              f"fit options {meta['fit_options']}; one run, {meta['fit_seconds'] / 60:.1f} min of fits."
              + (f" {meta['note']}." if meta.get("note") else ""), "",
              f"Goal: every light within {GOAL_DEG:g} degrees and kd within {GOAL_KD:.0%} "
@@ -255,6 +269,8 @@ def main(argv=None) -> int:
                     continue
                 if option == "no-shadows" and not pb.shadows:
                     continue
+                if option == "no-env-visibility" and not uses_env_visibility(pb):
+                    continue
                 warm = option == "matching" and source == sources[0]
                 row = fit_one(pb, tgt, source=source, option=option, warm=warm)
                 rows.append(row)
@@ -270,6 +286,7 @@ def _write(args, rows: list, pbs: list, t0: float, note: str = "") -> int:
     summary = summarize(rows)
     meta = {"machine": machine_stamp(), "date": time.strftime("%Y-%m-%d"), "problems": len(pbs), "spp": args.spp,
             "resolution": list(pbs[0].resolution), "quick": args.quick, "shadows": SHADOWS.resolution,
+            "env_directions": ENV_DIRECTIONS,
             "fit_options": FIT_OPTIONS, "wall_minutes": (time.perf_counter() - t0) / 60, "note": note,
             "fit_seconds": sum(r["seconds"] + r.get("warm_seconds", 0.0) for r in rows)}
     with open(args.out + ".json", "w") as f:
