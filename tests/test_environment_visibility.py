@@ -188,7 +188,8 @@ def test_fit_uses_the_transfer_computed_once():
     """An appearance fit of a scene with the environment's visibility: the transfer is data (RenderData.transfer),
     the step's program draws no environment map (its shadows have environment 0 and the same primitives as a fit
     of the lights' shadows alone, but a gather), its prediction is the render's, and kd comes back from a target
-    rendered with it (without it the same fit puts kd low). Other shaders are a named error."""
+    rendered with it (without it the same fit puts kd low); the environment's coefficients, free, come back
+    through the transfer to an image equal to the target. Other shaders are a named error."""
     import fitting
     from fitting.objective import predict
 
@@ -211,5 +212,9 @@ def test_fit_uses_the_transfer_computed_once():
     step = lambda d: predict(config, d, truth.material, truth.lights, truth.ambient)  # noqa: E731
     with_t, without_t = (primitive_counts(_jaxpr(step, d)[0]) for d in (data, no_transfer))
     assert with_t["scatter-max"] == without_t["scatter-max"] and with_t["gather"] > without_t["gather"]
+    # the coefficients free (linear in the image), from another constant environment: the image comes back
+    sky = fitting.fit(truth.replace(environment=js.Environment.constant(0.4)), target,
+                      **{**kw, "free": ("environment",)})
+    assert np.abs(sky.renderer.render(truth.material, truth.lights, truth.ambient, sky.extra)[0] - target).max() < 2e-3
     with pytest.raises(js.OptionError, match="G-buffer shaders"):
         fitting.fit(start, target, shader="gouraud", **kw)
