@@ -55,8 +55,8 @@ from jaxshade.shading import shade_points
 from jaxshade.shadows import draw_for, draws_environment, environment_transfer
 
 __all__ = ["ViewSamples", "Renderer", "RenderConfig", "RenderData", "COVERAGES", "make_renderer", "predict",
-           "draw_maps", "target_masks", "hard_samples", "soft_samples", "edge_samples", "coverage_function",
-           "check_targets", "target_encoding", "bucket", "stack_cameras", "as_camera_list"]
+           "draw_maps", "environment_transfer_once", "target_masks", "hard_samples", "soft_samples", "edge_samples",
+           "coverage_function", "check_targets", "target_encoding", "bucket", "stack_cameras", "as_camera_list"]
 
 
 @dataclasses.dataclass(frozen=True)
