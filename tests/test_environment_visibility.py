@@ -157,12 +157,20 @@ def test_invalid_options_are_named(value, match):
     assert js.Shadows(environment=None) == js.Shadows(environment=0)
 
 
-def test_transfer_without_environment_maps_is_named():
+def test_errors_are_named():
+    """The transfer of maps without the environment's; a traced mesh whose environment maps have no plan (the
+    scene has no other light: its maps are planned all the same)."""
     verts, faces = BOX_ON_GROUND
     sc = _env_scene(verts, faces, 0, dtype=np.float32, resolution=16).replace(
         lights=js.PointLights(positions=np.float32([[0, 3, 0]]), intensities=1.0))
     with pytest.raises(js.OptionError, match="needs the maps of an environment"):
         environment_transfer(js.shadow_maps(sc), jnp.zeros((2, 3)), jnp.ones((2, 3)))
+    env_only = _env_scene(verts, faces, 8, dtype=np.float32, resolution=16)
+    view = js.plan_raster(env_only.mesh, env_only.camera, cull_backfaces=False)
+    moved = lambda v: js.render(env_only.replace(mesh=js.Mesh(verts=v, faces=faces)), plan=view)  # noqa: E731
+    with pytest.raises(js.OptionError, match="plan_shadows"):
+        jax.jit(moved)(env_only.mesh.verts)
+    assert js.plan_shadows(env_only).shadows.plan is not None
 
 
 def test_effects_on_demand():
