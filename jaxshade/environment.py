@@ -26,7 +26,7 @@ import numpy as np
 
 from .errors import SceneError
 
-__all__ = ["sh_basis", "sh_radiance", "sh_irradiance", "project_function", "constant_coefficients",
+__all__ = ["sh_basis", "sh_radiance", "sh_irradiance", "sh_weights", "project_function", "constant_coefficients",
            "fibonacci_directions", "SH_BAND_WEIGHTS"]
 
 #: the clamped cosine's band weights A_0, A_1, A_2 (Ramamoorthi and Hanrahan 2001, eq. 8)
@@ -51,6 +51,14 @@ def sh_radiance(sh, x, y, z):
     return jnp.einsum("k...,kc->...c", jnp.stack(sh_basis(x, y, z)), sh)
 
 
+def sh_weights(dtype, band_weights=None):
+    """Each coefficient's weight float [9] of ``dtype``: ``A_l`` of its band, the clamped cosine's
+    (:data:`SH_BAND_WEIGHTS`) or ``band_weights`` float [3] of another zonal lobe."""
+    if band_weights is None:
+        return jnp.asarray([SH_BAND_WEIGHTS[b] for b in _BAND], dtype)
+    return jnp.asarray(band_weights, dtype)[np.asarray(_BAND)]
+
+
 def sh_irradiance(sh, x, y, z, band_weights=None):
     """Irradiance ``E(n)`` [..., 3] at unit normals (x, y, z) [...] of the environment ``sh`` [9, 3].
 
@@ -59,11 +67,7 @@ def sh_irradiance(sh, x, y, z, band_weights=None):
     :func:`jaxshade.lighting.coated_band_weights`): by the Funk-Hecke theorem ``int L(w) k(n . w) dw`` is then
     exact for an environment of bands 0-2, as the clamped cosine's is.
     """
-    if band_weights is None:
-        weights = jnp.asarray([SH_BAND_WEIGHTS[b] for b in _BAND], sh.dtype)
-    else:
-        weights = jnp.asarray(band_weights, sh.dtype)[np.asarray(_BAND)]
-    return sh_radiance(weights[:, None] * sh, x, y, z)
+    return sh_radiance(sh_weights(sh.dtype, band_weights)[:, None] * sh, x, y, z)
 
 
 def project_function(radiance: Callable[[np.ndarray], np.ndarray], samples: int) -> np.ndarray:

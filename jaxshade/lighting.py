@@ -46,11 +46,11 @@ import numpy as np
 from .environment import sh_irradiance
 from .errors import OptionError
 from .numerics import safe_pow, safe_rsqrt, tiny
-from .shadows import visibility
+from .shadows import environment_transfer, visibility
 from .types import Coating, Material, PointLights
 
 __all__ = ["TERMS", "parse_terms", "light_factors", "fresnel_transmittance", "coating_factor", "coated_band_weights",
-           "COATING_FIT", "spot_factor"]
+           "coated_lobe", "COATING_FIT", "spot_factor"]
 
 TERMS = ("ambient", "diffuse", "specular")
 
@@ -160,6 +160,15 @@ def _coating_factor(cos, terms):
     return fresnel_transmittance(ce, eta) * ((1 + eta) ** 2 / (4 * eta)) * (1 - b * sin2)
 
 
+def coated_lobe(coating, dtype, terms=None):
+    """The coated diffuse lobe ``f(c) max(c, 0)`` as :func:`jaxshade.environment_transfer` takes it: (band
+    weights float [3], ``f``), or None without a coating (the clamped cosine)."""
+    if coating is None:
+        return None
+    terms = terms or _coating_terms(coating, dtype)
+    return coated_band_weights(coating, dtype, terms), lambda c: _coating_factor(c, terms)
+
+
 def coated_band_weights(coating: Coating, dtype, terms=None):
     """float [3]: the band weights ``A_l = 2 pi int_0^1 f(c) c P_l(c) dc`` (l = 0, 1, 2) of the coated diffuse
     lobe ``f(c) max(c, 0)`` (:func:`coating_factor`), for :func:`jaxshade.environment.sh_irradiance`; by a
@@ -215,7 +224,7 @@ def _light_groups(P, batch, lights: PointLights, directional, dt):
 
 def light_factors(points, normals, eye, lights: PointLights, material: Material, ambient, *,
                   terms: tuple[str, ...] = TERMS, gate_specular: bool = True, directional=None, environment=None,
-                  shadow_maps=None):
+                  shadow_maps=None, transfer=None):
     """Ambient, diffuse and specular light factors at surface points.
 
     Args:
@@ -231,7 +240,11 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
       environment: optional :class:`jaxshade.Environment`: ``kd E(N) / pi`` joins the diffuse factor
         (:mod:`jaxshade.environment`; no highlight).
       shadow_maps: optional :class:`jaxshade.ShadowMaps` of these lights: each point and directional light's
-        diffuse and specular parts are multiplied by its visibility (:mod:`jaxshade.shadows`).
+        diffuse and specular parts are multiplied by its visibility (:mod:`jaxshade.shadows`); with environment
+        maps (``Shadows(environment=K)``) the environment's irradiance is ``sum_lm L_lm T_lm`` of the transfer
+        ``T`` (:func:`jaxshade.shadows.environment_transfer`).
+      transfer: optional float [..., 9], that transfer precomputed (a fit of fixed geometry): used instead of
+        the maps' (or the unshadowed irradiance), with an environment.
     Returns:
       dict term -> float [..., 3] for each requested term (RGB factors, not clipped).
 
@@ -279,8 +292,15 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
         parts = [mix(weighted(x, w), I) for x, (_, I, w) in zip(lobes, groups)]
         if environment is not None:
             n0 = [c[0] for c in Nrm]
-            bands = None if coat is None else coated_band_weights(coat, dt, coat_terms)
-            irr = sh_irradiance(environment.sh.astype(dt), *n0, bands)  # a zero normal (n0 = 0) gets no light:
+            sh = environment.sh.astype(dt)
+            lobe = coated_lobe(coat, dt, coat_terms)
+            if transfer is None and shadow_maps is not None and shadow_maps.environment is not None:
+                transfer = environment_transfer(shadow_maps, points, normals, lobe=lobe)
+            if transfer is None:
+                irr = sh_irradiance(sh, *n0, None if lobe is None else lobe[0])
+            else:
+                irr = jnp.einsum("...k,kc->...c", transfer.astype(dt), sh)
+            # a zero normal (n0 = 0) gets no light:
             parts.append(_cap(jnp.where((_dot(n0, n0) > 0)[..., None], jnp.maximum(irr, 0) / jnp.pi, 0.0)))
         diffuse = total(parts)
         if coat is not None:  # and on the way out
