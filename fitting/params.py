@@ -32,7 +32,9 @@ with falloff (a gain always: 1 unless fitted). A name the scene has nothing for 
 
 A material's :class:`jaxshade.Coating` (a plastic's diffuse lobe) and spot lights' cones are not names: a fit
 holds them at the scene's values (the fixed values ``"coating_ior"``, ``"coating_roughness"``,
-``"spot_directions"`` and ``"spot_angles"``, data of the model: other values share its compiled programs).
+``"spot_directions"`` and ``"spot_angles"``, data of the model: other values share its compiled programs). A
+GGX highlight (``Material(specular="ggx")``) is kept by the fixed key ``"specular_ggx"`` (an empty array: the
+key is the static choice); ``ks`` is then its scale, and ``"n"`` changes nothing (leave it fixed).
 
 The optimizer (Adam) works on the unconstrained ``u``; the Gauss-Newton
 refinement and the uncertainty report work on the physical values
@@ -384,6 +386,8 @@ def _held(scene: Scene) -> dict:
     out = {}
     if scene.material.coating is not None:
         out["coating_ior"], out["coating_roughness"] = scene.material.coating.ior, scene.material.coating.roughness
+    if scene.material.specular == "ggx":  # a marker: the key's presence (static) is the lobe, its value unused
+        out["specular_ggx"] = np.zeros((0,))
     if scene.lights.spot_directions is not None:
         out["spot_directions"], out["spot_angles"] = scene.lights.spot_directions, scene.lights.spot_angles
     return out
@@ -452,7 +456,8 @@ def assemble(phys: Mapping[str, jnp.ndarray], fixed: Mapping[str, jnp.ndarray]) 
     them)."""
     v = {**fixed, **phys}
     coating = Coating(ior=v["coating_ior"], roughness=v["coating_roughness"]) if "coating_ior" in v else None
-    mat = Material(ka=v["ka"], kd=v["kd"], ks=v["ks"], n=v["n"], coating=coating)
+    mat = Material(ka=v["ka"], kd=v["kd"], ks=v["ks"], n=v["n"], coating=coating,
+                   specular="ggx" if "specular_ggx" in v else "phong")
     lights = PointLights(positions=v["light_positions"], intensities=v["light_intensities"],
                          attenuation=v.get("light_attenuation"), spot_directions=v.get("spot_directions"),
                          spot_angles=v.get("spot_angles"))

@@ -189,6 +189,9 @@ def pad_scenes(scenes: Sequence[Scene], *, dummy: str = "vertex0") -> list[Scene
                          "scenes one at a time)")
     if len({s.material.coating is None for s in scenes}) > 1:
         raise SceneError("scenes of one batch must all have a Material.coating or none (one program for all)")
+    lobes = sorted({s.material.specular for s in scenes})
+    if len(lobes) > 1:
+        raise SceneError(f"scenes of one batch must share Material.specular (one program for all), got {lobes}")
     behind = None
     if dummy == "behind":
         behind = [2 * np.asarray(s.camera.eye, np.float64) - np.asarray(s.camera.target, np.float64) for s in scenes]

@@ -18,8 +18,10 @@ diffuse factor.
 A material with a :class:`jaxshade.Coating` (a plastic) sees its diffuse term through the coating: each light's
 ``max(N . L_j, 0)`` is multiplied by ``f(N . L_j)`` and the whole diffuse factor by ``f(N . V)``
 (:func:`coating_factor`, 1 at normal incidence); the environment's irradiance is then that of the lobe
-``f(c) max(c, 0)`` (:func:`coated_band_weights`). The highlight is unchanged (the Phong lobe stands for the
-coating's reflection).
+``f(c) max(c, 0)`` (:func:`coated_band_weights`). The highlight stays the Phong lobe unless the material asks
+for the coating's own reflection, ``Material(specular="ggx")``: ``ks * sum_j a_j I_j * g_j`` with the
+Cook-Torrance lobe ``g = pi D(H) F(V . H) G(L, V) / (4 N . V)`` (:func:`ggx_specular`; the environment adds no
+highlight with either lobe).
 
 The functions return the three light *factors* separately; how they combine
 with the surface color is the shader's business (:mod:`jaxshade.shading`):
@@ -50,7 +52,7 @@ from .shadows import visibility
 from .types import Coating, Material, PointLights
 
 __all__ = ["TERMS", "parse_terms", "light_factors", "fresnel_transmittance", "coating_factor", "coated_band_weights",
-           "COATING_FIT", "spot_factor"]
+           "COATING_FIT", "ggx_specular", "GGX_MIN_ALPHA", "spot_factor"]
 
 TERMS = ("ambient", "diffuse", "specular")
 
@@ -170,6 +172,50 @@ def coated_band_weights(coating: Coating, dtype, terms=None):
     return jnp.stack([jnp.sum(k), jnp.sum(k * c), jnp.sum(k * (3 * c * c - 1) / 2)])
 
 
+#: the smallest GGX alpha the lobe is evaluated at (a smooth coating's delta lobe is out of reach: 1e-3 is a spike
+#: a thousandth of a radian wide)
+GGX_MIN_ALPHA = 1e-3
+
+
+def ggx_specular(n_dot_l, n_dot_v, n_dot_h, v_dot_h, coating: Coating):
+    """The coating's microfacet reflection float [...] per unit light intensity, in jaxshade's units (a
+    Lambertian surface of reflectance 1 reflects ``N . L``): ``pi D(H) F(V . H) G1(L) G1(V) / (4 N . V)``,
+    Cook-Torrance's BRDF times ``N . L`` times pi (Mitsuba's ``roughplastic`` with ``specular_reflectance`` 1,
+    whose intensities are pi times jaxshade's).
+
+    ``D(H) = alpha^2 / (pi ((N . H)^2 (alpha^2 - 1) + 1)^2)`` (Trowbridge-Reitz), ``F`` the smooth dielectric's
+    unpolarized Fresnel reflectance ``1 -`` :func:`fresnel_transmittance` at the coating's ``ior``, and Smith's
+    separable shadowing-masking ``G1(c) = 2 c / (c + sqrt(c^2 + alpha^2 (1 - c^2)))``; written so that ``N . V``
+    cancels: ``pi D F (N . L) / ((c_l + s_l) (c_v + s_v))``. 0 where ``N . L <= 0`` or ``N . V <= 0`` (light or
+    eye below the surface). ``alpha`` is the coating's roughness floored at :data:`GGX_MIN_ALPHA`.
+
+    Args:
+      n_dot_l, n_dot_v, n_dot_h, v_dot_h: float [...]: cosines between the unit normal N, the directions to the
+        light L and the eye V, and their half vector ``H = normalize(L + V)``.
+      coating: :class:`Coating`: its roughness (GGX alpha) and IOR (leaves: differentiable).
+    """
+    return _ggx(n_dot_l, n_dot_v, n_dot_h, v_dot_h, _ggx_terms(coating, jnp.result_type(n_dot_l)))
+
+
+def _ggx_terms(coating: Coating, dt):
+    """(alpha^2, eta) of :func:`ggx_specular`, once per shading call."""
+    alpha = jnp.maximum(coating.roughness.astype(dt), GGX_MIN_ALPHA)
+    return alpha * alpha, coating.ior.astype(dt)
+
+
+def _ggx(ndl, ndv, ndh, vdh, terms):
+    a2, eta = terms
+    # the cosines are clipped to [0, 1] first: every factor is then finite with finite gradients (the lobe's
+    # denominators are at least alpha^2 > 0), and the gate below discards only finite values (no double-where
+    # needed)
+    cl, cv, ch = (jnp.clip(c, 0.0, 1.0) for c in (ndl, ndv, ndh))
+    d = 1 - (1 - a2) * ch * ch  # >= alpha^2
+    smith = lambda c: c + jnp.sqrt(c * c + a2 * (1 - c * c))  # noqa: E731  (c + s): >= alpha
+    F = 1 - fresnel_transmittance(jnp.clip(vdh, 0.0, 1.0), eta)
+    lobe = a2 * F * cl / (d * d * smith(cl) * smith(cv))
+    return jnp.where((ndl > 0) & (ndv > 0), lobe, 0.0)
+
+
 def spot_factor(cos_theta, inner, outer):
     """A spot light's cone factor ``smoothstep(cos outer, cos inner, cos theta)`` float [...] (three.js's
     ``SpotLight``, with penumbra ``1 - inner / outer``): 1 within ``inner`` of the axis, 0 beyond ``outer``,
@@ -226,7 +272,8 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
       material: :class:`Material`.
       ambient: float [] or [3] ambient intensity I_a.
       terms: static tuple, a subset of :data:`TERMS`.
-      gate_specular: static; zero the highlight of lights behind the surface.
+      gate_specular: static; zero the Phong highlight of lights behind the surface (the GGX lobe is always
+        gated).
       directional: optional :class:`jaxshade.DirectionalLights` (lit like point lights, with a fixed direction).
       environment: optional :class:`jaxshade.Environment`: ``kd E(N) / pi`` joins the diffuse factor
         (:mod:`jaxshade.environment`; no highlight).
@@ -288,7 +335,15 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
         out["diffuse"] = _cap(jnp.asarray(material.kd, dt) * diffuse)
     if want_s:
         parts = []
+        ggx = material.specular == "ggx"  # the coating's microfacet lobe
+        if ggx:
+            ggx_terms, ndotv = _ggx_terms(material.coating, dt), _dot(Nrm, V)
         for ndotl, (L, I, w) in zip(ndotls, groups):
+            if ggx:  # always gated: no reflection of a light below the surface
+                H = _normalize([L[k] + V[k] for k in range(3)])
+                lobe = _ggx(ndotl, ndotv, _dot(Nrm, H), _dot(V, H), ggx_terms)
+                parts.append(mix(weighted(lobe, w), I))
+                continue
             R = [2 * ndotl * Nrm[k] - L[k] for k in range(3)]
             lobe = safe_pow(_dot(R, V), material.n.astype(dt))
             if gate_specular:

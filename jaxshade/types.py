@@ -33,10 +33,10 @@ import numpy as np
 from . import conventions as C
 from . import environment as ENV
 from ._pytree import pytree_dataclass
-from .errors import SceneError
+from .errors import OptionError, SceneError
 
 __all__ = ["Mesh", "Camera", "PointLights", "DirectionalLights", "Environment", "Coating", "Material", "Scene",
-           "TEXTURE_WRAPS", "FALLOFFS"]
+           "TEXTURE_WRAPS", "FALLOFFS", "SPECULAR_LOBES"]
 
 TEXTURE_WRAPS = ("repeat", "clamp")
 
@@ -675,16 +675,24 @@ class Coating:
         object.__setattr__(self, "roughness", rough)
 
 
-@pytree_dataclass
+#: the specular lobes of :attr:`Material.specular`
+SPECULAR_LOBES = ("phong", "ggx")
+
+
+@pytree_dataclass(static=("specular",))
 class Material:
     """A Phong material.
 
     Attributes:
       ka, kd, ks: float [] or [3]: ambient, diffuse, specular reflection coefficients.
-      n: float []: shininess (Phong exponent), > 0.
+      n: float []: shininess (Phong exponent), > 0 (unused by the GGX lobe).
       coating: optional :class:`Coating`: the diffuse term is seen through a dielectric coating (its
         transmittance at both angles, :func:`jaxshade.lighting.coating_factor`). None (default): Lambertian
         diffuse, and no coating is traced.
+      specular: static, one of :data:`SPECULAR_LOBES`: ``"phong"`` (default), or ``"ggx"``: the coating's
+        microfacet reflection (:func:`jaxshade.lighting.ggx_specular`, Cook-Torrance with the coating's
+        roughness and IOR, ``ks`` its scale: 1 is Mitsuba's ``roughplastic`` with ``specular_reflectance``
+        1); it needs a coating. Only the chosen lobe is traced.
     """
 
     ka: jnp.ndarray = 0.1
@@ -692,6 +700,7 @@ class Material:
     ks: jnp.ndarray = 0.5
     n: jnp.ndarray = 10.0
     coating: Optional[Coating] = None
+    specular: str = "phong"
 
     def __post_init__(self):
         for name in ("ka", "kd", "ks"):
@@ -699,6 +708,11 @@ class Material:
         object.__setattr__(self, "n", _scalar(self.n, "Material.n"))
         if self.coating is not None and not isinstance(self.coating, Coating):
             raise SceneError(f"Material.coating must be a jaxshade.Coating or None, got {type(self.coating).__name__}")
+        if self.specular not in SPECULAR_LOBES:
+            raise OptionError(f"Material.specular must be one of {SPECULAR_LOBES}, got {self.specular!r}")
+        if self.specular == "ggx" and self.coating is None:
+            raise SceneError("Material(specular='ggx') needs a coating: the GGX lobe takes its roughness and IOR "
+                             "from Material.coating (jaxshade.Coating(ior, roughness))")
 
 
 @pytree_dataclass

@@ -29,6 +29,8 @@ Conventions (the documented ones, reimplemented from the text):
   f(c) = T(c_e) / T(1) (1 - b sin^2), T = 1 - (Rs + Rp) / 2 by Fresnel's equations at the refracted cosine
   from Snell's law, c_e^2 = c^2 + s sin^2, (s, b) interpolated in the documented table of the roughness; the
   environment's irradiance the quadrature of L(w) f(n.w) max(n.w, 0).
+* ``Material(specular="ggx")``: the highlight pi D F G1(l) G1(v) / (4 cos_v) of the coating's alpha and IOR
+  (:func:`ggx_reference`: D and G1 in the tan^2 form, F by Snell's law at V.H), no environment highlight.
 * shaders flat / gouraud / phong / texture, any subset of the light terms, the
   main color model (specular not tinted, gated by N.L > 0) or the classic one
   (``tint_specular=True, gate_specular=False``), clip to [0, 1], background.
@@ -52,7 +54,7 @@ import numpy as np
 
 __all__ = ["RefRaster", "RefResult", "camera_frame", "to_camera", "intrinsics", "project_pixels", "clip_polygon",
            "rasterize_reference", "vertex_normals_reference", "shade_reference", "render_reference",
-           "scene_arrays", "fill_rule_covers", "coating_reference", "fresnel_reference",
+           "scene_arrays", "fill_rule_covers", "coating_reference", "fresnel_reference", "ggx_reference",
            "spot_reference"]
 
 ALL_TERMS = ("ambient", "diffuse", "specular")
@@ -389,6 +391,24 @@ def coating_reference(cos, ior, roughness):
     return fresnel_reference(np.sqrt(c * c + s * sin2), ior) / fresnel_reference(1.0, ior) * (1 - b * sin2)
 
 
+def ggx_reference(L, V, Nrm, alpha, ior):
+    """The GGX specular factor [K] (pi times Cook-Torrance's D F G / (4 cos_l cos_v) times cos_l), as Walter et
+    al. write it: Smith's G1 through tan^2, the half vector's Fresnel by Snell's law; 0 below either horizon."""
+    cl, cv = np.sum(Nrm * L, axis=-1), np.sum(Nrm * V, axis=-1)
+    H = _normalize(L + V)
+    ch = np.clip(np.sum(Nrm * H, axis=-1), 1e-30, 1.0)  # masked below the horizons
+    tan2_h = (1 - ch * ch) / (ch * ch)
+    D = 1 / (np.pi * alpha ** 2 * ch ** 4 * (1 + tan2_h / alpha ** 2) ** 2)
+
+    def g1(c):
+        c = np.clip(c, 1e-30, 1.0)
+        return 2 / (1 + np.sqrt(1 + alpha ** 2 * (1 - c * c) / (c * c)))
+
+    F = 1 - fresnel_reference(np.sum(V * H, axis=-1), ior)
+    up = (cl > 0) & (cv > 0)
+    return np.where(up, np.pi * D * F * g1(cl) * g1(cv) / (4 * np.where(up, cv, 1.0)), 0.0)
+
+
 def _light(P, Nrm, color, a, terms, tint_specular, gate_specular):
     """Lit color at points P [K, 3] with normals Nrm [K, 3] and colors [K, 3] (unclipped)."""
     zero_normal = np.linalg.norm(Nrm, axis=-1) == 0
@@ -413,11 +433,14 @@ def _light(P, Nrm, color, a, terms, tint_specular, gate_specular):
     for L, lint, fall in lights:
         ndl = np.sum(Nrm * L, axis=-1)
         dif = dif + lint * (fall * np.maximum(ndl, 0.0) * (1.0 if coat is None else coat(ndl)))[:, None]
-        R = 2 * ndl[:, None] * Nrm - L
-        rv = np.maximum(np.sum(R * V, axis=-1), 0.0)
-        s = rv ** a["n"]
-        if gate_specular:
-            s = np.where(ndl > 0, s, 0.0)
+        if a.get("specular") == "ggx":
+            s = ggx_reference(L, V, Nrm, max(a["coat_rough"], 1e-3), a["coat_ior"])
+        else:
+            R = 2 * ndl[:, None] * Nrm - L
+            rv = np.maximum(np.sum(R * V, axis=-1), 0.0)
+            s = rv ** a["n"]
+            if gate_specular:
+                s = np.where(ndl > 0, s, 0.0)
         spe = spe + lint * (fall * s)[:, None]
     if a.get("env_sh") is not None and "diffuse" in terms:
         E = irradiance_by_integration(a["env_sh"], Nrm, lobe=coat)
@@ -524,7 +547,8 @@ def scene_arrays(scene):
         dir_int=None if scene.directional is None else _f64(scene.directional.intensities),
         spot_dirs=opt(l.spot_directions), spot_angles=opt(l.spot_angles),
         coat_ior=None if mat.coating is None else float(np.asarray(mat.coating.ior)),
-        coat_rough=None if mat.coating is None else float(np.asarray(mat.coating.roughness)))
+        coat_rough=None if mat.coating is None else float(np.asarray(mat.coating.roughness)),
+        specular=mat.specular)
 
 
 @dataclasses.dataclass

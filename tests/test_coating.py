@@ -158,14 +158,19 @@ def test_uncoated_scene_traces_no_coating():
     assert not _leaf_used(_hard(("specular",), scene=coat)[1], coat, lambda s: s.material.coating.ior)
 
 
-def test_two_coatings_share_one_program():
-    sc = js.default_scene((16, 16))
+def assert_one_program(first, second):
+    """Two scenes that differ in leaves only render through one compiled program, to different images."""
     shade = jax.jit(lambda s: js.render(s))
-    a = shade(coated(sc, 1.5, 0.2))
+    a = shade(first)
     size = shade._cache_size()
-    b = shade(coated(sc, 1.7, 0.3))
+    b = shade(second)
     assert shade._cache_size() == size == 1
     assert np.abs(np.asarray(a) - np.asarray(b)).max() > 1e-3
+
+
+def test_two_coatings_share_one_program():
+    sc = js.default_scene((16, 16))
+    assert_one_program(coated(sc, 1.5, 0.2), coated(sc, 1.7, 0.3))
 
 
 # ----------------------------------------------------------------------------- errors, fitting
