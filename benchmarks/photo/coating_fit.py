@@ -57,7 +57,8 @@ def measure(alphas) -> dict:
     return out
 
 
-def _mitsuba(alphas) -> dict:
+def run_in_mitsuba(script: str, alphas) -> dict:
+    """``script --measure ALPHAS`` run in Mitsuba's venv: the JSON of its last line."""
     sys.path.insert(0, HERE)
     import targets as T
 
@@ -66,7 +67,7 @@ def _mitsuba(alphas) -> dict:
         raise SystemExit("Mitsuba 3 is not installed: run `bash benchmarks/peers/setup.sh mitsuba`")
     env = dict(os.environ)
     env.setdefault("DRJIT_LIBLLVM_PATH", T.LLVM)
-    text = subprocess.run([python, os.path.abspath(__file__), "--measure", ",".join(map(str, alphas))], env=env,
+    text = subprocess.run([python, os.path.abspath(script), "--measure", ",".join(map(str, alphas))], env=env,
                           check=True, capture_output=True, text=True).stdout
     return json.loads(text.strip().splitlines()[-1])
 
@@ -85,14 +86,23 @@ def fit_form(c: np.ndarray, f: np.ndarray, eta: float = 1.5) -> tuple[float, flo
     return float(s[k, 0]), float(b[k])
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--alphas", default=",".join(map(str, ALPHAS)))
+def parse_args(doc: str, alphas, stem: str, measure, argv):
+    """The command line of a Mitsuba comparison (``--alphas``, ``--out``): its arguments, or None after printing
+    ``measure``'s JSON when run in Mitsuba's venv (``--measure ALPHAS``)."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    ap.add_argument("--alphas", default=",".join(map(str, alphas)))
     ap.add_argument("--measure", metavar="ALPHAS", help=argparse.SUPPRESS)  # in Mitsuba's venv
-    ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "coating"))
+    ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", stem))
     args = ap.parse_args(argv)
     if args.measure:
         print(json.dumps(measure([float(a) for a in args.measure.split(",")])))
+        return None
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(__doc__, ALPHAS, "coating", measure, argv)
+    if args is None:
         return 0
     sys.path.insert(0, ROOT)
     import jax.numpy as jnp
@@ -100,7 +110,7 @@ def main(argv=None) -> int:
     import jaxshade as js
 
     alphas = [float(a) for a in args.alphas.split(",")]
-    m = _mitsuba(alphas)
+    m = run_in_mitsuba(__file__, alphas)
     c = np.cos(np.radians(ANGLES))
     smooth = np.asarray(js.coating_factor(jnp.asarray(c, jnp.float32), js.Coating(ior=1.5)), np.float64)
     show = [ANGLES.index(a) for a in (30, 60, 75, 85)]
@@ -127,9 +137,14 @@ def main(argv=None) -> int:
         lines.append(f"| {a:g} | {v[0]:.4f} | {' / '.join(f'{f[i]:.3f}' for i in show)} | {s:.4f}, {b:.4f} | "
                      f"{np.max(np.abs(e[:-1])):.3f} | {e[-1]:+.3f} | {np.max(np.abs(es[:-1])):.3f} | {es[-1]:+.3f} | "
                      f"{prod:.1e} |")
-    with open(args.out + ".json", "w") as fh:
-        json.dump({"angles": list(ANGLES), "rows": rows}, fh, indent=1)
-    with open(args.out + ".md", "w") as fh:
+    return write_results(args.out, {"angles": list(ANGLES), "rows": rows}, lines)
+
+
+def write_results(stem: str, data: dict, lines: list) -> int:
+    """``stem.json`` (``data``) and ``stem.md`` (``lines``, also printed); 0."""
+    with open(stem + ".json", "w") as fh:
+        json.dump(data, fh, indent=1)
+    with open(stem + ".md", "w") as fh:
         fh.write("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
