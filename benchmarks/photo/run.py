@@ -1,6 +1,7 @@
 """Inverse lighting on path-traced images (``make bench-photo``): Mitsuba 3 targets, jaxshade fits.
 
     python benchmarks/photo/run.py [--quick] [--count 32] [--ablation-problems 4] [--out benchmarks/results/photo]
+    python benchmarks/photo/run.py --only 01,04,10,18,21,29,30 --models matching,phong-specular --out ...
 
 Each problem of ``benchmarks/photo/problems.py`` (real and generated meshes, Lambertian and rough-plastic
 surfaces, point lights with inverse-square falloff, a directional light, environments, shadows on the object
@@ -14,7 +15,9 @@ Model options (all on: "matching"): the falloff (``PointLights(attenuation="inve
 directional light and the environment, cast shadows (``jaxshade.Shadows``, 128 texels a cube face), the
 target's encoding, a mask (the alpha channel; mixed-coverage edge pixels left out), and on rough plastic the
 coating's diffuse lobe (``jaxshade.Coating`` at the plastic's IOR 1.5 and GGX roughness, which the user is
-taken to know: held fixed, not fitted). On the first
+taken to know: held fixed, not fitted) and its GGX reflection (``Material(specular="ggx")``, ``ks`` held at 1:
+a dielectric interface's reflectance is its Fresnel factor, Mitsuba's ``specular_reflectance`` 1; ``ks`` and
+``n`` are then not free). On the first
 ``--ablation-problems`` (the quick set) each option is switched off in turn on the same targets, to show what
 it buys:
 
@@ -22,7 +25,10 @@ it buys:
 * ``no-shadows``: the model casts none;
 * ``srgb-as-linear``: the PNG's values taken for linear radiance (PNG input only);
 * ``no-mask``: every pixel compared (the environment's own radiance behind the object, or black);
-* ``no-coating``: rough plastic fitted with a Lambertian diffuse lobe (rough-plastic problems only).
+* ``no-coating``: rough plastic fitted with a Lambertian diffuse lobe and the Phong highlight (rough-plastic
+  problems only);
+* ``phong-specular``: rough plastic fitted with the coated diffuse lobe and the Phong highlight (``ks`` and ``n``
+  free) in place of the GGX one (rough-plastic problems only).
 
 Reported per problem and fit: the light direction error (degrees; for a point light, its direction from the
 object's center), the light distance error (relative), the kd error (relative to the truth's ``kd_effective``:
@@ -54,7 +60,7 @@ import fitting  # noqa: E402
 import jaxshade as js  # noqa: E402
 
 #: model options switched off one at a time (see the module docstring)
-ABLATIONS = ("no-falloff", "no-shadows", "srgb-as-linear", "no-mask", "no-coating")
+ABLATIONS = ("no-falloff", "no-shadows", "srgb-as-linear", "no-mask", "no-coating", "phong-specular")
 #: the goals: light directions within 2 degrees and kd within 3%
 GOAL_DEG, GOAL_KD = 2.0, 0.03
 #: a pixel is compared when its coverage is at least this (mixed edge pixels are left out)
@@ -89,15 +95,22 @@ def start_scene(pb: P.PhotoProblem, option: str) -> js.Scene:
     coating = None
     if pb.surface == "roughplastic" and option != "no-coating":  # the plastic's lobe, at its known IOR and alpha
         coating = js.Coating(ior=np.float32(P.PLASTIC_IOR), roughness=np.float32(pb.truth["alpha"]))
+    ggx = uses_ggx(pb, option)
     out = sc.replace(lights=lights, directional=directional,
-                     material=js.Material(ka=0.0, kd=0.5, ks=0.3, n=10.0, coating=coating))
+                     material=js.Material(ka=0.0, kd=0.5, ks=1.0 if ggx else 0.3, n=10.0, coating=coating,
+                                          specular="ggx" if ggx else "phong"))
     if pb.shadows and option != "no-shadows":
         out = out.replace(shadows=SHADOWS)
     return out
 
 
-def free_names(pb: P.PhotoProblem) -> tuple:
-    out = ["kd", "ks", "n"]
+def uses_ggx(pb: P.PhotoProblem, option: str) -> bool:
+    """Whether the model's highlight is the coating's GGX lobe (rough plastic, unless an ablation says not)."""
+    return pb.surface == "roughplastic" and option not in ("no-coating", "phong-specular")
+
+
+def free_names(pb: P.PhotoProblem, option: str = "matching") -> tuple:
+    out = ["kd"] if uses_ggx(pb, option) else ["kd", "ks", "n"]  # the GGX lobe's scale is held at 1
     if pb.scene.lights.num_lights:
         out.append("light_positions")
     if pb.scene.directional is not None:
@@ -141,7 +154,7 @@ def fit_one(pb: P.PhotoProblem, tgt: T.Target, *, source: str, option: str = "ma
         targets = list(tgt.srgb[..., :3])
         encoding = "linear" if option == "srgb-as-linear" else "srgb"
     masks = None if option == "no-mask" else [a >= MASK_ALPHA for a in tgt.alpha]
-    kw = dict(cameras=pb.cameras, free=free_names(pb), masks=masks, encoding=encoding, progress=False,
+    kw = dict(cameras=pb.cameras, free=free_names(pb, option), masks=masks, encoding=encoding, progress=False,
               **FIT_OPTIONS)
     res = fitting.fit(scene, targets, **kw)
     row = {"problem": pb.name, "source": source, "option": option, "seconds": res.seconds,
@@ -198,7 +211,8 @@ def markdown(rows: list[dict], summary: list[dict], meta: dict) -> str:
                      f"{warm} |")
     lines += ["", "The matching model by surface (rough plastic's diffuse lobe is not Lambertian: Mitsuba scales it "
               "by a Fresnel factor that changes with the angles, kd_effective is its value at normal incidence; the "
-              "matching model's jaxshade.Coating has that angular factor):", "",
+              "matching model's jaxshade.Coating has that angular factor, its highlight the coating's GGX lobe):",
+              "",
               "| input | surface | fits | within goal | light within 2 deg | kd within 3% | median kd error |",
               "|---|---|---|---|---|---|---|"]
     for source in sorted({r["source"] for r in rows}):
@@ -233,6 +247,9 @@ def main(argv=None) -> int:
                     help="output stem (.md and .json are written; every fit is appended to .jsonl as it ends)")
     ap.add_argument("--start", type=int, default=0,
                     help="begin at problem K (appending to the .jsonl: a run continued in a fresh process)")
+    ap.add_argument("--only", default="", help="comma list of problem numbers to fit (01,04,...); default all")
+    ap.add_argument("--models", default="", help="comma list of models fitted on every problem (matching and "
+                    "ablation names, e.g. matching,phong-specular), in place of the ablation rule")
     ap.add_argument("--from-log", action="store_true",
                     help="write .md and .json from the fits already in .jsonl (an interrupted run), fitting nothing")
     args = ap.parse_args(argv)
@@ -253,17 +270,19 @@ def main(argv=None) -> int:
         open(args.out + ".jsonl", "w").close()
     sources = [s for s in args.sources.split(",") if s]
     for k, (pb, tgt) in enumerate(zip(pbs, tgts)):
-        if k < args.start:
+        if k < args.start or (args.only and pb.name[:2] not in args.only.split(",")):
             continue
         for source in sources:
             options = ["matching"] + ([o for o in ABLATIONS if o != "srgb-as-linear" or source == "png"]
                                       if k < args.ablation_problems else [])
+            if args.models:
+                options = args.models.split(",")
             for option in options:
                 if option == "no-falloff" and not pb.scene.lights.num_lights:
                     continue
                 if option == "no-shadows" and not pb.shadows:
                     continue
-                if option == "no-coating" and pb.surface != "roughplastic":
+                if option in ("no-coating", "phong-specular") and pb.surface != "roughplastic":
                     continue
                 warm = option == "matching" and source == sources[0]
                 row = fit_one(pb, tgt, source=source, option=option, warm=warm)
