@@ -1205,6 +1205,15 @@ class _GeometryFit:
         return [(mesh, dataclasses.replace(c, eye=e.astype(self.dt), target=t.astype(self.dt), up=u.astype(self.dt)))
                 for c, (e, t, u) in zip(data.cameras, views)]
 
+    def first_plan(self, key, phys, data: _Data, **room) -> tuple:
+        """The plans a step's :class:`jaxshade.Replanner` starts from: the last ones of its kind (``key``,
+        :data:`_LAST_PLANS`), else counted at ``phys`` with room (:func:`fitting.shape.roomy_plans` with
+        ``room``'s keywords: a deforming mesh's by default)."""
+        if key in _LAST_PLANS:
+            return _LAST_PLANS[key]
+        counted = plan_views(self.views_at(phys, data), soft=data.soft, headroom=self.opts.headroom)
+        return roomy_plans(counted, data.cameras, **room)
+
     def best_so_far(self) -> "GeometryResult":
         return self.result(self.best["phys"], self.best["loss"])
 
@@ -1224,7 +1233,7 @@ class _GeometryFit:
         jac = js.Replanner(_residuals_and_jacobian,
                            lambda st, phi, rest, d: self.views_at(dict(spec.unflatten(np.asarray(phi)), **rest), d),
                            coverage=_coverage_arg(data.soft), headroom=self.opts.headroom, static_argnums=(0,),
-                           plan=_LAST_PLANS.get(key))
+                           plan=self.first_plan(key, phys, data, **GN_ROOM))
 
         def evaluate(phi):
             r, J = jac(self.static, jnp.asarray(phi, dt), rest, data)
@@ -1257,8 +1266,9 @@ class _GeometryFit:
             self.notify({"phase": "refine", "stage": None if stage == "refine" else stage, "step": it, "loss": cost,
                          "physical": dict(spec.unflatten(np.asarray(phi, self.dt)), **rest)})
 
+        tiny = STEP_TOLERANCE * _scales(spec, phi, np.asarray(self.pb.frame.center, np.float64))
         return _levenberg_marquardt(phi, r, J, evaluate, iters, bounds=spec.bounds(), check=check, record=record,
-                                    keep=keep)
+                                    keep=keep, tiny=tiny)
 
     def hard_rounds(self, data: _Data, phi, r, J, evaluate, iters: int, stage, level, rest):
         """A hard stage: rounds (:data:`HARD_ROUNDS`) of Levenberg-Marquardt on the rows no silhouette edge
@@ -1310,10 +1320,7 @@ class _GeometryFit:
         key = (self.static, data.cameras[0].resolution, len(data.cameras), type(data.soft),
                getattr(data.soft, "mode", None))
         views = lambda st, u, o, l, d: self.views_at(_physical(spec, u, d), d)  # noqa: E731
-        first = _LAST_PLANS.get(key)
-        if first is None and "vertices" in spec.geometry:  # room for the deforming mesh (fitting.shape)
-            first = roomy_plans(plan_views(self.views_at(phys, data), soft=data.soft, headroom=self.opts.headroom),
-                                data.cameras)
+        first = self.first_plan(key, phys, data) if "vertices" in spec.geometry else _LAST_PLANS.get(key)
         step = js.Replanner(_adam_step, views, coverage=data.soft, headroom=self.opts.headroom, static_argnums=(0,),
                             plan=first)
         group = {k: ("appearance" if k in P.NAMES else k) for k in phys}
@@ -1556,6 +1563,23 @@ def _restart_stages(stages) -> list:
     return tail[first:]
 
 
+#: A Gauss-Newton stage (:func:`_levenberg_marquardt`) ends when its next step would move every parameter by at
+#: most this fraction of its tolerance (the report's, :data:`fitting.report.DEFAULT_TOLERANCES`, as the
+#: appearance fit's :data:`fitting.solve.STEP_TOLERANCE`), without evaluating that step. Measured on the framed
+#: cat at 128^2 (noise-free targets): 1e-3 left a camera fit's residual RMS at 1.26e-5, above the verdict's limit
+#: for noise-free targets (1e-5), where 1e-4 leaves 2e-6 - 8e-6; 1e-2 in the stages before the restarts' ones
+#: stopped a pose fit's coarse stages while they still crawled (steps of 1e-5 - 1e-3 each) and it ended suspect.
+STEP_TOLERANCE = 1e-4
+#: the room of the Gauss-Newton programs' first plans (:func:`fitting.shape.roomy_plans`' keywords): a pose fit
+#: after a camera fit of one mesh starts from the camera fit's plans (:data:`_LAST_PLANS`), and the object's
+#: turn changes the window and silhouette-pair counts the camera plans were counted for.
+GN_ROOM = {"room": 1.25, "edge_floor": 0.0}
+#: the least damping of :func:`_levenberg_marquardt` after an accepted step (Marquardt-scaled: 1e-4 changes a
+#: Gauss-Newton step by about 1e-4 of itself). Measured on the framed cat at 128^2: from a floor of 1e-12, the
+#: ten trials that end a stage (no damping lowers the loss) had nearly the same step (a damping of 6^k 1e-12 does
+#: not shorten it), each a Jacobian evaluated for nothing; from 1e-4 they shorten from the second on and the
+#: stage stops at :data:`STEP_TOLERANCE`.
+MIN_DAMPING = 1e-4
 #: rounds of a hard stage: its rows are chosen again where the last round converged (at most this many rounds)
 HARD_ROUNDS = 3
 #: a hard stage leaves out residuals above ``max(k sigma, floor)`` (pixel units; sigma: 1.4826 times the
@@ -1584,13 +1608,20 @@ def _interior_rows(r_hard, r_soft, scale, tol: float = 1e-6):
 
 
 def _levenberg_marquardt(phi, r, J, evaluate, iters: int, *, bounds, check, record, tol: float = 1e-12,
-                         keep=None):
+                         keep=None, tiny=None):
     """Projected Levenberg-Marquardt (Marquardt scaling) from ``phi``; returns (phi, r, J, iterations).
 
     ``evaluate(phi) -> (r, J)``; ``bounds``: (lo, hi) of ``phi``; ``check(phi, it)`` raises for a diverged
     trial point; ``record(phi, cost, it)`` after each accepted step (the full cost). ``keep``: None (every
     residual), or bool [n]: the residuals the cost and the steps use (a hard stage's interior pixels, see
-    :func:`_interior_rows`).
+    :func:`_interior_rows`). ``tiny``: float [p] or None: converged when a trial step moves every parameter by
+    at most that much (no evaluation for it: :data:`STEP_TOLERANCE`).
+
+    Damping: an accepted step changes ``mu`` by Nielsen's factor ``max(1/3, 1 - (2 rho - 1)^3)`` of its gain
+    ratio ``rho`` (actual over predicted decrease), down to :data:`MIN_DAMPING`; a rejected one multiplies it
+    (:func:`damped_steps`).
+    Measured on the framed cat's camera fit at 128^2: dividing by 4 after every accepted step instead had
+    about two trials rejected for every one accepted (a too small damping, then a rejection).
     """
     lo, hi = bounds
     w = np.ones_like(r) if keep is None else keep.astype(np.float64)
@@ -1598,8 +1629,11 @@ def _levenberg_marquardt(phi, r, J, evaluate, iters: int, *, bounds, check, reco
     mu = 1e-3
     it = 0
     while it < iters:
-        for delta, mu in damped_steps(J * w[:, None], r * w, mu, tries=10):  # noqa: B007, B020 (the damping carries over)
+        Jw, rw = J * w[:, None], r * w
+        for delta, mu in damped_steps(Jw, rw, mu, tries=10):  # noqa: B007, B020 (the damping carries over)
             new = np.clip(phi + delta, lo, hi)
+            if tiny is not None and np.all(np.abs(new - phi) <= tiny):
+                return phi, r, J, it  # converged: a step no report resolves is not worth a Jacobian
             check(new, it)
             r2, J2 = evaluate(new)
             cost2 = float((r2 * w) @ (r2 * w))
@@ -1608,8 +1642,11 @@ def _levenberg_marquardt(phi, r, J, evaluate, iters: int, *, bounds, check, reco
         else:  # no damping decreases the cost
             break
         decrease = cost - cost2
+        step = new - phi
+        predicted = -float(2.0 * (rw @ (Jw @ step)) + np.sum((Jw @ step) ** 2))  # the linear model's decrease
+        rho = decrease / predicted if predicted > 0 else 0.0
         phi, r, J, cost = new, r2, J2, cost2
-        mu = max(mu / 4, 1e-12)
+        mu = max(mu * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), MIN_DAMPING)
         it += 1
         record(phi, float(r @ r), it - 1)
         if decrease <= tol * max(cost, 1e-300) or cost <= 1e-20:

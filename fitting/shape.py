@@ -230,12 +230,13 @@ FLOOR_EDGES = 0.5
 ROOM = 2.0
 
 
-def roomy_plans(plans, cameras) -> tuple:
+def roomy_plans(plans, cameras, *, room: float = ROOM, edge_floor: float = FLOOR_EDGES) -> tuple:
     """The first plans of a free-vertex fit's steps: ``plans`` (tuple of :class:`jaxshade.RasterPlan`, one
-    per view of ``cameras``, counted on the start mesh) with :data:`ROOM` times their window and silhouette
-    edge capacities, every window size ``S`` up to half the image's side given at least
+    per view of ``cameras``, counted on the start mesh) with ``room`` (:data:`ROOM`) times their window and
+    silhouette edge capacities, every window size ``S`` up to half the image's side given at least
     ``FLOOR_PIXELS * pixels / S^2`` windows (at least 2, at most the largest capacity counted) and the
-    silhouette pixel pairs at least ``FLOOR_EDGES * pixels``.
+    silhouette pixel pairs at least ``edge_floor * pixels`` (:data:`FLOOR_EDGES`). The Gauss-Newton programs
+    of camera and pose fits take less room (``fitting.geometry.GN_ROOM``).
 
     A plan counts the windows of the geometry it was made from; its empty sizes (a sphere's similar
     triangles all pick one or two sizes) have capacity 0, and the first triangle that a deforming mesh
@@ -254,9 +255,9 @@ def roomy_plans(plans, cameras) -> tuple:
         top = max(caps)
         for i in p.sizes:
             S = WINDOW_SIZES[i]
-            caps[i] = round_capacity(caps[i], ROOM)
+            caps[i] = round_capacity(caps[i], room)
             if 2 * S <= max(M, N):  # a larger box takes a few windows of the next size down as cheaply
                 caps[i] = max(caps[i], round_capacity(max(2, min(top, int(FLOOR_PIXELS * M * N / (S * S))))))
-        edges = max(round_capacity(p.edges, ROOM), round_capacity(int(FLOOR_EDGES * M * N))) if p.edges else 0
+        edges = max(round_capacity(p.edges, room), round_capacity(int(edge_floor * M * N))) if p.edges else 0
         out.append(dataclasses.replace(p, capacities=tuple(caps), edges=edges))
     return tuple(out)

@@ -449,3 +449,50 @@ def test_camera_recovered_to_a_thousandth_of_the_distance():
     start = TRUTH.replace(camera=moved(TRUTH.camera, 0.08, 0))
     res = fitting.fit(start, TARGET, free=("camera",), steps=150, refine=15)
     assert res.camera_errors(TRUTH.camera)[0] < 1e-3
+
+
+def _curved_problem(seed=0):
+    """A small nonlinear least-squares problem (NumPy float64): (evaluate(phi) -> residuals [40], Jacobian
+    [40, 3]; its smooth residuals). ``evaluate``'s residuals carry a ripple of 1e-9 that the Jacobian does not
+    see, as a float32 render's rounding: near the minimum no damping lowers the cost."""
+    rng = np.random.default_rng(seed)
+    A, b = rng.normal(size=(40, 3)), rng.normal(size=40)
+
+    def smooth(phi):
+        z = A @ phi
+        return z + 0.3 * np.sin(z) - b
+
+    def evaluate(phi):
+        z = A @ phi
+        return smooth(phi) + 1e-9 * np.sin(1e5 * z + np.arange(40)), A * (1 + 0.3 * np.cos(z))[:, None]
+
+    return evaluate, smooth
+
+
+def test_levenberg_marquardt_stops_on_a_step_below_tiny_without_evaluating_it():
+    """The geometry fit's Levenberg-Marquardt reaches scipy's minimum (of the smooth residuals) to ``tiny``; with
+    ``tiny`` it stops on a step that small without evaluating it, where without it the fit ends on ten rejected
+    trials (the ripple: no damping lowers the cost)."""
+    from scipy.optimize import least_squares
+
+    evaluate, smooth = _curved_problem()
+    ref = least_squares(smooth, np.zeros(3), jac=lambda p: evaluate(p)[1], xtol=1e-15, ftol=1e-15, gtol=1e-15).x
+    runs = {}
+    for name, tiny in (("off", None), ("on", np.full(3, 1e-6)), ("huge", np.full(3, 1e3))):
+        points = []
+
+        def counted(phi, points=points):
+            points.append(phi)
+            return evaluate(phi)
+
+        r, J = evaluate(np.zeros(3))
+        phi, r, J, it = G._levenberg_marquardt(np.zeros(3), r, J, counted, 100, bounds=(np.full(3, -np.inf),
+                                               np.full(3, np.inf)), check=lambda p, i: None,
+                                               record=lambda p, c, i: None, tiny=tiny)
+        runs[name] = (phi, len(points), it)
+    for name in ("off", "on"):
+        np.testing.assert_allclose(runs[name][0], ref, rtol=0, atol=1e-6)
+    assert runs["on"][2] == runs["off"][2] > 0, runs  # the same accepted steps
+    assert runs["on"][1] == runs["on"][2] and runs["off"][1] == runs["off"][2] + 10, runs  # measured: 3 and 13
+    assert runs["huge"][1:] == (0, 0)  # a first step below tiny: converged, nothing evaluated
+    np.testing.assert_array_equal(runs["huge"][0], np.zeros(3))
