@@ -1572,7 +1572,10 @@ def _restart_stages(stages) -> list:
 STEP_TOLERANCE = 1e-4
 #: the room of the Gauss-Newton programs' first plans (:func:`fitting.shape.roomy_plans`' keywords): a pose fit
 #: after a camera fit of one mesh starts from the camera fit's plans (:data:`_LAST_PLANS`), and the object's
-#: turn changes the window and silhouette-pair counts the camera plans were counted for.
+#: turn changes the window and silhouette-pair counts the camera plans were counted for (measured on the framed
+#: cat at 128^2: the 1/2-size plan's 4-pixel windows 40 -> 64 and silhouette pairs 512 -> 640, a re-plan and a
+#: compile of 25 s at load 7; with this room, none). The room's cost was not measurable beside the load's noise
+#: (full-size Jacobians of 60-110 ms either way).
 GN_ROOM = {"room": 1.25, "edge_floor": 0.0}
 #: the least damping of :func:`_levenberg_marquardt` after an accepted step (Marquardt-scaled: 1e-4 changes a
 #: Gauss-Newton step by about 1e-4 of itself). Measured on the framed cat at 128^2: from a floor of 1e-12, the
@@ -1617,11 +1620,11 @@ def _levenberg_marquardt(phi, r, J, evaluate, iters: int, *, bounds, check, reco
     :func:`_interior_rows`). ``tiny``: float [p] or None: converged when a trial step moves every parameter by
     at most that much (no evaluation for it: :data:`STEP_TOLERANCE`).
 
-    Damping: an accepted step changes ``mu`` by Nielsen's factor ``max(1/3, 1 - (2 rho - 1)^3)`` of its gain
-    ratio ``rho`` (actual over predicted decrease), down to :data:`MIN_DAMPING`; a rejected one multiplies it
-    (:func:`damped_steps`).
-    Measured on the framed cat's camera fit at 128^2: dividing by 4 after every accepted step instead had
-    about two trials rejected for every one accepted (a too small damping, then a rejection).
+    Damping: an accepted step divides ``mu`` by 4, down to :data:`MIN_DAMPING`; a rejected one multiplies it
+    (:func:`damped_steps`). Nielsen's update by the gain ratio (actual over predicted decrease) was tried and
+    not kept: it accepted a few more trials on the framed cat's camera fits at 128^2, but the geometry
+    benchmark's first cat_framed start (10.6% away) then stopped 2e-3 of the distance away, where this rule
+    reaches 7e-8.
     """
     lo, hi = bounds
     w = np.ones_like(r) if keep is None else keep.astype(np.float64)
@@ -1629,8 +1632,7 @@ def _levenberg_marquardt(phi, r, J, evaluate, iters: int, *, bounds, check, reco
     mu = 1e-3
     it = 0
     while it < iters:
-        Jw, rw = J * w[:, None], r * w
-        for delta, mu in damped_steps(Jw, rw, mu, tries=10):  # noqa: B007, B020 (the damping carries over)
+        for delta, mu in damped_steps(J * w[:, None], r * w, mu, tries=10):  # noqa: B007, B020 (the damping carries over)
             new = np.clip(phi + delta, lo, hi)
             if tiny is not None and np.all(np.abs(new - phi) <= tiny):
                 return phi, r, J, it  # converged: a step no report resolves is not worth a Jacobian
@@ -1642,11 +1644,8 @@ def _levenberg_marquardt(phi, r, J, evaluate, iters: int, *, bounds, check, reco
         else:  # no damping decreases the cost
             break
         decrease = cost - cost2
-        step = new - phi
-        predicted = -float(2.0 * (rw @ (Jw @ step)) + np.sum((Jw @ step) ** 2))  # the linear model's decrease
-        rho = decrease / predicted if predicted > 0 else 0.0
         phi, r, J, cost = new, r2, J2, cost2
-        mu = max(mu * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), MIN_DAMPING)
+        mu = max(mu / 4, MIN_DAMPING)
         it += 1
         record(phi, float(r @ r), it - 1)
         if decrease <= tol * max(cost, 1e-300) or cost <= 1e-20:
