@@ -50,6 +50,7 @@ import jaxshade as js
 from jaxshade import Camera, Material, Mesh, OptionError, PointLights, Scene, SceneError
 from jaxshade._jit import program_jit
 from jaxshade.color import check_encoding, encode, linear_to_srgb_numpy
+from jaxshade.interreflection import PatchFormFactors, gather, radiosity, sample_form_factors
 from jaxshade.raster.edges import edge_blends, plan_topology
 from jaxshade.shading import shade_points
 from jaxshade.shadows import draw_for
@@ -279,6 +280,9 @@ class RenderData:
       directional, environment: the scene's :class:`jaxshade.DirectionalLights` and
         :class:`jaxshade.Environment`, held fixed by the fit (None: absent, and absent from the program).
       occluders: the scene's mesh (vertices and faces) that casts the shadows, when the scene has shadows.
+      bounce: the form factors of the G-buffer's samples to the scene's interreflection patches
+        (:class:`jaxshade.interreflection.PatchFormFactors`, one row per vertex of ``mesh``), computed once, when
+        the scene has ``interreflection``; each step shades the patches and gathers their radiosity.
     """
 
     mesh: Mesh
@@ -294,6 +298,7 @@ class RenderData:
     directional: js.DirectionalLights | None = None
     environment: js.Environment | None = None
     occluders: Mesh | None = None
+    bounce: PatchFormFactors | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -397,14 +402,15 @@ class Renderer:
             o_bgw[v, :len(s_v)] = bgw[v, s_v]
             o_real[v, :len(s_v)] = True
             pixel[v, :len(s_v)] = self.pixel[v, s_v]
-        mesh, normals = d.mesh, d.normals
+        mesh, normals, bounce = d.mesh, d.normals, d.bounce
         if self.config.gbuffer:
             q = o_fid.reshape(-1)
             new = np.arange(q.shape[0], dtype=np.int32)
             mesh = Mesh(verts=d.mesh.verts[q], faces=np.stack([new, new, new], -1), colors=d.mesh.colors[q])
             normals = d.normals[q]
+            bounce = None if bounce is None else bounce.take(q)
             o_fid = new.reshape(V, Ks)
-        data = dataclasses.replace(d, mesh=mesh, normals=normals, face_id=jnp.asarray(o_fid),
+        data = dataclasses.replace(d, mesh=mesh, normals=normals, bounce=bounce, face_id=jnp.asarray(o_fid),
                                    bary=jnp.asarray(o_bary), weight=jnp.asarray(o_w), slot=jnp.asarray(o_slot),
                                    bg_weight=jnp.asarray(o_bgw), real=jnp.asarray(o_real))
         return dataclasses.replace(self, data=data, pixel=pixel, counts=tuple(len(s_) for s_ in sel))
@@ -447,6 +453,10 @@ def predict(config: RenderConfig, data: RenderData, material: Material, lights: 
     maps = extra.get("shadow_maps")
     if maps is None and config.shadows is not None:
         maps = draw_maps(config, data, lights, directional)
+    indirect = None
+    if data.bounce is not None and "diffuse" in config.terms:  # the patches' radiosity, once for every view
+        L = radiosity(data.bounce.interreflection, lights, material.kd, directional=directional, shadow_maps=maps)
+        indirect = gather(data.bounce, L)  # [V_m, 3]: one row per G-buffer sample
 
     def one_view(cam, fid, bary, w, slot, bgw):
         sc = Scene(mesh=data.mesh, camera=cam, lights=lights, material=material, ambient=ambient,
@@ -454,7 +464,8 @@ def predict(config: RenderConfig, data: RenderData, material: Material, lights: 
         kw = dict(terms=config.terms, tint_specular=config.tint_specular, gate_specular=config.gate_specular,
                   shadow_maps=maps)
         if config.gbuffer:  # sample k of the G-buffer is vertex fid[k] of data.mesh: light it directly
-            col = shade_points(sc, data.mesh.verts[fid], normals[fid], data.mesh.colors[fid], **kw)  # [K, 3]
+            col = shade_points(sc, data.mesh.verts[fid], normals[fid], data.mesh.colors[fid],
+                               indirect=None if indirect is None else indirect[fid], **kw)  # [K, 3]
         else:
             col = js.shade(sc, fid, bary, shader=config.shader, normals=normals, **kw)  # [K, 3]
         if gain is not None:
@@ -653,7 +664,9 @@ def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader:
                       real=jnp.asarray(packed.real), background=jnp.asarray(scene.background, dt),
                       directional=scene.directional, environment=scene.environment,
                       occluders=None if scene.shadows is None else Mesh(verts=scene.mesh.verts,
-                                                                        faces=scene.mesh.faces))
+                                                                        faces=scene.mesh.faces),
+                      bounce=None if scene.interreflection is None else sample_form_factors(
+                          js.cast_scene(scene, dt).interreflection, data_mesh.verts, normals))
     jax.block_until_ready(data)
     config = RenderConfig(shader=run_shader, terms=terms, gbuffer=shader in GBUFFER_SHADERS,
                           tint_specular=tint_specular, gate_specular=gate_specular, one_per_sample=packed.one,
@@ -668,7 +681,12 @@ GBUFFER_SHADERS = ("phong", "texture")
 
 def check_no_shadows(scene: Scene) -> None:
     """Geometry fits render every stage with a scene they rebuild, and do not draw ``Scene.shadows`` yet: they
-    refuse it rather than fit a scene they would render unshadowed (appearance fits draw them)."""
+    refuse it rather than fit a scene they would render unshadowed (appearance fits draw them); nor the bounce
+    light (``Scene.interreflection``: its patches are fixed geometry)."""
+    if scene.interreflection is not None:
+        raise OptionError("geometry fits (camera, pose, vertices) do not model the bounce light "
+                          "(Scene.interreflection: its patches do not follow the geometry): fit the geometry with "
+                          "scene.replace(interreflection=None), then the appearance with it")
     if scene.shadows is not None:
         raise OptionError("geometry fits (camera, pose, vertices) do not model cast shadows (Scene.shadows) yet: "
                           "fit the geometry with scene.replace(shadows=None), then the appearance with shadows")
@@ -683,6 +701,9 @@ def _checked_inputs(scene: Scene, cameras, coverage, shader: str, terms):
         raise OptionError(f"fit expects a jaxshade.Scene, got {type(scene).__name__}")
     cover = coverage_function(coverage)
     check_shader(shader, scene)
+    if scene.interreflection is not None and shader not in GBUFFER_SHADERS:
+        raise OptionError(f"a fit gathers the bounce light (Scene.interreflection) at its G-buffer's samples: "
+                          f"shader {shader!r} has none, choose one of {GBUFFER_SHADERS}")
     terms = parse_terms(terms)
     cams = as_camera_list(cameras, scene)
     js.validate_scene(scene)

@@ -28,6 +28,7 @@ from .camera import camera_to_pixels, look_at, project, to_pixels, world_to_came
 from .color import ENCODINGS, linear_to_srgb, srgb_to_linear
 from .errors import CapacityWarning, CompileLimitError, OptionError, SceneError
 from .interpolate import interpolate
+from .interreflection import Interreflection
 from .lighting import COATING_FIT, TERMS, coating_factor, light_factors, spot_factor
 from .mesh import face_normals, load_mesh, save_mesh, vertex_normals
 from .raster import WINDOW_SIZES, Fragments, RasterPlan, plan_raster, rasterize
@@ -69,6 +70,8 @@ __all__ = [
     "Soft", "SOFT_MODES", "SoftFragments", "soft_fragments", "composite_soft",
     "interpolate", "shade", "shade_points", "light_factors", "coating_factor", "COATING_FIT", "spot_factor",
     "sample_bilinear", "composite",
+    # the bounce light
+    "Interreflection",
     # shadows
     "Shadows", "plan_shadows", "ShadowMaps", "shadow_maps", "shadow_visibility",
     # cameras and meshes

@@ -13,7 +13,7 @@ For a surface point p with unit normal N, eye position e and point lights
 lights have ``attenuation`` rows ``(c, l, q)`` (``"inverse_square"``: ``1 / d^2``), else 1 (the classic
 model), times a spot light's cone factor (:func:`spot_factor`). Directional lights add the same two sums with
 a fixed ``L_j`` and ``a_j = 1``; an environment (:mod:`jaxshade.environment`) adds ``kd E(N) / pi`` to the
-diffuse factor.
+diffuse factor, and the bounce light (:mod:`jaxshade.interreflection`) ``kd G L``.
 
 A material with a :class:`jaxshade.Coating` (a plastic) sees its diffuse term through the coating: each light's
 ``max(N . L_j, 0)`` is multiplied by ``f(N . L_j)`` and the whole diffuse factor by ``f(N . V)``
@@ -215,7 +215,7 @@ def _light_groups(P, batch, lights: PointLights, directional, dt):
 
 def light_factors(points, normals, eye, lights: PointLights, material: Material, ambient, *,
                   terms: tuple[str, ...] = TERMS, gate_specular: bool = True, directional=None, environment=None,
-                  shadow_maps=None):
+                  shadow_maps=None, indirect=None):
     """Ambient, diffuse and specular light factors at surface points.
 
     Args:
@@ -232,6 +232,8 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
         (:mod:`jaxshade.environment`; no highlight).
       shadow_maps: optional :class:`jaxshade.ShadowMaps` of these lights: each point and directional light's
         diffuse and specular parts are multiplied by its visibility (:mod:`jaxshade.shadows`).
+      indirect: optional float [..., 3]: the light other surfaces send to the points (the bounce light,
+        :mod:`jaxshade.interreflection`), added to the diffuse factor's sum (so times kd).
     Returns:
       dict term -> float [..., 3] for each requested term (RGB factors, not clipped).
 
@@ -282,6 +284,8 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
             bands = None if coat is None else coated_band_weights(coat, dt, coat_terms)
             irr = sh_irradiance(environment.sh.astype(dt), *n0, bands)  # a zero normal (n0 = 0) gets no light:
             parts.append(_cap(jnp.where((_dot(n0, n0) > 0)[..., None], jnp.maximum(irr, 0) / jnp.pi, 0.0)))
+        if indirect is not None:
+            parts.append(_cap(indirect.astype(dt)))
         diffuse = total(parts)
         if coat is not None:  # and on the way out
             diffuse = diffuse * _coating_factor(_dot(Nrm, V)[0], coat_terms)[..., None]

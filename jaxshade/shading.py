@@ -21,6 +21,7 @@ import jax.numpy as jnp
 from ._fence import fenced, fenced_derivatives
 from .errors import OptionError, SceneError
 from .interpolate import fragment_vertices, interpolate_corners, interpolate_vertices
+from .interreflection import gather_at, radiosity
 from .lighting import light_factors, parse_terms
 from .mesh import face_normals, vertex_normals
 from .shadows import draw_for
@@ -53,7 +54,7 @@ def _combine(factors: dict, color, tint_specular: bool):
 
 
 def shade_points(scene: Scene, points, normals, colors, *, terms=("ambient", "diffuse", "specular"),
-                 tint_specular: bool = False, gate_specular: bool = True, shadow_maps=None):
+                 tint_specular: bool = False, gate_specular: bool = True, shadow_maps=None, indirect=None):
     """RGB of surface points lit with the scene's lights and material (deferred shading of a G-buffer).
 
     Args:
@@ -61,15 +62,22 @@ def shade_points(scene: Scene, points, normals, colors, *, terms=("ambient", "di
       terms, tint_specular, gate_specular: as :func:`shade`.
       shadow_maps: optional :class:`jaxshade.ShadowMaps` of the scene's lights; by default, with
         ``scene.shadows``, they are drawn here from ``scene.mesh`` (and their capacity checked).
+      indirect: optional float [..., 3]: the bounce light gathered at the points (:func:`jaxshade.light_factors`);
+        by default, with ``scene.interreflection``, the patches' radiosity is computed here and gathered at
+        the points (:mod:`jaxshade.interreflection`).
     Returns:
       float [..., 3], unclipped.
     """
     terms = parse_terms(terms)
     if shadow_maps is None and ("diffuse" in terms or "specular" in terms):
         shadow_maps = draw_for(scene, report=True)
+    inter = scene.interreflection
+    if indirect is None and inter is not None and "diffuse" in terms:
+        L = radiosity(inter, scene.lights, scene.material.kd, directional=scene.directional, shadow_maps=shadow_maps)
+        indirect = gather_at(inter, L, points, normals)
     f = light_factors(points, normals, scene.camera.eye, scene.lights, scene.material, scene.ambient,
                       terms=terms, gate_specular=gate_specular, directional=scene.directional,
-                      environment=scene.environment, shadow_maps=shadow_maps)
+                      environment=scene.environment, shadow_maps=shadow_maps, indirect=indirect)
     return _combine(f, colors, tint_specular)
 
 

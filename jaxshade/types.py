@@ -762,6 +762,8 @@ class Scene:
         spherical harmonics; its diffuse irradiance joins the diffuse term).
       shadows: static, optional :class:`jaxshade.Shadows`: point and directional lights cast shadows
         (shadow maps, :mod:`jaxshade.shadows`); None (default): no shadows, and no shadow pass is traced.
+      interreflection: optional :class:`jaxshade.Interreflection`: the bounce light between surface patches
+        joins the diffuse term (:mod:`jaxshade.interreflection`); None (default): none of it is traced.
 
     ``lights=None`` is a scene without point lights (:meth:`PointLights.empty`). A light kind a scene does not
     have (no point lights, no directional lights, no environment) is absent from its compiled programs.
@@ -776,6 +778,7 @@ class Scene:
     directional: Optional[DirectionalLights] = None
     environment: Optional[Environment] = None
     shadows: Any = None
+    interreflection: Any = None
 
     def __post_init__(self):
         # jaxshade.Shadows lives with the shadow pass, which imports the rasterizer, which imports this module:
@@ -783,6 +786,11 @@ class Scene:
         shadows = sys.modules.get(f"{__package__}.shadows")
         if self.shadows is not None and (shadows is None or not isinstance(self.shadows, shadows.Shadows)):
             raise SceneError(f"Scene.shadows must be a jaxshade.Shadows or None, got {type(self.shadows).__name__}")
+        inter = sys.modules.get(f"{__package__}.interreflection")  # (the same: it imports this module)
+        if self.interreflection is not None and (inter is None or not isinstance(self.interreflection,
+                                                                                  inter.Interreflection)):
+            raise SceneError("Scene.interreflection must be a jaxshade.Interreflection or None, got "
+                             f"{type(self.interreflection).__name__}")
         if self.lights is None:
             object.__setattr__(self, "lights", PointLights.empty())
         for name, cls in (("directional", DirectionalLights), ("environment", Environment)):

@@ -1,0 +1,235 @@
+"""The bounce light: Lambertian radiosity between surface patches, gathered at the shaded points.
+
+A scene with ``Scene(interreflection=Interreflection(...))`` adds to the diffuse factor of every shaded point
+x (normal n_x) the light that reaches it from Q surface patches q (position, normal n_q, area A_q, color c_q):
+
+* the patches' direct light ``e_q`` [Q, 3] is shaded with the scene's own lighting code
+  (:func:`jaxshade.light_factors`, diffuse term with kd = 1: point and directional lights, their falloff,
+  spot cones and shadow maps; a patch is one more point to the lights), no ambient, no environment;
+* their radiosity ``L = rho (e + G_pp L)`` (``rho = kd c_q``) by ``bounces - 1`` Jacobi sweeps from
+  ``L = rho e`` (``bounces`` reflections counted in L);
+* the gathered light ``G_xq L`` joins the diffuse sum, so a point's radiance gains ``kd c_x G_xq L``.
+
+The form factor of patch q at x is ``G = max(n_x.w, 0) max(-n_q.w, 0) A_q / (pi r^2 + A_q)`` (w = (q - x) / r,
+the on-axis disk of area A_q: finite at r = 0, and a patch gives itself nothing) with no visibility term:
+exact for a convex object on a plane, an overestimate where a concave mesh hides patches from a point.
+``kd`` (the bounce is quadratic in it), the light positions, directions and intensities get exact gradients;
+the patches and their form factors are fixed geometry (no gradient flows to them).
+
+Cost: ``G_pp`` is [Q, Q] (built once, :meth:`Interreflection.from_patches`); a render computes the form factors
+of its shaded points on the fly, ``chunk`` points at a time, and a fit of fixed geometry once
+(:func:`sample_form_factors`). With ``top_k`` each point keeps its k largest form factors only (the rest of
+the gathered light is dropped: an underestimate).
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._pytree import pytree_dataclass
+from .errors import SceneError
+from .lighting import light_factors
+from .numerics import safe_normalize, safe_rsqrt
+from .types import Material, Mesh, _float_array
+
+__all__ = ["Interreflection", "PatchFormFactors", "form_factors", "radiosity", "sample_form_factors",
+           "gather", "gather_at"]
+
+#: shaded points whose form factors are computed at once (a chunk's [chunk, Q] matrix)
+CHUNK = 1024
+
+
+@pytree_dataclass(static=("bounces", "top_k"))
+class Interreflection:
+    """Q surface patches and their form factors, for the bounce light (:mod:`jaxshade.interreflection`).
+
+    Build it with :meth:`from_mesh` (area-weighted samples of a mesh) or :meth:`from_patches`. The arrays are
+    leaves (two patch sets of the same Q share one compiled program); ``bounces`` and ``top_k`` are static.
+
+    Attributes:
+      positions: float [Q, 3] patch centers; normals: float [Q, 3] unit normals; areas: float [Q] > 0;
+      colors: float [Q, 3] surface colors (the vertex colors: rho = kd c).
+      g_pp: float [Q, Q] their form factors (:func:`form_factors` of the patches at themselves).
+      bounces: static int >= 1: reflections counted in the patches' radiosity (1: the direct light's
+        first bounce only).
+      top_k: static int or None: each shaded point gathers from its ``top_k`` largest form factors only
+        (None: from every patch).
+    """
+
+    positions: jnp.ndarray
+    normals: jnp.ndarray
+    areas: jnp.ndarray
+    colors: jnp.ndarray
+    g_pp: jnp.ndarray
+    bounces: int = 3
+    top_k: Optional[int] = None
+
+    def __post_init__(self):
+        pos, nrm, col = (_float_array(getattr(self, k), f"Interreflection.{k}")
+                         for k in ("positions", "normals", "colors"))
+        areas, g = _float_array(self.areas, "Interreflection.areas"), _float_array(self.g_pp, "Interreflection.g_pp")
+        if pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] == 0:
+            raise SceneError(f"Interreflection.positions must be float [Q, 3] with Q >= 1, got {tuple(pos.shape)}")
+        Q = pos.shape[0]
+        for name, a, shape in (("normals", nrm, (Q, 3)), ("colors", col, (Q, 3)), ("areas", areas, (Q,)),
+                               ("g_pp", g, (Q, Q))):
+            if tuple(a.shape) != shape:
+                raise SceneError(f"Interreflection.{name} must have shape {list(shape)} (Q = {Q} patches), "
+                                 f"got {tuple(a.shape)}")
+        v = None if isinstance(areas, jax.core.Tracer) else float(np.min(np.asarray(areas)))
+        if v is not None and not v > 0:
+            raise SceneError(f"Interreflection.areas must be > 0 (a patch's area), got a minimum of {v}")
+        if not (isinstance(self.bounces, int) and self.bounces >= 1):
+            raise SceneError(f"Interreflection.bounces must be an int >= 1, got {self.bounces!r}")
+        if self.top_k is not None and not (isinstance(self.top_k, int) and 1 <= self.top_k):
+            raise SceneError(f"Interreflection.top_k must be None or an int >= 1, got {self.top_k!r}")
+        for name, a in (("positions", pos), ("normals", nrm), ("areas", areas), ("colors", col), ("g_pp", g)):
+            object.__setattr__(self, name, a)
+
+    @property
+    def num_patches(self) -> int:
+        return int(self.positions.shape[0])
+
+    @classmethod
+    def from_patches(cls, positions, normals, areas, colors, *, bounces: int = 3,
+                     top_k: Optional[int] = None) -> "Interreflection":
+        """The patches (float [Q, 3] positions, normals, colors; [Q] areas) with their form factors ``g_pp``
+        computed here (:func:`form_factors`; normals normalized)."""
+        pos = _float_array(positions, "Interreflection.positions")
+        nrm = _float_array(normals, "Interreflection.normals")
+        area = _float_array(areas, "Interreflection.areas")
+        Q = pos.shape[0] if pos.ndim else 0
+        cls(positions=pos, normals=nrm, areas=area, colors=colors, g_pp=jnp.zeros((Q, Q), pos.dtype))  # the checks
+        nrm = safe_normalize(nrm)
+        return cls(positions=pos, normals=nrm, areas=area, colors=colors, g_pp=form_factors(pos, nrm, pos, nrm, area),
+                   bounces=bounces, top_k=top_k)
+
+    @classmethod
+    def from_mesh(cls, mesh: Mesh, *, patches: int = 1024, bounces: int = 3, top_k: Optional[int] = None,
+                  faces=None, seed: int = 0) -> "Interreflection":
+        """``patches`` area-weighted random samples of a concrete mesh's triangles (of ``faces``, int [F'] face
+        indices, if given): each a point of a triangle drawn with probability proportional to its area, the
+        interpolated vertex normal and color there, and an equal share of the total area. NumPy, on the host,
+        once (the patches do not follow the mesh: build them again after it moves)."""
+        from .mesh import vertex_normals
+
+        if not (isinstance(patches, (int, np.integer)) and patches >= 1):
+            raise SceneError(f"Interreflection.from_mesh: patches must be an int >= 1, got {patches!r}")
+        verts, tri_idx = np.asarray(mesh.verts, np.float64), np.asarray(mesh.faces)
+        idx = np.arange(len(tri_idx)) if faces is None else np.asarray(faces).reshape(-1)
+        if len(idx) == 0 or idx.min(initial=0) < 0 or idx.max(initial=0) >= len(tri_idx):
+            raise SceneError(f"Interreflection.from_mesh: faces must be indices into the mesh's {len(tri_idx)} "
+                             "faces, at least one")
+        tri = verts[tri_idx[idx]]
+        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=-1)
+        if not area.sum() > 0:
+            raise SceneError("Interreflection.from_mesh: the faces have no area")
+        rng = np.random.default_rng(seed)
+        f = rng.choice(len(idx), size=int(patches), p=area / area.sum())
+        b = rng.dirichlet(np.ones(3), size=int(patches))
+        corners = tri_idx[idx[f]]
+        vn = np.asarray(vertex_normals(mesh.verts, mesh.faces), np.float64)
+        col = np.ones_like(verts) if mesh.colors is None else np.asarray(mesh.colors, np.float64)
+        dt = mesh.verts.dtype
+        at = lambda a: np.einsum("pk,pkc->pc", b, a[corners]).astype(dt)  # noqa: E731
+        return cls.from_patches(at(verts), at(vn), np.full(int(patches), area.sum() / patches, dt), at(col),
+                                bounces=bounces, top_k=top_k)
+
+
+def form_factors(x, nx, q, nq, areas):
+    """float [X, Q]: ``max(n_x.w, 0) max(-n_q.w, 0) A_q / (pi r^2 + A_q)`` of points x float [X, 3] (unit
+    normals nx [X, 3]) and patches q [Q, 3] (unit normals nq [Q, 3], areas [Q]), ``w = (q - x) / r``."""
+    d = q[None] - x[:, None]  # [X, Q, 3]
+    r2 = jnp.sum(d * d, -1)
+    w = d * safe_rsqrt(r2)[..., None]  # NaN shim: a patch at the point (r = 0) has w = 0: no contribution
+    cx = jnp.maximum(jnp.sum(w * nx[:, None], -1), 0)
+    cq = jnp.maximum(-jnp.sum(w * nq[None], -1), 0)
+    return cx * cq * areas[None] / (jnp.pi * r2 + areas[None])  # the areas are > 0: no 0 / 0
+
+
+def radiosity(inter: Interreflection, lights, kd, *, directional=None, shadow_maps=None):
+    """The patches' radiosity float [Q, 3] under ``lights`` (:class:`jaxshade.PointLights`) and
+    ``directional`` (or None), shadowed by ``shadow_maps`` (or None), of diffuse reflectance ``kd``
+    (float [] or [3]) times the patch colors; in the patches' dtype."""
+    dt = inter.positions.dtype
+    white = Material(ka=0.0, kd=1.0, ks=0.0)
+    e = light_factors(inter.positions, inter.normals, jnp.zeros(3, dt), lights, white, 0.0, terms=("diffuse",),
+                      directional=directional, shadow_maps=shadow_maps)["diffuse"]
+    rho = jnp.asarray(kd, dt) * inter.colors.astype(dt)
+    L = rho * e
+    g = inter.g_pp.astype(dt)
+    for _ in range(inter.bounces - 1):
+        L = rho * (e + g @ L)
+    return L
+
+
+@pytree_dataclass
+class PatchFormFactors:
+    """The form factors of S fixed shaded points (a fit's samples), computed once (:func:`sample_form_factors`).
+
+    Attributes:
+      interreflection: the :class:`Interreflection` they gather from.
+      weights: float [S, k] (k = Q, or the patches' ``top_k``).
+      index: int32 [S, k] the patch of each weight, or None (``top_k`` None: weights are every patch's, in order).
+    """
+
+    interreflection: Interreflection
+    weights: jnp.ndarray
+    index: Optional[jnp.ndarray] = None
+
+    def take(self, rows) -> "PatchFormFactors":
+        """The form factors of the points ``rows`` (int [S'])."""
+        return PatchFormFactors(interreflection=self.interreflection, weights=self.weights[rows],
+                                index=None if self.index is None else self.index[rows])
+
+
+def _weights(inter: Interreflection, points, normals):
+    """(weights [X, k], index [X, k] or None) of points [X, 3] (normals [X, 3], any length)."""
+    dt = points.dtype
+    g = form_factors(points, safe_normalize(normals), inter.positions.astype(dt), inter.normals.astype(dt),
+                     inter.areas.astype(dt))
+    if inter.top_k is None or inter.top_k >= g.shape[1]:
+        return g, None
+    return jax.lax.top_k(g, inter.top_k)
+
+
+def _contract(weights, index, L):
+    """float [X, 3]: the light gathered through weights [X, k] (index [X, k] or None) from L [Q, 3]."""
+    if index is None:
+        return weights @ L
+    return jnp.einsum("xk,xkc->xc", weights, L[index])
+
+
+def _chunked(fn, points, normals, chunk: int):
+    """``fn(points, normals)`` of flat points [X, 3], ``chunk`` at a time (jax.lax.map; padding rows 0)."""
+    X = points.shape[0]
+    n = max(1, -(-X // chunk))
+    pad = n * chunk - X
+    p, nrm = (jnp.pad(a, ((0, pad), (0, 0))).reshape(n, chunk, 3) for a in (points, normals))
+    out = jax.lax.map(lambda a: fn(*a), (p, nrm))
+    return jax.tree_util.tree_map(lambda o: o.reshape((n * chunk,) + o.shape[2:])[:X], out)
+
+
+def sample_form_factors(inter: Interreflection, points, normals, *, chunk: int = CHUNK) -> PatchFormFactors:
+    """The form factors of fixed points float [S, 3] (normals [S, 3]) to the patches, ``chunk`` points at a
+    time: what a fit of fixed geometry computes once (its G-buffer's samples)."""
+    w, i = jax.jit(lambda a, b: _chunked(lambda p, n: _weights(inter, p, n), a, b, chunk))(points, normals)
+    return PatchFormFactors(interreflection=inter, weights=w, index=i)
+
+
+def gather(ff: PatchFormFactors, L):
+    """float [S, 3]: the light gathered at the points of ``ff`` from the radiosity L [Q, 3]."""
+    return _contract(ff.weights.astype(L.dtype), ff.index, L)
+
+
+def gather_at(inter: Interreflection, L, points, normals, *, chunk: int = CHUNK):
+    """float [..., 3]: the light gathered at points float [..., 3] (normals [..., 3]) from the radiosity L [Q, 3],
+    the form factors computed on the fly ``chunk`` points at a time (rematerialized in the backward pass: no
+    [points, Q] matrix is kept)."""
+    shape = points.shape
+    body = jax.checkpoint(lambda p, n: _contract(*_weights(inter, p, n), L))
+    out = _chunked(body, points.reshape(-1, 3), normals.reshape(-1, 3), chunk)
+    return out.reshape(shape)
