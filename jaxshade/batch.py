@@ -189,6 +189,10 @@ def pad_scenes(scenes: Sequence[Scene], *, dummy: str = "vertex0") -> list[Scene
                          "scenes one at a time)")
     if len({s.material.coating is None for s in scenes}) > 1:
         raise SceneError("scenes of one batch must all have a Material.coating or none (one program for all)")
+    bounce = [k for k, s in enumerate(scenes) if s.interreflection is not None]
+    if bounce:
+        raise SceneError(f"scenes[{bounce[0]}] has an interreflection: a batch does not pad its patches (render "
+                         "such scenes one at a time)")
     behind = None
     if dummy == "behind":
         behind = [2 * np.asarray(s.camera.eye, np.float64) - np.asarray(s.camera.target, np.float64) for s in scenes]

@@ -175,6 +175,7 @@ def test_two_patch_sets_share_one_program():
 
 
 # ----------------------------------------------------------------------------- fits
+@pytest.mark.slow
 def test_deferred_renderer_equals_the_render():
     from fitting.objective import make_renderer
 
@@ -187,6 +188,7 @@ def test_deferred_renderer_equals_the_render():
     assert sub.data.bounce.weights.shape[0] == sub.data.mesh.verts.shape[0]
 
 
+@pytest.mark.slow
 def test_fit_recovers_kd_with_it_and_misses_without():
     """Targets rendered with the bounce light: kd and the lights fitted with it come back and explain the image;
     without it the lights move and kd rises to make up for the bounce light, and the image is not explained."""
@@ -234,6 +236,8 @@ def test_bad_uses_are_named():
     from fitting.objective import check_no_shadows, make_renderer
 
     inter = sc.replace(interreflection=js.Interreflection.from_mesh(sc.mesh, patches=16))
+    with pytest.raises(js.SceneError, match=r"scenes\[1\] has an interreflection: a batch does not pad"):
+        js.pad_scenes([sc, inter])
     with pytest.raises(js.OptionError, match="gathers the bounce light .* at its G-buffer's samples"):
         make_renderer(inter, shader="gouraud")
     with pytest.raises(js.OptionError, match="geometry fits .* do not model the bounce light"):
