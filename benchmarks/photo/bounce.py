@@ -45,8 +45,8 @@ import run as R  # noqa: E402
 import jaxshade as js  # noqa: E402
 
 P, T = R.P, R.T
-#: patches: the plane's grid (G x G) and the object's samples
-PLANE_GRID, OBJECT_PATCHES = 32, 768
+#: patches: the plane's grid (G x G) and the object's samples (run.bounce_patches)
+PLANE_GRID, OBJECT_PATCHES = R.PLANE_GRID, R.OBJECT_PATCHES
 
 
 def _unit(v):
@@ -110,26 +110,8 @@ class Bounce:
         verts, faces = np.asarray(mesh.verts, np.float64), np.asarray(mesh.faces)
         colors, normals = np.asarray(mesh.colors, np.float64), np.asarray(js.vertex_normals(mesh.verts, mesh.faces),
                                                                            np.float64)
-        n_obj = len(faces) - pb.ground_faces
         tri = verts[faces]
-        areas = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=-1)
-        rng = np.random.default_rng(seed)
-        f = rng.choice(n_obj, size=count, p=areas[:n_obj] / areas[:n_obj].sum())
-        b = rng.dirichlet(np.ones(3), size=count)
-        pos = [np.einsum("pk,pkc->pc", b, tri[f])]
-        nrm = [_unit(np.einsum("pk,pkc->pc", b, normals[faces[f]]))]
-        col = [np.einsum("pk,pkc->pc", b, colors[faces[f]])]
-        area = [np.full(count, areas[:n_obj].sum() / count)]
-        if pb.ground_faces:
-            pv = verts[np.unique(faces[n_obj:])]
-            lo, hi = pv.min(0), pv.max(0)
-            s = (np.arange(grid) + 0.5) / grid
-            gx, gz = np.meshgrid(lo[0] + s * (hi[0] - lo[0]), lo[2] + s * (hi[2] - lo[2]), indexing="ij")
-            pos.append(np.stack([gx.ravel(), np.full(gx.size, pv[:, 1].mean()), gz.ravel()], -1))
-            nrm.append(np.tile([0.0, 1.0, 0.0], (gx.size, 1)))
-            col.append(np.tile(colors[np.unique(faces[n_obj:])].mean(0), (gx.size, 1)))
-            area.append(np.full(gx.size, areas[n_obj:].sum() / gx.size))
-        pos, nrm, col, area = (np.concatenate(x) for x in (pos, nrm, col, area))
+        pos, nrm, area, col = R.bounce_patches(pb, grid=grid, count=count, seed=seed)
         pixels, cols, gs, shapes = [], [], [], []
         for cam in pb.cameras:
             fr = js.render_with_fragments(pb.scene.replace(camera=cam), shader="phong")[1]

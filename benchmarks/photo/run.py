@@ -14,7 +14,9 @@ Model options (all on: "matching"): the falloff (``PointLights(attenuation="inve
 directional light and the environment, cast shadows (``jaxshade.Shadows``, 128 texels a cube face), the
 target's encoding, a mask (the alpha channel; mixed-coverage edge pixels left out), and on rough plastic the
 coating's diffuse lobe (``jaxshade.Coating`` at the plastic's IOR 1.5 and GGX roughness, which the user is
-taken to know: held fixed, not fitted). On the first
+taken to know: held fixed, not fitted), and on Lambertian problems with a ground plane the bounce light between
+the object and the plane (``jaxshade.Interreflection``: :func:`bounce_patches`, 3 bounces; point and directional
+lights, the environment's bounce is not modelled). On the first
 ``--ablation-problems`` (the quick set) each option is switched off in turn on the same targets, to show what
 it buys:
 
@@ -22,7 +24,9 @@ it buys:
 * ``no-shadows``: the model casts none;
 * ``srgb-as-linear``: the PNG's values taken for linear radiance (PNG input only);
 * ``no-mask``: every pixel compared (the environment's own radiance behind the object, or black);
-* ``no-coating``: rough plastic fitted with a Lambertian diffuse lobe (rough-plastic problems only).
+* ``no-coating``: rough plastic fitted with a Lambertian diffuse lobe (rough-plastic problems only);
+* ``no-bounce``: no interreflection (problems the matching model gives it to); ``bounce``: the opposite, on
+  the problems with a plane it does not (rough plastic: the bounce is Lambertian, without the plastic's lobe).
 
 Reported per problem and fit: the light direction error (degrees; for a point light, its direction from the
 object's center), the light distance error (relative), the kd error (relative to the truth's ``kd_effective``:
@@ -54,7 +58,7 @@ import fitting  # noqa: E402
 import jaxshade as js  # noqa: E402
 
 #: model options switched off one at a time (see the module docstring)
-ABLATIONS = ("no-falloff", "no-shadows", "srgb-as-linear", "no-mask", "no-coating")
+ABLATIONS = ("no-falloff", "no-shadows", "srgb-as-linear", "no-mask", "no-coating", "no-bounce", "bounce")
 #: the goals: light directions within 2 degrees and kd within 3%
 GOAL_DEG, GOAL_KD = 2.0, 0.03
 #: a pixel is compared when its coverage is at least this (mixed edge pixels are left out)
@@ -67,6 +71,53 @@ FIT_OPTIONS = dict(steps=120, starts=16, keep=4, refine=20, restarts=0, polish=1
 #: the model's shadow maps: 128 texels a cube face (a shadow edge then moves by 1/128 of the face's 90 degrees;
 #: 256 texels cost 2-4x the refinement's time for problems with three lights)
 SHADOWS = js.Shadows(resolution=128)
+#: the bounce light's patches: a G x G grid on the ground plane and area-weighted samples of the object
+PLANE_GRID, OBJECT_PATCHES = 32, 768
+#: the surfaces whose matching model has the bounce light (a rough plastic's would need the plastic's lobe)
+BOUNCE_SURFACES = ("lambertian",)
+
+
+def bounce_patches(pb: P.PhotoProblem, *, grid: int = PLANE_GRID, count: int = OBJECT_PATCHES, seed: int = 0):
+    """The patches of problem ``pb``'s object and plane (float64 NumPy): positions, normals [Q, 3], areas [Q],
+    colors [Q, 3]. The object: ``count`` area-weighted samples of its triangles (interpolated vertex normal and
+    color, an equal share of its area); the plane: a ``grid`` x ``grid`` grid over its extent (its normal +y, the
+    mean of its vertex colors)."""
+    mesh = pb.scene.mesh
+    verts, faces = np.asarray(mesh.verts, np.float64), np.asarray(mesh.faces)
+    colors = np.asarray(mesh.colors, np.float64)
+    normals = np.asarray(js.vertex_normals(mesh.verts, mesh.faces), np.float64)
+    n_obj = len(faces) - pb.ground_faces
+    tri = verts[faces]
+    areas = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=-1)
+    rng = np.random.default_rng(seed)
+    f = rng.choice(n_obj, size=count, p=areas[:n_obj] / areas[:n_obj].sum())
+    b = rng.dirichlet(np.ones(3), size=count)
+    unit = lambda v: v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)  # noqa: E731
+    pos = [np.einsum("pk,pkc->pc", b, tri[f])]
+    nrm = [unit(np.einsum("pk,pkc->pc", b, normals[faces[f]]))]
+    col = [np.einsum("pk,pkc->pc", b, colors[faces[f]])]
+    area = [np.full(count, areas[:n_obj].sum() / count)]
+    if pb.ground_faces:
+        pv = verts[np.unique(faces[n_obj:])]
+        lo, hi = pv.min(0), pv.max(0)
+        s = (np.arange(grid) + 0.5) / grid
+        gx, gz = np.meshgrid(lo[0] + s * (hi[0] - lo[0]), lo[2] + s * (hi[2] - lo[2]), indexing="ij")
+        pos.append(np.stack([gx.ravel(), np.full(gx.size, pv[:, 1].mean()), gz.ravel()], -1))
+        nrm.append(np.tile([0.0, 1.0, 0.0], (gx.size, 1)))
+        col.append(np.tile(colors[np.unique(faces[n_obj:])].mean(0), (gx.size, 1)))
+        area.append(np.full(gx.size, areas[n_obj:].sum() / gx.size))
+    pos, nrm, col, area = (np.concatenate(x) for x in (pos, nrm, col, area))
+    return pos, nrm, area, col
+
+
+def has_bounce(pb: P.PhotoProblem, option: str) -> bool:
+    """Whether the model of ``option`` has the bounce light on problem ``pb`` (a plane and a point or
+    directional light needed; the matching model on :data:`BOUNCE_SURFACES`)."""
+    if not pb.ground_faces or (not pb.scene.lights.num_lights and pb.scene.directional is None):
+        return False
+    if option == "bounce":
+        return True
+    return option != "no-bounce" and pb.surface in BOUNCE_SURFACES
 
 
 def start_scene(pb: P.PhotoProblem, option: str) -> js.Scene:
@@ -93,6 +144,9 @@ def start_scene(pb: P.PhotoProblem, option: str) -> js.Scene:
                      material=js.Material(ka=0.0, kd=0.5, ks=0.3, n=10.0, coating=coating))
     if pb.shadows and option != "no-shadows":
         out = out.replace(shadows=SHADOWS)
+    if has_bounce(pb, option):
+        out = out.replace(interreflection=js.Interreflection.from_patches(
+            *(x.astype(np.float32) for x in bounce_patches(pb)), bounces=3))
     return out
 
 
@@ -239,6 +293,10 @@ def main(argv=None) -> int:
                          "set's seven lead the full set; its first four have a point light, a directional light, "
                          "an environment, both surfaces, a plane and self-shadowing); 0: none")
     ap.add_argument("--sources", default="exr,png", help="comma list of exr, png")
+    ap.add_argument("--problems", default="", help="comma list of problem indices (default: all of the set)")
+    ap.add_argument("--options", default="",
+                    help="comma list of model options to fit (default: matching, and the ablations on the first "
+                         "--ablation-problems problems)")
     ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "photo"),
                     help="output stem (.md and .json are written; every fit is appended to .jsonl as it ends)")
     ap.add_argument("--start", type=int, default=0,
@@ -251,6 +309,8 @@ def main(argv=None) -> int:
         return 2
     t0 = time.perf_counter()
     pbs = P.photo_problems(quick=args.quick, count=args.count, spp=args.spp)
+    if args.problems:
+        pbs = [pbs[int(k)] for k in args.problems.split(",")]
     if args.from_log:
         with open(args.out + ".jsonl") as f:
             rows = [json.loads(line) for line in f if line.strip()]
@@ -268,12 +328,18 @@ def main(argv=None) -> int:
         for source in sources:
             options = ["matching"] + ([o for o in ABLATIONS if o != "srgb-as-linear" or source == "png"]
                                       if k < args.ablation_problems else [])
+            if args.options:
+                options = args.options.split(",")
             for option in options:
                 if option == "no-falloff" and not pb.scene.lights.num_lights:
                     continue
                 if option == "no-shadows" and not pb.shadows:
                     continue
                 if option == "no-coating" and pb.surface != "roughplastic":
+                    continue
+                if option == "no-bounce" and not has_bounce(pb, "matching"):
+                    continue
+                if option == "bounce" and (has_bounce(pb, "matching") or not has_bounce(pb, "bounce")):
                     continue
                 warm = option == "matching" and source == sources[0]
                 row = fit_one(pb, tgt, source=source, option=option, warm=warm)
