@@ -50,6 +50,7 @@ import jaxshade as js
 from jaxshade import Camera, Material, Mesh, OptionError, PointLights, Scene, SceneError
 from jaxshade._jit import program_jit
 from jaxshade.color import check_encoding, encode, linear_to_srgb_numpy
+from jaxshade.interreflection import PatchFormFactors, gather, radiosity, sample_form_factors
 from jaxshade.lighting import coated_lobe
 from jaxshade.raster.edges import edge_blends, plan_topology
 from jaxshade.shading import shade_points
@@ -285,6 +286,9 @@ class RenderData:
         (:func:`jaxshade.shadows.environment_transfer`), when the scene's shadows have ``environment``
         directions and it has an environment: computed once, used in every phase of the fit (the search's
         model too, which casts no shadow of its lights), whatever the environment's coefficients.
+      bounce: the form factors of the G-buffer's samples to the scene's interreflection patches
+        (:class:`jaxshade.interreflection.PatchFormFactors`, one row per vertex of ``mesh``), computed once, when
+        the scene has ``interreflection``; each step shades the patches and gathers their radiosity.
     """
 
     mesh: Mesh
@@ -301,6 +305,7 @@ class RenderData:
     environment: js.Environment | None = None
     occluders: Mesh | None = None
     transfer: jnp.ndarray | None = None
+    bounce: PatchFormFactors | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -404,15 +409,17 @@ class Renderer:
             o_bgw[v, :len(s_v)] = bgw[v, s_v]
             o_real[v, :len(s_v)] = True
             pixel[v, :len(s_v)] = self.pixel[v, s_v]
-        mesh, normals, transfer = d.mesh, d.normals, d.transfer
+        mesh, normals, transfer, bounce = d.mesh, d.normals, d.transfer, d.bounce
         if self.config.gbuffer:
             q = o_fid.reshape(-1)
             new = np.arange(q.shape[0], dtype=np.int32)
             mesh = Mesh(verts=d.mesh.verts[q], faces=np.stack([new, new, new], -1), colors=d.mesh.colors[q])
             normals = d.normals[q]
             transfer = None if transfer is None else transfer[q]
+            bounce = None if bounce is None else bounce.take(q)
             o_fid = new.reshape(V, Ks)
-        data = dataclasses.replace(d, mesh=mesh, normals=normals, transfer=transfer, face_id=jnp.asarray(o_fid),
+        data = dataclasses.replace(d, mesh=mesh, normals=normals, transfer=transfer, bounce=bounce,
+                                   face_id=jnp.asarray(o_fid),
                                    bary=jnp.asarray(o_bary), weight=jnp.asarray(o_w), slot=jnp.asarray(o_slot),
                                    bg_weight=jnp.asarray(o_bgw), real=jnp.asarray(o_real))
         return dataclasses.replace(self, data=data, pixel=pixel, counts=tuple(len(s_) for s_ in sel))
@@ -455,6 +462,10 @@ def predict(config: RenderConfig, data: RenderData, material: Material, lights: 
     maps = extra.get("shadow_maps")
     if maps is None and config.shadows is not None:
         maps = draw_maps(config, data, lights, directional)
+    indirect = None
+    if data.bounce is not None and "diffuse" in config.terms:  # the patches' radiosity, once for every view
+        L = radiosity(data.bounce.interreflection, lights, material.kd, directional=directional, shadow_maps=maps)
+        indirect = gather(data.bounce, L)  # [V_m, 3]: one row per G-buffer sample
 
     def one_view(cam, fid, bary, w, slot, bgw):
         sc = Scene(mesh=data.mesh, camera=cam, lights=lights, material=material, ambient=ambient,
@@ -464,7 +475,7 @@ def predict(config: RenderConfig, data: RenderData, material: Material, lights: 
         if config.gbuffer:  # sample k of the G-buffer is vertex fid[k] of data.mesh: light it directly
             transfer = None if data.transfer is None else data.transfer[fid]
             col = shade_points(sc, data.mesh.verts[fid], normals[fid], data.mesh.colors[fid], transfer=transfer,
-                               **kw)  # [K, 3]
+                               indirect=None if indirect is None else indirect[fid], **kw)  # [K, 3]
         else:
             col = js.shade(sc, fid, bary, shader=config.shader, normals=normals, **kw)  # [K, 3]
         if gain is not None:
@@ -672,7 +683,9 @@ def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader:
                       directional=scene.directional, environment=scene.environment,
                       occluders=None if scene.shadows is None else Mesh(verts=scene.mesh.verts,
                                                                         faces=scene.mesh.faces),
-                      transfer=transfer)
+                      transfer=transfer,
+                      bounce=None if scene.interreflection is None else sample_form_factors(
+                          js.cast_scene(scene, dt).interreflection, data_mesh.verts, normals))
     jax.block_until_ready(data)
     config = RenderConfig(shader=run_shader, terms=terms, gbuffer=shader in GBUFFER_SHADERS,
                           tint_specular=tint_specular, gate_specular=gate_specular, one_per_sample=packed.one,
@@ -701,7 +714,12 @@ def environment_transfer_once(scene: Scene, points, normals) -> jnp.ndarray:
 
 def check_no_shadows(scene: Scene) -> None:
     """Geometry fits render every stage with a scene they rebuild, and do not draw ``Scene.shadows`` yet: they
-    refuse it rather than fit a scene they would render unshadowed (appearance fits draw them)."""
+    refuse it rather than fit a scene they would render unshadowed (appearance fits draw them); nor the bounce
+    light (``Scene.interreflection``: its patches are fixed geometry)."""
+    if scene.interreflection is not None:
+        raise OptionError("geometry fits (camera, pose, vertices) do not model the bounce light "
+                          "(Scene.interreflection: its patches do not follow the geometry): fit the geometry with "
+                          "scene.replace(interreflection=None), then the appearance with it")
     if scene.shadows is not None:
         raise OptionError("geometry fits (camera, pose, vertices) do not model cast shadows (Scene.shadows) yet: "
                           "fit the geometry with scene.replace(shadows=None), then the appearance with shadows")
@@ -716,6 +734,9 @@ def _checked_inputs(scene: Scene, cameras, coverage, shader: str, terms):
         raise OptionError(f"fit expects a jaxshade.Scene, got {type(scene).__name__}")
     cover = coverage_function(coverage)
     check_shader(shader, scene)
+    if scene.interreflection is not None and shader not in GBUFFER_SHADERS:
+        raise OptionError(f"a fit gathers the bounce light (Scene.interreflection) at its G-buffer's samples: "
+                          f"shader {shader!r} has none, choose one of {GBUFFER_SHADERS}")
     terms = parse_terms(terms)
     cams = as_camera_list(cameras, scene)
     js.validate_scene(scene)

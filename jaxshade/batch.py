@@ -192,6 +192,10 @@ def pad_scenes(scenes: Sequence[Scene], *, dummy: str = "vertex0") -> list[Scene
     lobes = sorted({s.material.specular for s in scenes})
     if len(lobes) > 1:
         raise SceneError(f"scenes of one batch must share Material.specular (one program for all), got {lobes}")
+    bounce = [k for k, s in enumerate(scenes) if s.interreflection is not None]
+    if bounce:
+        raise SceneError(f"scenes[{bounce[0]}] has an interreflection: a batch does not pad its patches (render "
+                         "such scenes one at a time)")
     behind = None
     if dummy == "behind":
         behind = [2 * np.asarray(s.camera.eye, np.float64) - np.asarray(s.camera.target, np.float64) for s in scenes]
