@@ -286,6 +286,10 @@ class RenderData:
         (:func:`jaxshade.shadows.environment_transfer`), when the scene's shadows have ``environment``
         directions and it has an environment: computed once, used in every phase of the fit (the search's
         model too, which casts no shadow of its lights), whatever the environment's coefficients.
+      reflection: float [V_m, 9], the environment's reflection transfer of the GGX lobe at each G-buffer sample
+        (:func:`jaxshade.ggx_reflection_transfer`, its eye the sample's view's), when the material has
+        ``specular="ggx"``, the scene an environment and the fit the specular term: computed once (the coating
+        is held fixed in fits), whatever the environment's coefficients.
       bounce: the form factors of the G-buffer's samples to the scene's interreflection patches
         (:class:`jaxshade.interreflection.PatchFormFactors`, one row per vertex of ``mesh``), computed once, when
         the scene has ``interreflection``; each step shades the patches and gathers their radiosity.
@@ -305,6 +309,7 @@ class RenderData:
     environment: js.Environment | None = None
     occluders: Mesh | None = None
     transfer: jnp.ndarray | None = None
+    reflection: jnp.ndarray | None = None
     bounce: PatchFormFactors | None = None
 
 
@@ -409,16 +414,18 @@ class Renderer:
             o_bgw[v, :len(s_v)] = bgw[v, s_v]
             o_real[v, :len(s_v)] = True
             pixel[v, :len(s_v)] = self.pixel[v, s_v]
-        mesh, normals, transfer, bounce = d.mesh, d.normals, d.transfer, d.bounce
+        mesh, normals, transfer, reflection, bounce = d.mesh, d.normals, d.transfer, d.reflection, d.bounce
         if self.config.gbuffer:
             q = o_fid.reshape(-1)
             new = np.arange(q.shape[0], dtype=np.int32)
             mesh = Mesh(verts=d.mesh.verts[q], faces=np.stack([new, new, new], -1), colors=d.mesh.colors[q])
             normals = d.normals[q]
             transfer = None if transfer is None else transfer[q]
+            reflection = None if reflection is None else reflection[q]
             bounce = None if bounce is None else bounce.take(q)
             o_fid = new.reshape(V, Ks)
-        data = dataclasses.replace(d, mesh=mesh, normals=normals, transfer=transfer, bounce=bounce,
+        data = dataclasses.replace(d, mesh=mesh, normals=normals, transfer=transfer, reflection=reflection,
+                                   bounce=bounce,
                                    face_id=jnp.asarray(o_fid),
                                    bary=jnp.asarray(o_bary), weight=jnp.asarray(o_w), slot=jnp.asarray(o_slot),
                                    bg_weight=jnp.asarray(o_bgw), real=jnp.asarray(o_real))
@@ -475,7 +482,8 @@ def predict(config: RenderConfig, data: RenderData, material: Material, lights: 
         if config.gbuffer:  # sample k of the G-buffer is vertex fid[k] of data.mesh: light it directly
             transfer = None if data.transfer is None else data.transfer[fid]
             col = shade_points(sc, data.mesh.verts[fid], normals[fid], data.mesh.colors[fid], transfer=transfer,
-                               indirect=None if indirect is None else indirect[fid], **kw)  # [K, 3]
+                               indirect=None if indirect is None else indirect[fid],
+                               reflection=None if data.reflection is None else data.reflection[fid], **kw)  # [K, 3]
         else:
             col = js.shade(sc, fid, bary, shader=config.shader, normals=normals, **kw)  # [K, 3]
         if gain is not None:
@@ -683,7 +691,7 @@ def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader:
                       directional=scene.directional, environment=scene.environment,
                       occluders=None if scene.shadows is None else Mesh(verts=scene.mesh.verts,
                                                                         faces=scene.mesh.faces),
-                      transfer=transfer,
+                      transfer=transfer, reflection=_reflection_once(scene, cams, data_mesh, normals, shader, terms),
                       bounce=None if scene.interreflection is None else sample_form_factors(
                           js.cast_scene(scene, dt).interreflection, data_mesh.verts, normals))
     jax.block_until_ready(data)
@@ -710,6 +718,24 @@ def environment_transfer_once(scene: Scene, points, normals) -> jnp.ndarray:
     maps = draw_for(Scene(mesh=scene.mesh, camera=scene.camera, environment=scene.environment, shadows=s),
                     report=True)
     return _transfer_jit(maps, jnp.asarray(points), jnp.asarray(normals), scene.material.coating)
+
+
+@program_jit
+def _reflection_jit(points, normals, eyes, coating):
+    return js.ggx_reflection_transfer(normals, eyes - points, coating)
+
+
+def _reflection_once(scene: Scene, cams, data_mesh: Mesh, normals, shader: str, terms) -> jnp.ndarray | None:
+    """float [V_m, 9]: the GGX lobe's environment reflection transfer at the G-buffer's samples (row r is view
+    ``r // K``'s), or None where the steps reflect no environment (no GGX lobe, no environment, no specular term)
+    or shade the scene's mesh (flat, gouraud: computed in the step)."""
+    mat = scene.material
+    if (shader not in GBUFFER_SHADERS or mat.specular != "ggx" or scene.environment is None
+            or "specular" not in terms):
+        return None
+    points = jnp.asarray(data_mesh.verts)
+    eyes = np.repeat(np.stack([np.asarray(c.eye, points.dtype) for c in cams]), points.shape[0] // len(cams), 0)
+    return _reflection_jit(points, jnp.asarray(normals), jnp.asarray(eyes), mat.coating)
 
 
 def check_no_shadows(scene: Scene) -> None:

@@ -29,7 +29,16 @@ from .color import ENCODINGS, linear_to_srgb, srgb_to_linear
 from .errors import CapacityWarning, CompileLimitError, OptionError, SceneError
 from .interpolate import interpolate
 from .interreflection import Interreflection
-from .lighting import COATING_FIT, TERMS, coating_factor, ggx_specular, light_factors, spot_factor
+from .lighting import (
+    COATING_FIT,
+    GGX_REFLECTION_SAMPLES,
+    TERMS,
+    coating_factor,
+    ggx_reflection_transfer,
+    ggx_specular,
+    light_factors,
+    spot_factor,
+)
 from .mesh import face_normals, load_mesh, save_mesh, vertex_normals
 from .raster import WINDOW_SIZES, Fragments, RasterPlan, plan_raster, rasterize
 from .raster.cull import culling_is_exact
@@ -69,7 +78,7 @@ __all__ = [
     "rasterize", "plan_raster", "RasterPlan", "Fragments", "WINDOW_SIZES", "culling_is_exact",
     "Soft", "SOFT_MODES", "SoftFragments", "soft_fragments", "composite_soft",
     "interpolate", "shade", "shade_points", "light_factors", "coating_factor", "COATING_FIT", "ggx_specular",
-    "spot_factor",
+    "ggx_reflection_transfer", "GGX_REFLECTION_SAMPLES", "spot_factor",
     "sample_bilinear", "composite",
     # the bounce light
     "Interreflection",

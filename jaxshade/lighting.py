@@ -20,8 +20,10 @@ A material with a :class:`jaxshade.Coating` (a plastic) sees its diffuse term th
 (:func:`coating_factor`, 1 at normal incidence); the environment's irradiance is then that of the lobe
 ``f(c) max(c, 0)`` (:func:`coated_band_weights`). The highlight stays the Phong lobe unless the material asks
 for the coating's own reflection, ``Material(specular="ggx")``: ``ks * sum_j a_j I_j * g_j`` with the
-Cook-Torrance lobe ``g = pi D(H) F(V . H) G(L, V) / (4 N . V)`` (:func:`ggx_specular`; the environment adds no
-highlight with either lobe).
+Cook-Torrance lobe ``g = pi D(H) F(V . H) G(L, V) / (4 N . V)`` (:func:`ggx_specular`). With that lobe an
+environment is reflected too: ``ks sum_lm L_lm S_lm`` with the reflection transfer ``S_lm = int Y_lm(w) g(w) / pi
+dw`` (:func:`ggx_reflection_transfer`, a fixed quadrature of the lobe; the environment's band limit makes it
+smooth). The Phong highlight reflects no environment.
 
 The functions return the three light *factors* separately; how they combine
 with the surface color is the shader's business (:mod:`jaxshade.shading`):
@@ -40,19 +42,21 @@ clipped pixel) would then be NaN in the image or its gradient (regression:
 """
 from __future__ import annotations
 
+import math
 from typing import Iterable
 
 import jax.numpy as jnp
 import numpy as np
 
-from .environment import sh_irradiance
+from .environment import sh_basis, sh_irradiance
 from .errors import OptionError
 from .numerics import safe_pow, safe_rsqrt, tiny
 from .shadows import environment_transfer, visibility
 from .types import Coating, Material, PointLights
 
 __all__ = ["TERMS", "parse_terms", "light_factors", "fresnel_transmittance", "coating_factor", "coated_band_weights",
-           "coated_lobe", "COATING_FIT", "ggx_specular", "GGX_MIN_ALPHA", "spot_factor"]
+           "coated_lobe", "COATING_FIT", "ggx_specular", "GGX_MIN_ALPHA", "ggx_reflection_transfer",
+           "GGX_REFLECTION_SAMPLES", "spot_factor"]
 
 TERMS = ("ambient", "diffuse", "specular")
 
@@ -225,6 +229,85 @@ def _ggx(ndl, ndv, ndh, vdh, terms):
     return jnp.where((ndl > 0) & (ndv > 0), lobe, 0.0)
 
 
+#: half vectors per point of :func:`ggx_reflection_transfer`'s quadrature (a fixed lattice: the same at every point)
+GGX_REFLECTION_SAMPLES = 64
+_GOLDEN = (math.sqrt(5) - 1) / 2
+
+
+def _lobe_lattice(samples: int):
+    """(r, cos phi, sin phi) float64 [S]: a 2-D Fibonacci lattice on the unit disk (``r = sqrt(u)``, ``u`` and
+    ``phi / 2 pi`` the lattice on [0, 1)^2: low discrepancy, deterministic)."""
+    i = np.arange(samples)
+    phi = 2 * np.pi * np.mod(i * _GOLDEN, 1.0)
+    return np.sqrt((i + 0.5) / samples), np.cos(phi), np.sin(phi)
+
+
+def ggx_reflection_transfer(normals, views, coating: Coating, *, samples: int = GGX_REFLECTION_SAMPLES):
+    """The environment's reflection transfer float [..., 9] of the coating's GGX lobe: ``S_lm = int Y_lm(w)
+    g(w) / pi dw`` with ``g`` :func:`ggx_specular` (per unit radiance, jaxshade's units), so that an environment
+    of coefficients ``L`` [9, 3] reflects the radiance ``sum_lm S_lm L_lm`` (times ``ks``). No visibility: the
+    reflected directions see the environment (an object's reflection of itself or of a plane is left out).
+
+    Quadrature: ``samples`` half vectors ``H`` drawn from the distribution of the normals visible from ``V``
+    (Heitz 2018, "Sampling the GGX distribution of visible normals") by a fixed lattice (the same at every
+    point), ``w = reflect(V, H)``, each weighted by ``g / (pi pdf(w)) = F(V . H) G1(w)`` (0 where ``N . w <= 0``),
+    a weight in [0, 1]. The integrand is that weight times a polynomial of degree 2 (the basis), so a few dozen
+    samples come close to the integral (the test bounds the error against a dense quadrature); the lattice
+    moves smoothly with the roughness, so the transfer is differentiable in it, in the IOR, the normals and the
+    views.
+
+    Args:
+      normals: float [..., 3] normals (normalized here; a zero normal reflects nothing).
+      views: float [..., 3] directions to the eye (normalized here).
+      coating: :class:`Coating`: its roughness (GGX alpha, floored at :data:`GGX_MIN_ALPHA`) and IOR.
+      samples: static, the quadrature's size.
+    """
+    dt = jnp.result_type(normals)
+    N = [c[None] for c in _normalize(_components(normals))]  # [1, ...]
+    V = [c[None] for c in _normalize(_components(views.astype(dt)))]
+    return _reflection(N, V, _ggx_terms(coating, dt), int(samples))
+
+
+def _reflection(N, V, terms, samples):
+    """:func:`ggx_reflection_transfer` of unit normals and view directions (x, y, z lists of [1, ...] arrays)."""
+    a2, eta = terms
+    alpha = jnp.sqrt(a2)
+    dt = N[0].dtype
+    r, cphi, sphi = (jnp.asarray(x, dt).reshape((-1,) + (1,) * (N[0].ndim - 1)) for x in _lobe_lattice(samples))
+    # an orthonormal frame (T, B, N) per point (Duff et al. 2017: no division by a small number, either sign)
+    sign = jnp.where(N[2] >= 0, 1.0, -1.0).astype(dt)
+    a = -1 / (sign + N[2])
+    b = N[0] * N[1] * a
+    T = [1 + sign * N[0] * N[0] * a, sign * b, -sign * N[0]]
+    B = [b, sign + N[1] * N[1] * a, -N[1]]
+    ndv = _dot(N, V)
+    # the visible normals' distribution (Heitz 2018): the view stretched by alpha, a disk warped toward it
+    vh = _normalize([alpha * _dot(V, T), alpha * _dot(V, B), jnp.maximum(ndv, 0.0)])
+    len2 = vh[0] * vh[0] + vh[1] * vh[1]
+    # NaN shim: the view along the normal has no azimuth (len2 = 0); any tangent serves there
+    turn = len2 > tiny(dt)
+    inv = safe_rsqrt(jnp.maximum(len2, tiny(dt)))
+    t1 = [jnp.where(turn, -vh[1] * inv, 1.0), jnp.where(turn, vh[0] * inv, 0.0), jnp.zeros_like(len2)]
+    t2 = [vh[1] * t1[2] - vh[2] * t1[1], vh[2] * t1[0] - vh[0] * t1[2], vh[0] * t1[1] - vh[1] * t1[0]]
+    p1, p2 = r * cphi, r * sphi
+    mix = (1 + vh[2]) / 2
+    p2 = (1 - mix) * jnp.sqrt(jnp.maximum(1 - p1 * p1, 0.0)) + mix * p2
+    p3 = jnp.sqrt(jnp.maximum(1 - p1 * p1 - p2 * p2, 0.0))
+    hn = [p1 * t1[k] + p2 * t2[k] + p3 * vh[k] for k in range(3)]  # the stretched normal, local frame
+    hl = _normalize([alpha * hn[0], alpha * hn[1], jnp.maximum(hn[2], 0.0)])
+    H = [hl[0] * T[k] + hl[1] * B[k] + hl[2] * N[k] for k in range(3)]  # [S, ...]
+    vdh = _dot(V, H)
+    W = [2 * vdh * H[k] - V[k] for k in range(3)]
+    ndl = _dot(N, W)
+    cl = jnp.clip(ndl, 0.0, 1.0)
+    # the estimator of int L g / pi under this sampling: F(V . H) G1(w), in [0, 1]
+    weight = (1 - fresnel_transmittance(jnp.clip(vdh, 0.0, 1.0), eta)) * 2 * cl / (
+        cl + jnp.sqrt(cl * cl + a2 * (1 - cl * cl)))
+    weight = jnp.where((ndl > 0) & (ndv > 0), weight, 0.0)
+    Y = sh_basis(*W)
+    return jnp.stack([jnp.mean(weight * y, axis=0) for y in Y], -1)
+
+
 def spot_factor(cos_theta, inner, outer):
     """A spot light's cone factor ``smoothstep(cos outer, cos inner, cos theta)`` float [...] (three.js's
     ``SpotLight``, with penumbra ``1 - inner / outer``): 1 within ``inner`` of the axis, 0 beyond ``outer``,
@@ -270,7 +353,7 @@ def _light_groups(P, batch, lights: PointLights, directional, dt):
 
 def light_factors(points, normals, eye, lights: PointLights, material: Material, ambient, *,
                   terms: tuple[str, ...] = TERMS, gate_specular: bool = True, directional=None, environment=None,
-                  shadow_maps=None, transfer=None, indirect=None):
+                  shadow_maps=None, transfer=None, indirect=None, reflection=None):
     """Ambient, diffuse and specular light factors at surface points.
 
     Args:
@@ -285,7 +368,8 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
         gated).
       directional: optional :class:`jaxshade.DirectionalLights` (lit like point lights, with a fixed direction).
       environment: optional :class:`jaxshade.Environment`: ``kd E(N) / pi`` joins the diffuse factor
-        (:mod:`jaxshade.environment`; no highlight).
+        (:mod:`jaxshade.environment`), and with ``Material(specular="ggx")`` its reflection the specular one
+        (:func:`ggx_reflection_transfer`; the Phong highlight reflects no environment).
       shadow_maps: optional :class:`jaxshade.ShadowMaps` of these lights: each point and directional light's
         diffuse and specular parts are multiplied by its visibility (:mod:`jaxshade.shadows`); with environment
         maps (``Shadows(environment=K)``) the environment's irradiance is ``sum_lm L_lm T_lm`` of the transfer
@@ -294,6 +378,8 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
         the maps' (or the unshadowed irradiance), with an environment.
       indirect: optional float [..., 3]: the light other surfaces send to the points (the bounce light,
         :mod:`jaxshade.interreflection`), added to the diffuse factor's sum (so times kd).
+      reflection: optional float [..., 9], the GGX reflection transfer precomputed (a fit of fixed geometry and
+        coating): used instead of computing it, with an environment and ``Material(specular="ggx")``.
     Returns:
       dict term -> float [..., 3] for each requested term (RGB factors, not clipped).
 
@@ -375,5 +461,10 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
             else:  # a zero normal reflects nothing (R would be -L; regression: test_zero_normal_reflects_nothing)
                 lobe = jnp.where(_dot(Nrm, Nrm) > 0, lobe, 0.0)
             parts.append(mix(weighted(lobe, w), I))
+        if ggx and environment is not None:  # the environment seen in the coating
+            if reflection is None:
+                reflection = _reflection(Nrm, V, ggx_terms, GGX_REFLECTION_SAMPLES)
+            refl = jnp.einsum("...k,kc->...c", reflection.astype(dt), environment.sh.astype(dt))
+            parts.append(_cap(jnp.maximum(refl, 0)))
         out["specular"] = _cap(jnp.asarray(material.ks, dt) * total(parts))
     return out

@@ -55,7 +55,7 @@ def _combine(factors: dict, color, tint_specular: bool):
 
 def shade_points(scene: Scene, points, normals, colors, *, terms=("ambient", "diffuse", "specular"),
                  tint_specular: bool = False, gate_specular: bool = True, shadow_maps=None, transfer=None,
-                 indirect=None):
+                 indirect=None, reflection=None):
     """RGB of surface points lit with the scene's lights and material (deferred shading of a G-buffer).
 
     Args:
@@ -68,6 +68,8 @@ def shade_points(scene: Scene, points, normals, colors, *, terms=("ambient", "di
       indirect: optional float [..., 3]: the bounce light gathered at the points (:func:`jaxshade.light_factors`);
         by default, with ``scene.interreflection``, the patches' radiosity is computed here and gathered at
         the points (:mod:`jaxshade.interreflection`).
+      reflection: optional float [..., 9], the GGX lobe's precomputed environment reflection transfer at the
+        points (:func:`jaxshade.lighting.ggx_reflection_transfer`; see :func:`jaxshade.light_factors`).
     Returns:
       float [..., 3], unclipped.
     """
@@ -81,7 +83,7 @@ def shade_points(scene: Scene, points, normals, colors, *, terms=("ambient", "di
     f = light_factors(points, normals, scene.camera.eye, scene.lights, scene.material, scene.ambient,
                       terms=terms, gate_specular=gate_specular, directional=scene.directional,
                       environment=scene.environment, shadow_maps=shadow_maps, transfer=transfer,
-                      indirect=indirect)
+                      indirect=indirect, reflection=reflection)
     return _combine(f, colors, tint_specular)
 
 

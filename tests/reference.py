@@ -30,7 +30,8 @@ Conventions (the documented ones, reimplemented from the text):
   from Snell's law, c_e^2 = c^2 + s sin^2, (s, b) interpolated in the documented table of the roughness; the
   environment's irradiance the quadrature of L(w) f(n.w) max(n.w, 0).
 * ``Material(specular="ggx")``: the highlight pi D F G1(l) G1(v) / (4 cos_v) of the coating's alpha and IOR
-  (:func:`ggx_reference`: D and G1 in the tan^2 form, F by Snell's law at V.H), no environment highlight.
+  (:func:`ggx_reference`: D and G1 in the tan^2 form, F by Snell's law at V.H); an environment is reflected
+  through the same lobe, ``int L(w) g(w) / pi dw`` by quadrature over the sphere (:func:`reflection_by_integration`).
 * shaders flat / gouraud / phong / texture, any subset of the light terms, the
   main color model (specular not tinted, gated by N.L > 0) or the classic one
   (``tint_specular=True, gate_specular=False``), clip to [0, 1], background.
@@ -366,6 +367,21 @@ def irradiance_by_integration(sh, normals, samples=40000, lobe=None):
     return out
 
 
+def reflection_by_integration(sh, normals, views, alpha, ior, samples=60000):
+    """The environment's GGX reflection [K, 3] = integral of the band-limited radiance times
+    ``ggx_reference(w, V, N) / pi`` over the sphere, by quadrature on ``samples`` equal-area directions."""
+    w = sphere_directions(samples)
+    radiance = sh_basis_reference(w) @ sh  # [S, 3]
+    out = np.zeros((len(normals), 3))
+    for i in range(0, len(normals), 16):
+        n, v = normals[i:i + 16, None, :], views[i:i + 16, None, :]
+        shape = (len(n), samples, 3)
+        g = ggx_reference(np.broadcast_to(w, shape), np.broadcast_to(v, shape), np.broadcast_to(n, shape), alpha,
+                          ior)  # [k, S]
+        out[i:i + 16] = g @ radiance * (4 / samples)  # (4 pi / samples) / pi
+    return out
+
+
 #: the coating's (roughness alpha, spread s, loss b) table as docs/materials-and-lights.md gives it
 COATING_TABLE = np.array([[0.0, 0.0, 0.0], [0.02, 0.0017, 0.0014], [0.05, 0.0075, 0.0054], [0.1, 0.0210, 0.0128],
                           [0.15, 0.0359, 0.0199], [0.2, 0.0483, 0.0264], [0.25, 0.0558, 0.0328],
@@ -445,6 +461,9 @@ def _light(P, Nrm, color, a, terms, tint_specular, gate_specular):
     if a.get("env_sh") is not None and "diffuse" in terms:
         E = irradiance_by_integration(a["env_sh"], Nrm, lobe=coat)
         dif = dif + np.where(zero_normal[:, None], 0.0, np.maximum(E, 0.0)) / np.pi
+    if a.get("env_sh") is not None and a.get("specular") == "ggx" and "specular" in terms:
+        refl = reflection_by_integration(a["env_sh"], Nrm, V, max(a["coat_rough"], 1e-3), a["coat_ior"])
+        spe = spe + np.where(zero_normal[:, None], 0.0, np.maximum(refl, 0.0))
     if coat is not None:
         dif = dif * coat(np.sum(Nrm * V, axis=-1))[:, None]
     dif = a["kd"] * dif

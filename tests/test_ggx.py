@@ -3,12 +3,15 @@
 * The lobe against the NumPy reference (``reference.ggx_reference``: D and Smith's G1 in the tan^2 form, the
   Fresnel reflectance by Snell's law) at random directions, grazing and below-horizon ones included, and against
   Mitsuba's ``roughplastic`` specular part as ``benchmarks/photo/specular_fit.py`` measured it (stored here).
-* Images of the small scenes (point lights under falloff, a directional light, an environment) against the
-  reference.
+* The environment's reflection transfer (:func:`jaxshade.lighting.ggx_reflection_transfer`, a 64-sample
+  quadrature) against a dense quadrature of the reference lobe, over roughness and view angles, grazing ones
+  included.
+* Images of the small scenes (point lights under falloff, a directional light, an environment, reflected by the
+  lobe) against the reference.
 * Gradients (float64, central differences) of the roughness, the IOR, the light positions, kd and ks; finite
   values and gradients at n.l = 0, n.v = 0, opposite light and eye, a zero normal and roughness 0.
-* Effects on demand: a Phong material traces no GGX lobe and a GGX one no Phong power; two roughness values
-  share one compiled program.
+* Effects on demand: a Phong material traces no GGX lobe and a GGX one no Phong power; only a GGX material's
+  highlight reads the environment; two roughness values share one compiled program.
 * Named errors; the fit's model keeps the lobe.
 """
 from __future__ import annotations
@@ -80,13 +83,63 @@ def test_lobe_matches_mitsuba(alpha):
     assert np.abs(other / want - 1).max() > 0.1  # the roughness matters: the check can fail
 
 
+# ----------------------------------------------------------------------------- the environment's reflection
+def _transfer_by_quadrature(n, v, alpha, ior, samples=400000):
+    """float [9]: int Y_k(w) g(w) / pi dw of the reference lobe, on equal-area directions."""
+    w = ref.sphere_directions(samples)
+    g = ref.ggx_reference(w, np.broadcast_to(v, w.shape), np.broadcast_to(n, w.shape), alpha, ior)
+    return ref.sh_basis_reference(w).T @ g * (4 / samples)
+
+
+@pytest.mark.parametrize("alpha", [0.05, 0.15, 0.25, 0.35, 0.5])
+def test_reflection_transfer_matches_quadrature(alpha, x64):
+    """The 64-sample transfer against a dense quadrature at view angles 0-85 degrees (a tilted normal): band 0
+    within 1.5%, every coefficient within 3.5% of band 0's (measured: 1.2% and 3.2% at worst); with 512 samples
+    within 0.5% and 1%, so the error is the quadrature's, not the formula's."""
+    n = ref._normalize(np.array([0.2, -0.3, 0.9]))
+    tangent = ref._normalize(np.cross(n, [1.0, 0.0, 0.0]))
+    coat = js.Coating(ior=1.45, roughness=alpha)
+    for theta in (0, 30, 60, 75, 85):
+        t = np.radians(theta)
+        v = np.cos(t) * n + np.sin(t) * tangent
+        want = _transfer_by_quadrature(n, v, alpha, 1.45)
+        for samples, band0, worst in ((64, 0.015, 0.035), (512, 0.005, 0.01)):
+            got = np.asarray(js.ggx_reflection_transfer(jnp.asarray(n)[None], jnp.asarray(v)[None], coat,
+                                                        samples=samples))[0]
+            assert abs(got[0] / want[0] - 1) < band0, (theta, samples, got[0] / want[0] - 1)
+            assert np.abs(got - want).max() < worst * want[0], (theta, samples, np.abs(got - want).max() / want[0])
+    assert want[0] > 0.02  # the lobe reflects something: the check can fail
+
+
+def test_reflection_transfer_is_finite_at_the_limits(nan_checks):
+    """The view along the normal (no azimuth), at the horizon and below it, and a zero normal: finite values and
+    gradients of the roughness, the IOR and the normals; nothing reflected from below the horizon or with a zero
+    normal."""
+    N = jnp.asarray([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [0.0, 0.0, 0.0]])
+    V = jnp.asarray([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.6, 0.0, -0.8], [0.0, 0.6, -0.8], [0.0, 0.0, 1.0]])
+
+    def total(rough, ior, N):
+        return jnp.sum(js.ggx_reflection_transfer(N, V, js.Coating(ior=ior, roughness=rough)) ** 2)
+
+    for rough in (0.0, 0.3):
+        S = np.asarray(js.ggx_reflection_transfer(N, V, js.Coating(ior=1.5, roughness=rough)))
+        assert np.all(np.isfinite(S)) and S[0, 0] > 0 and S[3, 0] > 0
+        assert np.all(S[[1, 2, 4]] == 0)
+        g = jax.grad(total, argnums=(0, 1, 2))(jnp.asarray(rough), jnp.asarray(1.5), N)
+        assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
+
+
 # ----------------------------------------------------------------------------- images against the reference
 @pytest.mark.parametrize("name", ["closed_outside", "sphere"])
 def test_ggx_images_match_the_reference(name, x64):
+    """Within 3e-4: the environment's reflection (its 64-sample quadrature, up to 1.2% of a reflection of 0.01
+    to 0.03 here) sets it; the reflection itself is over 10x that."""
     sc = ggx(lit(C.SMALL_SCENES[name](np.float64)), ior=1.6, roughness=0.27, ks=0.8)
-    img, same = assert_matches_reference(sc, 1e-4)  # the reference's irradiance quadrature sets it
+    img, same = assert_matches_reference(sc, 3e-4)
     phong = C.render_small(sc.replace(material=sc.material.replace(specular="phong")))[0]
-    assert np.abs(phong - img)[same].max() > 5e-3  # the lobes differ (50x the tolerance; bright pixels clip)
+    assert np.abs(phong - img)[same].max() > 5e-3  # the lobes differ (bright pixels clip)
+    only = lambda s: C.render_small(s, terms=("specular",))[0]  # noqa: E731
+    assert np.abs(only(sc) - only(sc.replace(environment=None)))[same].max() > 3e-3  # the reflection is there
 
 
 # ----------------------------------------------------------------------------- gradients
@@ -149,6 +202,15 @@ def test_each_material_traces_only_its_lobe():
     assert counts["log"] == counts["exp"] == 0, counts
 
 
+def test_only_a_ggx_highlight_reflects_the_environment():
+    from test_effects import _hard, _leaf_used
+
+    sc = lit(js.default_scene((16, 16)), falloff=None)
+    for scene, reads in ((sc, False), (ggx(sc), True)):
+        _, used = _hard(("specular",), scene=scene)
+        assert _leaf_used(used, scene, lambda s: s.environment.sh) == reads
+
+
 def test_two_roughness_values_share_one_program():
     from test_coating import assert_one_program
 
@@ -175,6 +237,26 @@ def test_fit_model_keeps_the_lobe():
     again = np.asarray(js.render(sc.replace(material=mat, lights=lights, ambient=amb)))
     np.testing.assert_array_equal(again, np.asarray(js.render(sc)))
     assert FP.assemble({}, FP.make_spec(js.default_scene((16, 16)), ["kd"])[1])[0].specular == "phong"
+
+
+def test_deferred_renderer_reflects_the_environment():
+    """A fit's renderer (G-buffer, the reflection transfer computed once per sample with its own view's eye)
+    draws the render's image in both views and after subsetting; without the environment it draws another."""
+    from fitting.objective import make_renderer
+
+    sc = ggx(lit(js.default_scene((24, 24)), falloff=None, directional=False), roughness=0.2)
+    cams = [sc.camera, js.Camera.from_fov(eye=np.array([2.5, 1.0, 2.0], np.float32), target=np.zeros(3, np.float32),
+                                          up=np.array([0, 1, 0], np.float32), fov_y_degrees=45.0, resolution=(24, 24))]
+    r = make_renderer(sc, cams)
+    assert r.data.reflection.shape == (r.data.mesh.verts.shape[0], 9)
+    for v, cam in enumerate(cams):
+        want = np.asarray(js.render(sc.replace(camera=cam)))
+        np.testing.assert_allclose(r.render(sc.material, sc.lights, sc.ambient)[v], want, atol=2e-6)
+    sub = r.subset(200)
+    assert sub.data.reflection.shape[0] == sub.data.mesh.verts.shape[0]
+    dark = np.asarray(r.render(sc.material, sc.lights, sc.ambient, {"environment": js.Environment.constant(0.0)})[0])
+    assert np.abs(dark - np.asarray(js.render(sc))).max() > 1e-2
+    assert make_renderer(sc.replace(material=sc.material.replace(specular="phong"))).data.reflection is None
 
 
 def test_a_batch_shares_its_lobe():

@@ -160,15 +160,25 @@ def make_targets(problems, *, out_dir: str = os.path.join(ROOT, "benchmarks", ".
 
 
 # ----------------------------------------------------------------------------- cross-checks
-#: the cross-check's spheres: label -> (light kind, GGX alpha of a rough plastic or None for Lambertian)
-SPHERES = {"point": ("point", None), "directional": ("directional", None),
-           "constant environment": ("constant environment", None), "sky environment": ("sky environment", None),
-           "point, rough plastic alpha 0.25 (Phong approximation)": ("point", 0.25)}
+#: the cross-check's spheres: label -> (light kind, GGX alpha of a rough plastic or None for Lambertian, model of
+#: the plastic: "phong" (Lambertian kd and the Phong approximation of the lobe) or "coated" (the matching model:
+#: jaxshade.Coating with Material(specular="ggx"), kd the truth's effective diffuse reflectance))
+SPHERES = {"point": ("point", None, None), "directional": ("directional", None, None),
+           "constant environment": ("constant environment", None, None),
+           "sky environment": ("sky environment", None, None),
+           "point, rough plastic alpha 0.25 (Phong approximation)": ("point", 0.25, "phong"),
+           "point, rough plastic alpha 0.25 (coating and GGX lobe)": ("point", 0.25, "coated"),
+           "directional, rough plastic alpha 0.15 (coating and GGX lobe)": ("directional", 0.15, "coated"),
+           "constant environment, rough plastic alpha 0.25 (coating and GGX lobe)":
+               ("constant environment", 0.25, "coated"),
+           "sky environment, rough plastic alpha 0.15 (coating and GGX lobe)": ("sky environment", 0.15, "coated")}
 
 
-def _sphere_scene(kind: str, resolution, alpha: float | None = None) -> js.Scene:
+def _sphere_scene(kind: str, resolution, alpha: float | None = None, model: str | None = None) -> js.Scene:
     """An icosphere (radius 1, off the image center) with smooth colors under one light kind: Lambertian
-    (``alpha`` None) or with the Phong approximation of a rough plastic (``problems.phong_approximation``)."""
+    (``alpha`` None) or a rough plastic of GGX ``alpha``, modelled by the Phong approximation of its lobe
+    (``model="phong"``, ``problems.phong_approximation``) or by the matching model (``"coated"``: the coating's
+    angular factor and GGX lobe, kd 0.8 times ``problems.PLASTIC_DIFFUSE_SCALE``)."""
     rng = np.random.default_rng(7)
     verts, faces = P.make_mesh("icosphere", rng)
     verts = verts + np.array([0.25, -0.15, 0.0])  # off center: a flipped or shifted image would show
@@ -176,10 +186,15 @@ def _sphere_scene(kind: str, resolution, alpha: float | None = None) -> js.Scene
     cam = js.Camera.from_fov(eye=np.array([0.0, 0.0, 4.0], np.float32), target=np.zeros(3, np.float32),
                              up=np.array([0.0, 1.0, 0.0], np.float32), fov_y_degrees=40.0, resolution=resolution)
     f32 = lambda x: np.asarray(x, np.float32)  # noqa: E731
-    kw = dict(mesh=js.Mesh(verts=f32(verts), faces=faces, colors=f32(colors)), camera=cam,
-              material=js.Material(ka=f32(0), kd=f32(0.8), **{k: f32(v) for k, v in zip(
-                  ("ks", "n"), P.phong_approximation(alpha))}), ambient=f32(0),
-              background=f32((0, 0, 0)))
+    if model == "coated":
+        scale = float(np.interp(alpha, *np.transpose(P.PLASTIC_DIFFUSE_SCALE)))
+        material = js.Material(ka=f32(0), kd=f32(0.8 * scale), ks=f32(1), n=f32(1), specular="ggx",
+                               coating=js.Coating(ior=f32(P.PLASTIC_IOR), roughness=f32(alpha)))
+    else:
+        material = js.Material(ka=f32(0), kd=f32(0.8), **{k: f32(v) for k, v in zip(
+            ("ks", "n"), P.phong_approximation(alpha))})
+    kw = dict(mesh=js.Mesh(verts=f32(verts), faces=faces, colors=f32(colors)), camera=cam, material=material,
+              ambient=f32(0), background=f32((0, 0, 0)))
     if kind == "point":
         kw["lights"] = js.PointLights(positions=f32([[2.5, 2.0, 2.5]]), intensities=f32([[9.0, 8.0, 7.0]]),
                                       attenuation="inverse_square")
@@ -222,9 +237,11 @@ def crosscheck(*, spp: int = 1024, resolution=(128, 128), out_dir: str = os.path
     (rows, columns) of Mitsuba's alpha from jaxshade's mask, and the problem's comparison.
     """
     kinds = tuple(SPHERES)
-    scenes = {k: _sphere_scene(light, resolution, alpha) for k, (light, alpha) in SPHERES.items()}
-    specs = {k: P.mitsuba_spec(s, [s.camera], surface="roughplastic" if SPHERES[k][1] else "lambertian",
-                               alpha=SPHERES[k][1], spp=spp, integrator=DIRECT) for k, s in scenes.items()}
+    scenes = {k: _sphere_scene(light, resolution, alpha, model) for k, (light, alpha, model) in SPHERES.items()}
+    # Mitsuba's diffuse_reflectance is the truth's kd (0.8), the Lambertian or Phong-approximation scene's
+    specs = {k: P.mitsuba_spec(s, [s.camera], surface="roughplastic" if alpha else "lambertian", alpha=alpha,
+                               spp=spp, integrator=DIRECT)
+             for k, (light, alpha, _) in SPHERES.items() for s in [_sphere_scene(light, resolution, alpha, "phong")]}
     problem = problem or P.photo_problems(quick=True)[0]
     paths = [write_spec(specs[k], f"check-{i}", out_dir) for i, k in enumerate(kinds)]
     paths += [write_spec(_with(problem.spec, spp=256), problem.name, out_dir),
@@ -278,8 +295,11 @@ def crosscheck_markdown(c: dict) -> str:
         lines.append(f"| {k} | {f(s)} | ({s['offset'][0]:+.3f}, {s['offset'][1]:+.3f}) |")
     lines += ["", "The first four rows check the units (`problems.py`'s docstring): within Monte Carlo noise of 1, no "
               "offset (the centroid differences are the hard mask's pixel-center sampling against the box filter's "
-              "area coverage). The last row is no units check: Mitsuba's rough plastic against jaxshade's Lambertian "
-              "kd plus the Phong approximation of its lobe; its diffuse part is scaled as the next table shows.",
+              "area coverage). The rough-plastic rows are no units check but a check of the plastic's model: with the "
+              "Phong approximation (Lambertian kd plus a Phong lobe) the diffuse part is off by the factor the "
+              "next table shows; the matching model (the coating's angular factor on kd_effective, the coating's "
+              "GGX lobe for the point and directional highlights and its reflection of the environment, "
+              "`jaxshade.ggx_reflection_transfer`) should stay within Monte Carlo noise of 1.",
               "", "## Rough plastic: the diffuse lobe's scale", "",
               "Mitsuba's `roughplastic` (GGX, IOR 1.5, nonlinear=False) diffuse lobe over a Lambertian lobe of the "
               "same `diffuse_reflectance`, lit along the normal, seen at 0, 30, 60 and 75 degrees (BSDF "
