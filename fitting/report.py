@@ -35,6 +35,15 @@ does. A fit whose residual level exceeds 1.5 times the noise, whose residuals ke
 which another start with different parameters matches about as well (chi-square gap < 9) is
 **suspect**, and then no parameter is called identifiable.
 
+Model error (:func:`block_sandwich`). A model that lacks an effect of the images (the light a concave surface
+sends to itself, a lobe of the wrong shape) can leave residuals of noise level that look white, yet bias the
+parameters: the fit absorbs the missing part. Residuals that are spatially organized pull the estimate in
+different directions in different parts of the image; the cluster-robust (sandwich) covariance over 8 x 8
+pixel blocks, ``H^-1 (sum_b g_b g_b^T) H^-1`` with ``g_b = J_b^T r_b``, measures that spread, and equals the
+noise's ``sigma^2 H^-1`` in expectation when the residuals are independent noise. When it puts a parameter
+beyond one tolerance (95%) and at more than :data:`PATTERN_RATIO` times what noise gives, the fit is
+**suspect** as well: the images do not pin that parameter to its tolerance under this model.
+
 Errors against the truth. Lights are matched to the true lights by an
 optimal assignment (:func:`assign`, Hungarian algorithm) of relative
 position distance; lights whose intensities differ are not interchangeable
@@ -54,7 +63,7 @@ from .params import chart_to_direction, direction_to_chart
 __all__ = ["Truth", "Estimate", "LightEstimate", "DirectionEstimate", "chart_jacobian", "Report", "build_report",
            "assign", "DEFAULT_TOLERANCES",
            "Z95", "Verdict", "goodness_of_fit", "estimate_noise", "residual_structure", "QUANTIZATION_SIGMA",
-           "quantized", "quantization_patterns"]
+           "quantized", "quantization_patterns", "block_sandwich", "pixel_blocks", "PATTERN_RATIO", "PATTERN_BLOCK"]
 
 Z95 = 1.959963984540054
 #: near-null directions printed by ``str(report)`` (all are in ``Report.near_null``), and components of each
@@ -532,6 +541,19 @@ def goodness_of_fit(residuals, keep, targets, masks, *, noise: float | None = No
                    other_loss=other_loss)
 
 
+def _model_error_check(verdict: Verdict, labels, Js, r, blocks, noise_tol, z: float) -> Verdict:
+    """``verdict``, made suspect when the block sandwich (:func:`block_sandwich` of the tolerance-scaled
+    Jacobian ``Js``) leaves a parameter beyond its tolerance (:func:`_pattern_reason`)."""
+    C, count = block_sandwich(Js, r, blocks)
+    if count < max(PATTERN_MIN_BLOCKS, 2 * Js.shape[1]):
+        return verdict
+    robust_tol = z * np.sqrt(np.maximum(np.diag(C), 0.0))
+    reason = _pattern_reason(labels, robust_tol, noise_tol, PATTERN_RATIO)
+    if reason is None:
+        return verdict
+    return dataclasses.replace(verdict, status="suspect", reasons=list(verdict.reasons) + [reason])
+
+
 @dataclasses.dataclass
 class Report:
     """Per-parameter estimates with uncertainty and identifiability (and errors, after :meth:`compare`).
@@ -858,10 +880,64 @@ def _direction_estimates(spec, phi, cov, Cid, basis, tol: float, trusted: bool) 
     return out
 
 
+#: the model-error check's pixel blocks (side, pixels) and the ratio of the block-sandwich 95% half-width to the
+#: noise's above which a parameter beyond one tolerance makes the fit suspect (white noise: about 1; with tens
+#: of blocks the estimate's own spread stays well below 2)
+PATTERN_BLOCK, PATTERN_RATIO = 8, 2.0
+#: fewest blocks for the check (fewer: the sandwich's estimate is too noisy to say anything)
+PATTERN_MIN_BLOCKS = 16
+
+
+def pixel_blocks(pixel, widths, *, block: int = PATTERN_BLOCK) -> np.ndarray:
+    """int [V*P*3]: the ``block`` x ``block`` pixel block of every residual entry (-1 for padding).
+
+    Args:
+      pixel: int [V, P] flat pixel index of each sample (-1 for padding); widths: the image width N per view.
+    """
+    pixel = np.asarray(pixel, np.int64)
+    out = np.full(pixel.shape, -1, np.int64)
+    for v, N in enumerate(widths):
+        q, cols = pixel[v], -(-int(N) // block)
+        out[v] = np.where(q >= 0, (v << 32) + (q // N // block) * cols + (q % N) // block, -1)
+    return np.repeat(out, 3, axis=1).reshape(-1)
+
+
+def block_sandwich(Js, r, blocks) -> tuple[np.ndarray, int]:
+    """The cluster-robust covariance of a least-squares estimate, per unit of the parameters' scale.
+
+    Args:
+      Js: float [R, p] the Jacobian (in the units the covariance is wanted in); r: float [R] the residuals;
+      blocks: int [R] the cluster of each entry (-1: left out).
+    Returns:
+      (C float [p, p] = ``H^-1 (sum_b g_b g_b^T) H^-1``, ``H = Js^T Js`` (pseudo-inverse), ``g_b = Js_b^T r_b``;
+      the number of clusters).
+    """
+    Js, r, blocks = np.asarray(Js, np.float64), np.asarray(r, np.float64), np.asarray(blocks)
+    use = blocks >= 0
+    ids, inv = np.unique(blocks[use], return_inverse=True)
+    G = np.zeros((ids.size, Js.shape[1]))
+    np.add.at(G, inv, Js[use] * r[use, None])
+    Hi = np.linalg.pinv(Js.T @ Js)
+    return Hi @ (G.T @ G) @ Hi, int(ids.size)
+
+
+def _pattern_reason(labels, robust_tol, noise_tol, ratio: float) -> str | None:
+    """The model-error reason (or None): the parameters whose block-sandwich 95% half-width ``robust_tol`` [p]
+    exceeds one tolerance and ``ratio`` times the noise's ``noise_tol`` [p] (both in tolerances)."""
+    bad = [i for i in range(len(labels)) if robust_tol[i] > 1.0 and robust_tol[i] > ratio * noise_tol[i]]
+    if not bad:
+        return None
+    worst = sorted(bad, key=lambda i: -robust_tol[i])[:3]
+    names = ", ".join(f"{labels[i]} +- {robust_tol[i]:.2g} tolerances (noise alone: {noise_tol[i]:.2g})"
+                      for i in worst)
+    return (f"the residuals' spatial pattern leaves {names} (95%, block sandwich): an effect of the images the "
+            "model lacks moves the parameters beyond their tolerances")
+
+
 def build_report(spec, phi, r, J, *, frame, fixed: Mapping[str, Any] | None = None, n_data: int | None = None,
                  noise_floor: float = 1 / 255, tolerances: Mapping[str, float] | None = None, z: float = Z95,
                  null_weight: float = 0.1, excluded: int = 0, verdict: Verdict | None = None,
-                 systematic: np.ndarray | None = None) -> Report:
+                 systematic: np.ndarray | None = None, blocks: np.ndarray | None = None) -> Report:
     """The uncertainty / identifiability report at the optimum.
 
     Args:
@@ -881,6 +957,9 @@ def build_report(spec, phi, r, J, *, frame, fixed: Mapping[str, Any] | None = No
         independent error of unit weight, e.g. :func:`quantization_patterns`); their effect on the
         least-squares estimate, ``(J^T J)^-1 J^T S``, is added to the covariance and to the
         identifiability half-widths. None: the residuals are independent noise.
+      blocks: int [R] the pixel block of each residual (:func:`pixel_blocks`; -1: none): with a converged
+        ``verdict``, the model-error check (:func:`block_sandwich`) runs, and a parameter it leaves beyond
+        its tolerance makes the verdict suspect. None: no check.
     """
     tols = dict(DEFAULT_TOLERANCES)
     if tolerances:
@@ -925,6 +1004,9 @@ def build_report(spec, phi, r, J, *, frame, fixed: Mapping[str, Any] | None = No
             continue
         comps = [(labels[i], float(V[i, k])) for i in np.argsort(-np.abs(V[:, k])) if abs(V[i, k]) > null_weight]
         near.append((float(lam[k]), comps))
+    if blocks is not None and verdict is not None and verdict.converged:
+        verdict = _model_error_check(verdict, labels, J * tol_scale[None, :], r, blocks, z * np.sqrt(np.maximum(
+            sigma ** 2 * np.diag(Cs) + np.diag(Ss), 0.0)), z)
     trusted = verdict is None or verdict.converged
     estimates = []
     for i, (name, j, c) in enumerate(spec.owners()):

@@ -61,7 +61,7 @@ from .objective import (
     target_encoding,
     target_masks,
 )
-from .report import Report, Truth, _scales, assign, build_report, goodness_of_fit, quantization_patterns
+from .report import Report, Truth, _scales, assign, build_report, goodness_of_fit, pixel_blocks, quantization_patterns
 
 __all__ = ["fit", "FitResult", "StepInfo", "TRACE_COUNTS", "FitData", "FitStatic", "prepare", "adam_step",
            "residuals_and_jacobian", "loss_fn", "fit_steps", "Step", "STEP_FUNCTIONS", "run_steps", "truth_report",
@@ -979,7 +979,8 @@ def _report_steps(setup: _Setup, kept: _Refined, opts: FitOptions, *, truth):
         rep = build_report(spec, phi, r * m, J * m[:, None], frame=data.frame, fixed=setup.values,
                            n_data=int(mask.sum()), noise_floor=opts.noise_floor, tolerances=opts.tolerance_map,
                            excluded=int(real.sum() - mask.reshape(real.shape + (3,))[..., 0].sum()),
-                           verdict=verdict, systematic=_systematic(data, r, real, m))
+                           verdict=verdict, systematic=_systematic(data, r, real, m),
+                           blocks=pixel_blocks(setup.renderer.pixel, [n for _, n in setup.renderer.resolutions]))
         if truth is not None:
             rep = rep.compare(truth)
     except KeyboardInterrupt:

@@ -189,6 +189,53 @@ def test_structure_in_the_noise_estimate_does_not_hide_a_correlated_misfit():
     assert not R.goodness_of_fit([3 * rounding], [keep], [eight], [keep]).converged
 
 
+def _linear_fit(y, X):
+    """Least squares of y [R] on X [R, p]: (coefficients, residuals fitted - y)."""
+    beta = np.linalg.lstsq(X, y, rcond=None)[0]
+    return beta, X @ beta - y
+
+
+def test_block_sandwich_is_the_noise_covariance_for_noise_and_wider_for_a_missing_effect():
+    """Linear least squares on a 64 x 64 image (8 x 8 blocks: 64 of them): a shading ramp and a constant.
+    With independent noise the block sandwich equals sigma^2 (X^T X)^-1 to its own sampling spread; with an
+    effect the model lacks (a smooth pattern of about the noise's size, which biases the ramp's coefficient
+    by several of its standard errors) it is several times wider, and the model-error check names the
+    coefficient; a model with the effect passes."""
+    rng = np.random.default_rng(5)
+    yy, xx = np.mgrid[0:64, 0:64] / 64.0
+    pixel = np.arange(64 * 64)[None]
+    blocks = R.pixel_blocks(pixel, [64])[::3]  # one entry per pixel here
+    assert blocks.shape == (4096,) and np.unique(blocks).size == 64
+    assert blocks[0] == blocks[7] != blocks[8] and blocks[7 * 64] == blocks[0] != blocks[8 * 64]
+    ramp, const = (0.3 + 0.6 * xx * yy).ravel(), np.ones(4096)
+    missing = (0.01 * np.cos(5 * xx) * np.sin(4 * yy + 1)).ravel()
+    X = np.stack([ramp, const], 1)
+    sigma = 0.01
+    ratios = []
+    for seed in range(20):
+        noise = np.random.default_rng(seed).normal(0, sigma, 4096)
+        _, r = _linear_fit(0.5 * ramp + 0.2 + noise, X)
+        C, count = R.block_sandwich(X, r, blocks)
+        ratios.append(np.sqrt(np.diag(C) / (np.var(r) * np.diag(np.linalg.inv(X.T @ X)))))
+    assert count == 64
+    ratios = np.asarray(ratios)
+    assert 0.8 < np.median(ratios) < 1.2 and ratios.max() < R.PATTERN_RATIO
+    noise = rng.normal(0, sigma, 4096)
+    beta, r = _linear_fit(0.5 * ramp + 0.2 + missing + noise, X)
+    se = np.sqrt(np.var(r) * np.diag(np.linalg.inv(X.T @ X)))
+    assert abs(beta[0] - 0.5) > 4 * se[0]  # the missing effect biases the ramp's coefficient
+    C, _ = R.block_sandwich(X, r, blocks)
+    assert np.sqrt(C[0, 0]) > 2.5 * se[0]
+    noise_tol = R.Z95 * se / 0.002  # a tolerance of 0.002 on both
+    robust_tol = R.Z95 * np.sqrt(np.diag(C)) / 0.002
+    reason = R._pattern_reason(["ramp", "constant"], robust_tol, noise_tol, R.PATTERN_RATIO)
+    assert reason is not None and "ramp +-" in reason
+    _, r = _linear_fit(0.5 * ramp + 0.2 + missing + noise, np.stack([ramp, const, missing], 1))
+    C, _ = R.block_sandwich(X, r, blocks)
+    assert R._pattern_reason(["ramp", "constant"], R.Z95 * np.sqrt(np.diag(C)) / 0.002, noise_tol,
+                             R.PATTERN_RATIO) is None
+
+
 def test_a_few_pixels_another_renderer_drew_differently_do_not_bend_the_fit():
     """Silhouette pixels of the target replaced (another rasterizer's edge rule): the refinement leaves them
     out and keeps that point, though bending the parameters toward them lowers the full image error."""
