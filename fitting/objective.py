@@ -50,7 +50,8 @@ import jaxshade as js
 from jaxshade import Camera, Material, Mesh, OptionError, PointLights, Scene, SceneError
 from jaxshade._jit import program_jit
 from jaxshade.color import check_encoding, encode, linear_to_srgb_numpy
-from jaxshade.interreflection import PatchFormFactors, gather, radiosity, sample_form_factors
+from jaxshade.interreflection import (PatchFormFactors, gather, gather_specular, radiosity, reflects_patches,
+                                     sample_form_factors)
 from jaxshade.lighting import coated_lobe
 from jaxshade.raster.edges import edge_blends, plan_topology
 from jaxshade.shading import shade_points
@@ -469,10 +470,14 @@ def predict(config: RenderConfig, data: RenderData, material: Material, lights: 
     maps = extra.get("shadow_maps")
     if maps is None and config.shadows is not None:
         maps = draw_maps(config, data, lights, directional)
-    indirect = None
-    if data.bounce is not None and "diffuse" in config.terms:  # the patches' radiosity, once for every view
+    indirect = indirect_specular = None
+    spec_bounce = data.bounce is not None and data.bounce.specular is not None and "specular" in config.terms
+    if data.bounce is not None and ("diffuse" in config.terms or spec_bounce):  # the patches' radiosity, once
         L = radiosity(data.bounce.interreflection, lights, material.kd, directional=directional, shadow_maps=maps)
-        indirect = gather(data.bounce, L)  # [V_m, 3]: one row per G-buffer sample
+        if "diffuse" in config.terms:
+            indirect = gather(data.bounce, L)  # [V_m, 3]: one row per G-buffer sample
+        if spec_bounce:  # the patches seen in the GGX lobe (the samples' views are fixed: weights computed once)
+            indirect_specular = gather_specular(data.bounce, L)
 
     def one_view(cam, fid, bary, w, slot, bgw):
         sc = Scene(mesh=data.mesh, camera=cam, lights=lights, material=material, ambient=ambient,
@@ -483,6 +488,7 @@ def predict(config: RenderConfig, data: RenderData, material: Material, lights: 
             transfer = None if data.transfer is None else data.transfer[fid]
             col = shade_points(sc, data.mesh.verts[fid], normals[fid], data.mesh.colors[fid], transfer=transfer,
                                indirect=None if indirect is None else indirect[fid],
+                               indirect_specular=None if indirect_specular is None else indirect_specular[fid],
                                reflection=None if data.reflection is None else data.reflection[fid], **kw)  # [K, 3]
         else:
             col = js.shade(sc, fid, bary, shader=config.shader, normals=normals, **kw)  # [K, 3]
@@ -692,8 +698,7 @@ def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader:
                       occluders=None if scene.shadows is None else Mesh(verts=scene.mesh.verts,
                                                                         faces=scene.mesh.faces),
                       transfer=transfer, reflection=_reflection_once(scene, cams, data_mesh, normals, shader, terms),
-                      bounce=None if scene.interreflection is None else sample_form_factors(
-                          js.cast_scene(scene, dt).interreflection, data_mesh.verts, normals))
+                      bounce=_bounce_once(scene, cams, data_mesh, normals, dt, terms))
     jax.block_until_ready(data)
     config = RenderConfig(shader=run_shader, terms=terms, gbuffer=shader in GBUFFER_SHADERS,
                           tint_specular=tint_specular, gate_specular=gate_specular, one_per_sample=packed.one,
@@ -723,6 +728,20 @@ def environment_transfer_once(scene: Scene, points, normals) -> jnp.ndarray:
 @program_jit
 def _reflection_jit(points, normals, eyes, coating):
     return js.ggx_reflection_transfer(normals, eyes - points, coating)
+
+
+def _bounce_once(scene: Scene, cams, data_mesh: Mesh, normals, dt, terms) -> PatchFormFactors | None:
+    """The form factors of the G-buffer's samples to the scene's interreflection patches (None without them);
+    with their specular weights where the patches are seen in the material's GGX lobe (row r is view
+    ``r // K``'s, as :func:`_reflection_once`)."""
+    if scene.interreflection is None:
+        return None
+    inter, eyes = js.cast_scene(scene, dt).interreflection, None
+    if reflects_patches(inter, scene.material) and "specular" in terms:
+        points = np.asarray(data_mesh.verts)
+        eyes = jnp.asarray(np.repeat(np.stack([np.asarray(c.eye, points.dtype) for c in cams]),
+                                     points.shape[0] // len(cams), 0))
+    return sample_form_factors(inter, data_mesh.verts, normals, eyes=eyes)
 
 
 def _reflection_once(scene: Scene, cams, data_mesh: Mesh, normals, shader: str, terms) -> jnp.ndarray | None:

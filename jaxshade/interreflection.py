@@ -31,18 +31,18 @@ import numpy as np
 
 from ._pytree import pytree_dataclass
 from .errors import SceneError
-from .lighting import light_factors
+from .lighting import _coating_factor, _coating_terms, _ggx, _ggx_terms, light_factors
 from .numerics import safe_normalize, safe_rsqrt
-from .types import Material, Mesh, _float_array
+from .types import Coating, Material, Mesh, _float_array
 
-__all__ = ["Interreflection", "PatchFormFactors", "form_factors", "radiosity", "sample_form_factors",
-           "gather", "gather_at"]
+__all__ = ["Interreflection", "PatchFormFactors", "form_factors", "specular_form_factors", "radiosity",
+           "reflects_patches", "sample_form_factors", "gather", "gather_specular", "gather_at", "gather_specular_at"]
 
 #: shaded points whose form factors are computed at once (a chunk's [chunk, Q] matrix)
 CHUNK = 1024
 
 
-@pytree_dataclass(static=("bounces", "top_k"))
+@pytree_dataclass(static=("bounces", "top_k", "specular"))
 class Interreflection:
     """Q surface patches and their form factors, for the bounce light (:mod:`jaxshade.interreflection`).
 
@@ -57,6 +57,14 @@ class Interreflection:
         first bounce only).
       top_k: static int or None: each shaded point gathers from its ``top_k`` largest form factors only
         (None: from every patch).
+      coating: optional :class:`jaxshade.Coating`: the surfaces' coating (a plastic; the scene's
+        ``Material.coating``, which a :class:`jaxshade.Scene` checks): every form factor carries its transmittance
+        at both ends, ``f(n_x.w) f(-n_q.w)`` (:func:`jaxshade.coating_factor`), and the patches' direct light
+        its transmittance on the way in. None (default): Lambertian surfaces, and no coating is traced. Its
+        factors are built into ``g_pp`` (and a fit's form factors) once: a coating is fixed, not fitted.
+      specular: static bool: with a coating and ``Material(specular="ggx")``, the patches are also seen in the
+        coating's GGX lobe (:func:`specular_form_factors`, joining the specular term); False: the diffuse bounce
+        only. Nothing of it is traced without a coating or a GGX lobe.
     """
 
     positions: jnp.ndarray
@@ -66,6 +74,8 @@ class Interreflection:
     g_pp: jnp.ndarray
     bounces: int = 3
     top_k: Optional[int] = None
+    coating: Optional[Coating] = None
+    specular: bool = True
 
     def __post_init__(self):
         pos, nrm, col = (_float_array(getattr(self, k), f"Interreflection.{k}")
@@ -86,6 +96,9 @@ class Interreflection:
             raise SceneError(f"Interreflection.bounces must be an int >= 1, got {self.bounces!r}")
         if self.top_k is not None and not (isinstance(self.top_k, int) and 1 <= self.top_k):
             raise SceneError(f"Interreflection.top_k must be None or an int >= 1, got {self.top_k!r}")
+        if self.coating is not None and not isinstance(self.coating, Coating):
+            raise SceneError(f"Interreflection.coating must be a jaxshade.Coating or None, got "
+                             f"{type(self.coating).__name__}")
         for name, a in (("positions", pos), ("normals", nrm), ("areas", areas), ("colors", col), ("g_pp", g)):
             object.__setattr__(self, name, a)
 
@@ -94,22 +107,25 @@ class Interreflection:
         return int(self.positions.shape[0])
 
     @classmethod
-    def from_patches(cls, positions, normals, areas, colors, *, bounces: int = 3,
-                     top_k: Optional[int] = None) -> "Interreflection":
+    def from_patches(cls, positions, normals, areas, colors, *, bounces: int = 3, top_k: Optional[int] = None,
+                     coating: Optional[Coating] = None, specular: bool = True) -> "Interreflection":
         """The patches (float [Q, 3] positions, normals, colors; [Q] areas) with their form factors ``g_pp``
-        computed here (:func:`form_factors`; normals normalized)."""
+        computed here (:func:`form_factors`, through ``coating`` if given; normals normalized)."""
         pos = _float_array(positions, "Interreflection.positions")
         nrm = _float_array(normals, "Interreflection.normals")
         area = _float_array(areas, "Interreflection.areas")
         Q = pos.shape[0] if pos.ndim else 0
-        cls(positions=pos, normals=nrm, areas=area, colors=colors, g_pp=jnp.zeros((Q, Q), pos.dtype))  # the checks
+        cls(positions=pos, normals=nrm, areas=area, colors=colors, g_pp=jnp.zeros((Q, Q), pos.dtype),  # the checks
+            coating=coating)
         nrm = safe_normalize(nrm)
-        return cls(positions=pos, normals=nrm, areas=area, colors=colors, g_pp=form_factors(pos, nrm, pos, nrm, area),
-                   bounces=bounces, top_k=top_k)
+        return cls(positions=pos, normals=nrm, areas=area, colors=colors,
+                   g_pp=form_factors(pos, nrm, pos, nrm, area, coating=coating), bounces=bounces, top_k=top_k,
+                   coating=coating, specular=specular)
 
     @classmethod
     def from_mesh(cls, mesh: Mesh, *, patches: int = 1024, bounces: int = 3, top_k: Optional[int] = None,
-                  faces=None, seed: int = 0) -> "Interreflection":
+                  faces=None, seed: int = 0, coating: Optional[Coating] = None,
+                  specular: bool = True) -> "Interreflection":
         """``patches`` area-weighted random samples of a concrete mesh's triangles (of ``faces``, int [F'] face
         indices, if given): each a point of a triangle drawn with probability proportional to its area, the
         interpolated vertex normal and color there, and an equal share of the total area. NumPy, on the host,
@@ -136,34 +152,69 @@ class Interreflection:
         dt = mesh.verts.dtype
         at = lambda a: np.einsum("pk,pkc->pc", b, a[corners]).astype(dt)  # noqa: E731
         return cls.from_patches(at(verts), at(vn), np.full(int(patches), area.sum() / patches, dt), at(col),
-                                bounces=bounces, top_k=top_k)
+                                bounces=bounces, top_k=top_k, coating=coating, specular=specular)
 
 
-def form_factors(x, nx, q, nq, areas):
-    """float [X, Q]: ``max(n_x.w, 0) max(-n_q.w, 0) A_q / (pi r^2 + A_q)`` of points x float [X, 3] (unit
-    normals nx [X, 3]) and patches q [Q, 3] (unit normals nq [Q, 3], areas [Q]), ``w = (q - x) / r``."""
+def _geometry(x, q):
+    """(w float [X, Q, 3] unit directions from points x [X, 3] to patches q [Q, 3], r2 [X, Q] squared distances)."""
     d = q[None] - x[:, None]  # [X, Q, 3]
     r2 = jnp.sum(d * d, -1)
-    w = d * safe_rsqrt(r2)[..., None]  # NaN shim: a patch at the point (r = 0) has w = 0: no contribution
+    return d * safe_rsqrt(r2)[..., None], r2  # NaN shim: a patch at the point (r = 0) has w = 0: no contribution
+
+
+def form_factors(x, nx, q, nq, areas, *, coating: Optional[Coating] = None):
+    """float [X, Q]: ``max(n_x.w, 0) max(-n_q.w, 0) A_q / (pi r^2 + A_q)`` of points x float [X, 3] (unit
+    normals nx [X, 3]) and patches q [Q, 3] (unit normals nq [Q, 3], areas [Q]), ``w = (q - x) / r``; with a
+    ``coating``, times its transmittance on the way into x and out of q, ``f(n_x.w) f(-n_q.w)``
+    (:func:`jaxshade.coating_factor`)."""
+    w, r2 = _geometry(x, q)
     cx = jnp.maximum(jnp.sum(w * nx[:, None], -1), 0)
     cq = jnp.maximum(-jnp.sum(w * nq[None], -1), 0)
-    return cx * cq * areas[None] / (jnp.pi * r2 + areas[None])  # the areas are > 0: no 0 / 0
+    g = cx * cq * areas[None] / (jnp.pi * r2 + areas[None])  # the areas are > 0: no 0 / 0
+    if coating is None:
+        return g
+    terms = _coating_terms(coating, g.dtype)
+    return g * _coating_factor(cx, terms) * _coating_factor(cq, terms)
+
+
+def specular_form_factors(x, nx, views, q, nq, areas, coating: Coating):
+    """float [X, Q]: the weights of the patches' radiance seen in the coating's GGX lobe at points x float
+    [X, 3] (unit normals nx [X, 3], unit directions to the eye ``views`` [X, 3]): a patch of radiance L_q is a
+    light of intensity ``L_q dw / pi`` from ``w`` (its solid angle ``dw = max(-n_q.w, 0) A_q / r^2``, on-axis
+    disk as :func:`form_factors`), leaving q through the coating, so the weight is
+    ``g(w, V) max(-n_q.w, 0) A_q / (pi r^2 + A_q) f(-n_q.w)`` with ``g`` :func:`jaxshade.ggx_specular` (which
+    holds ``n_x.w``; 0 below either surface)."""
+    w, r2 = _geometry(x, q)
+    dt = w.dtype
+    cq = jnp.maximum(-jnp.sum(w * nq[None], -1), 0)
+    V = views[:, None]
+    h = safe_normalize(w + V)  # (w = -V: a zero half vector; the lobe is gated to 0 there: n_x.w < 0 or n_x.V < 0)
+    dot = lambda a, b: jnp.sum(a * b, -1)  # noqa: E731
+    lobe = _ggx(dot(w, nx[:, None]), dot(V, nx[:, None]), dot(h, nx[:, None]), dot(h, V), _ggx_terms(coating, dt))
+    return lobe * cq * areas[None] / (jnp.pi * r2 + areas[None]) * _coating_factor(cq, _coating_terms(coating, dt))
 
 
 def radiosity(inter: Interreflection, lights, kd, *, directional=None, shadow_maps=None):
     """The patches' radiosity float [Q, 3] under ``lights`` (:class:`jaxshade.PointLights`) and
     ``directional`` (or None), shadowed by ``shadow_maps`` (or None), of diffuse reflectance ``kd``
-    (float [] or [3]) times the patch colors; in the patches' dtype."""
+    (float [] or [3]) times the patch colors; in the patches' dtype. With the patches' coating their direct light
+    enters through it (the way out is in the form factors)."""
     dt = inter.positions.dtype
-    white = Material(ka=0.0, kd=1.0, ks=0.0)
+    white = Material(ka=0.0, kd=1.0, ks=0.0, coating=inter.coating)
     e = light_factors(inter.positions, inter.normals, jnp.zeros(3, dt), lights, white, 0.0, terms=("diffuse",),
-                      directional=directional, shadow_maps=shadow_maps)["diffuse"]
+                      directional=directional, shadow_maps=shadow_maps, exitant=False)["diffuse"]
     rho = jnp.asarray(kd, dt) * inter.colors.astype(dt)
     L = rho * e
     g = inter.g_pp.astype(dt)
     for _ in range(inter.bounces - 1):
         L = rho * (e + g @ L)
     return L
+
+
+def reflects_patches(inter: Optional[Interreflection], material: Material) -> bool:
+    """Static: whether the patches are seen in ``material``'s GGX lobe (a coating, ``Interreflection.specular``
+    and ``Material(specular="ggx")``)."""
+    return inter is not None and inter.coating is not None and inter.specular and material.specular == "ggx"
 
 
 @pytree_dataclass
@@ -174,26 +225,39 @@ class PatchFormFactors:
       interreflection: the :class:`Interreflection` they gather from.
       weights: float [S, k] (k = Q, or the patches' ``top_k``).
       index: int32 [S, k] the patch of each weight, or None (``top_k`` None: weights are every patch's, in order).
+      specular: float [S, k] the GGX lobe's weights of the same patches (:func:`specular_form_factors`), or None
+        (the patches are not seen in a GGX lobe).
     """
 
     interreflection: Interreflection
     weights: jnp.ndarray
     index: Optional[jnp.ndarray] = None
+    specular: Optional[jnp.ndarray] = None
 
     def take(self, rows) -> "PatchFormFactors":
         """The form factors of the points ``rows`` (int [S'])."""
         return PatchFormFactors(interreflection=self.interreflection, weights=self.weights[rows],
-                                index=None if self.index is None else self.index[rows])
+                                index=None if self.index is None else self.index[rows],
+                                specular=None if self.specular is None else self.specular[rows])
 
 
 def _weights(inter: Interreflection, points, normals):
     """(weights [X, k], index [X, k] or None) of points [X, 3] (normals [X, 3], any length)."""
     dt = points.dtype
     g = form_factors(points, safe_normalize(normals), inter.positions.astype(dt), inter.normals.astype(dt),
-                     inter.areas.astype(dt))
+                     inter.areas.astype(dt), coating=inter.coating)
     if inter.top_k is None or inter.top_k >= g.shape[1]:
         return g, None
     return jax.lax.top_k(g, inter.top_k)
+
+
+def _specular_weights(inter: Interreflection, points, normals, views, index):
+    """float [X, k]: :func:`specular_form_factors` of points [X, 3] (normals, directions to the eye [X, 3], any
+    length) to the patches of ``index`` [X, k] (None: every patch)."""
+    dt = points.dtype
+    s = specular_form_factors(points, safe_normalize(normals), safe_normalize(views), inter.positions.astype(dt),
+                              inter.normals.astype(dt), inter.areas.astype(dt), inter.coating)
+    return s if index is None else jnp.take_along_axis(s, index, axis=1)
 
 
 def _contract(weights, index, L):
@@ -203,26 +267,43 @@ def _contract(weights, index, L):
     return jnp.einsum("xk,xkc->xc", weights, L[index])
 
 
-def _chunked(fn, points, normals, chunk: int):
-    """``fn(points, normals)`` of flat points [X, 3], ``chunk`` at a time (jax.lax.map; padding rows 0)."""
-    X = points.shape[0]
+def _chunked(fn, arrays, chunk: int):
+    """``fn(*arrays)`` of flat arrays [X, 3], ``chunk`` rows at a time (jax.lax.map; padding rows 0)."""
+    X = arrays[0].shape[0]
     n = max(1, -(-X // chunk))
     pad = n * chunk - X
-    p, nrm = (jnp.pad(a, ((0, pad), (0, 0))).reshape(n, chunk, 3) for a in (points, normals))
-    out = jax.lax.map(lambda a: fn(*a), (p, nrm))
+    parts = tuple(jnp.pad(a, ((0, pad), (0, 0))).reshape(n, chunk, 3) for a in arrays)
+    out = jax.lax.map(lambda a: fn(*a), parts)
     return jax.tree_util.tree_map(lambda o: o.reshape((n * chunk,) + o.shape[2:])[:X], out)
 
 
-def sample_form_factors(inter: Interreflection, points, normals, *, chunk: int = CHUNK) -> PatchFormFactors:
+def sample_form_factors(inter: Interreflection, points, normals, *, eyes=None, chunk: int = CHUNK) -> PatchFormFactors:
     """The form factors of fixed points float [S, 3] (normals [S, 3]) to the patches, ``chunk`` points at a
-    time: what a fit of fixed geometry computes once (its G-buffer's samples)."""
-    w, i = jax.jit(lambda a, b: _chunked(lambda p, n: _weights(inter, p, n), a, b, chunk))(points, normals)
-    return PatchFormFactors(interreflection=inter, weights=w, index=i)
+    time: what a fit of fixed geometry computes once (its G-buffer's samples). With ``eyes`` (float [S, 3] or
+    [3], the camera of each point) and patches seen in a GGX lobe (a coating, ``Interreflection.specular``;
+    the caller asks for it only with ``Material(specular="ggx")``), also their specular weights (of the patches
+    the diffuse weights keep, with ``top_k``)."""
+    def body(p, n, e=None):
+        w, i = _weights(inter, p, n)
+        return w, i, None if e is None else _specular_weights(inter, p, n, e - p, i)
+
+    if eyes is not None and inter.coating is not None and inter.specular:
+        eyes = jnp.broadcast_to(jnp.asarray(eyes, points.dtype), points.shape)
+        w, i, s = jax.jit(lambda a, b, c: _chunked(body, (a, b, c), chunk))(points, normals, eyes)
+    else:
+        (w, i, _), s = jax.jit(lambda a, b: _chunked(body, (a, b), chunk))(points, normals), None
+    return PatchFormFactors(interreflection=inter, weights=w, index=i, specular=s)
 
 
 def gather(ff: PatchFormFactors, L):
     """float [S, 3]: the light gathered at the points of ``ff`` from the radiosity L [Q, 3]."""
     return _contract(ff.weights.astype(L.dtype), ff.index, L)
+
+
+def gather_specular(ff: PatchFormFactors, L):
+    """float [S, 3]: the radiosity L [Q, 3] seen in the GGX lobe at the points of ``ff`` (its ``specular``
+    weights: :func:`sample_form_factors` with ``eyes``), per unit ``ks``."""
+    return _contract(ff.specular.astype(L.dtype), ff.index, L)
 
 
 def gather_at(inter: Interreflection, L, points, normals, *, chunk: int = CHUNK):
@@ -231,5 +312,19 @@ def gather_at(inter: Interreflection, L, points, normals, *, chunk: int = CHUNK)
     [points, Q] matrix is kept)."""
     shape = points.shape
     body = jax.checkpoint(lambda p, n: _contract(*_weights(inter, p, n), L))
-    out = _chunked(body, points.reshape(-1, 3), normals.reshape(-1, 3), chunk)
+    out = _chunked(body, (points.reshape(-1, 3), normals.reshape(-1, 3)), chunk)
+    return out.reshape(shape)
+
+
+def gather_specular_at(inter: Interreflection, L, points, normals, eye, *, chunk: int = CHUNK):
+    """float [..., 3]: the radiosity L [Q, 3] seen in the coating's GGX lobe at points float [..., 3] (normals
+    [..., 3]) from the camera at ``eye`` float [3], per unit ``ks`` (the patches' coating; with ``top_k``, of
+    the patches the diffuse form factors keep); on the fly as :func:`gather_at`."""
+    shape = points.shape
+
+    def one(p, n):
+        w, i = _weights(inter, p, n)
+        return _contract(_specular_weights(inter, p, n, eye.astype(p.dtype) - p, i), i, L)
+
+    out = _chunked(jax.checkpoint(one), (points.reshape(-1, 3), normals.reshape(-1, 3)), chunk)
     return out.reshape(shape)

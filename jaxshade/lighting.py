@@ -13,7 +13,8 @@ For a surface point p with unit normal N, eye position e and point lights
 lights have ``attenuation`` rows ``(c, l, q)`` (``"inverse_square"``: ``1 / d^2``), else 1 (the classic
 model), times a spot light's cone factor (:func:`spot_factor`). Directional lights add the same two sums with
 a fixed ``L_j`` and ``a_j = 1``; an environment (:mod:`jaxshade.environment`) adds ``kd E(N) / pi`` to the
-diffuse factor, and the bounce light (:mod:`jaxshade.interreflection`) ``kd G L``.
+diffuse factor, and the bounce light (:mod:`jaxshade.interreflection`) ``kd G L`` (and, seen in a coating's GGX
+lobe, ``ks S L`` to the specular one).
 
 A material with a :class:`jaxshade.Coating` (a plastic) sees its diffuse term through the coating: each light's
 ``max(N . L_j, 0)`` is multiplied by ``f(N . L_j)`` and the whole diffuse factor by ``f(N . V)``
@@ -353,7 +354,8 @@ def _light_groups(P, batch, lights: PointLights, directional, dt):
 
 def light_factors(points, normals, eye, lights: PointLights, material: Material, ambient, *,
                   terms: tuple[str, ...] = TERMS, gate_specular: bool = True, directional=None, environment=None,
-                  shadow_maps=None, transfer=None, indirect=None, reflection=None):
+                  shadow_maps=None, transfer=None, indirect=None, reflection=None, indirect_specular=None,
+                  exitant: bool = True):
     """Ambient, diffuse and specular light factors at surface points.
 
     Args:
@@ -380,6 +382,10 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
         :mod:`jaxshade.interreflection`), added to the diffuse factor's sum (so times kd).
       reflection: optional float [..., 9], the GGX reflection transfer precomputed (a fit of fixed geometry and
         coating): used instead of computing it, with an environment and ``Material(specular="ggx")``.
+      indirect_specular: optional float [..., 3]: the bounce light's patches seen in the GGX lobe
+        (:func:`jaxshade.interreflection.gather_specular`), added to the specular factor's sum (so times ks).
+      exitant: static; False: a coated material's diffuse factor without the coating's way out ``f(N . V)``
+        (the bounce light's patches, whose way out toward each point is in their form factors).
     Returns:
       dict term -> float [..., 3] for each requested term (RGB factors, not clipped).
 
@@ -419,7 +425,8 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
         groups = [(L, I, v if w is None else w * v) for (L, I, w), v in zip(groups, vis)]
     coat = material.coating if want_d else None
     coat_terms = None if coat is None else _coating_terms(coat, dt)
-    V = _normalize([eye[k].astype(dt) - P[k] for k in range(3)]) if want_s or coat is not None else None
+    V = _normalize([eye[k].astype(dt) - P[k] for k in range(3)]) if want_s or (coat is not None and exitant) \
+        else None
     if want_d:
         lobes = [jnp.maximum(ndl, 0) for ndl in ndotls]
         if coat is not None:  # the coating's transmittance on the way in
@@ -440,7 +447,7 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
         if indirect is not None:
             parts.append(_cap(indirect.astype(dt)))
         diffuse = total(parts)
-        if coat is not None:  # and on the way out
+        if coat is not None and exitant:  # and on the way out
             diffuse = diffuse * _coating_factor(_dot(Nrm, V)[0], coat_terms)[..., None]
         out["diffuse"] = _cap(jnp.asarray(material.kd, dt) * diffuse)
     if want_s:
@@ -466,5 +473,7 @@ def light_factors(points, normals, eye, lights: PointLights, material: Material,
                 reflection = _reflection(Nrm, V, ggx_terms, GGX_REFLECTION_SAMPLES)
             refl = jnp.einsum("...k,kc->...c", reflection.astype(dt), environment.sh.astype(dt))
             parts.append(_cap(jnp.maximum(refl, 0)))
+        if indirect_specular is not None:
+            parts.append(_cap(indirect_specular.astype(dt)))
         out["specular"] = _cap(jnp.asarray(material.ks, dt) * total(parts))
     return out

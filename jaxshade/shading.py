@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from ._fence import fenced, fenced_derivatives
 from .errors import OptionError, SceneError
 from .interpolate import fragment_vertices, interpolate_corners, interpolate_vertices
-from .interreflection import gather_at, radiosity
+from .interreflection import gather_at, gather_specular_at, radiosity, reflects_patches
 from .lighting import light_factors, parse_terms
 from .mesh import face_normals, vertex_normals
 from .shadows import draw_for
@@ -55,7 +55,7 @@ def _combine(factors: dict, color, tint_specular: bool):
 
 def shade_points(scene: Scene, points, normals, colors, *, terms=("ambient", "diffuse", "specular"),
                  tint_specular: bool = False, gate_specular: bool = True, shadow_maps=None, transfer=None,
-                 indirect=None, reflection=None):
+                 indirect=None, reflection=None, indirect_specular=None):
     """RGB of surface points lit with the scene's lights and material (deferred shading of a G-buffer).
 
     Args:
@@ -70,6 +70,9 @@ def shade_points(scene: Scene, points, normals, colors, *, terms=("ambient", "di
         the points (:mod:`jaxshade.interreflection`).
       reflection: optional float [..., 9], the GGX lobe's precomputed environment reflection transfer at the
         points (:func:`jaxshade.lighting.ggx_reflection_transfer`; see :func:`jaxshade.light_factors`).
+      indirect_specular: optional float [..., 3]: the bounce light's patches seen in the GGX lobe at the points;
+        by default computed here when the patches are coated and the material's lobe is GGX
+        (:func:`jaxshade.interreflection.reflects_patches`).
     Returns:
       float [..., 3], unclipped.
     """
@@ -77,13 +80,18 @@ def shade_points(scene: Scene, points, normals, colors, *, terms=("ambient", "di
     if shadow_maps is None and ("diffuse" in terms or "specular" in terms):
         shadow_maps = draw_for(scene, report=True)
     inter = scene.interreflection
-    if indirect is None and inter is not None and "diffuse" in terms:
+    want_d = indirect is None and inter is not None and "diffuse" in terms
+    want_s = indirect_specular is None and reflects_patches(inter, scene.material) and "specular" in terms
+    if want_d or want_s:
         L = radiosity(inter, scene.lights, scene.material.kd, directional=scene.directional, shadow_maps=shadow_maps)
-        indirect = gather_at(inter, L, points, normals)
+        if want_d:
+            indirect = gather_at(inter, L, points, normals)
+        if want_s:
+            indirect_specular = gather_specular_at(inter, L, points, normals, scene.camera.eye)
     f = light_factors(points, normals, scene.camera.eye, scene.lights, scene.material, scene.ambient,
                       terms=terms, gate_specular=gate_specular, directional=scene.directional,
                       environment=scene.environment, shadow_maps=shadow_maps, transfer=transfer,
-                      indirect=indirect, reflection=reflection)
+                      indirect=indirect, reflection=reflection, indirect_specular=indirect_specular)
     return _combine(f, colors, tint_specular)
 
 

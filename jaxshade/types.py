@@ -675,6 +675,21 @@ class Coating:
         object.__setattr__(self, "roughness", rough)
 
 
+def _check_bounce_coating(patches: Optional[Coating], material: Optional[Coating]) -> None:
+    """The bounce light's patches are the scene's surfaces: coated like its material (both or neither; equal
+    values where they are concrete)."""
+    if (patches is None) != (material is None):
+        have = "a coating" if material is not None else "no coating"
+        raise SceneError(f"Scene.interreflection's patches must be coated like Scene.material, which has {have}: "
+                         "build them with Interreflection.from_patches/from_mesh(..., coating=material.coating)")
+    if patches is None:
+        return
+    for name in ("ior", "roughness"):
+        a, b = _concrete_value(getattr(patches, name)), _concrete_value(getattr(material, name))
+        if a is not None and b is not None and not np.isclose(a, b, rtol=1e-6, atol=0.0):
+            raise SceneError(f"Scene.interreflection's coating {name} {a} differs from Scene.material's {b}")
+
+
 #: the specular lobes of :attr:`Material.specular`
 SPECULAR_LOBES = ("phong", "ggx")
 
@@ -819,6 +834,8 @@ class Scene:
             object.__setattr__(self, "material", Material())
         elif not isinstance(self.material, Material):
             raise SceneError(f"Scene.material must be a jaxshade.Material, got {type(self.material).__name__}")
+        if self.interreflection is not None:
+            _check_bounce_coating(self.interreflection.coating, self.material.coating)
         object.__setattr__(self, "ambient", _rgb(self.ambient, "Scene.ambient"))
         bg = _float_array(self.background, "Scene.background")
         if bg.ndim == 0:

@@ -69,7 +69,7 @@ import jaxshade as js  # noqa: E402
 
 #: model options switched off one at a time (see the module docstring)
 ABLATIONS = ("no-falloff", "no-shadows", "no-env-visibility", "srgb-as-linear", "no-mask", "no-coating",
-             "phong-specular", "no-bounce", "bounce")
+             "phong-specular", "no-bounce", "bounce", "no-bounce-specular")
 #: the goals: light directions within 2 degrees and kd within 3%
 GOAL_DEG, GOAL_KD = 2.0, 0.03
 #: a pixel is compared when its coverage is at least this (mixed edge pixels are left out)
@@ -95,7 +95,7 @@ def uses_env_visibility(pb: P.PhotoProblem) -> bool:
 #: the bounce light's patches: a G x G grid on the ground plane and area-weighted samples of the object
 PLANE_GRID, OBJECT_PATCHES = 32, 768
 #: the surfaces whose matching model has the bounce light (a rough plastic's would need the plastic's lobe)
-BOUNCE_SURFACES = ("lambertian",)
+BOUNCE_SURFACES = ("lambertian", "roughplastic")
 
 
 def bounce_patches(pb: P.PhotoProblem, *, grid: int = PLANE_GRID, count: int = OBJECT_PATCHES, seed: int = 0):
@@ -170,7 +170,8 @@ def start_scene(pb: P.PhotoProblem, option: str) -> js.Scene:
         out = out.replace(shadows=dataclasses.replace(SHADOWS, environment=ENV_DIRECTIONS) if env else SHADOWS)
     if has_bounce(pb, option):
         out = out.replace(interreflection=js.Interreflection.from_patches(
-            *(x.astype(np.float32) for x in bounce_patches(pb)), bounces=3))
+            *(x.astype(np.float32) for x in bounce_patches(pb)), bounces=3, coating=coating,
+            specular=option != "no-bounce-specular"))
     return out
 
 
@@ -373,6 +374,8 @@ def main(argv=None) -> int:
                 if option == "no-bounce" and not has_bounce(pb, "matching"):
                     continue
                 if option == "bounce" and (has_bounce(pb, "matching") or not has_bounce(pb, "bounce")):
+                    continue
+                if option == "no-bounce-specular" and not (has_bounce(pb, "matching") and uses_ggx(pb, "matching")):
                     continue
                 warm = option == "matching" and source == sources[0]
                 row = fit_one(pb, tgt, source=source, option=option, warm=warm)
