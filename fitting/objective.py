@@ -50,8 +50,14 @@ import jaxshade as js
 from jaxshade import Camera, Material, Mesh, OptionError, PointLights, Scene, SceneError
 from jaxshade._jit import program_jit
 from jaxshade.color import check_encoding, encode, linear_to_srgb_numpy
-from jaxshade.interreflection import (PatchFormFactors, gather, gather_specular, radiosity, reflects_patches,
-                                     sample_form_factors)
+from jaxshade.interreflection import (
+    PatchFormFactors,
+    gather,
+    gather_specular,
+    radiosity,
+    reflects_patches,
+    sample_form_factors,
+)
 from jaxshade.lighting import coated_lobe
 from jaxshade.raster.edges import edge_blends, plan_topology
 from jaxshade.shading import shade_points
