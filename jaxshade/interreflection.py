@@ -1,4 +1,4 @@
-"""The bounce light: Lambertian radiosity between surface patches, gathered at the shaded points.
+"""The bounce light: radiosity between surface patches, gathered at the shaded points (Lambertian or coated).
 
 A scene with ``Scene(interreflection=Interreflection(...))`` adds to the diffuse factor of every shaded point
 x (normal n_x) the light that reaches it from Q surface patches q (position, normal n_q, area A_q, color c_q):
@@ -16,10 +16,30 @@ exact for a convex object on a plane, an overestimate where a concave mesh hides
 ``kd`` (the bounce is quadratic in it), the light positions, directions and intensities get exact gradients;
 the patches and their form factors are fixed geometry (no gradient flows to them).
 
+A coated surface (a rough plastic: ``Interreflection(coating=)``, the scene's ``Material.coating``, which
+:class:`jaxshade.Scene` checks) sees the bounce through its coating as it sees the lights: the patch's direct
+light enters with ``f(n_q.l)``, and each form factor (``G_pp`` and the shaded points') carries the
+transmittance into the receiver along w and out of the patch toward it, ``G f(n_x.w) f(-n_q.w)``
+(:func:`jaxshade.coating_factor`; the receiver's way out ``f(n_x.V)`` is the diffuse term's own). With
+``Material(specular="ggx")`` the patches are also seen in the coating's GGX lobe: a patch is a light of
+intensity ``L_q dw / pi`` from w, so the specular term gains ``ks S_xq L`` with
+``S = g(w, V) max(-n_q.w, 0) A_q / (pi r^2 + A_q) f(-n_q.w)`` (:func:`specular_form_factors`, ``g``
+:func:`jaxshade.ggx_specular`; ``Interreflection(specular=False)`` leaves it out). The coating's factors are built
+into the form factors once (the coating is fixed, not fitted); without a coating none of it is traced.
+
+Measured against Mitsuba 3's ``roughplastic`` (``benchmarks/photo``, the truth's own parameters, object pixels;
+``benchmarks/results/photo_bounce_plastic.md``): the coated diffuse bounce is 0.99-1.00 of Mitsuba's
+diffuse-to-diffuse indirect light on the convex objects over a plane (the Lambertian bounce 1.19-1.22: it
+over-lights the grazing directions the plane arrives from), 1.05 and 1.17 on the concave ones (no visibility);
+the GGX view of the patches is most of the rest (1.5-3.3% of the object's radiance, 30-40% of the indirect
+light on its sides and underside); what is left out is the plane's own GGX reflection of the lights onto the
+object (0.1-0.8% of its radiance).
+
 Cost: ``G_pp`` is [Q, Q] (built once, :meth:`Interreflection.from_patches`); a render computes the form factors
 of its shaded points on the fly, ``chunk`` points at a time, and a fit of fixed geometry once
-(:func:`sample_form_factors`). With ``top_k`` each point keeps its k largest form factors only (the rest of
-the gathered light is dropped: an underestimate).
+(:func:`sample_form_factors`; with the GGX lobe a second [points, k] matrix of the views' weights). With
+``top_k`` each point keeps its k largest form factors only (the rest of the gathered light is dropped: an
+underestimate; the GGX lobe's weights are of the same patches).
 """
 from __future__ import annotations
 

@@ -56,7 +56,7 @@ import numpy as np
 __all__ = ["RefRaster", "RefResult", "camera_frame", "to_camera", "intrinsics", "project_pixels", "clip_polygon",
            "rasterize_reference", "vertex_normals_reference", "shade_reference", "render_reference",
            "scene_arrays", "fill_rule_covers", "coating_reference", "fresnel_reference", "ggx_reference",
-           "spot_reference"]
+           "spot_reference", "bounce_reference"]
 
 ALL_TERMS = ("ambient", "diffuse", "specular")
 
@@ -652,3 +652,55 @@ def environment_transfer_reference(points, normals, verts, faces, *, samples=819
             k_c = c[up] if lobe is None else lobe(c[up]) * c[up]
             T[up] += (4 * np.pi / samples) * (V * k_c)[:, None] * Y[:, k][None]
     return T
+
+
+def bounce_reference(points, normals, eye, patches, *, kd, point_lights=(), directional=(), bounces=3,
+                     coating=None):
+    """The bounce light at points [K, 3] (unit normals [K, 3]) seen from ``eye`` [3], float64, by loops over the
+    patches: (gathered diffuse factor [K, 3], GGX lobe's view of the patches [K, 3] or None without a coating).
+
+    ``patches``: (positions, unit normals [Q, 3], areas [Q], colors [Q, 3]); ``point_lights``: (position,
+    intensity) pairs with inverse-square falloff, unshadowed; ``directional``: (direction to the light,
+    intensity) pairs; ``coating``: None (Lambertian) or (ior, roughness). Each patch q's direct light ``e_q`` is
+    ``sum I a max(n_q.l, 0) f(n_q.l)``; the pair (x, q) exchanges ``cx cq A_q / (pi r^2 + A_q) f(cx) f(cq)``
+    (``cx = max(n_x.w, 0)``, ``cq = max(-n_q.w, 0)``, w = (q - x) / r; f = 1 without a coating,
+    :func:`coating_reference` with one); the radiosity ``L = rho (e + G L)`` (rho = kd c) by ``bounces - 1``
+    sweeps from ``rho e``; the GGX view ``sum_q ggx(w, V) cq A_q / (pi r^2 + A_q) f(cq) L_q``
+    (:func:`ggx_reference`, alpha floored at 1e-3)."""
+    pos, nrm, area, col = (_f64(a) for a in patches)
+    f = (lambda c: np.ones_like(c)) if coating is None else (lambda c: coating_reference(c, *coating))  # noqa: E731
+    Q = len(pos)
+    e = np.zeros((Q, 3))
+    for lp, li in point_lights:
+        d = _f64(lp)[None] - pos
+        r2 = np.sum(d * d, -1)
+        c = np.maximum(np.sum(d * nrm, -1) / np.sqrt(r2), 0.0)
+        e += (c * f(c) / r2)[:, None] * _f64(li)[None]
+    for w, li in directional:
+        w = _f64(w) / np.linalg.norm(w)
+        c = np.maximum(nrm @ w, 0.0)
+        e += (c * f(c))[:, None] * _f64(li)[None]
+
+    def pair(x, nx):  # [Q]: the diffuse form factors of a point x (normal nx), (w [Q, 3], cq, disk)
+        d = pos - x[None]
+        r2 = np.sum(d * d, -1)
+        w = np.where(r2[:, None] > 0, d / np.sqrt(np.where(r2 > 0, r2, 1.0))[:, None], 0.0)
+        cx, cq = np.maximum(w @ nx, 0.0), np.maximum(-np.sum(w * nrm, -1), 0.0)
+        disk = area / (np.pi * r2 + area)
+        return cx * cq * disk * f(cx) * f(cq), w, cq * disk * f(cq)
+
+    G = np.stack([pair(pos[q], nrm[q])[0] for q in range(Q)])
+    rho = _f64(kd) * col
+    L = rho * e
+    for _ in range(bounces - 1):
+        L = rho * (e + G @ L)
+    X, NX = _f64(points).reshape(-1, 3), _f64(normals).reshape(-1, 3)
+    diffuse, spec = np.zeros((len(X), 3)), np.zeros((len(X), 3))
+    for k, (x, nx) in enumerate(zip(X, NX)):
+        g, w, out = pair(x, nx)
+        diffuse[k] = g @ L
+        if coating is not None:
+            V = np.broadcast_to(_normalize(_f64(eye) - x), w.shape)
+            spec[k] = (ggx_reference(w, V, np.broadcast_to(nx, w.shape), max(coating[1], 1e-3), coating[0])
+                       * out) @ L
+    return diffuse, None if coating is None else spec

@@ -4,8 +4,12 @@
   view factor of a disk (tests/test_photo_bounce.py).
 * A render with it against a NumPy reference: the patches' direct light by loops over lights and patches, the
   Jacobi sweeps, the gather at the rasterized surface points (float64).
-* Gradients of kd and a light position (float64, central differences); effects on demand (a scene without
-  it traces none of it); the fit's deferred renderer equals the render; a fit of kd with it; named errors.
+* A rough plastic's (``Coating``, ``Material(specular="ggx")``): the coated form factors and the patches seen in
+  the GGX lobe at points on the ball and the plane against tests/reference.py's ``bounce_reference`` (loops,
+  Fresnel by Snell's law, the GGX lobe in its tan^2 form); the patches' coating checked against the material's.
+* Gradients of kd and a light position, Lambertian and coated (float64, central differences); effects on
+  demand (a scene without it traces none of it); the fit's deferred renderer equals the render (and coated);
+  a fit of kd with it; named errors.
 """
 from __future__ import annotations
 
@@ -16,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import reference as R
 from reference import vertex_normals_reference
 
 import jaxshade as js
@@ -49,6 +54,26 @@ def ball_on_plane(dtype=np.float32, resolution=(40, 48)):
 
 def patches(scene, count=160, **kw):
     return js.Interreflection.from_mesh(scene.mesh, patches=count, **kw)
+
+
+#: the coated scenes' coating (ior, GGX roughness)
+COAT = (1.5, 0.25)
+
+
+def coated(scene, kd=0.6):
+    """``scene`` as a rough plastic: the coating's diffuse lobe and its GGX highlight (ks 1)."""
+    coat = js.Coating(ior=np.asarray(COAT[0], scene.mesh.verts.dtype),
+                      roughness=np.asarray(COAT[1], scene.mesh.verts.dtype))
+    return scene.replace(material=js.Material(ka=0.0, kd=kd, ks=1.0, coating=coat, specular="ggx"))
+
+
+def surface_points(rng, count=20):
+    """float64 (points [2 count, 3], normals, colors): ``count`` on the plane (its color), ``count`` on the ball."""
+    on_ball = B._unit(rng.normal(size=(count, 3)))
+    P = np.concatenate([rng.uniform(-2, 2, (count, 3)) * [1, 0, 1] + [0, -1.05, 0], on_ball])
+    N = np.concatenate([np.tile([0.0, 1.0, 0.0], (count, 1)), on_ball])
+    C = np.concatenate([np.tile([0.5, 0.8, 0.6], (count, 1)), np.tile([0.9, 0.7, 0.5], (count, 1))])
+    return P, N, C
 
 
 # ----------------------------------------------------------------------------- against NumPy
@@ -116,13 +141,54 @@ def test_top_k_keeps_the_largest_form_factors(x64):
     assert np.all(few <= full + 1e-15) and few.sum() < full.sum() and few.sum() > 0.2 * full.sum()
 
 
+@pytest.mark.parametrize("bounces", [1, 3])
+def test_coated_bounce_matches_the_reference(bounces, x64):
+    """A rough plastic ball on a plastic plane: the bounce light's share of the diffuse term (kd c_x f(n.V) times
+    the gathered light of the coated form factors) and of the specular one (the patches in the GGX lobe), at
+    points on both, against tests/reference.py's loops; and the coating changes it (against the Lambertian
+    bounce's reference)."""
+    sc = coated(ball_on_plane(np.float64))
+    inter = patches(sc, bounces=bounces, coating=sc.material.coating)
+    P, N, C = (jnp.asarray(a) for a in surface_points(np.random.default_rng(7)))
+    got = {t: np.asarray(js.shade_points(sc.replace(interreflection=inter), P, N, C, terms=(t,))
+                         - js.shade_points(sc, P, N, C, terms=(t,))) for t in ("diffuse", "specular")}
+    kw = dict(kd=0.6, point_lights=list(zip(np.asarray(sc.lights.positions), np.asarray(sc.lights.intensities))),
+              directional=list(zip(np.asarray(sc.directional.directions), np.asarray(sc.directional.intensities))),
+              bounces=bounces)
+    eye = np.asarray(sc.camera.eye, np.float64)
+    arrays = tuple(np.asarray(a) for a in (inter.positions, inter.normals, inter.areas, inter.colors))
+    diffuse, spec = R.bounce_reference(P, N, eye, arrays, coating=COAT, **kw)
+    out = R.coating_reference(np.sum(N * B._unit(eye - np.asarray(P)), -1), *COAT)  # the way out of x
+    np.testing.assert_allclose(got["diffuse"], 0.6 * np.asarray(C) * out[:, None] * diffuse, rtol=1e-9, atol=1e-13)
+    np.testing.assert_allclose(got["specular"], spec, rtol=1e-9, atol=1e-13)
+    assert diffuse.max() > 0.01 and spec.max() > 1e-3  # both matter here
+    lambertian, none = R.bounce_reference(P, N, eye, arrays, **kw)
+    assert none is None and np.max(np.abs(diffuse / np.maximum(lambertian, 1e-12) - 1)) > 0.05
+
+
+def test_coated_patches_must_match_the_material():
+    sc = coated(ball_on_plane())
+    with pytest.raises(js.SceneError, match="must be coated like Scene.material, which has a coating"):
+        sc.replace(interreflection=patches(sc, count=16))
+    with pytest.raises(js.SceneError, match="which has no coating"):
+        ball_on_plane().replace(interreflection=patches(sc, count=16, coating=sc.material.coating))
+    with pytest.raises(js.SceneError, match="coating roughness 0.5 differs"):
+        sc.replace(interreflection=patches(sc, count=16, coating=js.Coating(ior=1.5, roughness=0.5)))
+    with pytest.raises(js.SceneError, match="Interreflection.coating must be a jaxshade.Coating"):
+        patches(sc, count=16, coating=0.25)
+
+
 # ----------------------------------------------------------------------------- gradients
 @pytest.mark.parametrize("group", ["kd", "lpos"])
-def test_gradients_match_finite_differences(group, x64):
+@pytest.mark.parametrize("coat", [False, True], ids=["lambertian", "coated"])
+def test_gradients_match_finite_differences(group, coat, x64):
     """The shaded points of a small G-buffer (on the plane and the ball): the bounce light's gradient in kd
-    (quadratic and more in it) and a light position against central differences."""
+    (quadratic and more in it) and a light position against central differences; coated: a rough plastic's
+    (the coated form factors and the patches in the GGX lobe, diffuse and specular terms)."""
     sc = ball_on_plane(np.float64)
-    inter = patches(sc, count=64)
+    sc = coated(sc) if coat else sc
+    inter = patches(sc, count=64, coating=sc.material.coating)
+    terms = ("diffuse", "specular") if coat else ("diffuse",)
     rng = np.random.default_rng(4)
     P = jnp.asarray(np.concatenate([rng.uniform(-2, 2, (20, 3)) * [1, 0, 1] + [0, -1.05, 0],
                                     B._unit(rng.normal(size=(20, 3)))]))
@@ -130,9 +196,9 @@ def test_gradients_match_finite_differences(group, x64):
     W = jnp.asarray(rng.uniform(0, 1, (40, 3)))
 
     def loss(p, with_it=inter):
-        s = sc.replace(interreflection=with_it, material=js.Material(ka=0.0, kd=p["kd"], ks=0.0),
+        s = sc.replace(interreflection=with_it, material=sc.material.replace(kd=p["kd"]),
                        lights=sc.lights.replace(positions=p["lpos"]))
-        return jnp.sum(js.shade_points(s, P, N, jnp.ones_like(P), terms=("diffuse",)) * W)
+        return jnp.sum(js.shade_points(s, P, N, jnp.ones_like(P), terms=terms) * W)
 
     def bounce_only(p):  # the share of the bounce light, so that the test checks its gradient
         return loss(p) - loss(p, None)
@@ -176,16 +242,21 @@ def test_two_patch_sets_share_one_program():
 
 # ----------------------------------------------------------------------------- fits
 @pytest.mark.slow
-def test_deferred_renderer_equals_the_render():
+@pytest.mark.parametrize("coat", [False, True], ids=["lambertian", "coated"])
+def test_deferred_renderer_equals_the_render(coat):
+    """The fit's G-buffer renderer (form factors and, coated, the GGX lobe's weights per view computed once)
+    against the render."""
     from fitting.objective import make_renderer
 
-    sc = ball_on_plane()
-    sc = js.plan_shadows(sc.replace(interreflection=patches(sc), shadows=js.Shadows(resolution=32)))
+    sc = coated(ball_on_plane()) if coat else ball_on_plane()
+    inter = patches(sc, coating=sc.material.coating)
+    sc = js.plan_shadows(sc.replace(interreflection=inter, shadows=js.Shadows(resolution=32)))
     r = make_renderer(sc)
     np.testing.assert_allclose(r.render(sc.material, sc.lights, sc.ambient, {"directional": sc.directional})[0],
                                np.asarray(js.render(sc)), atol=2e-5)
     sub = r.subset(300)
     assert sub.data.bounce.weights.shape[0] == sub.data.mesh.verts.shape[0]
+    assert (sub.data.bounce.specular is not None) == coat
 
 
 @pytest.mark.slow

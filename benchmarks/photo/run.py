@@ -132,13 +132,14 @@ def bounce_patches(pb: P.PhotoProblem, *, grid: int = PLANE_GRID, count: int = O
 
 
 def has_bounce(pb: P.PhotoProblem, option: str) -> bool:
-    """Whether the model of ``option`` has the bounce light on problem ``pb`` (a plane and a point or
-    directional light needed; the matching model on :data:`BOUNCE_SURFACES`)."""
-    if not pb.ground_faces or (not pb.scene.lights.num_lights and pb.scene.directional is None):
+    """Whether the model of ``option`` has the bounce light on problem ``pb`` (a point or directional light
+    needed; the matching model on :data:`BOUNCE_SURFACES` with a plane; ``"bounce"`` forces it on, without a
+    plane the object's bounce on itself)."""
+    if not pb.scene.lights.num_lights and pb.scene.directional is None:
         return False
     if option == "bounce":
         return True
-    return option != "no-bounce" and pb.surface in BOUNCE_SURFACES
+    return bool(pb.ground_faces) and option not in ("no-bounce",) and pb.surface in BOUNCE_SURFACES
 
 
 def start_scene(pb: P.PhotoProblem, option: str) -> js.Scene:
