@@ -13,8 +13,10 @@ conversion from jaxshade's lives in ``problems.py``, :func:`mitsuba_spec`):
 * ``meta``: a JSON string {"cameras": [{eye, target, up, fov_y, resolution: [M, N]}], "emitters": [{"type":
   "point", "position", "intensity"} | {"type": "directional", "direction" (the direction light travels),
   "irradiance"} | {"type": "constant", "radiance"} | {"type": "envmap"}], "bsdf": {"type": "diffuse"} |
-  {"type": "roughplastic", "alpha", "int_ior"}, "integrator": {"type": "path", "max_depth": 8} | {"type":
-  "direct"} | ..., "spp", "seed"}.
+  {"type": "roughplastic", "alpha", "int_ior", optional "specular_reflectance" (default 1)}, "integrator":
+  {"type": "path", "max_depth": 8} | {"type": "direct"} | ..., "spp", "seed"}; optional "plane_faces" (the
+  last faces, a ground plane) with "plane_bsdf" (their own BSDF: ``bounce_plastic.py`` switches the object's
+  and the plane's GGX reflection off one at a time).
 
 For each view k it writes, next to the spec (``NAME.npz`` -> folder ``NAME/``): ``view{k}.npy`` float32
 [M, N, 4] (linear RGB radiance premultiplied by the coverage alpha: pixels that hit nothing are 0; emitters
@@ -89,7 +91,8 @@ def _bsdf(mi, b: dict, mean: float):
     if b["type"] == "roughplastic":
         rho = {"type": "vertex_mean_attribute", "name": "vertex_reflectance", "mean": mean}
         return mi.load_dict({"type": "roughplastic", "distribution": "ggx", "alpha": float(b["alpha"]),
-                             "int_ior": float(b["int_ior"]), "nonlinear": False, "diffuse_reflectance": rho})
+                             "int_ior": float(b["int_ior"]), "nonlinear": False, "diffuse_reflectance": rho,
+                             "specular_reflectance": float(b.get("specular_reflectance", 1.0))})
     raise ValueError(f"unknown bsdf type {b['type']!r}")
 
 
@@ -121,7 +124,14 @@ def _scene_dict(mi, spec, cam: dict) -> dict:
                     "film": {"type": "hdrfilm", "width": int(N), "height": int(M), "rfilter": {"type": "box"},
                              "pixel_format": "rgba"},
                     "sampler": {"type": "independent", "sample_count": int(meta["spp"])}},
-         "object": _mesh(mi, spec)}
+         }
+    plane = int(meta.get("plane_faces", 0))
+    if plane and "plane_bsdf" in meta:  # the last plane_faces triangles a shape of their own, with their own BSDF
+        first = len(spec["faces"]) - plane
+        d["object"] = _mesh(mi, dict(spec, faces=spec["faces"][:first]))
+        d["plane"] = _mesh(mi, dict(spec, faces=spec["faces"][first:], meta=dict(meta, bsdf=meta["plane_bsdf"])))
+    else:
+        d["object"] = _mesh(mi, spec)
     for j, e in enumerate(meta["emitters"]):
         d[f"emitter{j}"] = _emitter(e, spec)
     return d
