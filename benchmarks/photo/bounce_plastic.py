@@ -36,6 +36,8 @@ import direct_only as D  # noqa: E402
 import run as R  # noqa: E402
 
 import jaxshade as js  # noqa: E402
+from jaxshade import interreflection as IR  # noqa: E402
+from jaxshade.shadows import draw_for  # noqa: E402
 
 P, T = R.P, R.T
 #: the variants' renders (git-ignored, as benchmarks/.photo/)
@@ -77,11 +79,33 @@ def model_image(pb: P.PhotoProblem, option: str, ks: float):
     return np.asarray(img, np.float64), frags
 
 
+def lambertian_bounce(pb: P.PhotoProblem, fid, bary) -> np.ndarray:
+    """float64 [M, N]: the diffuse radiance (channel mean) the coated model at the truth gains from a *Lambertian*
+    bounce (the patches without the coating, gathered into the coated diffuse term: what the matching model
+    would have without the coated form factors), at the pixels' surface points (fragments ``fid``, ``bary``)."""
+    sc = js.plan_shadows(R.start_scene(pb, "no-bounce").replace(
+        lights=pb.scene.lights, directional=pb.scene.directional))
+    sc = sc.replace(material=sc.material.replace(kd=np.float32(pb.truth["kd_effective"]), ks=np.float32(0.0)))
+    inter = js.Interreflection.from_patches(*(x.astype(np.float32) for x in R.bounce_patches(pb)), bounces=3)
+    mesh, hit = sc.mesh, fid >= 0
+    corner = lambda a: np.einsum("pk,pkc->pc", bary[hit], np.asarray(a, np.float64)[  # noqa: E731
+        np.asarray(mesh.faces)[fid[hit]]]).astype(np.float32)
+    pts, nrm = corner(mesh.verts), corner(js.vertex_normals(mesh.verts, mesh.faces))
+    maps = draw_for(sc)
+    L = IR.radiosity(inter, sc.lights, sc.material.kd, directional=sc.directional, shadow_maps=maps)
+    with_it, without = (js.shade_points(sc, pts, nrm, corner(mesh.colors), terms=("diffuse",), shadow_maps=maps,
+                                        indirect=ind) for ind in (IR.gather_at(inter, L, pts, nrm), None))
+    out = np.zeros(fid.shape)
+    out[hit] = np.asarray(with_it - without, np.float64).mean(-1)
+    return out
+
+
 def measure(pb: P.PhotoProblem) -> dict:
     mi = renders(pb)
     imgs = {(m, ks): model_image(pb, opt, ks) for m, opt in MODELS.items() for ks in (1.0, 0.0)}
     frags = imgs[("none", 1.0)][1]
     fid, bary = np.asarray(frags.face_id), np.asarray(frags.bary, np.float64)
+    lambertian = lambertian_bounce(pb, fid, bary)
     faces = np.asarray(pb.scene.mesh.faces)
     vn = np.asarray(js.vertex_normals(pb.scene.mesh.verts, pb.scene.mesh.faces), np.float64)
     ny = np.einsum("mnk,mnkc->mnc", bary, vn[faces[np.maximum(fid, 0)]])
@@ -98,6 +122,7 @@ def measure(pb: P.PhotoProblem) -> dict:
         plane = s(lum["planespec"]) - s(lum["nospec"])
         row = {"pixels": int(sel.sum()), "indirect": ind / full, "diffuse_diffuse": dd / full,
                "plane_ggx": plane / full, "rest": (ind - dd - plane) / full}
+        row["diffuse_bounce_over_mitsuba[lambertian]"] = s(lambertian) / dd
         for m in MODELS:
             row[f"full_over[{m}]"] = full / s(model[(m, 1.0)])
             if m != "none":
@@ -114,11 +139,13 @@ def markdown(res: dict, meta: dict) -> str:
              "(`run.start_scene`, kd = kd_effective, ks 1). Columns: the target's indirect light (full - direct), "
              "its diffuse-diffuse part (both GGX reflections off), the plane's GGX reflection of the lights onto "
              "the object, the rest (mostly the object's GGX reflection of the plane); the model's diffuse bounce "
-             "(ks 0) over Mitsuba's diffuse-diffuse light; the target over the model with the coated bounce and "
+             "(ks 0) over Mitsuba's diffuse-diffuse light, and the same of a Lambertian bounce (the patches "
+             "without the coating, gathered into the coated diffuse term: the model before the coated form "
+             "factors); the target over the model with the coated bounce and "
              "its GGX view (bounce), the diffuse bounce only, and none.", "",
              "| problem | region | pixels | indirect | diffuse-diffuse | plane's GGX | rest | model's diffuse bounce "
-             "/ Mitsuba's | target / model: bounce | diffuse bounce | none |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "/ Mitsuba's | the Lambertian bounce's | target / model: bounce | diffuse bounce | none |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, regions in res.items():
         for region in REGIONS:
             r = regions[region]
@@ -126,6 +153,7 @@ def markdown(res: dict, meta: dict) -> str:
                 continue
             lines.append(f"| {name} | {region} | {r['pixels']} | {r['indirect']:.3f} | {r['diffuse_diffuse']:.3f} | "
                          f"{r['plane_ggx']:.3f} | {r['rest']:.3f} | {r['diffuse_bounce_over_mitsuba[bounce]']:.3f} | "
+                         f"{r['diffuse_bounce_over_mitsuba[lambertian]']:.3f} | "
                          f"{r['full_over[bounce]']:.3f} | {r['full_over[diffuse bounce]']:.3f} | "
                          f"{r['full_over[none]']:.3f} |")
     return "\n".join(lines + [""])
