@@ -28,12 +28,12 @@ intensity ``L_q dw / pi`` from w, so the specular term gains ``ks S_xq L`` with
 into the form factors once (the coating is fixed, not fitted); without a coating none of it is traced.
 
 Measured against Mitsuba 3's ``roughplastic`` (``benchmarks/photo``, the truth's own parameters, object pixels;
-``benchmarks/results/photo_bounce_plastic.md``): the coated diffuse bounce is 0.99-1.00 of Mitsuba's
+``benchmarks/results/photo_bounce_plastic_model.md``): the coated diffuse bounce is 0.99-1.00 of Mitsuba's
 diffuse-to-diffuse indirect light on the convex objects over a plane (the Lambertian bounce 1.19-1.22: it
-over-lights the grazing directions the plane arrives from), 1.05 and 1.17 on the concave ones (no visibility);
-the GGX view of the patches is most of the rest (1.5-3.3% of the object's radiance, 30-40% of the indirect
-light on its sides and underside); what is left out is the plane's own GGX reflection of the lights onto the
-object (0.1-0.8% of its radiance).
+over-lights the grazing directions the plane arrives from), 1.05 and 1.17 on the concave ones (no visibility;
+Lambertian 1.28 and 1.47); the GGX view of the patches is most of the rest (1.1-3.3% of the object's radiance,
+23-42% of the indirect light on its sides and underside); what is left out is the plane's own GGX reflection
+of the lights onto the object (0.1-0.8% of its radiance).
 
 Cost: ``G_pp`` is [Q, Q] (built once, :meth:`Interreflection.from_patches`); a render computes the form factors
 of its shaded points on the fly, ``chunk`` points at a time, and a fit of fixed geometry once

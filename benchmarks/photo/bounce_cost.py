@@ -1,8 +1,9 @@
 """The bounce light's cost in a fit (issue 24): one-time set-up and a Jacobian's time with and without it.
 
-    python benchmarks/photo/bounce_cost.py [--problems 23,28,31] [--repeats 5]
+    python benchmarks/photo/bounce_cost.py [--problems 23,28,31] [--repeats 5] [--options matching,no-bounce]
 
-For each problem, the benchmark's matching model (``run.start_scene``) and its ``no-bounce`` ablation: the
+For each problem, the benchmark's matching model (``run.start_scene``) and its ``no-bounce`` ablation (or the
+``--options`` given; ``no-bounce-specular``, the coated bounce without its GGX view, on rough plastic only): the
 seconds to set the fit up (``fitting.solve.prepare``: rasterization, the samples' form factors, the patches'
 ``G_pp``), the size of the samples' form factors, and the warm time of one residual-and-Jacobian evaluation
 (``fitting.solve.residuals_and_jacobian`` at the fit's start, every sample of the EXR target; best of
@@ -54,13 +55,15 @@ def measure(pb, tgt, option: str, repeats: int) -> dict:
     b = data.render.bounce
     return {"setup_s": setup, "jacobian_s": best, "render_s": render, "samples": int(np.sum(renderer.counts)),
             "patches": 0 if b is None else b.interreflection.num_patches,
-            "form_factor_mb": 0.0 if b is None else b.weights.size * b.weights.dtype.itemsize / 2 ** 20}
+            "form_factor_mb": 0.0 if b is None else sum(w.size * w.dtype.itemsize for w in (b.weights, b.specular)
+                                                        if w is not None) / 2 ** 20}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--problems", default="23,28,31")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--options", default="matching,no-bounce", help="comma list of run.py model options")
     args = ap.parse_args(argv)
     pbs = P.photo_problems()
     pbs = [pbs[int(k)] for k in args.problems.split(",")]
@@ -69,7 +72,9 @@ def main(argv=None) -> int:
     print("| problem | model | samples | patches | form factors (MB) | set-up (s) | Jacobian (s, warm) | render (s) |")
     print("|---|---|---|---|---|---|---|---|")
     for pb, tgt in zip(pbs, tgts):
-        for option in ("matching", "no-bounce"):
+        for option in args.options.split(","):
+            if option == "no-bounce-specular" and not R.uses_ggx(pb, "matching"):
+                continue
             m = measure(pb, tgt, option, args.repeats)
             print(f"| {pb.name} | {option} | {m['samples']} | {m['patches']} | {m['form_factor_mb']:.0f} | "
                   f"{m['setup_s']:.2f} | {m['jacobian_s']:.3f} | {m['render_s']:.3f} |", flush=True)
