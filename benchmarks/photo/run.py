@@ -18,9 +18,9 @@ target's encoding, a mask (the alpha channel; mixed-coverage edge pixels left ou
 coating's diffuse lobe (``jaxshade.Coating`` at the plastic's IOR 1.5 and GGX roughness, which the user is
 taken to know: held fixed, not fitted) and its GGX reflection (``Material(specular="ggx")``, ``ks`` held at 1:
 a dielectric interface's reflectance is its Fresnel factor, Mitsuba's ``specular_reflectance`` 1; ``ks`` and
-``n`` are then not free), and on Lambertian problems with a ground plane the bounce light between the object and
-the plane (``jaxshade.Interreflection``: :func:`bounce_patches`, 3 bounces; point and directional lights, the
-environment's bounce is not modelled). On the first
+``n`` are then not free), and on problems with a ground plane the bounce light between the object and the plane
+(``jaxshade.Interreflection``: :func:`bounce_patches`, 3 bounces; point and directional lights, the environment's
+bounce is not modelled; on rough plastic through the coating, its patches also seen in the GGX lobe). On the first
 ``--ablation-problems`` (the quick set) each option is switched off in turn on the same targets, to show what
 it buys:
 
@@ -35,7 +35,9 @@ it buys:
 * ``phong-specular``: rough plastic fitted with the coated diffuse lobe and the Phong highlight (``ks`` and ``n``
   free) in place of the GGX one (rough-plastic problems only).
 * ``no-bounce``: no interreflection (problems the matching model gives it to); ``bounce``: the opposite, on
-  the problems with a plane it does not (rough plastic: the bounce is Lambertian, without the plastic's lobe).
+  the problems it does not give it to (without a plane: the object's bounce on itself);
+* ``no-bounce-specular``: rough plastic's coated bounce without the patches seen in the GGX lobe
+  (``Interreflection(specular=False)``; problems the matching model gives the bounce and the GGX lobe to).
 
 Reported per problem and fit: the light direction error (degrees; for a point light, its direction from the
 object's center), the light distance error (relative), the kd error (relative to the truth's ``kd_effective``:
