@@ -18,9 +18,9 @@ target's encoding, a mask (the alpha channel; mixed-coverage edge pixels left ou
 coating's diffuse lobe (``jaxshade.Coating`` at the plastic's IOR 1.5 and GGX roughness, which the user is
 taken to know: held fixed, not fitted) and its GGX reflection (``Material(specular="ggx")``, ``ks`` held at 1:
 a dielectric interface's reflectance is its Fresnel factor, Mitsuba's ``specular_reflectance`` 1; ``ks`` and
-``n`` are then not free), and on Lambertian problems with a ground plane the bounce light between the object and
-the plane (``jaxshade.Interreflection``: :func:`bounce_patches`, 3 bounces; point and directional lights, the
-environment's bounce is not modelled). On the first
+``n`` are then not free), and on problems with a ground plane the bounce light between the object and the plane
+(``jaxshade.Interreflection``: :func:`bounce_patches`, 3 bounces; point and directional lights, the environment's
+bounce is not modelled; on rough plastic through the coating, its patches also seen in the GGX lobe). On the first
 ``--ablation-problems`` (the quick set) each option is switched off in turn on the same targets, to show what
 it buys:
 
@@ -35,7 +35,9 @@ it buys:
 * ``phong-specular``: rough plastic fitted with the coated diffuse lobe and the Phong highlight (``ks`` and ``n``
   free) in place of the GGX one (rough-plastic problems only).
 * ``no-bounce``: no interreflection (problems the matching model gives it to); ``bounce``: the opposite, on
-  the problems with a plane it does not (rough plastic: the bounce is Lambertian, without the plastic's lobe).
+  the problems it does not give it to (without a plane: the object's bounce on itself);
+* ``no-bounce-specular``: rough plastic's coated bounce without the patches seen in the GGX lobe
+  (``Interreflection(specular=False)``; problems the matching model gives the bounce and the GGX lobe to).
 
 Reported per problem and fit: the light direction error (degrees; for a point light, its direction from the
 object's center), the light distance error (relative), the kd error (relative to the truth's ``kd_effective``:
@@ -69,7 +71,7 @@ import jaxshade as js  # noqa: E402
 
 #: model options switched off one at a time (see the module docstring)
 ABLATIONS = ("no-falloff", "no-shadows", "no-env-visibility", "srgb-as-linear", "no-mask", "no-coating",
-             "phong-specular", "no-bounce", "bounce")
+             "phong-specular", "no-bounce", "bounce", "no-bounce-specular")
 #: the goals: light directions within 2 degrees and kd within 3%
 GOAL_DEG, GOAL_KD = 2.0, 0.03
 #: a pixel is compared when its coverage is at least this (mixed edge pixels are left out)
@@ -95,7 +97,7 @@ def uses_env_visibility(pb: P.PhotoProblem) -> bool:
 #: the bounce light's patches: a G x G grid on the ground plane and area-weighted samples of the object
 PLANE_GRID, OBJECT_PATCHES = 32, 768
 #: the surfaces whose matching model has the bounce light (a rough plastic's would need the plastic's lobe)
-BOUNCE_SURFACES = ("lambertian",)
+BOUNCE_SURFACES = ("lambertian", "roughplastic")
 
 
 def bounce_patches(pb: P.PhotoProblem, *, grid: int = PLANE_GRID, count: int = OBJECT_PATCHES, seed: int = 0):
@@ -132,13 +134,14 @@ def bounce_patches(pb: P.PhotoProblem, *, grid: int = PLANE_GRID, count: int = O
 
 
 def has_bounce(pb: P.PhotoProblem, option: str) -> bool:
-    """Whether the model of ``option`` has the bounce light on problem ``pb`` (a plane and a point or
-    directional light needed; the matching model on :data:`BOUNCE_SURFACES`)."""
-    if not pb.ground_faces or (not pb.scene.lights.num_lights and pb.scene.directional is None):
+    """Whether the model of ``option`` has the bounce light on problem ``pb`` (a point or directional light
+    needed; the matching model on :data:`BOUNCE_SURFACES` with a plane; ``"bounce"`` forces it on, without a
+    plane the object's bounce on itself)."""
+    if not pb.scene.lights.num_lights and pb.scene.directional is None:
         return False
     if option == "bounce":
         return True
-    return option != "no-bounce" and pb.surface in BOUNCE_SURFACES
+    return bool(pb.ground_faces) and option not in ("no-bounce",) and pb.surface in BOUNCE_SURFACES
 
 
 def start_scene(pb: P.PhotoProblem, option: str) -> js.Scene:
@@ -170,7 +173,8 @@ def start_scene(pb: P.PhotoProblem, option: str) -> js.Scene:
         out = out.replace(shadows=dataclasses.replace(SHADOWS, environment=ENV_DIRECTIONS) if env else SHADOWS)
     if has_bounce(pb, option):
         out = out.replace(interreflection=js.Interreflection.from_patches(
-            *(x.astype(np.float32) for x in bounce_patches(pb)), bounces=3))
+            *(x.astype(np.float32) for x in bounce_patches(pb)), bounces=3, coating=coating,
+            specular=option != "no-bounce-specular"))
     return out
 
 
@@ -373,6 +377,8 @@ def main(argv=None) -> int:
                 if option == "no-bounce" and not has_bounce(pb, "matching"):
                     continue
                 if option == "bounce" and (has_bounce(pb, "matching") or not has_bounce(pb, "bounce")):
+                    continue
+                if option == "no-bounce-specular" and not (has_bounce(pb, "matching") and uses_ggx(pb, "matching")):
                     continue
                 warm = option == "matching" and source == sources[0]
                 row = fit_one(pb, tgt, source=source, option=option, warm=warm)
