@@ -165,11 +165,13 @@ def run_one(spec: dict, pb: problems.Problem, targets, kind: str) -> dict:
     tol = TOLERANCES["noisy" if kind.startswith("noise ") else "exact"]
     before = (dict(solve.TRACE_COUNTS), objective._rasterize_dense._cache_size())
     t0, c0 = time.perf_counter(), time.process_time()
+    # the OpenGL images hold the classic model's linear values rounded to 8 bits (no sRGB framebuffer): uint8
+    # arrays, which encoding="auto" would take for sRGB
     res = fitting.fit(pb.scene, targets, cameras=pb.cameras, truth=pb, progress=False, seed=spec["seed"],
-                      tolerances=tol)
+                      tolerances=tol, encoding="linear")
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     compiled = before != (dict(solve.TRACE_COUNTS), objective._rasterize_dense._cache_size())
-    at_truth = solve.truth_report(pb.scene, targets, pb, cameras=pb.cameras, tolerances=tol)
+    at_truth = solve.truth_report(pb.scene, targets, pb, cameras=pb.cameras, tolerances=tol, encoding="linear")
     exempt = at_truth.unidentifiable()
     rep = res.report
     v = rep.verdict

@@ -1206,16 +1206,18 @@ def _same_answer(spec: P.ParamSpec, frame: P.Frame, a: FitResult, b: FitResult) 
 def truth_report(scene: Scene, targets, truth, *, free: Sequence[str] = P.DEFAULT_FREE,
                  fixed: Mapping[str, Any] | None = None, cameras=None, rgb: Sequence[str] | None = None,
                  shader: str = "phong", terms="combined", coverage: str = "hard", noise_floor: float = 1 / 255,
-                 tolerances: Mapping[str, float] | None = None, robust: bool = True) -> Report:
+                 tolerances: Mapping[str, float] | None = None, robust: bool = True, encoding: str = "auto") -> Report:
     """The report at the *truth*: what the images can determine, from the Jacobian at the true values.
 
     The benchmark's strict criterion exempts only what this calls not identifiable (:meth:`Report.failures`);
     a fit's own report never decides it. Same model options as :func:`fit`; ``truth``: a Scene,
     :class:`fitting.report.Truth` or problem. Residuals at the truth are noise (and, for targets of another
-    renderer, its differences: outlier pixels are left out as in :func:`fit`).
+    renderer, its differences: outlier pixels are left out as in :func:`fit`). ``encoding``: the targets' color
+    encoding, as :func:`fit` takes it.
     """
     static, data, renderer, values, imgs, cams = prepare(scene, targets, free=free, fixed=fixed, cameras=cameras,
-                                                         coverage=coverage, shader=shader, terms=terms, rgb=rgb)
+                                                         coverage=coverage, shader=shader, terms=terms, rgb=rgb,
+                                                         encoding=encoding)
     spec, t = static.spec, Truth.of(truth)
     phi = np.concatenate([np.broadcast_to(np.asarray(getattr(t, n), np.float64), spec.shape(n)).reshape(-1)
                           for n in spec.free])
