@@ -479,7 +479,8 @@ def predict(config: RenderConfig, data: RenderData, material: Material, lights: 
     indirect = indirect_specular = None
     spec_bounce = data.bounce is not None and data.bounce.specular is not None and "specular" in config.terms
     if data.bounce is not None and ("diffuse" in config.terms or spec_bounce):  # the patches' radiosity, once
-        L = radiosity(data.bounce.interreflection, lights, material.kd, directional=directional, shadow_maps=maps)
+        L = radiosity(data.bounce.interreflection, lights, material.kd, directional=directional, shadow_maps=maps,
+                      environment=environment, transfer=data.bounce.transfer)
         if "diffuse" in config.terms:
             indirect = gather(data.bounce, L)  # [V_m, 3]: one row per G-buffer sample
         if spec_bounce:  # the patches seen in the GGX lobe (the samples' views are fixed: weights computed once)
@@ -747,7 +748,10 @@ def _bounce_once(scene: Scene, cams, data_mesh: Mesh, normals, dt, terms) -> Pat
         points = np.asarray(data_mesh.verts)
         eyes = jnp.asarray(np.repeat(np.stack([np.asarray(c.eye, points.dtype) for c in cams]),
                                      points.shape[0] // len(cams), 0))
-    return sample_form_factors(inter, data_mesh.verts, normals, eyes=eyes)
+    ff = sample_form_factors(inter, data_mesh.verts, normals, eyes=eyes)
+    if draws_environment(scene):  # the patches see the environment through its visibility: fixed, drawn once
+        ff = dataclasses.replace(ff, transfer=environment_transfer_once(scene, inter.positions, inter.normals))
+    return ff
 
 
 def _reflection_once(scene: Scene, cams, data_mesh: Mesh, normals, shader: str, terms) -> jnp.ndarray | None:

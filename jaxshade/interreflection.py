@@ -5,7 +5,8 @@ x (normal n_x) the light that reaches it from Q surface patches q (position, nor
 
 * the patches' direct light ``e_q`` [Q, 3] is shaded with the scene's own lighting code
   (:func:`jaxshade.light_factors`, diffuse term with kd = 1: point and directional lights, their falloff,
-  spot cones and shadow maps; a patch is one more point to the lights), no ambient, no environment;
+  spot cones and shadow maps; a patch is one more point to the lights) and the environment's irradiance
+  (through its visibility where the shadows have it), no ambient;
 * their radiosity ``L = rho (e + G_pp L)`` (``rho = kd c_q``) by ``bounces - 1`` Jacobi sweeps from
   ``L = rho e`` (``bounces`` reflections counted in L);
 * the gathered light ``G_xq L`` joins the diffuse sum, so a point's radiance gains ``kd c_x G_xq L``.
@@ -214,15 +215,20 @@ def specular_form_factors(x, nx, views, q, nq, areas, coating: Coating):
     return lobe * cq * areas[None] / (jnp.pi * r2 + areas[None]) * _coating_factor(cq, _coating_terms(coating, dt))
 
 
-def radiosity(inter: Interreflection, lights, kd, *, directional=None, shadow_maps=None):
-    """The patches' radiosity float [Q, 3] under ``lights`` (:class:`jaxshade.PointLights`) and
-    ``directional`` (or None), shadowed by ``shadow_maps`` (or None), of diffuse reflectance ``kd``
-    (float [] or [3]) times the patch colors; in the patches' dtype. With the patches' coating their direct light
-    enters through it (the way out is in the form factors)."""
+def radiosity(inter: Interreflection, lights, kd, *, directional=None, shadow_maps=None, environment=None,
+              transfer=None):
+    """The patches' radiosity float [Q, 3] under ``lights`` (:class:`jaxshade.PointLights`),
+    ``directional`` (or None) and ``environment`` (:class:`jaxshade.Environment` or None: its irradiance at the
+    patches, through the environment's visibility when ``shadow_maps`` has it), shadowed by ``shadow_maps`` (or
+    None), of diffuse reflectance ``kd`` (float [] or [3]) times the patch colors; in the patches' dtype. With the
+    patches' coating their direct light enters through it (the way out is in the form factors). ``transfer``:
+    optional float [Q, 9], the environment's visibility transfer at the patches computed once
+    (:attr:`PatchFormFactors.transfer`), used instead of drawing it from ``shadow_maps``."""
     dt = inter.positions.dtype
     white = Material(ka=0.0, kd=1.0, ks=0.0, coating=inter.coating)
     e = light_factors(inter.positions, inter.normals, jnp.zeros(3, dt), lights, white, 0.0, terms=("diffuse",),
-                      directional=directional, shadow_maps=shadow_maps, exitant=False)["diffuse"]
+                      directional=directional, environment=environment, shadow_maps=shadow_maps,
+                      transfer=transfer, exitant=False)["diffuse"]
     rho = jnp.asarray(kd, dt) * inter.colors.astype(dt)
     L = rho * e
     g = inter.g_pp.astype(dt)
@@ -247,18 +253,23 @@ class PatchFormFactors:
       index: int32 [S, k] the patch of each weight, or None (``top_k`` None: weights are every patch's, in order).
       specular: float [S, k] the GGX lobe's weights of the same patches (:func:`specular_form_factors`), or None
         (the patches are not seen in a GGX lobe).
+      transfer: float [Q, 9] the environment's visibility transfer at the patches
+        (:func:`jaxshade.environment_transfer`: fixed geometry, computed once), or None (no environment, or one
+        seen unoccluded: :func:`radiosity` then lights the patches with its plain irradiance).
     """
 
     interreflection: Interreflection
     weights: jnp.ndarray
     index: Optional[jnp.ndarray] = None
     specular: Optional[jnp.ndarray] = None
+    transfer: Optional[jnp.ndarray] = None
 
     def take(self, rows) -> "PatchFormFactors":
-        """The form factors of the points ``rows`` (int [S'])."""
+        """The form factors of the points ``rows`` (int [S']; the patches' own transfer stays whole)."""
         return PatchFormFactors(interreflection=self.interreflection, weights=self.weights[rows],
                                 index=None if self.index is None else self.index[rows],
-                                specular=None if self.specular is None else self.specular[rows])
+                                specular=None if self.specular is None else self.specular[rows],
+                                transfer=self.transfer)
 
 
 def _weights(inter: Interreflection, points, normals):

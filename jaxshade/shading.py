@@ -83,7 +83,8 @@ def shade_points(scene: Scene, points, normals, colors, *, terms=("ambient", "di
     want_d = indirect is None and inter is not None and "diffuse" in terms
     want_s = indirect_specular is None and reflects_patches(inter, scene.material) and "specular" in terms
     if want_d or want_s:
-        L = radiosity(inter, scene.lights, scene.material.kd, directional=scene.directional, shadow_maps=shadow_maps)
+        L = radiosity(inter, scene.lights, scene.material.kd, directional=scene.directional, shadow_maps=shadow_maps,
+                      environment=scene.environment)
         if want_d:
             indirect = gather_at(inter, L, points, normals)
         if want_s:

@@ -655,14 +655,16 @@ def environment_transfer_reference(points, normals, verts, faces, *, samples=819
 
 
 def bounce_reference(points, normals, eye, patches, *, kd, point_lights=(), directional=(), bounces=3,
-                     coating=None):
+                     coating=None, environment=None):
     """The bounce light at points [K, 3] (unit normals [K, 3]) seen from ``eye`` [3], float64, by loops over the
     patches: (gathered diffuse factor [K, 3], GGX lobe's view of the patches [K, 3] or None without a coating).
 
     ``patches``: (positions, unit normals [Q, 3], areas [Q], colors [Q, 3]); ``point_lights``: (position,
     intensity) pairs with inverse-square falloff, unshadowed; ``directional``: (direction to the light,
-    intensity) pairs; ``coating``: None (Lambertian) or (ior, roughness). Each patch q's direct light ``e_q`` is
-    ``sum I a max(n_q.l, 0) f(n_q.l)``; the pair (x, q) exchanges ``cx cq A_q / (pi r^2 + A_q) f(cx) f(cq)``
+    intensity) pairs; ``coating``: None (Lambertian) or (ior, roughness); ``environment``: None or its SH
+    coefficients [9, 3], unoccluded. Each patch q's direct light ``e_q`` is ``sum I a max(n_q.l, 0) f(n_q.l)``
+    plus the environment's irradiance through f over pi (:func:`irradiance_by_integration`); the pair (x, q)
+    exchanges ``cx cq A_q / (pi r^2 + A_q) f(cx) f(cq)``
     (``cx = max(n_x.w, 0)``, ``cq = max(-n_q.w, 0)``, w = (q - x) / r; f = 1 without a coating,
     :func:`coating_reference` with one); the radiosity ``L = rho (e + G L)`` (rho = kd c) by ``bounces - 1``
     sweeps from ``rho e``; the GGX view ``sum_q ggx(w, V) cq A_q / (pi r^2 + A_q) f(cq) L_q``
@@ -680,6 +682,8 @@ def bounce_reference(points, normals, eye, patches, *, kd, point_lights=(), dire
         w = _f64(w) / np.linalg.norm(w)
         c = np.maximum(nrm @ w, 0.0)
         e += (c * f(c))[:, None] * _f64(li)[None]
+    if environment is not None:
+        e += irradiance_by_integration(_f64(environment), nrm, lobe=None if coating is None else f) / np.pi
 
     def pair(x, nx):  # [Q]: the diffuse form factors of a point x (normal nx), (w [Q, 3], cq, disk)
         d = pos - x[None]

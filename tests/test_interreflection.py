@@ -166,6 +166,30 @@ def test_coated_bounce_matches_the_reference(bounces, x64):
     assert none is None and np.max(np.abs(diffuse / np.maximum(lambertian, 1e-12) - 1)) > 0.05
 
 
+@pytest.mark.parametrize("coat", [False, True], ids=["lambertian", "coated"])
+def test_the_environment_bounces_too(coat, x64):
+    """A sky environment (no other light) lights the patches: the bounce light it sends to points on the ball and
+    the plane against tests/reference.py's loops (its irradiance by quadrature), Lambertian and coated."""
+    sc = ball_on_plane(np.float64)
+    sc = coated(sc) if coat else sc
+    sh = np.zeros((9, 3))
+    sh[0], sh[2] = [1.2, 1.3, 1.5], [0.5, 0.45, 0.4]  # brighter above
+    sc = sc.replace(lights=sc.lights.replace(intensities=jnp.zeros_like(sc.lights.intensities)),
+                    directional=None, environment=js.Environment(sh=jnp.asarray(sh)))
+    inter = patches(sc, bounces=3, coating=sc.material.coating)
+    P, N, C = (jnp.asarray(a) for a in surface_points(np.random.default_rng(8)))
+    got = np.asarray(js.shade_points(sc.replace(interreflection=inter), P, N, C, terms=("diffuse",))
+                     - js.shade_points(sc, P, N, C, terms=("diffuse",)))
+    eye = np.asarray(sc.camera.eye, np.float64)
+    arrays = tuple(np.asarray(a) for a in (inter.positions, inter.normals, inter.areas, inter.colors))
+    diffuse, _ = R.bounce_reference(P, N, eye, arrays, kd=0.6, environment=sh, coating=COAT if coat else None)
+    out = R.coating_reference(np.sum(N * B._unit(eye - np.asarray(P)), -1), *COAT) if coat else np.ones(len(P))
+    want = 0.6 * np.asarray(C) * out[:, None] * diffuse
+    assert want.max() > 0.01
+    # the reference's quadrature (40000 directions) is good to about 1e-4 of the irradiance
+    np.testing.assert_allclose(got, want, rtol=2e-3, atol=1e-4 * want.max())
+
+
 def test_coated_patches_must_match_the_material():
     sc = coated(ball_on_plane())
     with pytest.raises(js.SceneError, match="must be coated like Scene.material, which has a coating"):
@@ -242,21 +266,26 @@ def test_two_patch_sets_share_one_program():
 
 # ----------------------------------------------------------------------------- fits
 @pytest.mark.slow
-@pytest.mark.parametrize("coat", [False, True], ids=["lambertian", "coated"])
-def test_deferred_renderer_equals_the_render(coat):
-    """The fit's G-buffer renderer (form factors and, coated, the GGX lobe's weights per view computed once)
-    against the render."""
+@pytest.mark.parametrize("coat, env", [(False, False), (True, False), (False, True)],
+                         ids=["lambertian", "coated", "environment"])
+def test_deferred_renderer_equals_the_render(coat, env):
+    """The fit's G-buffer renderer (form factors and, coated, the GGX lobe's weights per view computed once; with
+    an environment and its visibility the patches' transfer too) against the render."""
     from fitting.objective import make_renderer
 
     sc = coated(ball_on_plane()) if coat else ball_on_plane()
     inter = patches(sc, coating=sc.material.coating)
-    sc = js.plan_shadows(sc.replace(interreflection=inter, shadows=js.Shadows(resolution=32)))
+    shadows = js.Shadows(resolution=32, environment=16 if env else 0)
+    if env:
+        sc = sc.replace(environment=js.Environment.constant(np.float32([0.3, 0.35, 0.4])))
+    sc = js.plan_shadows(sc.replace(interreflection=inter, shadows=shadows))
     r = make_renderer(sc)
     np.testing.assert_allclose(r.render(sc.material, sc.lights, sc.ambient, {"directional": sc.directional})[0],
                                np.asarray(js.render(sc)), atol=2e-5)
     sub = r.subset(300)
     assert sub.data.bounce.weights.shape[0] == sub.data.mesh.verts.shape[0]
     assert (sub.data.bounce.specular is not None) == coat
+    assert (sub.data.bounce.transfer is not None) == env
 
 
 @pytest.mark.slow

@@ -19,8 +19,8 @@ coating's diffuse lobe (``jaxshade.Coating`` at the plastic's IOR 1.5 and GGX ro
 taken to know: held fixed, not fitted) and its GGX reflection (``Material(specular="ggx")``, ``ks`` held at 1:
 a dielectric interface's reflectance is its Fresnel factor, Mitsuba's ``specular_reflectance`` 1; ``ks`` and
 ``n`` are then not free), and on problems with a ground plane the bounce light between the object and the plane
-(``jaxshade.Interreflection``: :func:`bounce_patches`, 3 bounces; point and directional lights, the environment's
-bounce is not modelled; on rough plastic through the coating, its patches also seen in the GGX lobe). On the first
+(``jaxshade.Interreflection``: :func:`bounce_patches`, 3 bounces; point and directional lights and the environment
+through its visibility; on rough plastic through the coating, its patches also seen in the GGX lobe). On the first
 ``--ablation-problems`` (the quick set) each option is switched off in turn on the same targets, to show what
 it buys:
 
@@ -134,10 +134,10 @@ def bounce_patches(pb: P.PhotoProblem, *, grid: int = PLANE_GRID, count: int = O
 
 
 def has_bounce(pb: P.PhotoProblem, option: str) -> bool:
-    """Whether the model of ``option`` has the bounce light on problem ``pb`` (a point or directional light
-    needed; the matching model on :data:`BOUNCE_SURFACES` with a plane; ``"bounce"`` forces it on, without a
-    plane the object's bounce on itself)."""
-    if not pb.scene.lights.num_lights and pb.scene.directional is None:
+    """Whether the model of ``option`` has the bounce light on problem ``pb`` (a light needed: point,
+    directional or the environment; the matching model on :data:`BOUNCE_SURFACES` with a plane; ``"bounce"``
+    forces it on, without a plane the object's bounce on itself)."""
+    if not pb.scene.lights.num_lights and pb.scene.directional is None and pb.scene.environment is None:
         return False
     if option == "bounce":
         return True
