@@ -114,7 +114,7 @@ STAGE_METHODS = ("adam", "gauss-newton")
 #: 0.0074 at 0.5, 0.0075 at 1.0).
 DEFAULT_LR = {"camera": 0.3, "pose": 0.3, "vertices": 0.5, "appearance": 0.05}
 #: Traces of the jitted functions (a Python side effect at trace time; tests check one per plan).
-TRACE_COUNTS = {"geometry_step": 0, "geometry_jacobian": 0}
+TRACE_COUNTS = {"geometry_step": 0, "geometry_jacobian": 0, "geometry_residuals": 0}
 
 
 class FitDiverged(RuntimeError):
@@ -687,21 +687,31 @@ def _adam_step(plans, static: _Static, u, opt_state, lrs, data: _Data):
     return (u_new, opt_state, val), dropped
 
 
+def _model_residuals(plans, static: _Static, phi, rest, data: _Data):
+    """(residuals [R], dropped [V]) of the flat physical vector ``phi`` [p] of the free parameters (vertices in
+    ``rest``): :func:`_objective` of ``static.spec``'s model vector ``data.embed @ phi`` (see :func:`_model_spec`)."""
+    x = phi if data.embed is None else data.embed @ phi
+    phys = dict(static.spec.unflatten(x), **rest)
+    _, (dropped, res) = _objective(static, plans, phys, data)
+    return jnp.concatenate(res), dropped
+
+
 def _residuals_and_jacobian(plans, static: _Static, phi, rest, data: _Data):
     """Residuals [R] and their Jacobian [R, p] w.r.t. the flat physical vector ``phi`` [p] of the free parameters
     (vertices in ``rest``): the program renders ``static.spec``'s model vector ``data.embed @ phi`` (see
     :func:`_model_spec`), so camera and pose fits of one mesh run one program."""
     TRACE_COUNTS["geometry_jacobian"] += 1
-
-    def resid(phi):
-        x = phi if data.embed is None else data.embed @ phi
-        phys = dict(static.spec.unflatten(x), **rest)
-        _, (dropped, res) = _objective(static, plans, phys, data)
-        return jnp.concatenate(res), dropped
-
-    r, dropped = resid(phi)
-    J = jax.jacfwd(lambda p: resid(p)[0])(phi)
+    r, dropped = _model_residuals(plans, static, phi, rest, data)
+    J = jax.jacfwd(lambda p: _model_residuals(plans, static, p, rest, data)[0])(phi)
     return (r, J), dropped
+
+
+def _residuals(plans, static: _Static, phi, rest, data: _Data):
+    """The residuals [R] of :func:`_residuals_and_jacobian` alone: what a Levenberg-Marquardt trial needs to be
+    accepted or rejected (measured on the framed cat at 128^2, one view: 4 ms where the Jacobian program takes
+    47 ms; see :data:`TRIAL_PROGRAM_PIXELS`)."""
+    TRACE_COUNTS["geometry_residuals"] += 1
+    return _model_residuals(plans, static, phi, rest, data)
 
 
 #: the last plans of each kind of step (static configuration, resolution, views, coverage mode): the next fit of
@@ -1222,18 +1232,33 @@ class _GeometryFit:
             self.callback(info)
 
     # ------------------------------------------------------------------ Gauss-Newton
-    def gauss_newton(self, data: _Data, phys, iters: int, stage, level=(1, 0.0), hard: bool = False):
+    def gauss_newton(self, data: _Data, phys, iters: int, stage, level=(1, 0.0), hard: bool = False,
+                     jacobian: bool = True):
         """Levenberg-Marquardt from ``phys`` on ``data``, made by ``self.level(*level, ...)`` (scale, blur):
         (phi, residuals, Jacobian, iterations, rows); a ``hard`` stage fits interior rows (:meth:`hard_rounds`;
-        rows None: every residual)."""
+        rows None: every residual). Views of :data:`TRIAL_PROGRAM_PIXELS` or more evaluate the trial steps with
+        the residual program (:func:`_residuals`, the same plan); there ``jacobian=False`` with ``iters=0``
+        returns the residuals at ``phys`` alone (Jacobian None)."""
         spec, dt = self.spec, self.dt
         rest = {k: v for k, v in phys.items() if k == "vertices"}
         key = ("jacobian", self.static, data.cameras[0].resolution, len(data.cameras), type(data.soft),
                getattr(data.soft, "mode", None))
-        jac = js.Replanner(_residuals_and_jacobian,
-                           lambda st, phi, rest, d: self.views_at(dict(spec.unflatten(np.asarray(phi)), **rest), d),
-                           coverage=_coverage_arg(data.soft), headroom=self.opts.headroom, static_argnums=(0,),
+        views = lambda st, phi, rest, d: self.views_at(dict(spec.unflatten(np.asarray(phi)), **rest), d)  # noqa: E731
+        jac = js.Replanner(_residuals_and_jacobian, views, coverage=_coverage_arg(data.soft),
+                           headroom=self.opts.headroom, static_argnums=(0,),
                            plan=self.first_plan(key, phys, data, **GN_ROOM))
+        res, residuals = None, None
+        if _trial_program(data.cameras):
+            res = js.Replanner(_residuals, views, coverage=_coverage_arg(data.soft), headroom=self.opts.headroom,
+                               static_argnums=(0,), plan=jac.plan)
+
+            def residuals(phi):
+                res.plan = jac.plan  # one plan for both programs: a re-plan of either carries over to the other
+                r = res(self.static, jnp.asarray(phi, dt), rest, data)
+                if res.plan is not jac.plan:
+                    jac.plan = res.plan
+                    jac.plans.append(res.plan)
+                return np.asarray(r, np.float64)
 
         def evaluate(phi):
             r, J = jac(self.static, jnp.asarray(phi, dt), rest, data)
@@ -1241,19 +1266,24 @@ class _GeometryFit:
 
         phi = np.asarray(spec.flatten(phys), np.float64)
         try:
-            r, J = evaluate(phi)
             it, keep = 0, None
+            if not jacobian and iters == 0 and residuals is not None:
+                r, J = residuals(phi), None
+            else:
+                r, J = evaluate(phi)
             if iters > 0 and not hard:
-                phi, r, J, it = self.lm(phi, r, J, evaluate, iters, stage, rest, self.global_step)
+                phi, r, J, it = self.lm(phi, r, J, evaluate, iters, stage, rest, self.global_step,
+                                        residuals=residuals)
             elif iters > 0:
-                phi, r, J, it, keep = self.hard_rounds(data, phi, r, J, evaluate, iters, stage, level, rest)
+                phi, r, J, it, keep = self.hard_rounds(data, phi, r, J, evaluate, iters, stage, level, rest,
+                                                       residuals)
         finally:
             _remember(key, jac.plan)
-            self.plans_used[stage] = list(jac.plans)
-            self.traces[stage] = jac.traces
+            self.plans_used[stage] = list(dict.fromkeys(jac.plans))
+            self.traces[stage] = jac.traces + (res.traces if res is not None else 0)
         return phi, r, J, it, keep
 
-    def lm(self, phi, r, J, evaluate, iters: int, stage, rest, step0: int, keep=None):
+    def lm(self, phi, r, J, evaluate, iters: int, stage, rest, step0: int, keep=None, residuals=None):
         """:func:`_levenberg_marquardt` with this fit's checks, history and callback."""
         spec = self.spec
 
@@ -1268,9 +1298,9 @@ class _GeometryFit:
 
         tiny = STEP_TOLERANCE * _scales(spec, phi, np.asarray(self.pb.frame.center, np.float64))
         return _levenberg_marquardt(phi, r, J, evaluate, iters, bounds=spec.bounds(), check=check, record=record,
-                                    keep=keep, tiny=tiny)
+                                    keep=keep, tiny=tiny, residuals=residuals)
 
-    def hard_rounds(self, data: _Data, phi, r, J, evaluate, iters: int, stage, level, rest):
+    def hard_rounds(self, data: _Data, phi, r, J, evaluate, iters: int, stage, level, rest, residuals=None):
         """A hard stage: rounds (:data:`HARD_ROUNDS`) of Levenberg-Marquardt on the rows no silhouette edge
         blends (:func:`_interior_rows`, chosen again as the fit moves); (phi, r, J, iterations, rows)."""
         spec, dt = self.spec, self.dt
@@ -1279,15 +1309,16 @@ class _GeometryFit:
         it, keep = 0, None
         for _ in range(HARD_ROUNDS):
             at = dict(spec.unflatten(jnp.asarray(phi, dt)), **rest)
-            # the soft residuals through the soft stages' compiled program (its Jacobian is not needed; a
-            # residual-only program would cost a compile of its own)
+            # the soft residuals through the soft stages' compiled programs (the residual program where the
+            # trials have one, else the Jacobian program: no compile of its own)
             _, r_soft, *_ = self.gauss_newton(self.level(level[0], edge, level[1]), at, 0, f"{stage} (edges)",
-                                              level)
+                                              level, jacobian=False)
             new_keep = _interior_rows(r, r_soft, scale)
             if keep is not None and np.array_equal(new_keep, keep):
                 break
             keep = new_keep
-            phi, r, J, n = self.lm(phi, r, J, evaluate, iters - it, stage, rest, self.global_step + it, keep)
+            phi, r, J, n = self.lm(phi, r, J, evaluate, iters - it, stage, rest, self.global_step + it, keep,
+                                   residuals=residuals)
             it += n
             if it >= iters:
                 break
@@ -1398,7 +1429,14 @@ class _GeometryFit:
                        distances=np.asarray(pb.distances, np.float64), targets=pb.targets, masks=pb.masks,
                        noise=self.opts.noise, shader=self.opts.shader, terms=self.opts.terms, frame=pb.frame,
                        fixed=pb.values, noise_floor=self.opts.noise_floor, tolerances=self.opts.tolerances,
-                       encoding=self.static.encoding)
+                       encoding=self.static.encoding, plans=self.hard_plans())
+
+    def hard_plans(self):
+        """The full-size hard stage's last plans (:data:`_LAST_PLANS`; None without a hard stage): the verdict's
+        renders use them first (:func:`fitting.geometry_verdict.fitted_images`), so that a fit whose hard stage
+        kept the plans of the fit before it compiles no render of its own."""
+        return _LAST_PLANS.get(("jacobian", self.static, self.pb.cameras[0].resolution, len(self.pb.cameras),
+                                type(None), None))
 
     def clock(self, phase: str, since: float) -> float:
         """Record the seconds of ``phase`` since ``since``; returns now."""
@@ -1473,18 +1511,19 @@ def _restart_gap(spec: GeometrySpec, phi, candidates, pixel, frame: P.Frame):
 
 def _report(spec: GeometrySpec, phi, r, J, rows, candidates, *, scale, layout, fitted: "GeometryResult", cameras,
             distances, targets, masks, noise, shader, terms, frame: P.Frame, fixed, noise_floor,
-            tolerances, encoding: str = "linear") -> Report:
+            tolerances, encoding: str = "linear", plans=None) -> Report:
     """The report of a geometry fit at ``phi``: the uncertainty of the residuals the last refinement fitted
     (``rows``, bool [R], or None: every one; ``r``, ``J`` weighted, ``scale`` [R] their weights), the verdict
     (:func:`fitting.geometry_verdict.geometry_verdict`, with the gap to the ``candidates`` that ended
     elsewhere and, for 8-bit targets, their rounding patterns in the covariance) and the fit in scene units
-    (:func:`fitting.geometry_verdict.scene_units`, on ``report.geometry``)."""
+    (:func:`fitting.geometry_verdict.scene_units`, on ``report.geometry``); ``plans``: the verdict's renders' first
+    plans (:func:`fitting.geometry_verdict.fitted_images`)."""
     from .geometry_verdict import geometry_verdict, scene_units, systematic_rows
 
     pixel = np.where(scale > 0, 1.0 / np.where(scale > 0, scale, 1.0), 0.0)  # weighted residuals -> pixel units
     verdict, renders = geometry_verdict(fitted.scene, fitted.cameras, targets, masks=masks, shader=shader,
                                         terms=terms, noise=noise, encoding=encoding,
-                                        rss_gap=_restart_gap(spec, phi, candidates, pixel, frame))
+                                        rss_gap=_restart_gap(spec, phi, candidates, pixel, frame), plans=plans)
     if r is None:  # nothing but vertices free (not in the report): the hard residuals, no parameter
         judged = targets if targets is not None else [np.asarray(m, np.float64)[..., None] for m in masks]
         r = np.concatenate([(img if targets is not None else cov[..., None].astype(np.float64)).reshape(-1)
@@ -1583,6 +1622,19 @@ GN_ROOM = {"room": 1.25, "edge_floor": 0.0}
 #: not shorten it), each a Jacobian evaluated for nothing; from 1e-4 they shorten from the second on and the
 #: stage stops at :data:`STEP_TOLERANCE`.
 MIN_DAMPING = 1e-4
+#: views of at least this many pixels in all evaluate Levenberg-Marquardt trials with a residual program
+#: (:func:`_residuals`, one more program per plan: compiled for full-size stages of large images only): a
+#: rejected trial needs no Jacobian, and an accepted one gets it at once. Measured on the framed cat at 128^2
+#: (one view, camera fit, under load): the residual program 4 ms and the Jacobian program 47 ms a call, and about
+#: half of a warm fit's evaluations were rejected trials; its compile 5 s of CPU (the Jacobian program's 13 s).
+TRIAL_PROGRAM_PIXELS = 128 * 128
+
+
+def _trial_program(cams) -> bool:
+    """Whether a Gauss-Newton stage at these cameras' resolution evaluates trials with :func:`_residuals`."""
+    return sum(int(c.resolution[0]) * int(c.resolution[1]) for c in cams) >= TRIAL_PROGRAM_PIXELS
+
+
 #: rounds of a hard stage: its rows are chosen again where the last round converged (at most this many rounds)
 HARD_ROUNDS = 3
 #: a hard stage leaves out residuals above ``max(k sigma, floor)`` (pixel units; sigma: 1.4826 times the
@@ -1611,14 +1663,16 @@ def _interior_rows(r_hard, r_soft, scale, tol: float = 1e-6):
 
 
 def _levenberg_marquardt(phi, r, J, evaluate, iters: int, *, bounds, check, record, tol: float = 1e-12,
-                         keep=None, tiny=None):
+                         keep=None, tiny=None, residuals=None):
     """Projected Levenberg-Marquardt (Marquardt scaling) from ``phi``; returns (phi, r, J, iterations).
 
-    ``evaluate(phi) -> (r, J)``; ``bounds``: (lo, hi) of ``phi``; ``check(phi, it)`` raises for a diverged
-    trial point; ``record(phi, cost, it)`` after each accepted step (the full cost). ``keep``: None (every
-    residual), or bool [n]: the residuals the cost and the steps use (a hard stage's interior pixels, see
-    :func:`_interior_rows`). ``tiny``: float [p] or None: converged when a trial step moves every parameter by
-    at most that much (no evaluation for it: :data:`STEP_TOLERANCE`).
+    ``evaluate(phi) -> (r, J)``; ``residuals(phi) -> r`` or None: a trial step's residuals alone (then
+    ``evaluate`` runs only at accepted points: a rejected trial costs no Jacobian); ``bounds``: (lo, hi) of
+    ``phi``; ``check(phi, it)`` raises for a diverged trial point; ``record(phi, cost, it)`` after each
+    accepted step (the full cost). ``keep``: None (every residual), or bool [n]: the residuals the cost and the
+    steps use (a hard stage's interior pixels, see :func:`_interior_rows`). ``tiny``: float [p] or None:
+    converged when a trial step moves every parameter by at most that much (no evaluation for it:
+    :data:`STEP_TOLERANCE`).
 
     Damping: an accepted step divides ``mu`` by 4, down to :data:`MIN_DAMPING`; a rejected one multiplies it
     (:func:`damped_steps`). Nielsen's update by the gain ratio (actual over predicted decrease) was tried and
@@ -1637,12 +1691,15 @@ def _levenberg_marquardt(phi, r, J, evaluate, iters: int, *, bounds, check, reco
             if tiny is not None and np.all(np.abs(new - phi) <= tiny):
                 return phi, r, J, it  # converged: a step no report resolves is not worth a Jacobian
             check(new, it)
-            r2, J2 = evaluate(new)
+            r2, J2 = evaluate(new) if residuals is None else (residuals(new), None)
             cost2 = float((r2 * w) @ (r2 * w))
             if np.isfinite(cost2) and cost2 < cost:
                 break  # accepted
         else:  # no damping decreases the cost
             break
+        if J2 is None:  # the accepted point's Jacobian (and its residuals, the Jacobian program's)
+            r2, J2 = evaluate(new)
+            cost2 = float((r2 * w) @ (r2 * w))
         decrease = cost - cost2
         phi, r, J, cost = new, r2, J2, cost2
         mu = max(mu / 4, MIN_DAMPING)

@@ -63,13 +63,24 @@ MIN_INSIDE = 16
 MIN_BACKGROUND = 64
 
 
-def fitted_images(scene: js.Scene, cameras, *, shader: str, terms, encoding: str = "linear") -> list:
+def fitted_images(scene: js.Scene, cameras, *, shader: str, terms, encoding: str = "linear", plans=None) -> list:
     """Hard renders of the fitted scene by each camera: [(image float64 [M, N, 3] in ``encoding``, covered bool
-    [M, N], depth float64 [M, N])]."""
+    [M, N], depth float64 [M, N])].
+
+    ``plans``: None, or a hard :class:`jaxshade.RasterPlan` per camera to render with first (a fit's hard stage's:
+    the render program compiled for it serves every later fit that keeps the plan, where a plan counted for each
+    fitted geometry can differ in a capacity and compile again); a view whose plan drops anything is rendered
+    again with a plan counted for it."""
     out = []
-    for cam in cameras:
-        img, frags = js.render_with_fragments(scene.replace(camera=cam), shader=shader, terms=terms,
-                                              encoding=encoding)
+    for v, cam in enumerate(cameras):
+        sc = scene.replace(camera=cam)
+        plan = None if plans is None else plans[v]
+        img, frags = None, None
+        if plan is not None:
+            img, frags = js.render_with_fragments(sc, shader=shader, terms=terms, encoding=encoding, plan=plan,
+                                                  check_capacity=False)
+        if frags is None or int(frags.dropped) > 0:
+            img, frags = js.render_with_fragments(sc, shader=shader, terms=terms, encoding=encoding)
         out.append((np.asarray(img, np.float64), np.asarray(frags.mask), np.asarray(frags.depth, np.float64)))
     return out
 
@@ -224,7 +235,8 @@ def shader_hint(scene: js.Scene, cameras, targets, keep, level: float, *, shader
 
 def geometry_verdict(scene: js.Scene, cameras, targets, *, masks=None, shader: str, terms,
                      noise: float | None = None, rss_gap: float | None = None,
-                     other_loss: float | None = None, encoding: str = "linear") -> tuple[Verdict, list]:
+                     other_loss: float | None = None, encoding: str = "linear",
+                     plans=None) -> tuple[Verdict, list]:
     """The verdict of a geometry fit of ``targets`` (float [M, N, 3] per view), and the fitted renders.
 
     Args:
@@ -235,10 +247,11 @@ def geometry_verdict(scene: js.Scene, cameras, targets, *, masks=None, shader: s
       shader, terms: the fit's forward model; encoding: the targets' (the renders are in it).
       noise: the targets' noise standard deviation if known (else :func:`background_noise`).
       rss_gap, other_loss: as :func:`fitting.report.goodness_of_fit` (the best restart that ended elsewhere).
+      plans: the renders' first plans (:func:`fitted_images`).
     Returns:
       (:class:`fitting.report.Verdict`, the renders of :func:`fitted_images`).
     """
-    renders = fitted_images(scene, cameras, shader=shader, terms=terms, encoding=encoding)
+    renders = fitted_images(scene, cameras, shader=shader, terms=terms, encoding=encoding, plans=plans)
     silhouettes = targets is None
     if targets is None:  # silhouettes: coverage against the masks, as 3-channel images
         renders = [(np.repeat(cov[..., None].astype(np.float64), 3, -1), cov, depth) for _, cov, depth in renders]

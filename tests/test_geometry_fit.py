@@ -89,7 +89,8 @@ def test_camera_fit_compiles_once_per_plan_not_per_step(camera_fit):
     traced = after["geometry_step"] - before["geometry_step"]
     assert traced <= n_plans <= 3, (traced, n_plans)
     assert after["geometry_jacobian"] - before["geometry_jacobian"] <= len(set(res.plans["refine"]))
-    assert sum(res.traces.values()) == traced + after["geometry_jacobian"] - before["geometry_jacobian"]
+    assert sum(res.traces.values()) == traced + sum(after[k] - before[k] for k in ("geometry_jacobian",
+                                                                                  "geometry_residuals"))
 
 
 def test_camera_fit_report_has_pose_uncertainty(camera_fit):
@@ -496,3 +497,36 @@ def test_levenberg_marquardt_stops_on_a_step_below_tiny_without_evaluating_it():
     assert runs["on"][1] == runs["on"][2] and runs["off"][1] == runs["off"][2] + 10, runs  # measured: 3 and 13
     assert runs["huge"][1:] == (0, 0)  # a first step below tiny: converged, nothing evaluated
     np.testing.assert_array_equal(runs["huge"][0], np.zeros(3))
+
+
+def test_levenberg_marquardt_with_a_residual_program_computes_jacobians_only_where_it_accepts():
+    """With ``residuals`` (a trial's residuals alone), the same accepted steps and the same minimum as with
+    ``evaluate`` alone; ``evaluate`` (the Jacobian) then runs once per accepted step and never for a rejected
+    trial, and every trial costs one residual evaluation."""
+    evaluate, _ = _curved_problem(1)
+    unbounded = (np.full(3, -np.inf), np.full(3, np.inf))
+    runs = {}
+    for name in ("jacobian", "residuals"):
+        calls = {"evaluate": [], "residuals": []}
+
+        def counted(phi, calls=calls):
+            calls["evaluate"].append(np.array(phi))
+            return evaluate(phi)
+
+        def residuals(phi, calls=calls):
+            calls["residuals"].append(np.array(phi))
+            return evaluate(phi)[0]
+
+        accepted = []
+        r, J = evaluate(np.zeros(3))
+        phi, r, J, it = G._levenberg_marquardt(np.zeros(3), r, J, counted, 100, bounds=unbounded,
+                                               check=lambda p, i: None, record=lambda p, c, i: accepted.append(p),
+                                               residuals=residuals if name == "residuals" else None)
+        runs[name] = (phi, it, calls, accepted)
+    (phi_j, it_j, calls_j, acc_j), (phi_r, it_r, calls_r, acc_r) = runs["jacobian"], runs["residuals"]
+    np.testing.assert_array_equal(phi_r, phi_j)
+    np.testing.assert_array_equal(np.asarray(acc_r), np.asarray(acc_j))
+    assert it_r == it_j > 0 and len(calls_j["evaluate"]) > it_j  # the run ends on rejected trials
+    assert len(calls_r["residuals"]) == len(calls_j["evaluate"])  # one residual evaluation per trial
+    assert len(calls_r["evaluate"]) == it_r  # a Jacobian at every accepted point, at no other
+    np.testing.assert_array_equal(np.asarray(calls_r["evaluate"]), np.asarray(acc_r))
