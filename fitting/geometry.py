@@ -868,16 +868,29 @@ def _scaled(cam: Camera, k: int) -> Camera:
     return cam if k == 1 else dataclasses.replace(cam, resolution=(M // k, N // k))
 
 
+def _device(x, dtype) -> jnp.ndarray:
+    """``x`` as an array of ``dtype`` on the default device, cast on the host: ``jnp.asarray(x, dtype)`` and
+    ``jnp.zeros`` compile a small conversion program for every new shape (about 20 of a first camera fit's
+    programs were such), ``jax.device_put`` of a NumPy array none; the cast rounds as the device's does."""
+    return jax.device_put(np.asarray(x, dtype))
+
+
+def _unflattened(spec: "GeometrySpec", phi, dtype) -> dict:
+    """``spec.unflatten(phi)`` of a NumPy vector, each part on the device as ``dtype`` (:func:`_device`: no slice
+    or reshape program)."""
+    return {k: _device(v, dtype) for k, v in spec.unflatten(np.asarray(phi)).items()}
+
+
 def _geometry_init(name: str, value, shape: tuple, dtype) -> jnp.ndarray:
     """The start of a geometry parameter: zeros (no correction) or ``value`` (OptionError if malformed)."""
     if value is None:
-        return jnp.zeros(shape, dtype)
+        return _device(np.zeros(shape), dtype)
     a = np.asarray(value, np.float64)
     if a.shape != shape:
         raise OptionError(f"init for {name} must have shape {shape}, got {a.shape}")
     if not np.all(np.isfinite(a)):
         raise OptionError(f"init for {name} must be finite, got {value!r}")
-    return jnp.asarray(a, dtype)
+    return _device(a, dtype)
 
 
 def _check_masks(masks, cams):
@@ -1121,8 +1134,8 @@ def _prepare(scene: Scene, imgs, masks, cams, app_free, geo_free, *, fixed, init
     if not app_free:
         aspec = dataclasses.replace(aspec, free=())
     spec = GeometrySpec(appearance=aspec, geometry=geo_free, views=len(cams), num_verts=scene.mesh.num_verts)
-    start = {n: jnp.asarray(values[n] if not (init and n in init) else
-                            P._coerce(n, init[n], aspec.shape(n), dt), dt) for n in app_free}
+    start = {n: _device(values[n] if not (init and n in init) else P._coerce(n, init[n], aspec.shape(n), dt), dt)
+             for n in app_free}
     for n in geo_free:
         start[n] = _geometry_init(n, (init or {}).get(n), spec._geo_shape(n), dt)
     reg_np = regularizer_data(opts.regularizer, np.asarray(scene.mesh.verts, np.float64),
@@ -1134,10 +1147,11 @@ def _prepare(scene: Scene, imgs, masks, cams, app_free, geo_free, *, fixed, init
                      silhouettes=mks is not None, rgb=imgs is not None, encoding=opts.encoding,
                      normals=float(opts.normal_weight) > 0, chamfer=target_points is not None)
     return _Problem(scene=scene, cameras=tuple(cams), targets=imgs, masks=mks, free=app_free + geo_free, spec=spec,
-                    static=static, start=start, values=values, fixed={k: jnp.asarray(v, dt) for k, v in values.items()},
-                    reg={k: jnp.asarray(v, dt) if v.dtype.kind == "f" else jnp.asarray(v) for k, v in reg_np.items()},
-                    distances=jnp.asarray(distances, dt),
-                    weights=jnp.asarray([1.0, float(opts.silhouette_weight), float(opts.regularizer_weight)], dt),
+                    static=static, start=start, values=values, fixed={k: _device(v, dt) for k, v in values.items()},
+                    reg={k: _device(v, dt if v.dtype.kind == "f" else jax.dtypes.canonicalize_dtype(v.dtype))
+                         for k, v in reg_np.items()},
+                    distances=_device(distances, dt),
+                    weights=_device([1.0, float(opts.silhouette_weight), float(opts.regularizer_weight)], dt),
                     frame=P.object_frame(scene), stages=stages, soft=_soft_coverage(opts.coverage), embed=embed,
                     taps=max(len(gaussian_kernel(float(s.blur))) for s in stages),
                     shape=shape_loss_data(scene.mesh.faces, points=target_points, normal_weight=opts.normal_weight,
@@ -1168,16 +1182,16 @@ class _GeometryFit:
         pb, dt = self.pb, self.dt
         scaled = tuple(_scaled(c, k) for c in pb.cameras)
         # the model's names (camera and pose both in a camera or a pose fit: one data structure, one program)
-        pixels = {n: jnp.asarray(v, dt) for n, v in _pixel_scales(self.static.spec, scaled, pb.frame,
+        pixels = {n: _device(v, dt) for n, v in _pixel_scales(self.static.spec, scaled, pb.frame,
                                                                   pb.distances).items()}
         return _Data(mesh=pb.scene.mesh, cameras=scaled, distances=pb.distances,
-                     targets=tuple(jnp.asarray(_box_down(t, k), dt) for t in pb.targets) if pb.targets else (),
-                     masks=tuple(jnp.asarray(_box_down(m, k), dt) for m in pb.masks) if pb.masks else (),
-                     fixed=pb.fixed, frame=pb.frame, soft=cover, background=jnp.asarray(pb.scene.background, dt),
+                     targets=tuple(_device(_box_down(t, k), dt) for t in pb.targets) if pb.targets else (),
+                     masks=tuple(_device(_box_down(m, k), dt) for m in pb.masks) if pb.masks else (),
+                     fixed=pb.fixed, frame=pb.frame, soft=cover, background=_device(pb.scene.background, dt),
                      reg=pb.reg, weights=pb.weights, pixels=pixels,
-                     kernel=jnp.asarray(gaussian_kernel(float(blur), taps=pb.taps), dt),
+                     kernel=_device(gaussian_kernel(float(blur), taps=pb.taps), dt),
                      directional=pb.scene.directional, environment=pb.scene.environment,
-                     embed=None if pb.embed is None else jnp.asarray(pb.embed, dt), shape=pb.shape)
+                     embed=None if pb.embed is None else _device(pb.embed, dt), shape=pb.shape)
 
     def program_coverage(self, cover):
         """(the coverage a stage's program renders with, whether it is a hard stage) of a stage's ``cover``
@@ -1254,14 +1268,14 @@ class _GeometryFit:
 
             def residuals(phi):
                 res.plan = jac.plan  # one plan for both programs: a re-plan of either carries over to the other
-                r = res(self.static, jnp.asarray(phi, dt), rest, data)
+                r = res(self.static, _device(phi, dt), rest, data)
                 if res.plan is not jac.plan:
                     jac.plan = res.plan
                     jac.plans.append(res.plan)
                 return np.asarray(r, np.float64)
 
         def evaluate(phi):
-            r, J = jac(self.static, jnp.asarray(phi, dt), rest, data)
+            r, J = jac(self.static, _device(phi, dt), rest, data)
             return np.asarray(r, np.float64), np.asarray(J, np.float64)
 
         phi = np.asarray(spec.flatten(phys), np.float64)
@@ -1308,7 +1322,7 @@ class _GeometryFit:
         scale = _residual_scale(self.static, data.cameras, self.pb.weights)
         it, keep = 0, None
         for _ in range(HARD_ROUNDS):
-            at = dict(spec.unflatten(jnp.asarray(phi, dt)), **rest)
+            at = dict(_unflattened(spec, phi, dt), **rest)
             # the soft residuals through the soft stages' compiled programs (the residual program where the
             # trials have one, else the Jacobian program: no compile of its own)
             _, r_soft, *_ = self.gauss_newton(self.level(level[0], edge, level[1]), at, 0, f"{stage} (edges)",
@@ -1337,7 +1351,7 @@ class _GeometryFit:
                 if self.spec.size:
                     phi, _, _, it, _ = self.gauss_newton(data, phys, int(stage.steps), si,
                                                          (int(stage.scale), float(stage.blur)), hard=hard)
-                    phys = dict(self.spec.unflatten(jnp.asarray(phi, self.dt)),
+                    phys = dict(_unflattened(self.spec, phi, self.dt),
                                 **{k: v for k, v in phys.items() if k == "vertices"})
                     self.global_step += it
             else:
@@ -1401,11 +1415,11 @@ class _GeometryFit:
         rng = np.random.default_rng(opts.seed)
         run = 0
         for _ in range(int(opts.restarts)):
-            start = dict(spec.unflatten(jnp.asarray(self.best_fit[1], self.dt)))
+            start = _unflattened(spec, self.best_fit[1], self.dt)
             for k in ("camera", "pose"):
-                if k in start:
-                    start[k] = start[k] + jnp.asarray(rng.normal(size=start[k].shape) * float(opts.restart_scale),
-                                                      self.dt)
+                if k in start:  # the float32 sum of float32 terms, as on the device
+                    start[k] = _device(np.asarray(start[k]) + np.asarray(
+                        rng.normal(size=start[k].shape) * float(opts.restart_scale), self.dt), self.dt)
             phi2, r2, J2, it2, rows2 = self.refine(self.run_stages(tail, start))
             candidates.append((phi2, r2))
             run += 1
@@ -1473,7 +1487,7 @@ class _GeometryFit:
         t = self.clock("restarts", t)
         _, phi, r, J, rows, iterations = self.best_fit
         if spec.size:
-            phys = dict(spec.unflatten(jnp.asarray(phi, self.dt)), **rest)
+            phys = dict(_unflattened(spec, phi, self.dt), **rest)
         rep = None
         if opts.report and not self.interrupted and (r is not None or not spec.size):  # vertices alone: verdict
             rep = self.report(phi, r, J, rows, candidates, phys)
