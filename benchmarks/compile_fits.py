@@ -11,7 +11,8 @@ process, so its first-fit programs are those a pose fit adds to a camera fit's. 
 ``jaxshade.count_compiles`` (XLA backend compiles, every program). Writes
 ``benchmarks/results/compile_fits.{md,json}`` (``compile_fits_quick`` with ``--quick``) stamped with the
 machine and its load; ``make bench-compile`` runs it after ``compile_sizes.py`` (the render programs and
-the first image, ``compile.md``).
+the first image, ``compile.md``). With ``--kinds``, the kinds left out keep their rows of the earlier results
+(the table names the run each comes from).
 """
 from __future__ import annotations
 
@@ -111,6 +112,22 @@ def run_child(kind: str, res: int, quick: bool) -> dict:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+def earlier_rows(path: str, args, kinds) -> list:
+    """The rows of an earlier run in ``path`` (same resolution and quick setting) of the kinds this run leaves out,
+    each stamped with its run's machine line (``--kinds`` reruns some kinds and keeps the others' rows)."""
+    try:
+        with open(path) as f:
+            old = json.load(f)
+    except (OSError, ValueError):
+        return []
+    same = {k: old.get("settings", {}).get(k) for k in ("resolution", "quick")} == \
+        {"resolution": args.resolution, "quick": args.quick}
+    if not same:
+        return []
+    return [dict(r, machine=r.get("machine", old.get("machine"))) for r in old.get("rows", [])
+            if r["kind"] not in kinds]
+
+
 def markdown(rows, args, stamp) -> str:
     lines = ["# Compile cost per fit kind (`make bench-compile`, `benchmarks/compile_fits.py`)", "",
              f"Machine: {stamp}.", "",
@@ -126,6 +143,10 @@ def markdown(rows, args, stamp) -> str:
         lines.append(f"| {r['kind']} | {f['programs']} | {f['compile_s']:.1f} | {f['seconds']:.1f} | "
                      f"{w['programs']} | {w['seconds']:.1f} | {f['seconds'] / max(w['seconds'], 1e-9):.1f}x | "
                      f"{w.get('mappings_after', '-')} ({r.get('mappings_at_start', '-')}) |")
+    earlier = [r for r in rows if r.get("machine", stamp) != stamp]
+    if earlier:
+        lines += ["", "Rows from earlier runs (not rerun here): " + "; ".join(
+            f"{r['kind']}: {r['machine']}" for r in earlier) + "."]
     pose = next((r for r in rows if "camera_before" in r), None)
     if pose:
         c = pose["camera_before"]
@@ -159,6 +180,10 @@ def main(argv=None):
     stamp = machine_stamp()
     os.makedirs(args.out, exist_ok=True)
     name = "compile_fits_quick" if args.quick else "compile_fits"
+    kept = earlier_rows(os.path.join(args.out, name + ".json"), args, kinds)
+    for r in rows:
+        r["machine"] = stamp
+    rows = sorted(rows + kept, key=lambda r: KINDS.index(r["kind"]))
     with open(os.path.join(args.out, name + ".json"), "w") as f:
         json.dump({"machine": stamp, "settings": vars(args), "rows": rows}, f, indent=1)
     with open(os.path.join(args.out, name + ".md"), "w") as f:
