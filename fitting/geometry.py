@@ -708,8 +708,8 @@ def _residuals_and_jacobian(plans, static: _Static, phi, rest, data: _Data):
 
 def _residuals(plans, static: _Static, phi, rest, data: _Data):
     """The residuals [R] of :func:`_residuals_and_jacobian` alone: what a Levenberg-Marquardt trial needs to be
-    accepted or rejected (measured on the framed cat at 128^2, one view: 4 ms where the Jacobian program takes
-    47 ms; see :data:`TRIAL_PROGRAM_PIXELS`)."""
+    accepted or rejected (measured on the framed cat at 128^2, one view: 8 ms where the Jacobian program takes
+    48 ms; see :data:`TRIAL_PROGRAM_PIXELS`)."""
     TRACE_COUNTS["geometry_residuals"] += 1
     return _model_residuals(plans, static, phi, rest, data)
 
@@ -1639,8 +1639,10 @@ MIN_DAMPING = 1e-4
 #: views of at least this many pixels in all evaluate Levenberg-Marquardt trials with a residual program
 #: (:func:`_residuals`, one more program per plan: compiled for full-size stages of large images only): a
 #: rejected trial needs no Jacobian, and an accepted one gets it at once. Measured on the framed cat at 128^2
-#: (one view, camera fit, under load): the residual program 4 ms and the Jacobian program 47 ms a call, and about
-#: half of a warm fit's evaluations were rejected trials; its compile 5 s of CPU (the Jacobian program's 13 s).
+#: (one view, camera fit, load average 11 on the 2 cores): the residual program 8 ms and the Jacobian program 48 ms
+#: a call (5 and 30 ms of CPU), and about half of a warm fit's evaluations were rejected trials; its compile 7 s
+#: of CPU (the Jacobian program's 16 s). The residuals are bitwise the Jacobian program's (checked at 128^2, soft
+#: and hard), so the fit takes the same steps.
 TRIAL_PROGRAM_PIXELS = 128 * 128
 
 
