@@ -91,3 +91,14 @@ def test_auto_encoding_refuses_mixed_targets():
         objective.target_encoding(pb.targets, "sRGB")
     with pytest.raises(js.SceneError, match="integer dtype int16"):
         objective.check_targets([t.astype(np.int16) for t in pb.targets], pb.cameras)
+
+
+def test_truth_report_takes_the_targets_encoding(srgb_problem):
+    """solve.truth_report reads its targets as fit does: 8-bit linear values (an OpenGL framebuffer without sRGB)
+    are linear when told so, and their residuals at the truth are the rounding; read as sRGB (the uint8 default)
+    they are not."""
+    pb, _ = srgb_problem
+    u8 = [np.round(np.clip(t, 0, 1) * 255).astype(np.uint8) for t in pb.targets]
+    linear = solve.truth_report(pb.scene, u8, pb, cameras=pb.cameras, encoding="linear")
+    auto = solve.truth_report(pb.scene, u8, pb, cameras=pb.cameras)
+    assert linear.sigma < 1.5 / (255 * np.sqrt(12)) < 10 * linear.sigma < auto.sigma
