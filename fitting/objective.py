@@ -737,6 +737,13 @@ def _reflection_jit(points, normals, eyes, coating):
     return js.ggx_reflection_transfer(normals, eyes - points, coating)
 
 
+def _sample_eyes(cams, points) -> jnp.ndarray:
+    """float [V_m, 3]: the eye of each G-buffer sample (points [V_m, 3]; row r is view ``r // K``'s)."""
+    points = np.asarray(points)
+    return jnp.asarray(np.repeat(np.stack([np.asarray(c.eye, points.dtype) for c in cams]),
+                                 points.shape[0] // len(cams), 0))
+
+
 def _bounce_once(scene: Scene, cams, data_mesh: Mesh, normals, dt, terms) -> PatchFormFactors | None:
     """The form factors of the G-buffer's samples to the scene's interreflection patches (None without them);
     with their specular weights where the patches are seen in the material's GGX lobe (row r is view
@@ -745,9 +752,7 @@ def _bounce_once(scene: Scene, cams, data_mesh: Mesh, normals, dt, terms) -> Pat
         return None
     inter, eyes = js.cast_scene(scene, dt).interreflection, None
     if reflects_patches(inter, scene.material) and "specular" in terms:
-        points = np.asarray(data_mesh.verts)
-        eyes = jnp.asarray(np.repeat(np.stack([np.asarray(c.eye, points.dtype) for c in cams]),
-                                     points.shape[0] // len(cams), 0))
+        eyes = _sample_eyes(cams, data_mesh.verts)
     ff = sample_form_factors(inter, data_mesh.verts, normals, eyes=eyes)
     if draws_environment(scene):  # the patches see the environment through its visibility: fixed, drawn once
         ff = dataclasses.replace(ff, transfer=environment_transfer_once(scene, inter.positions, inter.normals))
@@ -762,9 +767,8 @@ def _reflection_once(scene: Scene, cams, data_mesh: Mesh, normals, shader: str, 
     if (shader not in GBUFFER_SHADERS or mat.specular != "ggx" or scene.environment is None
             or "specular" not in terms):
         return None
-    points = jnp.asarray(data_mesh.verts)
-    eyes = np.repeat(np.stack([np.asarray(c.eye, points.dtype) for c in cams]), points.shape[0] // len(cams), 0)
-    return _reflection_jit(points, jnp.asarray(normals), jnp.asarray(eyes), mat.coating)
+    return _reflection_jit(jnp.asarray(data_mesh.verts), jnp.asarray(normals), _sample_eyes(cams, data_mesh.verts),
+                           mat.coating)
 
 
 def check_no_shadows(scene: Scene) -> None:
