@@ -62,7 +62,8 @@ from .params import chart_to_direction, direction_to_chart
 
 __all__ = ["Truth", "Estimate", "LightEstimate", "DirectionEstimate", "chart_jacobian", "Report", "build_report",
            "assign", "DEFAULT_TOLERANCES",
-           "Z95", "Verdict", "goodness_of_fit", "estimate_noise", "residual_structure", "QUANTIZATION_SIGMA",
+           "Z95", "Verdict", "goodness_of_fit", "estimate_noise", "radiance_noise", "pixel_weights",
+           "residual_structure", "QUANTIZATION_SIGMA",
            "quantized", "quantization_patterns", "block_sandwich", "pixel_blocks", "PATTERN_RATIO", "PATTERN_BLOCK"]
 
 Z95 = 1.959963984540054
@@ -385,14 +386,84 @@ def estimate_noise(images, masks) -> float:
       images: float [M, N, 3] per view; masks: bool [M, N] per view (pixels the object covers).
     """
     imgs, ms = _grid_stack(images, masks)
-    vals = []
+    v = _laplacians(imgs, ms)[0].reshape(-1)
+    est = 1.4826 * float(np.median(v)) / math.sqrt(20) if v.size else 0.0
+    return max(est, QUANTIZATION_SIGMA) if quantized(imgs, ms) else est
+
+
+def _laplacians(imgs, ms):
+    """(|Laplacian| float [Q, 3], the center pixels' values [Q, 3]) over the pixels whose 4 neighbors are inside."""
+    laps, centers = [], []
     for img, m in zip(imgs, ms):
         inner = m[1:-1, 1:-1] & m[:-2, 1:-1] & m[2:, 1:-1] & m[1:-1, :-2] & m[1:-1, 2:]
         lap = (img[:-2, 1:-1] + img[2:, 1:-1] + img[1:-1, :-2] + img[1:-1, 2:] - 4 * img[1:-1, 1:-1])
-        vals.append(np.abs(lap[inner]).reshape(-1))
-    v = np.concatenate(vals) if vals else np.zeros(0)
-    est = 1.4826 * float(np.median(v)) / math.sqrt(20) if v.size else 0.0
-    return max(est, QUANTIZATION_SIGMA) if quantized(imgs, ms) else est
+        laps.append(np.abs(lap[inner]).reshape(-1, 3))
+        centers.append(img[1:-1, 1:-1][inner].reshape(-1, 3))
+    empty = np.zeros((0, 3))
+    return (np.concatenate(laps) if laps else empty), (np.concatenate(centers) if centers else empty)
+
+
+def radiance_noise(images, masks) -> float:
+    """The radiance noise of sRGB targets, in linear units: what a camera's shot noise or a path tracer's
+    sampling noise is before the encoding stretches it.
+
+    The noise model of an 8-bit sRGB pixel of code ``t``: ``sigma(t)^2 = QUANTIZATION_SIGMA^2 + (s(t) sigma_r)^2``,
+    the rounding (uniform in the code) and a radiance noise ``sigma_r`` (uniform in linear radiance) through the
+    encoding's slope ``s`` at the pixel's linear value (:func:`jaxshade.color.srgb_slope_numpy`: up to 12.92
+    in the dark). ``sigma_r`` is the one unknown; it is where the targets' own 4-neighbor Laplacians, each
+    divided by the ``sqrt(20) sigma(t)`` it would have under the model, have the median of the absolute value of a
+    unit normal (0.6745), as :func:`estimate_noise` estimates a uniform level (0 when rounding alone explains
+    them). Bisection in ``log sigma_r``.
+
+    Args:
+      images: float [M, N, 3] per view, sRGB codes in [0, 1]; masks: bool [M, N] per view (the object's pixels).
+    """
+    from jaxshade.color import srgb_slope_numpy, srgb_to_linear_numpy
+
+    lap, center = _laplacians(*_grid_stack(images, masks))
+    if not lap.size:
+        return 0.0
+    slope2 = srgb_slope_numpy(srgb_to_linear_numpy(center)) ** 2
+    half = 0.6745 * math.sqrt(20)
+
+    def median_ratio(sr: float) -> float:
+        return float(np.median(lap / np.sqrt(QUANTIZATION_SIGMA ** 2 + slope2 * sr * sr)))
+
+    if median_ratio(0.0) <= half:
+        return 0.0
+    lo, hi = math.log(1e-7), math.log(1.0)
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if median_ratio(math.exp(mid)) > half else (lo, mid)
+    return math.exp(0.5 * (lo + hi))
+
+
+def pixel_weights(images, masks) -> list:
+    """Per-pixel residual weights of sRGB targets: ``w = sigma_bar / sigma(t)``, the inverse of each pixel's
+    noise under :func:`radiance_noise`'s model, scaled by the targets' noise level ``sigma_bar``
+    (:func:`estimate_noise`), so that the weighted residuals of a right fit have that one level everywhere and
+    the verdict's checks read them as before.
+
+    Why: compared in the encoding with equal weights, the dark pixels (shadows, the bounce light, the unlit side)
+    count up to 12.92 / 0.44 times the bright ones, and what a model gets wrong in the dark (a shadow map's
+    texels, a bounce light without visibility) pulls kd and the lights; their noise is stretched as much, so
+    the weights take it back. A noise-free render's PNG (rounding alone) gets equal weights.
+
+    Args:
+      images: float [M, N, 3] per view (sRGB codes); masks: bool [M, N] per view (the object's pixels).
+    Returns:
+      float [M, N, 3] per view.
+    """
+    from jaxshade.color import srgb_slope_numpy, srgb_to_linear_numpy
+
+    imgs, ms = _grid_stack(images, masks)
+    sr = radiance_noise(imgs, ms)
+    bar = estimate_noise(imgs, ms)
+    out = []
+    for img in imgs:
+        sigma = np.sqrt(QUANTIZATION_SIGMA ** 2 + (srgb_slope_numpy(srgb_to_linear_numpy(img)) * sr) ** 2)
+        out.append(max(bar, QUANTIZATION_SIGMA) / sigma)
+    return out
 
 
 def quantized(images, masks) -> bool:

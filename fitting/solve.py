@@ -61,7 +61,17 @@ from .objective import (
     target_encoding,
     target_masks,
 )
-from .report import Report, Truth, _scales, assign, build_report, goodness_of_fit, pixel_blocks, quantization_patterns
+from .report import (
+    Report,
+    Truth,
+    _scales,
+    assign,
+    build_report,
+    goodness_of_fit,
+    pixel_blocks,
+    pixel_weights,
+    quantization_patterns,
+)
 
 __all__ = ["fit", "FitResult", "StepInfo", "TRACE_COUNTS", "FitData", "FitStatic", "prepare", "adam_step",
            "residuals_and_jacobian", "loss_fn", "fit_steps", "Step", "STEP_FUNCTIONS", "run_steps", "truth_report",
@@ -93,6 +103,8 @@ class FitData:
       count: float [] number of pixel-channels of all views (the MSE denominator).
       scale: float [] weight of the sample errors (1; the sampling ratio for a pixel subset, so that
         the loss estimates the full-image MSE).
+      weight: float [V, P, 3] each sample's residual weight (:func:`fitting.report.pixel_weights`: sRGB targets
+        with ``weighting="noise"``; 0 at padding), or None: every residual alike (no multiply compiled).
     """
 
     render: RenderData
@@ -102,6 +114,7 @@ class FitData:
     const: jnp.ndarray
     count: jnp.ndarray
     scale: jnp.ndarray
+    weight: jnp.ndarray | None = None
 
 
 def _residuals_phys(static: FitStatic, phys: Mapping[str, jnp.ndarray], data: FitData, maps=None):
@@ -109,7 +122,8 @@ def _residuals_phys(static: FitStatic, phys: Mapping[str, jnp.ndarray], data: Fi
     extra = P.assemble_extra(phys, data.fixed)
     if maps is not None:
         extra["shadow_maps"] = maps
-    return predict(static.config, data.render, mat, lights, amb, extra) - data.target  # [V, P, 3]
+    r = predict(static.config, data.render, mat, lights, amb, extra) - data.target  # [V, P, 3]
+    return r if data.weight is None else r * data.weight
 
 
 def _maps_at(static: FitStatic, phys: Mapping[str, jnp.ndarray], data: FitData):
@@ -290,12 +304,15 @@ class FitResult:
 
 
 def prepare(scene: Scene, targets, *, free=P.DEFAULT_FREE, fixed=None, cameras=None, coverage="hard",
-            shader="phong", terms="combined", rgb=None, raster="auto", pad_to=None, encoding="auto", masks=None):
+            shader="phong", terms="combined", rgb=None, raster="auto", pad_to=None, encoding="auto", masks=None,
+            weighting="noise"):
     """Validate and set up a fit: returns (static, data, renderer, spec values, target images, cameras).
 
-    Exposed for tests and benchmarks; :func:`fit` calls it.
+    Exposed for tests and benchmarks; :func:`fit` calls it (``weighting``: see there).
     """
     encoding = target_encoding(targets, encoding)
+    if weighting not in WEIGHTINGS:
+        raise OptionError(f"unknown weighting {weighting!r}: choose one of {WEIGHTINGS}")
     cams = as_camera_list(cameras, scene)
     spec, values = P.make_spec(scene, free, fixed=fixed, rgb=rgb, basis=P.view_basis(scene, cams))
     mks = target_masks(targets, cams, masks)
@@ -311,20 +328,38 @@ def prepare(scene: Scene, targets, *, free=P.DEFAULT_FREE, fixed=None, cameras=N
     dt = scene.mesh.verts.dtype
     tgt = renderer.samples_of(imgs)
     bg = renderer.background()
+    wimgs = _weight_images(renderer, imgs, mks) if encoding == "srgb" and weighting == "noise" else None
     const, count = 0.0, 0
     for v, img in enumerate(imgs):
         flat = img.reshape(-1, 3)
         outside = np.ones(len(flat), bool) if mks is None else mks[v].reshape(-1).copy()
         outside[renderer.pixel[v, :renderer.counts[v]]] = False
-        const += float(np.sum((flat[outside] - bg) ** 2))
+        w = 1.0 if wimgs is None else wimgs[v].reshape(-1, 3)[outside]
+        const += float(np.sum((w * (flat[outside] - bg)) ** 2))
         count += flat.size if mks is None else 3 * int(mks[v].sum())
     frame = P.object_frame(scene, cams)
     data = FitData(render=renderer.data, target=jnp.asarray(tgt, dt), fixed={k: jnp.asarray(v, dt) for k, v in
                                                                               values.items()},
                    frame=frame, const=jnp.asarray(const, dt), count=jnp.asarray(count, dt),
-                   scale=jnp.asarray(1.0, dt))
+                   scale=jnp.asarray(1.0, dt),
+                   weight=None if wimgs is None else jnp.asarray(renderer.samples_of(wimgs), dt))
     static = FitStatic(config=renderer.config, spec=spec)
     return static, data, renderer, values, imgs, cams
+
+
+#: how :func:`fit` weighs the residuals: "noise", by each pixel's noise (sRGB targets:
+#: :func:`fitting.report.pixel_weights`; linear targets are weighted alike either way), or "uniform"
+WEIGHTINGS = ("noise", "uniform")
+
+
+def _weight_images(renderer: Renderer, imgs, masks) -> list:
+    """:func:`fitting.report.pixel_weights` of the targets ``imgs``, over the object's pixels (``masks``, else the
+    pixels the start covers): float [M, N, 3] per view."""
+    if masks is None:
+        V, Ps = renderer.pixel.shape
+        covered = renderer.images(np.ones((V, Ps, 3)), background=np.zeros(3))
+        masks = [np.asarray(c)[..., 0] > 0.5 for c in covered]
+    return pixel_weights(imgs, masks)
 
 
 def subset_data(data: FitData, renderer: Renderer, imgs, max_per_view: int | None,
@@ -339,8 +374,11 @@ def subset_data(data: FitData, renderer: Renderer, imgs, max_per_view: int | Non
         return data
     sub = renderer.subset(max_per_view, pad_to=None if pad_to is None else max_per_view)
     dt = data.target.dtype
+    weight = None
+    if data.weight is not None:  # the full set's weights, as images, gathered at the subset's samples
+        weight = jnp.asarray(sub.samples_of(renderer.images(np.asarray(data.weight), background=np.ones(3))), dt)
     return dataclasses.replace(data, render=sub.data, target=jnp.asarray(sub.samples_of(imgs), dt),
-                               scale=jnp.asarray(sum(renderer.counts) / sum(sub.counts), dt))
+                               scale=jnp.asarray(sum(renderer.counts) / sum(sub.counts), dt), weight=weight)
 
 
 def _light_guesses(spec: P.ParamSpec, data: FitData, values, cams, *, seed: int, use_data: bool = True,
@@ -458,8 +496,10 @@ def _systematic(data: FitData, r: np.ndarray, real: np.ndarray, m: np.ndarray) -
     """The 8-bit rounding patterns of the targets (:func:`fitting.report.quantization_patterns`, drawn from
     the model ``target + r``) on the kept residual entries ``m`` [V*P*3]; None for targets not 8-bit."""
     target = np.asarray(data.target, np.float64)
-    S = quantization_patterns(target, target + np.asarray(r, np.float64).reshape(target.shape), real)
-    return None if S is None else S * m[:, None]
+    w = np.ones_like(target) if data.weight is None else np.asarray(data.weight, np.float64)
+    model = target + np.asarray(r, np.float64).reshape(target.shape) / np.where(w > 0, w, 1.0)
+    S = quantization_patterns(target, model, real)
+    return None if S is None else S * (m * w.reshape(-1))[:, None]
 
 
 def _real_pixels(data: FitData) -> np.ndarray:
@@ -657,13 +697,14 @@ class _Setup:
 
 
 def _setup(scene: Scene, targets, *, free, fixed, cameras, coverage, shader, terms, rgb, raster, pad_to,
-           adam_pixels, init, starts: int, seed: int, encoding: str = "auto", masks=None) -> _Setup:
+           adam_pixels, init, starts: int, seed: int, encoding: str = "auto", masks=None,
+           weighting: str = "noise") -> _Setup:
     """Prepare a fit (:func:`prepare`) and draw its ``starts`` initial values (:func:`fitting.params.default_init`)."""
     encoding = target_encoding(targets, encoding)
     static, data, renderer, values, imgs, cams = prepare(scene, targets, free=free, fixed=fixed, cameras=cameras,
                                                          coverage=coverage, shader=shader, terms=terms, rgb=rgb,
                                                          raster=raster, pad_to=pad_to, encoding=encoding,
-                                                         masks=masks)
+                                                         masks=masks, weighting=weighting)
     spec = static.spec
     if static.config.shadows is not None:  # the search's model casts no shadows (_refining: the refinement's does)
         static = dataclasses.replace(static, config=dataclasses.replace(static.config, shadows=None))
@@ -1027,7 +1068,7 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         callback: Callable[[StepInfo], None] | None = None, noise_floor: float = 1 / 255,
         tolerances: Mapping[str, float] | None = None, raster: str = "auto",
         adam_pixels: int | None = 1024, robust: bool = True, polish: int = 2, pad_to: int | None = None,
-        noise: float | None = None, restarts: int = 4, encoding: str = "auto", masks=None):
+        noise: float | None = None, restarts: int = 4, encoding: str = "auto", masks=None, weighting: str = "noise"):
     """Recover material, light and ambient parameters from target images of known geometry.
 
     Model: the images :func:`jaxshade.render` makes of ``scene`` seen by
@@ -1113,6 +1154,12 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
         of an sRGB file). The model shades in linear radiance and is encoded before it is compared, so
         residuals, noise and the verdict are in the targets' values. Float arrays of an sRGB file (a PNG
         divided by 255) need ``encoding="srgb"``.
+      weighting: how the residuals of sRGB targets are weighted: "noise" (default), by the inverse of each
+        pixel's noise under the rounding-plus-radiance-noise model of :func:`fitting.report.pixel_weights` (the
+        encoding stretches what a model gets wrong in the dark up to 12.92 / 0.44 times; these weights take it
+        back, and give a noise-free render's PNG equal weights), or "uniform" (every pixel alike, in the
+        encoding). Linear targets are weighted alike either way. A given ``noise`` is then the level of the
+        weighted residuals (the weights are 1 where a pixel's noise is the targets' typical level).
       masks: the pixels to compare (:func:`fitting.objective.target_masks`): bool [M, N] per view; default: a
         target's alpha channel (> 0.5), else every pixel. Photographs have real backgrounds: mask the object.
     Returns:
@@ -1133,7 +1180,7 @@ def fit_steps(scene: Scene, targets, *, free: Sequence[str] = P.DEFAULT_FREE, fi
                           noise_floor=noise_floor, noise=noise, tolerances=tolerances, report=report)
     setup = _setup(scene, targets, free=free, fixed=fixed, cameras=cameras, coverage=coverage, shader=shader,
                    terms=terms, rgb=rgb, raster=raster, pad_to=pad_to, adam_pixels=adam_pixels, init=init,
-                   starts=opts.starts, seed=opts.seed, encoding=encoding, masks=masks)
+                   starts=opts.starts, seed=opts.seed, encoding=encoding, masks=masks, weighting=weighting)
     timings = {"prepare": time.perf_counter() - t_start}
     bar = FitProgress(opts.steps, opts.refine, progress)
 
@@ -1206,18 +1253,19 @@ def _same_answer(spec: P.ParamSpec, frame: P.Frame, a: FitResult, b: FitResult) 
 def truth_report(scene: Scene, targets, truth, *, free: Sequence[str] = P.DEFAULT_FREE,
                  fixed: Mapping[str, Any] | None = None, cameras=None, rgb: Sequence[str] | None = None,
                  shader: str = "phong", terms="combined", coverage: str = "hard", noise_floor: float = 1 / 255,
-                 tolerances: Mapping[str, float] | None = None, robust: bool = True, encoding: str = "auto") -> Report:
+                 tolerances: Mapping[str, float] | None = None, robust: bool = True, encoding: str = "auto",
+                 weighting: str = "noise") -> Report:
     """The report at the *truth*: what the images can determine, from the Jacobian at the true values.
 
     The benchmark's strict criterion exempts only what this calls not identifiable (:meth:`Report.failures`);
     a fit's own report never decides it. Same model options as :func:`fit`; ``truth``: a Scene,
     :class:`fitting.report.Truth` or problem. Residuals at the truth are noise (and, for targets of another
     renderer, its differences: outlier pixels are left out as in :func:`fit`). ``encoding``: the targets' color
-    encoding, as :func:`fit` takes it.
+    encoding, and ``weighting``, as :func:`fit` takes them.
     """
     static, data, renderer, values, imgs, cams = prepare(scene, targets, free=free, fixed=fixed, cameras=cameras,
                                                          coverage=coverage, shader=shader, terms=terms, rgb=rgb,
-                                                         encoding=encoding)
+                                                         encoding=encoding, weighting=weighting)
     spec, t = static.spec, Truth.of(truth)
     phi = np.concatenate([np.broadcast_to(np.asarray(getattr(t, n), np.float64), spec.shape(n)).reshape(-1)
                           for n in spec.free])

@@ -16,7 +16,7 @@ import numpy as np
 from .errors import OptionError
 
 __all__ = ["ENCODINGS", "check_encoding", "linear_to_srgb", "srgb_to_linear", "encode", "decode",
-           "srgb_to_linear_numpy", "linear_to_srgb_numpy"]
+           "srgb_to_linear_numpy", "linear_to_srgb_numpy", "srgb_slope_numpy"]
 
 ENCODINGS = ("linear", "srgb")
 _LIN_CUT = 0.0031308  # linear value where the power segment starts
@@ -68,3 +68,11 @@ def srgb_to_linear_numpy(v) -> np.ndarray:
     """:func:`srgb_to_linear` in NumPy float64 (for files read on the host)."""
     v = np.clip(np.asarray(v, np.float64), 0.0, 1.0)
     return np.where(v > _ENC_CUT, ((np.maximum(v, _ENC_CUT) + 0.055) / 1.055) ** 2.4, v / 12.92)
+
+
+def srgb_slope_numpy(x) -> np.ndarray:
+    """The derivative of :func:`linear_to_srgb` at linear values ``x`` (NumPy float64, ``x`` clipped to [0, 1]):
+    12.92 on the linear segment, ``1.055 / 2.4 x^(1/2.4 - 1)`` above it (0.44 at 1). How much the encoding
+    stretches a radiance error: the dark end of an sRGB image magnifies it up to 12.92 times."""
+    x = np.clip(np.asarray(x, np.float64), 0.0, 1.0)
+    return np.where(x > _LIN_CUT, 1.055 / 2.4 * np.maximum(x, _LIN_CUT) ** (1 / 2.4 - 1), 12.92)
