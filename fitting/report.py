@@ -447,7 +447,10 @@ def pixel_weights(images, masks) -> list:
     Why: compared in the encoding with equal weights, the dark pixels (shadows, the bounce light, the unlit side)
     count up to 12.92 / 0.44 times the bright ones, and what a model gets wrong in the dark (a shadow map's
     texels, a bounce light without visibility) pulls kd and the lights; their noise is stretched as much, so
-    the weights take it back. A noise-free render's PNG (rounding alone) gets equal weights.
+    the weights take it back. Where rounding is all the noise (``sigma_r`` = 0) the weights are equal; the
+    shading of a small faceted render reads as a little radiance noise (1.7e-4 on a 32 x 32 icosphere: weights
+    0.6-2.1). Measured on path-traced PNGs (``make bench-photo``), ``sigma_r`` is the noise estimated from the
+    same image's linear EXR to within 5% (0.0010 and 0.00099, 0.0067 and 0.0069, 0.0031 and 0.0032).
 
     Args:
       images: float [M, N, 3] per view (sRGB codes); masks: bool [M, N] per view (the object's pixels).
