@@ -134,6 +134,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "radiance; 'auto' (default): 8/16-bit files (PNG, JPEG) are srgb, float files (.npy, "
                         "EXR) linear. A target's alpha channel is its mask: only pixels with alpha > 0.5 are "
                         "compared")
+    g.add_argument("--weighting", choices=("noise", "uniform"), default="noise",
+                   help="how sRGB targets' pixels are weighted: 'noise' (default), by the inverse of each pixel's "
+                        "noise (the 8-bit rounding plus a radiance noise estimated from the targets, stretched by "
+                        "the encoding in the dark); 'uniform': every pixel alike. Linear targets: alike")
     g = p.add_argument_group("what to fit")
     g.add_argument("--free", type=_parse_names, default=None, metavar="NAMES",
                    help="comma list of ka,kd,ks,n,light_positions,light_intensities,ambient "
@@ -396,12 +400,12 @@ def run_fit(args) -> int:
     res = fitting.fit(scene, imgs, cameras=cams, free=free, fixed=fixed, rgb=args.rgb, steps=args.steps,
                       starts=args.starts, keep=args.keep, refine=args.refine, lr=args.lr, seed=args.seed,
                       shader=shader, terms=terms, truth=truth, progress=args.progress, noise=args.noise,
-                      encoding=args.encoding)
+                      encoding=args.encoding, weighting=args.weighting)
     rep = res.report
     out = {
         "scene": os.path.abspath(args.scene), "targets": [os.path.abspath(t) for t in args.targets],
         "free": list(res.spec.free), "fixed": {k: _jsonable(v) for k, v in fixed.items()}, "encoding": args.encoding,
-        "falloff": args.falloff,
+        "weighting": args.weighting, "falloff": args.falloff,
         "material": {k: _jsonable(getattr(res.material, k)) for k in ("ka", "kd", "ks", "n")},
         "lights": {"positions": _jsonable(res.lights.positions), "intensities": _jsonable(res.lights.intensities)},
         "ambient": _jsonable(res.ambient), "loss": res.loss, "seconds": res.seconds, "timings": res.timings,
