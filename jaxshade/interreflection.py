@@ -50,6 +50,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._jit import program_jit
 from ._pytree import pytree_dataclass
 from .errors import SceneError
 from .lighting import _coating_factor, _coating_terms, _ggx, _ggx_terms, light_factors
@@ -308,22 +309,37 @@ def _chunked(fn, arrays, chunk: int):
     return jax.tree_util.tree_map(lambda o: o.reshape((n * chunk,) + o.shape[2:])[:X], out)
 
 
+def _sample_weights(inter: Interreflection, points, normals, eyes, chunk: int):
+    """(weights, index, specular or None) of :func:`sample_form_factors` (``eyes`` None: no specular weights)."""
+    if eyes is None:
+        (w, i), s = _chunked(lambda p, n: _weights(inter, p, n), (points, normals), chunk), None
+    else:
+        def body(p, n, e):
+            w, i = _weights(inter, p, n)
+            return w, i, _specular_weights(inter, p, n, e - p, i)
+
+        w, i, s = _chunked(body, (points, normals, eyes), chunk)
+    return w, i, s
+
+
 def sample_form_factors(inter: Interreflection, points, normals, *, eyes=None, chunk: int = CHUNK) -> PatchFormFactors:
     """The form factors of fixed points float [S, 3] (normals [S, 3]) to the patches, ``chunk`` points at a
     time: what a fit of fixed geometry computes once (its G-buffer's samples). With ``eyes`` (float [S, 3] or
     [3], the camera of each point) and patches seen in a GGX lobe (a coating, ``Interreflection.specular``;
     the caller asks for it only with ``Material(specular="ggx")``), also their specular weights (of the patches
-    the diffuse weights keep, with ``top_k``)."""
-    def body(p, n, e=None):
-        w, i = _weights(inter, p, n)
-        return w, i, None if e is None else _specular_weights(inter, p, n, e - p, i)
-
+    the diffuse weights keep, with ``top_k``). One compiled program per shape, with jaxshade's XLA:CPU options
+    (measured on 12,288 samples and 1,792 patches, 2-core CPU: 42-56 ms warm, where a plain ``jax.jit`` of the
+    same function took 0.66-0.70 s, and a fresh ``jax.jit`` per call, as before, retraced and recompiled it
+    every fit: 1.05-1.1 s a call)."""
     if eyes is not None and inter.coating is not None and inter.specular:
         eyes = jnp.broadcast_to(jnp.asarray(eyes, points.dtype), points.shape)
-        w, i, s = jax.jit(lambda a, b, c: _chunked(body, (a, b, c), chunk))(points, normals, eyes)
     else:
-        (w, i, _), s = jax.jit(lambda a, b: _chunked(body, (a, b), chunk))(points, normals), None
+        eyes = None
+    w, i, s = _sample_weights_jit(inter, points, normals, eyes, chunk=chunk)
     return PatchFormFactors(interreflection=inter, weights=w, index=i, specular=s)
+
+
+_sample_weights_jit = program_jit(_sample_weights, static_argnames="chunk")
 
 
 def gather(ff: PatchFormFactors, L):
