@@ -45,7 +45,7 @@ from .objective import as_camera_list
 __all__ = ["fit_batch", "problem_kwargs", "drive", "BATCH_TRACE_COUNTS"]
 
 #: Traces of the batched step functions, per kind (tests count compiles with it).
-BATCH_TRACE_COUNTS = {"adam": 0, "jacobian": 0}
+BATCH_TRACE_COUNTS = {kind: 0 for kind in solve.STEP_FUNCTIONS}
 _KEYS = ("scene", "targets", "cameras", "truth")
 
 

@@ -689,13 +689,14 @@ def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader:
     packed = _pack_views(views, pad_to)
     data_mesh, normals, face_id, bary, run_shader = _shading_inputs(scene.mesh, shader, packed)
     dt = scene.mesh.verts.dtype
-    shadows, transfer = scene.shadows, None
+    shadows, transfer, env_maps = scene.shadows, None, None
     if draws_environment(scene):  # the environment's visibility: data, drawn once (no fitted parameter moves it)
         if shader not in GBUFFER_SHADERS:
             raise OptionError(f"the environment's visibility (Shadows(environment={scene.shadows.environment})) is "
                               f"fitted with the G-buffer shaders {GBUFFER_SHADERS} only, not shader={shader!r}: "
                               "use shader='phong', or Shadows(environment=0)")
-        transfer = environment_transfer_once(scene, data_mesh.verts, normals)
+        env_maps = environment_maps(scene)  # drawn once: the samples' and the bounce patches' transfer share them
+        transfer = environment_transfer_once(scene, data_mesh.verts, normals, maps=env_maps)
         shadows = dataclasses.replace(shadows, environment=0)  # the steps draw the lights' maps only
     data = RenderData(mesh=data_mesh, normals=jnp.asarray(normals, dt), cameras=stack_cameras(cams),
                       face_id=jnp.asarray(face_id), bary=jnp.asarray(bary, dt), weight=jnp.asarray(packed.weight, dt),
@@ -705,7 +706,7 @@ def make_renderer(scene: Scene, cameras=None, *, coverage: str = "hard", shader:
                       occluders=None if scene.shadows is None else Mesh(verts=scene.mesh.verts,
                                                                         faces=scene.mesh.faces),
                       transfer=transfer, reflection=_reflection_once(scene, cams, data_mesh, normals, shader, terms),
-                      bounce=_bounce_once(scene, cams, data_mesh, normals, dt, terms))
+                      bounce=_bounce_once(scene, cams, data_mesh, normals, dt, terms, env_maps))
     jax.block_until_ready(data)
     config = RenderConfig(shader=run_shader, terms=terms, gbuffer=shader in GBUFFER_SHADERS,
                           tint_specular=tint_specular, gate_specular=gate_specular, one_per_sample=packed.one,
@@ -722,13 +723,20 @@ def _transfer_jit(maps, points, normals, coating):
     return environment_transfer(maps, points, normals, lobe=coated_lobe(coating, points.dtype))
 
 
-def environment_transfer_once(scene: Scene, points, normals) -> jnp.ndarray:
-    """float [Q, 9]: the environment's visibility transfer at fixed samples (points, normals float [Q, 3]),
-    its maps drawn from the scene's mesh with its ``Shadows`` (a plan counted for them), of the material's
-    diffuse lobe (its coating's, if it has one: a coating is held fixed in fits)."""
+def environment_maps(scene: Scene):
+    """The environment's visibility maps of a scene whose shadows draw it (:func:`jaxshade.shadows.draws_environment`),
+    drawn from the scene's mesh with its ``Shadows`` (a plan counted for them): what
+    :func:`environment_transfer_once` integrates."""
     s = dataclasses.replace(scene.shadows, plan=None)
-    maps = draw_for(Scene(mesh=scene.mesh, camera=scene.camera, environment=scene.environment, shadows=s),
+    return draw_for(Scene(mesh=scene.mesh, camera=scene.camera, environment=scene.environment, shadows=s),
                     report=True)
+
+
+def environment_transfer_once(scene: Scene, points, normals, *, maps=None) -> jnp.ndarray:
+    """float [Q, 9]: the environment's visibility transfer at fixed samples (points, normals float [Q, 3]),
+    through its maps (``maps``, or :func:`environment_maps` of the scene drawn now), of the material's diffuse lobe
+    (its coating's, if it has one: a coating is held fixed in fits)."""
+    maps = environment_maps(scene) if maps is None else maps
     return _transfer_jit(maps, jnp.asarray(points), jnp.asarray(normals), scene.material.coating)
 
 
@@ -744,10 +752,11 @@ def _sample_eyes(cams, points) -> jnp.ndarray:
                                  points.shape[0] // len(cams), 0))
 
 
-def _bounce_once(scene: Scene, cams, data_mesh: Mesh, normals, dt, terms) -> PatchFormFactors | None:
+def _bounce_once(scene: Scene, cams, data_mesh: Mesh, normals, dt, terms, env_maps=None) -> PatchFormFactors | None:
     """The form factors of the G-buffer's samples to the scene's interreflection patches (None without them);
     with their specular weights where the patches are seen in the material's GGX lobe (row r is view
-    ``r // K``'s, as :func:`_reflection_once`)."""
+    ``r // K``'s, as :func:`_reflection_once`); the patches' environment transfer through ``env_maps``
+    (:func:`environment_maps`) where the scene draws the environment's visibility."""
     if scene.interreflection is None:
         return None
     inter, eyes = js.cast_scene(scene, dt).interreflection, None
@@ -755,7 +764,8 @@ def _bounce_once(scene: Scene, cams, data_mesh: Mesh, normals, dt, terms) -> Pat
         eyes = _sample_eyes(cams, data_mesh.verts)
     ff = sample_form_factors(inter, data_mesh.verts, normals, eyes=eyes)
     if draws_environment(scene):  # the patches see the environment through its visibility: fixed, drawn once
-        ff = dataclasses.replace(ff, transfer=environment_transfer_once(scene, inter.positions, inter.normals))
+        ff = dataclasses.replace(ff, transfer=environment_transfer_once(scene, inter.positions, inter.normals,
+                                                                        maps=env_maps))
     return ff
 
 

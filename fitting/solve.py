@@ -78,7 +78,7 @@ __all__ = ["fit", "FitResult", "StepInfo", "TRACE_COUNTS", "FitData", "FitStatic
            "robust_cost"]
 
 #: Number of times each jitted function was traced (a Python side effect at trace time; tests use it).
-TRACE_COUNTS = {"adam_step": 0, "residuals_and_jacobian": 0}
+TRACE_COUNTS = {"adam_step": 0, "residuals_and_jacobian": 0, "residuals": 0}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -179,8 +179,26 @@ def _residuals_and_jacobian(static: FitStatic, phi, data: FitData):
 #: (static, phi [p] physical, data) -> (residuals [V*P*3], Jacobian [V*P*3, p]).
 residuals_and_jacobian = program_jit(_residuals_and_jacobian, static_argnames="static")
 
+def _residuals(static: FitStatic, phi, data: FitData):
+    """The residuals [V*P*3] of :func:`_residuals_and_jacobian` alone: what a Levenberg-Marquardt trial needs to be
+    accepted or rejected (see :data:`TRIAL_PROGRAM_SAMPLES`)."""
+    TRACE_COUNTS["residuals"] += 1
+    phys = static.spec.unflatten(phi)
+    return _residuals_phys(static, phys, data, _maps_at(static, phys, data)).reshape(-1)
+
+
+#: (static, phi [p] physical, data) -> residuals [V*P*3].
+residuals_only = program_jit(_residuals, static_argnames="static")
+
+#: The refinement tries its Levenberg-Marquardt steps with the residual program (:func:`residuals_only`) when the
+#: fit has at least this many samples (all views), and computes the Jacobian of an accepted one only: near the
+#: optimum most trials are rejected (on the benchmark's icosphere over a plane, 20, 32 of 37 in a warm fit, each
+#: a Jacobian of 44 ms where the residuals take 18 ms; on 14, the box under an environment, 129 and 37 ms). Below
+#: it a second program's compilation costs more than the trials save.
+TRIAL_PROGRAM_SAMPLES = 4096
+
 #: The per-problem device work of a fit, un-jitted: kind -> function(static, *args) (fitting.batch vmaps them).
-STEP_FUNCTIONS = {"adam": _adam_step, "jacobian": _residuals_and_jacobian}
+STEP_FUNCTIONS = {"adam": _adam_step, "jacobian": _residuals_and_jacobian, "residuals": _residuals}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -194,7 +212,8 @@ class Step:
 
 def _run_step(step: Step):
     # module attributes looked up at call time (tests replace adam_step)
-    return (adam_step if step.kind == "adam" else residuals_and_jacobian)(step.static, *step.args)
+    fn = {"adam": adam_step, "jacobian": residuals_and_jacobian, "residuals": residuals_only}[step.kind]
+    return fn(step.static, *step.args)
 
 
 def run_steps(gen):
@@ -573,6 +592,12 @@ def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, 
         r, J = yield Step("jacobian", static, (jnp.asarray(phi, dt), data))
         return np.asarray(r, np.float64), np.asarray(J, np.float64)
 
+    def trial(phi):  # (residuals, Jacobian or None: computed if the trial is accepted)
+        if real.size < TRIAL_PROGRAM_SAMPLES:
+            return (yield from evaluate(phi))
+        r = yield Step("residuals", static, (jnp.asarray(phi, dt), data))
+        return np.asarray(r, np.float64), None
+
     const, count = float(data.const), float(data.count)
     center = np.asarray(data.frame.center, np.float64)
     phi = np.clip(np.asarray(state["phi"], np.float64), lo, hi)
@@ -592,9 +617,12 @@ def _refine(static: FitStatic, data: FitData, state: dict, iters: int, on_step, 
                 new = np.clip(phi + delta, lo, hi)
                 if np.all(np.abs(new - phi) <= tiny):  # converged: a step no report resolves, not worth a Jacobian
                     break
-                r2, J2 = yield from evaluate(new)
+                r2, J2 = yield from trial(new)
                 cost2 = float((r2 * m) @ (r2 * m))
                 if np.isfinite(cost2) and cost2 < cost:
+                    if J2 is None:  # the Jacobian program's residuals from here on (the same to rounding)
+                        r2, J2 = yield from evaluate(new)
+                        cost2 = float((r2 * m) @ (r2 * m))
                     break  # accepted
             else:  # no damping decreases the cost
                 break
