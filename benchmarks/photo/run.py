@@ -318,6 +318,19 @@ def markdown(rows: list[dict], summary: list[dict], meta: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def release_between_problems() -> None:
+    """Release the process's compiled programs (:func:`jaxshade.release_programs`) at a problem's start when it
+    holds so many memory mappings that a fit's own guard (:func:`jaxshade._jit.check_mappings`, past
+    ``RELEASE_MAPPINGS``) could fire within the problem's fits, between its first fit and the warm one: that
+    warm fit would then compile everything again (a run measured 11's warm fit at 31.8 s against 6.4 s)."""
+    from jaxshade._jit import FIT_MAPPINGS, RELEASE_MAPPINGS, memory_mappings
+
+    m = memory_mappings()
+    if m is not None and m[0] > RELEASE_MAPPINGS - FIT_MAPPINGS:
+        before, after = js.release_programs()
+        print(f"released the compiled programs: {before[0]} -> {after[0]} memory mappings", flush=True)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="the quick set (7 problems covering every feature)")
@@ -360,6 +373,7 @@ def main(argv=None) -> int:
     for k, (pb, tgt) in enumerate(zip(pbs, tgts)):
         if k < args.start or (args.only and int(pb.name[:2]) not in {int(x) for x in args.only.split(",")}):
             continue
+        release_between_problems()
         for source in sources:
             options = ["matching"] + ([o for o in ABLATIONS if o != "srgb-as-linear" or source == "png"]
                                       if k < args.ablation_problems else [])
