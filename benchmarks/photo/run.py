@@ -327,8 +327,8 @@ def release_between_problems() -> None:
 
     m = memory_mappings()
     if m is not None and m[0] > RELEASE_MAPPINGS - FIT_MAPPINGS:
-        before, after = js.release_programs()
-        print(f"released the compiled programs: {before[0]} -> {after[0]} memory mappings", flush=True)
+        before, after = js.release_programs() or (m[0], None)
+        print(f"released the compiled programs: {before} -> {after} memory mappings", flush=True)
 
 
 def main(argv=None) -> int:
