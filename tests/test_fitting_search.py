@@ -452,3 +452,35 @@ def test_refinement_stops_at_a_step_no_report_resolves(monkeypatch):
     scale = R._scales(new.spec, np.asarray(pb_, np.float64), np.asarray(P.object_frame(pb.scene).center))
     assert np.max(np.abs(np.asarray(pa) - np.asarray(pb_)) / scale) < 0.05
     assert abs(new.loss - old.loss) <= 1e-6 * old.loss  # measured: 1e-8 of it
+
+
+def test_trials_by_their_residuals_reach_the_same_answer(monkeypatch):
+    """With ``solve.TRIAL_PROGRAM_SAMPLES`` at or below the fit's samples, a Levenberg-Marquardt trial runs the
+    residual program and an accepted one the Jacobian program: the same steps (their residuals are the Jacobian
+    program's to rounding), so the same answer, with fewer Jacobians (one per accepted step and the start)."""
+    pb = tiny(3)
+    rng = np.random.default_rng(0)
+    noisy = [t + rng.normal(0.0, 0.01, t.shape) for t in pb.targets]
+    kinds = []
+    real = solve._run_step
+
+    def spy(step):
+        kinds[-1].append(step.kind)
+        return real(step)
+
+    monkeypatch.setattr(solve, "_run_step", spy)
+    results = []
+    for threshold in (0, 10 ** 9):  # every fit; none (a Jacobian per trial)
+        monkeypatch.setattr(solve, "TRIAL_PROGRAM_SAMPLES", threshold)
+        kinds.append([])
+        results.append(fitting.fit(pb.scene, noisy, cameras=pb.cameras, truth=pb, refine=40, restarts=0, **FAST))
+    by_residuals, by_jacobians = results
+    assert "residuals" in kinds[0] and "residuals" not in kinds[1]
+    assert kinds[0].count("jacobian") < kinds[1].count("jacobian")
+    # every trial is one program call either way: a rejected one a residual, an accepted one both
+    assert kinds[0].count("residuals") + kinds[0].count("jacobian") > kinds[1].count("jacobian")
+    assert by_residuals.iterations == by_jacobians.iterations
+    assert by_residuals.loss == pytest.approx(by_jacobians.loss, rel=1e-6)
+    pa, pb_ = (r.spec.flatten({k: np.asarray(v) for k, v in r.physical.items()}) for r in results)
+    scale = R._scales(by_residuals.spec, np.asarray(pb_, np.float64), np.asarray(P.object_frame(pb.scene).center))
+    assert np.max(np.abs(np.asarray(pa) - np.asarray(pb_)) / scale) < 1e-3
