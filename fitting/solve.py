@@ -169,11 +169,13 @@ def _residuals_and_jacobian(static: FitStatic, phi, data: FitData):
     TRACE_COUNTS["residuals_and_jacobian"] += 1
 
     maps = _maps_at(static, static.spec.unflatten(phi), data)  # drawn once, outside the derivative
-
-    def resid(phi):
-        return _residuals_phys(static, static.spec.unflatten(phi), data, maps).reshape(-1)
-
+    resid = lambda p: _residuals_at(static, p, data, maps)  # noqa: E731
     return resid(phi), jax.jacfwd(resid)(phi)
+
+
+def _residuals_at(static: FitStatic, phi, data: FitData, maps):
+    """The flat residuals [V*P*3] at ``phi`` [p] with the shadow ``maps`` given (or None)."""
+    return _residuals_phys(static, static.spec.unflatten(phi), data, maps).reshape(-1)
 
 
 #: (static, phi [p] physical, data) -> (residuals [V*P*3], Jacobian [V*P*3, p]).
@@ -183,8 +185,7 @@ def _residuals(static: FitStatic, phi, data: FitData):
     """The residuals [V*P*3] of :func:`_residuals_and_jacobian` alone: what a Levenberg-Marquardt trial needs to be
     accepted or rejected (see :data:`TRIAL_PROGRAM_SAMPLES`)."""
     TRACE_COUNTS["residuals"] += 1
-    phys = static.spec.unflatten(phi)
-    return _residuals_phys(static, phys, data, _maps_at(static, phys, data)).reshape(-1)
+    return _residuals_at(static, phi, data, _maps_at(static, static.spec.unflatten(phi), data))
 
 
 #: (static, phi [p] physical, data) -> residuals [V*P*3].
