@@ -150,6 +150,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--normal-weight", type=float, default=0.0,
                    help="free vertices: weight of the fitted mesh's normal consistency (PyTorch3D's, "
                         "fitting.shape.normal_consistency)")
+    g.add_argument("--large-steps", type=float, default=None, metavar="LAMBDA",
+                   help="free vertices: lambda of the smooth parametrization u = (I + lambda L) x that Adam moves "
+                        "(Nicolet et al.'s Large Steps; fitting.shape.smooth_parametrization); default 10 on meshes "
+                        "of at most 4096 vertices; 0: per-vertex steps")
     g.add_argument("--points", metavar="FILE", default=None,
                    help="free vertices: target points, a .npy array [P, 3] or a mesh file (its vertices), in scene "
                         "units: adds their Chamfer distance to the fitted surface (fitting.shape)")
@@ -393,10 +397,10 @@ def run_fit(args) -> int:
     os.makedirs(args.out, exist_ok=True)
     if fitting.geometry.wants_geometry(free):
         return _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0)
-    if args.points is not None or args.normal_weight:
+    if args.points is not None or args.normal_weight or args.large_steps is not None:
         from jaxshade import OptionError
 
-        raise OptionError("--points and --normal-weight are shape terms: they need --free vertices")
+        raise OptionError("--points, --normal-weight and --large-steps are shape options: they need --free vertices")
     res = fitting.fit(scene, imgs, cameras=cams, free=free, fixed=fixed, rgb=args.rgb, steps=args.steps,
                       starts=args.starts, keep=args.keep, refine=args.refine, lr=args.lr, seed=args.seed,
                       shader=shader, terms=terms, truth=truth, progress=args.progress, noise=args.noise,
@@ -450,7 +454,8 @@ def _run_geometry(args, scene, cams, imgs, free, fixed, shader, terms, t0) -> in
                       refine=args.refine, shader=shader, terms=terms, regularizer=args.regularizer,
                       regularizer_weight=args.regularizer_weight, seed=args.seed, light_search=args.light_search,
                       noise=args.noise, encoding=args.encoding, normal_weight=args.normal_weight,
-                      points=_read_points(args.points), chamfer_weight=args.chamfer_weight)
+                      points=_read_points(args.points), chamfer_weight=args.chamfer_weight,
+                      large_steps=args.large_steps)
     out = {
         "scene": os.path.abspath(args.scene), "targets": [os.path.abspath(t) for t in args.targets],
         "free": list(free), "fixed": {k: _jsonable(v) for k, v in fixed.items()}, "falloff": args.falloff,

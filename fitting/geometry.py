@@ -97,9 +97,17 @@ from ._lm import damped_steps
 from .objective import as_camera_list, check_no_shadows, check_targets
 from .poses import camera_correction, correct_camera, corrected_view, pose_vertices, rotation_matrix
 from .report import Report, _scales, build_report
-from .shape import check_shape_options, roomy_plans, shape_loss, shape_loss_data
+from .shape import (
+    SMOOTH_MAX_VERTICES,
+    check_shape_options,
+    roomy_plans,
+    shape_loss,
+    shape_loss_data,
+    smooth_parametrization,
+)
 
-__all__ = ["GEOMETRY_NAMES", "REGULARIZERS", "STAGE_METHODS", "DEFAULT_LR", "TRACE_COUNTS", "Stage", "GeometryResult",
+__all__ = ["GEOMETRY_NAMES", "REGULARIZERS", "STAGE_METHODS", "DEFAULT_LR", "DEFAULT_LARGE_STEPS", "LARGE_STEPS_LR",
+           "TRACE_COUNTS", "Stage", "GeometryResult",
            "GeometryOptions",
            "FitDiverged", "wants_geometry", "fit_geometry", "rotation_matrix", "correct_camera", "camera_correction",
            "pose_vertices", "regularizer", "default_schedule", "blur_schedule", "GeometrySpec", "chamfer_and_normals",
@@ -113,6 +121,13 @@ STAGE_METHODS = ("adam", "gauss-newton")
 #: Vertices: 0.5 (measured on the geometry benchmark's shape fit, 300 full-size steps: Chamfer 0.0102 at 0.1,
 #: 0.0074 at 0.5, 0.0075 at 1.0).
 DEFAULT_LR = {"camera": 0.3, "pose": 0.3, "vertices": 0.5, "appearance": 0.05}
+#: the default ``large_steps`` (lambda of the vertices' smooth parametrization) and the vertices' default
+#: learning rate with it (pixels a step of ``u = A x``). Measured on the geometry benchmark's shape fit
+#: (642 vertices, 4 views at 128^2, one light), Chamfer / normal consistency after 300 steps: no smoothing,
+#: lr 0.5: 0.0072 / 0.975; lambda 10: lr 0.5 0.0041, 1 0.0037, 2 0.0036, 4 0.0028 / 0.993 (200 steps:
+#: 0.0029), 8 0.0030; lambda 30, lr 0.5: 0.0045.
+DEFAULT_LARGE_STEPS = 10.0
+LARGE_STEPS_LR = 4.0
 #: Traces of the jitted functions (a Python side effect at trace time; tests check one per plan).
 TRACE_COUNTS = {"geometry_step": 0, "geometry_jacobian": 0, "geometry_residuals": 0}
 
@@ -469,8 +484,10 @@ def _split_free(free, fixed):
     return app, geo
 
 
-def _check_lr(lr) -> dict:
-    out = dict(DEFAULT_LR)
+def _check_lr(lr, smooth: bool = False) -> dict:
+    """{group: learning rate}: :data:`DEFAULT_LR` (the vertices' :data:`LARGE_STEPS_LR` when ``smooth``) updated
+    by ``lr``'s (checked)."""
+    out = dict(DEFAULT_LR, **({"vertices": LARGE_STEPS_LR} if smooth else {}))
     if lr is None:
         return out
     if not isinstance(lr, Mapping):
@@ -522,6 +539,7 @@ class _Data:
     environment: Any = None
     embed: Any = None  # [n, k]: the Gauss-Newton programs' model vector is ``embed @ phi`` (see _model_spec)
     shape: Any = None  # the shape loss terms' arrays and weights (fitting.shape.loss_data; None: none)
+    smooth: Any = None  # (A, A^-1) [Vn, Vn] of the vertices' smooth parametrization (large_steps; None: none)
 
 
 def gaussian_kernel(sigma: float, *, taps: int | None = None) -> np.ndarray:
@@ -590,12 +608,16 @@ def _physical(spec: GeometrySpec, u, data: "_Data"):
     """Adam's units -> physical: the appearance map of fitting.params; geometry divided by its pixel scale."""
     phys = P.to_physical({k: v for k, v in u.items() if k in P.NAMES}, data.frame)
     phys.update({k: v / data.pixels[k] for k, v in u.items() if k in GEOMETRY_NAMES})
+    if data.smooth is not None and "vertices" in phys:  # u = A x: the vertex offsets x = A^-1 u
+        phys["vertices"] = data.smooth[1] @ phys["vertices"]
     return phys
 
 
 def _unconstrained(phys, data: "_Data"):
     u = P.to_unconstrained({k: v for k, v in phys.items() if k in P.NAMES}, data.frame)
     u.update({k: v * data.pixels[k] for k, v in phys.items() if k in GEOMETRY_NAMES})
+    if data.smooth is not None and "vertices" in u:
+        u["vertices"] = data.smooth[0] @ u["vertices"]
     return u
 
 
@@ -933,6 +955,12 @@ class GeometryOptions:
         vertices): adds ``chamfer_weight`` times the Chamfer distance (:func:`fitting.shape.chamfer_distance`,
         in squared bounding radii) between the fitted surface (4 points a face, area-weighted:
         :func:`fitting.shape.surface_points`) and them, beside the images; None: no such term.
+      large_steps: free vertices: lambda of the smooth parametrization of Nicolet et al.'s "Large Steps in
+        Inverse Rendering of Geometry" (:func:`fitting.shape.smooth_parametrization`): Adam moves
+        ``u = (I + lambda L) x`` and the fit renders ``x``, a step filtered over the mesh, with the vertices'
+        learning rate :data:`LARGE_STEPS_LR` unless ``lr`` gives one; None: :data:`DEFAULT_LARGE_STEPS` on meshes
+        of at most :data:`fitting.shape.SMOOTH_MAX_VERTICES` vertices (a dense inverse), else 0; 0:
+        Adam moves the vertex offsets themselves (learning rate ``DEFAULT_LR["vertices"]``).
       shader, terms: the forward model (as :func:`jaxshade.render`); rgb: as :func:`fitting.fit`.
       headroom: capacity factor of every plan (>= 1).
       report: compute the uncertainty report and its verdict (:func:`fitting.geometry_verdict.geometry_verdict`:
@@ -980,6 +1008,7 @@ class GeometryOptions:
     normal_weight: float = 0.0
     points: Any = None
     chamfer_weight: float = 1.0
+    large_steps: float | None = None
 
     def __post_init__(self):
         from jaxshade.lighting import parse_terms
@@ -991,8 +1020,10 @@ class GeometryOptions:
                 raise OptionError(f"{name} must be an integer >= 0, got {v!r}")
         if self.regularizer not in REGULARIZERS:
             raise OptionError(f"unknown regularizer {self.regularizer!r}: choose from {REGULARIZERS}")
-        for name in ("regularizer_weight", "silhouette_weight", "headroom"):
+        for name in ("regularizer_weight", "silhouette_weight", "headroom", "large_steps"):
             w = getattr(self, name)
+            if w is None and name == "large_steps":
+                continue
             if not (isinstance(w, (int, float, np.floating)) and w >= 0 and math.isfinite(w)):
                 raise OptionError(f"{name} must be a non-negative number, got {w!r}")
         if self.headroom < 1:
@@ -1049,6 +1080,7 @@ class _Problem:
     taps: int  # the length of every stage's residual blur kernel (one program for blurred and unblurred stages)
     embed: np.ndarray | None  # [n, p]: the free vector in the model's (_model_spec)
     shape: Any  # the shape loss terms' arrays and weights (fitting.shape.shape_loss_data)
+    smooth: Any = None  # (A, A^-1) of the vertices' smooth parametrization (fitting.shape.smooth_parametrization)
 
 
 def fit_geometry(scene: Scene, targets, *, free: Sequence[str], fixed: Mapping[str, Any] | None = None,
@@ -1155,7 +1187,21 @@ def _prepare(scene: Scene, imgs, masks, cams, app_free, geo_free, *, fixed, init
                     frame=P.object_frame(scene), stages=stages, soft=_soft_coverage(opts.coverage), embed=embed,
                     taps=max(len(gaussian_kernel(float(s.blur))) for s in stages),
                     shape=shape_loss_data(scene.mesh.faces, points=target_points, normal_weight=opts.normal_weight,
-                                          chamfer_weight=opts.chamfer_weight, normals=static.normals, dtype=dt))
+                                          chamfer_weight=opts.chamfer_weight, normals=static.normals, dtype=dt),
+                    smooth=_smooth_data(scene.mesh, opts, geo_free, dt))
+
+
+def _smooth_data(mesh: Mesh, opts: GeometryOptions, geo_free, dt):
+    """(A, A^-1) of :func:`fitting.shape.smooth_parametrization` as device arrays, or None (no free vertices,
+    ``large_steps`` 0, or the default on a mesh of more than :data:`fitting.shape.SMOOTH_MAX_VERTICES`)."""
+    lam = opts.large_steps
+    if lam and "vertices" not in geo_free:
+        raise OptionError(f"large_steps={lam!r} smooths the steps of free vertices: it needs 'vertices' in free")
+    if lam is None:
+        lam = DEFAULT_LARGE_STEPS if mesh.num_verts <= SMOOTH_MAX_VERTICES else 0.0
+    if "vertices" not in geo_free or not lam:
+        return None
+    return tuple(_device(m, dt) for m in smooth_parametrization(np.asarray(mesh.faces), mesh.num_verts, lam))
 
 
 class _GeometryFit:
@@ -1166,7 +1212,7 @@ class _GeometryFit:
         self.pb, self.opts, self.callback, self.t_start = problem, opts, callback, t_start
         self.spec, self.static = problem.spec, problem.static
         self.dt = problem.scene.mesh.verts.dtype
-        self.lrs = _check_lr(opts.lr)
+        self.lrs = _check_lr(opts.lr, smooth=problem.smooth is not None)
         self.history, self.times, self.stage_ends, self.plans_used, self.traces = [], [], [], {}, {}
         self.best = {"loss": np.inf, "phys": dict(problem.start), "stage": None}
         self.interrupted = False
@@ -1191,7 +1237,7 @@ class _GeometryFit:
                      reg=pb.reg, weights=pb.weights, pixels=pixels,
                      kernel=_device(gaussian_kernel(float(blur), taps=pb.taps), dt),
                      directional=pb.scene.directional, environment=pb.scene.environment,
-                     embed=None if pb.embed is None else _device(pb.embed, dt), shape=pb.shape)
+                     embed=None if pb.embed is None else _device(pb.embed, dt), shape=pb.shape, smooth=pb.smooth)
 
     def program_coverage(self, cover):
         """(the coverage a stage's program renders with, whether it is a hard stage) of a stage's ``cover``

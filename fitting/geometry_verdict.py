@@ -29,17 +29,20 @@ the object's pose as an angle and a shift in scene units.
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
 
 import jaxshade as js
+from jaxshade.replan import plan_views
 
 from .poses import corrected_view
 from .report import Verdict, format_scene_units, goodness_of_fit, quantization_patterns, quantized
 
 __all__ = ["edge_band", "flipped", "fitted_images", "geometry_verdict", "shader_hint", "scene_units",
-           "format_scene_units", "systematic_rows", "OCCLUSION_JUMP", "HINT_RATIO", "FLIP_FRACTION", "FLIP_MIN",
+           "format_scene_units", "systematic_rows", "united_plan", "OCCLUSION_JUMP", "HINT_RATIO", "FLIP_FRACTION",
+           "FLIP_MIN",
            "gradient_excess", "GRADIENT_RATIO", "GRADIENT_FLOOR",
            "background_noise", "MIN_INSIDE", "MIN_BACKGROUND"]
 
@@ -69,20 +72,33 @@ def fitted_images(scene: js.Scene, cameras, *, shader: str, terms, encoding: str
 
     ``plans``: None, or a hard :class:`jaxshade.RasterPlan` per camera to render with first (a fit's hard stage's:
     the render program compiled for it serves every later fit that keeps the plan, where a plan counted for each
-    fitted geometry can differ in a capacity and compile again); a view whose plan drops anything is rendered
-    again with a plan counted for it."""
-    out = []
+    fitted geometry can differ in a capacity and compile again); a view without one, or whose plan drops
+    anything, is rendered with one plan counted for every view (:func:`united_plan`: one render program for
+    all of them, where a plan of its own per view compiled one program per view: measured on a shape fit of
+    four views at 128^2, 4 programs), or last with a plan counted for it alone."""
+    out, united = [], None
     for v, cam in enumerate(cameras):
         sc = scene.replace(camera=cam)
-        plan = None if plans is None else plans[v]
-        img, frags = None, None
-        if plan is not None:
-            img, frags = js.render_with_fragments(sc, shader=shader, terms=terms, encoding=encoding, plan=plan,
-                                                  check_capacity=False)
+        render = functools.partial(js.render_with_fragments, sc, shader=shader, terms=terms, encoding=encoding)
+        img, frags = render(plan=plans[v], check_capacity=False) if plans is not None else (None, None)
         if frags is None or int(frags.dropped) > 0:
-            img, frags = js.render_with_fragments(sc, shader=shader, terms=terms, encoding=encoding)
+            united = united_plan(scene, cameras) if united is None else united
+            if united:
+                img, frags = render(plan=united, check_capacity=False)
+        if frags is None or int(frags.dropped) > 0:
+            img, frags = render()
         out.append((np.asarray(img, np.float64), np.asarray(frags.mask), np.asarray(frags.depth, np.float64)))
     return out
+
+
+def united_plan(scene: js.Scene, cameras):
+    """One hard :class:`jaxshade.RasterPlan` for every camera's view of ``scene`` (the union of their counted
+    plans), or False where the views' plans cannot be united (a culling decision that differs)."""
+    plans = plan_views([(scene.mesh, c) for c in cameras], headroom=1.0)
+    try:
+        return functools.reduce(lambda a, b: a.union(b), plans)
+    except ValueError:
+        return False
 
 
 _NEIGHBORS = [(di, dj) for di in (-1, 0, 1) for dj in (-1, 0, 1) if (di, dj) != (0, 0)]

@@ -35,7 +35,7 @@ from jaxshade.numerics import safe_norm, safe_normalize
 
 __all__ = ["chamfer_distance", "normal_consistency", "face_pairs", "surface_samples", "surface_points",
            "face_normals", "shape_loss", "shape_loss_data", "check_shape_options", "SAMPLES_PER_FACE",
-           "roomy_plans"]
+           "roomy_plans", "smooth_parametrization", "SMOOTH_MAX_VERTICES"]
 
 #: surface points a face of the fitted mesh contributes to the Chamfer term of a fit (:func:`surface_samples`)
 SAMPLES_PER_FACE = 4
@@ -71,6 +71,38 @@ def face_pairs(faces: np.ndarray) -> np.ndarray:
             pairs += [(group[a], group[b]) for a in range(len(group)) for b in range(a + 1, len(group))]
             start = i
     return np.asarray(pairs, np.int32).reshape(-1, 2)
+
+
+#: the most vertices :func:`smooth_parametrization` takes (two dense [Vn, Vn] matrices: 128 MiB in float32 at 4096)
+SMOOTH_MAX_VERTICES = 4096
+
+
+def smooth_parametrization(faces: np.ndarray, num_verts: int, lam: float) -> tuple[np.ndarray, np.ndarray]:
+    """(A, A^-1), float64 [Vn, Vn], of ``A = I + lam L``, L the uniform graph Laplacian (degree minus adjacency)
+    of the mesh's edges: the parametrization of Nicolet, Jacobson and Jakob, "Large Steps in Inverse Rendering
+    of Geometry" (SIGGRAPH Asia 2021), which Mitsuba 3 ships as ``mi.ad.LargeSteps``.
+
+    A fit moves ``u = A x`` (``x``: the vertex offsets) and renders ``x = A^-1 u``: a gradient step on ``u``
+    is a step on ``x`` preconditioned by ``A^-1 A^-T``, a low-pass filter over the mesh, so that the
+    smooth parts of a shape move at once where per-vertex steps would crumple the surface first (what a
+    Laplacian penalty then has to undo). A is symmetric positive definite for ``lam >= 0`` (L is positive
+    semi-definite), so the inverse exists; it is dense, hence :data:`SMOOTH_MAX_VERTICES`.
+    """
+    lam = float(lam)
+    if not (math.isfinite(lam) and lam > 0):
+        raise OptionError(f"the smoothing lambda must be a positive number, got {lam!r}")
+    n = int(num_verts)
+    if n > SMOOTH_MAX_VERTICES:
+        raise OptionError(f"smooth_steps needs a dense [{n}, {n}] inverse; meshes of at most "
+                          f"{SMOOTH_MAX_VERTICES} vertices are supported (this one has {n}): fit a coarser mesh "
+                          "or pass smooth_steps=0")
+    f = np.asarray(faces, np.int64)
+    e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
+    e = e[e[:, 0] != e[:, 1]]  # a degenerate face's repeated vertex is no edge
+    adj = np.zeros((n, n))
+    adj[e[:, 0], e[:, 1]] = adj[e[:, 1], e[:, 0]] = 1.0
+    a = np.eye(n) + lam * (np.diag(adj.sum(axis=1)) - adj)
+    return a, np.linalg.inv(a)
 
 
 def face_normals(verts, faces):

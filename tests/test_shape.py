@@ -268,8 +268,47 @@ def test_unused_shape_terms_are_not_traced(x64):
     assert "argmin" in chamfer
 
 
+def test_smooth_parametrization_is_an_inverse_pair_that_keeps_translations():
+    """A = I + lambda L of the mesh's edges (a degenerate face's repeated vertex adds none): symmetric, A^-1 its
+    inverse, eigenvalues from 1 (a translation, L 1 = 0, passes unchanged) up; A^-1 damps a vertex-by-vertex
+    (high-frequency) offset far more than a smooth one; bad lambdas and too large meshes are named."""
+    v, f = icosphere(2, 1.0)
+    f = np.concatenate([f, [[0, 0, 1]]])  # a degenerate face: its edges are edges already, (0, 0) none
+    a, inv = S.smooth_parametrization(f, len(v), 10.0)
+    np.testing.assert_allclose(a, a.T)
+    np.testing.assert_allclose(a @ inv, np.eye(len(v)), atol=1e-10)
+    assert np.all(np.diag(a) >= 1 + 10.0 * 5) and np.linalg.eigvalsh(a).min() > 1 - 1e-9
+    np.testing.assert_allclose(inv @ np.ones(len(v)), np.ones(len(v)), atol=1e-12)
+    smooth, rough = v[:, 0], np.random.default_rng(0).standard_normal(len(v))
+    gain = lambda x: np.linalg.norm(inv @ x) / np.linalg.norm(x)  # noqa: E731
+    assert gain(smooth) > 3 * gain(rough)  # measured 0.26 against 0.059
+    for lam in (0.0, -1.0, float("nan")):
+        with pytest.raises(OptionError, match="lambda"):
+            S.smooth_parametrization(f, len(v), lam)
+    with pytest.raises(OptionError, match="at most"):
+        S.smooth_parametrization(f, S.SMOOTH_MAX_VERTICES + 1, 1.0)
+
+
+def test_large_steps_vertices_round_trip_through_adams_units():
+    """The geometry fit's map between physical vertex offsets and Adam's units with ``large_steps``: u = A x
+    (pixel-scaled), and back."""
+    from fitting import geometry as G
+
+    v, f = icosphere(1, 1.0)
+    a, inv = S.smooth_parametrization(f, len(v), 5.0)
+    x = np.random.default_rng(1).standard_normal(v.shape) * 0.01
+    data = type("D", (), {"smooth": (jnp.asarray(a), jnp.asarray(inv)), "pixels": {"vertices": 40.0},
+                          "frame": None})()
+    u = G._unconstrained({"vertices": jnp.asarray(x)}, data)
+    np.testing.assert_allclose(np.asarray(u["vertices"]), 40.0 * a @ x, rtol=1e-5, atol=1e-6)
+    back = G._physical(None, u, data)
+    np.testing.assert_allclose(np.asarray(back["vertices"]), x, rtol=1e-4, atol=1e-7)
+
+
 @pytest.mark.parametrize("kw, match", [
     (dict(free=("vertices",), normal_weight=-0.1), "normal_weight"),
+    (dict(free=("vertices",), large_steps=-1.0), "large_steps"),
+    (dict(free=("camera",), large_steps=10.0), "needs 'vertices' in free"),
     (dict(free=("camera",), normal_weight=0.1), "needs 'vertices' in free"),
     (dict(free=("vertices",), points=np.zeros((3, 4))), r"\[P, 3\]"),
     (dict(free=("vertices",), points=np.zeros((3, 3)), chamfer_weight=-1.0), "chamfer_weight"),
@@ -292,8 +331,10 @@ def test_fit_names_bad_shape_options(kw, match):
 def test_points_and_normal_consistency_as_terms_of_a_silhouette_fit():
     """fitting.fit(free=("vertices",), masks=..., points=..., normal_weight=...): the Chamfer term beside four
     48^2 silhouettes pulls an icosphere of 162 vertices onto the blob's points much closer than the
-    silhouettes alone, and the normal term keeps it smooth. Measured (40 Adam steps): Chamfer 0.055 ->
-    silhouettes alone 0.0093, with the terms 0.0021; normal consistency 0.917 -> 0.962 and 0.986. About 45 s."""
+    silhouettes alone, and the normal term keeps it smooth, with per-vertex steps (``large_steps=0``).
+    Measured (40 Adam steps): Chamfer 0.055 -> silhouettes alone 0.0093, with the terms 0.0021; normal
+    consistency 0.917 -> 0.962 and 0.986. The default smooth parametrization (``large_steps``) takes the
+    silhouettes alone to 0.0044 and 0.986 in the same steps. About 60 s."""
     import dataclasses
 
     import fitting
@@ -312,10 +353,13 @@ def test_points_and_normal_consistency_as_terms_of_a_silhouette_fit():
     v0, f = icosphere(2, 1.0)
     start = white.replace(mesh=js.Mesh(verts=v0.astype(np.float32), faces=f))
     common = dict(masks=masks, cameras=cams, free=("vertices",), schedule=[G.Stage(steps=40)], report=False)
-    alone = fitting.fit(start, None, **common)
-    both = fitting.fit(start, None, points=pts, chamfer_weight=1.0, normal_weight=0.01, **common)
+    alone = fitting.fit(start, None, large_steps=0.0, **common)
+    both = fitting.fit(start, None, points=pts, chamfer_weight=1.0, normal_weight=0.01, large_steps=0.0, **common)
+    smooth = fitting.fit(start, None, **common)
     before = G.chamfer_and_normals(v0, f, tv, tf)
     a = G.chamfer_and_normals(alone.scene.mesh.verts, f, tv, tf)
     b = G.chamfer_and_normals(both.scene.mesh.verts, f, tv, tf)
+    c = G.chamfer_and_normals(smooth.scene.mesh.verts, f, tv, tf)
     assert b[0] < 0.5 * a[0] and b[0] < 0.2 * before[0], (before, a, b)
     assert b[1] > a[1] + 0.01 and b[1] > before[1], (before, a, b)
+    assert c[0] < 0.6 * a[0] and c[1] > a[1] + 0.01, (a, c)
