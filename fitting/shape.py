@@ -93,9 +93,9 @@ def smooth_parametrization(faces: np.ndarray, num_verts: int, lam: float) -> tup
         raise OptionError(f"the smoothing lambda must be a positive number, got {lam!r}")
     n = int(num_verts)
     if n > SMOOTH_MAX_VERTICES:
-        raise OptionError(f"smooth_steps needs a dense [{n}, {n}] inverse; meshes of at most "
+        raise OptionError(f"large_steps needs a dense [{n}, {n}] inverse; meshes of at most "
                           f"{SMOOTH_MAX_VERTICES} vertices are supported (this one has {n}): fit a coarser mesh "
-                          "or pass smooth_steps=0")
+                          "or pass large_steps=0")
     f = np.asarray(faces, np.int64)
     e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
     e = e[e[:, 0] != e[:, 1]]  # a degenerate face's repeated vertex is no edge
