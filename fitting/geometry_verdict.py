@@ -74,8 +74,10 @@ def fitted_images(scene: js.Scene, cameras, *, shader: str, terms, encoding: str
     the render program compiled for it serves every later fit that keeps the plan, where a plan counted for each
     fitted geometry can differ in a capacity and compile again); a view without one, or whose plan drops
     anything, is rendered with one plan counted for every view (:func:`united_plan`: one render program for
-    all of them, where a plan of its own per view compiled one program per view: measured on a shape fit of
-    four views at 128^2, 4 programs), or last with a plan counted for it alone."""
+    all of them, where each view's own plan could compile a program of its own: measured on the geometry
+    benchmark's shape fit, four views at 128^2, the fit's programs 34 -> 28 and its report 13-16 s -> 4-9 s;
+    the images are the same, bit for bit, checked on the four views of its true mesh), or last with a plan
+    counted for it alone."""
     out, united = [], None
     for v, cam in enumerate(cameras):
         sc = scene.replace(camera=cam)
