@@ -111,6 +111,30 @@ def test_edge_band_marks_silhouette_and_occlusion_neighbors_only():
     assert not GV.edge_band(covered, smooth)[3:5, 3:5].any()
 
 
+def test_fitted_images_of_many_views_share_one_plan_and_match_the_render(monkeypatch):
+    """Without a fit's plans, every view renders with one united plan (one hard render program for all, not one
+    per view's counted plan), and the images and coverage are those of ``jaxshade.render``, bit for bit; a
+    view the united plan cannot hold falls back to its own plan."""
+    sc = _blob_scene()
+    cams = [dataclasses.replace(sc.camera, eye=np.asarray(e, np.float32))
+            for e in ((0.0, 1.0, 5.0), (5.0, 1.0, 0.0), (0.0, 3.0, 3.0))]
+    used = []
+    real = js.render_with_fragments
+    monkeypatch.setattr(js, "render_with_fragments", lambda *a, **k: used.append(k.get("plan")) or real(*a, **k))
+    out = GV.fitted_images(sc, cams, shader="phong", terms="combined")
+    assert len(used) == 3 and used[0] is not None and all(p is used[0] for p in used)
+    for (img, covered, _), c in zip(out, cams):
+        ref, frags = real(sc.replace(camera=c))
+        np.testing.assert_array_equal(img, np.asarray(ref, np.float64))
+        np.testing.assert_array_equal(covered, np.asarray(frags.mask))
+    used.clear()
+    monkeypatch.setattr(GV, "united_plan", lambda *a: False)  # views that cannot share: each its own plan
+    again = GV.fitted_images(sc, cams, shader="phong", terms="combined")
+    assert used == [None, None, None]
+    for (a, _, _), (b, _, _) in zip(out, again):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_exact_cameras_are_converged_and_a_camera_pixels_off_is_suspect():
     sc = _blob_scene()
     target = np.asarray(js.render(sc), np.float64)
