@@ -403,6 +403,22 @@ def _laplacians(imgs, ms):
     return (np.concatenate(laps) if laps else empty), (np.concatenate(centers) if centers else empty)
 
 
+def srgb_pixel_noise(codes, sigma_r: float):
+    """The noise standard deviation of 8-bit sRGB pixels of codes ``codes`` (float array in [0, 1]) under
+    :func:`radiance_noise`'s model: ``sqrt(QUANTIZATION_SIGMA^2 + (s(t) sigma_r)^2)``, same shape."""
+    return _model_sigma(_srgb_slope(codes), sigma_r)
+
+
+def _srgb_slope(codes):
+    from jaxshade.color import srgb_slope_numpy, srgb_to_linear_numpy
+
+    return srgb_slope_numpy(srgb_to_linear_numpy(np.asarray(codes, np.float64)))
+
+
+def _model_sigma(slope, sigma_r: float):
+    return np.sqrt(QUANTIZATION_SIGMA ** 2 + (slope * float(sigma_r)) ** 2)
+
+
 def radiance_noise(images, masks) -> float:
     """The radiance noise of sRGB targets, in linear units: what a camera's shot noise or a path tracer's
     sampling noise is before the encoding stretches it.
@@ -418,16 +434,14 @@ def radiance_noise(images, masks) -> float:
     Args:
       images: float [M, N, 3] per view, sRGB codes in [0, 1]; masks: bool [M, N] per view (the object's pixels).
     """
-    from jaxshade.color import srgb_slope_numpy, srgb_to_linear_numpy
-
     lap, center = _laplacians(*_grid_stack(images, masks))
     if not lap.size:
         return 0.0
-    slope2 = srgb_slope_numpy(srgb_to_linear_numpy(center)) ** 2
     half = 0.6745 * math.sqrt(20)
+    slope = _srgb_slope(center)
 
     def median_ratio(sr: float) -> float:
-        return float(np.median(lap / np.sqrt(QUANTIZATION_SIGMA ** 2 + slope2 * sr * sr)))
+        return float(np.median(lap / _model_sigma(slope, sr)))
 
     if median_ratio(0.0) <= half:
         return 0.0
@@ -457,16 +471,10 @@ def pixel_weights(images, masks) -> list:
     Returns:
       float [M, N, 3] per view.
     """
-    from jaxshade.color import srgb_slope_numpy, srgb_to_linear_numpy
-
     imgs, ms = _grid_stack(images, masks)
     sr = radiance_noise(imgs, ms)
     bar = estimate_noise(imgs, ms)
-    out = []
-    for img in imgs:
-        sigma = np.sqrt(QUANTIZATION_SIGMA ** 2 + (srgb_slope_numpy(srgb_to_linear_numpy(img)) * sr) ** 2)
-        out.append(max(bar, QUANTIZATION_SIGMA) / sigma)
-    return out
+    return [max(bar, QUANTIZATION_SIGMA) / srgb_pixel_noise(img, sr) for img in imgs]
 
 
 def quantized(images, masks) -> bool:
