@@ -425,62 +425,68 @@ def test_suspect_fit_restarts_with_the_next_seed(monkeypatch, answers):
         fitting.fit(pb.scene, pb.targets, cameras=pb.cameras, restarts=-1)
 
 
-def test_refinement_stops_at_a_step_no_report_resolves(monkeypatch):
+@pytest.fixture
+def step_kinds(monkeypatch):
+    """[[the kind of each program step run] per fit]: a spy on ``solve._run_step``; append [] before each fit."""
+    runs = []
+    real = solve._run_step
+
+    def spy(step):
+        runs[-1].append(step.kind)
+        return real(step)
+
+    monkeypatch.setattr(solve, "_run_step", spy)
+    return runs
+
+
+def _noisy_tiny():
+    """:func:`tiny` (3 views) and its targets with Gaussian noise of 0.01."""
+    pb = tiny(3)
+    rng = np.random.default_rng(0)
+    return pb, [t + rng.normal(0.0, 0.01, t.shape) for t in pb.targets]
+
+
+def _largest_gap(a, b, pb) -> float:
+    """The largest difference of two fits' free parameters, each in units of its tolerance scale."""
+    pa, pb_ = (r.spec.flatten({k: np.asarray(v) for k, v in r.physical.items()}) for r in (a, b))
+    scale = R._scales(a.spec, np.asarray(pb_, np.float64), np.asarray(P.object_frame(pb.scene).center))
+    return float(np.max(np.abs(np.asarray(pa) - np.asarray(pb_)) / scale))
+
+
+def test_refinement_stops_at_a_step_no_report_resolves(monkeypatch, step_kinds):
     """The refinement stops once its next Gauss-Newton step moves every parameter by less than
     solve.STEP_TOLERANCE of its tolerance: on noisy targets the iterations before it stalled on steps far
     below the tolerances (and their rejected trials), each a Jacobian; the answer is the same to a small
     fraction of the tolerances."""
-    pb = tiny(3)
-    rng = np.random.default_rng(0)
-    noisy = [t + rng.normal(0.0, 0.01, t.shape) for t in pb.targets]
-    counts = []
-    real = solve._run_step
-
-    def spy(step):
-        counts[-1] += step.kind == "jacobian"
-        return real(step)
-
-    monkeypatch.setattr(solve, "_run_step", spy)
+    pb, noisy = _noisy_tiny()
     results = []
     for tol in (solve.STEP_TOLERANCE, 0.0):  # 0: the rule off (the old stopping tests only)
         monkeypatch.setattr(solve, "STEP_TOLERANCE", tol)
-        counts.append(0)
+        step_kinds.append([])
         results.append(fitting.fit(pb.scene, noisy, cameras=pb.cameras, truth=pb, refine=40, restarts=0, **FAST))
     new, old = results
+    counts = [kinds.count("jacobian") for kinds in step_kinds]
     assert counts[0] < counts[1], counts  # measured: 19 Jacobians against 42 (4 and 5 iterations)
-    pa, pb_ = (r.spec.flatten({k: np.asarray(v) for k, v in r.physical.items()}) for r in results)
-    scale = R._scales(new.spec, np.asarray(pb_, np.float64), np.asarray(P.object_frame(pb.scene).center))
-    assert np.max(np.abs(np.asarray(pa) - np.asarray(pb_)) / scale) < 0.05
+    assert _largest_gap(new, old, pb) < 0.05
     assert abs(new.loss - old.loss) <= 1e-6 * old.loss  # measured: 1e-8 of it
 
 
-def test_trials_by_their_residuals_reach_the_same_answer(monkeypatch):
+def test_trials_by_their_residuals_reach_the_same_answer(monkeypatch, step_kinds):
     """With ``solve.TRIAL_PROGRAM_SAMPLES`` at or below the fit's samples, a Levenberg-Marquardt trial runs the
     residual program and an accepted one the Jacobian program: the same steps (their residuals are the Jacobian
     program's to rounding), so the same answer, with fewer Jacobians (one per accepted step and the start)."""
-    pb = tiny(3)
-    rng = np.random.default_rng(0)
-    noisy = [t + rng.normal(0.0, 0.01, t.shape) for t in pb.targets]
-    kinds = []
-    real = solve._run_step
-
-    def spy(step):
-        kinds[-1].append(step.kind)
-        return real(step)
-
-    monkeypatch.setattr(solve, "_run_step", spy)
+    pb, noisy = _noisy_tiny()
     results = []
     for threshold in (0, 10 ** 9):  # every fit; none (a Jacobian per trial)
         monkeypatch.setattr(solve, "TRIAL_PROGRAM_SAMPLES", threshold)
-        kinds.append([])
+        step_kinds.append([])
         results.append(fitting.fit(pb.scene, noisy, cameras=pb.cameras, truth=pb, refine=40, restarts=0, **FAST))
     by_residuals, by_jacobians = results
+    kinds = step_kinds
     assert "residuals" in kinds[0] and "residuals" not in kinds[1]
     assert kinds[0].count("jacobian") < kinds[1].count("jacobian")
     # every trial is one program call either way: a rejected one a residual, an accepted one both
     assert kinds[0].count("residuals") + kinds[0].count("jacobian") > kinds[1].count("jacobian")
     assert by_residuals.iterations == by_jacobians.iterations
     assert by_residuals.loss == pytest.approx(by_jacobians.loss, rel=1e-6)
-    pa, pb_ = (r.spec.flatten({k: np.asarray(v) for k, v in r.physical.items()}) for r in results)
-    scale = R._scales(by_residuals.spec, np.asarray(pb_, np.float64), np.asarray(P.object_frame(pb.scene).center))
-    assert np.max(np.abs(np.asarray(pa) - np.asarray(pb_)) / scale) < 1e-3
+    assert _largest_gap(by_residuals, by_jacobians, pb) < 1e-3
