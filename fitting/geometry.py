@@ -100,6 +100,7 @@ from .report import Report, _scales, build_report
 from .shape import (
     SMOOTH_MAX_VERTICES,
     check_shape_options,
+    mesh_edges,
     roomy_plans,
     shape_loss,
     shape_loss_data,
@@ -155,14 +156,6 @@ def wants_geometry(free) -> bool:
 
 # ----------------------------------------------------------------------------- rigid motions
 # ----------------------------------------------------------------------------- regularizers
-def _edges(faces: np.ndarray) -> np.ndarray:
-    """Unique undirected edges int [E, 2] of the faces (degenerate faces' repeated vertices skipped)."""
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    e = np.sort(e, axis=1)
-    e = e[e[:, 0] != e[:, 1]]
-    return np.unique(e, axis=0)
-
-
 def _cotangent_weights(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Edges [E, 2] and their cotangent weights [E] (``(cot a + cot b) / 2``, clamped >= 0) from the initial mesh."""
     w = {}
@@ -182,7 +175,7 @@ def regularizer_data(kind: str, verts: np.ndarray, faces: np.ndarray, num_verts:
     if kind == "cotangent":
         edges, w = _cotangent_weights(verts, faces)
     else:
-        edges = _edges(faces)
+        edges = mesh_edges(faces)
         w = np.ones(len(edges))
     deg = np.zeros(num_verts)
     np.add.at(deg, edges[:, 0], w)

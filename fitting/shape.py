@@ -35,7 +35,7 @@ from jaxshade.numerics import safe_norm, safe_normalize
 
 __all__ = ["chamfer_distance", "normal_consistency", "face_pairs", "surface_samples", "surface_points",
            "face_normals", "shape_loss", "shape_loss_data", "check_shape_options", "SAMPLES_PER_FACE",
-           "roomy_plans", "smooth_parametrization", "SMOOTH_MAX_VERTICES"]
+           "roomy_plans", "mesh_edges", "smooth_parametrization", "SMOOTH_MAX_VERTICES"]
 
 #: surface points a face of the fitted mesh contributes to the Chamfer term of a fit (:func:`surface_samples`)
 SAMPLES_PER_FACE = 4
@@ -77,6 +77,13 @@ def face_pairs(faces: np.ndarray) -> np.ndarray:
 SMOOTH_MAX_VERTICES = 4096
 
 
+def mesh_edges(faces: np.ndarray) -> np.ndarray:
+    """Unique undirected edges int [E, 2] of the faces (degenerate faces' repeated vertices skipped)."""
+    f = np.asarray(faces, np.int64)
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    return np.unique(e[e[:, 0] != e[:, 1]], axis=0)
+
+
 def smooth_parametrization(faces: np.ndarray, num_verts: int, lam: float) -> tuple[np.ndarray, np.ndarray]:
     """(A, A^-1), float64 [Vn, Vn], of ``A = I + lam L``, L the uniform graph Laplacian (degree minus adjacency)
     of the mesh's edges: the parametrization of Nicolet, Jacobson and Jakob, "Large Steps in Inverse Rendering
@@ -96,9 +103,7 @@ def smooth_parametrization(faces: np.ndarray, num_verts: int, lam: float) -> tup
         raise OptionError(f"large_steps needs a dense [{n}, {n}] inverse; meshes of at most "
                           f"{SMOOTH_MAX_VERTICES} vertices are supported (this one has {n}): fit a coarser mesh "
                           "or pass large_steps=0")
-    f = np.asarray(faces, np.int64)
-    e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
-    e = e[e[:, 0] != e[:, 1]]  # a degenerate face's repeated vertex is no edge
+    e = mesh_edges(faces)
     adj = np.zeros((n, n))
     adj[e[:, 0], e[:, 1]] = adj[e[:, 1], e[:, 0]] = 1.0
     a = np.eye(n) + lam * (np.diag(adj.sum(axis=1)) - adj)
