@@ -1213,6 +1213,7 @@ class _GeometryFit:
         self.last_soft = problem.soft  # the coverage of the last soft stage (a hard stage's edges)
         self.global_step = 0
         self.timings = {}
+        self.hard_stages = []  # the program coverage of each full-size hard stage run
         self.host = _Host.of(problem.scene.mesh, problem.cameras, problem.distances, problem.frame)
 
     # ------------------------------------------------------------------ data, results
@@ -1236,13 +1237,19 @@ class _GeometryFit:
         """(the coverage a stage's program renders with, whether it is a hard stage) of a stage's ``cover``
         (None: hard).
 
-        A hard stage runs a hard program of its own. Rendering straight-through edge coverage instead (its value
-        is the hard image, one program fewer) was tried and not kept: a camera fit of the cat at 64^2 from a 5%
-        start (tests/test_geometry_verdict.py) then stopped, after every restart, with the eye right and the
-        view turned by about 1e-3 rad, where the hard program converges. A likely cause, not checked: a pixel
-        pair whose blend fraction is tiny but not zero passes for interior while its straight-through Jacobian
-        row carries the edge's motion."""
-        return (cover, False) if cover is not None else (None, True)
+        A hard stage renders the last soft stage's edge coverage with width 0 (:class:`jaxshade.Soft`: the hard
+        image and its derivative exactly, the width being data), so that it runs the soft stages' compiled
+        programs of its resolution: a first camera fit of the framed cat at 128^2 compiled two programs fewer
+        (the hard Jacobian and residual programs, about 15 s of its compile). Where the last soft stage is blur
+        mode, a hard program of its own. (Straight-through edge coverage, whose value is the hard image but whose
+        derivative is the antialiased one, was tried for the hard stage and not kept: a camera fit of the cat at
+        64^2 from a 5% start (tests/test_geometry_verdict.py) then stopped, after every restart, with the eye
+        right and the view turned by about 1e-3 rad.)"""
+        if cover is not None:
+            return cover, False
+        if self.last_soft.mode == "edge":
+            return self.last_soft.replace(width=0.0, straight_through=False), True
+        return None, True
 
     def result(self, phys, loss, rep=None, iterations=0, restarts_run=0) -> "GeometryResult":
         pb, dt = self.pb, self.dt
@@ -1385,6 +1392,8 @@ class _GeometryFit:
             program, hard = self.program_coverage(cover)
             data = self.level(int(stage.scale), program, float(stage.blur))
             self.last = (program, hard)
+            if hard and int(stage.scale) == 1:
+                self.hard_stages.append(program)
             self.last_soft = self.last_soft if cover is None else cover
             if stage.method == "gauss-newton":
                 if self.spec.size:
@@ -1470,9 +1479,9 @@ class _GeometryFit:
         return run
 
     def report(self, phi, r, J, rows, candidates, phys) -> Report:
-        pb, hard_program = self.pb, self.last[0] is None
-        if hard_program and r is not None:
-            # a hard program's Jacobian has no silhouette term: the report's comes from the last soft coverage
+        pb, hard = self.pb, self.last[1]
+        if hard and r is not None:
+            # a hard stage's Jacobian has no silhouette term: the report's comes from the last soft coverage
             # (with straight_through, the residuals are the same hard-image ones)
             _, r, J, *_ = self.gauss_newton(self.level(1, self.last_soft), phys, 0, "report")
         return _report(self.spec, phi, r, J, rows, candidates,
@@ -1485,11 +1494,15 @@ class _GeometryFit:
                        encoding=self.static.encoding, plans=self.hard_plans())
 
     def hard_plans(self):
-        """The full-size hard stage's last plans (:data:`_LAST_PLANS`; None without a hard stage): the verdict's
-        renders use them first (:func:`fitting.geometry_verdict.fitted_images`), so that a fit whose hard stage
-        kept the plans of the fit before it compiles no render of its own."""
-        return _LAST_PLANS.get(("jacobian", self.static, self.pb.cameras[0].resolution, len(self.pb.cameras),
-                                type(None), None))
+        """The full-size hard stage's last plans (:data:`_LAST_PLANS`) as hard plans (None without a hard stage):
+        the verdict's renders use them first (:func:`fitting.geometry_verdict.fitted_images`), so that a fit whose
+        hard stage kept the plans of the fit before it compiles no render of its own."""
+        if not self.hard_stages:
+            return None
+        cover = self.hard_stages[-1]
+        plans = _LAST_PLANS.get(("jacobian", self.static, self.pb.cameras[0].resolution, len(self.pb.cameras),
+                                 type(cover), getattr(cover, "mode", None)))
+        return None if plans is None else [dataclasses.replace(p, edges=0, topology="") for p in plans]
 
     def clock(self, phase: str, since: float) -> float:
         """Record the seconds of ``phase`` since ``since``; returns now."""

@@ -16,15 +16,16 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-#: measured 2026-12-24 with jax 0.10.2: a camera fit 15 programs (5 of them large: the plan's edge count, the
-#: Gauss-Newton program the soft and straight-through stages share, the hard stage's, the hard renders; the rest
-#: small eager ones), a pose fit after it 1 (its flat vector: the Gauss-Newton programs are the camera fit's), a
-#: second pose fit 0. Before the fit cast its arrays on the host (fitting.geometry._device): 26, 2 and 0; before one
-#: program per level served every stage: 95, 5 and 0. At 32^2 no stage has the residual program of Levenberg-
-#: Marquardt trials (fitting.geometry.TRIAL_PROGRAM_PIXELS). The camera budget has room for one re-plan (a plan
-#: that proves too small on another machine's rounding compiles once more: CI once counted 95 where 94 had been
-#: measured). Another jax may compile its own helpers differently: measure again then.
-BUDGET = {"camera": 16, "pose_after_camera": 1, "second_pose": 0}
+#: measured 2026-12-25 with jax 0.10.2: a camera fit 14 programs (4 of them large: the plan's edge count, the
+#: Gauss-Newton program the soft, straight-through and hard stages share (the hard stage renders width 0), the
+#: hard renders; the rest small eager ones), a pose fit after it 1 (its flat vector: the Gauss-Newton programs are
+#: the camera fit's), a second pose fit 0. Before the hard stage ran the soft program: 15. Before the fit cast
+#: its arrays on the host (fitting.geometry._device): 26, 2 and 0; before one program per level served every
+#: stage: 95, 5 and 0. At 32^2 no stage has the residual program of Levenberg-Marquardt trials
+#: (fitting.geometry.TRIAL_PROGRAM_PIXELS). The camera budget has room for one re-plan (a plan that proves too
+#: small on another machine's rounding compiles once more: CI once counted 95 where 94 had been measured).
+#: Another jax may compile its own helpers differently: measure again then.
+BUDGET = {"camera": 15, "pose_after_camera": 1, "second_pose": 0}
 
 
 @pytest.mark.slow

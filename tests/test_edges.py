@@ -445,6 +445,41 @@ def test_straight_through_value_is_hard_and_derivative_is_antialiased():
     np.testing.assert_allclose(g_st, g_aa, rtol=1e-5, atol=1e-6 * np.abs(g_aa).max())
 
 
+def test_width_zero_is_hard_coverage_value_and_derivative_in_the_soft_program():
+    """Soft(width=0): the hard image bit for bit and the hard path's gradient (vertices and shading), from the
+    compiled soft program that renders width 1 too (width is data: one trace for both)."""
+    sc = blob_scene(subdivisions=2, resolution=(32, 32))
+    plan = js.plan_raster(sc.mesh, sc.camera, soft=js.Soft())
+    W = jnp.asarray(_weights((32, 32)))
+    traces = []
+
+    def loss(v, kd, width):
+        traces.append(1)
+        s2 = with_verts(sc, v).replace(material=sc.material.replace(kd=kd))
+        cover = "hard" if width is None else js.Soft(width=width)
+        return jnp.sum(W * js.render(s2, coverage=cover, plan=plan))
+
+    soft = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+    kd = jnp.asarray(sc.material.kd)
+    (v0, g0), (_, g1) = soft(sc.mesh.verts, kd, jnp.float32(0.0)), soft(sc.mesh.verts, kd, jnp.float32(1.0))
+    assert len(traces) == 1
+    vh, gh = jax.value_and_grad(lambda v, k: loss(v, k, None), argnums=(0, 1))(sc.mesh.verts, kd)
+    image = jax.jit(lambda w: js.render(sc, coverage=js.Soft(width=w), plan=plan))
+    np.testing.assert_array_equal(np.asarray(image(jnp.float32(0.0))), np.asarray(jax.jit(
+        lambda: js.render(sc, plan=plan))()))
+    assert np.abs(np.asarray(image(jnp.float32(1.0))) - np.asarray(image(jnp.float32(0.0)))).max() > 0.1
+    # (the losses are float32 sums of 3072 signed terms, 1e-5 from their float64 sum: fused differently per program)
+    np.testing.assert_allclose(float(v0), float(vh), rtol=1e-4)
+    for a, b in zip(g0, gh):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6 * np.abs(np.asarray(b)).max())
+    assert np.all(np.isfinite(np.asarray(g0[0])))
+    # the silhouette vertices move the antialiased image only: width 1's vertex gradient differs from the hard one
+    off_hard = lambda g: np.abs(np.asarray(g[0]) - np.asarray(gh[0])).max()  # noqa: E731
+    assert off_hard(g1) > 10 * off_hard(g0)
+    with pytest.raises(js.OptionError, match=r"\[0, 1\]"):
+        js.Soft(width=-0.1)
+
+
 @pytest.mark.parametrize("kw, match", [(dict(mode="blur", straight_through=True), "setting of mode='edge'"),
                                        (dict(straight_through="yes"), "True or False")])
 def test_straight_through_option_errors(kw, match):

@@ -48,7 +48,8 @@ edge*, in the spirit of nvdiffrast's ``antialias`` (Laine et al. 2020):
    the loss minimum is at the truth up to the sampling of the crossings.
 
 Pixels of no candidate pair are untouched: bit-identical to hard coverage. As
-``width`` goes to 0 the image converges to the hard one. Faces with a vertex
+``width`` goes to 0 the image converges to the hard one; at 0 it is the hard image, value and derivative
+(a width of data: a hard stage of a fit runs its soft stages' program). Faces with a vertex
 behind the near plane are not antialiased (no edge of theirs moves a pixel).
 The result is clipped to [0, 1] (blends of in-range colors stay in range except
 where a pixel receives several blends).
@@ -382,12 +383,12 @@ def edge_blends(face_id, depth, verts, faces, camera: Camera, topology, *, width
     cx = (pt % N).astype(dt) + 0.5
     cy = (pt // N).astype(dt) + 0.5
     # walk along the segment from the front face across non-silhouette edges (one continuous surface,
-    # triangles that cover no pixel center) until a silhouette edge is left
-    f = jnp.maximum(front[q], 0)
-    alive = real & face_ok[f]
-    hit = jnp.zeros_like(alive)
-    dc = jnp.zeros(q.shape, dt)
-    for _ in range(WALK_HOPS + 1):
+    # triangles that cover no pixel center) until a silhouette edge is left. A loop, not WALK_HOPS + 1 unrolled
+    # copies: every soft program traces and compiles one hop (measured 2026-12-25 on the 2-core machine, one run
+    # each: a first camera fit of the framed cat at 128^2 compiled its 18 programs in 37.1 s against 55.5 s and
+    # traced them in 6.8 s against 11.8 s; warm fits alike, 3.9-5.1 s against 4.3-5.1 s)
+    def hop(_, carry):
+        f, alive, hit, dc = carry
         t, edge, steep, crossing = _exit_crossing(xy, faces, f, cx, cy, down, ds)
         at = _pick3(sil[f], edge)
         new = alive & crossing & at
@@ -396,10 +397,16 @@ def edge_blends(face_id, depth, verts, faces, camera: Camera, topology, *, width
         nxt = _pick3(topology[0][f], edge)
         alive = alive & crossing & ~at & (nxt >= 0) & (jax.lax.stop_gradient(t) < 1.0 + CROSSING_SLACK)
         f = jnp.maximum(nxt, 0)
-        alive = alive & face_ok[f]
+        return f, alive & face_ok[f], hit, dc
+
+    f = jnp.maximum(front[q], 0)
+    carry = (f, real & face_ok[f], jnp.zeros(q.shape, bool), jnp.zeros(q.shape, dt))
+    _, _, hit, dc = jax.lax.fori_loop(0, WALK_HOPS + 1, hop, carry)
     ok = hit & (dc > -CROSSING_SLACK) & (dc < 1.0 + CROSSING_SLACK)
     dc = jnp.clip(dc, 0.0, 1.0)
     w = jnp.asarray(width, dt)
+    ok = ok & (w > 0)  # width 0: hard coverage, no blend (and a divisor of 1, so that no derivative is NaN)
+    w = jnp.where(w > 0, w, 1.0)
     f_o = jnp.where(ok, jnp.clip((dc - 1.0 + 0.5 * w) / w, 0.0, 1.0), 0.0)  # the other pixel, toward the front's
     f_t = jnp.where(ok, jnp.clip((0.5 * w - dc) / w, 0.0, 1.0), 0.0)  # the front pixel, toward the other's
     dst = jnp.concatenate([jnp.where(ok, po, P), jnp.where(ok, pt, P)])
@@ -416,7 +423,7 @@ def antialias(image, face_id, depth, verts, faces, camera: Camera, topology, *, 
       verts: float [V, 3] world positions (differentiated); faces: int32 [F, 3];
       camera: :class:`jaxshade.Camera` (differentiated);
       topology: int32 [2, F, 3] from :func:`edge_topology`;
-      width: float [] box-filter width in pixels, in (0, 1];
+      width: float [] box-filter width in pixels, in [0, 1] (0: ``image`` itself, value and derivative);
       capacity: static number of candidate pairs processed (None: all 2 M N pairs, no compaction).
       straight_through: bool [] (data): True returns ``image`` itself as the value, with the antialiased
         image's derivative (``aa - stop_gradient(aa - image)``: exactly ``image`` where it is 1, ``aa`` where 0).
@@ -435,4 +442,6 @@ def antialias(image, face_id, depth, verts, faces, camera: Camera, topology, *, 
     aa = jnp.clip(out, 0.0, 1.0).reshape(M, N, 3)
     # straight_through: value image + (aa - aa) = image exactly, derivative the antialiased image's (as without)
     aa = jnp.where(straight_through, jax.lax.stop_gradient(image) + (aa - jax.lax.stop_gradient(aa)), aa)
-    return aa, dropped
+    # width 0: the hard image, bit for bit, and its derivative (without the select, the clip's derivative at a
+    # saturated color would be halved)
+    return jnp.where(jnp.asarray(width) > 0, aa, image), dropped

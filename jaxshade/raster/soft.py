@@ -114,8 +114,11 @@ class Soft:
     Attributes:
       mode: static, "edge" or "blur".
       width: edge mode: width in pixels of the box filter across an edge, in
-        (0, 1]. 1 (default) is nvdiffrast's antialiasing; as it goes to 0 the
-        image converges to the hard one (and fewer pixels carry a gradient).
+        [0, 1]. 1 (default) is nvdiffrast's antialiasing; as it goes to 0 the
+        image converges to the hard one (and fewer pixels carry a gradient);
+        0 is hard coverage, image and derivative: no pixel is blended. Data,
+        not static: a fit whose stages switch between antialiased and hard
+        coverage (:mod:`fitting.geometry`'s hard stage) runs one compiled program.
       sigma: blur mode: edge softness in pixels (sigmoid scale of the signed distance). Default 0.3.
       gamma: blur mode: depth softness (fraction of the scene's depth range). Default 0.01.
       eps: static float, blur mode: mask threshold defining the support radius. Default 1e-3.
@@ -162,10 +165,11 @@ class Soft:
                     fv = float(v)
                 except (TypeError, ValueError):
                     raise OptionError(f"Soft.{name} must be a positive number, got {v!r}") from None
-                if not (fv > 0 and math.isfinite(fv)):
+                if name == "width":
+                    if not 0 <= fv <= 1:
+                        raise OptionError(f"Soft.width must be in [0, 1] pixels (0: hard coverage), got {v!r}")
+                elif not (fv > 0 and math.isfinite(fv)):
                     raise OptionError(f"Soft.{name} must be positive and finite, got {v!r}")
-                if name == "width" and fv > 1:
-                    raise OptionError(f"Soft.width must be in (0, 1] pixels, got {v!r}")
 
     def support(self, sigma=None) -> float:
         """Pixels beyond this distance (in pixels) from every edge are exactly the hard ones.
