@@ -383,12 +383,16 @@ def edge_blends(face_id, depth, verts, faces, camera: Camera, topology, *, width
     cx = (pt % N).astype(dt) + 0.5
     cy = (pt // N).astype(dt) + 0.5
     # walk along the segment from the front face across non-silhouette edges (one continuous surface,
-    # triangles that cover no pixel center) until a silhouette edge is left. A loop, not WALK_HOPS + 1 unrolled
-    # copies: every soft program traces and compiles one hop (measured 2026-12-25 on the 2-core machine, one run
-    # each: a first camera fit of the framed cat at 128^2 compiled its 18 programs in 37.1 s against 55.5 s and
-    # traced them in 6.8 s against 11.8 s; warm fits alike, 3.9-5.1 s against 4.3-5.1 s)
-    def hop(_, carry):
-        f, alive, hit, dc = carry
+    # triangles that cover no pixel center) until a silhouette edge is left. Unrolled: a lax.fori_loop of one hop
+    # traced and compiled the soft programs faster (a first camera fit of the framed cat at 128^2, 2026-12-25, one
+    # run each: 18 programs compiled in 37.1 s against 55.5 s, traced in 6.8 s against 11.8 s, warm fits alike),
+    # but its rounding (blends 1e-5 apart) sent the geometry benchmark's camera fits of the cat into their local
+    # minimum 7e-4 - 1e-3 of the distance away (starts 0, 8 and 12; unrolled: 5e-8, 1.9e-7, 7.1e-4)
+    f = jnp.maximum(front[q], 0)
+    alive = real & face_ok[f]
+    hit = jnp.zeros_like(alive)
+    dc = jnp.zeros(q.shape, dt)
+    for _ in range(WALK_HOPS + 1):
         t, edge, steep, crossing = _exit_crossing(xy, faces, f, cx, cy, down, ds)
         at = _pick3(sil[f], edge)
         new = alive & crossing & at
@@ -397,11 +401,7 @@ def edge_blends(face_id, depth, verts, faces, camera: Camera, topology, *, width
         nxt = _pick3(topology[0][f], edge)
         alive = alive & crossing & ~at & (nxt >= 0) & (jax.lax.stop_gradient(t) < 1.0 + CROSSING_SLACK)
         f = jnp.maximum(nxt, 0)
-        return f, alive & face_ok[f], hit, dc
-
-    f = jnp.maximum(front[q], 0)
-    carry = (f, real & face_ok[f], jnp.zeros(q.shape, bool), jnp.zeros(q.shape, dt))
-    _, _, hit, dc = jax.lax.fori_loop(0, WALK_HOPS + 1, hop, carry)
+        alive = alive & face_ok[f]
     ok = hit & (dc > -CROSSING_SLACK) & (dc < 1.0 + CROSSING_SLACK)
     dc = jnp.clip(dc, 0.0, 1.0)
     w = jnp.asarray(width, dt)
