@@ -166,7 +166,20 @@ def test_a_hard_stage_fits_what_the_silhouette_rows_pin():
     assert eb < 0.5 * ea, (ea, eb)
     hard_loss = [float(np.mean((np.asarray(js.render(r.scene)) - TARGET) ** 2)) for r in (a, b)]
     assert hard_loss[1] <= hard_loss[0]
+    assert b.traces[2] == 0  # the hard stage (Soft(width=0)) ran the straight-through stage's compiled program
     assert G.default_schedule(150, [TRUTH.camera], method="gauss-newton", coverage="soft")[-1].coverage == "hard"
+
+
+def test_a_hard_stage_after_blur_coverage_runs_a_hard_program():
+    """Blur-mode soft coverage has no width: a hard stage after it traces a hard program of its own (with a hard
+    plan) and iterates."""
+    start = TRUTH.replace(camera=moved(TRUTH.camera, 0.03, 4))
+    schedule = [G.Stage(steps=4, method="gauss-newton", coverage=js.Soft(mode="blur", sigma=0.5)),
+                G.Stage(steps=6, method="gauss-newton", coverage="hard")]
+    b = fitting.fit(start, TARGET, free=("camera",), schedule=schedule, refine=0, report=False, restarts=0)
+    assert b.traces[1] >= 1 and b.plans[1][-1][0].edges == 0  # a hard program and a hard plan
+    assert b.stage_ends[1] - b.stage_ends[0] >= 2  # Levenberg-Marquardt iterations of the hard stage
+    assert np.all(np.isfinite(np.asarray(b.cameras[0].eye)))
 
 
 def test_restarts_rerun_the_last_stages_from_the_best_point_and_keep_the_lowest_loss():
