@@ -386,8 +386,9 @@ def edge_blends(face_id, depth, verts, faces, camera: Camera, topology, *, width
     # triangles that cover no pixel center) until a silhouette edge is left. Unrolled: a lax.fori_loop of one hop
     # traced and compiled the soft programs faster (a first camera fit of the framed cat at 128^2, 2026-12-25, one
     # run each: 18 programs compiled in 37.1 s against 55.5 s, traced in 6.8 s against 11.8 s, warm fits alike),
-    # but its rounding (blends 1e-5 apart) sent the geometry benchmark's camera fits of the cat into their local
-    # minimum 7e-4 - 1e-3 of the distance away (starts 0, 8 and 12; unrolled: 5e-8, 1.9e-7, 7.1e-4)
+    # but its rounding (blends 1e-5 apart) moved which of the geometry benchmark's cat camera fits stop in their
+    # local minimum 5e-4 - 1.3e-3 of the distance away: starts 8 and 12 beyond 0.1% (unrolled 1.9e-7, 7.1e-4);
+    # docs/performance.md has the comparison
     f = jnp.maximum(front[q], 0)
     alive = real & face_ok[f]
     hit = jnp.zeros_like(alive)
