@@ -1694,7 +1694,8 @@ MIN_DAMPING = 1e-4
 #: (one view, camera fit, load average 11 on the 2 cores): the residual program 8 ms and the Jacobian program 48 ms
 #: a call (5 and 30 ms of CPU), and about half of a warm fit's evaluations were rejected trials; its compile 7 s
 #: of CPU (the Jacobian program's 16 s). The residuals are bitwise the Jacobian program's (checked at 128^2, soft
-#: and hard), so the fit takes the same steps.
+#: and hard), so the fit takes the same steps. Without it at 128^2 (2026-12-25, load 0.6-2.1, one run each) a
+#: first camera fit took 64.7 s instead of 71.9 (one program fewer) and the warm ones 7.1-8.0 s instead of 4.2-4.6.
 TRIAL_PROGRAM_PIXELS = 128 * 128
 
 
