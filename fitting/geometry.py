@@ -1213,7 +1213,7 @@ class _GeometryFit:
         self.last_soft = problem.soft  # the coverage of the last soft stage (a hard stage's edges)
         self.global_step = 0
         self.timings = {}
-        self.hard_stages = []  # the program coverage of each full-size hard stage run
+        self.hard_key = None  # the program key (:meth:`jacobian_key`) of the last full-size hard stage run
         self.host = _Host.of(problem.scene.mesh, problem.cameras, problem.distances, problem.frame)
 
     # ------------------------------------------------------------------ data, results
@@ -1292,6 +1292,11 @@ class _GeometryFit:
             self.callback(info)
 
     # ------------------------------------------------------------------ Gauss-Newton
+    def jacobian_key(self, cams, soft) -> tuple:
+        """The :data:`_LAST_PLANS` key of the Gauss-Newton programs at ``cams`` (resolution, views) with
+        coverage ``soft`` (its type and mode: every width, blur and straight-through setting shares it)."""
+        return ("jacobian", self.static, cams[0].resolution, len(cams), type(soft), getattr(soft, "mode", None))
+
     def gauss_newton(self, data: _Data, phys, iters: int, stage, level=(1, 0.0), hard: bool = False,
                      jacobian: bool = True):
         """Levenberg-Marquardt from ``phys`` on ``data``, made by ``self.level(*level, ...)`` (scale, blur):
@@ -1301,8 +1306,7 @@ class _GeometryFit:
         returns the residuals at ``phys`` alone (Jacobian None)."""
         spec, dt = self.spec, self.dt
         rest = {k: v for k, v in phys.items() if k == "vertices"}
-        key = ("jacobian", self.static, data.cameras[0].resolution, len(data.cameras), type(data.soft),
-               getattr(data.soft, "mode", None))
+        key = self.jacobian_key(data.cameras, data.soft)
         views = lambda st, phi, rest, d: self.views_at(dict(spec.unflatten(np.asarray(phi)), **rest), d)  # noqa: E731
         jac = js.Replanner(_residuals_and_jacobian, views, coverage=_coverage_arg(data.soft),
                            headroom=self.opts.headroom, static_argnums=(0,),
@@ -1393,7 +1397,7 @@ class _GeometryFit:
             data = self.level(int(stage.scale), program, float(stage.blur))
             self.last = (program, hard)
             if hard and int(stage.scale) == 1:
-                self.hard_stages.append(program)
+                self.hard_key = self.jacobian_key(data.cameras, program)
             self.last_soft = self.last_soft if cover is None else cover
             if stage.method == "gauss-newton":
                 if self.spec.size:
@@ -1497,11 +1501,7 @@ class _GeometryFit:
         """The full-size hard stage's last plans (:data:`_LAST_PLANS`) as hard plans (None without a hard stage):
         the verdict's renders use them first (:func:`fitting.geometry_verdict.fitted_images`), so that a fit whose
         hard stage kept the plans of the fit before it compiles no render of its own."""
-        if not self.hard_stages:
-            return None
-        cover = self.hard_stages[-1]
-        plans = _LAST_PLANS.get(("jacobian", self.static, self.pb.cameras[0].resolution, len(self.pb.cameras),
-                                 type(cover), getattr(cover, "mode", None)))
+        plans = None if self.hard_key is None else _LAST_PLANS.get(self.hard_key)
         return None if plans is None else [dataclasses.replace(p, edges=0, topology="") for p in plans]
 
     def clock(self, phase: str, since: float) -> float:
