@@ -1336,7 +1336,7 @@ class _GeometryFit:
             else:
                 r, J = evaluate(phi)
             if iters > 0 and not hard:
-                phi, r, J, it = self.lm(phi, r, J, evaluate, iters, stage, rest, self.global_step,
+                phi, r, J, it, _ = self.lm(phi, r, J, evaluate, iters, stage, rest, self.global_step,
                                         residuals=residuals)
             elif iters > 0:
                 phi, r, J, it, keep = self.hard_rounds(data, phi, r, J, evaluate, iters, stage, level, rest,
@@ -1347,7 +1347,7 @@ class _GeometryFit:
             self.traces[stage] = jac.traces + (res.traces if res is not None else 0)
         return phi, r, J, it, keep
 
-    def lm(self, phi, r, J, evaluate, iters: int, stage, rest, step0: int, keep=None, residuals=None):
+    def lm(self, phi, r, J, evaluate, iters: int, stage, rest, step0: int, keep=None, residuals=None, cap=None):
         """:func:`_levenberg_marquardt` with this fit's checks, history and callback."""
         spec = self.spec
 
@@ -1362,7 +1362,7 @@ class _GeometryFit:
 
         tiny = STEP_TOLERANCE * _scales(spec, phi, np.asarray(self.pb.frame.center, np.float64))
         return _levenberg_marquardt(phi, r, J, evaluate, iters, bounds=spec.bounds(), check=check, record=record,
-                                    keep=keep, tiny=tiny, residuals=residuals)
+                                    keep=keep, tiny=tiny, residuals=residuals, cap=cap)
 
     def hard_rounds(self, data: _Data, phi, r, J, evaluate, iters: int, stage, level, rest, residuals=None):
         """A hard stage: rounds (:data:`HARD_ROUNDS`) of Levenberg-Marquardt on the rows no silhouette edge
@@ -1370,19 +1370,19 @@ class _GeometryFit:
         spec, dt = self.spec, self.dt
         edge = self.last_soft.replace(straight_through=False)
         scale = _residual_scale(self.static, data.cameras, self.pb.weights)
-        it, keep = 0, None
+        it, keep, chosen = 0, None, None
         for _ in range(HARD_ROUNDS):
             at = dict(_unflattened(spec, phi, dt), **rest)
             # the soft residuals through the soft stages' compiled programs (the residual program where the
             # trials have one, else the Jacobian program: no compile of its own)
             _, r_soft, *_ = self.gauss_newton(self.level(level[0], edge, level[1]), at, 0, f"{stage} (edges)",
                                               level, jacobian=False)
-            new_keep = _interior_rows(r, r_soft, scale)
-            if keep is not None and np.array_equal(new_keep, keep):
+            new_keep, cap = _interior_rows(r, r_soft, scale)
+            if chosen is not None and np.array_equal(new_keep, chosen):
                 break
-            keep = new_keep
-            phi, r, J, n = self.lm(phi, r, J, evaluate, iters - it, stage, rest, self.global_step + it, keep,
-                                   residuals=residuals)
+            chosen = new_keep
+            phi, r, J, n, keep = self.lm(phi, r, J, evaluate, iters - it, stage, rest, self.global_step + it,
+                                         new_keep, residuals=residuals, cap=cap)
             it += n
             if it >= iters:
                 break
@@ -1712,9 +1712,11 @@ HARD_OUTLIER_K, HARD_OUTLIER_FLOOR = 6.0, 0.1
 
 
 def _interior_rows(r_hard, r_soft, scale, tol: float = 1e-6):
-    """bool [n]: the residuals of pixels no silhouette edge blends (soft equals hard to ``tol`` in pixel units)
-    and not outliers (:data:`HARD_OUTLIER_K`: a sub-pixel part on the wrong side of a pixel center, which
-    no edge blend sees).
+    """(keep, cap): keep, bool [n], the residuals of pixels no silhouette edge blends (soft equals hard to
+    ``tol`` in pixel units) and not outliers (:data:`HARD_OUTLIER_K`: a sub-pixel part on the wrong side of a
+    pixel center, which no edge blend sees); cap, float [n], the outlier limit in the residuals' (weighted)
+    units: a kept residual that a trial step moves farther than that from its linear prediction leaves the
+    rows (:func:`_levenberg_marquardt`'s ``cap``).
 
     What a hard stage fits: there the hard image is smooth in the geometry and its Jacobian exact (the
     shading of each pixel), and its residuals vanish at the truth. Pixels next to a silhouette are left out:
@@ -1728,12 +1730,13 @@ def _interior_rows(r_hard, r_soft, scale, tol: float = 1e-6):
     px = np.abs(r_hard) / safe
     nz = px[interior & (px > 0)]
     sigma = 1.4826 * float(np.median(nz)) if nz.size else 0.0
-    return interior & (px <= max(HARD_OUTLIER_K * sigma, HARD_OUTLIER_FLOOR))
+    limit = max(HARD_OUTLIER_K * sigma, HARD_OUTLIER_FLOOR)
+    return interior & (px <= limit), limit * scale
 
 
 def _levenberg_marquardt(phi, r, J, evaluate, iters: int, *, bounds, check, record, tol: float = 1e-12,
-                         keep=None, tiny=None, residuals=None):
-    """Projected Levenberg-Marquardt (Marquardt scaling) from ``phi``; returns (phi, r, J, iterations).
+                         keep=None, tiny=None, residuals=None, cap=None):
+    """Projected Levenberg-Marquardt (Marquardt scaling) from ``phi``; returns (phi, r, J, iterations, keep).
 
     ``evaluate(phi) -> (r, J)``; ``residuals(phi) -> r`` or None: a trial step's residuals alone (then
     ``evaluate`` runs only at accepted points: a rejected trial costs no Jacobian); ``bounds``: (lo, hi) of
@@ -1742,6 +1745,15 @@ def _levenberg_marquardt(phi, r, J, evaluate, iters: int, *, bounds, check, reco
     steps use (a hard stage's interior pixels, see :func:`_interior_rows`). ``tiny``: float [p] or None:
     converged when a trial step moves every parameter by at most that much (no evaluation for it:
     :data:`STEP_TOLERANCE`).
+
+    ``cap`` (float [n] or None, with ``keep``: a hard stage's outlier limit, :func:`_interior_rows`): a kept
+    residual that a rejected trial moves farther than its cap from its linear prediction (``r + J delta``) is
+    discontinuous here (a pixel that flips with the step: a sub-pixel part crossing its center, or a silhouette
+    the edge pass does not blend), and leaves the rows (the returned ``keep``, None without ``keep``), after
+    which the step is tried again (at most :data:`JUMP_RETRIES` times). Measured on the geometry benchmark's
+    cat with its own camera: such a pixel held a hard stage at a flip boundary 1.3e-3 of the distance from the
+    truth, every trial rejected (4 rows jumped, the cost 1.8e-6 -> 7e-6). Where no rejected trial has such a
+    row, the steps are exactly those without ``cap``.
 
     Damping: an accepted step divides ``mu`` by 4, down to :data:`MIN_DAMPING`; a rejected one multiplies it
     (:func:`damped_steps`). Nielsen's update by the gain ratio (actual over predicted decrease) was tried and
@@ -1753,18 +1765,28 @@ def _levenberg_marquardt(phi, r, J, evaluate, iters: int, *, bounds, check, reco
     w = np.ones_like(r) if keep is None else keep.astype(np.float64)
     cost = float((r * w) @ (r * w))
     mu = 1e-3
-    it = 0
+    it, retries = 0, 0
     while it < iters:
+        accepted = retry = False
         for delta, mu in damped_steps(J * w[:, None], r * w, mu, tries=10):  # noqa: B007, B020 (the damping carries over)
             new = np.clip(phi + delta, lo, hi)
             if tiny is not None and np.all(np.abs(new - phi) <= tiny):
-                return phi, r, J, it  # converged: a step no report resolves is not worth a Jacobian
+                return phi, r, J, it, None if keep is None else w > 0  # converged: not worth a Jacobian
             check(new, it)
             r2, J2 = evaluate(new) if residuals is None else (residuals(new), None)
             cost2 = float((r2 * w) @ (r2 * w))
             if np.isfinite(cost2) and cost2 < cost:
-                break  # accepted
-        else:  # no damping decreases the cost
+                accepted = True
+                break
+            if cap is not None and retries < JUMP_RETRIES and np.isfinite(cost2):
+                jumped = (w > 0) & (np.abs(r2 - r - J @ (new - phi)) > cap)
+                if jumped.any():
+                    w = np.where(jumped, 0.0, w)
+                    cost, retry, retries = float((r * w) @ (r * w)), True, retries + 1
+                    break
+        if retry:
+            continue
+        if not accepted:  # no damping decreases the cost
             break
         if J2 is None:  # the accepted point's Jacobian (and its residuals, the Jacobian program's)
             r2, J2 = evaluate(new)
@@ -1776,7 +1798,11 @@ def _levenberg_marquardt(phi, r, J, evaluate, iters: int, *, bounds, check, reco
         record(phi, float(r @ r), it - 1)
         if decrease <= tol * max(cost, 1e-300) or cost <= 1e-20:
             break
-    return phi, r, J, it
+    return phi, r, J, it, None if keep is None else w > 0
+
+
+#: the most rows-found-discontinuous retries of one :func:`_levenberg_marquardt` run (its ``cap``)
+JUMP_RETRIES = 8
 
 
 # ----------------------------------------------------------------------------- shape metrics

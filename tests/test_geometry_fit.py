@@ -255,9 +255,11 @@ def test_interior_rows_leave_out_blended_pixels_and_outliers():
     hard = np.array([0.0, 0.01, 0.02, 0.5, 0.01, 0.0, -0.01, 0.0]) * 0.5
     soft = hard.copy()
     soft[1] += 0.1 * 0.5  # an edge blend changed this pixel
-    keep = G._interior_rows(hard, soft, scale)
+    keep, cap = G._interior_rows(hard, soft, scale)
     assert keep.tolist() == [True, False, True, False, True, True, True, True]  # index 3: a 0.5 outlier
-    assert G._interior_rows(hard, soft, np.zeros(8)).sum() == 0  # rows without weight are never kept
+    sigma = 1.4826 * np.median([0.02, 0.5, 0.01, 0.01])  # of the interior nonzero residuals (pixel units)
+    assert cap == pytest.approx(np.full(8, G.HARD_OUTLIER_K * sigma * 0.5))  # the limit, weighted
+    assert G._interior_rows(hard, soft, np.zeros(8))[0].sum() == 0  # rows without weight are never kept
 
 
 def test_residual_blur_is_a_separable_normalized_gaussian():
@@ -500,7 +502,7 @@ def test_levenberg_marquardt_stops_on_a_step_below_tiny_without_evaluating_it():
             return evaluate(phi)
 
         r, J = evaluate(np.zeros(3))
-        phi, r, J, it = G._levenberg_marquardt(np.zeros(3), r, J, counted, 100, bounds=(np.full(3, -np.inf),
+        phi, r, J, it, _ = G._levenberg_marquardt(np.zeros(3), r, J, counted, 100, bounds=(np.full(3, -np.inf),
                                                np.full(3, np.inf)), check=lambda p, i: None,
                                                record=lambda p, c, i: None, tiny=tiny)
         runs[name] = (phi, len(points), it)
@@ -510,6 +512,35 @@ def test_levenberg_marquardt_stops_on_a_step_below_tiny_without_evaluating_it():
     assert runs["on"][1] == runs["on"][2] and runs["off"][1] == runs["off"][2] + 10, runs  # measured: 3 and 13
     assert runs["huge"][1:] == (0, 0)  # a first step below tiny: converged, nothing evaluated
     np.testing.assert_array_equal(runs["huge"][0], np.zeros(3))
+
+
+def test_levenberg_marquardt_leaves_out_a_row_that_jumps_and_is_exact_without_jumps():
+    """With ``cap`` (a hard stage's outlier limit), a kept residual that a rejected trial moves farther than its
+    cap from its linear prediction (a pixel that flips with any step: a sub-pixel part crossing its center)
+    leaves the rows, and the fit reaches the smooth residuals' minimum, where without ``cap`` every trial is
+    rejected; a cap no residual reaches changes nothing, bit for bit."""
+    evaluate, smooth = _curved_problem(2)
+    unbounded = (np.full(3, -np.inf), np.full(3, np.inf))
+
+    def popping(phi):
+        r, J = evaluate(phi)
+        pop = 0.0 if np.array_equal(phi, np.zeros(3)) else 3.0  # zero at the start, 3 everywhere else
+        return np.append(r, pop), np.vstack([J, np.zeros((1, 3))])
+
+    def run(ev, cap, n):
+        r, J = ev(np.zeros(3))
+        return G._levenberg_marquardt(np.zeros(3), r, J, ev, 100, bounds=unbounded, check=lambda p, i: None,
+                                      record=lambda p, c, i: None, keep=np.ones(n, bool), cap=cap)
+
+    stuck = run(popping, None, 41)
+    assert stuck[3] == 0 and np.array_equal(stuck[0], np.zeros(3))  # every trial costs 9 more: none accepted
+    free = run(evaluate, None, 40)
+    jumped = run(popping, np.append(np.full(40, np.inf), 0.5), 41)  # only the popping row can jump
+    assert jumped[3] > 0 and jumped[4].tolist() == [True] * 40 + [False]
+    np.testing.assert_allclose(jumped[0], free[0], rtol=0, atol=1e-6)  # the smooth minimum
+    never = run(evaluate, np.full(40, 1e6), 40)
+    for a, b in zip(never, free):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_levenberg_marquardt_with_a_residual_program_computes_jacobians_only_where_it_accepts():
@@ -532,7 +563,7 @@ def test_levenberg_marquardt_with_a_residual_program_computes_jacobians_only_whe
 
         accepted = []
         r, J = evaluate(np.zeros(3))
-        phi, r, J, it = G._levenberg_marquardt(np.zeros(3), r, J, counted, 100, bounds=unbounded,
+        phi, r, J, it, _ = G._levenberg_marquardt(np.zeros(3), r, J, counted, 100, bounds=unbounded,
                                                check=lambda p, i: None, record=lambda p, c, i: accepted.append(p),
                                                residuals=residuals if name == "residuals" else None)
         runs[name] = (phi, it, calls, accepted)
