@@ -383,17 +383,13 @@ def edge_blends(face_id, depth, verts, faces, camera: Camera, topology, *, width
     cx = (pt % N).astype(dt) + 0.5
     cy = (pt // N).astype(dt) + 0.5
     # walk along the segment from the front face across non-silhouette edges (one continuous surface,
-    # triangles that cover no pixel center) until a silhouette edge is left. Unrolled: a lax.fori_loop of one hop
-    # traced and compiled the soft programs faster (a first camera fit of the framed cat at 128^2, 2026-12-25, one
-    # run each: 18 programs compiled in 37.1 s against 55.5 s, traced in 6.8 s against 11.8 s, warm fits alike),
-    # but its rounding (blends 1e-5 apart) moved which of the geometry benchmark's cat camera fits stop in their
-    # local minimum 5e-4 - 1.3e-3 of the distance away: starts 8 and 12 beyond 0.1% (unrolled 1.9e-7, 7.1e-4);
-    # docs/performance.md has the comparison
-    f = jnp.maximum(front[q], 0)
-    alive = real & face_ok[f]
-    hit = jnp.zeros_like(alive)
-    dc = jnp.zeros(q.shape, dt)
-    for _ in range(WALK_HOPS + 1):
+    # triangles that cover no pixel center) until a silhouette edge is left. A lax.fori_loop of one hop: every
+    # soft program traces and compiles one hop instead of WALK_HOPS + 1 unrolled ones (a first camera fit of the
+    # framed cat at 128^2, 2026-12-25, one run each: 57.1 s against 67.3 s, 42.5 s compiling against 50.6 s; its
+    # blends round about 1e-5 apart from the unrolled walk's, which docs/performance.md compares on the
+    # geometry benchmark)
+    def hop(_, carry):
+        f, alive, hit, dc = carry
         t, edge, steep, crossing = _exit_crossing(xy, faces, f, cx, cy, down, ds)
         at = _pick3(sil[f], edge)
         new = alive & crossing & at
@@ -402,7 +398,11 @@ def edge_blends(face_id, depth, verts, faces, camera: Camera, topology, *, width
         nxt = _pick3(topology[0][f], edge)
         alive = alive & crossing & ~at & (nxt >= 0) & (jax.lax.stop_gradient(t) < 1.0 + CROSSING_SLACK)
         f = jnp.maximum(nxt, 0)
-        alive = alive & face_ok[f]
+        return f, alive & face_ok[f], hit, dc
+
+    f = jnp.maximum(front[q], 0)
+    carry = (f, real & face_ok[f], jnp.zeros(q.shape, bool), jnp.zeros(q.shape, dt))
+    _, _, hit, dc = jax.lax.fori_loop(0, WALK_HOPS + 1, hop, carry)
     ok = hit & (dc > -CROSSING_SLACK) & (dc < 1.0 + CROSSING_SLACK)
     dc = jnp.clip(dc, 0.0, 1.0)
     w = jnp.asarray(width, dt)
