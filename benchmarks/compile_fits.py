@@ -185,7 +185,8 @@ def main(argv=None):
         r["machine"] = stamp
     rows = sorted(rows + kept, key=lambda r: KINDS.index(r["kind"]))
     with open(os.path.join(args.out, name + ".json"), "w") as f:
-        json.dump({"machine": stamp, "settings": vars(args), "rows": rows}, f, indent=1)
+        json.dump({"machine": stamp, "settings": dict(vars(args), out=os.path.relpath(args.out, ROOT)), "rows": rows},
+                  f, indent=1)  # no machine path
     with open(os.path.join(args.out, name + ".md"), "w") as f:
         f.write(markdown(rows, args, stamp))
     print(f"wrote {os.path.join(args.out, name + '.md')}")
