@@ -45,8 +45,8 @@ learning rate balances orbit and translation, pose and vertices, at every
 resolution) from coarse to fine: a stage may render at a fraction of
 the resolution against box-downsampled targets (``scale``) and with its own
 coverage (a wide ``Soft(mode="blur")`` first, for example) and a Gaussian blur of the
-residual images (``blur``). The default (:func:`default_schedule`) is Gauss-Newton at every level
-of the pyramid for cameras and pose, then straight-through and hard stages at full size; Adam
+residual images (``blur``). The default (:func:`default_schedule`) is Gauss-Newton at a coarse level
+and at full size for cameras and pose, then straight-through and hard stages at full size; Adam
 when vertices are free. Then damped
 Gauss-Newton (Levenberg-Marquardt) refines every free parameter but the
 vertices at full resolution with the last stage's coverage; for cameras and pose,
@@ -236,21 +236,29 @@ def _divides(k: int, cams) -> bool:
 
 
 def _levels(cameras: Sequence[Camera]) -> list:
-    """The coarse levels (4, 2) whose factor divides every resolution and leaves at least 32 pixels a side."""
+    """The coarse level: the first factor of (4, 2) that divides every resolution and leaves at least 32 pixels
+    a side ([] where none does).
+
+    One level, not both: each level is a Gauss-Newton program of its own to compile (11-12.5 s each at
+    128^2 on the 2-core CPU). Measured on the framed cat at 128^2 (2026-12-25, a fresh process, one run
+    each): with the 1/4 level alone a first camera fit took 28.2 s (16 programs, 19.9 s compiling; 40.4 s
+    in a second run at a higher load), with 1/4 and 1/2 57.1 s (18 programs, 42.5 s), warm fits alike;
+    the geometry benchmark's camera fits were 80/80 at the truth either way (docs/performance.md).
+    """
     small = min(min(c.resolution) for c in cameras)
-    return [k for k in (4, 2) if _divides(k, cameras) and small // k >= 32]
+    return [k for k in (4, 2) if _divides(k, cameras) and small // k >= 32][:1]
 
 
 def default_schedule(steps: int, cameras: Sequence[Camera], *, method: str = "adam",
                      coverage=None) -> tuple[Stage, ...]:
-    """The default coarse-to-fine schedule: a resolution pyramid with the fit's coverage.
+    """The default coarse-to-fine schedule: a coarse level, then full size, with the fit's coverage.
 
     Box-averaged hard targets at a coarse size are what edge-antialiased soft
-    coverage models (a pixel's coverage of a box), so each level is consistent,
-    and a coarse level sees the same motion as a fraction of fewer pixels: a
-    wider basin for the same edge support, at a fraction of the cost.
-    Levels whose factor does not divide every resolution (or leaves fewer than
-    32 pixels a side) are skipped.
+    coverage models (a pixel's coverage of a box), so the level is consistent,
+    and it sees the same motion as a fraction of fewer pixels: a wider basin
+    for the same edge support, at a fraction of the cost. The coarse level is
+    1/4 size, else 1/2, whichever first divides every resolution and leaves at
+    least 32 pixels a side (:func:`_levels`; none where neither does).
 
     * ``method="adam"`` (the fitter's choice when vertices are free): every step at full size, one stage:
       each stage is a program of its own to compile (four views of a 1280-face mesh: about a minute on
@@ -258,7 +266,7 @@ def default_schedule(steps: int, cameras: Sequence[Camera], *, method: str = "ad
       fit, 300 steps, the same weights and learning rate: 1/4, 1/2 and full size, 941 s, Chamfer 0.0094;
       full size only, 0.0095).
     * ``method="gauss-newton"`` (cameras and pose, a few parameters each): Levenberg-Marquardt at every
-      level, each coarse level first against residuals blurred by a Gaussian of 2 pixels at 1/4 size and
+      level, the coarse level first against residuals blurred by a Gaussian of 2 pixels at 1/4 size or
       1 pixel at 1/2 (:attr:`Stage.blur`), then unblurred; at most ``max(10, steps // 4)`` iterations a
       stage (each stops once no damping lowers the loss). With edge-mode ``coverage`` (the default), a
       full-size stage uses it with ``straight_through=True``: the hard image's value with the

@@ -504,10 +504,11 @@ def test_straight_through_is_refused_for_fixed_geometry_and_ends_the_default_cam
         fitting.fit(sc, np.zeros((32, 32, 3)), free=("kd",), coverage=js.Soft(straight_through=True))
     cams = [with_camera(sc, resolution=(128, 128)).camera]
     sched = G.default_schedule(40, cams, method="gauss-newton", coverage="soft")
-    assert [(s.scale, s.blur) for s in sched] == [(4, 2.0), (4, 0.0), (2, 1.0), (2, 0.0), (1, 0.0), (1, 1.0),
-                                                  (1, 0.0), (1, 0.0)]
+    assert [(s.scale, s.blur) for s in sched] == [(4, 2.0), (4, 0.0), (1, 0.0), (1, 1.0), (1, 0.0), (1, 0.0)]
     assert all(s.method == "gauss-newton" for s in sched)
-    assert [getattr(s.coverage, "straight_through", s.coverage) for s in sched[4:]] == [None, True, True, "hard"]
+    assert [getattr(s.coverage, "straight_through", s.coverage) for s in sched[2:]] == [None, True, True, "hard"]
+    at64 = [with_camera(sc, resolution=(64, 64)).camera]  # 1/4 would leave 16 pixels: the 1/2 level
+    assert [(s.scale, s.blur) for s in G.default_schedule(40, at64, method="gauss-newton")][:2] == [(2, 1.0), (2, 0.0)]
     blur = G.default_schedule(40, cams, method="gauss-newton", coverage=js.Soft(mode="blur"))
     assert [s.coverage for s in blur[-2:]] == [None, "hard"]  # no straight-through for the blur mode
     assert [s.scale for s in G.default_schedule(40, cams)] == [1]  # free vertices: one full-size Adam stage
