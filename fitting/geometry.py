@@ -240,9 +240,10 @@ def _levels(cameras: Sequence[Camera]) -> list:
     a side ([] where none does).
 
     One level, not both: each level is a Gauss-Newton program of its own to compile (11-12.5 s each at
-    128^2 on the 2-core CPU). Measured on the framed cat at 128^2 (2026-12-25, a fresh process, one run
-    each): with the 1/4 level alone a first camera fit took 28.2 s (16 programs, 19.9 s compiling; 40.4 s
-    in a second run at a higher load), with 1/4 and 1/2 57.1 s (18 programs, 42.5 s), warm fits alike;
+    128^2 on the 2-core CPU with the edge walk unrolled). Measured on the framed cat at 128^2 (2026-12-25,
+    a fresh process, one run each): with the 1/4 level alone a first camera fit took 28.2 s (16 programs,
+    19.9 s compiling; 40.4 s in a second run at a higher load), with 1/4 and 1/2 57.1 s (18 programs,
+    42.5 s), warm fits alike;
     the geometry benchmark's camera fits were 80/80 at the truth either way (docs/performance.md).
     """
     small = min(min(c.resolution) for c in cameras)
@@ -1717,6 +1718,8 @@ HARD_ROUNDS = 3
 #: a hard stage leaves out residuals above ``max(k sigma, floor)`` (pixel units; sigma: 1.4826 times the
 #: median of the interior nonzero ones): pixels that show another face than the target's
 HARD_OUTLIER_K, HARD_OUTLIER_FLOOR = 6.0, 0.1
+#: the most retries of one :func:`_levenberg_marquardt` run after rows found discontinuous (its ``cap``)
+JUMP_RETRIES = 8
 
 
 def _interior_rows(r_hard, r_soft, scale, tol: float = 1e-6):
@@ -1779,7 +1782,7 @@ def _levenberg_marquardt(phi, r, J, evaluate, iters: int, *, bounds, check, reco
         for delta, mu in damped_steps(J * w[:, None], r * w, mu, tries=10):  # noqa: B007, B020 (the damping carries over)
             new = np.clip(phi + delta, lo, hi)
             if tiny is not None and np.all(np.abs(new - phi) <= tiny):
-                return phi, r, J, it, None if keep is None else w > 0  # converged: not worth a Jacobian
+                break  # converged: a step no report resolves is not worth a Jacobian
             check(new, it)
             r2, J2 = evaluate(new) if residuals is None else (residuals(new), None)
             cost2 = float((r2 * w) @ (r2 * w))
@@ -1808,9 +1811,6 @@ def _levenberg_marquardt(phi, r, J, evaluate, iters: int, *, bounds, check, reco
             break
     return phi, r, J, it, None if keep is None else w > 0
 
-
-#: the most rows-found-discontinuous retries of one :func:`_levenberg_marquardt` run (its ``cap``)
-JUMP_RETRIES = 8
 
 
 # ----------------------------------------------------------------------------- shape metrics
