@@ -1,4 +1,4 @@
-"""Geometry benchmark: camera poses, joint camera + appearance, and shape, fitted to hard-path targets.
+"""Geometry benchmark: camera poses, object poses, joint camera + appearance, and shape, fitted to hard-path targets.
 
     python benchmarks/geometry.py                 # the full run (make bench-geometry)
     python benchmarks/geometry.py --quick         # a smoke test: 64 x 64, 2 perturbations per mesh, few steps
@@ -16,6 +16,10 @@ Parts (``--parts``, default all):
   target's hard silhouette (``--silhouette-weight``)
   (the resolution pyramid of the default soft coverage, then Gauss-Newton). Success: the fitted eye
   within 0.1% of the distance of the true eye. Reported: success rate, median and worst error, median time.
+* **object**: object-pose recovery on the same meshes, ``--perturbations`` starts each: the object turned by
+  1-4 degrees about a random axis and moved by N(0, 0.02) radii per axis (``fitting.problems.geometry_problem``,
+  noise-free), ``fitting.fit(..., free=("pose",))`` with its defaults. Success: every pose parameter within
+  1e-3 (radians, bounding radii) of the truth.
 * **joint**: camera + kd + ks + light position of the cat from a 5% camera error, kd and ks off by 20%
   and the light moved by 10% of its distance.
 * **shape**: an icosphere deformed into the generated mesh from 4 views of silhouettes and shading
@@ -150,6 +154,34 @@ def run_pose(args, res) -> dict:
                      "median_error": float(np.median(e)), "worst_error": float(e.max()),
                      "converged": sum(r_["verdict"] == "converged" for r_ in rows),
                      "failed_converged": sum(r_["verdict"] == "converged" and r_["error"] >= 1e-3 for r_ in rows),
+                     "median_seconds": float(np.median([r_["seconds"] for r_ in rows]))}
+    return out
+
+
+def run_object(args, res) -> dict:
+    from fitting import problems
+
+    out = {}
+    for name, sc in scenes(res).items():
+        rng = np.random.default_rng(0)
+        rows = []
+        for k in range(args.perturbations):
+            pb = problems.geometry_problem(sc, "pose", rng, noise=0.0)
+            t = time.perf_counter()
+            r = fitting.fit(pb.start, pb.target, free=("pose",), shader=pb.shader, steps=args.steps,
+                            refine=args.refine)
+            sec = time.perf_counter() - t
+            err = float(np.abs(np.asarray(r.physical["pose"], np.float64) - pb.truth).max())
+            rows.append({"error": err, "seconds": sec, "loss": r.loss, "restarts": int(r.restarts),
+                         "verdict": r.report.verdict.status})
+            print(f"object {name} {k}: error {err:.2e}, {sec:.1f} s, {r.restarts} restarts, verdict "
+                  f"{rows[-1]['verdict']}", flush=True)
+        e = np.asarray([r_["error"] for r_ in rows])
+        out[name] = {"faces": sc.mesh.num_faces, "rows": rows, "success": int(np.sum(e < 1e-3)), "n": len(rows),
+                     "median_error": float(np.median(e)), "worst_error": float(e.max()),
+                     "converged": sum(r_["verdict"] == "converged" for r_ in rows),
+                     "failed_converged": sum(r_["verdict"] == "converged" and r_["error"] >= 1e-3 for r_ in rows),
+                     "restarted": sum(r_["restarts"] > 0 for r_ in rows),
                      "median_seconds": float(np.median([r_["seconds"] for r_ in rows]))}
     return out
 
@@ -411,7 +443,8 @@ def markdown(results, args, stamp) -> str:
         lines += ["Parts were measured in separate runs: " + "; ".join(f"{p}: {m}" for p, m in machines.items()) + ".",
                   ""]
     lines += [f"Settings: {args.resolution} x {args.resolution} images, the default schedule of `steps={args.steps}` "
-              "(cameras and pose: Gauss-Newton at 1/4 size (parts run before 2026-12-25 10:00: 1/4 and 1/2) and "
+              "(cameras and pose: Gauss-Newton at 1/4 size (from 2026-12-25 12:50 the full-size render box-averaged; "
+              "parts run before 10:00: 1/4 and 1/2, each rendered at its size) and "
               "full size, the coarse level blurred first, then "
               "straight-through stages (residuals blurred by 1 px, then unblurred) and a hard stage at full "
               "size; vertices: "
@@ -429,6 +462,15 @@ def markdown(results, args, stamp) -> str:
                          f"{r['within_0.5%']}/{r['n']} | {r['within_1%']}/{r['n']} | "
                          f"{r['median_error']:.2e} | {r['worst_error']:.2e} | {r['median_seconds']:.1f} s | "
                          f"{r.get('converged', '-')} ({r.get('failed_converged', '-')}) |")
+        lines.append("")
+    if "object" in results:
+        lines += ["## Object-pose recovery (success: every pose parameter within 1e-3 of the truth)", "",
+                  "| mesh | faces | success | median error | worst error | restarted | median time | "
+                  "verdict converged (of them failed) |", "|---|---|---|---|---|---|---|---|"]
+        for name, r in results["object"].items():
+            lines.append(f"| {name} | {r['faces']} | {r['success']}/{r['n']} | {r['median_error']:.2e} | "
+                         f"{r['worst_error']:.2e} | {r['restarted']} | {r['median_seconds']:.1f} s | "
+                         f"{r['converged']} ({r['failed_converged']}) |")
         lines.append("")
     if "joint" in results:
         lines += ["## Joint camera + kd + ks + light position (cat)", "",
@@ -510,7 +552,7 @@ def _earlier(path, args, parts) -> dict:
         {"resolution": args.resolution, "quick": args.quick}
     if not same:
         return {}
-    names = ("pose", "joint", "shape", "schedule", "calibration")
+    names = ("pose", "object", "joint", "shape", "schedule", "calibration")
     stamps = old.get("machines") or {p: old.get("machine") for p in names if p in old}
     kept = {p: old[p] for p in names if p in old and p not in parts}
     return dict(kept, machines={p: stamps.get(p) for p in kept}) if kept else {}
@@ -519,7 +561,7 @@ def _earlier(path, args, parts) -> dict:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="smoke test: 64 x 64, 2 perturbations, few steps")
-    ap.add_argument("--parts", default="pose,joint,shape,schedule,calibration")
+    ap.add_argument("--parts", default="pose,object,joint,shape,schedule,calibration")
     ap.add_argument("--calibration-fits", type=int, default=None, help="noisy fits per mesh (calibration)")
     ap.add_argument("--calibration-noise", type=float, default=0.01)
     ap.add_argument("--calibration-child", default=None, help=argparse.SUPPRESS)
@@ -551,7 +593,7 @@ def main(argv=None):
     os.makedirs(args.out, exist_ok=True)
     stamp = machine_stamp()
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
-    runners = {"pose": run_pose, "joint": run_joint, "shape": run_shape, "schedule": run_schedule,
+    runners = {"pose": run_pose, "object": run_object, "joint": run_joint, "shape": run_shape, "schedule": run_schedule,
                "calibration": run_calibration}
     bad = [p for p in parts if p not in runners]
     if bad:
