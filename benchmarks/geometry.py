@@ -443,8 +443,7 @@ def markdown(results, args, stamp) -> str:
         lines += ["Parts were measured in separate runs: " + "; ".join(f"{p}: {m}" for p, m in machines.items()) + ".",
                   ""]
     lines += [f"Settings: {args.resolution} x {args.resolution} images, the default schedule of `steps={args.steps}` "
-              "(cameras and pose: Gauss-Newton at 1/4 size (from 2026-12-25 12:50 the full-size render box-averaged; "
-              "parts run before 10:00: 1/4 and 1/2, each rendered at its size) and "
+              "(cameras and pose: Gauss-Newton at 1/4 size (parts run before 2026-12-25 10:00: 1/4 and 1/2) and "
               "full size, the coarse level blurred first, then "
               "straight-through stages (residuals blurred by 1 px, then unblurred) and a hard stage at full "
               "size; vertices: "

@@ -213,9 +213,8 @@ class Stage:
       coverage: "soft" or a :class:`jaxshade.Soft` (None: the fit's ``coverage``), or "hard" in a
         Gauss-Newton stage: it fits the pixels the last soft coverage does not blend
         (:func:`_interior_rows`), in rounds (:data:`HARD_ROUNDS`) as those pixels change.
-      scale: integer: fit at resolution / scale against targets box-averaged by scale x scale (it must divide
-        every view's resolution). An Adam or a hard stage renders at that size; a soft Gauss-Newton stage
-        renders at full size and box-averages its residuals and Jacobian the same way (:func:`_pooled_rows`).
+      scale: integer: render at resolution / scale against targets box-averaged by scale x scale
+        (it must divide every view's resolution).
       lr: multiplier of the group learning rates in this stage (Adam).
       method: "adam" or "gauss-newton" (damped Gauss-Newton, Levenberg-Marquardt, on every free parameter
         but the vertices, which it leaves as they are; it stops early when no damping lowers the loss).
@@ -240,13 +239,12 @@ def _levels(cameras: Sequence[Camera]) -> list:
     """The coarse level: the first factor of (4, 2) that divides every resolution and leaves at least 32 pixels
     a side ([] where none does).
 
-    One level, not both. While each level rendered at its own size, each was a Gauss-Newton program of its
-    own to compile (11-12.5 s each at 128^2 on the 2-core CPU with the edge walk unrolled): on the framed cat
-    at 128^2 (2026-12-25, a fresh process, one run each) a first camera fit took 28.2 s with the 1/4 level
-    alone (16 programs, 19.9 s compiling; 40.4 s in a second run at a higher load), 57.1 s with 1/4 and 1/2
-    (18 programs, 42.5 s); the geometry benchmark's camera fits were 80/80 at the truth either way. A soft
-    level now pools the full-size program's rows (:func:`_pooled_rows`: no program of its own), so a level
-    costs full-size evaluations of every warm fit instead (docs/performance.md).
+    One level, not both: each level is a Gauss-Newton program of its own to compile (11-12.5 s each at
+    128^2 on the 2-core CPU with the edge walk unrolled). Measured on the framed cat at 128^2 (2026-12-25,
+    a fresh process, one run each): with the 1/4 level alone a first camera fit took 28.2 s (16 programs,
+    19.9 s compiling; 40.4 s in a second run at a higher load), with 1/4 and 1/2 57.1 s (18 programs,
+    42.5 s), warm fits alike;
+    the geometry benchmark's camera fits were 80/80 at the truth either way (docs/performance.md).
     """
     small = min(min(c.resolution) for c in cameras)
     return [k for k in (4, 2) if _divides(k, cameras) and small // k >= 32][:1]
@@ -256,15 +254,12 @@ def default_schedule(steps: int, cameras: Sequence[Camera], *, method: str = "ad
                      coverage=None) -> tuple[Stage, ...]:
     """The default coarse-to-fine schedule: a coarse level, then full size, with the fit's coverage.
 
-    A coarse level fits box-averaged targets: an Adam stage renders at that size
-    (edge-antialiased soft coverage models a pixel's coverage of a box), a soft
-    Gauss-Newton stage renders at full size and box-averages its residuals and
-    Jacobian (:func:`_pooled_rows`: the model is then the target's own box
-    average, textures too, and the stage runs the full size's program). It sees
-    the same motion as a fraction of fewer pixels: a wider basin, where the
-    blurred residuals spread each edge's support. The coarse level is 1/4 size,
-    else 1/2, whichever first divides every resolution and leaves at least 32
-    pixels a side (:func:`_levels`; none where neither does).
+    Box-averaged hard targets at a coarse size are what edge-antialiased soft
+    coverage models (a pixel's coverage of a box), so the level is consistent,
+    and it sees the same motion as a fraction of fewer pixels: a wider basin
+    for the same edge support, at a fraction of the cost. The coarse level is
+    1/4 size, else 1/2, whichever first divides every resolution and leaves at
+    least 32 pixels a side (:func:`_levels`; none where neither does).
 
     * ``method="adam"`` (the fitter's choice when vertices are free): every step at full size, one stage:
       each stage is a program of its own to compile (four views of a 1280-face mesh: about a minute on
@@ -569,50 +564,18 @@ def gaussian_kernel(sigma: float, *, taps: int | None = None) -> np.ndarray:
 
 
 def blur_image(img, kernel):
-    """Separable convolution of ``img`` [M, N, ...] with the taps ``kernel`` [K] on both axes (zero outside); a
-    NumPy ``img`` is blurred with NumPy (on the host), anything else with JAX."""
+    """Separable convolution of ``img`` [M, N, ...] with the taps ``kernel`` [K] on both axes (zero outside)."""
     K = kernel.shape[0]
     if K == 1:
         return img
-    host = isinstance(img, np.ndarray)
     h = K // 2
     for axis in (0, 1):
         pad = [(0, 0)] * img.ndim
         pad[axis] = (h, h)
-        p = np.pad(img, pad) if host else jnp.pad(img, pad)
+        p = jnp.pad(img, pad)
         n = img.shape[axis]
-        img = sum(kernel[k] * (p[(slice(None),) * axis + (slice(k, k + n),)] if host else
-                               jax.lax.slice_in_dim(p, k, k + n, axis=axis)) for k in range(K))
+        img = sum(kernel[k] * jax.lax.slice_in_dim(p, k, k + n, axis=axis) for k in range(K))
     return img
-
-
-def _pooled_rows(static: "_Static", cams, k: int, blur: float):
-    """A function of :func:`_objective`'s residual rows at full size (views ``cams``, full size), float [R] or
-    their Jacobian [R, p], to the rows of its level 1/``k`` with residual blur ``blur`` (pixels of that level):
-    each view's image blocks averaged over k x k pixels and times k (a level's weight
-    ``sqrt(w / (V M N c))`` is k times the full size's), then blurred (:func:`blur_image`). Linear, so the rows
-    are those of the box-averaged full-size model against the box-averaged target, and the Jacobian theirs.
-
-    A soft Gauss-Newton stage's coarse level, on the host: the full-size programs serve it (no program of its
-    own), and the model is the target's own box average: a render at the coarse size samples the texture at
-    one point a pixel where the target averages k x k of them. Measured on the framed cat at 128^2 (a pose fit
-    from a start turned 2 degrees): the 1/4-size render's fit moved the object 0.36 radius in depth, where the
-    box-averaged error at 1/4 size rose from 0.0014 at the start to 0.0031, and the fit ended 9e-3 away.
-    """
-    kernel = gaussian_kernel(float(blur))
-    chans = ([3] if static.rgb else []) + ([1] if static.silhouettes else [])
-    blocks = [(c.resolution[0], c.resolution[1], n) for c in cams for n in chans]
-
-    def pool(x):
-        x = np.asarray(x, np.float64)
-        tail, out, i = x.shape[1:], [], 0
-        for M, N, n in blocks:
-            b = x[i:i + M * N * n].reshape(M // k, k, N // k, k, n, *tail).mean(axis=(1, 3)) * k
-            out.append(blur_image(b, kernel).reshape(-1, *tail))
-            i += M * N * n
-        return np.concatenate(out)
-
-    return pool
 
 
 def _pixel_scales(spec: GeometrySpec, cams, frame: P.Frame, distances) -> dict:
@@ -1343,18 +1306,9 @@ class _GeometryFit:
         coverage ``soft`` (its type and mode: every width, blur and straight-through setting shares it)."""
         return ("jacobian", self.static, cams[0].resolution, len(cams), type(soft), getattr(soft, "mode", None))
 
-    def stage_data(self, k: int, cover, blur: float, hard: bool) -> tuple:
-        """(data, pool) of a Gauss-Newton stage at 1/``k`` of the resolution: a soft stage's coarse level is the
-        full-size data and its rows pooled on the host (pool: :func:`_pooled_rows`), anything else the level
-        itself (pool None)."""
-        if k > 1 and not hard:
-            return self.level(1, cover), _pooled_rows(self.static, self.pb.cameras, k, blur)
-        return self.level(k, cover, blur), None
-
     def gauss_newton(self, data: _Data, phys, iters: int, stage, level=(1, 0.0), hard: bool = False,
-                     jacobian: bool = True, pool=None):
-        """Levenberg-Marquardt from ``phys`` on ``data``, made by ``self.level(*level, ...)`` (scale, blur) or
-        by :meth:`stage_data` (with its ``pool``, which every residual vector and Jacobian passes through):
+                     jacobian: bool = True):
+        """Levenberg-Marquardt from ``phys`` on ``data``, made by ``self.level(*level, ...)`` (scale, blur):
         (phi, residuals, Jacobian, iterations, rows); a ``hard`` stage fits interior rows (:meth:`hard_rounds`;
         rows None: every residual). Views of :data:`TRIAL_PROGRAM_PIXELS` or more evaluate the trial steps with
         the residual program (:func:`_residuals`, the same plan); there ``jacobian=False`` with ``iters=0``
@@ -1377,13 +1331,11 @@ class _GeometryFit:
                 if res.plan is not jac.plan:
                     jac.plan = res.plan
                     jac.plans.append(res.plan)
-                return rows(r)
-
-        rows = (lambda x: np.asarray(x, np.float64)) if pool is None else pool  # noqa: E731
+                return np.asarray(r, np.float64)
 
         def evaluate(phi):
             r, J = jac(self.static, _device(phi, dt), rest, data)
-            return rows(r), rows(J)
+            return np.asarray(r, np.float64), np.asarray(J, np.float64)
 
         phi = np.asarray(spec.flatten(phys), np.float64)
         try:
@@ -1451,17 +1403,15 @@ class _GeometryFit:
         for si, stage in indexed:
             cover = self.pb.soft if stage.coverage is None else _soft_coverage(stage.coverage, hard=True)
             program, hard = self.program_coverage(cover)
-            k, blur = int(stage.scale), float(stage.blur)
-            gn = stage.method == "gauss-newton"
-            data, pool = self.stage_data(k, program, blur, hard) if gn else (self.level(k, program, blur), None)
+            data = self.level(int(stage.scale), program, float(stage.blur))
             self.last = (program, hard)
-            if hard and k == 1:
+            if hard and int(stage.scale) == 1:
                 self.hard_key = self.jacobian_key(data.cameras, program)
             self.last_soft = self.last_soft if cover is None else cover
-            if gn:
+            if stage.method == "gauss-newton":
                 if self.spec.size:
-                    phi, _, _, it, _ = self.gauss_newton(data, phys, int(stage.steps), si, (k, blur), hard=hard,
-                                                         pool=pool)
+                    phi, _, _, it, _ = self.gauss_newton(data, phys, int(stage.steps), si,
+                                                         (int(stage.scale), float(stage.blur)), hard=hard)
                     phys = dict(_unflattened(self.spec, phi, self.dt),
                                 **{k: v for k, v in phys.items() if k == "vertices"})
                     self.global_step += it

@@ -148,9 +148,8 @@ def test_gauss_newton_stages_refine_the_camera_coarse_to_fine():
     assert len(res.stage_ends) == 2 and res.stage_ends[1] == len(res.history)
     for lo, hi in ((0, res.stage_ends[0]), (res.stage_ends[0], res.stage_ends[1])):
         assert np.all(np.diff(res.history[lo:hi]) < 0)
-    assert set(res.traces) == {0, 1}
-    # the half-size stage pools the full-size program's rows (G._pooled_rows): one program for both, once per plan
-    assert res.traces[0] + res.traces[1] <= len(set(res.plans[0]) | set(res.plans[1]))
+    assert set(res.traces) == {0, 1}  # one Jacobian program per level, compiled once per plan
+    assert all(res.traces[k] <= len(res.plans[k]) for k in (0, 1))
 
 
 def test_a_hard_stage_fits_what_the_silhouette_rows_pin():
@@ -273,43 +272,6 @@ def test_residual_blur_is_a_separable_normalized_gaussian():
     np.testing.assert_allclose(out[2:13, 3:14, 1], 2.0 * np.outer(k, k), rtol=1e-6, atol=1e-9)  # float32
     assert out.sum() == pytest.approx(6.0, rel=1e-6)
     np.testing.assert_array_equal(np.asarray(G.blur_image(jnp.asarray(img), jnp.ones(1))), img)
-
-
-def test_a_coarse_level_pools_the_full_size_rows_and_their_jacobian():
-    """A soft Gauss-Newton stage at 1/k fits the full-size rows box-averaged over k x k pixels per view and
-    block, at the level's weights, then blurred: the rows of the box-averaged model against the box-averaged
-    target, computed here from their definition (two views of different sizes, colors and silhouettes)."""
-    import types
-
-    rng = np.random.default_rng(0)
-    static = types.SimpleNamespace(rgb=True, silhouettes=True)
-    cams = [types.SimpleNamespace(resolution=(8, 12)), types.SimpleNamespace(resolution=(12, 4))]
-    k, blur, V = 2, 0.8, 2
-    kern = jnp.asarray(G.gaussian_kernel(blur))
-
-    def rows(views, size):  # the rows of _objective: per view, the weighted colors then the silhouette
-        out = []
-        for rgb, sil in views:
-            M, N = rgb.shape[:2]
-            out += [np.sqrt(1.0 / (V * M * N * 3)) * size(rgb).ravel(), np.sqrt(1.0 / (V * M * N)) * size(sil).ravel()]
-        return np.concatenate(out)
-
-    def images():
-        return [(rng.normal(size=(*c.resolution, 3)), rng.normal(size=c.resolution)) for c in cams]
-
-    pool = G._pooled_rows(static, cams, k, blur)
-    cols = [images() for _ in range(2)]
-    for views in cols:
-        coarse = [(G._box_down(a, k), G._box_down(b, k)) for a, b in views]
-        want = rows(coarse, lambda x: np.asarray(G.blur_image(jnp.asarray(x), kern), np.float64))
-        got = pool(rows(views, lambda x: x))
-        assert got.shape == want.shape == (sum(c.resolution[0] * c.resolution[1] for c in cams),)
-        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7)  # the reference's blur in float32
-    J = np.stack([rows(v, lambda x: x) for v in cols], axis=1)  # a Jacobian's columns pool one by one
-    np.testing.assert_allclose(pool(J), np.stack([pool(J[:, 0]), pool(J[:, 1])], axis=1), rtol=0, atol=1e-15)
-    img = rng.normal(size=(9, 7, 3))  # the host blur is the program's
-    np.testing.assert_allclose(G.blur_image(img, np.asarray(kern, np.float64)),
-                               np.asarray(G.blur_image(jnp.asarray(img), kern)), rtol=1e-5, atol=1e-6)
 
 
 def test_pose_fit_brings_the_object_ten_times_closer():
