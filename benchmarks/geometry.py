@@ -129,6 +129,17 @@ def silhouettes_of(truth, weight: float) -> dict:
     return {"masks": [silhouette(truth)], "silhouette_weight": float(weight)} if weight > 0 else {}
 
 
+def recovery_summary(rows, faces: int, tol: float = 1e-3) -> dict:
+    """A recovery part's per-mesh figures from its rows ({"error", "seconds", "verdict"}): successes (error
+    below ``tol``), median and worst error, verdicts converged and of them failed, median seconds."""
+    e = np.asarray([r_["error"] for r_ in rows])
+    converged = [r_["verdict"] == "converged" for r_ in rows]
+    return {"faces": faces, "rows": rows, "success": int(np.sum(e < tol)), "n": len(rows),
+            "median_error": float(np.median(e)), "worst_error": float(e.max()), "converged": sum(converged),
+            "failed_converged": int(np.sum(np.asarray(converged) & (e >= tol))),
+            "median_seconds": float(np.median([r_["seconds"] for r_ in rows]))}
+
+
 def run_pose(args, res) -> dict:
     out = {}
     for name, sc in scenes(res).items():
@@ -149,12 +160,8 @@ def run_pose(args, res) -> dict:
             print(f"pose {name} {k}: start {frac:.3f} -> error {err:.2e} of the distance, {sec:.1f} s, "
                   f"verdict {rows[-1]['verdict']}", flush=True)
         e = np.asarray([r_["error"] for r_ in rows])
-        out[name] = {"faces": sc.mesh.num_faces, "rows": rows, "success": int(np.sum(e < 1e-3)), "n": len(rows),
-                     "within_0.5%": int(np.sum(e < 5e-3)), "within_1%": int(np.sum(e < 1e-2)),
-                     "median_error": float(np.median(e)), "worst_error": float(e.max()),
-                     "converged": sum(r_["verdict"] == "converged" for r_ in rows),
-                     "failed_converged": sum(r_["verdict"] == "converged" and r_["error"] >= 1e-3 for r_ in rows),
-                     "median_seconds": float(np.median([r_["seconds"] for r_ in rows]))}
+        out[name] = dict(recovery_summary(rows, sc.mesh.num_faces), **{"within_0.5%": int(np.sum(e < 5e-3)),
+                                                                        "within_1%": int(np.sum(e < 1e-2))})
     return out
 
 
@@ -176,13 +183,8 @@ def run_object(args, res) -> dict:
                          "verdict": r.report.verdict.status})
             print(f"object {name} {k}: error {err:.2e}, {sec:.1f} s, {r.restarts} restarts, verdict "
                   f"{rows[-1]['verdict']}", flush=True)
-        e = np.asarray([r_["error"] for r_ in rows])
-        out[name] = {"faces": sc.mesh.num_faces, "rows": rows, "success": int(np.sum(e < 1e-3)), "n": len(rows),
-                     "median_error": float(np.median(e)), "worst_error": float(e.max()),
-                     "converged": sum(r_["verdict"] == "converged" for r_ in rows),
-                     "failed_converged": sum(r_["verdict"] == "converged" and r_["error"] >= 1e-3 for r_ in rows),
-                     "restarted": sum(r_["restarts"] > 0 for r_ in rows),
-                     "median_seconds": float(np.median([r_["seconds"] for r_ in rows]))}
+        out[name] = dict(recovery_summary(rows, sc.mesh.num_faces),
+                         restarted=sum(r_["restarts"] > 0 for r_ in rows))
     return out
 
 

@@ -1812,7 +1812,6 @@ def _levenberg_marquardt(phi, r, J, evaluate, iters: int, *, bounds, check, reco
     return phi, r, J, it, None if keep is None else w > 0
 
 
-
 # ----------------------------------------------------------------------------- shape metrics
 def chamfer_and_normals(verts_a, faces_a, verts_b, faces_b, *, samples: int = 5000, seed: int = 0):
     """Symmetric Chamfer distance (mean squared nearest-neighbor distance, both ways, as PyTorch3D's
